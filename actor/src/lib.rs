@@ -1,0 +1,12 @@
+//! The actor: K simulator instances and a copy of the policy, embedded from Python.
+//!
+//! It leases work from the coordinator ([`worker`]), runs episodes in batches of K
+//! ([`episodes`]), publishes trajectories (train) or episode results (eval), hot-swaps adapter
+//! versions between episodes, and can record what it ran to MCAP ([`record`]). `actor rollout`
+//! runs a suite task locally without any network ([`rollout`]).
+
+pub mod episodes;
+pub mod host;
+pub mod record;
+pub mod rollout;
+pub mod worker;

@@ -1,0 +1,136 @@
+//! `actor`: join a run (`actor --connect tcp/HOST:7447`), or try a suite locally
+//! (`actor rollout`, `actor suites`).
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "actor", about = "crl actor: runs simulators and the policy, publishes trajectories")]
+struct Cli {
+    /// Router endpoint(s) of the coordinator.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    connect: Vec<String>,
+    /// Run config; by default the coordinator sends its own.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a config key: --set section.key=value.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    /// Actor id (default: hostname-pid).
+    #[arg(long)]
+    id: Option<String>,
+    /// Simulator instances in this actor (K).
+    #[arg(long)]
+    envs: Option<u32>,
+    /// Venv whose interpreter to embed (default: the config's, else the project's .venv).
+    #[arg(long)]
+    python: Option<String>,
+    /// Directory for MCAP recordings (when the config has actors.record = true).
+    #[arg(long)]
+    record_dir: Option<PathBuf>,
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run episodes of one task locally and print the success rate and steps per second.
+    Rollout {
+        #[arg(long, default_value = "tabletop")]
+        suite: String,
+        #[arg(long)]
+        task: String,
+        /// expert, random or model (the base policy of --config).
+        #[arg(long, default_value = "expert")]
+        policy: String,
+        #[arg(long, default_value_t = 10)]
+        episodes: u32,
+        #[arg(long, default_value_t = 8)]
+        envs: u32,
+        #[arg(long, default_value_t = 64)]
+        image_size: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Sample actions (model policy) instead of acting greedily.
+        #[arg(long)]
+        sample: bool,
+        /// Keep the episodes in this MCAP file.
+        #[arg(long)]
+        record: Option<PathBuf>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// List the suites with their training and held-out tasks.
+    Suites {
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_else(|_| "host".into())
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    runtime::logging::init();
+    let cli = Cli::parse();
+    match cli.cmd {
+        Some(Cmd::Rollout { suite, task, policy, episodes, envs, image_size, seed, sample, record, json }) => {
+            let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.config, record, sample, seed };
+            let r = tokio::task::block_in_place(|| actor::rollout::rollout(&o))?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!(
+                    "{}/{} policy={} episodes={} success_rate={:.3} steps_per_s={:.1} errors={}",
+                    r.suite, r.task, r.policy, r.episodes, r.success_rate, r.steps_per_s, r.errors
+                );
+            }
+            Ok(())
+        }
+        Some(Cmd::Suites { json }) => {
+            let venv = runtime::python::resolve_venv(cli.python.as_deref());
+            runtime::python::init(&venv)?;
+            let s = tokio::task::block_in_place(actor::host::suites_json)?;
+            if json {
+                let slim: serde_json::Map<String, serde_json::Value> = s
+                    .as_object()
+                    .into_iter()
+                    .flatten()
+                    .map(|(k, v)| (k.clone(), serde_json::json!({"train": v.get("train"), "held_out": v.get("held_out"), "error": v.get("error")})))
+                    .collect();
+                println!("{}", serde_json::Value::Object(slim));
+            } else {
+                for (name, v) in s.as_object().into_iter().flatten() {
+                    if let Some(e) = v.get("error") {
+                        println!("{name}: unavailable here ({})", e.as_str().unwrap_or(""));
+                        continue;
+                    }
+                    println!("{name}");
+                    for (label, key) in [("train", "train"), ("held-out", "held_out")] {
+                        let tasks: Vec<&str> = v[key].as_array().into_iter().flatten().filter_map(|t| t.as_str()).collect();
+                        println!("  {label:9} {}", tasks.join(", "));
+                    }
+                }
+            }
+            Ok(())
+        }
+        None => {
+            let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+            proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
+            actor::worker::run(actor::worker::WorkerOptions {
+                connect: cli.connect,
+                config: cli.config,
+                overrides: cli.overrides,
+                id,
+                envs: cli.envs,
+                python: cli.python,
+                record_dir: cli.record_dir,
+            })
+            .await
+        }
+    }
+}

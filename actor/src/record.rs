@@ -1,0 +1,141 @@
+//! MCAP recordings of episodes: camera frames with Foxglove's `foxglove.RawImage` schema (so
+//! Foxglove Studio plays an episode back), per-step actions and rewards, and one summary per
+//! episode. JSON message encoding, so any MCAP reader decodes it without our code.
+
+use anyhow::{Context, Result};
+use base64::Engine;
+use proto::msg::{DType, Tensor};
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+/// Simulated time between two control steps in the recording's clock.
+const STEP_NS: u64 = 50_000_000;
+
+const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"encoding":{"type":"string"},"step":{"type":"integer"},"data":{"type":"string","contentEncoding":"base64"}}}"#;
+const STEP_SCHEMA: &str = r#"{"title":"crl.Step","type":"object","properties":{"episode_id":{"type":"integer"},"t":{"type":"integer"},"tokens":{"type":"array"},"logp":{"type":"array"},"reward":{"type":"number"},"proprio":{"type":"array"}}}"#;
+const EPISODE_SCHEMA: &str = r#"{"title":"crl.Episode","type":"object","properties":{"episode_id":{"type":"integer"},"task":{"type":"string"},"instruction":{"type":"string"},"init_state":{"type":"integer"},"seed":{"type":"integer"},"policy_version":{"type":"integer"},"success":{"type":"boolean"},"steps":{"type":"integer"},"error":{"type":["string","null"]}}}"#;
+
+/// One episode as the recorder needs it.
+pub struct RecordedEpisode<'a> {
+    /// Episode id.
+    pub episode_id: u64,
+    /// Task.
+    pub task: &'a str,
+    /// Instruction.
+    pub instruction: &'a str,
+    /// Initial state.
+    pub init_state: u32,
+    /// Seed.
+    pub seed: u64,
+    /// Adapter version.
+    pub policy_version: u64,
+    /// Success.
+    pub success: bool,
+    /// Error, if any.
+    pub error: Option<&'a str>,
+    /// Observation columns.
+    pub obs: &'a [(String, Tensor)],
+    /// Tokens.
+    pub tokens: &'a Tensor,
+    /// Log-probs.
+    pub logp: &'a Tensor,
+    /// Rewards.
+    pub rewards: &'a [f32],
+}
+
+/// An open MCAP file.
+pub struct Recorder {
+    writer: mcap::Writer<BufWriter<File>>,
+    schemas: HashMap<&'static str, u16>,
+    channels: HashMap<String, u16>,
+    sequence: u32,
+    clock_ns: u64,
+}
+
+impl Recorder {
+    /// Creates `path` (and its directory).
+    pub fn create(path: &Path) -> Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        let file = File::create(path).with_context(|| format!("creating recording {}", path.display()))?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("crl")
+            .create(BufWriter::new(file))?;
+        let mut schemas = HashMap::new();
+        for (name, data) in [("foxglove.RawImage", RAW_IMAGE_SCHEMA), ("crl.Step", STEP_SCHEMA), ("crl.Episode", EPISODE_SCHEMA)] {
+            schemas.insert(name, writer.add_schema(name, "jsonschema", data.as_bytes())?);
+        }
+        Ok(Recorder { writer, schemas, channels: HashMap::new(), sequence: 0, clock_ns: runtime::now_ms() * 1_000_000 })
+    }
+
+    fn channel(&mut self, topic: &str, schema: &'static str) -> Result<u16> {
+        if let Some(&id) = self.channels.get(topic) {
+            return Ok(id);
+        }
+        let id = self.writer.add_channel(self.schemas[schema], topic, "json", &BTreeMap::new())?;
+        self.channels.insert(topic.to_string(), id);
+        Ok(id)
+    }
+
+    fn write(&mut self, channel_id: u16, t_ns: u64, msg: &serde_json::Value) -> Result<()> {
+        self.sequence += 1;
+        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: t_ns, publish_time: t_ns };
+        self.writer.write_to_known_channel(&header, &serde_json::to_vec(msg)?)?;
+        Ok(())
+    }
+
+    /// Appends an episode: a frame per step per camera, a step record per step, a summary.
+    pub fn episode(&mut self, ep: &RecordedEpisode) -> Result<()> {
+        let start = self.clock_ns;
+        let steps = ep.rewards.len();
+        let d = if steps > 0 { ep.tokens.numel() / steps } else { 0 };
+        let tokens: Vec<i64> = ep.tokens.data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
+        let logp = ep.logp.to_f32().unwrap_or_default();
+        let proprio = ep.obs.iter().find(|(k, _)| k == "proprio").and_then(|(_, t)| t.to_f32().map(|v| (v, t.shape.get(1).copied().unwrap_or(0) as usize)));
+        for t in 0..steps {
+            let t_ns = start + t as u64 * STEP_NS;
+            for (name, col) in ep.obs {
+                if col.dtype == DType::U8 && col.shape.len() == 4 && col.shape[3] == 3 {
+                    let (h, w) = (col.shape[1] as usize, col.shape[2] as usize);
+                    let frame = &col.data[t * h * w * 3..(t + 1) * h * w * 3];
+                    let topic = format!("/{}/camera/{name}", ep.task);
+                    let ch = self.channel(&topic, "foxglove.RawImage")?;
+                    let msg = serde_json::json!({
+                        "timestamp": {"sec": t_ns / 1_000_000_000, "nsec": t_ns % 1_000_000_000},
+                        "frame_id": name, "width": w, "height": h, "encoding": "rgb8", "step": w * 3,
+                        "data": base64::engine::general_purpose::STANDARD.encode(frame),
+                    });
+                    self.write(ch, t_ns, &msg)?;
+                }
+            }
+            let ch = self.channel(&format!("/{}/step", ep.task), "crl.Step")?;
+            let p = proprio.as_ref().map(|(v, n)| v[t * n..(t + 1) * n].to_vec()).unwrap_or_default();
+            let msg = serde_json::json!({
+                "episode_id": ep.episode_id, "t": t,
+                "tokens": &tokens.get(t * d..(t + 1) * d).unwrap_or(&[]),
+                "logp": &logp.get(t * d..(t + 1) * d).unwrap_or(&[]),
+                "reward": ep.rewards[t], "proprio": p,
+            });
+            self.write(ch, t_ns, &msg)?;
+        }
+        let end = start + steps as u64 * STEP_NS;
+        let ch = self.channel("/episodes", "crl.Episode")?;
+        let msg = serde_json::json!({
+            "episode_id": ep.episode_id, "task": ep.task, "instruction": ep.instruction, "init_state": ep.init_state,
+            "seed": ep.seed, "policy_version": ep.policy_version, "success": ep.success, "steps": steps, "error": ep.error,
+        });
+        self.write(ch, end, &msg)?;
+        self.clock_ns = end + STEP_NS;
+        Ok(())
+    }
+
+    /// Writes the summary section and closes the file.
+    pub fn finish(mut self) -> Result<()> {
+        self.writer.finish()?;
+        Ok(())
+    }
+}

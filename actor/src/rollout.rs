@@ -1,0 +1,118 @@
+//! `actor rollout` and `actor suites`: try a suite's task locally, no network.
+
+use crate::episodes::{self, RunOptions};
+use crate::host::Host;
+use crate::record::{RecordedEpisode, Recorder};
+use anyhow::{bail, Result};
+use proto::config::RunConfig;
+use proto::msg::EpisodeSpec;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// What to roll out.
+#[derive(Debug, Clone)]
+pub struct RolloutOptions {
+    /// Suite name.
+    pub suite: String,
+    /// Task name.
+    pub task: String,
+    /// expert, random or model.
+    pub policy: String,
+    /// Episodes (initial states 0, 1, … in turn).
+    pub episodes: u32,
+    /// Simulator slots.
+    pub envs: u32,
+    /// Image side.
+    pub image_size: u32,
+    /// Optional run config (for `--policy model`: the policy section).
+    pub config: Option<PathBuf>,
+    /// MCAP file to keep the episodes in.
+    pub record: Option<PathBuf>,
+    /// Sample instead of greedy (model policy).
+    pub sample: bool,
+    /// Seed.
+    pub seed: u64,
+}
+
+/// The result line of a rollout.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RolloutReport {
+    /// Suite.
+    pub suite: String,
+    /// Task.
+    pub task: String,
+    /// Policy kind.
+    pub policy: String,
+    /// Episodes run.
+    pub episodes: u32,
+    /// Fraction that succeeded.
+    pub success_rate: f64,
+    /// Environment steps per second, policy included.
+    pub steps_per_s: f64,
+    /// Episodes that ended in a simulator error.
+    pub errors: u32,
+}
+
+/// Runs the episodes and reports.
+pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
+    if !matches!(o.policy.as_str(), "expert" | "random" | "model") {
+        bail!("--policy {:?}: use expert, random or model", o.policy);
+    }
+    let mut cfg = match &o.config {
+        Some(p) => RunConfig::load(p, &[])?,
+        None => RunConfig::default(),
+    };
+    cfg.suite.name = o.suite.clone();
+    cfg.suite.image_size = o.image_size;
+    cfg.run.seed = o.seed;
+    runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
+    let host = Host::new(&cfg.to_json(), &o.policy)?;
+    let instruction = host.instruction(&o.task)?;
+    let n_init = crate::host::suites_json()?
+        .get(&o.suite)
+        .and_then(|_| Some(50u32))
+        .unwrap_or(50);
+    let specs: Vec<EpisodeSpec> = (0..o.episodes)
+        .map(|i| EpisodeSpec { episode_id: i as u64, init_state: i % n_init, seed: o.seed.wrapping_add(i as u64) })
+        .collect();
+    let mut recorder = o.record.as_ref().map(|p| Recorder::create(p)).transpose()?;
+    let (mut successes, mut steps, mut errors) = (0u32, 0u64, 0u32);
+    let opts = RunOptions { greedy: !o.sample, keep_obs: recorder.is_some(), slots: o.envs as usize };
+    let start = Instant::now();
+    episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
+        successes += ep.success as u32;
+        steps += ep.steps as u64;
+        errors += ep.error.is_some() as u32;
+        if let Some(r) = recorder.as_mut() {
+            r.episode(&RecordedEpisode {
+                episode_id: ep.spec.episode_id,
+                task: &o.task,
+                instruction: &instruction,
+                init_state: ep.spec.init_state,
+                seed: ep.spec.seed,
+                policy_version: 0,
+                success: ep.success,
+                error: ep.error.as_deref(),
+                obs: &ep.obs,
+                tokens: &ep.tokens,
+                logp: &ep.logp,
+                rewards: &ep.rewards,
+            })?;
+        }
+        Ok(())
+    })?;
+    let secs = start.elapsed().as_secs_f64();
+    host.close();
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
+    Ok(RolloutReport {
+        suite: o.suite.clone(),
+        task: o.task.clone(),
+        policy: o.policy.clone(),
+        episodes: o.episodes,
+        success_rate: successes as f64 / o.episodes.max(1) as f64,
+        steps_per_s: steps as f64 / secs.max(1e-9),
+        errors,
+    })
+}

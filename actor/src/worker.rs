@@ -1,0 +1,321 @@
+//! The actor's life on the fabric: find the run, lease work, run it, publish, complete.
+//!
+//! Work is pulled: an actor asks for one item at a time, so fast actors take more. Before an
+//! item it makes sure it acts with at least the item's adapter version (`max_policy_lag`),
+//! swapping newer adapters in between episodes. Stopped by SIGINT/SIGTERM mid-item, it hands
+//! the lease back so that nothing is lost.
+
+use crate::episodes::{self, Episode, RunOptions};
+use crate::host::Host;
+use crate::record::{RecordedEpisode, Recorder};
+use anyhow::{anyhow, Context, Result};
+use proto::config::RunConfig;
+use proto::keys::{Keys, ROLE_ACTOR};
+use proto::msg::*;
+use proto::{decode, encode};
+use runtime::{alive, net, shutdown::Shutdown};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Wait;
+
+/// How an actor was started.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// Router endpoints.
+    pub connect: Vec<String>,
+    /// Run config file; None = ask the coordinator for it.
+    pub config: Option<PathBuf>,
+    /// `--set` overrides applied to that file.
+    pub overrides: Vec<String>,
+    /// Actor id (unique among the run's actors).
+    pub id: String,
+    /// Simulator instances (K); None = the config's.
+    pub envs: Option<u32>,
+    /// Venv to embed; None = the config's, else the project's.
+    pub python: Option<String>,
+    /// Directory for MCAP recordings when the config asks for them.
+    pub record_dir: Option<PathBuf>,
+}
+
+/// Asks `crl/*/config` until a coordinator answers (an actor may start before it).
+async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown) -> Result<Option<RunConfig>> {
+    let mut warned = false;
+    loop {
+        if shutdown.requested() {
+            return Ok(None);
+        }
+        if let Some(bytes) = net::request(session, Keys::config_any(), vec![], Duration::from_secs(2)).await? {
+            let text = String::from_utf8(bytes).context("the coordinator's config is not UTF-8")?;
+            return Ok(Some(RunConfig::parse(&text, "the coordinator's config", &[])?));
+        }
+        if !warned {
+            tracing::info!("waiting for a coordinator to answer on crl/*/config");
+            warned = true;
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+}
+
+/// Runs an actor until the run finishes or it is told to stop.
+pub async fn run(opts: WorkerOptions) -> Result<()> {
+    let shutdown = Shutdown::install();
+    let session = net::open(&net::NetOptions::peer(opts.connect.clone(), false)).await?;
+    let cfg = match &opts.config {
+        Some(path) => RunConfig::load(path, &opts.overrides)?,
+        None => match fetch_config(&session, &shutdown).await? {
+            Some(c) => c,
+            None => return Ok(()),
+        },
+    };
+    let keys = Keys::new(&cfg.run.name);
+    let id = opts.id.clone();
+    let _token = alive::declare(&session, &keys, ROLE_ACTOR, &id).await?;
+    tracing::info!(actor = %id, run = %cfg.run.name, suite = %cfg.suite.name, "actor joined");
+
+    let venv = runtime::python::resolve_venv(opts.python.as_deref().or(Some(cfg.actors.python.as_str())));
+    runtime::python::init(&venv)?;
+    let host = tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model"))
+        .context("building the simulators and the policy")?;
+    let slots = opts.envs.unwrap_or(cfg.actors.envs_per_actor) as usize;
+
+    // The newest adapter seen on the topic; swapped in between episodes.
+    let latest: Arc<Mutex<Option<AdapterVersion>>> = Arc::default();
+    let sub = session.declare_subscriber(keys.adapter()).await.map_err(|e| anyhow!("{e}"))?;
+    {
+        let latest = latest.clone();
+        tokio::spawn(async move {
+            while let Ok(sample) = sub.recv_async().await {
+                match decode::<AdapterVersion>(&sample.payload().to_bytes()) {
+                    Ok(a) => {
+                        let mut l = latest.lock().unwrap();
+                        if l.as_ref().is_none_or(|c| a.version > c.version) {
+                            *l = Some(a);
+                        }
+                    }
+                    Err(e) => tracing::warn!(error = %e, "dropped an undecodable adapter frame"),
+                }
+            }
+        });
+    }
+    let mut recorder = match (&opts.record_dir, cfg.actors.record) {
+        (Some(dir), true) => Some(Recorder::create(&dir.join(format!("{id}.mcap")))?),
+        _ => None,
+    };
+
+    let mut version: Option<u64> = None;
+    let result = serve(&session, &keys, &cfg, &id, &host, slots, &latest, &mut version, &mut recorder, &shutdown).await;
+    tokio::task::block_in_place(|| host.close());
+    if let Some(r) = recorder {
+        r.finish()?;
+    }
+    tracing::info!(actor = %id, "actor stopped");
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn serve(
+    session: &zenoh::Session,
+    keys: &Keys,
+    cfg: &RunConfig,
+    id: &str,
+    host: &Host,
+    slots: usize,
+    latest: &Arc<Mutex<Option<AdapterVersion>>>,
+    version: &mut Option<u64>,
+    recorder: &mut Option<Recorder>,
+    shutdown: &Shutdown,
+) -> Result<()> {
+    let timeout = Duration::from_secs(5);
+    while !shutdown.requested() {
+        let ask = encode(&WorkRequest::Lease { actor: id.to_string() });
+        let reply = match net::request(session, &keys.work(), ask, timeout).await? {
+            None => {
+                tokio::time::sleep(Duration::from_millis(500)).await;
+                continue;
+            }
+            Some(bytes) => decode::<WorkReply>(&bytes)?,
+        };
+        let lease = match reply {
+            WorkReply::Lease(l) => l,
+            WorkReply::Idle { retry_ms } => {
+                tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))).await;
+                continue;
+            }
+            WorkReply::Finished => {
+                tracing::info!(actor = %id, "run finished");
+                return Ok(());
+            }
+            other => {
+                tracing::warn!(?other, "unexpected answer to a lease request");
+                continue;
+            }
+        };
+        let item = &lease.item;
+        tracing::debug!(actor = %id, lease = lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
+        if !ensure_version(session, keys, host, latest, version, item.min_policy_version, shutdown).await? {
+            release(session, keys, id, lease.lease_id).await;
+            break;
+        }
+        let acting = version.unwrap_or(0);
+        let instruction = host.instruction(&item.task)?;
+        let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs: item.kind == WorkKind::Train, slots };
+        let mut publish = |ep: Episode| -> Result<()> {
+            publish_episode(session, keys, id, item, &instruction, acting, cfg.grpo.group_size, ep, recorder)
+        };
+        let done = tokio::task::block_in_place(|| {
+            episodes::run(host, &item.task, &item.episodes, opts, &|| shutdown.requested(), &mut publish)
+        });
+        match done {
+            Ok(Some(())) => {
+                let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id });
+                match net::request(session, &keys.work(), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
+                    Some(Ok(WorkReply::Ack)) => {}
+                    other => tracing::warn!(lease = lease.lease_id, ?other, "completion not acknowledged (lease expired?)"),
+                }
+            }
+            Ok(None) => {
+                release(session, keys, id, lease.lease_id).await;
+                break;
+            }
+            Err(e) => {
+                tracing::error!(lease = lease.lease_id, error = %e, "work item failed; handing it back");
+                release(session, keys, id, lease.lease_id).await;
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Makes the policy act with at least version `min`: takes the newest adapter seen on the
+/// topic, else asks the learner's `adapter/latest`. False when told to stop while waiting.
+async fn ensure_version(
+    session: &zenoh::Session,
+    keys: &Keys,
+    host: &Host,
+    latest: &Arc<Mutex<Option<AdapterVersion>>>,
+    version: &mut Option<u64>,
+    min: u64,
+    shutdown: &Shutdown,
+) -> Result<bool> {
+    loop {
+        let candidate = latest.lock().unwrap().clone();
+        let candidate = match candidate {
+            Some(a) if Some(a.version) > *version => Some(a),
+            _ if version.is_none_or(|v| v < min) => {
+                match net::request(session, &keys.adapter_latest(), vec![], Duration::from_secs(2)).await? {
+                    Some(bytes) => match decode::<AdapterVersion>(&bytes) {
+                        Ok(a) if Some(a.version) > *version => Some(a),
+                        Ok(_) => None,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "undecodable adapter from adapter/latest");
+                            None
+                        }
+                    },
+                    None => None,
+                }
+            }
+            _ => None,
+        };
+        if let Some(a) = candidate {
+            tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.extra_json))?;
+            tracing::debug!(version = a.version, "adapter swapped in");
+            *version = Some(a.version);
+            let mut l = latest.lock().unwrap();
+            if l.as_ref().is_none_or(|c| c.version < a.version) {
+                *l = Some(a);
+            }
+        }
+        if version.is_some_and(|v| v >= min) {
+            return Ok(true);
+        }
+        if shutdown.requested() {
+            return Ok(false);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+async fn release(session: &zenoh::Session, keys: &Keys, id: &str, lease_id: u64) {
+    let msg = encode(&WorkRequest::Release { actor: id.to_string(), lease_id });
+    if let Err(e) = net::request(session, &keys.work(), msg, Duration::from_secs(2)).await {
+        tracing::warn!(lease = lease_id, error = %e, "could not hand the lease back; it will expire");
+    } else {
+        tracing::info!(lease = lease_id, "lease handed back");
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn publish_episode(
+    session: &zenoh::Session,
+    keys: &Keys,
+    id: &str,
+    item: &WorkItem,
+    instruction: &str,
+    policy_version: u64,
+    group_size: u32,
+    ep: Episode,
+    recorder: &mut Option<Recorder>,
+) -> Result<()> {
+    if let Some(r) = recorder.as_mut() {
+        r.episode(&RecordedEpisode {
+            episode_id: ep.spec.episode_id,
+            task: &item.task,
+            instruction,
+            init_state: ep.spec.init_state,
+            seed: ep.spec.seed,
+            policy_version,
+            success: ep.success,
+            error: ep.error.as_deref(),
+            obs: &ep.obs,
+            tokens: &ep.tokens,
+            logp: &ep.logp,
+            rewards: &ep.rewards,
+        })?;
+    }
+    let (key, bytes) = match item.kind {
+        WorkKind::Train => {
+            let rewards = Tensor::from_f32(vec![ep.rewards.len() as u32], &ep.rewards);
+            let t = Trajectory {
+                episode_id: ep.spec.episode_id,
+                work_id: item.work_id,
+                group_size: group_size.min(item.episodes.len() as u32),
+                stage: item.stage,
+                task: item.task.clone(),
+                instruction: instruction.to_string(),
+                init_state: ep.spec.init_state,
+                seed: ep.spec.seed,
+                policy_version,
+                actor: id.to_string(),
+                obs: ep.obs,
+                tokens: ep.tokens,
+                logp: ep.logp,
+                rewards,
+                success: ep.success,
+                error: ep.error,
+            };
+            (keys.traj(id), encode(&t))
+        }
+        WorkKind::Eval => {
+            let r = EvalResult {
+                episode_id: ep.spec.episode_id,
+                work_id: item.work_id,
+                stage: item.stage,
+                task: item.task.clone(),
+                init_state: ep.spec.init_state,
+                policy_version,
+                actor: id.to_string(),
+                success: ep.success,
+                steps: ep.steps,
+                error: ep.error,
+            };
+            (keys.eval(id), encode(&r))
+        }
+    };
+    session
+        .put(key, bytes)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("publishing episode: {e}"))
+}

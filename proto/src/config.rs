@@ -1,0 +1,537 @@
+//! The run configuration: the one place that reads a run's TOML.
+//!
+//! Every key has a default from the paper's tables (appendix, "Shared Hyperparameter" and
+//! "Method Hyperparameters"); an unknown key is an error that names the file and the key;
+//! `--set section.key=value` overrides any key. The Python side receives the resolved config
+//! as JSON ([`RunConfig::to_json`]) and reads nothing itself.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A whole run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Name, seed and method.
+    pub run: RunSection,
+    /// Which suite and tasks.
+    pub suite: SuiteSection,
+    /// The policy and its adapters.
+    pub policy: PolicySection,
+    /// GRPO hyperparameters.
+    pub grpo: GrpoSection,
+    /// Budgets of a stage.
+    pub stage: StageSection,
+    /// Local actors.
+    pub actors: ActorsSection,
+    /// Network endpoints.
+    pub zenoh: ZenohSection,
+    /// Each continual-learning method's own hyperparameters.
+    pub methods: MethodsSection,
+}
+
+/// `[run]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Run name: the `{run}` of every key and of `runs/{run}/`.
+    pub name: String,
+    /// Seed of everything the run draws (initial states, sampling, init).
+    pub seed: u64,
+    /// The continual-learning method.
+    pub method: Method,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection { name: "crl".into(), seed: 0, method: Method::Seqft }
+    }
+}
+
+/// The continual-learning methods of the paper (appendix, "Evaluation Algorithms").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Sequential fine-tuning: train each task in turn, nothing else.
+    Seqft,
+    /// Multitask oracle: all training tasks in one stage.
+    Multitask,
+    /// Elastic weight consolidation.
+    Ewc,
+    /// Expert replay (behaviour cloning on earlier tasks' demonstrations).
+    Er,
+    /// Dark experience replay (logit matching on earlier interactions).
+    Der,
+    /// Dynamic weight expansion: one adapter per task.
+    Dwe,
+    /// Slow learner with classifier alignment: layerwise learning rates.
+    Slca,
+    /// RETAIN: discounted merging of each task's delta into the base.
+    Retain,
+    /// Ablation: supervised fine-tuning on demonstrations instead of RL.
+    Sft,
+}
+
+/// `[suite]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SuiteSection {
+    /// Registered suite name (`actor suites` lists them).
+    pub name: String,
+    /// Training tasks in stream order; empty = the suite's own training list.
+    pub train: Vec<String>,
+    /// Held-out tasks; empty = the suite's own held-out list.
+    pub held_out: Vec<String>,
+    /// Shuffle the training order with this seed (None keeps `train`'s order).
+    pub order_seed: Option<u64>,
+    /// Camera image side in pixels.
+    pub image_size: u32,
+    /// Episode horizon; 0 = the suite's default.
+    pub horizon: u32,
+    /// Per-task perturbations: `{ task = { camera = .., lighting = .., base = .. } }`.
+    pub perturbations: toml::Table,
+}
+
+impl Default for SuiteSection {
+    fn default() -> Self {
+        SuiteSection {
+            name: "tabletop".into(),
+            train: vec![],
+            held_out: vec![],
+            order_seed: None,
+            image_size: 64,
+            horizon: 0,
+            perturbations: toml::Table::new(),
+        }
+    }
+}
+
+/// `[policy]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicySection {
+    /// Factory, `"package.module:function"`, called with this section as a dict.
+    pub entry: String,
+    /// Base checkpoint; empty = the factory's default (built by `learner pretrain`).
+    pub base: String,
+    /// LoRA rank (paper: 32).
+    pub lora_rank: u32,
+    /// LoRA alpha.
+    pub lora_alpha: u32,
+    /// Module name patterns LoRA wraps; empty = the policy's default.
+    pub lora_targets: Vec<String>,
+    /// Ablation: train every weight instead of a LoRA adapter.
+    pub full_finetune: bool,
+    /// torch device.
+    pub device: String,
+    /// Options for the factory (width, depth …); the factory rejects keys it does not know.
+    pub options: toml::Table,
+}
+
+impl Default for PolicySection {
+    fn default() -> Self {
+        PolicySection {
+            entry: "crl.policies.vla:make".into(),
+            base: String::new(),
+            lora_rank: 32,
+            lora_alpha: 32,
+            lora_targets: vec![],
+            full_finetune: false,
+            device: "cpu".into(),
+            options: toml::Table::new(),
+        }
+    }
+}
+
+/// `[grpo]`: the paper's Table "Hyperparameters for RL post-training".
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GrpoSection {
+    /// G: rollouts per group, all from one initial state.
+    pub group_size: u32,
+    /// Groups per policy update.
+    pub groups_per_update: u32,
+    /// ε_low of the asymmetric clip.
+    pub clip_low: f64,
+    /// ε_high of the asymmetric clip.
+    pub clip_high: f64,
+    /// AdamW learning rate.
+    pub lr: f64,
+    /// AdamW β1, β2.
+    pub betas: [f64; 2],
+    /// AdamW ε.
+    pub eps: f64,
+    /// Weight decay.
+    pub weight_decay: f64,
+    /// Gradient clip norm.
+    pub grad_clip: f64,
+    /// Passes over each batch.
+    pub epochs: u32,
+    /// Steps per minibatch; 0 = the whole batch.
+    pub minibatch: u32,
+    /// KL coefficient β.
+    pub kl: f64,
+    /// Entropy bonus.
+    pub entropy: f64,
+    /// Sampling temperature of rollouts.
+    pub temperature: f64,
+    /// How many versions behind the learner a trajectory may be (0 = strictly on-policy).
+    pub max_policy_lag: u64,
+}
+
+impl Default for GrpoSection {
+    fn default() -> Self {
+        GrpoSection {
+            group_size: 8,
+            groups_per_update: 8,
+            clip_low: 0.20,
+            clip_high: 0.28,
+            lr: 2e-5,
+            betas: [0.9, 0.999],
+            eps: 1e-5,
+            weight_decay: 0.0,
+            grad_clip: 1.0,
+            epochs: 1,
+            minibatch: 0,
+            kl: 0.0,
+            entropy: 0.0,
+            temperature: 1.0,
+            max_policy_lag: 0,
+        }
+    }
+}
+
+/// `[stage]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StageSection {
+    /// Training episodes per task (paper, LIBERO: 10240).
+    pub episodes_per_task: u32,
+    /// Extra episodes for named tasks (the paper's gap-closing experiment).
+    pub extra_episodes: toml::Table,
+    /// Initial states evaluated per task (a fixed subset, the same at every evaluation); 0 = all.
+    pub eval_init_states: u32,
+    /// Initial states GRPO groups draw from; 0 = all of the task's.
+    pub train_init_states: u32,
+    /// Episodes per evaluation work item.
+    pub eval_chunk: u32,
+}
+
+impl Default for StageSection {
+    fn default() -> Self {
+        StageSection {
+            episodes_per_task: 10240,
+            extra_episodes: toml::Table::new(),
+            eval_init_states: 0,
+            train_init_states: 0,
+            eval_chunk: 8,
+        }
+    }
+}
+
+/// `[actors]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorsSection {
+    /// Local actors the coordinator spawns; None = one per core.
+    pub count: Option<u32>,
+    /// Simulator instances per actor (K).
+    pub envs_per_actor: u32,
+    /// The venv whose interpreter actors embed; empty = the project's `.venv`.
+    pub python: String,
+    /// Seconds a lease lasts before its work goes back to the queue.
+    pub lease_timeout_s: u64,
+    /// Record trajectories to `runs/{run}/recordings/*.mcap`.
+    pub record: bool,
+}
+
+impl Default for ActorsSection {
+    fn default() -> Self {
+        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false }
+    }
+}
+
+/// `[zenoh]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ZenohSection {
+    /// Where the coordinator's embedded router listens.
+    pub listen: Vec<String>,
+    /// Endpoints actors and the learner connect to.
+    pub connect: Vec<String>,
+    /// Multicast scouting (off: processes meet through the router).
+    pub multicast_scouting: bool,
+}
+
+impl Default for ZenohSection {
+    fn default() -> Self {
+        ZenohSection { listen: vec!["tcp/127.0.0.1:7447".into()], connect: vec![], multicast_scouting: false }
+    }
+}
+
+/// `[methods.*]`: the paper's Table "Algorithm-specific hyperparameters".
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct MethodsSection {
+    /// EWC.
+    pub ewc: EwcConfig,
+    /// Expert replay.
+    pub er: ReplayConfig,
+    /// Dark experience replay.
+    pub der: ReplayConfig,
+    /// SLCA.
+    pub slca: SlcaConfig,
+    /// RETAIN.
+    pub retain: RetainConfig,
+}
+
+/// `[methods.ewc]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EwcConfig {
+    /// Regularisation coefficient λ.
+    pub lambda: f64,
+    /// Samples for the diagonal Fisher estimate.
+    pub fisher_samples: u32,
+}
+impl Default for EwcConfig {
+    fn default() -> Self {
+        EwcConfig { lambda: 1e6, fisher_samples: 65536 }
+    }
+}
+
+/// `[methods.er]` and `[methods.der]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Replay loss weight λ_replay.
+    pub weight: f64,
+    /// Trajectories kept per task.
+    pub trajectories: u32,
+    /// Replay batch size (steps).
+    pub batch: u32,
+}
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig { weight: 0.03, trajectories: 10, batch: 8192 }
+    }
+}
+
+/// `[methods.slca]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlcaConfig {
+    /// Learning rate of the trunk.
+    pub slow_lr: f64,
+    /// Learning rate of the action head.
+    pub fast_lr: f64,
+}
+impl Default for SlcaConfig {
+    fn default() -> Self {
+        SlcaConfig { slow_lr: 4e-6, fast_lr: 4e-5 }
+    }
+}
+
+/// `[methods.retain]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RetainConfig {
+    /// Merge coefficient λ.
+    pub merge: f64,
+}
+impl Default for RetainConfig {
+    fn default() -> Self {
+        RetainConfig { merge: 0.5 }
+    }
+}
+
+/// A config that could not be read, with what to fix.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        /// File.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// TOML syntax, an unknown key, or a value of the wrong type.
+    #[error("config {path}: {message}")]
+    Invalid {
+        /// File (or `--set`).
+        path: String,
+        /// toml's message: it names the key, the line and what was expected.
+        message: String,
+    },
+    /// A `--set` that is not `key.path=value`.
+    #[error("--set {0:?}: expected section.key=value, e.g. --set grpo.lr=1e-4")]
+    BadOverride(String),
+    /// A value that parses but makes no sense.
+    #[error("config {path}: {message}")]
+    Value {
+        /// File.
+        path: String,
+        /// What is wrong and how to fix it.
+        message: String,
+    },
+}
+
+impl RunConfig {
+    /// Reads `path`, applies `overrides` (`section.key=value`, value in TOML syntax or a bare
+    /// string), and checks the result.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
+        Self::parse(&text, &path.display().to_string(), overrides)
+    }
+
+    /// [`RunConfig::load`] from text; `origin` names it in errors.
+    pub fn parse(text: &str, origin: &str, overrides: &[String]) -> Result<Self, ConfigError> {
+        let invalid = |message: String| ConfigError::Invalid { path: origin.to_string(), message };
+        let mut table: toml::Table = text.parse().map_err(|e: toml::de::Error| invalid(e.to_string()))?;
+        for o in overrides {
+            apply_override(&mut table, o)?;
+        }
+        let cfg: RunConfig = RunConfig::deserialize(toml::Value::Table(table))
+            .map_err(|e| invalid(e.to_string()))?;
+        cfg.check().map_err(|message| ConfigError::Value { path: origin.to_string(), message })?;
+        Ok(cfg)
+    }
+
+    /// Sanity checks that serde cannot express.
+    fn check(&self) -> Result<(), String> {
+        crate::keys::validate_chunk("run.name", &self.run.name)?;
+        if self.grpo.group_size < 2 {
+            return Err(format!("grpo.group_size = {}: GRPO needs at least 2 rollouts per group (paper: 8)", self.grpo.group_size));
+        }
+        if self.grpo.groups_per_update == 0 {
+            return Err("grpo.groups_per_update must be at least 1".into());
+        }
+        if !(self.grpo.clip_low > 0.0 && self.grpo.clip_high > 0.0) {
+            return Err("grpo.clip_low and grpo.clip_high must be positive (paper: 0.20 / 0.28)".into());
+        }
+        if self.actors.envs_per_actor == 0 {
+            return Err("actors.envs_per_actor must be at least 1".into());
+        }
+        if self.stage.eval_chunk == 0 {
+            return Err("stage.eval_chunk must be at least 1".into());
+        }
+        for (task, v) in &self.stage.extra_episodes {
+            if v.as_integer().filter(|n| *n >= 0).is_none() {
+                return Err(format!("stage.extra_episodes.{task} = {v}: expected a non-negative integer"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Training episodes of `task` in its stage: the stage budget plus any extra.
+    pub fn episodes_for(&self, task: &str) -> u32 {
+        let extra = self.stage.extra_episodes.get(task).and_then(|v| v.as_integer()).unwrap_or(0);
+        self.stage.episodes_per_task + extra as u32
+    }
+
+    /// The resolved config as TOML (written to `runs/{run}/config.toml`).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a RunConfig always serialises")
+    }
+
+    /// The resolved config as JSON, for the Python side.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("a RunConfig always serialises")
+    }
+}
+
+/// Sets `a.b.c = value` in a TOML table, creating sections as needed.
+fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
+    let (path, raw) = o.split_once('=').ok_or_else(|| ConfigError::BadOverride(o.into()))?;
+    let keys: Vec<&str> = path.trim().split('.').collect();
+    if keys.iter().any(|k| k.is_empty()) {
+        return Err(ConfigError::BadOverride(o.into()));
+    }
+    // The value in TOML syntax (numbers, booleans, arrays, quoted strings), else a bare string.
+    let value = format!("v = {}", raw.trim())
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.trim().to_string()));
+    let mut node = table;
+    for k in &keys[..keys.len() - 1] {
+        let entry = node.entry(k.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        node = entry.as_table_mut().ok_or_else(|| ConfigError::BadOverride(o.into()))?;
+    }
+    node.insert(keys[keys.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_config_has_the_papers_defaults() {
+        let c = RunConfig::parse("", "t.toml", &[]).unwrap();
+        assert_eq!(c.grpo.group_size, 8);
+        assert_eq!((c.grpo.clip_low, c.grpo.clip_high), (0.20, 0.28));
+        assert_eq!(c.grpo.lr, 2e-5);
+        assert_eq!(c.grpo.betas, [0.9, 0.999]);
+        assert_eq!(c.grpo.eps, 1e-5);
+        assert_eq!(c.policy.lora_rank, 32);
+        assert_eq!(c.methods.ewc.lambda, 1e6);
+        assert_eq!(c.methods.er.weight, 0.03);
+        assert_eq!(c.methods.slca.slow_lr, 4e-6);
+        assert_eq!(c.methods.retain.merge, 0.5);
+        assert_eq!(c.run.method, Method::Seqft);
+    }
+
+    #[test]
+    fn unknown_key_names_file_and_key() {
+        let err = RunConfig::parse("[grpo]\ngroup_sise = 4\n", "runs.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("runs.toml"), "{err}");
+        assert!(err.contains("group_sise"), "{err}");
+        assert!(err.contains("group_size"), "lists what is expected: {err}");
+        let err = RunConfig::parse("[grpoo]\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("grpoo"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_says_what_was_expected() {
+        let err = RunConfig::parse("[grpo]\nlr = \"fast\"\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("lr") || err.contains("float"), "{err}");
+        let err = RunConfig::parse("[run]\nmethod = \"magic\"\n", "x.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("magic") && err.contains("seqft"), "{err}");
+    }
+
+    #[test]
+    fn overrides_set_any_key() {
+        let c = RunConfig::parse(
+            "[grpo]\nlr = 1e-3\n",
+            "x.toml",
+            &["grpo.lr=3e-4".into(), "run.name=abc".into(), "suite.train=[\"a\",\"b\"]".into(), "actors.count=0".into()],
+        )
+        .unwrap();
+        assert_eq!(c.grpo.lr, 3e-4);
+        assert_eq!(c.run.name, "abc");
+        assert_eq!(c.suite.train, vec!["a", "b"]);
+        assert_eq!(c.actors.count, Some(0));
+        let err = RunConfig::parse("", "x.toml", &["grpo.nope=1".into()]).unwrap_err().to_string();
+        assert!(err.contains("nope"), "{err}");
+        assert!(matches!(RunConfig::parse("", "x", &["novalue".into()]), Err(ConfigError::BadOverride(_))));
+    }
+
+    #[test]
+    fn resolved_config_round_trips() {
+        let c = RunConfig::parse("[stage]\nextra_episodes = { a = 64 }\n", "x", &[]).unwrap();
+        assert_eq!(c.episodes_for("a"), c.stage.episodes_per_task + 64);
+        let again = RunConfig::parse(&c.to_toml(), "resolved", &[]).unwrap();
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn nonsense_values_are_rejected_with_the_fix() {
+        let err = RunConfig::parse("[grpo]\ngroup_size = 1\n", "x", &[]).unwrap_err().to_string();
+        assert!(err.contains("group_size") && err.contains("8"), "{err}");
+        let err = RunConfig::parse("[run]\nname = \"a/b\"\n", "x", &[]).unwrap_err().to_string();
+        assert!(err.contains("run.name"), "{err}");
+    }
+}

@@ -1,0 +1,288 @@
+//! Binary frames: `magic (4) | protocol version (u16 LE) | kind (u8) | bincode body`.
+//!
+//! Decoding never panics: anything that is not a frame of this protocol is a typed
+//! [`FrameError`], so a receiver counts, logs and drops it.
+
+use crate::msg::*;
+use serde::{de::DeserializeOwned, Serialize};
+
+/// First bytes of every crl frame.
+pub const MAGIC: [u8; 4] = *b"CRLW";
+/// Bumped whenever a message's encoding changes.
+pub const PROTOCOL_VERSION: u16 = 1;
+/// Magic + version + kind.
+pub const HEADER_LEN: usize = 7;
+
+/// Why bytes are not a message.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum FrameError {
+    /// Fewer bytes than a header.
+    #[error("frame too short: {0} bytes, a header needs {HEADER_LEN}")]
+    TooShort(usize),
+    /// Not a crl frame at all.
+    #[error("not a crl frame: magic {0:02x?}, expected {MAGIC:02x?}")]
+    BadMagic([u8; 4]),
+    /// A frame of another protocol version.
+    #[error("protocol version mismatch: frame has v{got}, this build speaks v{expected}; run the same crl version on every machine")]
+    Version {
+        /// In the frame.
+        got: u16,
+        /// Ours.
+        expected: u16,
+    },
+    /// A kind byte no message has.
+    #[error("unknown message kind {0}")]
+    UnknownKind(u8),
+    /// A valid header but the wrong kind of message for this topic.
+    #[error("expected a {expected} frame, got {got}")]
+    WrongKind {
+        /// What the receiver wanted.
+        expected: &'static str,
+        /// What came.
+        got: &'static str,
+    },
+    /// The body does not decode.
+    #[error("{kind} body does not decode: {reason}")]
+    Body {
+        /// Message kind.
+        kind: &'static str,
+        /// bincode's reason.
+        reason: String,
+    },
+}
+
+/// A message type that travels in a frame, with its kind byte.
+pub trait Message: Serialize + DeserializeOwned {
+    /// Kind byte in the header.
+    const KIND: u8;
+    /// Human name, for errors and logs.
+    const NAME: &'static str;
+}
+
+macro_rules! messages {
+    ($($ty:ident = $kind:literal),* $(,)?) => {
+        $(impl Message for $ty { const KIND: u8 = $kind; const NAME: &'static str = stringify!($ty); })*
+        /// The name of a kind byte, if any message has it.
+        pub fn kind_name(kind: u8) -> Option<&'static str> {
+            match kind { $($kind => Some(stringify!($ty)),)* _ => None }
+        }
+    };
+}
+
+messages! {
+    WorkRequest = 1,
+    WorkReply = 2,
+    Trajectory = 3,
+    EvalResult = 4,
+    AdapterVersion = 5,
+    LearnerCommand = 6,
+    LearnerReply = 7,
+}
+
+fn bincode_config() -> impl bincode::config::Config {
+    // A fixed, explicit configuration: little-endian, variable-length integers, and a cap
+    // on allocations so that a forged length cannot exhaust memory.
+    bincode::config::standard().with_limit::<{ 1 << 30 }>()
+}
+
+/// Encodes a message as a frame.
+pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64);
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+    out.push(M::KIND);
+    // Encoding our own types into a Vec cannot fail: every type is plain data.
+    let body = bincode::serde::encode_to_vec(msg, bincode_config())
+        .expect("crl messages always encode");
+    out.extend_from_slice(&body);
+    out
+}
+
+/// Reads a frame's header: its kind byte, after checking magic and version.
+pub fn peek_kind(bytes: &[u8]) -> Result<u8, FrameError> {
+    if bytes.len() < HEADER_LEN {
+        return Err(FrameError::TooShort(bytes.len()));
+    }
+    let magic = [bytes[0], bytes[1], bytes[2], bytes[3]];
+    if magic != MAGIC {
+        return Err(FrameError::BadMagic(magic));
+    }
+    let got = u16::from_le_bytes([bytes[4], bytes[5]]);
+    if got != PROTOCOL_VERSION {
+        return Err(FrameError::Version { got, expected: PROTOCOL_VERSION });
+    }
+    Ok(bytes[6])
+}
+
+/// Decodes a frame that must hold an `M`.
+pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, FrameError> {
+    let kind = peek_kind(bytes)?;
+    if kind != M::KIND {
+        return Err(match kind_name(kind) {
+            Some(got) => FrameError::WrongKind { expected: M::NAME, got },
+            None => FrameError::UnknownKind(kind),
+        });
+    }
+    let (msg, used) = bincode::serde::decode_from_slice(&bytes[HEADER_LEN..], bincode_config())
+        .map_err(|e| FrameError::Body { kind: M::NAME, reason: e.to_string() })?;
+    if used != bytes.len() - HEADER_LEN {
+        return Err(FrameError::Body {
+            kind: M::NAME,
+            reason: format!("{} trailing bytes", bytes.len() - HEADER_LEN - used),
+        });
+    }
+    Ok(msg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn tensor() -> impl Strategy<Value = Tensor> {
+        (prop::collection::vec(0u32..5, 0..4), prop::sample::select(vec![DType::U8, DType::F32, DType::I64]))
+            .prop_map(|(shape, dtype)| {
+                let n: usize = shape.iter().map(|&d| d as usize).product::<usize>() * dtype.size();
+                Tensor { dtype, shape, data: (0..n).map(|i| i as u8).collect() }
+            })
+    }
+
+    fn name() -> impl Strategy<Value = String> {
+        "[a-z0-9_ -]{0,12}"
+    }
+
+    fn episodes() -> impl Strategy<Value = Vec<EpisodeSpec>> {
+        prop::collection::vec(
+            (any::<u64>(), any::<u32>(), any::<u64>())
+                .prop_map(|(episode_id, init_state, seed)| EpisodeSpec { episode_id, init_state, seed }),
+            0..5,
+        )
+    }
+
+    fn work_item() -> impl Strategy<Value = WorkItem> {
+        (any::<u64>(), any::<bool>(), any::<u32>(), name(), episodes(), any::<u64>(), prop::option::of(name()))
+            .prop_map(|(work_id, train, stage, task, episodes, min_policy_version, adapter_slot)| WorkItem {
+                work_id,
+                kind: if train { WorkKind::Train } else { WorkKind::Eval },
+                stage,
+                task,
+                episodes,
+                min_policy_version,
+                adapter_slot,
+            })
+    }
+
+    fn trajectory() -> impl Strategy<Value = Trajectory> {
+        (
+            (any::<u64>(), any::<u64>(), any::<u32>(), any::<u32>(), name(), name(), any::<u32>()),
+            (any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
+            (tensor(), tensor(), tensor(), any::<bool>(), prop::option::of(name())),
+        )
+            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, rewards, success, error))| Trajectory {
+                episode_id, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, rewards, success, error,
+            })
+    }
+
+    fn roundtrip<M: Message + PartialEq + std::fmt::Debug>(m: M) {
+        let bytes = encode(&m);
+        assert_eq!(decode::<M>(&bytes).unwrap(), m);
+    }
+
+    proptest! {
+        #[test]
+        fn work_requests_roundtrip(actor in name(), lease_id in any::<u64>(), which in 0u8..3) {
+            roundtrip(match which {
+                0 => WorkRequest::Lease { actor },
+                1 => WorkRequest::Complete { actor, lease_id },
+                _ => WorkRequest::Release { actor, lease_id },
+            });
+        }
+
+        #[test]
+        fn work_replies_roundtrip(item in work_item(), lease_id in any::<u64>(), deadline_ms in any::<u64>(), which in 0u8..5, reason in name()) {
+            roundtrip(match which {
+                0 => WorkReply::Lease(Lease { lease_id, deadline_ms, item }),
+                1 => WorkReply::Idle { retry_ms: deadline_ms },
+                2 => WorkReply::Finished,
+                3 => WorkReply::Ack,
+                _ => WorkReply::Rejected { reason },
+            });
+        }
+
+        #[test]
+        fn trajectories_roundtrip(t in trajectory()) { roundtrip(t); }
+
+        #[test]
+        fn eval_results_roundtrip(episode_id in any::<u64>(), work_id in any::<u64>(), stage in any::<u32>(), task in name(), init_state in any::<u32>(), policy_version in any::<u64>(), actor in name(), success in any::<bool>(), steps in any::<u32>(), error in prop::option::of(name())) {
+            roundtrip(EvalResult { episode_id, work_id, stage, task, init_state, policy_version, actor, success, steps, error });
+        }
+
+        #[test]
+        fn adapters_roundtrip(version in any::<u64>(), stage in any::<u32>(), slot in name(), safetensors in prop::collection::vec(any::<u8>(), 0..64), config_json in name(), extra_json in name()) {
+            roundtrip(AdapterVersion { version, stage, slot, safetensors, config_json, extra_json });
+        }
+
+        #[test]
+        fn learner_messages_roundtrip(stage in any::<u32>(), tasks in prop::collection::vec(name(), 0..3), dir in name(), version in any::<u64>(), episodes in any::<u64>(), which in 0u8..4) {
+            roundtrip(match which {
+                0 => LearnerCommand::BeginStage { stage, tasks },
+                1 => LearnerCommand::EndStage { stage, dir },
+                2 => LearnerCommand::Shutdown,
+                _ => LearnerCommand::Ping,
+            });
+            roundtrip(LearnerReply::Ok { version, episodes });
+            roundtrip(LearnerReply::Error { reason: dir });
+        }
+
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..256)) {
+            let _ = decode::<Trajectory>(&bytes);
+            let _ = decode::<WorkRequest>(&bytes);
+            let _ = decode::<WorkReply>(&bytes);
+            let _ = decode::<AdapterVersion>(&bytes);
+        }
+
+        #[test]
+        fn arbitrary_bodies_behind_a_valid_header_never_panic(body in prop::collection::vec(any::<u8>(), 0..256), kind in 0u8..10) {
+            let mut bytes = MAGIC.to_vec();
+            bytes.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+            bytes.push(kind);
+            bytes.extend_from_slice(&body);
+            let _ = decode::<Trajectory>(&bytes);
+            let _ = decode::<EvalResult>(&bytes);
+            let _ = decode::<LearnerCommand>(&bytes);
+        }
+    }
+
+    #[test]
+    fn another_version_names_both_versions() {
+        let mut bytes = encode(&WorkRequest::Lease { actor: "a".into() });
+        bytes[4..6].copy_from_slice(&7u16.to_le_bytes());
+        let err = decode::<WorkRequest>(&bytes).unwrap_err();
+        assert_eq!(err, FrameError::Version { got: 7, expected: PROTOCOL_VERSION });
+        let text = err.to_string();
+        assert!(text.contains("v7") && text.contains(&format!("v{PROTOCOL_VERSION}")), "{text}");
+    }
+
+    #[test]
+    fn wrong_kind_and_garbage_are_typed() {
+        let bytes = encode(&WorkRequest::Lease { actor: "a".into() });
+        assert_eq!(
+            decode::<Trajectory>(&bytes).unwrap_err(),
+            FrameError::WrongKind { expected: "Trajectory", got: "WorkRequest" }
+        );
+        assert!(matches!(decode::<Trajectory>(b"hello world"), Err(FrameError::BadMagic(_))));
+        assert_eq!(decode::<Trajectory>(b"CRL").unwrap_err(), FrameError::TooShort(3));
+        let mut truncated = encode(&WorkRequest::Lease { actor: "abcdef".into() });
+        truncated.truncate(truncated.len() - 2);
+        assert!(matches!(decode::<WorkRequest>(&truncated), Err(FrameError::Body { .. })));
+    }
+
+    #[test]
+    fn large_tensors_travel_as_bytes() {
+        // serde_bytes keeps a frame's size equal to the payload plus a small header.
+        let t = Tensor { dtype: DType::U8, shape: vec![40, 64, 64, 3], data: vec![7; 40 * 64 * 64 * 3] };
+        let bytes = encode(&AdapterVersion { version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone(), config_json: String::new(), extra_json: String::new() });
+        assert!(bytes.len() < t.data.len() + 64);
+    }
+}

@@ -1,0 +1,125 @@
+//! Every Zenoh key expression crl uses, and nothing else: the one place that knows topic names.
+//!
+//! All keys live under `crl/{run}/`. See DESIGN.md, "Topics".
+
+/// The key expressions of one run, built once from its name.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    root: String,
+}
+
+/// Liveliness roles: the `{role}` in `alive/{role}/{id}`.
+pub const ROLE_COORDINATOR: &str = "coordinator";
+/// See [`ROLE_COORDINATOR`].
+pub const ROLE_ACTOR: &str = "actor";
+/// See [`ROLE_COORDINATOR`].
+pub const ROLE_LEARNER: &str = "learner";
+
+impl Keys {
+    /// Keys of run `run`. A run name must be a single key chunk (no `/`, `*`, `$`, `?`, `#`).
+    pub fn new(run: &str) -> Self {
+        Keys { root: format!("crl/{run}") }
+    }
+
+    /// The coordinator's queryable: actors `get` it to lease, complete and release work.
+    pub fn work(&self) -> String {
+        format!("{}/work", self.root)
+    }
+    /// The coordinator's queryable that answers with the resolved run config (TOML), so that
+    /// `actor --connect HOST` needs nothing else.
+    pub fn config(&self) -> String {
+        format!("{}/config", self.root)
+    }
+    /// Every run's config queryable: how an actor finds the run behind a router.
+    pub fn config_any() -> &'static str {
+        "crl/*/config"
+    }
+    /// Trajectories published by actor `actor`.
+    pub fn traj(&self, actor: &str) -> String {
+        format!("{}/traj/{actor}", self.root)
+    }
+    /// Subscription to every actor's trajectories.
+    pub fn traj_all(&self) -> String {
+        format!("{}/traj/*", self.root)
+    }
+    /// Evaluation episode results published by actor `actor`.
+    pub fn eval(&self, actor: &str) -> String {
+        format!("{}/eval/{actor}", self.root)
+    }
+    /// Subscription to every actor's evaluation results.
+    pub fn eval_all(&self) -> String {
+        format!("{}/eval/*", self.root)
+    }
+    /// Adapter versions, published by the learner after each update.
+    pub fn adapter(&self) -> String {
+        format!("{}/adapter", self.root)
+    }
+    /// The learner's queryable for late joiners: replies with the latest adapter version.
+    pub fn adapter_latest(&self) -> String {
+        format!("{}/adapter/latest", self.root)
+    }
+    /// The learner's queryable for stage control (begin/end stage, shutdown).
+    pub fn learner_control(&self) -> String {
+        format!("{}/learner/control", self.root)
+    }
+    /// Coordinator status, JSON.
+    pub fn status(&self) -> String {
+        format!("{}/status", self.root)
+    }
+    /// A metrics stream, JSON: `metrics/{name}` (e.g. `metrics/success_matrix`, `metrics/learner`).
+    pub fn metrics(&self, name: &str) -> String {
+        format!("{}/metrics/{name}", self.root)
+    }
+    /// Subscription to every metrics stream.
+    pub fn metrics_all(&self) -> String {
+        format!("{}/metrics/**", self.root)
+    }
+    /// The liveliness token of process `id` in role `role`.
+    pub fn alive(&self, role: &str, id: &str) -> String {
+        format!("{}/alive/{role}/{id}", self.root)
+    }
+    /// Liveliness subscription to every process of role `role`.
+    pub fn alive_role(&self, role: &str) -> String {
+        format!("{}/alive/{role}/*", self.root)
+    }
+    /// The id at the end of a key such as `.../traj/{actor}` or `.../alive/actor/{id}`.
+    pub fn last_chunk(key: &str) -> &str {
+        key.rsplit('/').next().unwrap_or(key)
+    }
+}
+
+/// Checks that `name` can stand as one chunk of a key expression (run and actor names).
+pub fn validate_chunk(what: &str, name: &str) -> Result<(), String> {
+    if name.is_empty() {
+        return Err(format!("{what} must not be empty"));
+    }
+    if let Some(c) = name.chars().find(|c| matches!(c, '/' | '*' | '$' | '?' | '#' | ' ')) {
+        return Err(format!(
+            "{what} {name:?} contains {c:?}; use letters, digits, '-', '_' or '.'"
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_live_under_the_run() {
+        let k = Keys::new("r1");
+        assert_eq!(k.work(), "crl/r1/work");
+        assert_eq!(k.traj("a-1"), "crl/r1/traj/a-1");
+        assert_eq!(k.alive(ROLE_ACTOR, "a-1"), "crl/r1/alive/actor/a-1");
+        assert_eq!(Keys::last_chunk(&k.alive(ROLE_ACTOR, "a-1")), "a-1");
+        assert_eq!(k.metrics("learner"), "crl/r1/metrics/learner");
+    }
+
+    #[test]
+    fn chunks_reject_wildcards() {
+        assert!(validate_chunk("run", "a/b").is_err());
+        assert!(validate_chunk("run", "a*").is_err());
+        assert!(validate_chunk("run", "").is_err());
+        assert!(validate_chunk("run", "quickstart-1").is_ok());
+    }
+}

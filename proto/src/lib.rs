@@ -1,0 +1,13 @@
+//! What crl's processes say to each other.
+//!
+//! Coordinator, actors and learner meet only on the wire (Zenoh). This crate is the one place
+//! that defines what is said there: the message types ([`msg`]), the key expressions they are
+//! said on ([`keys`]), how a message becomes bytes ([`frame`]) and the run configuration every
+//! process reads ([`config`]).
+
+pub mod config;
+pub mod frame;
+pub mod keys;
+pub mod msg;
+
+pub use frame::{decode, encode, FrameError, Message, PROTOCOL_VERSION};

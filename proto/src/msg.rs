@@ -1,0 +1,304 @@
+//! The message types: one type per fact that crosses the wire.
+
+use serde::{Deserialize, Serialize};
+
+/// Element type of a [`Tensor`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DType {
+    /// 8-bit unsigned (camera frames).
+    U8,
+    /// 32-bit float (proprioception, log-probs, rewards).
+    F32,
+    /// 64-bit signed (action tokens).
+    I64,
+}
+
+impl DType {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            DType::U8 => 1,
+            DType::F32 => 4,
+            DType::I64 => 8,
+        }
+    }
+    /// numpy's name for it, for the Python side.
+    pub fn numpy(self) -> &'static str {
+        match self {
+            DType::U8 => "uint8",
+            DType::F32 => "float32",
+            DType::I64 => "int64",
+        }
+    }
+}
+
+/// A dense array as raw little-endian bytes with its shape: how observations and other
+/// columns of a trajectory travel (one memcpy in, one out; never element by element).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Tensor {
+    /// Element type.
+    pub dtype: DType,
+    /// Shape, outermost first (time first for trajectory columns).
+    pub shape: Vec<u32>,
+    /// `product(shape) * dtype.size()` bytes, C order, little-endian.
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+
+impl Tensor {
+    /// Number of elements the shape says.
+    pub fn numel(&self) -> usize {
+        self.shape.iter().map(|&d| d as usize).product()
+    }
+    /// Whether the data length agrees with shape and dtype.
+    pub fn is_consistent(&self) -> bool {
+        self.data.len() == self.numel() * self.dtype.size()
+    }
+    /// A float32 tensor from values.
+    pub fn from_f32(shape: Vec<u32>, values: &[f32]) -> Self {
+        let mut data = Vec::with_capacity(values.len() * 4);
+        for v in values {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        Tensor { dtype: DType::F32, shape, data }
+    }
+    /// The values of a float32 tensor (None for another dtype).
+    pub fn to_f32(&self) -> Option<Vec<f32>> {
+        (self.dtype == DType::F32).then(|| {
+            self.data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect()
+        })
+    }
+}
+
+/// One episode to run: which initial state of the task, with which seed.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeSpec {
+    /// Unique in the run; consumers drop duplicates by it.
+    pub episode_id: u64,
+    /// Index into the task's fixed set of initial states.
+    pub init_state: u32,
+    /// Seed of the environment and of the policy's sampling for this episode.
+    pub seed: u64,
+}
+
+/// What a work item asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum WorkKind {
+    /// Sampled rollouts for GRPO: all episodes share one initial state (a group).
+    Train,
+    /// Greedy evaluation episodes; results go to `eval/{actor}`.
+    Eval,
+}
+
+/// A unit of work the coordinator hands out: episodes of one task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkItem {
+    /// Unique in the run; a train item is one GRPO group.
+    pub work_id: u64,
+    /// Train or eval.
+    pub kind: WorkKind,
+    /// Stage index: 0 is the base model's evaluation, k ≥ 1 the k-th task of the stream.
+    pub stage: u32,
+    /// Suite task name.
+    pub task: String,
+    /// The episodes to run.
+    pub episodes: Vec<EpisodeSpec>,
+    /// The actor must act with at least this adapter version (on-policy bound).
+    pub min_policy_version: u64,
+    /// For per-task adapters (DWE): which adapter slot acts; None = the current one.
+    pub adapter_slot: Option<String>,
+}
+
+/// A leased work item with its lease id and deadline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Lease {
+    /// Identifies this lease (a re-leased item gets a new one).
+    pub lease_id: u64,
+    /// Milliseconds the actor has before the item goes back to the queue.
+    pub deadline_ms: u64,
+    /// The work.
+    pub item: WorkItem,
+}
+
+/// What an actor asks of the coordinator's `work` queryable.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum WorkRequest {
+    /// Give me a work item.
+    Lease {
+        /// Asking actor's id.
+        actor: String,
+    },
+    /// I finished this lease: every episode was published.
+    Complete {
+        /// Actor id.
+        actor: String,
+        /// The lease.
+        lease_id: u64,
+    },
+    /// I am stopping: put this lease back in the queue now.
+    Release {
+        /// Actor id.
+        actor: String,
+        /// The lease.
+        lease_id: u64,
+    },
+}
+
+/// The coordinator's answer on `work`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum WorkReply {
+    /// A work item, yours until the deadline.
+    Lease(Lease),
+    /// Nothing to do now; ask again after `retry_ms`.
+    Idle {
+        /// Suggested wait.
+        retry_ms: u64,
+    },
+    /// The run is over: stop asking.
+    Finished,
+    /// Acknowledges Complete/Release.
+    Ack,
+    /// The request was not accepted (unknown or expired lease …).
+    Rejected {
+        /// Why.
+        reason: String,
+    },
+}
+
+/// One episode of sampled experience, columnar: each field holds every step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    /// Unique in the run.
+    pub episode_id: u64,
+    /// The work item (GRPO group) it belongs to.
+    pub work_id: u64,
+    /// Episodes in that group.
+    pub group_size: u32,
+    /// Stage it was collected in.
+    pub stage: u32,
+    /// Task name.
+    pub task: String,
+    /// The natural-language instruction the policy saw.
+    pub instruction: String,
+    /// Initial state index.
+    pub init_state: u32,
+    /// Seed.
+    pub seed: u64,
+    /// Adapter version the actor acted with.
+    pub policy_version: u64,
+    /// Actor id.
+    pub actor: String,
+    /// Observation columns by name (`rgb`: u8 [T,H,W,3]; `proprio`: f32 [T,P]).
+    pub obs: Vec<(String, Tensor)>,
+    /// Action tokens, i64 [T, D].
+    pub tokens: Tensor,
+    /// Behaviour log-probs of those tokens, f32 [T, D].
+    pub logp: Tensor,
+    /// Rewards, f32 [T].
+    pub rewards: Tensor,
+    /// Whether the task was achieved.
+    pub success: bool,
+    /// A simulator error that ended the episode early; such episodes are not trained on.
+    pub error: Option<String>,
+}
+
+impl Trajectory {
+    /// Number of steps.
+    pub fn len(&self) -> usize {
+        self.rewards.numel()
+    }
+    /// Whether it has no steps.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Episodic return.
+    pub fn ret(&self) -> f32 {
+        self.rewards.to_f32().map(|r| r.iter().sum()).unwrap_or(0.0)
+    }
+}
+
+/// The outcome of one evaluation episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalResult {
+    /// Unique in the run.
+    pub episode_id: u64,
+    /// Work item.
+    pub work_id: u64,
+    /// Stage whose evaluation this is.
+    pub stage: u32,
+    /// Task name.
+    pub task: String,
+    /// Initial state index.
+    pub init_state: u32,
+    /// Adapter version used.
+    pub policy_version: u64,
+    /// Actor id.
+    pub actor: String,
+    /// Task achieved.
+    pub success: bool,
+    /// Steps taken.
+    pub steps: u32,
+    /// A simulator error, if the episode could not be run (counts as a failure, and is reported).
+    pub error: Option<String>,
+}
+
+/// An adapter version published by the learner: PEFT-format weights and config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AdapterVersion {
+    /// Monotonic; 0 is the base policy's (untrained) adapter.
+    pub version: u64,
+    /// Stage it was trained in.
+    pub stage: u32,
+    /// Adapter slot (DWE: the task's name; otherwise "default").
+    pub slot: String,
+    /// `adapter_model.safetensors` bytes.
+    #[serde(with = "serde_bytes")]
+    pub safetensors: Vec<u8>,
+    /// `adapter_config.json` text.
+    pub config_json: String,
+    /// Extra method state the actors need (JSON; e.g. RETAIN's merged base), may be empty.
+    pub extra_json: String,
+}
+
+/// What the coordinator tells the learner on `learner/control`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LearnerCommand {
+    /// Stage `stage` trains on `tasks` (one task; all of them for multitask).
+    BeginStage {
+        /// Stage index (1-based).
+        stage: u32,
+        /// Tasks trained in this stage.
+        tasks: Vec<String>,
+    },
+    /// Stage `stage` is over: save its adapter under `dir` and run end-of-task method hooks.
+    EndStage {
+        /// Stage index.
+        stage: u32,
+        /// Directory for `adapters/stage-{k}`.
+        dir: String,
+    },
+    /// The run is over: checkpoint and exit.
+    Shutdown,
+    /// Liveness and progress question.
+    Ping,
+}
+
+/// The learner's answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LearnerReply {
+    /// Done; the learner's current adapter version and episodes accepted so far.
+    Ok {
+        /// Current version.
+        version: u64,
+        /// Unique episodes accepted.
+        episodes: u64,
+    },
+    /// Failed, with why.
+    Error {
+        /// Why.
+        reason: String,
+    },
+}

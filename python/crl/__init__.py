@@ -1,0 +1,2 @@
+"""crl's Python compute plane: simulators (``crl.envs``), policies (``crl.policies``), the GRPO
+trainer (``crl.trainer``), and the bridge objects the Rust processes embed (``crl.host``)."""

@@ -1,0 +1,45 @@
+"""Simulator suites, looked up by name.
+
+``get_suite("tabletop")`` returns a :class:`~crl.envs.base.Suite`; ``make(suite, task, **opts)``
+builds one environment. Suites register lazily so that importing crl does not import every
+simulator (robosuite, LIBERO and ManiSkill live in venvs of their own).
+"""
+from __future__ import annotations
+
+import importlib
+
+from .base import ACTION_DIM, Env, Suite, TaskSpec
+
+# suite name -> "module:function" returning a Suite
+_REGISTRY: dict[str, str] = {
+    "fixture": "crl.envs.fixture:suite",
+    "tabletop": "crl.envs.tabletop:suite",
+}
+_CACHE: dict[str, Suite] = {}
+
+
+def register(name: str, entry: str) -> None:
+    """Adds a suite: ``entry`` is ``"module:function"`` returning a Suite."""
+    _REGISTRY[name] = entry
+
+
+def suite_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def get_suite(name: str) -> Suite:
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown suite {name!r}; registered suites: {', '.join(suite_names())}")
+    if name not in _CACHE:
+        module, func = _REGISTRY[name].split(":")
+        _CACHE[name] = getattr(importlib.import_module(module), func)()
+    return _CACHE[name]
+
+
+def make(suite: str, task: str, **opts) -> Env:
+    s = get_suite(suite)
+    s.task(task)  # a clear error for an unknown task
+    return s.make(task, **opts)
+
+
+__all__ = ["ACTION_DIM", "Env", "Suite", "TaskSpec", "register", "suite_names", "get_suite", "make"]

@@ -1,0 +1,70 @@
+"""The environment protocol every simulator adapter implements, and the suite description.
+
+An observation is a dict::
+
+    {"rgb": uint8 [H, W, 3],          # the agent-view camera (extra cameras: "wrist_rgb", ...)
+     "proprio": float32 [P],          # end-effector position, gripper opening, ...
+     "instruction": str}              # the task's natural-language instruction
+
+An action is the paper's: float32 [7] in [-1, 1], an end-effector delta pose (xyz, rpy) and a
+gripper command (> 0 closes). Reward is sparse: 1.0 on the step the task succeeds, else 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+ACTION_DIM = 7
+
+
+class Env(Protocol):
+    """One simulator instance of one task."""
+
+    task: str
+    instruction: str
+    horizon: int
+
+    def reset(self, seed: int, init_state: int) -> dict:
+        """Puts the scene in the task's initial state number ``init_state`` (same state and
+        seed → same episode, byte for byte) and returns the first observation."""
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
+        """Applies one action; returns (obs, reward, done, info) with ``info["success"]``."""
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action in the current state (privileged; for demonstrations)."""
+
+    def close(self) -> None:
+        """Frees the simulator."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task of a suite: its name, instruction and fixed set of initial states."""
+
+    name: str
+    instruction: str
+    n_init_states: int
+    horizon: int
+
+
+@dataclass
+class Suite:
+    """A named set of tasks split into training and held-out tasks."""
+
+    name: str
+    tasks: dict[str, TaskSpec]
+    train: list[str]
+    held_out: list[str]
+    make: Callable[..., Env]  # make(task, image_size=..., horizon=..., perturbation={...}) -> Env
+    description: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def task(self, name: str) -> TaskSpec:
+        if name not in self.tasks:
+            raise KeyError(
+                f"unknown task {name!r} in suite {self.name!r}; it has: {', '.join(sorted(self.tasks))}"
+            )
+        return self.tasks[name]

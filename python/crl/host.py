@@ -1,0 +1,103 @@
+"""The objects the Rust processes embed: the narrow, array-shaped boundary.
+
+Rust owns the loop (leases, episodes, trajectories); these classes own what only Python can
+do: build simulators, step them, and run the policy. Every call takes or returns numpy
+arrays, lists and plain values.
+"""
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+
+from . import envs
+from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens
+
+log = logging.getLogger("crl.host")
+
+
+class ActorHost:
+    """K simulator slots and one policy (``kind`` = "model", "expert" or "random")."""
+
+    def __init__(self, config_json: str, kind: str = "model"):
+        self.config = json.loads(config_json)
+        self.kind = kind
+        s = self.config["suite"]
+        self.suite = envs.get_suite(s["name"])
+        self.env_opts = {"image_size": s["image_size"], "horizon": s["horizon"]}
+        self.perturbations = s.get("perturbations") or {}
+        self._envs: dict[tuple[int, str], object] = {}
+        self._slot_env: dict[int, object] = {}
+        self.policy = None
+        if kind == "model":
+            from .policies import load_policy
+
+            self.policy = load_policy(self.config)
+        elif kind not in ("expert", "random"):
+            raise ValueError(f"unknown policy kind {kind!r}: use model, expert or random")
+        self._rng = np.random.default_rng(self.config["run"]["seed"])
+
+    def _env(self, slot: int, task: str):
+        key = (slot, task)
+        if key not in self._envs:
+            self._envs[key] = envs.make(
+                self.suite.name, task, perturbation=self.perturbations.get(task), **self.env_opts
+            )
+        return self._envs[key]
+
+    def instruction(self, task: str) -> str:
+        return self.suite.task(task).instruction
+
+    def horizon(self, task: str) -> int:
+        return int(self.env_opts["horizon"] or self.suite.task(task).horizon)
+
+    def reset(self, slot: int, task: str, seed: int, init_state: int) -> dict:
+        env = self._env(slot, task)
+        self._slot_env[slot] = env
+        return env.reset(int(seed), int(init_state))
+
+    def step(self, slot: int, action: np.ndarray):
+        obs, reward, done, info = self._slot_env[slot].step(action)
+        return obs, float(reward), bool(done), bool(info.get("success", False))
+
+    def act(self, slots: list[int], obs_list: list[dict], greedy: bool, seed: int):
+        """(tokens int64 [B,7], logp float32 [B,7], actions float32 [B,7]) for the batch."""
+        if self.kind == "model":
+            batch = {
+                "rgb": np.stack([o["rgb"] for o in obs_list]),
+                "proprio": np.stack([o["proprio"] for o in obs_list]).astype(np.float32),
+                "instruction": [o["instruction"] for o in obs_list],
+            }
+            tokens, logp, actions = self.policy.act(batch, greedy=greedy, seed=seed)
+            return (np.ascontiguousarray(tokens, np.int64), np.ascontiguousarray(logp, np.float32),
+                    np.ascontiguousarray(actions, np.float32))
+        if self.kind == "expert":
+            actions = np.stack([self._slot_env[s].expert_action() for s in slots]).astype(np.float32)
+        else:
+            actions = self._rng.uniform(-1, 1, size=(len(slots), ACTION_DIM)).astype(np.float32)
+        tokens = actions_to_tokens(actions, N_BINS)
+        return tokens, np.zeros(tokens.shape, np.float32), actions
+
+    def set_adapter(self, safetensors: bytes, config_json: str, extra_json: str) -> None:
+        if self.policy is not None:
+            self.policy.load_adapter_state(bytes(safetensors), config_json)
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+def suites_json() -> str:
+    """``{"SUITE": {"train": [...], "held_out": [...], "tasks": {name: instruction}}}`` of every
+    suite that imports here (a suite whose simulator is not installed reports its error)."""
+    out = {}
+    for name in envs.suite_names():
+        try:
+            s = envs.get_suite(name)
+            out[name] = {"train": list(s.train), "held_out": list(s.held_out),
+                         "tasks": {t: s.tasks[t].instruction for t in s.tasks}}
+        except Exception as e:  # a suite whose simulator is missing in this venv
+            out[name] = {"error": f"{type(e).__name__}: {e}"}
+    return json.dumps(out)

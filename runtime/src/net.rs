@@ -1,0 +1,94 @@
+//! Zenoh sessions from the run config.
+//!
+//! The coordinator runs a router (the rendezvous and the control path). Actors and the
+//! learner run as peers that connect to it, listen on an endpoint of their own, and learn of
+//! each other through the router's gossip, so that bulk data (trajectories, adapters) flows
+//! peer to peer instead of hopping through the router (FACTS.md: a hop halves throughput).
+
+use anyhow::{Context, Result};
+
+/// How a process joins the fabric.
+#[derive(Debug, Clone)]
+pub struct NetOptions {
+    /// `true` for the coordinator's embedded router.
+    pub router: bool,
+    /// Endpoints to listen on.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+    /// Multicast scouting (off unless configured).
+    pub multicast_scouting: bool,
+}
+
+impl NetOptions {
+    /// A peer that connects to `connect` and listens on a free port of the interface that
+    /// faces it (loopback for a local router, every interface otherwise).
+    pub fn peer(connect: Vec<String>, multicast_scouting: bool) -> Self {
+        let local = connect.iter().all(|e| e.contains("127.0.0.1") || e.contains("localhost") || e.contains("[::1]"));
+        let listen = vec![if local { "tcp/127.0.0.1:0".to_string() } else { "tcp/0.0.0.0:0".to_string() }];
+        NetOptions { router: false, listen, connect, multicast_scouting }
+    }
+}
+
+/// Builds the Zenoh config for `opts`.
+pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
+    let mut c = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| {
+        c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
+    };
+    set(&mut c, "mode", if opts.router { "\"router\"".into() } else { "\"peer\"".into() })?;
+    set(&mut c, "listen/endpoints", serde_json::to_string(&opts.listen)?)?;
+    set(&mut c, "connect/endpoints", serde_json::to_string(&opts.connect)?)?;
+    set(&mut c, "scouting/multicast/enabled", opts.multicast_scouting.to_string())?;
+    if !opts.router {
+        // Start even when the router is not up yet, and keep retrying: an actor started
+        // before the coordinator waits and connects when it comes up.
+        set(&mut c, "connect/timeout_ms", "0".into())?;
+        set(&mut c, "connect/exit_on_failure", "false".into())?;
+        set(&mut c, "connect/retry/period_init_ms", "250".into())?;
+        set(&mut c, "connect/retry/period_max_ms", "1000".into())?;
+    }
+    // Trajectories of camera frames are large; never drop them under congestion.
+    Ok(c)
+}
+
+/// Opens a session.
+pub async fn open(opts: &NetOptions) -> Result<zenoh::Session> {
+    let cfg = config(opts)?;
+    zenoh::open(cfg)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("cannot open a Zenoh session (listen {:?}, connect {:?}); is the port free / the address right?", opts.listen, opts.connect))
+}
+
+/// Publishes bytes reliably, blocking (not dropping) when the network is congested.
+pub async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>) -> Result<()> {
+    session
+        .put(key, bytes)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .map_err(|e| anyhow::anyhow!("put {key}: {e}"))
+}
+
+/// Sends a query with a payload and returns the first successful reply's bytes, if any came
+/// before `timeout`.
+pub async fn request(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    timeout: std::time::Duration,
+) -> Result<Option<Vec<u8>>> {
+    let replies = session
+        .get(key)
+        .payload(payload)
+        .timeout(timeout)
+        .await
+        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    while let Ok(reply) = replies.recv_async().await {
+        match reply.result() {
+            Ok(sample) => return Ok(Some(sample.payload().to_bytes().into_owned())),
+            Err(err) => tracing::warn!(key, error = %String::from_utf8_lossy(&err.payload().to_bytes()), "query answered with an error"),
+        }
+    }
+    Ok(None)
+}

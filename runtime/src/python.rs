@@ -1,0 +1,127 @@
+//! The embedded Python host: the project venv's interpreter, `python/` on the path, and the
+//! array conversions that cross the boundary (whole buffers, never element by element).
+
+use anyhow::{anyhow, Context, Result};
+use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use proto::msg::{DType, Tensor};
+use pyo3::prelude::*;
+use pyo3::types::PyList;
+use std::path::{Path, PathBuf};
+
+/// The checkout this binary was built from (baked in by build.rs).
+pub fn project_root() -> PathBuf {
+    std::env::var_os("CRL_PROJECT_ROOT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default())
+}
+
+/// Which venv to embed: `explicit` (a flag or config key) if given, else `$CRL_VENV`, else the
+/// project's `.venv`.
+pub fn resolve_venv(explicit: Option<&str>) -> PathBuf {
+    match explicit.filter(|s| !s.is_empty()) {
+        Some(p) => PathBuf::from(p),
+        None => std::env::var_os("CRL_VENV").map(PathBuf::from).unwrap_or_else(|| project_root().join(".venv")),
+    }
+}
+
+fn site_packages(venv: &Path) -> Result<PathBuf> {
+    let lib = venv.join("lib");
+    let entries = std::fs::read_dir(&lib)
+        .with_context(|| format!("venv {} has no lib/ directory; run `make setup` (or pass a venv made with python -m venv)", venv.display()))?;
+    for e in entries.flatten() {
+        let p = e.path().join("site-packages");
+        if e.file_name().to_string_lossy().starts_with("python") && p.is_dir() {
+            return Ok(p);
+        }
+    }
+    Err(anyhow!("no lib/python*/site-packages in venv {}; run `make setup`", venv.display()))
+}
+
+/// Starts the interpreter (once per process) with the venv's packages and crl's `python/`
+/// importable. Sets headless-GL defaults for the simulators.
+pub fn init(venv: &Path) -> Result<()> {
+    let site = site_packages(venv)?;
+    let pkg = std::env::var_os("CRL_PYTHON_PATH").map(PathBuf::from).unwrap_or_else(|| project_root().join("python"));
+    // SAFETY: called before the interpreter (and any other thread that reads the
+    // environment) starts; MUJOCO_GL must be set before mujoco is imported.
+    unsafe {
+        if std::env::var_os("MUJOCO_GL").is_none() {
+            std::env::set_var("MUJOCO_GL", "egl");
+        }
+        if std::env::var_os("PYOPENGL_PLATFORM").is_none() {
+            std::env::set_var("PYOPENGL_PLATFORM", std::env::var("MUJOCO_GL").unwrap_or_default());
+        }
+    }
+    Python::attach(|py| -> PyResult<()> {
+        let site_mod = py.import("site")?;
+        site_mod.call_method1("addsitedir", (site.to_string_lossy().to_string(),))?;
+        let sys = py.import("sys")?;
+        let path = sys.getattr("path")?.cast_into::<PyList>()?;
+        path.insert(0, pkg.to_string_lossy().to_string())?;
+        Ok(())
+    })
+    .map_err(|e| anyhow!("embedding Python from {}: {}", venv.display(), format_err(&e)))?;
+    tracing::debug!(venv = %venv.display(), site = %site.display(), "embedded python ready");
+    Ok(())
+}
+
+/// A Python exception as one readable string: type, message and the traceback's last frames.
+pub fn format_err(err: &PyErr) -> String {
+    Python::attach(|py| {
+        let tb = err
+            .traceback(py)
+            .and_then(|tb| tb.format().ok())
+            .map(|s| {
+                let lines: Vec<&str> = s.lines().collect();
+                let tail = lines[lines.len().saturating_sub(6)..].join("\n");
+                format!("\n{tail}")
+            })
+            .unwrap_or_default();
+        format!("{}{}", err, tb)
+    })
+}
+
+/// Copies a C-contiguous numpy array (uint8, float32 or int64) into a [`Tensor`]: one memcpy.
+pub fn array_to_tensor(obj: &Bound<'_, PyAny>) -> Result<Tensor> {
+    fn take<T: numpy::Element + Copy>(obj: &Bound<'_, PyAny>, dtype: DType) -> Result<Option<Tensor>> {
+        let Ok(arr) = obj.cast::<PyArrayDyn<T>>() else { return Ok(None) };
+        let ro = arr.readonly();
+        let shape = arr.shape().iter().map(|&d| d as u32).collect();
+        let slice = ro.as_slice().map_err(|e| anyhow!("array is not C-contiguous ({e}); call np.ascontiguousarray"))?;
+        // SAFETY: T is a plain numeric type; viewing its buffer as bytes is sound.
+        let bytes = unsafe { std::slice::from_raw_parts(slice.as_ptr() as *const u8, std::mem::size_of_val(slice)) };
+        Ok(Some(Tensor { dtype, shape, data: bytes.to_vec() }))
+    }
+    if let Some(t) = take::<u8>(obj, DType::U8)? {
+        return Ok(t);
+    }
+    if let Some(t) = take::<f32>(obj, DType::F32)? {
+        return Ok(t);
+    }
+    if let Some(t) = take::<i64>(obj, DType::I64)? {
+        return Ok(t);
+    }
+    let ty = obj.getattr("dtype").map(|d| d.to_string()).unwrap_or_else(|_| obj.get_type().to_string());
+    Err(anyhow!("expected a numpy array of uint8, float32 or int64, got {ty}"))
+}
+
+/// A numpy array holding a copy of `t`'s data, shaped like it.
+pub fn tensor_to_array<'py>(py: Python<'py>, t: &Tensor) -> Result<Bound<'py, PyAny>> {
+    if !t.is_consistent() {
+        return Err(anyhow!("tensor of shape {:?} has {} bytes, expected {}", t.shape, t.data.len(), t.numel() * t.dtype.size()));
+    }
+    let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
+    fn build<'py, T: numpy::Element + Copy + Default>(py: Python<'py>, data: &[u8], shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
+        let n = data.len() / std::mem::size_of::<T>();
+        let mut v: Vec<T> = vec![T::default(); n];
+        // SAFETY: v has exactly data.len() bytes of plain numeric storage.
+        unsafe { std::ptr::copy_nonoverlapping(data.as_ptr(), v.as_mut_ptr() as *mut u8, data.len()) };
+        Ok(numpy::PyArray1::from_vec(py, v).reshape(shape.to_vec())?.into_any())
+    }
+    let r = match t.dtype {
+        DType::U8 => build::<u8>(py, &t.data, &shape),
+        DType::F32 => build::<f32>(py, &t.data, &shape),
+        DType::I64 => build::<i64>(py, &t.data, &shape),
+    };
+    r.map_err(|e| anyhow!("building a numpy array: {}", format_err(&e)))
+}
