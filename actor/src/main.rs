@@ -66,6 +66,9 @@ enum Cmd {
     Suites {
         #[arg(long)]
         json: bool,
+        /// With --json: include each task's instruction, initial states and horizon.
+        #[arg(long)]
+        full: bool,
     },
 }
 
@@ -91,11 +94,13 @@ async fn main() -> Result<()> {
             }
             Ok(())
         }
-        Some(Cmd::Suites { json }) => {
+        Some(Cmd::Suites { json, full }) => {
             let venv = runtime::python::resolve_venv(cli.python.as_deref());
             runtime::python::init(&venv)?;
             let s = tokio::task::block_in_place(actor::host::suites_json)?;
-            if json {
+            if json && full {
+                println!("{s}");
+            } else if json {
                 let slim: serde_json::Map<String, serde_json::Value> = s
                     .as_object()
                     .into_iter()

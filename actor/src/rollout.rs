@@ -68,10 +68,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
     let host = Host::new(&cfg.to_json(), &o.policy)?;
     let instruction = host.instruction(&o.task)?;
-    let n_init = crate::host::suites_json()?
-        .get(&o.suite)
-        .and_then(|_| Some(50u32))
-        .unwrap_or(50);
+    let n_init = crate::host::suites_json()?[&o.suite]["tasks"][&o.task]["n_init_states"].as_u64().unwrap_or(1).max(1) as u32;
     let specs: Vec<EpisodeSpec> = (0..o.episodes)
         .map(|i| EpisodeSpec { episode_id: i as u64, init_state: i % n_init, seed: o.seed.wrapping_add(i as u64) })
         .collect();

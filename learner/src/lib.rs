@@ -1,1 +1,10 @@
-//! placeholder
+//! The learner: consumes trajectories, forms GRPO groups, updates the adapter through the
+//! embedded Python trainer and publishes each new adapter version.
+//!
+//! [`groups`] is the pure bookkeeping (dedup by episode id, staleness, group completion,
+//! GRPO advantages); [`trainer`] the typed face of `crl.trainer.Trainer`; [`service`] the
+//! process on the fabric.
+
+pub mod groups;
+pub mod service;
+pub mod trainer;

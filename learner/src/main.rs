@@ -1,1 +1,67 @@
-fn main() {}
+//! `learner`: started by the coordinator (or by hand) to train; `learner pretrain` builds the
+//! base checkpoint from scripted-expert demonstrations.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "learner", about = "crl learner: GRPO updates of LoRA adapters, published over Zenoh")]
+struct Cli {
+    /// Router endpoint(s).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    connect: Vec<String>,
+    /// Run config.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a config key: --set section.key=value.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    /// Run directory.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Learner id.
+    #[arg(long, default_value = "learner")]
+    id: String,
+    /// Resume from a checkpoint directory (runs/X/learner/stage-K or runs/X/learner/last).
+    #[arg(long)]
+    from_checkpoint: Option<PathBuf>,
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Behaviour-clone the base policy on scripted-expert demonstrations (cached).
+    Pretrain {
+        /// Run config whose suite and policy to pretrain.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Rebuild even if the checkpoint exists.
+        #[arg(long)]
+        force: bool,
+    },
+}
+
+#[tokio::main]
+async fn main() -> Result<()> {
+    runtime::logging::init();
+    let cli = Cli::parse();
+    match cli.cmd {
+        Some(Cmd::Pretrain { config, force }) => {
+            let cfg = match config.or(cli.config) {
+                Some(p) => proto::config::RunConfig::load(&p, &cli.overrides)?,
+                None => proto::config::RunConfig::default(),
+            };
+            runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
+            let path = tokio::task::block_in_place(|| learner::trainer::pretrain(&cfg.to_json(), force))?;
+            println!("{path}");
+            Ok(())
+        }
+        None => {
+            let config = cli.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;
+            let run_dir = cli.run_dir.unwrap_or_else(|| PathBuf::from("runs").join("learner"));
+            learner::service::run(learner::service::LearnerOptions { connect: cli.connect, config, overrides: cli.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint }).await
+        }
+    }
+}

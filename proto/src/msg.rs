@@ -45,6 +45,13 @@ pub struct Tensor {
     pub data: Vec<u8>,
 }
 
+impl Default for Tensor {
+    /// An empty column (no rows), to append to.
+    fn default() -> Self {
+        Tensor { dtype: DType::F32, shape: vec![0], data: vec![] }
+    }
+}
+
 impl Tensor {
     /// Number of elements the shape says.
     pub fn numel(&self) -> usize {

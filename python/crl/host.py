@@ -90,14 +90,16 @@ class ActorHost:
 
 
 def suites_json() -> str:
-    """``{"SUITE": {"train": [...], "held_out": [...], "tasks": {name: instruction}}}`` of every
+    """``{"SUITE": {"train": [...], "held_out": [...], "tasks": {name: {instruction, n_init_states, horizon}}}}`` of every
     suite that imports here (a suite whose simulator is not installed reports its error)."""
     out = {}
     for name in envs.suite_names():
         try:
             s = envs.get_suite(name)
             out[name] = {"train": list(s.train), "held_out": list(s.held_out),
-                         "tasks": {t: s.tasks[t].instruction for t in s.tasks}}
+                         "tasks": {t: {"instruction": s.tasks[t].instruction,
+                                       "n_init_states": s.tasks[t].n_init_states,
+                                       "horizon": s.tasks[t].horizon} for t in s.tasks}}
         except Exception as e:  # a suite whose simulator is missing in this venv
             out[name] = {"error": f"{type(e).__name__}: {e}"}
     return json.dumps(out)

@@ -1,0 +1,222 @@
+//! Work leasing, pure logic: a FIFO of work items, the leases out, and what goes back.
+//!
+//! Work is pulled: whoever asks first gets the next item, so fast actors take more. A lease
+//! not completed by its deadline, released by its actor, or held by an actor whose liveliness
+//! token vanished goes back to the front of the queue. Consumers drop duplicates by episode
+//! id, so a re-run never counts twice.
+
+use proto::msg::{Lease, WorkItem};
+use std::collections::{BTreeMap, VecDeque};
+use std::time::{Duration, Instant};
+
+/// A lease out with an actor.
+#[derive(Debug, Clone)]
+struct Out {
+    item: WorkItem,
+    actor: String,
+    deadline: Instant,
+}
+
+/// Why a lease went back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Requeue {
+    /// Deadline passed.
+    Expired,
+    /// The actor handed it back.
+    Released,
+    /// The actor's liveliness token vanished.
+    ActorLeft,
+}
+
+/// The queue.
+#[derive(Debug)]
+pub struct WorkQueue {
+    pending: VecDeque<WorkItem>,
+    out: BTreeMap<u64, Out>,
+    next_lease: u64,
+    timeout: Duration,
+    completed: u64,
+    finished: bool,
+}
+
+impl WorkQueue {
+    /// A queue whose leases last `timeout`.
+    pub fn new(timeout: Duration) -> Self {
+        WorkQueue { pending: VecDeque::new(), out: BTreeMap::new(), next_lease: 1, timeout, completed: 0, finished: false }
+    }
+
+    /// Adds work at the back.
+    pub fn push(&mut self, item: WorkItem) {
+        self.pending.push_back(item);
+    }
+
+    /// Leases the next item to `actor`.
+    pub fn lease(&mut self, actor: &str, now: Instant) -> Option<Lease> {
+        let item = self.pending.pop_front()?;
+        let lease_id = self.next_lease;
+        self.next_lease += 1;
+        self.out.insert(lease_id, Out { item: item.clone(), actor: actor.to_string(), deadline: now + self.timeout });
+        Some(Lease { lease_id, deadline_ms: self.timeout.as_millis() as u64, item })
+    }
+
+    /// Marks a lease done; false when it is not out with that actor (expired and re-leased).
+    pub fn complete(&mut self, actor: &str, lease_id: u64) -> bool {
+        match self.out.get(&lease_id) {
+            Some(o) if o.actor == actor => {
+                self.out.remove(&lease_id);
+                self.completed += 1;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Puts a lease back at the front; false when it is not out with that actor.
+    pub fn release(&mut self, actor: &str, lease_id: u64) -> bool {
+        match self.out.get(&lease_id) {
+            Some(o) if o.actor == actor => {
+                let o = self.out.remove(&lease_id).unwrap();
+                self.pending.push_front(o.item);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Takes back every lease past its deadline; returns (lease, work id, actor).
+    pub fn expire(&mut self, now: Instant) -> Vec<(u64, u64, String)> {
+        let late: Vec<u64> = self.out.iter().filter(|(_, o)| o.deadline <= now).map(|(&id, _)| id).collect();
+        self.requeue(late)
+    }
+
+    /// Takes back every lease of `actor` (its token vanished).
+    pub fn actor_left(&mut self, actor: &str) -> Vec<(u64, u64, String)> {
+        let theirs: Vec<u64> = self.out.iter().filter(|(_, o)| o.actor == actor).map(|(&id, _)| id).collect();
+        self.requeue(theirs)
+    }
+
+    fn requeue(&mut self, ids: Vec<u64>) -> Vec<(u64, u64, String)> {
+        let mut back = vec![];
+        for id in ids.into_iter().rev() {
+            let o = self.out.remove(&id).unwrap();
+            back.push((id, o.item.work_id, o.actor.clone()));
+            self.pending.push_front(o.item);
+        }
+        back
+    }
+
+    /// Nothing pending and nothing out.
+    pub fn is_drained(&self) -> bool {
+        self.pending.is_empty() && self.out.is_empty()
+    }
+
+    /// Items waiting.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Leases out.
+    pub fn out(&self) -> usize {
+        self.out.len()
+    }
+
+    /// Leases completed so far.
+    pub fn completed(&self) -> u64 {
+        self.completed
+    }
+
+    /// Drops everything (the run is over) and answers Finished from now on.
+    pub fn finish(&mut self) {
+        self.pending.clear();
+        self.out.clear();
+        self.finished = true;
+    }
+
+    /// Whether the run is over.
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::msg::{EpisodeSpec, WorkKind};
+
+    fn item(work_id: u64) -> WorkItem {
+        WorkItem {
+            work_id,
+            kind: WorkKind::Train,
+            stage: 1,
+            task: "t".into(),
+            episodes: vec![EpisodeSpec { episode_id: work_id * 10, init_state: 0, seed: 0 }],
+            min_policy_version: 0,
+            adapter_slot: None,
+        }
+    }
+
+    #[test]
+    fn fast_actors_take_more() {
+        let mut q = WorkQueue::new(Duration::from_secs(60));
+        for i in 0..4 {
+            q.push(item(i));
+        }
+        let now = Instant::now();
+        let a1 = q.lease("fast", now).unwrap();
+        assert!(q.complete("fast", a1.lease_id));
+        let a2 = q.lease("fast", now).unwrap();
+        let b1 = q.lease("slow", now).unwrap();
+        assert!(q.complete("fast", a2.lease_id));
+        let a3 = q.lease("fast", now).unwrap();
+        assert_eq!((a1.item.work_id, a2.item.work_id, b1.item.work_id, a3.item.work_id), (0, 1, 2, 3));
+        assert!(q.lease("fast", now).is_none());
+        assert!(!q.is_drained());
+    }
+
+    #[test]
+    fn expired_leases_go_back_first() {
+        let mut q = WorkQueue::new(Duration::from_secs(10));
+        q.push(item(1));
+        q.push(item(2));
+        let t0 = Instant::now();
+        let l = q.lease("a", t0).unwrap();
+        assert!(q.expire(t0 + Duration::from_secs(5)).is_empty());
+        let back = q.expire(t0 + Duration::from_secs(11));
+        assert_eq!(back, vec![(l.lease_id, 1, "a".to_string())]);
+        // The late completion of an expired lease is refused; the re-lease gets a new id.
+        assert!(!q.complete("a", l.lease_id));
+        let again = q.lease("b", t0).unwrap();
+        assert_eq!(again.item.work_id, 1);
+        assert_ne!(again.lease_id, l.lease_id);
+    }
+
+    #[test]
+    fn a_dead_actors_work_is_requeued() {
+        let mut q = WorkQueue::new(Duration::from_secs(60));
+        for i in 0..3 {
+            q.push(item(i));
+        }
+        let now = Instant::now();
+        q.lease("dead", now).unwrap();
+        q.lease("dead", now).unwrap();
+        let alive = q.lease("alive", now).unwrap();
+        let back = q.actor_left("dead");
+        assert_eq!(back.len(), 2);
+        assert_eq!(q.pending(), 2);
+        assert!(q.complete("alive", alive.lease_id));
+        let ids: Vec<u64> = (0..2).map(|_| q.lease("alive", now).unwrap().item.work_id).collect();
+        assert_eq!(ids, vec![0, 1], "requeued in their original order");
+    }
+
+    #[test]
+    fn release_only_by_the_holder() {
+        let mut q = WorkQueue::new(Duration::from_secs(60));
+        q.push(item(1));
+        let l = q.lease("a", Instant::now()).unwrap();
+        assert!(!q.release("b", l.lease_id));
+        assert!(q.release("a", l.lease_id));
+        assert_eq!(q.pending(), 1);
+        q.finish();
+        assert!(q.is_finished() && q.is_drained());
+    }
+}

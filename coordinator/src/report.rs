@@ -1,0 +1,149 @@
+//! `report.md` and the plots of a run, and the seeds-aggregated table of `coordinator report`
+//! (shaped like the paper's Table 1). Plots are drawn by `crl.plots` (matplotlib) in the
+//! project venv.
+
+use crate::metrics::{mean_stderr, Metrics, SuccessMatrix};
+use anyhow::{bail, Context, Result};
+use proto::config::RunConfig;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+fn pct(v: f64) -> String {
+    format!("{:.1}", 100.0 * v)
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map(pct).unwrap_or_else(|| "–".into())
+}
+
+/// The markdown report of one run.
+pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# crl run `{}`\n", cfg.run.name);
+    let _ = writeln!(s, "Suite `{}`, method `{:?}`, seed {}, policy `{}` (LoRA rank {}).\n", cfg.suite.name, cfg.run.method, cfg.run.seed, cfg.policy.entry, cfg.policy.lora_rank);
+    let _ = writeln!(s, "## Metrics (success, %)\n");
+    let mt = &m.metrics;
+    let _ = writeln!(s, "| AVG | ΔAVG | NBT | FWT | ZS | ΔZS |\n| --- | --- | --- | --- | --- | --- |");
+    let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |\n", opt(mt.avg), opt(mt.d_avg), opt(mt.nbt), opt(mt.fwt), opt(mt.zs), opt(mt.d_zs));
+    let _ = writeln!(s, "## Success matrix (%): row = after training stage, column = task\n");
+    let header: Vec<String> = m.tasks.iter().chain(m.held_out.iter().map(|h| h)).map(|t| {
+        if m.held_out.contains(t) { format!("{t} (held-out)") } else { t.clone() }
+    }).collect();
+    let _ = writeln!(s, "| stage | {} |", header.join(" | "));
+    let _ = writeln!(s, "| --- |{}", " --- |".repeat(header.len()));
+    let row = |label: String, a: &[f64], b: &[f64]| {
+        format!("| {label} | {} |", a.iter().chain(b).map(|v| pct(*v)).collect::<Vec<_>>().join(" | "))
+    };
+    let _ = writeln!(s, "{}", row("base".into(), &m.s0, &m.h0));
+    for (i, (a, b)) in m.s.iter().zip(&m.h).enumerate() {
+        let label = if m.s.len() == 1 && m.tasks.len() > 1 { "all tasks".to_string() } else { format!("{} {}", i + 1, m.tasks.get(i).cloned().unwrap_or_default()) };
+        let _ = writeln!(s, "{}", row(label, a, b));
+    }
+    let _ = writeln!(s, "\n![success matrix](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n");
+    s
+}
+
+/// Writes `report.md` and the plots.
+pub fn write(dir: &Path, cfg: &RunConfig, m: &SuccessMatrix) -> Result<()> {
+    std::fs::write(dir.join("report.md"), markdown(cfg, m))?;
+    plots(&[dir.to_path_buf()], None)
+}
+
+/// Runs `python -m crl.plots RUN_DIR...` (with `--out DIR` for an aggregate).
+pub fn plots(dirs: &[PathBuf], out: Option<&Path>) -> Result<()> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let venv = std::env::var_os("CRL_VENV").map(PathBuf::from).unwrap_or_else(|| root.join(".venv"));
+    let mut cmd = std::process::Command::new(venv.join("bin").join("python"));
+    cmd.args(["-m", "crl.plots"]).args(dirs).env("PYTHONPATH", root.join("python"));
+    if let Some(o) = out {
+        cmd.arg("--out").arg(o);
+    }
+    let out = cmd.output().context("running python -m crl.plots (is the venv built? `make setup`)")?;
+    if !out.status.success() {
+        bail!("plotting failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    Ok(())
+}
+
+/// One row of the aggregated table: a method over its seeds.
+#[derive(Debug, Clone)]
+pub struct MethodRow {
+    /// Method (or run name) label.
+    pub label: String,
+    /// Seeds aggregated.
+    pub seeds: usize,
+    /// Per metric: mean ± standard error.
+    pub values: [Option<(f64, f64)>; 6],
+}
+
+/// Groups runs by method and aggregates their metrics: the paper's Table 1 shape.
+pub fn aggregate(dirs: &[PathBuf]) -> Result<Vec<MethodRow>> {
+    let mut by: std::collections::BTreeMap<String, Vec<Metrics>> = Default::default();
+    for d in dirs {
+        let m: SuccessMatrix = serde_json::from_str(&std::fs::read_to_string(d.join("success_matrix.json")).with_context(|| format!("{}/success_matrix.json", d.display()))?)?;
+        let cfg = RunConfig::load(&d.join("config.toml"), &[])?;
+        by.entry(format!("{:?}", cfg.run.method).to_lowercase()).or_default().push(m.metrics);
+    }
+    Ok(by
+        .into_iter()
+        .map(|(label, ms)| {
+            let pick = |f: fn(&Metrics) -> Option<f64>| mean_stderr(&ms.iter().map(f).collect::<Vec<_>>());
+            MethodRow {
+                label,
+                seeds: ms.len(),
+                values: [pick(|m| m.avg), pick(|m| m.d_avg), pick(|m| m.nbt), pick(|m| m.fwt), pick(|m| m.zs), pick(|m| m.d_zs)],
+            }
+        })
+        .collect())
+}
+
+/// The aggregated table in markdown, best per column in bold (lowest NBT, highest others).
+pub fn table(rows: &[MethodRow]) -> String {
+    let names = ["AVG ↑", "ΔAVG ↑", "NBT ↓", "FWT ↑", "ZS ↑", "ΔZS ↑"];
+    let mut best: [Option<f64>; 6] = [None; 6];
+    for r in rows {
+        for (i, v) in r.values.iter().enumerate() {
+            if let Some((m, _)) = v {
+                let better = |b: f64| if i == 2 { *m < b } else { *m > b };
+                if best[i].is_none_or(better) {
+                    best[i] = Some(*m);
+                }
+            }
+        }
+    }
+    let mut s = format!("| method | seeds | {} |\n| --- | --- |{}\n", names.join(" | "), " --- |".repeat(6));
+    for r in rows {
+        let cells: Vec<String> = r
+            .values
+            .iter()
+            .enumerate()
+            .map(|(i, v)| match v {
+                Some((m, se)) => {
+                    let c = format!("{} ± {}", pct(*m), pct(*se));
+                    if best[i] == Some(*m) { format!("**{c}**") } else { c }
+                }
+                None => "–".into(),
+            })
+            .collect();
+        let _ = writeln!(s, "| {} | {} | {} |", r.label, r.seeds, cells.join(" | "));
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_bolds_the_best_and_lowest_nbt() {
+        let rows = vec![
+            MethodRow { label: "seqft".into(), seeds: 3, values: [Some((0.8, 0.01)), Some((0.3, 0.0)), Some((0.02, 0.0)), None, Some((0.5, 0.0)), Some((0.1, 0.0))] },
+            MethodRow { label: "ewc".into(), seeds: 3, values: [Some((0.7, 0.02)), Some((0.2, 0.0)), Some((0.01, 0.0)), None, Some((0.6, 0.0)), Some((0.2, 0.0))] },
+        ];
+        let t = table(&rows);
+        assert!(t.contains("**80.0 ± 1.0**"), "{t}");
+        assert!(t.contains("**1.0 ± 0.0**"), "NBT: lower is better\n{t}");
+        assert!(t.contains("**60.0 ± 0.0**"), "{t}");
+        assert!(t.lines().count() == 4, "{t}");
+    }
+}

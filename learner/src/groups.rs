@@ -1,0 +1,232 @@
+//! GRPO groups from a stream of trajectories.
+//!
+//! A train work item is one group: G episodes from the same initial state. Episodes arrive in
+//! any order, possibly twice (a re-leased item is re-run), possibly late. This module accepts
+//! each episode id once, drops what is too stale for `max_policy_lag`, and releases complete
+//! groups with their advantages (paper, appendix "GRPO Training Formulation"):
+//!
+//!   Â_i = (R_i − μ_R) / (σ_R + ε),  μ_R, σ_R the mean and standard deviation of the group's returns.
+
+use proto::msg::Trajectory;
+use std::collections::{BTreeMap, HashSet};
+
+/// ε in the advantage's denominator.
+pub const ADV_EPS: f32 = 1e-6;
+
+/// Group-relative advantages of returns `r` (population standard deviation, as numpy's).
+pub fn group_advantages(r: &[f32]) -> Vec<f32> {
+    if r.is_empty() {
+        return vec![];
+    }
+    let n = r.len() as f32;
+    let mean = r.iter().sum::<f32>() / n;
+    let std = (r.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n).sqrt();
+    r.iter().map(|x| (x - mean) / (std + ADV_EPS)).collect()
+}
+
+/// What happened to an offered trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Offer {
+    /// New episode, kept.
+    Accepted,
+    /// An episode id seen before: dropped.
+    Duplicate,
+    /// Acted with a policy older than `version − max_policy_lag`: dropped.
+    Stale,
+}
+
+/// A complete group ready to train on.
+#[derive(Debug, Clone)]
+pub struct Group {
+    /// Work item id.
+    pub work_id: u64,
+    /// Episodes without simulator errors, with their advantages.
+    pub episodes: Vec<(Trajectory, f32)>,
+    /// Episodes that ended in a simulator error (not trained on).
+    pub errors: usize,
+}
+
+impl Group {
+    /// A group whose returns are all equal carries no gradient.
+    pub fn is_degenerate(&self) -> bool {
+        self.episodes.iter().all(|(_, a)| *a == 0.0)
+    }
+}
+
+/// Counters the learner reports.
+#[derive(Debug, Default, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct Counts {
+    /// Unique episodes accepted.
+    pub accepted: u64,
+    /// Duplicates dropped.
+    pub duplicates: u64,
+    /// Stale episodes dropped.
+    pub stale: u64,
+    /// Episodes with simulator errors.
+    pub errors: u64,
+    /// Groups whose rewards were all equal.
+    pub degenerate_groups: u64,
+    /// Groups released.
+    pub groups: u64,
+}
+
+/// Pending groups and the set of episode ids seen.
+#[derive(Debug, Default)]
+pub struct Groups {
+    pending: BTreeMap<u64, Vec<Trajectory>>,
+    ready: Vec<Group>,
+    seen: HashSet<u64>,
+    /// Counters.
+    pub counts: Counts,
+}
+
+impl Groups {
+    /// Remembers ids accepted before a restart.
+    pub fn with_seen(seen: impl IntoIterator<Item = u64>) -> Self {
+        Groups { seen: seen.into_iter().collect(), ..Default::default() }
+    }
+
+    /// Every episode id accepted so far.
+    pub fn seen(&self) -> impl Iterator<Item = &u64> {
+        self.seen.iter()
+    }
+
+    /// Offers a trajectory; completes its group when the last member arrives.
+    pub fn offer(&mut self, t: Trajectory, version: u64, max_policy_lag: u64) -> Offer {
+        if self.seen.contains(&t.episode_id) {
+            self.counts.duplicates += 1;
+            return Offer::Duplicate;
+        }
+        if t.policy_version + max_policy_lag < version {
+            self.counts.stale += 1;
+            return Offer::Stale;
+        }
+        self.seen.insert(t.episode_id);
+        self.counts.accepted += 1;
+        self.counts.errors += t.error.is_some() as u64;
+        let work_id = t.work_id;
+        let size = t.group_size as usize;
+        let members = self.pending.entry(work_id).or_default();
+        members.push(t);
+        if members.len() >= size {
+            let members = self.pending.remove(&work_id).unwrap();
+            self.ready.push(Self::close(work_id, members));
+            self.counts.groups += 1;
+            if self.ready.last().unwrap().is_degenerate() {
+                self.counts.degenerate_groups += 1;
+            }
+        }
+        Offer::Accepted
+    }
+
+    fn close(work_id: u64, members: Vec<Trajectory>) -> Group {
+        let (ok, bad): (Vec<_>, Vec<_>) = members.into_iter().partition(|t| t.error.is_none());
+        let returns: Vec<f32> = ok.iter().map(|t| t.ret()).collect();
+        let adv = group_advantages(&returns);
+        Group { work_id, episodes: ok.into_iter().zip(adv).collect(), errors: bad.len() }
+    }
+
+    /// Complete groups waiting.
+    pub fn ready(&self) -> usize {
+        self.ready.len()
+    }
+
+    /// Takes `n` complete groups (in arrival order) if that many are ready.
+    pub fn take(&mut self, n: usize) -> Option<Vec<Group>> {
+        (self.ready.len() >= n).then(|| self.ready.drain(..n).collect())
+    }
+
+    /// Drops pending partial groups that can no longer be used (e.g. at a stage end).
+    pub fn clear_pending(&mut self) -> usize {
+        let n = self.pending.len();
+        self.pending.clear();
+        n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::msg::{DType, Tensor};
+
+    fn traj(episode_id: u64, work_id: u64, version: u64, reward: f32) -> Trajectory {
+        Trajectory {
+            episode_id,
+            work_id,
+            group_size: 4,
+            stage: 1,
+            task: "t".into(),
+            instruction: "i".into(),
+            init_state: 0,
+            seed: 0,
+            policy_version: version,
+            actor: "a".into(),
+            obs: vec![],
+            tokens: Tensor { dtype: DType::I64, shape: vec![1, 7], data: vec![0; 56] },
+            logp: Tensor::from_f32(vec![1, 7], &[0.0; 7]),
+            rewards: Tensor::from_f32(vec![1], &[reward]),
+            success: reward > 0.0,
+            error: None,
+        }
+    }
+
+    #[test]
+    fn advantages_match_a_hand_computed_group() {
+        // R = [1, 0, 0, 1]: μ = 0.5, σ = 0.5 → Â = ±1 (up to ε).
+        let a = group_advantages(&[1.0, 0.0, 0.0, 1.0]);
+        for (x, e) in a.iter().zip([1.0, -1.0, -1.0, 1.0]) {
+            assert!((x - e).abs() < 1e-5, "{a:?}");
+        }
+        // R = [1, 0, 0, 0]: μ = 0.25, σ = √0.1875 = 0.4330 → Â = [1.7321, −0.5774 ×3].
+        let a = group_advantages(&[1.0, 0.0, 0.0, 0.0]);
+        assert!((a[0] - 1.7320508).abs() < 1e-4 && (a[1] + 0.5773503).abs() < 1e-4, "{a:?}");
+        assert_eq!(group_advantages(&[1.0, 1.0, 1.0]), vec![0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn each_episode_counts_once_and_groups_complete() {
+        let mut g = Groups::default();
+        for (e, r) in [(1, 1.0), (2, 0.0), (3, 0.0)] {
+            assert_eq!(g.offer(traj(e, 10, 0, r), 0, 0), Offer::Accepted);
+        }
+        assert_eq!(g.offer(traj(2, 10, 0, 0.0), 0, 0), Offer::Duplicate);
+        assert_eq!(g.ready(), 0);
+        assert_eq!(g.offer(traj(4, 10, 0, 1.0), 0, 0), Offer::Accepted);
+        let groups = g.take(1).unwrap();
+        assert_eq!(groups[0].episodes.len(), 4);
+        assert_eq!(g.counts.accepted, 4);
+        assert_eq!(g.counts.duplicates, 1);
+        assert!(g.take(1).is_none());
+    }
+
+    #[test]
+    fn stale_episodes_are_dropped_by_the_lag_bound() {
+        let mut g = Groups::default();
+        assert_eq!(g.offer(traj(1, 1, 3, 1.0), 5, 1), Offer::Stale);
+        assert_eq!(g.offer(traj(2, 1, 4, 1.0), 5, 1), Offer::Accepted);
+        assert_eq!(g.counts.stale, 1);
+    }
+
+    #[test]
+    fn degenerate_and_errored_groups_are_reported() {
+        let mut g = Groups::default();
+        for e in 0..3 {
+            g.offer(traj(e, 7, 0, 0.0), 0, 0);
+        }
+        let mut bad = traj(3, 7, 0, 0.0);
+        bad.error = Some("boom".into());
+        g.offer(bad, 0, 0);
+        let groups = g.take(1).unwrap();
+        assert!(groups[0].is_degenerate());
+        assert_eq!(groups[0].errors, 1);
+        assert_eq!(groups[0].episodes.len(), 3);
+        assert_eq!(g.counts.degenerate_groups, 1);
+        assert_eq!(g.counts.errors, 1);
+    }
+
+    #[test]
+    fn seen_ids_survive_a_restart() {
+        let mut g = Groups::with_seen([5]);
+        assert_eq!(g.offer(traj(5, 1, 0, 1.0), 0, 0), Offer::Duplicate);
+    }
+}

@@ -1,0 +1,323 @@
+//! The learner process on the fabric.
+//!
+//! One thread owns the Python trainer and does everything in order: it takes trajectories
+//! (from the subscriber) and commands (from `learner/control`) off one queue, so that a stage
+//! never ends in the middle of an update. Adapters go out on `adapter`; the newest is also
+//! served on `adapter/latest` for actors that join late.
+
+use crate::groups::{Counts, Groups, Offer};
+use crate::trainer::{Batch, Trainer};
+use anyhow::{anyhow, Context, Result};
+use proto::config::RunConfig;
+use proto::keys::{Keys, ROLE_LEARNER};
+use proto::msg::*;
+use proto::{decode, encode, FrameError};
+use runtime::{alive, shutdown::Shutdown};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::{mpsc, Arc, Mutex};
+use zenoh::Wait;
+
+/// How the learner was started.
+#[derive(Debug, Clone)]
+pub struct LearnerOptions {
+    /// Router endpoints.
+    pub connect: Vec<String>,
+    /// Run config.
+    pub config: PathBuf,
+    /// `--set` overrides.
+    pub overrides: Vec<String>,
+    /// The run directory (adapters, checkpoints, logs).
+    pub run_dir: PathBuf,
+    /// Learner id.
+    pub id: String,
+    /// Resume from this checkpoint (`learner/stage-{k}` or `learner/last`).
+    pub from_checkpoint: Option<PathBuf>,
+}
+
+/// What survives a restart, beside the Python checkpoint.
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct State {
+    version: u64,
+    stage: u32,
+    counts: Counts,
+    seen: Vec<u64>,
+}
+
+enum Job {
+    Frame(Vec<u8>),
+    Command(LearnerCommand, tokio::sync::oneshot::Sender<LearnerReply>),
+}
+
+/// Runs the learner until the coordinator says Shutdown or a signal arrives.
+pub async fn run(o: LearnerOptions) -> Result<()> {
+    let shutdown = Shutdown::install();
+    let cfg = RunConfig::load(&o.config, &o.overrides)?;
+    let keys = Keys::new(&cfg.run.name);
+    let session = runtime::net::open(&runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting)).await?;
+    let (tx, rx) = mpsc::channel::<Job>();
+
+    let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;
+    let t = tx.clone();
+    tokio::spawn(async move {
+        while let Ok(s) = sub.recv_async().await {
+            if t.send(Job::Frame(s.payload().to_bytes().into_owned())).is_err() {
+                break;
+            }
+        }
+    });
+    let control = session.declare_queryable(keys.learner_control()).await.map_err(|e| anyhow!("{e}"))?;
+    let t = tx.clone();
+    tokio::spawn(async move {
+        while let Ok(q) = control.recv_async().await {
+            let reply = match q.payload().map(|p| decode::<LearnerCommand>(&p.to_bytes())) {
+                Some(Ok(cmd)) => {
+                    let (rtx, rrx) = tokio::sync::oneshot::channel();
+                    if t.send(Job::Command(cmd, rtx)).is_err() {
+                        break;
+                    }
+                    rrx.await.unwrap_or(LearnerReply::Error { reason: "learner stopping".into() })
+                }
+                Some(Err(e)) => LearnerReply::Error { reason: format!("bad command frame: {e}") },
+                None => LearnerReply::Error { reason: "empty command".into() },
+            };
+            let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
+        }
+    });
+    let latest: Arc<Mutex<Option<Vec<u8>>>> = Arc::default();
+    let latest_q = session.declare_queryable(keys.adapter_latest()).await.map_err(|e| anyhow!("{e}"))?;
+    let l = latest.clone();
+    tokio::spawn(async move {
+        while let Ok(q) = latest_q.recv_async().await {
+            let bytes = l.lock().unwrap().clone();
+            if let Some(b) = bytes {
+                let _ = q.reply(q.key_expr().clone(), b).await;
+            }
+        }
+    });
+    let _token = alive::declare(&session, &keys, ROLE_LEARNER, &o.id).await?;
+
+    // Signals become a Shutdown command on the same queue.
+    let t = tx.clone();
+    let s = shutdown.clone();
+    tokio::spawn(async move {
+        s.wait().await;
+        let (rtx, _rrx) = tokio::sync::oneshot::channel();
+        let _ = t.send(Job::Command(LearnerCommand::Shutdown, rtx));
+    });
+    drop(tx);
+
+    let worker_session = session.clone();
+    let worker = std::thread::Builder::new()
+        .name("trainer".into())
+        .spawn(move || Worker::start(cfg, o, worker_session, keys, latest).and_then(|mut w| w.serve(rx)))
+        .context("starting the trainer thread")?;
+    let result = tokio::task::spawn_blocking(move || worker.join()).await?;
+    let _ = session.close().await;
+    result.map_err(|_| anyhow!("the trainer thread panicked"))?
+}
+
+struct Worker {
+    cfg: RunConfig,
+    run_dir: PathBuf,
+    session: zenoh::Session,
+    keys: Keys,
+    trainer: Trainer,
+    groups: Groups,
+    state: State,
+    latest: Arc<Mutex<Option<Vec<u8>>>>,
+    episodes_log: std::fs::File,
+    metrics_log: std::fs::File,
+    bad_frames: u64,
+}
+
+impl Worker {
+    fn start(cfg: RunConfig, o: LearnerOptions, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<Option<Vec<u8>>>>) -> Result<Self> {
+        let dir = o.run_dir.join("learner");
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let venv = runtime::python::resolve_venv(Some(cfg.actors.python.as_str()));
+        runtime::python::init(&venv)?;
+        let trainer = Trainer::new(&cfg.to_json(), &o.run_dir.to_string_lossy()).context("starting the Python trainer")?;
+        let mut state = State::default();
+        if let Some(ck) = &o.from_checkpoint {
+            if !trainer.load_checkpoint(&ck.join("trainer").to_string_lossy())? {
+                anyhow::bail!("no trainer checkpoint in {}", ck.display());
+            }
+            let path = ck.join("state.json");
+            state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+            tracing::info!(version = state.version, stage = state.stage, episodes = state.seen.len(), checkpoint = %ck.display(), "learner resumed");
+        }
+        let groups = Groups::with_seen(state.seen.iter().copied());
+        let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name));
+        let mut w = Worker {
+            episodes_log: open("episodes.log")?,
+            metrics_log: open("metrics.jsonl")?,
+            cfg,
+            run_dir: o.run_dir,
+            session,
+            keys,
+            trainer,
+            groups,
+            state,
+            latest,
+            bad_frames: 0,
+        };
+        w.groups.counts = w.state.counts.clone();
+        w.publish_adapter()?;
+        tracing::info!(version = w.state.version, "learner ready");
+        Ok(w)
+    }
+
+    fn serve(&mut self, rx: mpsc::Receiver<Job>) -> Result<()> {
+        while let Ok(job) = rx.recv() {
+            match job {
+                Job::Frame(bytes) => self.on_frame(&bytes)?,
+                Job::Command(cmd, reply) => {
+                    let stop = cmd == LearnerCommand::Shutdown;
+                    let r = match self.on_command(cmd) {
+                        Ok(()) => LearnerReply::Ok { version: self.state.version, episodes: self.groups.counts.accepted },
+                        Err(e) => {
+                            tracing::error!(error = %e, "learner command failed");
+                            LearnerReply::Error { reason: format!("{e:#}") }
+                        }
+                    };
+                    let _ = reply.send(r);
+                    if stop {
+                        break;
+                    }
+                }
+            }
+        }
+        self.checkpoint("last")?;
+        self.write_summary()?;
+        tracing::info!(version = self.state.version, episodes = self.groups.counts.accepted, duplicates = self.groups.counts.duplicates, bad_frames = self.bad_frames, "learner stopped");
+        Ok(())
+    }
+
+    fn on_frame(&mut self, bytes: &[u8]) -> Result<()> {
+        let t = match decode::<Trajectory>(bytes) {
+            Ok(t) => t,
+            Err(e) => {
+                self.bad_frames += 1;
+                let detail = match &e {
+                    FrameError::Version { .. } => "another crl version publishes here",
+                    _ => "not a trajectory frame",
+                };
+                tracing::warn!(error = %e, bad_frames = self.bad_frames, "dropped a frame on traj/*: {detail}");
+                return Ok(());
+            }
+        };
+        let (id, work, actor) = (t.episode_id, t.work_id, t.actor.clone());
+        match self.groups.offer(t, self.state.version, self.cfg.grpo.max_policy_lag) {
+            Offer::Accepted => {
+                writeln!(self.episodes_log, "{id}")?;
+                tracing::debug!(episode = id, work, actor = %actor, "episode accepted");
+            }
+            Offer::Duplicate => tracing::info!(episode = id, work, actor = %actor, "duplicate episode dropped"),
+            Offer::Stale => tracing::warn!(episode = id, work, actor = %actor, "stale episode dropped (max_policy_lag)"),
+        }
+        while let Some(mut groups) = self.groups.take(self.cfg.grpo.groups_per_update as usize) {
+            // Arrival order depends on which actor is faster; the batch must not.
+            groups.sort_by_key(|g| g.work_id);
+            self.update(&groups)?;
+        }
+        Ok(())
+    }
+
+    fn update(&mut self, groups: &[crate::groups::Group]) -> Result<()> {
+        let batch = Batch::from_groups(groups);
+        let degenerate = groups.iter().filter(|g| g.is_degenerate()).count();
+        let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>()
+            / groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1) as f32;
+        let start = std::time::Instant::now();
+        let stats = if batch.is_empty() {
+            serde_json::json!({"skipped": true, "reason": "every group had equal rewards (no gradient)"})
+        } else {
+            self.trainer.update(&batch)?
+        };
+        let skipped = stats.get("skipped").and_then(|v| v.as_bool()).unwrap_or(false);
+        if skipped {
+            let reason = stats.get("reason").and_then(|v| v.as_str()).unwrap_or("");
+            if reason.to_lowercase().contains("nan") || reason.to_lowercase().contains("inf") {
+                tracing::error!(reason, version = self.state.version, "update skipped: non-finite loss; the adapter is unchanged");
+            } else {
+                tracing::info!(reason, "update skipped");
+            }
+        }
+        // The round advances either way so that the coordinator's next round can start; a
+        // skipped update republishes the unchanged adapter.
+        self.state.version += 1;
+        self.publish_adapter()?;
+        let line = serde_json::json!({
+            "event": "update", "version": self.state.version, "stage": self.state.stage,
+            "groups": groups.len(), "degenerate_groups": degenerate, "steps": batch.len(),
+            "mean_return": mean_return, "seconds": start.elapsed().as_secs_f64(),
+            "samples_per_s": batch.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
+            "episodes": self.groups.counts.accepted, "stats": stats, "time_ms": runtime::now_ms(),
+        });
+        writeln!(self.metrics_log, "{line}")?;
+        self.session.put(self.keys.metrics("learner"), line.to_string()).wait().map_err(|e| anyhow!("{e}"))?;
+        tracing::info!(version = self.state.version, steps = batch.len(), groups = groups.len(), degenerate, mean_return, "update");
+        Ok(())
+    }
+
+    fn publish_adapter(&mut self) -> Result<()> {
+        let (safetensors, config_json) = self.trainer.adapter_state()?;
+        let a = AdapterVersion { version: self.state.version, stage: self.state.stage, slot: "default".into(), safetensors, config_json, extra_json: String::new() };
+        let bytes = encode(&a);
+        *self.latest.lock().unwrap() = Some(bytes.clone());
+        self.session
+            .put(self.keys.adapter(), bytes)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow!("publishing adapter: {e}"))
+    }
+
+    fn on_command(&mut self, cmd: LearnerCommand) -> Result<()> {
+        match cmd {
+            LearnerCommand::BeginStage { stage, tasks } => {
+                self.state.stage = stage;
+                let dropped = self.groups.clear_pending();
+                if dropped > 0 {
+                    tracing::warn!(dropped, "partial groups of the previous stage dropped");
+                }
+                self.trainer.begin_stage(stage, &tasks)?;
+                tracing::info!(stage, ?tasks, "stage begins");
+            }
+            LearnerCommand::EndStage { stage, dir } => {
+                self.trainer.end_stage(stage, &dir)?;
+                self.checkpoint(&format!("stage-{stage}"))?;
+                tracing::info!(stage, dir, version = self.state.version, "stage adapter saved");
+            }
+            LearnerCommand::Shutdown | LearnerCommand::Ping => {}
+        }
+        Ok(())
+    }
+
+    /// Saves the trainer (adapter, optimiser) and this state under `learner/{name}/`.
+    fn checkpoint(&mut self, name: &str) -> Result<()> {
+        let dir = self.run_dir.join("learner").join(name);
+        std::fs::create_dir_all(&dir)?;
+        self.trainer.save_checkpoint(&dir.join("trainer").to_string_lossy())?;
+        self.state.counts = self.groups.counts.clone();
+        self.state.seen = self.groups.seen().copied().collect();
+        self.state.seen.sort_unstable();
+        let path = dir.join("state.json");
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_vec(&self.state)?)?;
+        std::fs::rename(&tmp, &path)?;
+        Ok(())
+    }
+
+    fn write_summary(&mut self) -> Result<()> {
+        let c = &self.groups.counts;
+        let s = serde_json::json!({
+            "version": self.state.version, "episodes_accepted": c.accepted, "duplicates": c.duplicates,
+            "stale": c.stale, "episode_errors": c.errors, "groups": c.groups, "degenerate_groups": c.degenerate_groups,
+            "bad_frames": self.bad_frames,
+        });
+        std::fs::write(self.run_dir.join("learner").join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
+        Ok(())
+    }
+}

@@ -1,0 +1,168 @@
+//! The Rust face of `crl.trainer.Trainer`: builds the update batch from groups (columns
+//! concatenated in Rust, handed over as whole numpy arrays) and reads back the stats.
+
+use crate::groups::Group;
+use anyhow::{anyhow, Result};
+use proto::msg::Tensor;
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+use runtime::python::{format_err, tensor_to_array};
+use std::collections::BTreeMap;
+
+fn err(e: PyErr) -> anyhow::Error {
+    anyhow!(format_err(&e))
+}
+
+/// The embedded trainer.
+pub struct Trainer {
+    obj: Py<PyAny>,
+}
+
+/// One update's batch: every step of every trained episode, columnar.
+#[derive(Debug, Default)]
+pub struct Batch {
+    /// Observation columns, concatenated over episodes.
+    pub obs: BTreeMap<String, Tensor>,
+    /// Instruction per step.
+    pub instruction: Vec<String>,
+    /// Task per step.
+    pub task: Vec<String>,
+    /// i64 [N, D].
+    pub tokens: Tensor,
+    /// f32 [N, D].
+    pub logp: Tensor,
+    /// Per step: its episode's group advantage.
+    pub advantages: Vec<f32>,
+    /// Per step: index of its episode in the batch.
+    pub episode: Vec<i64>,
+}
+
+fn append(dst: &mut Tensor, src: &Tensor) {
+    if dst.data.is_empty() && dst.shape.first().copied().unwrap_or(0) == 0 {
+        *dst = src.clone();
+        return;
+    }
+    dst.data.extend_from_slice(&src.data);
+    dst.shape[0] += src.shape[0];
+}
+
+impl Batch {
+    /// The batch of `groups`, leaving out degenerate groups (zero advantage: no gradient).
+    pub fn from_groups(groups: &[Group]) -> Batch {
+        let mut b = Batch::default();
+        let mut n_ep = 0i64;
+        for g in groups.iter().filter(|g| !g.is_degenerate()) {
+            for (t, adv) in &g.episodes {
+                let steps = t.len();
+                if steps == 0 {
+                    continue;
+                }
+                for (k, col) in &t.obs {
+                    append(b.obs.entry(k.clone()).or_default(), col);
+                }
+                append(&mut b.tokens, &t.tokens);
+                append(&mut b.logp, &t.logp);
+                b.instruction.extend(std::iter::repeat_n(t.instruction.clone(), steps));
+                b.task.extend(std::iter::repeat_n(t.task.clone(), steps));
+                b.advantages.extend(std::iter::repeat_n(*adv, steps));
+                b.episode.extend(std::iter::repeat_n(n_ep, steps));
+                n_ep += 1;
+            }
+        }
+        b
+    }
+
+    /// Steps in the batch.
+    pub fn len(&self) -> usize {
+        self.advantages.len()
+    }
+
+    /// Whether there is nothing to train on.
+    pub fn is_empty(&self) -> bool {
+        self.advantages.is_empty()
+    }
+}
+
+impl Trainer {
+    /// `crl.trainer.Trainer(config, run_dir)`, after building the base checkpoint if missing.
+    pub fn new(config_json: &str, run_dir: &str) -> Result<Self> {
+        Python::attach(|py| {
+            let json = py.import("json").map_err(err)?;
+            let cfg = json.call_method1("loads", (config_json,)).map_err(err)?;
+            py.import("crl.pretrain").and_then(|m| m.call_method1("ensure_base", (&cfg,))).map_err(err)?;
+            let obj = py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(err)?;
+            Ok(Trainer { obj: obj.unbind() })
+        })
+    }
+
+    fn call(&self, name: &str, args: impl for<'py> FnOnce(Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyTuple>>) -> Result<Py<PyAny>> {
+        Python::attach(|py| {
+            let a = args(py).map_err(err)?;
+            self.obj.bind(py).call_method1(name, a).map(|v| v.unbind()).map_err(err)
+        })
+    }
+
+    /// Stage `stage` trains on `tasks`.
+    pub fn begin_stage(&self, stage: u32, tasks: &[String]) -> Result<()> {
+        self.call("begin_stage", |py| pyo3::types::PyTuple::new(py, [stage.into_pyobject(py)?.into_any(), tasks.to_vec().into_pyobject(py)?]))?;
+        Ok(())
+    }
+
+    /// Ends stage `stage`, saving its adapter in `dir`.
+    pub fn end_stage(&self, stage: u32, dir: &str) -> Result<()> {
+        self.call("end_stage", |py| pyo3::types::PyTuple::new(py, [stage.into_pyobject(py)?.into_any(), dir.into_pyobject(py)?.into_any()]))?;
+        Ok(())
+    }
+
+    /// One GRPO update; returns the trainer's stats as JSON.
+    pub fn update(&self, b: &Batch) -> Result<serde_json::Value> {
+        Python::attach(|py| -> Result<serde_json::Value> {
+            let d = PyDict::new(py);
+            for (k, t) in &b.obs {
+                d.set_item(k, tensor_to_array(py, t)?).map_err(err)?;
+            }
+            d.set_item("tokens", tensor_to_array(py, &b.tokens)?).map_err(err)?;
+            d.set_item("logp", tensor_to_array(py, &b.logp)?).map_err(err)?;
+            d.set_item("advantages", numpy::PyArray1::from_vec(py, b.advantages.clone())).map_err(err)?;
+            d.set_item("episode", numpy::PyArray1::from_vec(py, b.episode.clone())).map_err(err)?;
+            d.set_item("instruction", b.instruction.clone()).map_err(err)?;
+            d.set_item("task", b.task.clone()).map_err(err)?;
+            let stats = self.obj.bind(py).call_method1("update", (d,)).map_err(err)?;
+            let text: String = py.import("json").and_then(|j| j.call_method1("dumps", (stats,))?.extract()).map_err(err)?;
+            Ok(serde_json::from_str(&text)?)
+        })
+    }
+
+    /// (adapter_model.safetensors bytes, adapter_config.json).
+    pub fn adapter_state(&self) -> Result<(Vec<u8>, String)> {
+        Python::attach(|py| {
+            let r = self.obj.bind(py).call_method0("adapter_state").map_err(err)?;
+            let (b, c): (Bound<PyAny>, String) = r.extract().map_err(err)?;
+            let bytes = b.cast::<PyBytes>().map_err(|e| anyhow!("adapter_state must return bytes: {e}"))?.as_bytes().to_vec();
+            Ok((bytes, c))
+        })
+    }
+
+    /// Saves adapter, optimiser and trainer state in `dir`.
+    pub fn save_checkpoint(&self, dir: &str) -> Result<()> {
+        self.call("save_checkpoint", |py| pyo3::types::PyTuple::new(py, [dir]))?;
+        Ok(())
+    }
+
+    /// Loads a checkpoint from `dir`; false when there is none.
+    pub fn load_checkpoint(&self, dir: &str) -> Result<bool> {
+        let r = self.call("load_checkpoint", |py| pyo3::types::PyTuple::new(py, [dir]))?;
+        Python::attach(|py| r.bind(py).extract::<bool>().map_err(err))
+    }
+}
+
+/// Builds the base checkpoint (`learner pretrain`): `crl.pretrain.ensure_base(config, force)`.
+pub fn pretrain(config_json: &str, force: bool) -> Result<String> {
+    Python::attach(|py| {
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
+        let m = py.import("crl.pretrain").map_err(err)?;
+        let kwargs = PyDict::new(py);
+        kwargs.set_item("force", force).map_err(err)?;
+        m.getattr("ensure_base").and_then(|f| f.call((cfg,), Some(&kwargs))).and_then(|p| p.extract()).map_err(err)
+    })
+}

@@ -1,0 +1,139 @@
+"""Tests of the built-in MuJoCo ``tabletop`` suite: the task split, the scripted expert,
+determinism, rendering and perturbations."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from crl.envs import get_suite, make  # noqa: E402
+from crl.envs import tabletop as T  # noqa: E402
+
+SUITE = get_suite("tabletop")
+ALL_TASKS = sorted(SUITE.tasks)
+
+
+def _rollout(env, init_state: int, policy, seed: int = 0) -> tuple[bool, int]:
+    """Runs one episode; returns (success, steps)."""
+    env.reset(seed, init_state)
+    info = {"success": False}
+    for t in range(env.horizon):
+        _, reward, done, info = env.step(policy(env))
+        assert reward == float(info["success"])
+        if done:
+            return bool(info["success"]), t + 1
+    return bool(info["success"]), env.horizon
+
+
+def test_split():
+    """At least 12 tasks, at least 4 held out, the held-out ones never train."""
+    assert len(SUITE.tasks) >= 12
+    assert len(SUITE.held_out) >= 4
+    assert set(SUITE.train) | set(SUITE.held_out) == set(SUITE.tasks)
+    assert not set(SUITE.train) & set(SUITE.held_out)
+    train_instr = {SUITE.tasks[t].instruction for t in SUITE.train}
+    for t in SUITE.held_out:
+        assert SUITE.tasks[t].instruction not in train_instr
+        # held-out tasks reuse words (skills, objects) seen in training
+        words = set(" ".join(train_instr).split())
+        assert set(SUITE.tasks[t].instruction.split()) <= words
+    for spec in SUITE.tasks.values():
+        assert spec.n_init_states == 50
+        assert 40 <= spec.horizon <= 60
+
+
+def test_unknown_task_and_perturbation():
+    with pytest.raises(KeyError, match="place-red-bowl"):
+        make("tabletop", "stack-the-moon")
+    with pytest.raises(KeyError):
+        T.make("stack-the-moon")
+    with pytest.raises(ValueError, match="lighting") as err:
+        T.make("place-red-bowl", perturbation={"wind": 1.0})
+    assert "wind" in str(err.value)
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_expert_succeeds(task):
+    """The scripted expert solves >= 95% of the task's 50 fixed initial states."""
+    env = SUITE.make(task, render=False)
+    wins = sum(_rollout(env, i, lambda e: e.expert_action())[0] for i in range(50))
+    env.close()
+    assert wins >= 48, f"{task}: expert {wins}/50"
+
+
+def test_random_policy_rarely_succeeds():
+    """Uniform random actions solve <= 10% of episodes (here: 8 states per task)."""
+    rng = np.random.default_rng(0)
+    wins = n = 0
+    for task in ALL_TASKS:
+        env = SUITE.make(task, render=False)
+        for i in range(8):
+            wins += _rollout(env, i, lambda e: rng.uniform(-1, 1, 7).astype(np.float32))[0]
+            n += 1
+    assert wins / n <= 0.10
+
+
+def test_observation_and_frames():
+    env = SUITE.make("place-red-bowl")
+    obs = env.reset(0, 0)
+    assert obs["rgb"].shape == (64, 64, 3) and obs["rgb"].dtype == np.uint8
+    assert obs["proprio"].shape == (4,) and obs["proprio"].dtype == np.float32
+    assert obs["instruction"] == env.instruction == "pick up the red cube and place it in the bowl"
+    assert obs["rgb"].std() > 20, "blank frame"
+    # the red cube is visible as red pixels
+    r, g, b = (obs["rgb"][..., k].astype(int) for k in range(3))
+    assert ((r > 150) & (g < 80) & (b < 80)).sum() >= 4
+    frames = [obs["rgb"]]
+    for _ in range(10):
+        obs, *_ = env.step(env.expert_action())
+        frames.append(obs["rgb"])
+    assert not np.array_equal(frames[0], frames[-1]), "the gripper moved, the frame must change"
+    env.close()
+    small = SUITE.make("push-blue-left", image_size=32).reset(0, 1)
+    assert small["rgb"].shape == (32, 32, 3) and small["rgb"].std() > 20
+
+
+def test_deterministic_reset_and_episode():
+    """Same (seed, init state) → same first frame byte for byte and the same episode."""
+    a, b = SUITE.make("push-red-left"), SUITE.make("push-red-left")
+    fa, fb = a.reset(3, 7), b.reset(3, 7)
+    assert fa["rgb"].tobytes() == fb["rgb"].tobytes()
+    rng = np.random.default_rng(1)
+    acts = [rng.uniform(-1, 1, 7).astype(np.float32) for _ in range(15)]
+    for act in acts:
+        oa, ra, da, _ = a.step(act)
+        ob, rb, db, _ = b.step(act)
+        assert oa["rgb"].tobytes() == ob["rgb"].tobytes()
+        assert oa["proprio"].tobytes() == ob["proprio"].tobytes()
+        assert (ra, da) == (rb, db)
+    # a reset of a used env reproduces the first frame too; other states differ
+    assert a.reset(3, 7)["rgb"].tobytes() == fa["rgb"].tobytes()
+    assert a.reset(3, 8)["rgb"].tobytes() != fa["rgb"].tobytes()
+
+
+def test_init_states_are_fixed_and_distinct():
+    s1, s2 = T._init_states("place-blue-bowl"), T._init_states("place-blue-bowl")
+    assert len(s1) == 50
+    assert all(np.allclose(s1[i][0]["blue"], s2[i][0]["blue"]) for i in range(50))
+    assert not np.allclose(s1[0][0]["blue"], s1[1][0]["blue"])
+
+
+@pytest.mark.parametrize("pert", [{"camera": 8.0}, {"camera": (0.0, 6.0)}, {"lighting": 0.5},
+                                  {"base": 0.05}, {"base": (0.0, 0.03, -0.03)}])
+def test_perturbations_change_the_frame(pert):
+    ref = SUITE.make("place-green-plate").reset(0, 0)["rgb"]
+    img = SUITE.make("place-green-plate", perturbation=pert).reset(0, 0)["rgb"]
+    assert np.abs(img.astype(int) - ref.astype(int)).mean() > 0.5, pert
+
+
+def test_creation_is_fast():
+    t0 = time.perf_counter()
+    envs = [SUITE.make("place-red-bowl") for _ in range(8)]
+    for e in envs:
+        e.reset(0, 0)
+    assert (time.perf_counter() - t0) / 8 < 1.0
+    for e in envs:
+        e.close()
