@@ -310,13 +310,35 @@ impl Run {
                 }
             }
         });
-        self.spawn_children()
+        self.spawn_children().await
     }
 
-    fn spawn_children(&mut self) -> Result<()> {
+    /// Builds the base policy if it is missing (one time, cached), before any actor needs it.
+    async fn pretrain(&mut self, cfg_path: &str, logs: &Path) -> Result<()> {
+        let mut child = spawn::start("learner", "pretrain", &["pretrain".into(), "--config".into(), cfg_path.into()], logs)?;
+        tracing::info!(log = %child.log.display(), "preparing the base policy (built once, then cached in .cache/base)");
+        loop {
+            tokio::select! {
+                status = child.proc.wait() => {
+                    let status = status?;
+                    if !status.success() {
+                        bail!("building the base policy failed ({status}); see {}", child.log.display());
+                    }
+                    return Ok(());
+                }
+                _ = self.shutdown.wait() => {
+                    spawn::terminate(&child);
+                    bail!("interrupted while building the base policy");
+                }
+            }
+        }
+    }
+
+    async fn spawn_children(&mut self) -> Result<()> {
         let connect = self.connect_endpoint();
         let logs = self.dir.join("logs");
         let cfg_path = self.dir.join("config.toml").to_string_lossy().to_string();
+        self.pretrain(&cfg_path, &logs).await?;
         let mut args = vec!["--connect".into(), connect.clone(), "--config".into(), cfg_path.clone(), "--run-dir".into(), self.dir.to_string_lossy().to_string()];
         if self.state.stages_done > 0 {
             args.push("--from-checkpoint".into());

@@ -32,14 +32,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Behaviour-clone the base policy on scripted-expert demonstrations (cached).
+    /// Behaviour-clone the base policy on scripted-expert demonstrations (cached: built only when missing).
     Pretrain {
         /// Run config whose suite and policy to pretrain.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Rebuild even if the checkpoint exists.
-        #[arg(long)]
-        force: bool,
     },
 }
 
@@ -48,13 +45,13 @@ async fn main() -> Result<()> {
     runtime::logging::init();
     let cli = Cli::parse();
     match cli.cmd {
-        Some(Cmd::Pretrain { config, force }) => {
+        Some(Cmd::Pretrain { config }) => {
             let cfg = match config.or(cli.config) {
                 Some(p) => proto::config::RunConfig::load(&p, &cli.overrides)?,
                 None => proto::config::RunConfig::default(),
             };
             runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
-            let path = tokio::task::block_in_place(|| learner::trainer::pretrain(&cfg.to_json(), force))?;
+            let path = tokio::task::block_in_place(|| learner::trainer::pretrain(&cfg.to_json()))?;
             println!("{path}");
             Ok(())
         }

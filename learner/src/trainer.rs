@@ -156,13 +156,10 @@ impl Trainer {
     }
 }
 
-/// Builds the base checkpoint (`learner pretrain`): `crl.pretrain.ensure_base(config, force)`.
-pub fn pretrain(config_json: &str, force: bool) -> Result<String> {
+/// Builds the base checkpoint if missing (`learner pretrain`): `crl.pretrain.ensure_base`.
+pub fn pretrain(config_json: &str) -> Result<String> {
     Python::attach(|py| {
         let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
-        let m = py.import("crl.pretrain").map_err(err)?;
-        let kwargs = PyDict::new(py);
-        kwargs.set_item("force", force).map_err(err)?;
-        m.getattr("ensure_base").and_then(|f| f.call((cfg,), Some(&kwargs))).and_then(|p| p.extract()).map_err(err)
+        py.import("crl.pretrain").and_then(|m| m.getattr("ensure_base")?.call1((cfg,))?.extract()).map_err(err)
     })
 }

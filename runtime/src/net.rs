@@ -45,8 +45,6 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
         // before the coordinator waits and connects when it comes up.
         set(&mut c, "connect/timeout_ms", "0".into())?;
         set(&mut c, "connect/exit_on_failure", "false".into())?;
-        set(&mut c, "connect/retry/period_init_ms", "250".into())?;
-        set(&mut c, "connect/retry/period_max_ms", "1000".into())?;
     }
     // Trajectories of camera frames are large; never drop them under congestion.
     Ok(c)

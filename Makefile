@@ -1,0 +1,37 @@
+# crl: `make quickstart` runs the main job; `make test` runs every test. Both set up what
+# they need first (scripts/setup.sh: apt GL libraries, .venv, cargo build) and skip what is done.
+SHELL := /bin/bash
+PY := .venv/bin/python
+export PYTHONPATH := $(CURDIR)/python
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: setup build test test-rust test-python test-integration quickstart bench release clean
+
+setup:
+	@scripts/setup.sh
+
+build: setup
+
+test: setup
+	cargo test --workspace
+	$(PY) -m pytest -q python/tests
+	$(PY) -m pytest -q tests
+
+test-rust: setup
+	cargo test --workspace
+
+test-python: setup
+	$(PY) -m pytest -q python/tests
+
+test-integration: setup
+	$(PY) -m pytest -q tests
+
+quickstart: setup
+	target/debug/coordinator start configs/quickstart.toml
+
+release: setup
+	cargo build --release --workspace
+
+clean:
+	rm -rf target runs .cache

@@ -1,0 +1,101 @@
+"""Plots of a run directory (or of several, aggregated): the success-matrix heatmap and the
+per-task retention curves of the paper's Fig. 3.
+
+``python -m crl.plots RUN_DIR [RUN_DIR ...] [--out DIR]`` reads ``success_matrix.json`` and
+writes ``plots/success_matrix.png`` and ``plots/retention.png`` (into ``RUN_DIR`` for one run,
+into ``--out`` for several, where the matrices are averaged).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def load(run_dir: str) -> dict:
+    with open(os.path.join(run_dir, "success_matrix.json")) as f:
+        return json.load(f)
+
+
+def heatmap(m: dict, path: str, title: str) -> None:
+    """Rows: base, then after each stage; columns: training tasks, then held-out tasks."""
+    rows = [list(m["S0"]) + list(m["H0"])] + [list(s) + list(h) for s, h in zip(m["S"], m["H"])]
+    data = np.array(rows, dtype=float) if rows and rows[0] else np.zeros((1, 1))
+    cols = list(m["tasks"]) + [f"{h} (held-out)" for h in m["held_out"]]
+    labels = ["base"] + ([f"after {t}" for t in m["tasks"][: len(m["S"])]] if len(m["S"]) > 1 or len(m["tasks"]) == 1
+                         else ["after all tasks"] * len(m["S"]))
+    fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(rows) + 2))
+    im = ax.imshow(data, vmin=0, vmax=1, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(cols)), cols, rotation=35, ha="right", fontsize=8)
+    ax.set_yticks(range(len(labels)), labels, fontsize=8)
+    n_train = len(m["tasks"])
+    if m["held_out"]:
+        ax.axvline(n_train - 0.5, color="white", lw=2)
+    for i in range(data.shape[0]):
+        for j in range(data.shape[1]):
+            ax.text(j, i, f"{100 * data[i, j]:.0f}", ha="center", va="center",
+                    color="white" if data[i, j] < 0.6 else "black", fontsize=8)
+    fig.colorbar(im, ax=ax, label="success rate")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def retention(m: dict, path: str, title: str) -> None:
+    """Each training task's success, normalised to 100% right after it was trained (its
+    stage), over the stages that follow: a flat line at 100% means no forgetting."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    S = np.array(m["S"], dtype=float)
+    T = len(m["tasks"])
+    sequential = S.shape[0] == T and T > 1
+    for j, task in enumerate(m["tasks"]):
+        if sequential:
+            if j >= S.shape[0]:
+                continue
+            peak = S[j, j]
+            ys = S[j:, j] / peak * 100 if peak > 0 else np.zeros(S.shape[0] - j)
+            ax.plot(range(j + 1, S.shape[0] + 1), ys, marker="o", label=task)
+        elif S.size:
+            ax.plot([1], [100.0], marker="o", label=task)
+    ax.axhline(100, color="gray", lw=0.8, ls="--")
+    ax.set_xlabel("after training stage")
+    ax.set_ylabel("success relative to when learned (%)")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def mean_matrix(ms: list[dict]) -> dict:
+    """Element-wise mean of matrices of the same shape (several seeds)."""
+    out = dict(ms[0])
+    for k in ("S0", "S", "H0", "H"):
+        out[k] = np.mean([np.array(m[k], dtype=float) for m in ms], axis=0).tolist()
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    ms = [load(r) for r in a.runs]
+    out = a.out or a.runs[0]
+    os.makedirs(os.path.join(out, "plots"), exist_ok=True)
+    shapes = {(len(m["S"]), len(m["tasks"])) for m in ms}
+    m = mean_matrix(ms) if len(shapes) == 1 else ms[0]
+    title = os.path.basename(os.path.abspath(out)) + (f" (mean of {len(ms)} runs)" if len(ms) > 1 and len(shapes) == 1 else "")
+    heatmap(m, os.path.join(out, "plots", "success_matrix.png"), title)
+    retention(m, os.path.join(out, "plots", "retention.png"), title)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# One-time setup of a fresh Debian machine for crl, idempotent: system GL libraries (apt, as
+# root; otherwise it prints the command), the project venv with pinned packages, the Rust
+# build. Run again, it skips what is done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+# Headless rendering for MuJoCo (EGL / OSMesa); see FACTS.md.
+APT_PKGS="libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0"
+missing=""
+for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = 0 ]; then
+    echo "[setup] apt-get install$missing"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
+  else
+    echo "[setup] missing system packages; run: sudo apt-get install -y$missing" >&2
+    exit 1
+  fi
+fi
+
+# The project venv (python 3.10+), pinned by requirements.txt.
+PY=${PYTHON:-python3}
+stamp=.venv/.crl-requirements
+if [ ! -f "$stamp" ] || ! cmp -s requirements.txt "$stamp"; then
+  [ -x .venv/bin/python ] || { echo "[setup] creating .venv with $($PY --version)"; $PY -m venv .venv; }
+  echo "[setup] installing Python packages (torch is large: a few minutes the first time)"
+  .venv/bin/pip install -q --upgrade pip
+  .venv/bin/pip install -q -r requirements.txt
+  cp requirements.txt "$stamp"
+fi
+
+# Rust (debug build; `make release` for measurements).
+if ! command -v cargo >/dev/null; then
+  echo "[setup] cargo not found: install Rust from https://rustup.rs" >&2
+  exit 1
+fi
+echo "[setup] cargo build"
+cargo build --quiet --workspace
