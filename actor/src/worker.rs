@@ -60,7 +60,11 @@ async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown) -> Result<O
 /// Runs an actor until the run finishes or it is told to stop.
 pub async fn run(opts: WorkerOptions) -> Result<()> {
     let shutdown = Shutdown::install();
-    let session = net::open(&net::NetOptions::peer(opts.connect.clone(), false)).await?;
+    let net_opts = net::NetOptions::peer(opts.connect.clone(), false);
+    let session = tokio::select! {
+        s = net::open(&net_opts) => s?,
+        _ = shutdown.wait() => return Ok(()),
+    };
     let cfg = match &opts.config {
         Some(path) => RunConfig::load(path, &opts.overrides)?,
         None => match fetch_config(&session, &shutdown).await? {

@@ -55,7 +55,11 @@ pub async fn run(o: LearnerOptions) -> Result<()> {
     let shutdown = Shutdown::install();
     let cfg = RunConfig::load(&o.config, &o.overrides)?;
     let keys = Keys::new(&cfg.run.name);
-    let session = runtime::net::open(&runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting)).await?;
+    let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting);
+    let session = tokio::select! {
+        s = runtime::net::open(&net_opts) => s?,
+        _ = shutdown.wait() => return Ok(()),
+    };
     let (tx, rx) = mpsc::channel::<Job>();
 
     let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;

@@ -41,20 +41,29 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
     set(&mut c, "connect/endpoints", serde_json::to_string(&opts.connect)?)?;
     set(&mut c, "scouting/multicast/enabled", opts.multicast_scouting.to_string())?;
     if !opts.router {
-        // Start even when the router is not up yet, and keep retrying: an actor started
-        // before the coordinator waits and connects when it comes up.
-        set(&mut c, "connect/timeout_ms", "0".into())?;
-        set(&mut c, "connect/exit_on_failure", "false".into())?;
+        // Keep retrying until the router answers (Zenoh's peer default, made explicit): an
+        // actor started before the coordinator waits and connects when it comes up.
+        set(&mut c, "connect/timeout_ms", "-1".into())?;
     }
     // Trajectories of camera frames are large; never drop them under congestion.
     Ok(c)
 }
 
-/// Opens a session.
+/// Opens a session. A peer waits here until its router is reachable, saying so once.
 pub async fn open(opts: &NetOptions) -> Result<zenoh::Session> {
     let cfg = config(opts)?;
-    zenoh::open(cfg)
-        .await
+    let waiting = (!opts.router).then(|| {
+        let eps = opts.connect.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+            tracing::info!(connect = ?eps, "waiting for the router (is the coordinator up?)");
+        })
+    });
+    let r = zenoh::open(cfg).await;
+    if let Some(w) = waiting {
+        w.abort();
+    }
+    r
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("cannot open a Zenoh session (listen {:?}, connect {:?}); is the port free / the address right?", opts.listen, opts.connect))
 }

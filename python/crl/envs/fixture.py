@@ -7,6 +7,8 @@ purpose (every episode whose seed is divisible by 3, at step 2) to test error ha
 """
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from .base import ACTION_DIM, Suite, TaskSpec
@@ -32,7 +34,13 @@ class FixtureEnv:
         self.instruction = _GOALS[task][1]
         self.horizon = horizon or HORIZON
         self.image_size = image_size
-        self.offset = float((perturbation or {}).get("camera", 0.0))
+        perturbation = dict(perturbation or {})
+        unknown = set(perturbation) - {"camera", "delay"}
+        if unknown:
+            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay")
+        self.offset = float(perturbation.get("camera", 0.0))
+        # Seconds each step sleeps: lets tests catch an actor in the middle of its work.
+        self.delay = float(perturbation.get("delay", 0.0))
         self._t = 0
         self._seed = 0
         self.pos = np.zeros(2, np.float32)
@@ -60,6 +68,8 @@ class FixtureEnv:
     def step(self, action):
         action = np.asarray(action, np.float32).reshape(ACTION_DIM)
         self._t += 1
+        if self.delay:
+            time.sleep(self.delay)
         if self.task == "flaky" and self._seed % 3 == 0 and self._t == 2:
             raise RuntimeError(f"fixture simulator fault (task flaky, seed {self._seed}, step 2)")
         self.pos = np.clip(self.pos + 0.25 * np.clip(action[:2], -1, 1), -1, 1).astype(np.float32)

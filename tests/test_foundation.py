@@ -1,0 +1,126 @@
+"""The distributed machinery with real processes over real Zenoh on loopback: a coordinator,
+a learner and actors on the numpy fixture suite."""
+from __future__ import annotations
+
+import json
+import signal
+import struct
+import time
+
+import pytest
+
+import harness as h
+
+FIXTURE = h.CONFIGS / "fixture.toml"
+# Every stage trains ceil(16 / (4 × 2)) = 2 rounds of 2 groups of 4 episodes.
+EPISODES_PER_STAGE = 16
+STAGES = 2
+
+
+def test_two_actors_deliver_every_episode_exactly_once(tmp_path):
+    run = tmp_path / "run"
+    port = h.free_port()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "2")
+    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    ids = h.accepted_episodes(run)
+    assert len(ids) == STAGES * EPISODES_PER_STAGE
+    assert len(set(ids)) == len(ids), "an episode was accepted twice"
+    s = h.learner_summary(run)
+    assert s["episodes_accepted"] == len(ids) and s["duplicates"] == 0 and s["bad_frames"] == 0
+    m = h.matrix(run)
+    assert len(m["S"]) == STAGES and len(m["S0"]) == 2
+    # Both actors did work: each one's log shows it leased items until the run finished.
+    for i in range(2):
+        assert "run finished" in (run / "logs" / f"actor-{i}.log").read_text()
+
+
+def test_a_killed_actor_loses_nothing(tmp_path):
+    """SIGKILL an actor while it holds a lease: the lease goes back to the queue, the other
+    actor reruns it, the learner drops the duplicates and still gets every episode once."""
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    victim_log = tmp_path / "victim.log"
+    victim = h.actor(port, "victim", victim_log, "--envs", "4")
+    # Kill it once it is in the middle of training work.
+    coord_log = run.parent / "run.coordinator.log"
+    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
+               180, "training to start")
+    time.sleep(0.3)
+    victim.send_signal(signal.SIGKILL)
+    victim.wait()
+    assert h.wait(p, 300, coord_log) == 0, h.logs(run)
+    ids = h.accepted_episodes(run)
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
+    text = coord_log.read_text()
+    assert "actor left; its leases go back to the queue" in text and "victim" in text
+
+
+def test_garbage_and_foreign_versions_are_counted_and_dropped(tmp_path):
+    import zenoh
+
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.02}}"]
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    h.wait_for(lambda: (run / "learner" / "episodes.log").exists(), 180, "the learner to start")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    with zenoh.open(conf) as z:
+        key = "crl/fixture/traj/intruder"
+        z.put(key, b"definitely not a frame")
+        z.put(key, b"CRLW" + struct.pack("<H", 99) + bytes([3]) + b"\x00" * 32)
+        time.sleep(1.0)
+    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    assert h.learner_summary(run)["bad_frames"] == 2
+    log = (run / "logs" / "learner.log").read_text()
+    assert "protocol version mismatch: frame has v99" in log
+    assert len(h.accepted_episodes(run)) == STAGES * EPISODES_PER_STAGE
+
+
+def test_an_actor_started_before_the_coordinator_waits_and_joins(tmp_path):
+    run = tmp_path / "run"
+    port = h.free_port()
+    early_log = tmp_path / "early.log"
+    early = h.actor(port, "early", early_log, "--envs", "4")
+    time.sleep(2.0)
+    assert early.poll() is None, early_log.read_text()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "0")
+    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    assert h.wait(early, 30) == 0
+    assert len(h.accepted_episodes(run)) == STAGES * EPISODES_PER_STAGE
+    assert "run finished" in early_log.read_text()
+
+
+def test_a_simulator_that_raises_is_reported_and_the_run_goes_on(tmp_path):
+    run = tmp_path / "run"
+    port = h.free_port()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", "--set", 'suite.train=["flaky"]')
+    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    s = h.learner_summary(run)
+    assert s["episode_errors"] > 0
+    assert "simulator raised in step" in (run / "logs" / "actor-0.log").read_text()
+    assert len(h.matrix(run)["S"]) == 1
+
+
+def test_an_unknown_config_key_is_named(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(FIXTURE.read_text().replace("group_size = 4", "group_sise = 4"))
+    r = h.run_cli("coordinator", "check", str(cfg))
+    assert r.returncode != 0
+    assert "group_sise" in r.stderr and "bad.toml" in r.stderr, r.stderr
+    r = h.run_cli("coordinator", "check", str(FIXTURE), "--set", "stage.epsiodes=3")
+    assert r.returncode != 0 and "epsiodes" in r.stderr
+
+
+@pytest.mark.parametrize("override,name", [('suite.train=["reach-sideways"]', "reach-sideways"),
+                                           ('suite.name="nosuch"', "nosuch")])
+def test_an_unknown_task_or_suite_fails_before_anything_starts(tmp_path, override, name):
+    run = tmp_path / "run"
+    r = h.run_cli("coordinator", "start", str(FIXTURE), "--run-dir", str(run), "--set", override)
+    assert r.returncode != 0
+    assert name in r.stderr, r.stderr
+    assert ("reach-left" in r.stderr) or ("tabletop" in r.stderr), "lists what exists: " + r.stderr
+    assert not (run / "logs").exists(), "nothing was started"
