@@ -39,7 +39,8 @@ def start(args: list[str], log: Path, **kw) -> subprocess.Popen:
 
 
 def coordinator(config: str | Path, run_dir: Path, port: int, *extra: str, log: Path | None = None) -> subprocess.Popen:
-    return start(["coordinator", "start", str(config), "--run-dir", str(run_dir),
+    cfg = [str(config)] if str(config) else []
+    return start(["coordinator", "start", *cfg, "--run-dir", str(run_dir),
                   "--listen", f"tcp/127.0.0.1:{port}", *extra], log or run_dir.parent / f"{run_dir.name}.coordinator.log")
 
 

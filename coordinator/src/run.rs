@@ -126,6 +126,14 @@ pub async fn start(o: StartOptions) -> Result<PathBuf> {
             if state.finished {
                 bail!("run {} is already complete", dir.display());
             }
+            let mut cfg = cfg;
+            if let Some(n) = o.actors {
+                cfg.actors.count = Some(n);
+            }
+            if let Some(l) = &o.listen {
+                cfg.zenoh.listen = vec![l.clone()];
+            }
+            tracing::info!(stages_done = state.stages_done, dir = %dir.display(), "resuming");
             (cfg, dir.clone(), state)
         }
         None => {

@@ -1,0 +1,99 @@
+"""The coordinator's run directory, metrics and resume, with real processes."""
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import harness as h
+
+FIXTURE = h.CONFIGS / "fixture.toml"
+
+
+def mean(v):
+    return sum(v) / len(v)
+
+
+def test_a_miniature_run_writes_the_run_directory_as_designed(tmp_path):
+    run = tmp_path / "run"
+    port = h.free_port()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "2", "--set", 'suite.train=["reach-left","reach-right","reach-up"]')
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    m = h.matrix(run)
+    assert set(m) == {"tasks", "held_out", "S0", "S", "H0", "H", "metrics"}
+    T, nh = len(m["tasks"]), len(m["held_out"])
+    assert T == 3 and nh == 1 and len(m["S0"]) == T and len(m["H0"]) == nh
+    assert len(m["S"]) == T and all(len(r) == T for r in m["S"]) and all(len(r) == nh for r in m["H"])
+    assert all(0 <= x <= 1 for r in [m["S0"], m["H0"], *m["S"], *m["H"]] for x in r)
+    # The metrics agree with the matrices (paper appendix, 1-based S_{i,j} = S[i-1][j-1]).
+    S = lambda i, j: m["S0"][j - 1] if i == 0 else m["S"][i - 1][j - 1]  # noqa: E731
+    mt = m["metrics"]
+    assert abs(mt["AVG"] - mean(m["S"][-1])) < 1e-9
+    assert abs(mt["dAVG"] - (mean(m["S"][-1]) - mean(m["S0"]))) < 1e-9
+    assert abs(mt["NBT"] - sum(S(j, j) - S(T, j) for j in range(1, T)) / (T - 1)) < 1e-9
+    assert abs(mt["FWT"] - sum(S(j - 1, j) - S(0, j) for j in range(2, T + 1)) / (T - 1)) < 1e-9
+    assert abs(mt["ZS"] - mean(m["H"][-1])) < 1e-9
+    assert abs(mt["dZS"] - (mean(m["H"][-1]) - mean(m["H0"]))) < 1e-9
+    for png in ("success_matrix.png", "retention.png"):
+        data = (run / "plots" / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 2000
+        from PIL import Image
+
+        assert Image.open(run / "plots" / png).size[0] > 100
+    report = (run / "report.md").read_text()
+    assert "AVG" in report and "reach-up" in report
+    for k in range(1, T + 1):
+        d = run / "adapters" / f"stage-{k}"
+        assert (d / "adapter_config.json").exists() and (d / "adapter_model.safetensors").exists()
+    events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sum(e["event"] == "row" for e in events) == T + 1
+    assert any(e["event"] == "update" for e in events)
+    assert json.loads((run / "state.json").read_text())["finished"] is True
+    assert (run / "config.toml").exists()
+
+
+def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--set", 'run.method="multitask"')
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    m = h.matrix(run)
+    assert len(m["S"]) == 1 and len(m["S"][0]) == 2
+    assert m["metrics"]["NBT"] is None and m["metrics"]["FWT"] is None
+    assert m["metrics"]["AVG"] is not None
+
+
+def test_resume_after_sigkill_gives_the_same_matrix(tmp_path):
+    sets = ["--actors", "1", "--set", 'suite.train=["reach-left","reach-right","reach-up"]',
+            "--set", "suite.perturbations={reach-right={delay=0.03}, reach-up={delay=0.03}}"]
+    whole = tmp_path / "whole"
+    p = h.coordinator(FIXTURE, whole, h.free_port(), *sets)
+    assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
+
+    cut = tmp_path / "cut"
+    p = h.coordinator(FIXTURE, cut, h.free_port(), *sets)
+    state = cut / "state.json"
+    h.wait_for(lambda: state.exists() and json.loads(state.read_text())["stages_done"] >= 1, 300, "stage 1's row")
+    time.sleep(1.0)  # into stage 2
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert json.loads(state.read_text())["finished"] is False
+    time.sleep(2.0)  # children stop on their own (PDEATHSIG)
+    r = h.coordinator("", cut, h.free_port(), "--resume", str(cut), log=tmp_path / "resume.log")
+    # `coordinator start --resume DIR` takes no config argument: drop the empty one.
+    assert h.wait(r, 400, tmp_path / "resume.log") == 0, h.logs(cut) + (tmp_path / "resume.log").read_text()[-3000:]
+    a, b = h.matrix(whole), h.matrix(cut)
+    assert a["S0"] == b["S0"] and a["S"] == b["S"] and a["H"] == b["H"]
+    assert "resuming" in (tmp_path / "resume.log").read_text()
+
+
+def test_report_aggregates_seeds_into_a_table(tmp_path):
+    runs = []
+    for seed in (1, 2):
+        run = tmp_path / f"s{seed}"
+        p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--seed", str(seed))
+        assert h.wait(p, 300, tmp_path / f"s{seed}.coordinator.log") == 0, h.logs(run)
+        runs.append(str(run))
+    r = h.run_cli("coordinator", "report", *runs, "--out", str(tmp_path / "agg"))
+    assert r.returncode == 0, r.stderr
+    assert "| seqft | 2 |" in r.stdout and "±" in r.stdout
+    assert (tmp_path / "agg" / "plots" / "success_matrix.png").exists()
