@@ -1,0 +1,55 @@
+"""The actor binary on its own: `actor suites`, `actor rollout`, and MCAP recordings."""
+from __future__ import annotations
+
+import json
+
+from mcap.reader import make_reader
+
+import harness as h
+
+
+def test_suites_lists_train_and_held_out_tasks():
+    r = h.run_cli("actor", "suites", "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert set(s["tabletop"]) >= {"train", "held_out"}
+    assert len(s["tabletop"]["train"]) >= 8 and len(s["tabletop"]["held_out"]) >= 4
+    assert not set(s["tabletop"]["train"]) & set(s["tabletop"]["held_out"])
+
+
+def test_rollout_reports_success_and_speed_as_json():
+    r = h.run_cli("actor", "rollout", "--suite", "tabletop", "--task", "place-red-bowl", "--policy", "expert",
+                  "--episodes", "4", "--envs", "4", "--json", timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(out) >= {"suite", "task", "policy", "episodes", "success_rate", "steps_per_s"}
+    assert out["success_rate"] == 1.0 and out["steps_per_s"] > 0
+    r = h.run_cli("actor", "rollout", "--suite", "tabletop", "--task", "place-red-bowl", "--policy", "random",
+                  "--episodes", "4", "--json", timeout=300)
+    assert json.loads(r.stdout)["success_rate"] <= 0.25
+
+
+def test_rollout_records_an_mcap_that_foxglove_can_play(tmp_path):
+    path = tmp_path / "ep.mcap"
+    r = h.run_cli("actor", "rollout", "--suite", "tabletop", "--task", "push-red-left", "--policy", "expert",
+                  "--episodes", "2", "--envs", "2", "--record", str(path), timeout=300)
+    assert r.returncode == 0, r.stderr
+    counts: dict[str, int] = {}
+    schemas: dict[str, str] = {}
+    frames = []
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = schema.name
+            if schema.name == "foxglove.RawImage" and len(frames) < 3:
+                frames.append(json.loads(message.data))
+    assert schemas == {"/push-red-left/camera/rgb": "foxglove.RawImage", "/push-red-left/step": "crl.Step",
+                       "/episodes": "crl.Episode"}
+    assert counts["/episodes"] == 2
+    assert counts["/push-red-left/camera/rgb"] == counts["/push-red-left/step"] > 10
+    img = frames[0]
+    assert (img["width"], img["height"], img["encoding"], img["step"]) == (64, 64, "rgb8", 192)
+    import base64
+
+    assert len(base64.b64decode(img["data"])) == 64 * 64 * 3
