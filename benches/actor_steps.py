@@ -4,9 +4,10 @@ against a bare Python loop over the same environments, side by side in one comma
     make bench-actor      # or: .venv/bin/python benches/actor_steps.py --episodes 16
 
 Both run K environments of one task with the scripted expert, episode after episode, from
-the same initial states; the actor goes through the Rust episode loop (pyo3, numpy arrays,
-columnar trajectories kept as for training), the baseline is the loop a researcher would
-write in Python. Prints both rates and their ratio (the issue asks for ≥ 0.95).
+the same initial states; the actor goes through the Rust episode loop (a pyo3 call per env
+step, one batched policy call per step, observations handed back as numpy arrays), the
+baseline is the loop a researcher would write in Python. Simulators are built before either
+clock starts. Prints both rates and their ratio (the issue asks for ≥ 0.95).
 """
 from __future__ import annotations
 

@@ -75,6 +75,10 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     let mut recorder = o.record.as_ref().map(|p| Recorder::create(p)).transpose()?;
     let (mut successes, mut steps, mut errors) = (0u32, 0u64, 0u32);
     let opts = RunOptions { greedy: !o.sample, keep_obs: recorder.is_some(), slots: o.envs as usize };
+    // Build the simulators before the clock starts: steps per second measures stepping.
+    for slot in 0..(o.envs.min(o.episodes.max(1))) as usize {
+        host.reset(slot, &o.task, o.seed, 0)?;
+    }
     let start = Instant::now();
     episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
         successes += ep.success as u32;

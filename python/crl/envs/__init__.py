@@ -14,6 +14,12 @@ from .base import ACTION_DIM, Env, Suite, TaskSpec
 _REGISTRY: dict[str, str] = {
     "fixture": "crl.envs.fixture:suite",
     "tabletop": "crl.envs.tabletop:suite",
+    "robosuite": "crl.envs.robosuite_suite:suite",            # .venv-robosuite (make setup-robosuite)
+    "libero_spatial": "crl.envs.libero_suite:libero_spatial",  # .venv-libero (make setup-libero)
+    "libero_object": "crl.envs.libero_suite:libero_object",
+    "libero_10": "crl.envs.libero_suite:libero_10",
+    "maniskill": "crl.envs.maniskill_suite:suite",            # .venv-maniskill (make setup-maniskill)
+    "robocasa": "crl.envs.robocasa_suite:suite",              # raises: assets not obtainable offline
 }
 _CACHE: dict[str, Suite] = {}
 
