@@ -6,7 +6,9 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration quickstart bench release clean
+.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor release clean
+
+-include mk/sims.mk
 
 setup:
 	@scripts/setup.sh
@@ -29,6 +31,11 @@ test-integration: setup
 
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml
+
+bench: bench-actor
+
+bench-actor: setup
+	$(PY) benches/actor_steps.py
 
 release: setup
 	cargo build --release --workspace
