@@ -143,6 +143,10 @@ async fn serve(
         let lease = match reply {
             WorkReply::Lease(l) => l,
             WorkReply::Idle { retry_ms } => {
+                // Idle: swap in a newer adapter now rather than at the next lease.
+                if latest.lock().unwrap().as_ref().is_some_and(|a| Some(a.version) > *version) {
+                    ensure_version(session, keys, id, host, latest, version, 0, shutdown).await?;
+                }
                 tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))).await;
                 continue;
             }
@@ -157,7 +161,7 @@ async fn serve(
         };
         let item = &lease.item;
         tracing::debug!(actor = %id, lease = lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
-        if !ensure_version(session, keys, host, latest, version, item.min_policy_version, shutdown).await? {
+        if !ensure_version(session, keys, id, host, latest, version, item.min_policy_version, shutdown).await? {
             release(session, keys, id, lease.lease_id).await;
             break;
         }
@@ -194,9 +198,11 @@ async fn serve(
 
 /// Makes the policy act with at least version `min`: takes the newest adapter seen on the
 /// topic, else asks the learner's `adapter/latest`. False when told to stop while waiting.
+#[allow(clippy::too_many_arguments)]
 async fn ensure_version(
     session: &zenoh::Session,
     keys: &Keys,
+    id: &str,
     host: &Host,
     latest: &Arc<Mutex<Option<AdapterVersion>>>,
     version: &mut Option<u64>,
@@ -225,6 +231,10 @@ async fn ensure_version(
         if let Some(a) = candidate {
             tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.extra_json))?;
             tracing::debug!(version = a.version, "adapter swapped in");
+            let event = serde_json::json!({"event": "adapter_applied", "actor": id, "version": a.version, "time_ms": runtime::now_ms()});
+            if let Err(e) = session.put(keys.metrics(&format!("actor/{id}")), event.to_string()).await {
+                tracing::warn!(error = %e, "publishing adapter_applied");
+            }
             *version = Some(a.version);
             let mut l = latest.lock().unwrap();
             if l.as_ref().is_none_or(|c| c.version < a.version) {

@@ -271,8 +271,18 @@ impl Run {
                 }
             }
         });
-        // The learner's metrics: recent success for the progress line, copied to metrics.jsonl.
+        // The learner's and actors' metrics: recent success for the progress line, every event
+        // copied to metrics.jsonl.
         let sub = self.session.declare_subscriber(self.keys.metrics("learner")).await.map_err(err)?;
+        let actor_sub = self.session.declare_subscriber(self.keys.metrics("actor/*")).await.map_err(err)?;
+        let mut log = self.metrics_log.try_clone()?;
+        tokio::spawn(async move {
+            while let Ok(s) = actor_sub.recv_async().await {
+                if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
+                    let _ = writeln!(log, "{v}");
+                }
+            }
+        });
         let shared = self.shared.clone();
         let mut log = self.metrics_log.try_clone()?;
         tokio::spawn(async move {
@@ -512,7 +522,7 @@ impl Run {
                 let eta = started.elapsed().as_secs_f64() / (done.max(1) as f64) * (budget as f64 - done as f64).max(0.0);
                 self.status("train", stage, &tasks.join("+"), done, budget as u64);
                 self.progress.show(stage, &tasks.join("+"), done, budget as u64, &self.shared.lock().unwrap(), eta);
-                tokio::time::sleep(Duration::from_millis(100)).await;
+                tokio::time::sleep(Duration::from_millis(20)).await;
             }
         }
         Ok(())
@@ -641,7 +651,7 @@ fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
                 WorkReply::Lease(l)
             }
-            None => WorkReply::Idle { retry_ms: 100 },
+            None => WorkReply::Idle { retry_ms: 50 },
         },
         WorkRequest::Complete { actor, lease_id } => {
             if sh.queue.complete(&actor, lease_id) {
