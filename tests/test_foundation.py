@@ -124,3 +124,21 @@ def test_an_unknown_task_or_suite_fails_before_anything_starts(tmp_path, overrid
     assert name in r.stderr, r.stderr
     assert ("reach-left" in r.stderr) or ("tabletop" in r.stderr), "lists what exists: " + r.stderr
     assert not (run / "logs").exists(), "nothing was started"
+
+
+def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path):
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    log = tmp_path / "polite.log"
+    polite = h.actor(port, "polite", log, "--envs", "4")
+    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
+               180, "training to start")
+    polite.send_signal(signal.SIGTERM)
+    assert h.wait(polite, 30) == 0, log.read_text()
+    text = log.read_text()
+    assert "actor stopped" in text
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    ids = h.accepted_episodes(run)
+    assert len(ids) == len(set(ids)) == STAGES * EPISODES_PER_STAGE
