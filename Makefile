@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-adapter release clean
+.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-adapter bench-learner release clean
 
 -include mk/sims.mk
 
@@ -32,7 +32,10 @@ test-integration: setup
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml
 
-bench: bench-actor bench-adapter
+bench: bench-actor bench-adapter bench-learner
+
+bench-learner: setup
+	target/debug/learner bench-update --config configs/quickstart.toml
 
 bench-adapter: setup
 	$(PY) benches/adapter_latency.py

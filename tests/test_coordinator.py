@@ -17,7 +17,8 @@ def mean(v):
 def test_a_miniature_run_writes_the_run_directory_as_designed(tmp_path):
     run = tmp_path / "run"
     port = h.free_port()
-    p = h.coordinator(FIXTURE, run, port, "--actors", "2", "--set", 'suite.train=["reach-left","reach-right","reach-up"]')
+    p = h.coordinator(FIXTURE, run, port, "--actors", "2", "--set", 'suite.train=["reach-left","reach-right","reach-up"]',
+                      "--set", "actors.record=true")
     assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
     m = h.matrix(run)
     assert set(m) == {"tasks", "held_out", "S0", "S", "H0", "H", "metrics"}
@@ -50,6 +51,13 @@ def test_a_miniature_run_writes_the_run_directory_as_designed(tmp_path):
     assert any(e["event"] == "update" for e in events)
     assert json.loads((run / "state.json").read_text())["finished"] is True
     assert (run / "config.toml").exists()
+    from mcap.reader import make_reader
+
+    episodes = 0
+    for rec in sorted((run / "recordings").glob("*.mcap")):
+        with open(rec, "rb") as f:
+            episodes += sum(1 for _, ch, _ in make_reader(f).iter_messages() if ch.topic == "/episodes")
+    assert episodes > 0, "recordings/*.mcap hold the episodes the actors ran"
 
 
 def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):

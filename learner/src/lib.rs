@@ -5,6 +5,7 @@
 //! GRPO advantages); [`trainer`] the typed face of `crl.trainer.Trainer`; [`service`] the
 //! process on the fabric.
 
+pub mod bench;
 pub mod groups;
 pub mod service;
 pub mod trainer;

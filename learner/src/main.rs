@@ -38,6 +38,19 @@ enum Cmd {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Benchmark: GRPO update throughput against a plain PyTorch loop on the same batch.
+    BenchUpdate {
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Groups per update.
+        #[arg(long, default_value_t = 4)]
+        groups: u32,
+        /// Steps per synthetic episode.
+        #[arg(long, default_value_t = 30)]
+        steps: u32,
+        #[arg(long, default_value_t = 5)]
+        repeats: u32,
+    },
 }
 
 #[tokio::main]
@@ -54,6 +67,15 @@ async fn main() -> Result<()> {
             let path = tokio::task::block_in_place(|| learner::trainer::pretrain(&cfg.to_json()))?;
             println!("{path}");
             Ok(())
+        }
+        Some(Cmd::BenchUpdate { config, groups, steps, repeats }) => {
+            let cfg = match config.or(cli.config) {
+                Some(p) => proto::config::RunConfig::load(&p, &cli.overrides)?,
+                None => proto::config::RunConfig::default(),
+            };
+            runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
+            let dir = std::env::temp_dir().join(format!("crl-bench-{}", std::process::id()));
+            tokio::task::block_in_place(|| learner::bench::run(&cfg, &dir.to_string_lossy(), groups, steps, repeats))
         }
         None => {
             let config = cli.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;

@@ -117,16 +117,7 @@ impl Trainer {
     /// One GRPO update; returns the trainer's stats as JSON.
     pub fn update(&self, b: &Batch) -> Result<serde_json::Value> {
         Python::attach(|py| -> Result<serde_json::Value> {
-            let d = PyDict::new(py);
-            for (k, t) in &b.obs {
-                d.set_item(k, tensor_to_array(py, t)?).map_err(err)?;
-            }
-            d.set_item("tokens", tensor_to_array(py, &b.tokens)?).map_err(err)?;
-            d.set_item("logp", tensor_to_array(py, &b.logp)?).map_err(err)?;
-            d.set_item("advantages", numpy::PyArray1::from_vec(py, b.advantages.clone())).map_err(err)?;
-            d.set_item("episode", numpy::PyArray1::from_vec(py, b.episode.clone())).map_err(err)?;
-            d.set_item("instruction", b.instruction.clone()).map_err(err)?;
-            d.set_item("task", b.task.clone()).map_err(err)?;
+            let d = batch_dict(py, b)?;
             let stats = self.obj.bind(py).call_method1("update", (d,)).map_err(err)?;
             let text: String = py.import("json").and_then(|j| j.call_method1("dumps", (stats,))?.extract()).map_err(err)?;
             Ok(serde_json::from_str(&text)?)
@@ -162,4 +153,35 @@ pub fn pretrain(config_json: &str) -> Result<String> {
         let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
         py.import("crl.pretrain").and_then(|m| m.getattr("ensure_base")?.call1((cfg,))?.extract()).map_err(err)
     })
+}
+
+/// `crl.bench.plain_grpo_update`: the plain PyTorch loop over the same batch (samples/s).
+pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f64> {
+    Python::attach(|py| -> Result<f64> {
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
+        let d = batch_dict(py, b)?;
+        py.import("crl.bench").and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract()).map_err(err)
+    })
+}
+
+/// The suite's proprioception size, from one real reset.
+pub fn proprio_dim(config_json: &str) -> Result<usize> {
+    Python::attach(|py| {
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
+        py.import("crl.bench").and_then(|m| m.getattr("proprio_dim")?.call1((cfg,))?.extract()).map_err(err)
+    })
+}
+
+fn batch_dict<'py>(py: Python<'py>, b: &Batch) -> Result<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (k, t) in &b.obs {
+        d.set_item(k, tensor_to_array(py, t)?).map_err(err)?;
+    }
+    d.set_item("tokens", tensor_to_array(py, &b.tokens)?).map_err(err)?;
+    d.set_item("logp", tensor_to_array(py, &b.logp)?).map_err(err)?;
+    d.set_item("advantages", numpy::PyArray1::from_vec(py, b.advantages.clone())).map_err(err)?;
+    d.set_item("episode", numpy::PyArray1::from_vec(py, b.episode.clone())).map_err(err)?;
+    d.set_item("instruction", b.instruction.clone()).map_err(err)?;
+    d.set_item("task", b.task.clone()).map_err(err)?;
+    Ok(d)
 }

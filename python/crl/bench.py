@@ -1,0 +1,62 @@
+"""Baselines for the benchmarks: the plain PyTorch loop a researcher would write.
+
+``plain_grpo_update(config, batch, repeats)`` runs the same GRPO update as
+:class:`crl.trainer.Trainer` (same policy and base weights, same loss, AdamW, gradient clip,
+epochs and minibatches) written directly in torch, and returns samples (steps) per second.
+The Rust learner's ``learner bench-update`` times its own path on the same batch and reports
+the ratio.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from . import grpo
+from .policies import load_policy
+
+
+def plain_grpo_update(config: dict, batch: dict, repeats: int) -> float:
+    g = config["grpo"]
+    policy = load_policy(config)
+    params = [p for _, p in policy.trainable_parameters()]
+    opt = torch.optim.AdamW(params, lr=g["lr"], betas=tuple(g["betas"]), eps=g["eps"], weight_decay=g["weight_decay"])
+    obs = {"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
+           "instruction": list(batch["instruction"])}
+    tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
+    logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
+    adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
+    w = grpo.episode_weights(batch["episode"])
+    n = len(adv)
+    mb = int(g["minibatch"]) or n
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        for _epoch in range(max(1, int(g["epochs"]))):
+            order = rng.permutation(n) if mb < n else np.arange(n)
+            for s in range(0, n, mb):
+                idx = order[s:s + mb]
+                sub = {"rgb": obs["rgb"][idx], "proprio": obs["proprio"][idx],
+                       "instruction": [obs["instruction"][i] for i in idx]}
+                it = torch.as_tensor(idx)
+                logp = policy.log_probs(sub, tokens[it])
+                loss, _ = grpo.grpo_loss(logp, logp_old[it], adv[it], w[it], g["clip_low"], g["clip_high"])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, g["grad_clip"])
+                opt.step()
+    return n * repeats / (time.perf_counter() - t0)
+
+
+def proprio_dim(config: dict) -> int:
+    """The suite's proprioception size (from one real reset of its first training task)."""
+    from . import envs
+
+    s = envs.get_suite(config["suite"]["name"])
+    task = (config["suite"].get("train") or s.train)[0]
+    env = envs.make(s.name, task, image_size=config["suite"]["image_size"])
+    try:
+        return int(np.asarray(env.reset(0, 0)["proprio"]).shape[0])
+    finally:
+        env.close()
