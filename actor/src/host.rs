@@ -91,13 +91,19 @@ impl Host {
         })
     }
 
-    /// Hot-swaps adapter weights.
-    pub fn set_adapter(&self, safetensors: &[u8], config_json: &str, extra_json: &str) -> Result<()> {
+    /// Hot-swaps the weights of adapter slot `slot` (and the merged base deltas, if any).
+    pub fn set_adapter(&self, safetensors: &[u8], config_json: &str, slot: &str, base_delta: &[u8]) -> Result<()> {
         Python::attach(|py| {
             let b = PyBytes::new(py, safetensors);
-            self.obj.bind(py).call_method1("set_adapter", (b, config_json, extra_json)).map_err(err)?;
+            let d = PyBytes::new(py, base_delta);
+            self.obj.bind(py).call_method1("set_adapter", (b, config_json, slot, d)).map_err(err)?;
             Ok(())
         })
+    }
+
+    /// Acts with adapter slot `slot` ("base": no adapter) from now on.
+    pub fn use_slot(&self, slot: &str) -> Result<()> {
+        Python::attach(|py| self.obj.bind(py).call_method1("use_slot", (slot,)).map(|_| ()).map_err(err))
     }
 
     /// Frees the simulators.

@@ -14,6 +14,7 @@ use proto::keys::{Keys, ROLE_ACTOR};
 use proto::msg::*;
 use proto::{decode, encode};
 use runtime::{alive, net, shutdown::Shutdown};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -83,20 +84,15 @@ pub async fn run(opts: WorkerOptions) -> Result<()> {
         .context("building the simulators and the policy")?;
     let slots = opts.envs.unwrap_or(cfg.actors.envs_per_actor) as usize;
 
-    // The newest adapter seen on the topic; swapped in between episodes.
-    let latest: Arc<Mutex<Option<AdapterVersion>>> = Arc::default();
+    // The newest adapters seen on the topic; swapped in between episodes.
+    let latest: Arc<Mutex<Adapters>> = Arc::default();
     let sub = session.declare_subscriber(keys.adapter()).await.map_err(|e| anyhow!("{e}"))?;
     {
         let latest = latest.clone();
         tokio::spawn(async move {
             while let Ok(sample) = sub.recv_async().await {
                 match decode::<AdapterVersion>(&sample.payload().to_bytes()) {
-                    Ok(a) => {
-                        let mut l = latest.lock().unwrap();
-                        if l.as_ref().is_none_or(|c| a.version > c.version) {
-                            *l = Some(a);
-                        }
-                    }
+                    Ok(a) => latest.lock().unwrap().offer(a),
                     Err(e) => tracing::warn!(error = %e, "dropped an undecodable adapter frame"),
                 }
             }
@@ -107,8 +103,7 @@ pub async fn run(opts: WorkerOptions) -> Result<()> {
         _ => None,
     };
 
-    let mut version: Option<u64> = None;
-    let result = serve(&session, &keys, &cfg, &id, &host, slots, &latest, &mut version, &mut recorder, &shutdown).await;
+    let result = serve(&session, &keys, &cfg, &id, &host, slots, &latest, &mut recorder, &shutdown).await;
     tokio::task::block_in_place(|| host.close());
     if let Some(r) = recorder {
         r.finish()?;
@@ -125,8 +120,7 @@ async fn serve(
     id: &str,
     host: &Host,
     slots: usize,
-    latest: &Arc<Mutex<Option<AdapterVersion>>>,
-    version: &mut Option<u64>,
+    latest: &Arc<Mutex<Adapters>>,
     recorder: &mut Option<Recorder>,
     shutdown: &Shutdown,
 ) -> Result<()> {
@@ -144,8 +138,8 @@ async fn serve(
             WorkReply::Lease(l) => l,
             WorkReply::Idle { retry_ms } => {
                 // Idle: swap in a newer adapter now rather than at the next lease.
-                if latest.lock().unwrap().as_ref().is_some_and(|a| Some(a.version) > *version) {
-                    ensure_version(session, keys, id, host, latest, version, 0, shutdown).await?;
+                if latest.lock().unwrap().newer() {
+                    ensure_version(session, keys, id, host, latest, 0, shutdown).await?;
                 }
                 tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))).await;
                 continue;
@@ -161,11 +155,15 @@ async fn serve(
         };
         let item = &lease.item;
         tracing::debug!(actor = %id, lease = lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
-        if !ensure_version(session, keys, id, host, latest, version, item.min_policy_version, shutdown).await? {
+        if !ensure_version(session, keys, id, host, latest, item.min_policy_version, shutdown).await? {
             release(session, keys, id, lease.lease_id).await;
             break;
         }
-        let acting = version.unwrap_or(0);
+        let (acting, slot) = {
+            let a = latest.lock().unwrap();
+            (a.version().unwrap_or(0), item.adapter_slot.clone().unwrap_or_else(|| a.current_slot()))
+        };
+        tokio::task::block_in_place(|| host.use_slot(&slot))?;
         let instruction = host.instruction(&item.task)?;
         let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs: item.kind == WorkKind::Train, slots };
         let mut publish = |ep: Episode| -> Result<()> {
@@ -196,52 +194,72 @@ async fn serve(
     Ok(())
 }
 
-/// Makes the policy act with at least version `min`: takes the newest adapter seen on the
-/// topic, else asks the learner's `adapter/latest`. False when told to stop while waiting.
+/// The adapters this actor knows (newest per slot) and what its policy holds.
+#[derive(Default)]
+pub struct Adapters {
+    /// Newest version seen per slot (from the topic or `adapter/latest`).
+    pub seen: BTreeMap<String, AdapterVersion>,
+    /// Version loaded into the policy per slot.
+    pub loaded: BTreeMap<String, u64>,
+}
+
+impl Adapters {
+    fn offer(&mut self, a: AdapterVersion) {
+        if self.seen.get(&a.slot).is_none_or(|c| a.version > c.version) {
+            self.seen.insert(a.slot.clone(), a);
+        }
+    }
+    /// Highest version loaded into the policy.
+    fn version(&self) -> Option<u64> {
+        self.loaded.values().copied().max()
+    }
+    /// Whether a newer version than loaded is waiting.
+    fn newer(&self) -> bool {
+        self.seen.iter().any(|(s, a)| self.loaded.get(s).is_none_or(|&v| a.version > v))
+    }
+    /// The slot of the newest version: what acts when a work item names none.
+    fn current_slot(&self) -> String {
+        self.seen.values().max_by_key(|a| a.version).map(|a| a.slot.clone()).unwrap_or_else(|| "default".into())
+    }
+}
+
+/// Loads every newer adapter into the policy (between episodes) until the policy holds at
+/// least version `min`, asking the learner's `adapter/latest` when the topic has not brought
+/// one. False when told to stop while waiting.
 #[allow(clippy::too_many_arguments)]
 async fn ensure_version(
     session: &zenoh::Session,
     keys: &Keys,
     id: &str,
     host: &Host,
-    latest: &Arc<Mutex<Option<AdapterVersion>>>,
-    version: &mut Option<u64>,
+    adapters: &Arc<Mutex<Adapters>>,
     min: u64,
     shutdown: &Shutdown,
 ) -> Result<bool> {
     loop {
-        let candidate = latest.lock().unwrap().clone();
-        let candidate = match candidate {
-            Some(a) if Some(a.version) > *version => Some(a),
-            _ if version.is_none_or(|v| v < min) => {
-                match net::request(session, &keys.adapter_latest(), vec![], Duration::from_secs(2)).await? {
-                    Some(bytes) => match decode::<AdapterVersion>(&bytes) {
-                        Ok(a) if Some(a.version) > *version => Some(a),
-                        Ok(_) => None,
-                        Err(e) => {
-                            tracing::warn!(error = %e, "undecodable adapter from adapter/latest");
-                            None
-                        }
-                    },
-                    None => None,
+        let known = adapters.lock().unwrap().seen.values().map(|a| a.version).max();
+        if known.is_none_or(|v| v < min) {
+            for bytes in net::request_all(session, &keys.adapter_latest(), vec![], Duration::from_secs(2)).await? {
+                match decode::<AdapterVersion>(&bytes) {
+                    Ok(a) => adapters.lock().unwrap().offer(a),
+                    Err(e) => tracing::warn!(error = %e, "undecodable adapter from adapter/latest"),
                 }
             }
-            _ => None,
+        }
+        let pending: Vec<AdapterVersion> = {
+            let a = adapters.lock().unwrap();
+            a.seen.values().filter(|v| a.loaded.get(&v.slot).is_none_or(|&l| v.version > l)).cloned().collect()
         };
-        if let Some(a) = candidate {
-            tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.extra_json))?;
-            tracing::debug!(version = a.version, "adapter swapped in");
-            let event = serde_json::json!({"event": "adapter_applied", "actor": id, "version": a.version, "time_ms": runtime::now_ms()});
+        for a in pending {
+            tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta))?;
+            adapters.lock().unwrap().loaded.insert(a.slot.clone(), a.version);
+            tracing::debug!(version = a.version, slot = %a.slot, "adapter swapped in");
+            let event = serde_json::json!({"event": "adapter_applied", "actor": id, "version": a.version, "slot": a.slot, "time_ms": runtime::now_ms()});
             if let Err(e) = session.put(keys.metrics(&format!("actor/{id}")), event.to_string()).await {
                 tracing::warn!(error = %e, "publishing adapter_applied");
             }
-            *version = Some(a.version);
-            let mut l = latest.lock().unwrap();
-            if l.as_ref().is_none_or(|c| c.version < a.version) {
-                *l = Some(a);
-            }
         }
-        if version.is_some_and(|v| v >= min) {
+        if adapters.lock().unwrap().version().is_some_and(|v| v >= min) {
             return Ok(true);
         }
         if shutdown.requested() {

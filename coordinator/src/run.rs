@@ -501,7 +501,9 @@ impl Run {
                 let init_state = (seed % pool as u64) as u32;
                 let (work_id, ids) = self.next_ids(g as usize);
                 let episodes = ids.iter().enumerate().map(|(k, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[seed, k as u64]) }).collect();
-                let item = WorkItem { work_id, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: None };
+                // DWE trains one adapter per task; every other method trains the current one.
+                let adapter_slot = (self.cfg.run.method == Method::Dwe).then(|| task.clone());
+                let item = WorkItem { work_id, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot };
                 self.shared.lock().unwrap().queue.push(item);
             }
             // The round is over when the learner has published the next version.
@@ -545,7 +547,7 @@ impl Run {
                     .map(|(&init_state, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[self.cfg.run.seed, task_hash(task), init_state as u64]) })
                     .collect();
                 expected.entry(task.clone()).or_default().extend(&ids);
-                let item = WorkItem { work_id, kind: WorkKind::Eval, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: None };
+                let item = WorkItem { work_id, kind: WorkKind::Eval, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: self.eval_slot(stage, task) };
                 self.shared.lock().unwrap().queue.push(item);
             }
         }
@@ -574,6 +576,17 @@ impl Run {
         let s = self.plan.train.iter().map(rate).collect();
         let h = self.plan.held_out.iter().map(rate).collect();
         Ok((s, h))
+    }
+
+    /// DWE (paper, "Dynamic Weight Expansion"): training task j is evaluated with its own
+    /// adapter once trained, tasks not trained yet and held-out tasks with the base model.
+    /// Other methods: the current adapter.
+    fn eval_slot(&self, stage: u32, task: &str) -> Option<String> {
+        if self.cfg.run.method != Method::Dwe {
+            return None;
+        }
+        let trained = self.plan.train.iter().take(stage as usize).any(|t| t == task);
+        Some(if trained { task.to_string() } else { "base".to_string() })
     }
 
     /// Records stage `stage`'s row: matrix file, metrics stream, state.

@@ -14,6 +14,7 @@ use proto::msg::*;
 use proto::{decode, encode, FrameError};
 use runtime::{alive, shutdown::Shutdown};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::{mpsc, Arc, Mutex};
@@ -89,13 +90,14 @@ pub async fn run(o: LearnerOptions) -> Result<()> {
             let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
         }
     });
-    let latest: Arc<Mutex<Option<Vec<u8>>>> = Arc::default();
+    let latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>> = Arc::default();
     let latest_q = session.declare_queryable(keys.adapter_latest()).await.map_err(|e| anyhow!("{e}"))?;
     let l = latest.clone();
     tokio::spawn(async move {
         while let Ok(q) = latest_q.recv_async().await {
-            let bytes = l.lock().unwrap().clone();
-            if let Some(b) = bytes {
+            // One reply per adapter slot (DWE has one per task), the current slot last.
+            let all: Vec<Vec<u8>> = l.lock().unwrap().values().cloned().collect();
+            for b in all {
                 let _ = q.reply(q.key_expr().clone(), b).await;
             }
         }
@@ -130,14 +132,14 @@ struct Worker {
     trainer: Trainer,
     groups: Groups,
     state: State,
-    latest: Arc<Mutex<Option<Vec<u8>>>>,
+    latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>,
     episodes_log: std::fs::File,
     metrics_log: std::fs::File,
     bad_frames: u64,
 }
 
 impl Worker {
-    fn start(cfg: RunConfig, o: LearnerOptions, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<Option<Vec<u8>>>>) -> Result<Self> {
+    fn start(cfg: RunConfig, o: LearnerOptions, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>) -> Result<Self> {
         let dir = o.run_dir.join("learner");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let venv = runtime::python::resolve_venv(Some(cfg.actors.python.as_str()));
@@ -268,9 +270,10 @@ impl Worker {
 
     fn publish_adapter(&mut self) -> Result<()> {
         let (safetensors, config_json) = self.trainer.adapter_state()?;
-        let a = AdapterVersion { version: self.state.version, stage: self.state.stage, slot: "default".into(), safetensors, config_json, extra_json: String::new() };
+        let (slot, base_delta) = self.trainer.adapter_meta()?;
+        let a = AdapterVersion { version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
         let bytes = encode(&a);
-        *self.latest.lock().unwrap() = Some(bytes.clone());
+        self.latest.lock().unwrap().insert(slot, bytes.clone());
         self.session
             .put(self.keys.adapter(), bytes)
             .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -287,6 +290,8 @@ impl Worker {
                     tracing::warn!(dropped, "partial groups of the previous stage dropped");
                 }
                 self.trainer.begin_stage(stage, &tasks)?;
+                // A method may start a new adapter slot here (DWE): actors learn of it now.
+                self.publish_adapter()?;
                 tracing::info!(stage, ?tasks, "stage begins");
             }
             LearnerCommand::EndStage { stage, dir } => {

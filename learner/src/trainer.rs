@@ -134,6 +134,20 @@ impl Trainer {
         })
     }
 
+    /// (slot, base_delta) of the current adapter: `Trainer.adapter_meta()` when the trainer has
+    /// it (methods with adapter slots or merged bases), else ("default", no delta).
+    pub fn adapter_meta(&self) -> Result<(String, Vec<u8>)> {
+        Python::attach(|py| {
+            let t = self.obj.bind(py);
+            if !t.hasattr("adapter_meta").map_err(err)? {
+                return Ok(("default".to_string(), vec![]));
+            }
+            let (slot, delta): (String, Bound<PyAny>) = t.call_method0("adapter_meta").and_then(|r| r.extract()).map_err(err)?;
+            let delta = delta.cast::<PyBytes>().map_err(|e| anyhow!("adapter_meta's base_delta must be bytes: {e}"))?.as_bytes().to_vec();
+            Ok((slot, delta))
+        })
+    }
+
     /// Saves adapter, optimiser and trainer state in `dir`.
     pub fn save_checkpoint(&self, dir: &str) -> Result<()> {
         self.call("save_checkpoint", |py| pyo3::types::PyTuple::new(py, [dir]))?;

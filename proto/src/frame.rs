@@ -218,8 +218,8 @@ mod tests {
         }
 
         #[test]
-        fn adapters_roundtrip(version in any::<u64>(), stage in any::<u32>(), slot in name(), safetensors in prop::collection::vec(any::<u8>(), 0..64), config_json in name(), extra_json in name()) {
-            roundtrip(AdapterVersion { version, stage, slot, safetensors, config_json, extra_json });
+        fn adapters_roundtrip(version in any::<u64>(), stage in any::<u32>(), slot in name(), safetensors in prop::collection::vec(any::<u8>(), 0..64), config_json in name(), base_delta in prop::collection::vec(any::<u8>(), 0..64)) {
+            roundtrip(AdapterVersion { version, stage, slot, safetensors, config_json, base_delta });
         }
 
         #[test]
@@ -282,7 +282,7 @@ mod tests {
     fn large_tensors_travel_as_bytes() {
         // serde_bytes keeps a frame's size equal to the payload plus a small header.
         let t = Tensor { dtype: DType::U8, shape: vec![40, 64, 64, 3], data: vec![7; 40 * 64 * 64 * 3] };
-        let bytes = encode(&AdapterVersion { version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone(), config_json: String::new(), extra_json: String::new() });
+        let bytes = encode(&AdapterVersion { version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone(), config_json: String::new(), base_delta: vec![] });
         assert!(bytes.len() < t.data.len() + 64);
     }
 }

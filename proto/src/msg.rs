@@ -259,15 +259,17 @@ pub struct AdapterVersion {
     pub version: u64,
     /// Stage it was trained in.
     pub stage: u32,
-    /// Adapter slot (DWE: the task's name; otherwise "default").
+    /// Adapter slot: DWE trains one per task (the task's name); otherwise "default".
     pub slot: String,
     /// `adapter_model.safetensors` bytes.
     #[serde(with = "serde_bytes")]
     pub safetensors: Vec<u8>,
     /// `adapter_config.json` text.
     pub config_json: String,
-    /// Extra method state the actors need (JSON; e.g. RETAIN's merged base), may be empty.
-    pub extra_json: String,
+    /// Deltas merged into the base weights so far (RETAIN), as safetensors keyed by parameter
+    /// name; empty when the base is unchanged.
+    #[serde(with = "serde_bytes")]
+    pub base_delta: Vec<u8>,
 }
 
 /// What the coordinator tells the learner on `learner/control`.

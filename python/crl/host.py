@@ -29,11 +29,16 @@ class ActorHost:
         self.perturbations = s.get("perturbations") or {}
         self._envs: dict[tuple[int, str], object] = {}
         self._slot_env: dict[int, object] = {}
+        self._slots: dict[str, tuple[bytes, str]] = {}
+        self._active: str | None = None
+        self._orig_base: dict = {}
         self.policy = None
         if kind == "model":
             from .policies import load_policy
 
             self.policy = load_policy(self.config)
+            # The untrained adapter acts as the base policy ("base" slot): LoRA starts at ΔW = 0.
+            self._base_adapter = self.policy.adapter_state()
         elif kind not in ("expert", "random"):
             raise ValueError(f"unknown policy kind {kind!r}: use model, expert or random")
         self._rng = np.random.default_rng(self.config["run"]["seed"])
@@ -79,9 +84,40 @@ class ActorHost:
         tokens = actions_to_tokens(actions, N_BINS)
         return tokens, np.zeros(tokens.shape, np.float32), actions
 
-    def set_adapter(self, safetensors: bytes, config_json: str, extra_json: str) -> None:
-        if self.policy is not None:
-            self.policy.load_adapter_state(bytes(safetensors), config_json)
+    def set_adapter(self, safetensors: bytes, config_json: str, slot: str = "default",
+                    base_delta: bytes = b"") -> None:
+        """Stores adapter slot ``slot`` (DWE keeps one per task) and loads it if it is the one
+        acting; ``base_delta`` (RETAIN) holds what was merged into the base weights so far."""
+        if self.policy is None:
+            return
+        if base_delta:
+            self._apply_base_delta(bytes(base_delta))
+        self._slots[slot] = (bytes(safetensors), config_json)
+        if self._active in (None, slot):
+            self._load(slot)
+
+    def use_slot(self, slot: str) -> None:
+        """Acts with adapter ``slot`` from now on; "base" (or a slot not trained yet) is the
+        base policy without adapter."""
+        if self.policy is not None and slot != self._active:
+            self._load(slot)
+
+    def _load(self, slot: str) -> None:
+        st, cfg = self._slots.get(slot) or self._base_adapter
+        self.policy.load_adapter_state(st, cfg)
+        self._active = slot
+
+    def _apply_base_delta(self, data: bytes) -> None:
+        from safetensors.torch import load as load_safetensors
+        import torch
+
+        params = dict(self.policy.model.named_parameters())
+        with torch.no_grad():
+            for name, delta in load_safetensors(data).items():
+                if name not in params:
+                    raise KeyError(f"base_delta names {name!r}, which the policy does not have")
+                orig = self._orig_base.setdefault(name, params[name].detach().clone())
+                params[name].copy_(orig + delta.to(orig.dtype))
 
     def close(self) -> None:
         for env in self._envs.values():

@@ -77,6 +77,23 @@ pub async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>) -> Result<
         .map_err(|e| anyhow::anyhow!("put {key}: {e}"))
 }
 
+/// Every successful reply to a query (a queryable may answer several times), until `timeout`.
+pub async fn request_all(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    timeout: std::time::Duration,
+) -> Result<Vec<Vec<u8>>> {
+    let replies = session.get(key).payload(payload).timeout(timeout).await.map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    let mut out = vec![];
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            out.push(sample.payload().to_bytes().into_owned());
+        }
+    }
+    Ok(out)
+}
+
 /// Sends a query with a payload and returns the first successful reply's bytes, if any came
 /// before `timeout`.
 pub async fn request(
