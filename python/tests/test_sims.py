@@ -1,0 +1,165 @@
+"""Smoke tests of the optional simulator suites (robosuite, LIBERO, ManiSkill, RoboCasa).
+
+Each suite lives in a venv of its own; run this file with that venv's interpreter
+(``scripts/test-sims.sh`` runs it in every ``.venv-*`` that exists). A suite whose simulator
+is not importable here is skipped with the ``make setup-*`` command that installs it.
+
+For every task of every importable suite: build the env, reset to initial states 0 and 1
+(the same initial state twice gives the same first frame and proprio), step a few random
+actions, check observation shapes and dtypes, that frames are not blank, that ``success`` is a
+bool and that the held-out tasks are disjoint from the training ones.
+
+``CRL_SIMS_QUICK=1`` tests only the first training and first held-out task of each suite
+(LIBERO builds an env in 5-16 s and steps at a few steps/s on a CPU).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from crl.envs import ACTION_DIM, get_suite, suite_names
+
+IMAGE = 64
+N_STEPS = 4
+
+# suite -> (python module that must import, the make target that installs it)
+NEEDS = {
+    "robosuite": ("crl.envs.robosuite_suite", "make setup-robosuite (.venv-robosuite)"),
+    "libero_spatial": ("crl.envs.libero_suite", "make setup-libero (.venv-libero)"),
+    "libero_object": ("crl.envs.libero_suite", "make setup-libero (.venv-libero)"),
+    "libero_10": ("crl.envs.libero_suite", "make setup-libero (.venv-libero)"),
+    "maniskill": ("crl.envs.maniskill_suite", "make setup-maniskill (.venv-maniskill)"),
+}
+# extra options per suite for the smoke test (LIBERO: fewer settle steps, it is slow)
+OPTS = {"libero_spatial": {"settle_steps": 2}, "libero_object": {"settle_steps": 2},
+        "libero_10": {"settle_steps": 2}}
+
+
+def _suite_or_reason(name: str):
+    module, target = NEEDS[name]
+    try:
+        return get_suite(name), None
+    except ImportError as e:
+        hint = "" if target.split(" (")[0] in str(e) else f"; run `{target}`"
+        return None, f"{name}: not importable in this interpreter: {e}{hint}"
+
+
+def _params():
+    quick = os.environ.get("CRL_SIMS_QUICK") == "1"
+    out = []
+    for name in NEEDS:
+        s, why = _suite_or_reason(name)
+        if s is None:
+            out.append(pytest.param(name, None, marks=pytest.mark.skip(reason=why), id=f"{name}-skipped"))
+            continue
+        tasks = s.train[:1] + s.held_out[:1] if quick else s.train + s.held_out
+        out += [pytest.param(name, t, id=f"{name}-{t[:60]}") for t in tasks]
+    return out
+
+
+def test_registered():
+    for name in [*NEEDS, "robocasa"]:
+        assert name in suite_names()
+
+
+def test_robocasa_says_what_is_missing():
+    with pytest.raises(RuntimeError) as e:
+        get_suite("robocasa")
+    msg = str(e.value)
+    assert "assets" in msg and "download_kitchen_assets" in msg
+
+
+@pytest.mark.parametrize("name", list(NEEDS))
+def test_split(name):
+    s, why = _suite_or_reason(name)
+    if s is None:
+        pytest.skip(why)
+    assert s.train and s.held_out
+    assert not set(s.train) & set(s.held_out), "a held-out task is also a training task"
+    assert set(s.train) | set(s.held_out) <= set(s.tasks)
+    for t in s.tasks.values():
+        assert t.instruction and t.n_init_states >= 2 and t.horizon > 0
+    if name.startswith("libero"):
+        assert len(s.train) == 5 and len(s.held_out) == 5   # the paper's split
+
+
+def _check_obs(o: dict, instruction: str):
+    rgb = o["rgb"]
+    assert rgb.dtype == np.uint8 and rgb.shape == (IMAGE, IMAGE, 3)
+    assert rgb.std() > 3.0 and int(rgb.max()) - int(rgb.min()) > 30, "blank frame"
+    p = o["proprio"]
+    assert p.dtype == np.float32 and p.ndim == 1 and p.size >= 3 and np.all(np.isfinite(p))
+    assert o["instruction"] == instruction
+
+
+@pytest.mark.parametrize("name,task", _params())
+def test_task(name, task):
+    s = get_suite(name)
+    spec = s.task(task)
+    env = s.make(task, image_size=IMAGE, **OPTS.get(name, {}))
+    try:
+        assert env.task == task and env.instruction == spec.instruction and env.horizon > 0
+        o0 = env.reset(seed=0, init_state=0)
+        _check_obs(o0, spec.instruction)
+        rng = np.random.default_rng(0)
+        for _ in range(N_STEPS):
+            a = rng.uniform(-1, 1, ACTION_DIM).astype(np.float32)
+            o, r, done, info = env.step(a)
+            _check_obs(o, spec.instruction)
+            assert isinstance(info["success"], bool)
+            assert isinstance(r, float) and isinstance(done, bool)
+        last = o
+        o1 = env.reset(seed=0, init_state=1)
+        _check_obs(o1, spec.instruction)
+        o0b = env.reset(seed=0, init_state=0)
+        np.testing.assert_array_equal(o0b["rgb"], o0["rgb"])
+        np.testing.assert_allclose(o0b["proprio"], o0["proprio"], atol=1e-6)
+        assert not np.array_equal(o1["rgb"], o0["rgb"]), "initial states 0 and 1 look the same"
+        # same initial state and actions -> the same episode (no state left from the last one)
+        rng = np.random.default_rng(0)
+        for _ in range(N_STEPS):
+            o, _, _, _ = env.step(rng.uniform(-1, 1, ACTION_DIM).astype(np.float32))
+        np.testing.assert_array_equal(o["rgb"], last["rgb"])
+        np.testing.assert_allclose(o["proprio"], last["proprio"], atol=1e-5)
+    finally:
+        env.close()
+
+
+_DIGEST = """
+import hashlib, sys
+from crl.envs import get_suite
+s = get_suite(sys.argv[1])
+env = s.make(sys.argv[2], image_size={image}, **{opts!r})
+o = env.reset(seed=0, init_state=3)
+print(hashlib.md5(o["rgb"].tobytes() + o["proprio"].tobytes()).hexdigest())
+env.close()
+"""
+
+
+@pytest.mark.parametrize("name", list(NEEDS))
+def test_init_state_same_in_another_process(name):
+    """Initial state k is a function of (task, k) only, not of the process (a robosuite model
+    drawn from numpy's global generator at build time once broke this)."""
+    import hashlib
+    import subprocess
+    import sys
+
+    s, why = _suite_or_reason(name)
+    if s is None:
+        pytest.skip(why)
+    task = s.train[0]
+    code = _DIGEST.format(image=IMAGE, opts=OPTS.get(name, {}))
+    env_vars = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    out = subprocess.run([sys.executable, "-c", code, name, task], capture_output=True, text=True,
+                         env=env_vars, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    theirs = out.stdout.strip().splitlines()[-1]
+    env = s.make(task, image_size=IMAGE, **OPTS.get(name, {}))
+    try:
+        o = env.reset(seed=0, init_state=3)
+        mine = hashlib.md5(o["rgb"].tobytes() + o["proprio"].tobytes()).hexdigest()
+    finally:
+        env.close()
+    assert mine == theirs
