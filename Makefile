@@ -8,7 +8,7 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-adapter bench-learner release clean
 
--include mk/sims.mk
+include mk/sims.mk
 
 setup:
 	@scripts/setup.sh

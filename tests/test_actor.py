@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from mcap.reader import make_reader
 
 import harness as h
@@ -53,3 +55,13 @@ def test_rollout_records_an_mcap_that_foxglove_can_play(tmp_path):
     import base64
 
     assert len(base64.b64decode(img["data"])) == 64 * 64 * 3
+
+
+@pytest.mark.skipif(not (h.ROOT / ".venv-robosuite" / "bin" / "python").exists(),
+                    reason="robosuite lives in its own venv: `make setup-robosuite`")
+def test_the_actor_embeds_a_suites_own_venv():
+    """robosuite pins numpy 1.26 and mujoco 3.3.7: the actor embeds .venv-robosuite."""
+    r = h.run_cli("actor", "--python", str(h.ROOT / ".venv-robosuite"), "rollout", "--suite", "robosuite",
+                  "--task", "Lift", "--policy", "expert", "--episodes", "2", "--envs", "2", "--json", timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout.strip().splitlines()[-1])["success_rate"] == 1.0

@@ -82,7 +82,7 @@ async fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Some(Cmd::Rollout { suite, task, policy, episodes, envs, image_size, seed, sample, record, json }) => {
-            let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.config, record, sample, seed };
+            let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.config, record, sample, seed, python: cli.python };
             let r = tokio::task::block_in_place(|| actor::rollout::rollout(&o))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);

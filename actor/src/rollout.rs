@@ -32,6 +32,8 @@ pub struct RolloutOptions {
     pub sample: bool,
     /// Seed.
     pub seed: u64,
+    /// Venv to embed (a suite's own, e.g. `.venv-robosuite`); None = the config's.
+    pub python: Option<String>,
 }
 
 /// The result line of a rollout.
@@ -65,6 +67,9 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     cfg.suite.name = o.suite.clone();
     cfg.suite.image_size = o.image_size;
     cfg.run.seed = o.seed;
+    if let Some(p) = &o.python {
+        cfg.actors.python = p.clone();
+    }
     runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
     let host = Host::new(&cfg.to_json(), &o.policy)?;
     let instruction = host.instruction(&o.task)?;
