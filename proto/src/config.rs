@@ -68,8 +68,6 @@ pub enum Method {
     Slca,
     /// RETAIN: discounted merging of each task's delta into the base.
     Retain,
-    /// Ablation: supervised fine-tuning on demonstrations instead of RL.
-    Sft,
 }
 
 /// `[suite]`
@@ -110,7 +108,7 @@ impl Default for SuiteSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PolicySection {
-    /// Factory, `"package.module:function"`, called with this section as a dict.
+    /// Factory, `"package.module:function"`, called with the whole resolved config as a dict.
     pub entry: String,
     /// Base checkpoint; empty = the factory's default (built by `learner pretrain`).
     pub base: String,

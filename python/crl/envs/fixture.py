@@ -8,6 +8,7 @@ purpose (every episode whose seed is divisible by 3, at step 2) to test error ha
 from __future__ import annotations
 
 import time
+import zlib
 
 import numpy as np
 
@@ -46,7 +47,8 @@ class FixtureEnv:
         self.pos = np.zeros(2, np.float32)
 
     def _init_positions(self) -> np.ndarray:
-        rng = np.random.default_rng(abs(hash(self.task)) % (2**32))
+        # crc32, not hash(): Python salts str hashes per process, and every process must agree.
+        rng = np.random.default_rng(zlib.crc32(self.task.encode()))
         return rng.uniform(-0.3, 0.3, size=(N_INIT, 2)).astype(np.float32)
 
     def _obs(self) -> dict:

@@ -1,0 +1,202 @@
+"""The GRPO trainer the Rust learner embeds (one object per learner process).
+
+The Rust side forms groups, computes advantages (the same as :func:`crl.grpo.group_advantages`)
+and calls, in this order: ``begin_stage``, ``update`` (many), ``adapter_state`` (after each
+update, to publish a version), ``end_stage``; ``save_checkpoint`` / ``load_checkpoint`` to
+resume. Every call is array-shaped; stats returned are plain floats/ints/bools/str.
+
+Loss composition: ``loss = GRPO loss + Σ term(trainer, minibatch)`` over ``self.loss_terms``,
+callables returning ``(tensor, {name: float})``; continual-learning methods (EWC, replay, …,
+``crl/methods/``) will append their terms there and may replace ``make_optimizer``.
+
+Optimizer: AdamW(lr, betas, eps, weight_decay) over the policy's trainable parameters,
+re-created at the start of every new stage (a fresh Adam state per task), kept across
+``update`` calls and saved in checkpoints.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import logging
+import math
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from . import grpo
+from .policies import load_policy
+
+log = logging.getLogger("crl.trainer")
+
+BATCH_KEYS = ("rgb", "proprio", "instruction", "tokens", "logp", "advantages", "episode", "task")
+
+
+class Trainer:
+    def __init__(self, config: dict, run_dir: str):
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.g = dict(config["grpo"])
+        seed = int(config.get("run", {}).get("seed", 0))
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.policy = load_policy(config)
+        self.version = 0
+        self.stage = -1
+        self.tasks: list[str] = []
+        self.loss_terms: list[Callable] = []
+        self.optimizer = self.make_optimizer()
+
+    # -- optimiser
+    def params(self) -> list[torch.nn.Parameter]:
+        return [p for _, p in self.policy.trainable_parameters()]
+
+    def make_optimizer(self) -> torch.optim.Optimizer:
+        g = self.g
+        return torch.optim.AdamW(self.params(), lr=float(g["lr"]), betas=tuple(float(b) for b in g["betas"]),
+                                 eps=float(g["eps"]), weight_decay=float(g["weight_decay"]))
+
+    # -- stages
+    def begin_stage(self, stage: int, tasks: list[str]) -> None:
+        if stage != self.stage:
+            self.optimizer = self.make_optimizer()
+        self.stage = int(stage)
+        self.tasks = list(tasks)
+        log.info("stage %d begins: tasks %s (policy version %d)", self.stage, self.tasks, self.version)
+
+    def end_stage(self, stage: int, out_dir: str) -> None:
+        self.policy.save_adapter(out_dir)
+        log.info("stage %d ends: adapter saved to %s", stage, out_dir)
+
+    def adapter_state(self) -> tuple[bytes, str]:
+        return self.policy.adapter_state()
+
+    # -- the update
+    @staticmethod
+    def _check_batch(batch: dict) -> int:
+        missing = [k for k in BATCH_KEYS if k not in batch]
+        if missing:
+            raise KeyError(f"update: batch lacks {', '.join(missing)}")
+        n = len(batch["advantages"])
+        for k in BATCH_KEYS:
+            if len(batch[k]) != n:
+                raise ValueError(f"update: batch[{k!r}] has {len(batch[k])} rows, advantages has {n}")
+        return n
+
+    def _skip(self, reason: str, snapshot, stats: dict) -> dict:
+        params, opt_state = snapshot
+        with torch.no_grad():
+            for p, saved in zip(self.params(), params):
+                p.copy_(saved)
+        self.optimizer.load_state_dict(opt_state)
+        self.optimizer.zero_grad(set_to_none=True)
+        log.error("update skipped (version stays %d): %s", self.version, reason)
+        stats.update(skipped=True, reason=reason, version=self.version)
+        return stats
+
+    def update(self, batch: dict) -> dict:
+        n = self._check_batch(batch)
+        stats = {"loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "grad_norm": 0.0, "steps": int(n),
+                 "skipped": False, "reason": "", "version": self.version}
+        if n == 0:
+            stats.update(skipped=True, reason="empty batch")
+            return stats
+        g = self.g
+        obs = {"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
+               "instruction": list(batch["instruction"])}
+        tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
+        logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
+        adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
+        weights = grpo.episode_weights(batch["episode"])
+        if not (torch.isfinite(logp_old).all() and torch.isfinite(adv).all()):
+            return self._skip("non-finite behaviour log-probs or advantages in the batch",
+                              self._snapshot(), stats)
+        kl_coef, ent_coef = float(g.get("kl", 0.0)), float(g.get("entropy", 0.0))
+        logp_ref = None
+        if kl_coef:
+            logp_ref = self.policy.reference_log_probs(obs, tokens)
+        mb = int(g.get("minibatch", 0)) or n
+        snapshot = self._snapshot()
+        totals = {"loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "grad_norm": 0.0}
+        count = 0
+        self.policy.model.train()
+        try:
+            for _epoch in range(max(1, int(g.get("epochs", 1)))):
+                order = self.rng.permutation(n) if mb < n else np.arange(n)
+                for start in range(0, n, mb):
+                    idx = order[start:start + mb]
+                    sub = {"rgb": obs["rgb"][idx], "proprio": obs["proprio"][idx],
+                           "instruction": [obs["instruction"][i] for i in idx]}
+                    it = torch.as_tensor(idx)
+                    if ent_coef:
+                        logp, ent = self.policy.log_probs_entropy(sub, tokens[it])
+                    else:
+                        logp, ent = self.policy.log_probs(sub, tokens[it]), None
+                    loss, s = grpo.grpo_loss(logp, logp_old[it], adv[it], weights[it],
+                                             float(g["clip_low"]), float(g["clip_high"]), kl_coef,
+                                             None if logp_ref is None else logp_ref[it], ent, ent_coef)
+                    for term in self.loss_terms:
+                        extra, _ = term(self, {"obs": sub, "tokens": tokens[it], "index": idx, "batch": batch})
+                        loss = loss + extra
+                    if not torch.isfinite(loss):
+                        return self._skip(f"non-finite loss ({loss.item()}) at epoch {_epoch}, "
+                                          f"minibatch {start // mb}", snapshot, stats)
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    clip = float(g.get("grad_clip", 0.0)) or math.inf
+                    gn = torch.nn.utils.clip_grad_norm_(self.params(), clip)
+                    if not torch.isfinite(gn):
+                        return self._skip(f"non-finite gradient norm ({gn.item()}) at epoch {_epoch}, "
+                                          f"minibatch {start // mb}", snapshot, stats)
+                    self.optimizer.step()
+                    totals["loss"] += loss.item()
+                    totals["clip_frac"] += s["clip_frac"].item()
+                    totals["approx_kl"] += s["approx_kl"].item()
+                    totals["grad_norm"] += gn.item()
+                    count += 1
+        finally:
+            self.policy.model.eval()
+            self.optimizer.zero_grad(set_to_none=True)
+        for k, v in totals.items():
+            stats[k] = v / max(count, 1)
+        self.version += 1
+        stats["version"] = self.version
+        return stats
+
+    def _snapshot(self):
+        return ([p.detach().clone() for p in self.params()], copy.deepcopy(self.optimizer.state_dict()))
+
+    # -- checkpoints
+    def save_checkpoint(self, directory: str) -> None:
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        self.policy.save_adapter(d / "adapter")
+        torch.save(self.optimizer.state_dict(), d / "optimizer.pt.tmp")
+        os.replace(d / "optimizer.pt.tmp", d / "optimizer.pt")
+        state = {"version": self.version, "stage": self.stage, "tasks": self.tasks,
+                 "rng": self.rng.bit_generator.state}
+        (d / "trainer.json.tmp").write_text(json.dumps(state))
+        os.replace(d / "trainer.json.tmp", d / "trainer.json")  # written last: marks a complete checkpoint
+
+    def load_checkpoint(self, directory: str) -> bool:
+        d = Path(directory)
+        if not (d / "trainer.json").exists():
+            return False
+        state = json.loads((d / "trainer.json").read_text())
+        a = d / "adapter"
+        if (a / "adapter_model.safetensors").exists():
+            data, cfg = (a / "adapter_model.safetensors").read_bytes(), (a / "adapter_config.json").read_text()
+        else:
+            data, cfg = (a / "model.safetensors").read_bytes(), (a / "crl_full_finetune.json").read_text()
+        self.policy.load_adapter_state(data, cfg)
+        self.optimizer = self.make_optimizer()
+        self.optimizer.load_state_dict(torch.load(d / "optimizer.pt", weights_only=True))
+        self.version = int(state["version"])
+        self.stage = int(state["stage"])
+        self.tasks = list(state.get("tasks", []))
+        if "rng" in state:
+            self.rng.bit_generator.state = state["rng"]
+        log.info("resumed from %s: version %d, stage %d", d, self.version, self.stage)
+        return True

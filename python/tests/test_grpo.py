@@ -1,0 +1,71 @@
+"""GRPO loss, advantages and clipping against hand-computed numbers."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from crl import grpo
+
+
+def test_group_advantages_hand_computed():
+    # R = [1, 0, 0, 1]: mean 0.5, population std 0.5 -> ±1 / (1 + 2e-6)
+    adv = grpo.group_advantages([1.0, 0.0, 0.0, 1.0])
+    np.testing.assert_allclose(adv, [0.999998, -0.999998, -0.999998, 0.999998], rtol=0, atol=1e-6)
+    # R = [1, 0, 0, 0]: mean 0.25, std sqrt(0.1875) = 0.4330127
+    adv = grpo.group_advantages([1, 0, 0, 0])
+    np.testing.assert_allclose(adv, [1.7320508, -0.5773503, -0.5773503, -0.5773503], atol=1e-5)
+    assert not grpo.zero_variance([1, 0, 0, 0])
+
+
+def test_zero_variance_group():
+    np.testing.assert_array_equal(grpo.group_advantages([1, 1, 1, 1]), [0, 0, 0, 0])
+    np.testing.assert_array_equal(grpo.group_advantages([0, 0, 0]), [0, 0, 0])
+    assert grpo.zero_variance([1, 1, 1]) and grpo.zero_variance([0.0, 0.0])
+
+
+def test_episode_weights_each_episode_counts_equally():
+    w = grpo.episode_weights([0, 0, 0, 1])   # episode 0 has 3 steps, episode 1 has 1
+    np.testing.assert_allclose(w.numpy(), [1 / 6, 1 / 6, 1 / 6, 1 / 2], atol=1e-7)
+
+
+def test_grpo_loss_hand_computed():
+    # 3 steps, 1 token each (7 tokens work the same: the mean over tokens of a step).
+    # step 0 (episode 0): ratio e^0.5 = 1.6487 > 1.28, A = +1 -> clipped: min(1.6487, 1.28) = 1.28
+    # step 1 (episode 0): ratio e^-0.5 = 0.6065 < 0.8, A = +1 -> min(0.6065, 0.8) = 0.6065 (unclipped side)
+    # step 2 (episode 1): ratio e^-0.5 = 0.6065, A = -1 -> min(-0.6065, -0.8) = -0.8 (clipped)
+    logp_old = torch.tensor([[-1.0], [-1.0], [-1.0]])
+    logp = torch.tensor([[-0.5], [-1.5], [-1.5]], requires_grad=True)
+    adv = torch.tensor([1.0, 1.0, -1.0])
+    w = grpo.episode_weights([0, 0, 1])      # [1/4, 1/4, 1/2]
+    loss, stats = grpo.grpo_loss(logp, logp_old, adv, w, 0.2, 0.28)
+    e = math.exp(-0.5)
+    expected = -(0.25 * 1.28 + 0.25 * e + 0.5 * -0.8)
+    assert loss.item() == pytest.approx(expected, abs=1e-6)
+    assert loss.item() == pytest.approx(-0.0716327, abs=1e-6)      # −(0.32 + 0.1516327 − 0.4)
+    # all three ratios are outside [0.8, 1.28]
+    assert stats["clip_frac"].item() == pytest.approx(1.0)
+    # approx_kl (k3) = (ρ − 1) − log ρ: step0 e^.5 − 1.5 = 0.148721, steps 1, 2: e^-.5 − .5 = 0.106531
+    assert stats["approx_kl"].item() == pytest.approx(0.25 * 0.148721 + 0.75 * 0.106531, abs=1e-5)
+    loss.backward()
+    # gradient flows only through the unclipped term: d/dlogp of −w ρ A = −0.25 · e^-0.5 at step 1
+    np.testing.assert_allclose(logp.grad.numpy()[:, 0], [0.0, -0.25 * e, 0.0], atol=1e-6)
+
+
+def test_ratio_one_gives_minus_mean_advantage_and_token_mean():
+    logp = torch.full((2, 7), -2.0)
+    adv = torch.tensor([0.5, -1.5])
+    loss, stats = grpo.grpo_loss(logp, logp.clone(), adv, grpo.episode_weights([0, 1]))
+    assert loss.item() == pytest.approx(-(0.5 * 0.5 + 0.5 * -1.5))   # 0.5
+    assert stats["clip_frac"].item() == 0.0 and stats["approx_kl"].item() == pytest.approx(0.0)
+
+
+def test_kl_and_entropy_terms():
+    logp = torch.tensor([[-1.0]])
+    ref = torch.tensor([[-1.5]])
+    ent = torch.tensor([[2.0]])
+    base, _ = grpo.grpo_loss(logp, logp.clone(), torch.tensor([0.0]), torch.ones(1))
+    with_terms, _ = grpo.grpo_loss(logp, logp.clone(), torch.tensor([0.0]), torch.ones(1),
+                                   kl_coef=0.1, logp_ref=ref, entropy=ent, entropy_coef=0.01)
+    d = -0.5                                                        # k3: e^d − d − 1 = 0.1065307
+    assert with_terms.item() - base.item() == pytest.approx(0.1 * (math.exp(d) - d - 1) - 0.01 * 2.0, abs=1e-6)

@@ -1,0 +1,51 @@
+"""Real learning: GRPO from the base checkpoint raises greedy success on one task's fixed
+initial states (the same 16 of its 50 states for training and evaluation), as FACTS.md's
+probe found (0.23 → 0.5 in 90 s on a fixed set of states).
+
+Hyperparameters (see crl/rl_loop.py and the report): lr 1e-3 instead of the paper's 2e-5 —
+the paper's rate is for LoRA on a 7B model with 8192-step batches; for a ~2 M-parameter
+policy with LoRA rank 32 (B initialised to 0) and batches of ~2 k steps, 2e-5 moves the
+policy by far less than the clip range per update, and the few updates that fit in a test
+would not change greedy actions. G = 8 and the clip 0.20/0.28 are the paper's.
+"""
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from crl.config import default_config
+from crl.envs import get_suite
+
+SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
+TASK = os.environ.get("CRL_LEARNING_TASK", "")
+LR = float(os.environ.get("CRL_LEARNING_LR", "1e-3"))
+ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "12"))
+STATES = list(range(16))
+
+
+def _suite():
+    try:
+        return get_suite(SUITE), SUITE
+    except Exception:  # tabletop not importable (no MuJoCo/GL): the numpy fixture suite
+        return get_suite("fixture"), "fixture"
+
+
+@pytest.mark.skipif(not os.environ.get("CRL_SLOW"), reason="slow (~8 min on 2 cores); set CRL_SLOW=1. "
+                    "Not yet passing: last run 0.625 -> 0.5625 in 7 iterations (480 s)")
+def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
+    from crl.pretrain import ensure_base
+    from crl.rl_loop import train_task
+
+    torch.set_num_threads(2)
+    suite, name = _suite()
+    task = TASK or {"tabletop": "place-red-bowl", "fixture": "reach-left"}[name]
+    cfg = default_config(run__seed=0, suite__name=name, suite__image_size=64 if name == "tabletop" else 16,
+                         grpo__lr=LR, grpo__group_size=8, grpo__groups_per_update=8, grpo__epochs=2,
+                         grpo__minibatch=0)
+    ensure_base(cfg)
+    torch.manual_seed(0)
+    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=480, run_dir=str(tmp_path))
+    print(f"{name}/{task}: greedy success {hist['before']:.3f} -> {hist['after']:.3f} "
+          f"in {hist['wall_s']:.0f} s")
+    assert hist["after"] - hist["before"] >= 0.15 - 1e-9, hist

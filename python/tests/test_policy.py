@@ -1,0 +1,203 @@
+"""The default VLA policy, its PEFT adapters, and the trainer's update/skip/checkpoint paths."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from crl.config import default_config
+from crl.policies import load_policy, vla
+
+torch.set_num_threads(2)
+SMALL = {"width": 64, "depth": 2, "heads": 2}
+
+
+@pytest.fixture(scope="module")
+def base_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    net = vla.VLANet(image_size=16, proprio_dim=4, **SMALL)
+    path = tmp_path_factory.mktemp("base") / "fixture-vla.pt"
+    vla.save_base(net, path)
+    return str(path)
+
+
+def cfg_for(base, **kw):
+    args = dict(suite__name="fixture", suite__image_size=16, policy__base=base,
+                policy__options=dict(SMALL), policy__lora_rank=4, policy__lora_alpha=8,
+                grpo__temperature=1.3, grpo__lr=1e-2)
+    return default_config(**{**args, **kw})
+
+
+def obs_batch(n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    words = ["move the dot left", "push the zorblax cube next to the plate", "up", "move the dot to the right"]
+    return {"rgb": rng.integers(0, 256, (n, 16, 16, 3), dtype=np.uint8),
+            "proprio": rng.normal(size=(n, 4)).astype(np.float32),
+            "instruction": [words[i % len(words)] for i in range(n)]}
+
+
+def perturb_adapter(policy, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for _, p in policy.trainable_parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.05)
+
+
+def test_load_policy_errors(base_ckpt, tmp_path):
+    c = cfg_for(base_ckpt)
+    c["policy"]["entry"] = "crl.policies.nope:make"
+    with pytest.raises(ImportError, match="crl.policies.nope:make"):
+        load_policy(c)
+    c["policy"]["entry"] = "crl.policies.vla:nope"
+    with pytest.raises(ImportError, match="crl.policies.vla:nope"):
+        load_policy(c)
+    c = cfg_for(base_ckpt)
+    c["policy"]["options"] = {"width": 64, "dpeth": 2}
+    with pytest.raises(ValueError, match="dpeth"):
+        load_policy(c)
+    c = cfg_for(str(tmp_path / "missing.pt"))
+    with pytest.raises(FileNotFoundError, match="learner pretrain"):
+        load_policy(c)
+
+
+def test_shapes_params_and_unseen_words(base_ckpt):
+    p = load_policy(cfg_for(base_ckpt))
+    obs = obs_batch()
+    tokens, logp, actions = p.act(obs, greedy=False, seed=3)
+    assert tokens.shape == (6, 7) and tokens.dtype == np.int64
+    assert logp.shape == (6, 7) and logp.dtype == np.float32 and (logp <= 0).all()
+    assert actions.shape == (6, 7) and (np.abs(actions) <= 1).all()
+    t2, l2, _ = p.act(obs, greedy=False, seed=3)
+    np.testing.assert_array_equal(tokens, t2)                     # seeded sampling is reproducible
+    total, trainable = p.num_parameters()
+    assert 0 < trainable < total
+    names = [n for n, _ in p.trainable_parameters()]
+    assert all("lora_" in n for n in names) and any("head" in n for n in names)
+    assert vla.encode_instruction("zorblax") != vla.encode_instruction("plate")
+    assert vla.encode_instruction("plates")[0] != vla.encode_instruction("plate")[0]
+
+
+def test_default_size_is_a_few_million():
+    net = vla.VLANet(image_size=64, proprio_dim=4)
+    n = sum(p.numel() for p in net.parameters())
+    assert 2e6 < n < 6e6
+
+
+def test_recomputed_log_probs_match_behaviour(base_ckpt):
+    p = load_policy(cfg_for(base_ckpt))
+    perturb_adapter(p)
+    obs = obs_batch(8)
+    tokens, logp, _ = p.act(obs, greedy=False, seed=11)
+    # the learner sees the steps in another order and other batch sizes
+    perm = np.random.default_rng(0).permutation(8)
+    sub = {"rgb": obs["rgb"][perm], "proprio": obs["proprio"][perm],
+           "instruction": [obs["instruction"][i] for i in perm]}
+    re = p.log_probs(sub, tokens[perm]).detach().numpy()
+    assert np.abs(re - logp[perm]).max() < 1e-5
+    one = p.log_probs({k: v[:1] for k, v in obs.items()}, tokens[:1]).detach().numpy()
+    assert np.abs(one - logp[:1]).max() < 1e-5
+    # greedy reports the log-prob of the argmax under the same (tempered) distribution
+    gt, gl, _ = p.act(obs, greedy=True)
+    assert np.abs(p.log_probs(obs, gt).detach().numpy() - gl).max() < 1e-5
+
+
+def test_adapter_bytes_round_trip(base_ckpt):
+    a = load_policy(cfg_for(base_ckpt))
+    perturb_adapter(a)
+    data, cfg_json = a.adapter_state()
+    assert isinstance(data, bytes) and json.loads(cfg_json)["r"] == 4
+    b = load_policy(cfg_for(base_ckpt))
+    obs = obs_batch()
+    assert not torch.allclose(a.logits(obs), b.logits(obs))
+    b.load_adapter_state(data, cfg_json)
+    assert torch.equal(a.logits(obs), b.logits(obs))
+    c = load_policy(cfg_for(base_ckpt, policy__lora_rank=8))
+    with pytest.raises(ValueError, match="does not match"):
+        c.load_adapter_state(data, cfg_json)
+
+
+def test_save_adapter_loads_with_peft(base_ckpt, tmp_path):
+    from peft import PeftModel
+
+    a = load_policy(cfg_for(base_ckpt))
+    perturb_adapter(a)
+    a.save_adapter(tmp_path / "ad")
+    assert (tmp_path / "ad" / "adapter_config.json").exists()
+    assert (tmp_path / "ad" / "adapter_model.safetensors").exists()
+    model = PeftModel.from_pretrained(vla.load_base_net(base_ckpt), str(tmp_path / "ad"))
+    model.eval()
+    obs = obs_batch()
+    with torch.no_grad():
+        ref = model(*vla.encode_obs(obs))
+    assert torch.equal(ref, a.logits(obs))
+    # the bytes published on the wire are the file PEFT writes
+    from safetensors.torch import load
+
+    on_disk = load((tmp_path / "ad" / "adapter_model.safetensors").read_bytes())
+    wire = load(a.adapter_state()[0])
+    assert sorted(on_disk) == sorted(wire) and all(torch.equal(on_disk[k], wire[k]) for k in wire)
+
+
+def trainer_batch(policy, n=12, seed=0):
+    obs = obs_batch(n, seed)
+    tokens, logp, _ = policy.act(obs, greedy=False, seed=seed)
+    adv = np.where(np.arange(n) < n // 2, 1.0, -1.0).astype(np.float32)
+    return {**obs, "tokens": tokens, "logp": logp, "advantages": adv,
+            "episode": (np.arange(n) // 3).astype(np.int64), "task": ["reach-left"] * n}
+
+
+def test_update_nan_skip_and_checkpoint(base_ckpt, tmp_path):
+    from crl.trainer import Trainer
+
+    tr = Trainer(cfg_for(base_ckpt, grpo__epochs=2, grpo__minibatch=5), str(tmp_path))
+    tr.begin_stage(0, ["reach-left"])
+    batch = trainer_batch(tr.policy)
+    before = tr.adapter_state()[0]
+    stats = tr.update(batch)
+    assert not stats["skipped"] and stats["version"] == tr.version == 1 and stats["steps"] == 12
+    assert all(isinstance(stats[k], float) for k in ("loss", "clip_frac", "approx_kl", "grad_norm"))
+    after = tr.adapter_state()[0]
+    assert after != before
+    # a NaN advantage: skipped, adapter and version unchanged
+    bad = dict(batch, advantages=batch["advantages"].copy())
+    bad["advantages"][3] = np.nan
+    s = tr.update(bad)
+    assert s["skipped"] and "non-finite" in s["reason"] and s["version"] == tr.version == 1
+    assert tr.adapter_state()[0] == after
+    # a NaN produced inside the loss (after an optimizer step in an earlier minibatch)
+    calls = {"n": 0}
+
+    def poison(trainer, mb):
+        calls["n"] += 1
+        return (torch.tensor(float("nan")) if calls["n"] == 3 else torch.tensor(0.0)), {}
+
+    tr.loss_terms.append(poison)
+    s = tr.update(batch)
+    assert s["skipped"] and "loss" in s["reason"] and tr.version == 1
+    assert tr.adapter_state()[0] == after
+    tr.loss_terms.clear()
+    # checkpoint round trip
+    tr.save_checkpoint(str(tmp_path / "ckpt"))
+    tr2 = Trainer(cfg_for(base_ckpt, grpo__epochs=2, grpo__minibatch=5), str(tmp_path))
+    assert not tr2.load_checkpoint(str(tmp_path / "nothing"))
+    assert tr2.load_checkpoint(str(tmp_path / "ckpt"))
+    assert tr2.version == 1 and tr2.adapter_state()[0] == after
+    s1, s2 = tr.update(batch), tr2.update(batch)
+    assert s1["loss"] == pytest.approx(s2["loss"], abs=1e-6)
+    assert tr.adapter_state()[0] == tr2.adapter_state()[0]
+    tr.end_stage(0, str(tmp_path / "stage-0"))
+    assert (tmp_path / "stage-0" / "adapter_model.safetensors").exists()
+
+
+def test_full_finetune_trains_everything(base_ckpt, tmp_path):
+    from crl.trainer import Trainer
+
+    tr = Trainer(cfg_for(base_ckpt, policy__full_finetune=True), str(tmp_path))
+    total, trainable = tr.policy.num_parameters()
+    assert total == trainable
+    assert not tr.update(trainer_batch(tr.policy))["skipped"]
+    data, cfg = tr.adapter_state()
+    other = load_policy(cfg_for(base_ckpt, policy__full_finetune=True))
+    other.load_adapter_state(data, cfg)
+    obs = obs_batch()
+    assert torch.equal(other.logits(obs), tr.policy.logits(obs))
