@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from . import grpo
+from . import grpo, methods
 from .policies import load_policy
 
 log = logging.getLogger("crl.trainer")
@@ -47,6 +47,10 @@ class Trainer:
         self.stage = -1
         self.tasks: list[str] = []
         self.loss_terms: list[Callable] = []
+        # The continual-learning method (run.method): its hooks are called at the task
+        # boundaries, on every batch, in the loss and for the optimiser's parameter groups.
+        self.method = methods.make(config)
+        self.loss_terms.append(lambda trainer, mb: trainer.method.loss(trainer, mb))
         self.optimizer = self.make_optimizer()
 
     # -- optimiser
@@ -55,23 +59,36 @@ class Trainer:
 
     def make_optimizer(self) -> torch.optim.Optimizer:
         g = self.g
-        return torch.optim.AdamW(self.params(), lr=float(g["lr"]), betas=tuple(float(b) for b in g["betas"]),
+        groups = self.method.param_groups(self) or self.params()
+        return torch.optim.AdamW(groups, lr=float(g["lr"]), betas=tuple(float(b) for b in g["betas"]),
                                  eps=float(g["eps"]), weight_decay=float(g["weight_decay"]))
 
     # -- stages
     def begin_stage(self, stage: int, tasks: list[str]) -> None:
-        if stage != self.stage:
-            self.optimizer = self.make_optimizer()
+        new = stage != self.stage
         self.stage = int(stage)
         self.tasks = list(tasks)
+        if new:
+            self.method.begin_stage(self, self.stage, self.tasks)
+            self.optimizer = self.make_optimizer()
         log.info("stage %d begins: tasks %s (policy version %d)", self.stage, self.tasks, self.version)
 
     def end_stage(self, stage: int, out_dir: str) -> None:
-        self.policy.save_adapter(out_dir)
+        if hasattr(self.method, "save_adapter"):
+            self.method.save_adapter(self, out_dir)
+        else:
+            self.policy.save_adapter(out_dir)
         log.info("stage %d ends: adapter saved to %s", stage, out_dir)
+        self.method.end_stage(self, stage, out_dir)
 
     def adapter_state(self) -> tuple[bytes, str]:
+        if hasattr(self.method, "adapter_state"):
+            return self.method.adapter_state(self)
         return self.policy.adapter_state()
+
+    def adapter_meta(self) -> tuple[str, bytes]:
+        """(adapter slot, deltas merged into the base) published with each version."""
+        return self.method.adapter_meta(self)
 
     # -- the update
     @staticmethod
@@ -110,6 +127,7 @@ class Trainer:
         logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
         adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
         weights = grpo.episode_weights(batch["episode"])
+        self.method.observe(self, batch)
         if not (torch.isfinite(logp_old).all() and torch.isfinite(adv).all()):
             return self._skip("non-finite behaviour log-probs or advantages in the batch",
                               self._snapshot(), stats)
@@ -138,8 +156,13 @@ class Trainer:
                                              float(g["clip_low"]), float(g["clip_high"]), kl_coef,
                                              None if logp_ref is None else logp_ref[it], ent, ent_coef)
                     for term in self.loss_terms:
-                        extra, _ = term(self, {"obs": sub, "tokens": tokens[it], "index": idx, "batch": batch})
+                        out = term(self, {"obs": sub, "tokens": tokens[it], "index": idx, "batch": batch})
+                        if out is None:
+                            continue
+                        extra, extra_stats = out
                         loss = loss + extra
+                        for k, v in extra_stats.items():
+                            totals[k] = totals.get(k, 0.0) + float(v)
                     if not torch.isfinite(loss):
                         return self._skip(f"non-finite loss ({loss.item()}) at epoch {_epoch}, "
                                           f"minibatch {start // mb}", snapshot, stats)
@@ -175,6 +198,8 @@ class Trainer:
         self.policy.save_adapter(d / "adapter")
         torch.save(self.optimizer.state_dict(), d / "optimizer.pt.tmp")
         os.replace(d / "optimizer.pt.tmp", d / "optimizer.pt")
+        torch.save(self.method.state_dict(), d / "method.pt.tmp")
+        os.replace(d / "method.pt.tmp", d / "method.pt")
         state = {"version": self.version, "stage": self.stage, "tasks": self.tasks,
                  "rng": self.rng.bit_generator.state}
         (d / "trainer.json.tmp").write_text(json.dumps(state))
@@ -190,6 +215,10 @@ class Trainer:
             data, cfg = (a / "adapter_model.safetensors").read_bytes(), (a / "adapter_config.json").read_text()
         else:
             data, cfg = (a / "model.safetensors").read_bytes(), (a / "crl_full_finetune.json").read_text()
+        if (d / "method.pt").exists():
+            self.method.load_state_dict(torch.load(d / "method.pt", weights_only=False))
+            if hasattr(self.method, "apply_merged"):
+                self.method.apply_merged(self)  # RETAIN: the base carries the merged deltas
         self.policy.load_adapter_state(data, cfg)
         self.optimizer = self.make_optimizer()
         self.optimizer.load_state_dict(torch.load(d / "optimizer.pt", weights_only=True))

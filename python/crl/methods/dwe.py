@@ -1,0 +1,51 @@
+"""Dynamic weight expansion (parameter isolation): an isolated LoRA adapter per task, active
+only for that task. Training task j never touches task i's adapter; task j is evaluated with
+adapter j, held-out tasks (and tasks not trained yet) with the base model — the coordinator
+routes evaluations by adapter slot, the slot being the task's name."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+from .base import Method
+
+
+class DWE(Method):
+    name = "dwe"
+
+    def __init__(self, config: dict):
+        super().__init__(config)
+        self.active = "default"
+
+    def begin_stage(self, trainer, stage: int, tasks: list[str]) -> None:
+        model = trainer.policy.model
+        task = tasks[0]
+        if task not in model.peft_config:
+            model.add_adapter(task, trainer.policy.peft_config)
+        model.set_adapter(task)
+        self.active = task
+
+    def adapter_state(self, trainer) -> tuple[bytes, str]:
+        """The active task's adapter, keyed as the actors' single adapter expects."""
+        from peft import get_peft_model_state_dict
+        from safetensors.torch import save
+
+        model = trainer.policy.model
+        sd = get_peft_model_state_dict(model, adapter_name=self.active)
+        cfg = model.peft_config[self.active].to_dict()
+        cfg = {k: (sorted(v) if isinstance(v, set) else v) for k, v in cfg.items()}
+        return save({k: v.detach().cpu().contiguous() for k, v in sd.items()}), json.dumps(cfg, default=str)
+
+    def save_adapter(self, trainer, out_dir: str) -> None:
+        """``adapters/stage-k`` holds task k's adapter at the top level (PEFT puts a
+        non-default adapter in a subdirectory named after it)."""
+        trainer.policy.model.save_pretrained(out_dir, selected_adapters=[self.active])
+        sub = os.path.join(out_dir, self.active)
+        if os.path.isdir(sub):
+            for f in os.listdir(sub):
+                shutil.move(os.path.join(sub, f), os.path.join(out_dir, f))
+            os.rmdir(sub)
+
+    def adapter_meta(self, trainer) -> tuple[str, bytes]:
+        return self.active, b""

@@ -1,0 +1,131 @@
+"""Replay-based methods: expert replay (Rolnick et al., 2019) and dark experience replay
+(Buzzega et al., 2020). Both add a weighted replay loss drawn **only from earlier tasks**:
+
+    ER:   L_replay = λ · CE(π_θ(· | s, ℓ), a_expert)          on expert demonstrations
+    DER:  L_replay = λ · ‖log π_θ(· | s, ℓ) − z‖²              on stored interactions, z the
+                                                               stored log-probabilities
+
+λ = ``methods.{er,der}.weight`` (paper 0.03), ``trajectories`` per task kept (paper 10),
+``batch`` replayed steps per minibatch (paper 8192; capped by what is stored).
+
+DER stores, at each task's end, the last ``trajectories`` episodes that task trained on and
+the full action distributions of the model at that moment (log-softmax over the 256 bins of
+each token; the paper's logits up to a per-token constant, which softmax ignores).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .base import Method
+
+
+def _take(store: dict, idx) -> dict:
+    return {"rgb": store["rgb"][idx], "proprio": store["proprio"][idx],
+            "instruction": [store["instruction"][i] for i in idx]}
+
+
+def _cat(stores: list[dict]) -> dict:
+    out = {k: np.concatenate([s[k] for s in stores]) for k in stores[0] if k != "instruction"}
+    out["instruction"] = [x for s in stores for x in s["instruction"]]
+    return out
+
+
+class _Replay(Method):
+    section = ""
+
+    def __init__(self, config: dict):
+        super().__init__(config)
+        c = config["methods"][self.section]
+        self.weight = float(c["weight"])
+        self.per_task = int(c["trajectories"])
+        self.batch = int(c["batch"])
+        self.buffers: dict[str, dict] = {}   # earlier task -> stored steps
+        self.rng = np.random.default_rng(config["run"]["seed"])
+
+    def replay_tasks(self) -> list[str]:
+        return sorted(self.buffers)
+
+    def sample(self) -> dict | None:
+        if not self.buffers:
+            return None
+        store = _cat([self.buffers[t] for t in self.replay_tasks()])
+        n = len(store["tokens"])
+        idx = self.rng.choice(n, size=min(self.batch, n), replace=False)
+        return {**_take(store, idx), **{k: store[k][idx] for k in store if k not in ("rgb", "proprio", "instruction")}}
+
+    def state_dict(self) -> dict:
+        return {"buffers": self.buffers}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.buffers = dict(state.get("buffers", {}))
+
+
+class ExpertReplay(_Replay):
+    name = "er"
+    section = "er"
+
+    def __init__(self, config: dict):
+        super().__init__(config)
+        self.trained: list[str] = []
+
+    def begin_stage(self, trainer, stage: int, tasks: list[str]) -> None:
+        from ..pretrain import collect_demos
+
+        for t in self.trained:
+            if t not in self.buffers:
+                d = collect_demos(self.config, [t], self.per_task, 0.0, self.config["run"]["seed"] + stage,
+                                  progress=lambda *_: None)
+                self.buffers[t] = {"rgb": d["rgb"], "proprio": d["proprio"].astype(np.float32),
+                                   "instruction": list(d["instruction"]), "tokens": d["tokens"]}
+
+    def end_stage(self, trainer, stage: int, out_dir: str) -> None:
+        for t in trainer.tasks:
+            if t not in self.trained:
+                self.trained.append(t)
+
+    def loss(self, trainer, mb: dict):
+        r = self.sample()
+        if r is None:
+            return None
+        logp = trainer.policy.log_probs(r, r["tokens"])         # [B, 7]
+        ce = -logp.mean()
+        return self.weight * ce, {"replay_bc": float(ce.detach())}
+
+
+class DarkExperienceReplay(_Replay):
+    name = "der"
+    section = "der"
+
+    def __init__(self, config: dict):
+        super().__init__(config)
+        self._episodes: list[dict] = []   # the current task's most recent episodes
+
+    def observe(self, trainer, batch: dict) -> None:
+        ep = np.asarray(batch["episode"])
+        for e in np.unique(ep):
+            idx = np.nonzero(ep == e)[0]
+            self._episodes.append({"rgb": np.asarray(batch["rgb"])[idx],
+                                   "proprio": np.asarray(batch["proprio"], np.float32)[idx],
+                                   "instruction": [batch["instruction"][i] for i in idx],
+                                   "task": batch["task"][idx[0]]})
+        self._episodes = self._episodes[-self.per_task:]
+
+    def end_stage(self, trainer, stage: int, out_dir: str) -> None:
+        if not self._episodes:
+            return
+        store = _cat([{k: v for k, v in e.items() if k != "task"} for e in self._episodes])
+        with torch.no_grad():
+            z = trainer.policy.dist_log_probs(store).detach().cpu().numpy()   # [N, 7, bins]
+        store["z"] = z.astype(np.float32)
+        store["tokens"] = z.argmax(-1)
+        self.buffers[f"stage-{stage}"] = store
+        self._episodes = []
+
+    def loss(self, trainer, mb: dict):
+        r = self.sample()
+        if r is None:
+            return None
+        cur = trainer.policy.dist_log_probs(r)
+        mse = ((cur - torch.as_tensor(r["z"])) ** 2).mean()
+        return self.weight * mse, {"replay_logit_mse": float(mse.detach())}

@@ -1,0 +1,151 @@
+"""Each continual-learning method's own mechanism, checked directly on the fixture suite's
+small policy (paper, appendix "Evaluation Algorithms")."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from crl.config import default_config
+from crl.pretrain import ensure_base
+from crl.trainer import Trainer
+
+
+def config(method: str, **sections):
+    cfg = default_config(run={"name": "t", "seed": 0, "method": method},
+                         suite={"name": "fixture", "train": ["reach-left", "reach-right"],
+                                "held_out": ["reach-up-left"], "image_size": 16},
+                         policy={"lora_rank": 4, "lora_alpha": 8, "options": {"width": 32, "depth": 1, "heads": 2}},
+                         grpo={"group_size": 4, "groups_per_update": 1, "lr": 1e-2})
+    for k, v in sections.items():
+        cfg[k].update(v)
+    ensure_base(cfg)
+    return cfg
+
+
+def batch(task: str = "reach-left", n_ep: int = 4, steps: int = 5, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    n = n_ep * steps
+    return {"rgb": rng.integers(0, 255, (n, 16, 16, 3), dtype=np.uint8),
+            "proprio": rng.normal(size=(n, 4)).astype(np.float32),
+            "instruction": ["move the dot to the left"] * n,
+            "tokens": rng.integers(0, 256, (n, 7)).astype(np.int64),
+            "logp": np.full((n, 7), -np.log(256), np.float32),
+            "advantages": np.repeat(np.array([1.0, -1.0] * (n_ep // 2), np.float32), steps),
+            "episode": np.repeat(np.arange(n_ep), steps).astype(np.int64),
+            "task": [task] * n}
+
+
+def stage(t: Trainer, k: int, task: str, updates: int = 2, out=None):
+    t.begin_stage(k, [task])
+    for i in range(updates):
+        s = t.update(batch(task, seed=10 * k + i))
+        assert not s["skipped"], s
+    t.end_stage(k, str(out / f"stage-{k}"))
+
+
+def test_ewc_penalty_is_zero_at_the_anchor_and_pulls_towards_it(tmp_path):
+    t = Trainer(config("ewc", methods={**default_config()["methods"], "ewc": {"lambda": 10.0, "fisher_samples": 64}}), str(tmp_path))
+    stage(t, 1, "reach-left", out=tmp_path)
+    ewc = t.method
+    assert ewc.fisher and all(float(f.sum()) > 0 for f in ewc.fisher.values())
+    assert float(ewc.penalty(t)) == pytest.approx(0.0, abs=1e-12)
+    name, p = next((n, p) for n, p in t.policy.trainable_parameters() if float(ewc.fisher[n].sum()) > 0)
+    with torch.no_grad():
+        p.add_(0.1)
+    pen = ewc.penalty(t)
+    assert float(pen) > 0
+    (g,) = torch.autograd.grad(pen, [p])
+    # −∇ points back to the anchor: moving along it reduces the distance to θ*.
+    delta = (p - ewc.anchor[name]).detach()
+    assert float((g * delta).sum()) > 0
+
+
+def test_slca_optimizer_carries_the_configured_learning_rates(tmp_path):
+    t = Trainer(config("slca"), str(tmp_path))
+    t.begin_stage(1, ["reach-left"])
+    lrs = {g.get("name"): g["lr"] for g in t.optimizer.param_groups}
+    assert lrs == {"trunk": 4e-6, "head": 4e-5}
+    names = {id(p): n for n, p in t.policy.trainable_parameters()}
+    head = next(g for g in t.optimizer.param_groups if g["name"] == "head")
+    assert head["params"] and all("head" in names[id(p)].split(".") for p in head["params"])
+
+
+def test_retain_merges_base_plus_lambda_delta_and_restarts_the_adapter(tmp_path):
+    t = Trainer(config("retain"), str(tmp_path))
+    t.begin_stage(1, ["reach-left"])
+    for i in range(2):
+        t.update(batch(seed=i))
+    from crl.methods.retain import lora_layers
+
+    name, layer = next(iter(lora_layers(t.policy.model)))
+    w0 = layer.base_layer.weight.detach().clone()
+    delta = layer.get_delta_weight("default").detach().clone()
+    assert float(delta.abs().sum()) > 0
+    t.end_stage(1, str(tmp_path / "stage-1"))
+    assert torch.allclose(layer.base_layer.weight, w0 + 0.5 * delta, atol=1e-6)
+    assert float(layer.get_delta_weight("default").abs().sum()) == 0.0, "a fresh adapter starts the next task"
+    slot, base_delta = t.adapter_meta()
+    from safetensors.torch import load
+
+    assert torch.allclose(load(base_delta)[f"{name}.base_layer.weight"], 0.5 * delta, atol=1e-6)
+
+
+def test_dwe_task_two_leaves_task_ones_adapter_unchanged(tmp_path):
+    t = Trainer(config("dwe"), str(tmp_path))
+    stage(t, 1, "reach-left", out=tmp_path)
+    one = (tmp_path / "stage-1" / "adapter_model.safetensors").read_bytes()
+    slot1, _ = t.adapter_meta()
+    stage(t, 2, "reach-right", out=tmp_path)
+    slot2, _ = t.adapter_meta()
+    assert (slot1, slot2) == ("reach-left", "reach-right")
+    from peft import get_peft_model_state_dict
+    from safetensors.torch import load, save
+
+    now = get_peft_model_state_dict(t.policy.model, adapter_name="reach-left")
+    before = load(one)
+    assert before.keys() == now.keys() and all(torch.equal(before[k], now[k]) for k in now)
+    two = (tmp_path / "stage-2" / "adapter_model.safetensors").read_bytes()
+    assert two != one
+
+
+def test_dwe_evaluation_picks_each_tasks_adapter(tmp_path):
+    """The actor side: slot k loads adapter k, "base" (held-out tasks) the untrained one."""
+    import json as _json
+
+    from crl.host import ActorHost
+
+    cfg = config("dwe")
+    t = Trainer(cfg, str(tmp_path))
+    host = ActorHost(_json.dumps(cfg))
+    for k, task in enumerate(["reach-left", "reach-right"], 1):
+        stage(t, k, task, out=tmp_path)
+        st, c = t.adapter_state()
+        host.set_adapter(st, c, t.adapter_meta()[0], b"")
+    obs = {"rgb": np.zeros((1, 16, 16, 3), np.uint8), "proprio": np.zeros((1, 4), np.float32),
+           "instruction": ["move the dot to the left"]}
+    out = {}
+    for slot in ["reach-left", "reach-right", "base"]:
+        host.use_slot(slot)
+        out[slot] = host.policy.dist_log_probs(obs).detach()
+    assert not torch.allclose(out["reach-left"], out["reach-right"])
+    base = __import__("crl.policies", fromlist=["load_policy"]).load_policy(cfg).dist_log_probs(obs).detach()
+    assert torch.allclose(out["base"], base, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["er", "der"])
+def test_replay_loss_has_its_weight_and_draws_only_from_earlier_tasks(tmp_path, method):
+    m = {**default_config()["methods"]}
+    m[method] = {"weight": 0.03, "trajectories": 2, "batch": 16}
+    t = Trainer(config(method, methods=m), str(tmp_path))
+    t.begin_stage(1, ["reach-left"])
+    assert t.method.loss(t, {}) is None, "nothing earlier to replay during the first task"
+    t.update(batch("reach-left"))
+    t.end_stage(1, str(tmp_path / "stage-1"))
+    t.begin_stage(2, ["reach-right"])
+    assert list(t.method.buffers) == (["reach-left"] if method == "er" else ["stage-1"])
+    loss, stats = t.method.loss(t, {})
+    raw = next(iter(stats.values()))
+    assert float(loss) == pytest.approx(0.03 * raw, rel=1e-5)
+    s = t.update(batch("reach-right"))
+    assert not s["skipped"]
