@@ -7,4 +7,5 @@ pub mod queue;
 pub mod report;
 pub mod run;
 pub mod spawn;
+pub mod study;
 pub mod suites;

@@ -40,6 +40,20 @@ enum Cmd {
         #[arg(long)]
         resume: Option<PathBuf>,
     },
+    /// Run methods × seeds of a study one after another and write the Table-1 report.
+    Study {
+        /// Study file (TOML with a [study] section).
+        study: PathBuf,
+        /// Local actors per run.
+        #[arg(long)]
+        actors: Option<u32>,
+        /// Router endpoint.
+        #[arg(long)]
+        listen: Option<String>,
+        /// Directory of the study's runs and report (default runs/{study.name}).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Validate a config (keys, suite, tasks) without running anything.
     Check {
         config: PathBuf,
@@ -63,6 +77,9 @@ async fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Start { config, actors, envs_per_actor, listen, run_dir, seed, overrides, resume } => {
             coordinator::run::start(coordinator::run::StartOptions { config, overrides, actors, envs_per_actor, listen, run_dir, seed, resume }).await?;
+        }
+        Cmd::Study { study, actors, listen, out } => {
+            coordinator::study::run(&study, actors, listen, out).await?;
         }
         Cmd::Check { config, overrides } => {
             let (cfg, plan) = coordinator::run::check(&config, &overrides)?;

@@ -343,6 +343,66 @@ impl Default for RetainConfig {
     }
 }
 
+/// A study: methods × seeds over one run config (`coordinator study STUDY`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyConfig {
+    /// `[study]`
+    pub study: StudySection,
+}
+
+/// `[study]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudySection {
+    /// Study name: runs go to `runs/{name}/{method}-s{seed}/`.
+    pub name: String,
+    /// The run config every run starts from, relative to the study file.
+    pub config: String,
+    /// Methods compared.
+    pub methods: Vec<Method>,
+    /// Seeds per method.
+    #[serde(default = "default_seeds")]
+    pub seeds: Vec<u64>,
+    /// `section.key=value` overrides applied to every run.
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+fn default_seeds() -> Vec<u64> {
+    vec![0]
+}
+
+impl StudyConfig {
+    /// Reads a study file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: origin.clone(), source })?;
+        let s: StudyConfig = toml::from_str(&text).map_err(|e| ConfigError::Invalid { path: origin.clone(), message: e.to_string() })?;
+        crate::keys::validate_chunk("study.name", &s.study.name).map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
+        if s.study.methods.is_empty() || s.study.seeds.is_empty() {
+            return Err(ConfigError::Value { path: origin, message: "study.methods and study.seeds must not be empty".into() });
+        }
+        Ok(s)
+    }
+}
+
+impl Method {
+    /// The config spelling (`seqft`, `ewc`, …).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Seqft => "seqft",
+            Method::Multitask => "multitask",
+            Method::Ewc => "ewc",
+            Method::Er => "er",
+            Method::Der => "der",
+            Method::Dwe => "dwe",
+            Method::Slca => "slca",
+            Method::Retain => "retain",
+        }
+    }
+}
+
 /// A config that could not be read, with what to fix.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
