@@ -119,11 +119,11 @@ mod tests {
 
     #[test]
     fn order_seed_shuffles_reproducibly() {
-        let a = plan(&cfg("train = [\"a\", \"b\", \"h\"]\nheld_out = []\norder_seed = 3"), &cat()).unwrap();
-        let b = plan(&cfg("train = [\"a\", \"b\", \"h\"]\nheld_out = []\norder_seed = 3"), &cat()).unwrap();
+        let a = plan(&cfg("train = [\"a\", \"b\"]\norder_seed = 3"), &cat()).unwrap();
+        let b = plan(&cfg("train = [\"a\", \"b\"]\norder_seed = 3"), &cat()).unwrap();
         assert_eq!(a.train, b.train);
         let mut sorted = a.train.clone();
         sorted.sort();
-        assert_eq!(sorted, vec!["a", "b", "h"]);
+        assert_eq!(sorted, vec!["a", "b"]);
     }
 }

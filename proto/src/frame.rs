@@ -226,7 +226,7 @@ mod tests {
         fn learner_messages_roundtrip(stage in any::<u32>(), tasks in prop::collection::vec(name(), 0..3), dir in name(), version in any::<u64>(), episodes in any::<u64>(), which in 0u8..4) {
             roundtrip(match which {
                 0 => LearnerCommand::BeginStage { stage, tasks },
-                1 => LearnerCommand::EndStage { stage, dir },
+                1 => LearnerCommand::EndStage { stage, dir: dir.clone() },
                 2 => LearnerCommand::Shutdown,
                 _ => LearnerCommand::Ping,
             });
