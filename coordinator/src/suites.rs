@@ -22,15 +22,18 @@ pub struct Plan {
 /// Asks `actor_bin` for the catalogue.
 pub fn catalogue(actor_bin: &Path, python: &str) -> Result<serde_json::Value> {
     let mut cmd = std::process::Command::new(actor_bin);
-    cmd.args(["suites", "--json", "--full"]);
     if !python.is_empty() {
         cmd.args(["--python", python]);
     }
+    cmd.args(["suites", "--json", "--full"]);
     let out = cmd.output().with_context(|| format!("running {} suites", actor_bin.display()))?;
     if !out.status.success() {
         bail!("`actor suites` failed: {}", String::from_utf8_lossy(&out.stderr));
     }
-    serde_json::from_slice(&out.stdout).context("`actor suites --json` printed no JSON")
+    // Simulators may print to stdout while importing (LIBERO does): the JSON is the last line.
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
+    serde_json::from_str(line).context("`actor suites --json` printed no JSON")
 }
 
 /// Resolves the config's suite and tasks against the catalogue: defaults from the suite,

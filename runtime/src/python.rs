@@ -19,6 +19,8 @@ pub fn project_root() -> PathBuf {
 /// project's `.venv`.
 pub fn resolve_venv(explicit: Option<&str>) -> PathBuf {
     match explicit.filter(|s| !s.is_empty()) {
+        // A relative venv (".venv-libero" in a config) is the project's when not found here.
+        Some(p) if Path::new(p).is_relative() && !Path::new(p).exists() => project_root().join(p),
         Some(p) => PathBuf::from(p),
         None => std::env::var_os("CRL_VENV").map(PathBuf::from).unwrap_or_else(|| project_root().join(".venv")),
     }
