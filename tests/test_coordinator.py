@@ -118,3 +118,21 @@ def test_a_study_runs_every_method_and_writes_a_table_row_for_each(tmp_path):
         row = next((l for l in report.splitlines() if l.startswith(f"| {m} |")), None)
         assert row is not None, report
         assert "±" in row, row  # numbers, not dashes
+
+
+def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):
+    out = {}
+    for name, extra in [("lora", []), ("full", ["--set", "policy.full_finetune=true", "--set", "grpo.lr=1e-4"])]:
+        run = tmp_path / name
+        p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", *extra)
+        assert h.wait(p, 300, tmp_path / f"{name}.coordinator.log") == 0, h.logs(run)
+        r = h.run_cli("coordinator", "analyze", str(run), timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        out[name] = json.loads((run / "analysis.json").read_text())
+        assert "## Analysis" in (run / "report.md").read_text()
+    lora, full = out["lora"]["geometry"], out["full"]["geometry"]
+    assert lora["layers"] > 0 and full["layers"] >= lora["layers"]
+    # A rank-4 LoRA update has effective rank at most 4 in every layer; full fine-tuning is not so bound.
+    assert all(v["effective_rank"] <= 4 + 1e-6 for v in lora["per_layer"].values())
+    for a in (out["lora"], out["full"]):
+        assert 0.0 <= a["fisher_energy"]["mean"] <= 1.0

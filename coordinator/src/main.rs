@@ -54,6 +54,12 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The paper's analysis of a finished run: Fisher energy, effective rank and nuclear norm
+    /// of ΔW (written to analysis.json and the run's report.md).
+    Analyze {
+        /// Run directory.
+        run: PathBuf,
+    },
     /// Validate a config (keys, suite, tasks) without running anything.
     Check {
         config: PathBuf,
@@ -81,6 +87,7 @@ async fn main() -> Result<()> {
         Cmd::Study { study, actors, listen, out } => {
             coordinator::study::run(&study, actors, listen, out).await?;
         }
+        Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,
         Cmd::Check { config, overrides } => {
             let (cfg, plan) = coordinator::run::check(&config, &overrides)?;
             println!(

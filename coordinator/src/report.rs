@@ -51,16 +51,28 @@ pub fn write(dir: &Path, cfg: &RunConfig, m: &SuccessMatrix) -> Result<()> {
 
 /// Runs `python -m crl.plots RUN_DIR...` (with `--out DIR` for an aggregate).
 pub fn plots(dirs: &[PathBuf], out: Option<&Path>) -> Result<()> {
+    let mut args: Vec<PathBuf> = dirs.to_vec();
+    if let Some(o) = out {
+        args.push("--out".into());
+        args.push(o.to_path_buf());
+    }
+    python_module("crl.plots", &args)
+}
+
+/// Runs `python -m MODULE ARGS...` in the project venv, its output passed through.
+pub fn python_module(module: &str, args: &[PathBuf]) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
     let venv = std::env::var_os("CRL_VENV").map(PathBuf::from).unwrap_or_else(|| root.join(".venv"));
-    let mut cmd = std::process::Command::new(venv.join("bin").join("python"));
-    cmd.args(["-m", "crl.plots"]).args(dirs).env("PYTHONPATH", root.join("python"));
-    if let Some(o) = out {
-        cmd.arg("--out").arg(o);
-    }
-    let out = cmd.output().context("running python -m crl.plots (is the venv built? `make setup`)")?;
-    if !out.status.success() {
-        bail!("plotting failed: {}", String::from_utf8_lossy(&out.stderr));
+    let status = std::process::Command::new(venv.join("bin").join("python"))
+        .args(["-m", module])
+        .args(args)
+        .env("PYTHONPATH", root.join("python"))
+        .stdout(std::process::Stdio::inherit())
+        .stderr(std::process::Stdio::inherit())
+        .status()
+        .with_context(|| format!("running python -m {module} (is the venv built? `make setup`)"))?;
+    if !status.success() {
+        bail!("python -m {module} failed ({status})");
     }
     Ok(())
 }
