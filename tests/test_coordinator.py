@@ -136,3 +136,15 @@ def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):
     assert all(v["effective_rank"] <= 4 + 1e-6 for v in lora["per_layer"].values())
     for a in (out["lora"], out["full"]):
         assert 0.0 <= a["fisher_energy"]["mean"] <= 1.0
+
+
+def test_bring_your_own_model_runs_through_the_real_learner_and_actors(tmp_path):
+    """policy.entry names a transformers model wrapped by PEFT: rollouts, GRPO updates and
+    adapter versions over Zenoh, as for crl's own VLA."""
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1",
+                      "--set", 'policy.entry="crl.policies.hf:make"', "--set", "policy.options={}")
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    s = h.learner_summary(run)
+    assert s["version"] >= 1 and s["episodes_accepted"] == 32
+    assert (run / "adapters" / "stage-2" / "adapter_model.safetensors").exists()

@@ -89,7 +89,9 @@ impl Trainer {
         Python::attach(|py| {
             let json = py.import("json").map_err(err)?;
             let cfg = json.call_method1("loads", (config_json,)).map_err(err)?;
-            py.import("crl.pretrain").and_then(|m| m.call_method1("ensure_base", (&cfg,))).map_err(err)?;
+            if builds_own_base(config_json) {
+                py.import("crl.pretrain").and_then(|m| m.call_method1("ensure_base", (&cfg,))).map_err(err)?;
+            }
             let obj = py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(err)?;
             Ok(Trainer { obj: obj.unbind() })
         })
@@ -161,8 +163,21 @@ impl Trainer {
     }
 }
 
+/// Whether the configured policy is crl's own VLA, whose base `learner pretrain` builds; a
+/// policy of your own (`policy.entry`) brings its own weights.
+fn builds_own_base(config_json: &str) -> bool {
+    serde_json::from_str::<serde_json::Value>(config_json)
+        .ok()
+        .and_then(|v| v["policy"]["entry"].as_str().map(|e| e.starts_with("crl.policies.vla:")))
+        .unwrap_or(true)
+}
+
 /// Builds the base checkpoint if missing (`learner pretrain`): `crl.pretrain.ensure_base`.
 pub fn pretrain(config_json: &str) -> Result<String> {
+    if !builds_own_base(config_json) {
+        tracing::info!("policy.entry is not crl's VLA: it brings its own base weights, nothing to pretrain");
+        return Ok(String::new());
+    }
     Python::attach(|py| {
         let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
         py.import("crl.pretrain").and_then(|m| m.getattr("ensure_base")?.call1((cfg,))?.extract()).map_err(err)
