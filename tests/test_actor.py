@@ -65,3 +65,12 @@ def test_the_actor_embeds_a_suites_own_venv():
                   "--task", "Lift", "--policy", "expert", "--episodes", "2", "--envs", "2", "--json", timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(r.stdout.strip().splitlines()[-1])["success_rate"] == 1.0
+
+
+def test_a_suite_loads_by_entry_point_from_the_config():
+    r = h.run_cli("actor", "rollout", "--suite", "crl.envs.fixture:suite", "--task", "reach-up", "--policy", "expert",
+                  "--episodes", "3", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["success_rate"] == 1.0
+    r = h.run_cli("actor", "rollout", "--suite", "crl.envs.nowhere:suite", "--task", "x", "--episodes", "1")
+    assert r.returncode != 0 and "does not load" in r.stderr

@@ -136,6 +136,15 @@ impl Obs {
     }
 }
 
+/// `crl.host.suites_json(extra)` parsed: every registered suite, plus suites named by entry
+/// point (`module:function`).
+pub fn suites_json_with(extra: &[String]) -> Result<serde_json::Value> {
+    let text: String = Python::attach(|py| {
+        py.import("crl.host").and_then(|m| m.getattr("suites_json")?.call1((extra.to_vec(),))?.extract()).map_err(err)
+    })?;
+    Ok(serde_json::from_str(&text)?)
+}
+
 /// `crl.host.suites_json()` parsed.
 pub fn suites_json() -> Result<serde_json::Value> {
     let text: String = Python::attach(|py| {

@@ -69,6 +69,9 @@ enum Cmd {
         /// With --json: include each task's instruction, initial states and horizon.
         #[arg(long)]
         full: bool,
+        /// Also describe this suite, named by entry point (module:function).
+        #[arg(long)]
+        include: Vec<String>,
     },
 }
 
@@ -94,10 +97,10 @@ async fn main() -> Result<()> {
             }
             Ok(())
         }
-        Some(Cmd::Suites { json, full }) => {
+        Some(Cmd::Suites { json, full, include }) => {
             let venv = runtime::python::resolve_venv(cli.python.as_deref());
             runtime::python::init(&venv)?;
-            let s = tokio::task::block_in_place(actor::host::suites_json)?;
+            let s = tokio::task::block_in_place(|| actor::host::suites_json_with(&include))?;
             if json && full {
                 println!("{s}");
             } else if json {

@@ -109,7 +109,7 @@ fn task_hash(task: &str) -> u64 {
 /// Resolves the config and the plan without starting anything (`coordinator check`).
 pub fn check(config: &Path, overrides: &[String]) -> Result<(RunConfig, Plan)> {
     let cfg = RunConfig::load(config, overrides)?;
-    let cat = suites::catalogue(&spawn::bin_dir().join("actor"), &cfg.actors.python)?;
+    let cat = suites::catalogue(&spawn::bin_dir().join("actor"), &cfg.actors.python, &cfg.suite.name)?;
     let plan = suites::plan(&cfg, &cat)?;
     Ok((cfg, plan))
 }
@@ -161,7 +161,7 @@ pub async fn start(o: StartOptions) -> Result<PathBuf> {
             (cfg, dir, RunState::default())
         }
     };
-    let cat = suites::catalogue(&spawn::bin_dir().join("actor"), &cfg.actors.python)?;
+    let cat = suites::catalogue(&spawn::bin_dir().join("actor"), &cfg.actors.python, &cfg.suite.name)?;
     let plan = suites::plan(&cfg, &cat)?;
     std::fs::create_dir_all(dir.join("plots"))?;
     std::fs::create_dir_all(dir.join("adapters"))?;

@@ -19,13 +19,16 @@ pub struct Plan {
     pub n_init: BTreeMap<String, u32>,
 }
 
-/// Asks `actor_bin` for the catalogue.
-pub fn catalogue(actor_bin: &Path, python: &str) -> Result<serde_json::Value> {
+/// Asks `actor_bin` for the catalogue (with `suite` too when it is an entry point).
+pub fn catalogue(actor_bin: &Path, python: &str, suite: &str) -> Result<serde_json::Value> {
     let mut cmd = std::process::Command::new(actor_bin);
     if !python.is_empty() {
         cmd.args(["--python", python]);
     }
     cmd.args(["suites", "--json", "--full"]);
+    if suite.contains(':') {
+        cmd.args(["--include", suite]);
+    }
     let out = cmd.output().with_context(|| format!("running {} suites", actor_bin.display()))?;
     if !out.status.success() {
         bail!("`actor suites` failed: {}", String::from_utf8_lossy(&out.stderr));

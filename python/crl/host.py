@@ -125,11 +125,11 @@ class ActorHost:
         self._envs.clear()
 
 
-def suites_json() -> str:
+def suites_json(extra: list[str] | None = None) -> str:
     """``{"SUITE": {"train": [...], "held_out": [...], "tasks": {name: {instruction, n_init_states, horizon}}}}`` of every
     suite that imports here (a suite whose simulator is not installed reports its error)."""
     out = {}
-    for name in envs.suite_names():
+    for name in envs.suite_names() + list(extra or []):
         try:
             s = envs.get_suite(name)
             out[name] = {"train": list(s.train), "held_out": list(s.held_out),

@@ -34,6 +34,20 @@ def suite_names() -> list[str]:
 
 
 def get_suite(name: str) -> Suite:
+    """A registered suite by name, or your own by entry point: ``suite.name =
+    "package.module:function"`` (a function returning a :class:`Suite`)."""
+    if ":" in name and name not in _REGISTRY:
+        module, func = name.split(":", 1)
+        try:
+            factory = getattr(importlib.import_module(module), func)
+        except (ImportError, AttributeError) as e:
+            raise KeyError(f"suite entry point {name!r} does not load: {e}") from e
+        if name not in _CACHE:
+            s = factory()
+            if not isinstance(s, Suite):
+                raise TypeError(f"suite entry point {name!r} returned {type(s).__name__}, not crl.envs.Suite")
+            _CACHE[name] = s
+        return _CACHE[name]
     if name not in _REGISTRY:
         raise KeyError(f"unknown suite {name!r}; registered suites: {', '.join(suite_names())}")
     if name not in _CACHE:
