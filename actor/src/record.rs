@@ -45,6 +45,26 @@ pub struct RecordedEpisode<'a> {
     pub rewards: &'a [f32],
 }
 
+impl<'a> RecordedEpisode<'a> {
+    /// The recording of an episode the actor ran.
+    pub fn of(ep: &'a crate::episodes::Episode, task: &'a str, instruction: &'a str, policy_version: u64) -> Self {
+        RecordedEpisode {
+            episode_id: ep.spec.episode_id,
+            task,
+            instruction,
+            init_state: ep.spec.init_state,
+            seed: ep.spec.seed,
+            policy_version,
+            success: ep.success,
+            error: ep.error.as_deref(),
+            obs: &ep.obs,
+            tokens: &ep.tokens,
+            logp: &ep.logp,
+            rewards: &ep.rewards,
+        }
+    }
+}
+
 /// An open MCAP file.
 pub struct Recorder {
     writer: mcap::Writer<BufWriter<File>>,

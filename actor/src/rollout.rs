@@ -90,20 +90,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         steps += ep.steps as u64;
         errors += ep.error.is_some() as u32;
         if let Some(r) = recorder.as_mut() {
-            r.episode(&RecordedEpisode {
-                episode_id: ep.spec.episode_id,
-                task: &o.task,
-                instruction: &instruction,
-                init_state: ep.spec.init_state,
-                seed: ep.spec.seed,
-                policy_version: 0,
-                success: ep.success,
-                error: ep.error.as_deref(),
-                obs: &ep.obs,
-                tokens: &ep.tokens,
-                logp: &ep.logp,
-                rewards: &ep.rewards,
-            })?;
+            r.episode(&RecordedEpisode::of(&ep, &o.task, &instruction, 0))?;
         }
         Ok(())
     })?;

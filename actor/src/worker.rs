@@ -291,20 +291,7 @@ fn publish_episode(
     recorder: &mut Option<Recorder>,
 ) -> Result<()> {
     if let Some(r) = recorder.as_mut() {
-        r.episode(&RecordedEpisode {
-            episode_id: ep.spec.episode_id,
-            task: &item.task,
-            instruction,
-            init_state: ep.spec.init_state,
-            seed: ep.spec.seed,
-            policy_version,
-            success: ep.success,
-            error: ep.error.as_deref(),
-            obs: &ep.obs,
-            tokens: &ep.tokens,
-            logp: &ep.logp,
-            rewards: &ep.rewards,
-        })?;
+        r.episode(&RecordedEpisode::of(&ep, &item.task, instruction, policy_version))?;
     }
     let (key, bytes) = match item.kind {
         WorkKind::Train => {

@@ -11,12 +11,25 @@ gripper command (> 0 closes). Reward is sparse: 1.0 on the step the task succeed
 """
 from __future__ import annotations
 
+import ctypes.util
+import os
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 import numpy as np
 
 ACTION_DIM = 7
+
+
+def default_gl() -> None:
+    """Chooses a headless GL backend before MuJoCo is imported: EGL when its library is
+    present, else OSMesa. Does nothing if ``MUJOCO_GL`` is already set or mujoco is loaded."""
+    if "MUJOCO_GL" in os.environ or "mujoco" in sys.modules:
+        return
+    gl = "egl" if ctypes.util.find_library("EGL") else "osmesa"
+    os.environ["MUJOCO_GL"] = gl
+    os.environ.setdefault("PYOPENGL_PLATFORM", gl)
 
 
 class Env(Protocol):

@@ -25,9 +25,6 @@ into the model (the Door's frame) follow the same seeded reset.
 """
 from __future__ import annotations
 
-import ctypes.util
-import os
-import sys
 import zlib
 
 import numpy as np
@@ -35,16 +32,9 @@ import numpy as np
 from .base import ACTION_DIM, Suite, TaskSpec
 
 
-def _default_gl() -> None:
-    """Headless GL before robosuite/mujoco import: EGL when present, else OSMesa."""
-    if "MUJOCO_GL" in os.environ or "mujoco" in sys.modules:
-        return
-    gl = "egl" if ctypes.util.find_library("EGL") else "osmesa"
-    os.environ["MUJOCO_GL"] = gl
-    os.environ.setdefault("PYOPENGL_PLATFORM", gl)
+from .base import default_gl  # noqa: E402
 
-
-_default_gl()
+default_gl()
 
 _NEED = ("the 'robosuite' suite needs robosuite 1.5 (with mujoco 3.3.7) in this interpreter; "
          "run `make setup-robosuite` and use .venv-robosuite/bin/python")

@@ -30,9 +30,6 @@ the episode. Perturbations (the paper's Table 2) are per-env options, see :func:
 from __future__ import annotations
 
 import atexit
-import ctypes.util
-import os
-import sys
 import weakref
 import zlib
 from dataclasses import dataclass
@@ -43,17 +40,9 @@ import numpy as np
 from .base import ACTION_DIM, Suite, TaskSpec
 
 
-def _default_gl() -> None:
-    """Chooses a headless GL backend before MuJoCo is imported: EGL when its library is
-    present, else OSMesa. Does nothing if ``MUJOCO_GL`` is already set or mujoco is loaded."""
-    if "MUJOCO_GL" in os.environ or "mujoco" in sys.modules:
-        return
-    gl = "egl" if ctypes.util.find_library("EGL") else "osmesa"
-    os.environ["MUJOCO_GL"] = gl
-    os.environ.setdefault("PYOPENGL_PLATFORM", gl)
+from .base import default_gl  # noqa: E402
 
-
-_default_gl()
+default_gl()
 import mujoco  # noqa: E402
 
 N_INIT = 50
