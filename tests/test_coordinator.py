@@ -122,9 +122,11 @@ def test_a_study_runs_every_method_and_writes_a_table_row_for_each(tmp_path):
 
 def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):
     out = {}
+    # Sampling at temperature 3 makes the groups' outcomes differ, so that updates change weights.
+    hot = ["--set", "grpo.temperature=3.0"]
     for name, extra in [("lora", []), ("full", ["--set", "policy.full_finetune=true", "--set", "grpo.lr=1e-4"])]:
         run = tmp_path / name
-        p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", *extra)
+        p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", *hot, *extra)
         assert h.wait(p, 300, tmp_path / f"{name}.coordinator.log") == 0, h.logs(run)
         r = h.run_cli("coordinator", "analyze", str(run), timeout=600)
         assert r.returncode == 0, r.stderr[-3000:]

@@ -145,6 +145,10 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     out = analyze(Path(a.run_dir))
     g = out["geometry"]
+    if not g["layers"]:
+        print(f"{out['mode']}: the final adapter equals the base (no update changed a weight: every group "
+              f"had equal rewards?); Fisher energy {out['fisher_energy']['mean']:.4f}")
+        return
     print(f"{out['mode']}: {g['layers']} layers, effective rank {g['effective_rank_mean']:.2f} ± {g['effective_rank_std']:.2f}, "
           f"nuclear norm {g['nuclear_norm_mean']:.4f}, Fisher energy {out['fisher_energy']['mean']:.4f}")
 
