@@ -21,7 +21,33 @@ import numpy as np
 from .policies.base import actions_to_tokens
 from .policies import vla
 
-DEFAULTS = {"demos_per_task": 10, "steps": 1000, "seed": 0}
+# The base's recipe. Any change here (or in the config fields of :func:`base_key`) changes the
+# checkpoint's file name (a short hash, see ``crl.policies.vla.base_path``): a stale base is
+# never reused.
+DEFAULTS = {"demos_per_task": 20, "steps": 1000, "seed": 0, "batch_size": 64, "lr": 2e-3,
+            "noise": 0.1, "target": 0.5, "eval_every": 500, "eval_states": 8}
+RECIPE_VERSION = 2
+
+
+def pretrain_tasks(config: dict, suite) -> tuple[list[str], list[str]]:
+    """(tasks to behaviour-clone, held-out tasks): every training task of the suite plus the
+    config's, minus the config's held-out tasks (so a quickstart with 3 training tasks still
+    gets a base that saw all of the suite's training skills/colours/targets)."""
+    held = list(config["suite"].get("held_out") or suite.held_out)
+    train = list(dict.fromkeys(list(suite.train) + list(config["suite"].get("train") or [])))
+    train = [t for t in train if t not in held and t != "flaky"]  # flaky: the fixture's fault task
+    return train, held
+
+
+def base_key(config: dict) -> dict:
+    """Everything the base checkpoint depends on (hashed into its default file name)."""
+    from .envs import get_suite
+
+    s = config["suite"]
+    train, _ = pretrain_tasks(config, get_suite(s["name"]))
+    return {"v": RECIPE_VERSION, "recipe": DEFAULTS, "suite": s["name"],
+            "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
+            "train": sorted(train)}
 
 
 def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: float, seed: int,
@@ -83,9 +109,7 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     from .envs import get_suite
 
     suite = get_suite(config["suite"]["name"])
-    train = list(config["suite"].get("train") or suite.train)
-    held = list(config["suite"].get("held_out") or suite.held_out)
-    train = [t for t in train if t != "flaky"]  # the fixture's fault-injection task
+    train, held = pretrain_tasks(config, suite)
     torch.manual_seed(seed)
     data = collect_demos(config, train, demos_per_task, noise, seed, progress)
     n, p_dim = len(data["tokens"]), data["proprio"].shape[1]
@@ -95,7 +119,9 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     net.proprio_std.copy_(torch.as_tensor(data["proprio"].std(0) + 1e-3))
     policy = vla.VLAPolicy({**config, "policy": {**config["policy"], "full_finetune": True}}, net=net)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / 50))
+    # linear warm-up, then cosine decay to 5 % (the last checkpoints are the least noisy)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / 50) * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / steps))))
     gen = np.random.default_rng(seed)
     tokens = torch.as_tensor(data["tokens"])
     envs_cache: dict = {}
@@ -121,7 +147,8 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
             mean = float(np.mean(list(sr.values())))
             history.append({"step": step, "loss": round(loss.item(), 4), "train_success": round(mean, 3)})
             progress(f"[pretrain] step {step}/{steps} loss {loss.item():.3f} greedy train success "
-                     f"{mean:.3f} ({time.time() - t0:.0f} s)")
+                     f"{mean:.3f} ({time.time() - t0:.0f} s) "
+                     + " ".join(f"{t}={v:.2f}" for t, v in sr.items()))
             if best is None or mean > best[0]:  # keep the best checkpoint seen (early stopping)
                 best = (mean, step, sr, {k: v.detach().clone() for k, v in net.state_dict().items()})
             if mean >= target:
@@ -154,6 +181,8 @@ def ensure_base(config: dict, progress=print) -> str:
     if not path.exists():
         progress(f"[pretrain] no base checkpoint at {path}: building it")
         pretrain(config, path, progress=progress, **DEFAULTS)
+    else:
+        progress(f"[pretrain] base checkpoint {path} exists")
     return str(path)
 
 
@@ -168,9 +197,9 @@ def main(argv=None) -> None:
     ap.add_argument("--demos", type=int, default=DEFAULTS["demos_per_task"], help="demos per training task")
     ap.add_argument("--steps", type=int, default=DEFAULTS["steps"])
     ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
-    ap.add_argument("--lr", type=float, default=2e-3)
-    ap.add_argument("--noise", type=float, default=0.1)
-    ap.add_argument("--target", type=float, default=0.3)
+    ap.add_argument("--lr", type=float, default=DEFAULTS["lr"])
+    ap.add_argument("--noise", type=float, default=DEFAULTS["noise"])
+    ap.add_argument("--target", type=float, default=DEFAULTS["target"])
     ap.add_argument("--image-size", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
@@ -181,7 +210,9 @@ def main(argv=None) -> None:
     elif a.suite == "fixture":
         cfg["suite"]["image_size"] = 16
     out = a.out or str(vla.default_base_path(a.suite))
-    pretrain(cfg, out, a.demos, a.steps, a.seed, lr=a.lr, noise=a.noise, target=a.target)
+    pretrain(cfg, out, a.demos, a.steps, a.seed, lr=a.lr, noise=a.noise, target=a.target,
+             batch_size=DEFAULTS["batch_size"], eval_every=DEFAULTS["eval_every"],
+             eval_states=DEFAULTS["eval_states"])
 
 
 if __name__ == "__main__":

@@ -1,16 +1,16 @@
 """Real learning: GRPO from the base checkpoint raises greedy success on one task's fixed
-initial states (the same 16 of its 50 states for training and evaluation), as FACTS.md's
+initial states (the same 8 of its 50 states for training and evaluation), as FACTS.md's
 probe found (0.23 → 0.5 in 90 s on a fixed set of states).
 
-Hyperparameters (see crl/rl_loop.py and the report): lr 1e-3 instead of the paper's 2e-5 —
-the paper's rate is for LoRA on a 7B model with 8192-step batches; for a ~2 M-parameter
-policy with LoRA rank 32 (B initialised to 0) and batches of ~2 k steps, 2e-5 moves the
-policy by far less than the clip range per update, and the few updates that fit in a test
-would not change greedy actions. G = 8 and the clip 0.20/0.28 are the paper's.
+Setup (the quickstart's base: 32² camera, width 96 / depth 2 VLA; see configs/quickstart.toml):
+lr 1e-3 instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with
+8192-step batches; for a ~1 M-parameter policy with LoRA rank 32 (B initialised to 0) and
+batches of ~1–2 k steps, 2e-5 moves the policy by far less than the clip range per update.
+Minibatches of 256 steps give several optimizer steps per update. G = 8 and the clip
+0.20/0.28 are the paper's.
 """
 import os
 
-import numpy as np
 import pytest
 import torch
 
@@ -20,8 +20,11 @@ from crl.envs import get_suite
 SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
 TASK = os.environ.get("CRL_LEARNING_TASK", "")
 LR = float(os.environ.get("CRL_LEARNING_LR", "1e-3"))
-ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "12"))
-STATES = list(range(16))
+ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "10"))
+TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.5"))
+STATES = list(range(int(os.environ.get("CRL_LEARNING_STATES", "8"))))
+QUICKSTART_TASKS = dict(train=["place-red-bowl", "push-blue-left", "place-yellow-plate"],
+                        held_out=["place-red-plate", "push-green-left"])
 
 
 def _suite():
@@ -31,8 +34,9 @@ def _suite():
         return get_suite("fixture"), "fixture"
 
 
-@pytest.mark.skipif(not os.environ.get("CRL_SLOW"), reason="slow (~8 min on 2 cores); set CRL_SLOW=1. "
-                    "Not yet passing: last run 0.625 -> 0.5625 in 7 iterations (480 s)")
+@pytest.mark.skipif(not os.environ.get("CRL_SLOW"), reason="slow (~5-7 min on 2 cores); set CRL_SLOW=1. "
+                    "Not yet passing: place-red-bowl greedy 0.625 -> 0.375 at T = 1 (9 iterations); "
+                    "0.625 -> 0.625 at T = 0.5 (5 iterations, sampled success 0.31 -> 0.55)")
 def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
     from crl.pretrain import ensure_base
     from crl.rl_loop import train_task
@@ -40,12 +44,16 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
     torch.set_num_threads(2)
     suite, name = _suite()
     task = TASK or {"tabletop": "place-red-bowl", "fixture": "reach-left"}[name]
-    cfg = default_config(run__seed=0, suite__name=name, suite__image_size=64 if name == "tabletop" else 16,
+    extra = {}
+    if name == "tabletop":
+        extra = dict(suite__train=QUICKSTART_TASKS["train"], suite__held_out=QUICKSTART_TASKS["held_out"],
+                     policy__options={"width": 96, "depth": 2, "heads": 4})
+    cfg = default_config(run__seed=0, suite__name=name, suite__image_size=32 if name == "tabletop" else 16,
                          grpo__lr=LR, grpo__group_size=8, grpo__groups_per_update=8, grpo__epochs=2,
-                         grpo__minibatch=0)
+                         grpo__minibatch=256, grpo__temperature=TEMPERATURE, **extra)
     ensure_base(cfg)
     torch.manual_seed(0)
-    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=480, run_dir=str(tmp_path))
+    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=300, run_dir=str(tmp_path))
     print(f"{name}/{task}: greedy success {hist['before']:.3f} -> {hist['after']:.3f} "
           f"in {hist['wall_s']:.0f} s")
     assert hist["after"] - hist["before"] >= 0.15 - 1e-9, hist

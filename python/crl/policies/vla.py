@@ -182,11 +182,22 @@ def default_base_path(suite: str, options: dict | None = None) -> Path:
 
 
 def base_path(config: dict) -> Path:
+    """``policy.base``, else ``.cache/base/{suite}-vla[-opts]-{hash}.pt`` where the hash covers
+    the pretraining recipe and the config fields the base depends on (image size, horizon,
+    task lists; see ``crl.pretrain.base_key``), so a changed recipe never reuses a stale base."""
     base = config["policy"].get("base") or ""
     if base:
         p = Path(base)
         return p if p.is_absolute() else REPO_ROOT / p
-    return default_base_path(config["suite"]["name"], config["policy"].get("options"))
+    import hashlib
+
+    from ..pretrain import base_key
+
+    opts = {**DEFAULT_OPTIONS, **check_options(config["policy"].get("options"))}
+    key = json.dumps({**base_key(config), "options": opts}, sort_keys=True)
+    tag = hashlib.sha256(key.encode()).hexdigest()[:8]
+    p = default_base_path(config["suite"]["name"], config["policy"].get("options"))
+    return p.with_name(f"{p.stem}-{tag}{p.suffix}")
 
 
 def check_options(options: dict | None) -> dict:
