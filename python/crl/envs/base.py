@@ -22,6 +22,11 @@ import numpy as np
 ACTION_DIM = 7
 
 
+class NoExpertError(RuntimeError):
+    """A task without a scripted expert (LIBERO, ManiSkill, most robosuite tasks): the
+    message says where demonstrations come from instead."""
+
+
 def default_gl() -> None:
     """Chooses a headless GL backend before MuJoCo is imported: EGL when its library is
     present, else OSMesa. Does nothing if ``MUJOCO_GL`` is already set or mujoco is loaded."""

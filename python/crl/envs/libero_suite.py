@@ -32,7 +32,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .base import ACTION_DIM, Suite, TaskSpec
+from .base import ACTION_DIM, NoExpertError, Suite, TaskSpec
 
 N_INIT = 50
 CONTROL_HZ = 20
@@ -197,7 +197,7 @@ class LiberoEnv:
         return self._obs(o), float(success), done, {"success": success}
 
     def expert_action(self) -> np.ndarray:
-        raise NotImplementedError(
+        raise NoExpertError(
             "LIBERO has no scripted expert: use its human demonstrations (LIBERO datasets) "
             "or a pretrained policy")
 

@@ -29,7 +29,7 @@ import zlib
 
 import numpy as np
 
-from .base import ACTION_DIM, Suite, TaskSpec
+from .base import ACTION_DIM, NoExpertError, Suite, TaskSpec
 
 
 def _vulkan() -> None:
@@ -143,7 +143,7 @@ class ManiSkillEnv:
         return self._obs(o), float(success), done, {"success": success}
 
     def expert_action(self) -> np.ndarray:
-        raise NotImplementedError(
+        raise NoExpertError(
             "no scripted expert for ManiSkill tasks here (ManiSkill's motion-planning "
             "solutions need mplib); use its demonstrations or a pretrained policy")
 

@@ -29,7 +29,7 @@ import zlib
 
 import numpy as np
 
-from .base import ACTION_DIM, Suite, TaskSpec
+from .base import ACTION_DIM, NoExpertError, Suite, TaskSpec
 
 
 from .base import default_gl  # noqa: E402
@@ -255,9 +255,9 @@ class RobosuiteEnv:
         PickPlace*: above the object, descend, close, lift, over the goal, lower, open (a
         phase machine, so it depends on the episode so far, not only the state). No
         orientation control. Lift and Stack only (3/3 initial states each succeeded, in
-        27-53 steps); other tasks raise NotImplementedError."""
+        27-53 steps); other tasks raise NoExpertError."""
         if self.task not in _EXPERT:
-            raise NotImplementedError(f"no scripted expert for robosuite task {self.task!r}")
+            raise NoExpertError(f"no scripted expert for robosuite task {self.task!r}")
         key, target = _EXPERT[self.task]
         eef = np.asarray(self._obs_raw["robot0_eef_pos"])
         obj = self._body_pos(self._object_body(key))
