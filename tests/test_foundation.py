@@ -17,6 +17,20 @@ EPISODES_PER_STAGE = 16
 STAGES = 2
 
 
+def slow_run_with_an_extra_actor(tmp_path, actor_id):
+    """A run whose steps are slow (so an actor is caught mid-lease), one local actor, and one
+    more started by the test; returns once training has begun."""
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    log = tmp_path / f"{actor_id}.log"
+    extra = h.actor(port, actor_id, log, "--envs", "4")
+    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
+               180, "training to start")
+    return run, p, extra, log
+
+
 def test_two_actors_deliver_every_episode_exactly_once(tmp_path):
     run = tmp_path / "run"
     port = h.free_port()
@@ -37,16 +51,8 @@ def test_two_actors_deliver_every_episode_exactly_once(tmp_path):
 def test_a_killed_actor_loses_nothing(tmp_path):
     """SIGKILL an actor while it holds a lease: the lease goes back to the queue, the other
     actor reruns it, the learner drops the duplicates and still gets every episode once."""
-    run = tmp_path / "run"
-    port = h.free_port()
-    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
-    victim_log = tmp_path / "victim.log"
-    victim = h.actor(port, "victim", victim_log, "--envs", "4")
-    # Kill it once it is in the middle of training work.
+    run, p, victim, _ = slow_run_with_an_extra_actor(tmp_path, "victim")
     coord_log = run.parent / "run.coordinator.log"
-    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
-               180, "training to start")
     time.sleep(0.3)
     victim.send_signal(signal.SIGKILL)
     victim.wait()
@@ -127,14 +133,7 @@ def test_an_unknown_task_or_suite_fails_before_anything_starts(tmp_path, overrid
 
 
 def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path):
-    run = tmp_path / "run"
-    port = h.free_port()
-    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
-    log = tmp_path / "polite.log"
-    polite = h.actor(port, "polite", log, "--envs", "4")
-    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
-               180, "training to start")
+    run, p, polite, log = slow_run_with_an_extra_actor(tmp_path, "polite")
     polite.send_signal(signal.SIGTERM)
     assert h.wait(polite, 30) == 0, log.read_text()
     text = log.read_text()
