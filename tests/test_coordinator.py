@@ -107,14 +107,15 @@ def test_report_aggregates_seeds_into_a_table(tmp_path):
     assert (tmp_path / "agg" / "plots" / "success_matrix.png").exists()
 
 
-def test_a_study_runs_every_method_and_writes_a_table_row_for_each(tmp_path):
+def test_a_study_runs_every_method_and_ablation_and_writes_a_table_row_for_each(tmp_path):
     study = h.CONFIGS / "study-fixture.toml"
     log = tmp_path / "study.log"
     p = h.start(["coordinator", "study", str(study), "--listen", f"tcp/127.0.0.1:{h.free_port()}",
                  "--out", str(tmp_path / "study")], log)
     assert h.wait(p, 1500, log) == 0, log.read_text()[-4000:]
     report = (tmp_path / "study" / "report.md").read_text()
-    for m in ["seqft", "multitask", "ewc", "er", "der", "dwe", "slca", "retain"]:
+    for m in ["seqft", "multitask", "ewc", "er", "der", "dwe", "slca", "retain", "sft",
+              "full-finetune", "small-policy"]:
         row = next((l for l in report.splitlines() if l.startswith(f"| {m} |")), None)
         assert row is not None, report
         assert "±" in row, row  # numbers, not dashes

@@ -94,7 +94,7 @@ pub fn aggregate(dirs: &[PathBuf]) -> Result<Vec<MethodRow>> {
     for d in dirs {
         let m: SuccessMatrix = serde_json::from_str(&std::fs::read_to_string(d.join("success_matrix.json")).with_context(|| format!("{}/success_matrix.json", d.display()))?)?;
         let cfg = RunConfig::load(&d.join("config.toml"), &[])?;
-        by.entry(format!("{:?}", cfg.run.method).to_lowercase()).or_default().push(m.metrics);
+        by.entry(cfg.run.label()).or_default().push(m.metrics);
     }
     Ok(by
         .into_iter()

@@ -237,7 +237,8 @@ impl Worker {
         let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>()
             / groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1) as f32;
         let start = std::time::Instant::now();
-        let stats = if batch.is_empty() {
+        // The `sft` ablation learns from demonstrations, not from these rewards: every round updates.
+        let stats = if batch.is_empty() && self.cfg.run.method != proto::config::Method::Sft {
             serde_json::json!({"skipped": true, "reason": "every group had equal rewards (no gradient)"})
         } else {
             self.trainer.update(&batch)?

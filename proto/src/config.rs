@@ -40,11 +40,25 @@ pub struct RunSection {
     pub seed: u64,
     /// The continual-learning method.
     pub method: Method,
+    /// The ablation or variation this run belongs to (a study's `[study.variants]` name);
+    /// `coordinator report` groups runs by it, else by method. Empty for plain runs.
+    pub variant: String,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        RunSection { name: "crl".into(), seed: 0, method: Method::Seqft }
+        RunSection { name: "crl".into(), seed: 0, method: Method::Seqft, variant: String::new() }
+    }
+}
+
+impl RunSection {
+    /// The row a run belongs to in a study table: its variant, else its method.
+    pub fn label(&self) -> String {
+        if self.variant.is_empty() {
+            self.method.as_str().to_string()
+        } else {
+            self.variant.clone()
+        }
     }
 }
 
@@ -68,6 +82,8 @@ pub enum Method {
     Slca,
     /// RETAIN: discounted merging of each task's delta into the base.
     Retain,
+    /// Ablation: supervised fine-tuning on demonstrations instead of RL.
+    Sft,
 }
 
 /// `[suite]`
@@ -281,6 +297,28 @@ pub struct MethodsSection {
     pub slca: SlcaConfig,
     /// RETAIN.
     pub retain: RetainConfig,
+    /// The `sft` ablation.
+    pub sft: SftConfig,
+}
+
+/// `[methods.sft]`: the paper's ablation setup table (432 demos, 600 steps, batch 256 for
+/// five libero-spatial tasks).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SftConfig {
+    /// Expert demonstrations per task (432 / 5 tasks).
+    pub demos_per_task: u32,
+    /// Behaviour-cloning steps per task, spread over the stage's rounds.
+    pub steps: u32,
+    /// Demonstration steps per behaviour-cloning step.
+    pub batch: u32,
+    /// Std of the noise added to the executed expert actions (as in pretraining).
+    pub noise: f64,
+}
+impl Default for SftConfig {
+    fn default() -> Self {
+        SftConfig { demos_per_task: 86, steps: 600, batch: 256, noise: 0.1 }
+    }
 }
 
 /// `[methods.ewc]`
@@ -367,6 +405,11 @@ pub struct StudySection {
     /// `section.key=value` overrides applied to every run.
     #[serde(default)]
     pub set: Vec<String>,
+    /// Named variations, one table row each (the paper's ablations and study variations):
+    /// `name = ["section.key=value", ...]` applied on top of `set` (they may set
+    /// `run.method`). Each runs with every seed, after the `methods` rows.
+    #[serde(default)]
+    pub variants: std::collections::BTreeMap<String, Vec<String>>,
 }
 
 fn default_seeds() -> Vec<u64> {
@@ -380,8 +423,17 @@ impl StudyConfig {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: origin.clone(), source })?;
         let s: StudyConfig = toml::from_str(&text).map_err(|e| ConfigError::Invalid { path: origin.clone(), message: e.to_string() })?;
         crate::keys::validate_chunk("study.name", &s.study.name).map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
-        if s.study.methods.is_empty() || s.study.seeds.is_empty() {
-            return Err(ConfigError::Value { path: origin, message: "study.methods and study.seeds must not be empty".into() });
+        if (s.study.methods.is_empty() && s.study.variants.is_empty()) || s.study.seeds.is_empty() {
+            return Err(ConfigError::Value { path: origin, message: "a study needs study.seeds and study.methods or study.variants".into() });
+        }
+        for name in s.study.variants.keys() {
+            crate::keys::validate_chunk("study.variants", name).map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
+            if s.study.methods.iter().any(|m| m.as_str() == name) {
+                return Err(ConfigError::Value {
+                    path: origin,
+                    message: format!("study.variants.{name} has the name of a method in study.methods; rename the variant"),
+                });
+            }
         }
         Ok(s)
     }
@@ -399,6 +451,7 @@ impl Method {
             Method::Dwe => "dwe",
             Method::Slca => "slca",
             Method::Retain => "retain",
+            Method::Sft => "sft",
         }
     }
 }
@@ -591,5 +644,21 @@ mod tests {
         assert!(err.contains("group_size") && err.contains("8"), "{err}");
         let err = RunConfig::parse("[run]\nname = \"a/b\"\n", "x", &[]).unwrap_err().to_string();
         assert!(err.contains("run.name"), "{err}");
+    }
+
+    #[test]
+    fn study_variants_are_rows_and_may_not_shadow_a_method() {
+        let dir = std::env::temp_dir().join(format!("crl-study-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("s.toml");
+        std::fs::write(&f, "[study]\nname = \"a\"\nconfig = \"q.toml\"\nmethods = [\"seqft\"]\n[study.variants]\nsmall = ['policy.options.trunk=\"mlp\"']\n").unwrap();
+        let s = StudyConfig::load(&f).unwrap().study;
+        assert_eq!(s.variants["small"], vec!["policy.options.trunk=\"mlp\"".to_string()]);
+        std::fs::write(&f, "[study]\nname = \"a\"\nconfig = \"q.toml\"\nmethods = [\"sft\"]\n[study.variants]\nsft = []\n").unwrap();
+        let err = StudyConfig::load(&f).unwrap_err().to_string();
+        assert!(err.contains("study.variants.sft") && err.contains("rename"), "{err}");
+        let c = RunConfig::parse("[run]\nmethod = \"sft\"\nvariant = \"x\"\n", "x", &[]).unwrap();
+        assert_eq!((c.run.method, c.run.label().as_str(), c.methods.sft.steps), (Method::Sft, "x", 600));
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

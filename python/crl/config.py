@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 
 _DEFAULTS: dict = {
-    "run": {"name": "crl", "seed": 0, "method": "seqft"},
+    "run": {"name": "crl", "seed": 0, "method": "seqft", "variant": ""},
     "suite": {"name": "tabletop", "train": [], "held_out": [], "order_seed": None,
               "image_size": 64, "horizon": 0, "perturbations": {}},
     "policy": {"entry": "crl.policies.vla:make", "base": "", "lora_rank": 32, "lora_alpha": 32,
@@ -27,7 +27,8 @@ _DEFAULTS: dict = {
                 "er": {"weight": 0.03, "trajectories": 10, "batch": 8192},
                 "der": {"weight": 0.03, "trajectories": 10, "batch": 8192},
                 "slca": {"slow_lr": 4e-6, "fast_lr": 4e-5},
-                "retain": {"merge": 0.5}},
+                "retain": {"merge": 0.5},
+                "sft": {"demos_per_task": 86, "steps": 600, "batch": 256, "noise": 0.1}},
 }
 
 

@@ -117,6 +117,8 @@ class Trainer:
         n = self._check_batch(batch)
         stats = {"loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "grad_norm": 0.0, "steps": int(n),
                  "skipped": False, "reason": "", "version": self.version}
+        if not getattr(self.method, "rl", True):
+            return self._supervised_update(stats)
         if n == 0:
             stats.update(skipped=True, reason="empty batch")
             return stats
@@ -188,6 +190,31 @@ class Trainer:
         stats["version"] = self.version
         return stats
 
+    def _supervised_update(self, stats: dict) -> dict:
+        """The ``sft`` ablation's round: ``method.steps_per_update`` behaviour-cloning steps on
+        the method's demonstrations in place of the GRPO loss (the rollouts are not used)."""
+        snapshot = self._snapshot()
+        total, gn_total, steps = 0.0, 0.0, int(self.method.steps_per_update)
+        self.policy.model.train()
+        try:
+            for step in range(steps):
+                loss, _ = self.method.supervised_loss(self)
+                if not torch.isfinite(loss):
+                    return self._skip(f"non-finite SFT loss ({loss.item()}) at step {step}", snapshot, stats)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                gn = torch.nn.utils.clip_grad_norm_(self.params(), float(self.g.get("grad_clip", 0.0)) or math.inf)
+                self.optimizer.step()
+                total += loss.item()
+                gn_total += gn.item()
+        finally:
+            self.policy.model.eval()
+            self.optimizer.zero_grad(set_to_none=True)
+        self.version += 1
+        stats.update(loss=total / steps, sft_nll=total / steps, grad_norm=gn_total / steps,
+                     sft_steps=steps, version=self.version)
+        return stats
+
     def _snapshot(self):
         return ([p.detach().clone() for p in self.params()], copy.deepcopy(self.optimizer.state_dict()))
 
@@ -220,6 +247,8 @@ class Trainer:
             if hasattr(self.method, "apply_merged"):
                 self.method.apply_merged(self)  # RETAIN: the base carries the merged deltas
         self.policy.load_adapter_state(data, cfg)
+        if hasattr(self.method, "restore"):
+            self.method.restore(self)   # DWE: every task's adapter, the active one selected
         self.optimizer = self.make_optimizer()
         self.optimizer.load_state_dict(torch.load(d / "optimizer.pt", weights_only=True))
         self.version = int(state["version"])

@@ -149,3 +149,48 @@ def test_replay_loss_has_its_weight_and_draws_only_from_earlier_tasks(tmp_path, 
     assert float(loss) == pytest.approx(0.03 * raw, rel=1e-5)
     s = t.update(batch("reach-right"))
     assert not s["skipped"]
+
+
+def test_sft_learns_the_current_tasks_demonstrations_instead_of_the_rl_loss(tmp_path):
+    """The `sft` ablation: each round is behaviour cloning on demonstrations of the stage's
+    task (their log-likelihood rises); the rollout batch's advantages are not used (a batch
+    whose advantages are all zero still updates), and a round runs ceil(steps / rounds) steps."""
+    methods = {**default_config()["methods"], "sft": {"demos_per_task": 4, "steps": 12, "batch": 32, "noise": 0.1}}
+    cfg = config("sft", methods=methods, stage={"episodes_per_task": 16})   # 16 / (4·1) = 4 rounds
+    t = Trainer(cfg, str(tmp_path))
+    t.begin_stage(1, ["reach-left"])
+    sft = t.method
+    assert sft.steps_per_update == 3                                       # ceil(12 / 4)
+    assert set(sft.data["task"]) == {"reach-left"} and len(sft.data["tokens"]) > 0
+
+    def demo_nll():
+        d = sft.data
+        obs = {"rgb": d["rgb"], "proprio": d["proprio"], "instruction": list(d["instruction"])}
+        with torch.no_grad():
+            return float(-t.policy.log_probs(obs, torch.as_tensor(d["tokens"])).mean())
+
+    before = demo_nll()
+    b = batch()
+    b["advantages"][:] = 0.0                                               # no RL signal at all
+    for _ in range(4):
+        s = t.update(b)
+        assert not s["skipped"] and s["sft_steps"] == 3, s
+    assert demo_nll() < before - 0.1, (before, demo_nll())
+    assert t.version == 4
+
+
+def test_dwe_checkpoint_keeps_every_tasks_adapter(tmp_path):
+    """A resumed DWE learner still has task 1's adapter, byte for byte, and task 2 active."""
+    from peft import get_peft_model_state_dict
+
+    t = Trainer(config("dwe"), str(tmp_path))
+    stage(t, 1, "reach-left", out=tmp_path)
+    stage(t, 2, "reach-right", out=tmp_path)
+    t.save_checkpoint(str(tmp_path / "ckpt"))
+    r = Trainer(config("dwe"), str(tmp_path / "r"))
+    assert r.load_checkpoint(str(tmp_path / "ckpt"))
+    for task in ["reach-left", "reach-right"]:
+        a = get_peft_model_state_dict(t.policy.model, adapter_name=task)
+        b = get_peft_model_state_dict(r.policy.model, adapter_name=task)
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), task
+    assert r.adapter_meta()[0] == "reach-right" and r.adapter_state() == t.adapter_state()

@@ -43,11 +43,15 @@ def make(config: dict) -> Method:
         from .retain import RETAIN
 
         return RETAIN(config)
+    if name == "sft":
+        from .sft import SFT
+
+        return SFT(config)
     if name == "dwe":
         from .dwe import DWE
 
         return DWE(config)
-    raise ValueError(f"unknown method {name!r}: seqft, multitask, ewc, er, der, dwe, slca, retain")
+    raise ValueError(f"unknown method {name!r}: seqft, multitask, ewc, er, der, dwe, slca, retain, sft")
 
 
 __all__ = ["Method", "make"]

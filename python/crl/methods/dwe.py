@@ -17,14 +17,45 @@ class DWE(Method):
     def __init__(self, config: dict):
         super().__init__(config)
         self.active = "default"
+        self.model = None          # the PEFT model whose per-task adapters this method manages
+        self._restored: dict = {}  # per-task adapters read from a checkpoint, until restore()
 
     def begin_stage(self, trainer, stage: int, tasks: list[str]) -> None:
-        model = trainer.policy.model
+        model = self.model = trainer.policy.model
         task = tasks[0]
         if task not in model.peft_config:
             model.add_adapter(task, trainer.policy.peft_config)
         model.set_adapter(task)
         self.active = task
+
+    def state_dict(self) -> dict:
+        """Every task's adapter (a checkpoint must keep the earlier tasks' adapters too: they
+        are what task i is evaluated with after the run resumes)."""
+        from peft import get_peft_model_state_dict
+
+        if self.model is None:
+            return {"active": self.active, "adapters": dict(self._restored)}
+        adapters = {name: {k: v.detach().cpu().clone() for k, v in
+                           get_peft_model_state_dict(self.model, adapter_name=name).items()}
+                    for name in self.model.peft_config if name != "default"}
+        return {"active": self.active, "adapters": adapters}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.active = state.get("active", "default")
+        self._restored = dict(state.get("adapters", {}))
+
+    def restore(self, trainer) -> None:
+        """After a checkpoint load: re-create each task's adapter with its saved weights."""
+        from peft import set_peft_model_state_dict
+
+        model = self.model = trainer.policy.model
+        for name, sd in self._restored.items():
+            if name not in model.peft_config:
+                model.add_adapter(name, trainer.policy.peft_config)
+            set_peft_model_state_dict(model, sd, adapter_name=name)
+        if self.active in model.peft_config:
+            model.set_adapter(self.active)
+        self._restored = {}
 
     def adapter_state(self, trainer) -> tuple[bytes, str]:
         """The active task's adapter, keyed as the actors' single adapter expects."""
