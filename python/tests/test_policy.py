@@ -201,3 +201,26 @@ def test_full_finetune_trains_everything(base_ckpt, tmp_path):
     other.load_adapter_state(data, cfg)
     obs = obs_batch()
     assert torch.equal(other.logits(obs), tr.policy.logits(obs))
+
+
+def test_mlp_trunk_is_the_small_policy_ablation(tmp_path):
+    """`policy.options.trunk = "mlp"`: the paper's small CNN policy with an MLP head (no
+    attention), with the same protocol: LoRA on fc1/fc2/head, behaviour log-probs recomputed."""
+    from crl.config import default_config
+    from crl.policies.vla import VLANet, VLAPolicy, base_path
+
+    cfg = default_config(suite__name="fixture", suite__image_size=16,
+                         policy__options={"width": 32, "trunk": "mlp"}, grpo__temperature=0.7)
+    net = VLANet(16, 4, width=32, trunk="mlp")
+    assert not any(isinstance(m, torch.nn.MultiheadAttention) or "blocks" in n for n, m in net.named_modules())
+    pol = VLAPolicy(cfg, net=net)
+    assert pol.peft_config.target_modules == {"fc1", "fc2", "head"}
+    rng = np.random.default_rng(0)
+    obs = {"rgb": rng.integers(0, 255, (5, 16, 16, 3), dtype=np.uint8),
+           "proprio": rng.normal(size=(5, 4)).astype(np.float32), "instruction": ["move the dot to the left"] * 5}
+    tokens, logp, actions = pol.act(obs, greedy=False, seed=3)
+    assert tokens.shape == (5, 7) and actions.shape == (5, 7)
+    assert float((pol.log_probs(obs, torch.as_tensor(tokens)) - torch.as_tensor(logp)).abs().max()) < 1e-5
+    assert "-mlp-" in base_path(cfg).name          # its own cached base, never the transformer's
+    with pytest.raises(ValueError, match="trunk"):
+        VLANet(16, 4, trunk="lstm")

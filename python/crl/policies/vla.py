@@ -15,6 +15,11 @@ that the ratio π/π_old is exactly 1 for identical weights whatever ``grpo.temp
 Greedy takes the argmax (temperature does not change it) and reports the log-prob of that
 token under the same distribution.
 
+``policy.options.trunk = "mlp"`` is the paper's small-policy ablation ("a small CNN policy
+with an MLP head", appendix "Ablation setup"): the same CNN, keypoints, proprio and
+instruction features, concatenated (words averaged) into a two-layer MLP (fc1, fc2) and the
+same head: no attention, no token sequence. ``depth`` and ``heads`` are unused there.
+
 LoRA: ``peft.get_peft_model`` with ``policy.lora_rank`` / ``lora_alpha`` on
 ``policy.lora_targets`` (default: the trunk's linear layers and the head). With
 ``policy.full_finetune`` every weight trains and the "adapter" is the whole state dict.
@@ -39,7 +44,8 @@ import torch.nn.functional as F
 from .base import ACTION_DIM, N_BINS, tokens_to_actions
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
-DEFAULT_OPTIONS = {"width": 160, "depth": 4, "heads": 4}
+DEFAULT_OPTIONS = {"width": 160, "depth": 4, "heads": 4, "trunk": "transformer"}
+TRUNKS = ("transformer", "mlp")
 DEFAULT_TARGETS = ["qkv", "proj", "fc1", "fc2", "head"]
 MAX_WORDS = 12
 BUCKETS = 4096
@@ -95,12 +101,15 @@ class VLANet(nn.Module):
     """The base network: observation → logits [B, 7, n_bins]."""
 
     def __init__(self, image_size: int, proprio_dim: int, width: int = 160, depth: int = 4,
-                 heads: int = 4, n_bins: int = N_BINS, buckets: int = BUCKETS):
+                 heads: int = 4, n_bins: int = N_BINS, buckets: int = BUCKETS, trunk: str = "transformer"):
         super().__init__()
-        if width % heads:
+        if trunk not in TRUNKS:
+            raise ValueError(f"policy.options.trunk = {trunk!r}: expected one of {', '.join(TRUNKS)}")
+        if trunk == "transformer" and width % heads:
             raise ValueError(f"policy.options: width {width} is not divisible by heads {heads}")
         self.arch = dict(image_size=image_size, proprio_dim=proprio_dim, width=width, depth=depth,
-                         heads=heads, n_bins=n_bins, buckets=buckets)
+                         heads=heads, n_bins=n_bins, buckets=buckets, trunk=trunk)
+        self.trunk = trunk
         self.n_bins = n_bins
         c = 64
         self.cnn = nn.Sequential(
@@ -115,10 +124,14 @@ class VLANet(nn.Module):
         self.proprio_in = nn.Linear(proprio_dim, width)
         self.register_buffer("proprio_mean", torch.zeros(proprio_dim))
         self.register_buffer("proprio_std", torch.ones(proprio_dim))
-        n_tok = 1 + 16 + 1 + 1 + MAX_WORDS
-        self.act_token = nn.Parameter(torch.zeros(1, 1, width))
-        self.pos = nn.Parameter(torch.randn(1, n_tok, width) * 0.02)
-        self.blocks = nn.ModuleList([Block(width, heads) for _ in range(depth)])
+        if trunk == "mlp":   # the small-policy ablation: concatenated features → MLP → head
+            self.fc1 = nn.Linear(19 * width, 4 * width)   # 16 grid + keypoint + proprio + words
+            self.fc2 = nn.Linear(4 * width, width)
+        else:
+            n_tok = 1 + 16 + 1 + 1 + MAX_WORDS
+            self.act_token = nn.Parameter(torch.zeros(1, 1, width))
+            self.pos = nn.Parameter(torch.randn(1, n_tok, width) * 0.02)
+            self.blocks = nn.ModuleList([Block(width, heads) for _ in range(depth)])
         self.ln_f = nn.LayerNorm(width)
         self.head = nn.Linear(width, ACTION_DIM * n_bins)
         nn.init.normal_(self.words.weight, std=0.1)
@@ -138,6 +151,12 @@ class VLANet(nn.Module):
         kp = torch.cat([(att.sum(3) * ys).sum(2), (att.sum(2) * xs).sum(2)], dim=1)  # [B, 2C]
         p = (proprio.float() - self.proprio_mean) / self.proprio_std
         words = self.words(word_ids, word_offsets).view(b, MAX_WORDS, -1)
+        if self.trunk == "mlp":
+            k = word_keep.float()[..., None]
+            instr = (words * k).sum(1) / k.sum(1).clamp(min=1.0)            # mean of the words
+            h = torch.cat([self.grid_in(grid).flatten(1), self.kp_in(kp), self.proprio_in(p), instr], 1)
+            h = self.fc2(F.gelu(self.fc1(h)))                                # [B, width]
+            return self.head(self.ln_f(h)).view(b, ACTION_DIM, self.n_bins)
         tokens = torch.cat([self.act_token.expand(b, -1, -1), self.grid_in(grid),
                             self.kp_in(kp)[:, None], self.proprio_in(p)[:, None], words], dim=1)
         tokens = tokens + self.pos
@@ -178,6 +197,8 @@ def default_base_path(suite: str, options: dict | None = None) -> Path:
     """``.cache/base/{suite}-vla.pt`` under the repo root (non-default options get a suffix)."""
     opts = {**DEFAULT_OPTIONS, **(options or {})}
     suffix = "" if opts == DEFAULT_OPTIONS else f"-w{opts['width']}d{opts['depth']}h{opts['heads']}"
+    if opts["trunk"] != "transformer":
+        suffix += f"-{opts['trunk']}"
     return REPO_ROOT / ".cache" / "base" / f"{suite}-vla{suffix}.pt"
 
 
@@ -194,6 +215,8 @@ def base_path(config: dict) -> Path:
     from ..pretrain import base_key
 
     opts = {**DEFAULT_OPTIONS, **check_options(config["policy"].get("options"))}
+    if opts["trunk"] == "transformer":
+        del opts["trunk"]   # the default trunk keeps the hash bases had before the option existed
     key = json.dumps({**base_key(config), "options": opts}, sort_keys=True)
     tag = hashlib.sha256(key.encode()).hexdigest()[:8]
     p = default_base_path(config["suite"]["name"], config["policy"].get("options"))
@@ -207,6 +230,10 @@ def check_options(options: dict | None) -> dict:
         raise ValueError(f"policy.options: unknown key(s) {', '.join(unknown)} for crl.policies.vla "
                          f"(known: {', '.join(DEFAULT_OPTIONS)})")
     for k, v in options.items():
+        if k == "trunk":
+            if v not in TRUNKS:
+                raise ValueError(f"policy.options.trunk = {v!r}: expected one of {', '.join(TRUNKS)}")
+            continue
         if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
             raise ValueError(f"policy.options.{k} = {v!r}: expected a positive integer")
     return options
@@ -228,7 +255,7 @@ def load_base_net(path, options: dict | None = None) -> VLANet:
             f"base VLA checkpoint {path} does not exist: build it with `learner pretrain` "
             f"(or `python -m crl.pretrain --suite SUITE --out {path}`)")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    arch = dict(ckpt["arch"])
+    arch = {"trunk": "transformer", **ckpt["arch"]}   # bases saved before the trunk option
     for k, v in (options or {}).items():
         if arch.get(k) != v:
             raise ValueError(f"policy.options.{k} = {v} but base checkpoint {path} has {k} = "
@@ -270,7 +297,8 @@ class VLAPolicy:
         else:
             from peft import LoraConfig, get_peft_model
 
-            targets = list(pol.get("lora_targets") or DEFAULT_TARGETS)
+            names = {n.rsplit(".", 1)[-1] for n, _ in net.named_modules()}
+            targets = list(pol.get("lora_targets") or [t for t in DEFAULT_TARGETS if t in names])
             self.peft_config = LoraConfig(r=int(pol.get("lora_rank", 32)),
                                           lora_alpha=int(pol.get("lora_alpha", 32)),
                                           target_modules=targets, lora_dropout=0.0, bias="none")
