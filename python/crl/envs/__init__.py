@@ -18,6 +18,7 @@ _REGISTRY: dict[str, str] = {
     "libero_spatial": "crl.envs.libero_suite:libero_spatial",  # .venv-libero (make setup-libero)
     "libero_object": "crl.envs.libero_suite:libero_object",
     "libero_10": "crl.envs.libero_suite:libero_10",
+    "libero_30": "crl.envs.libero_suite:libero_30",           # spatial + object + 10 in sequence
     "maniskill": "crl.envs.maniskill_suite:suite",            # .venv-maniskill (make setup-maniskill)
     "robocasa": "crl.envs.robocasa_suite:suite",              # raises: assets not obtainable offline
 }
