@@ -114,11 +114,14 @@ class Trainer:
         return stats
 
     def update(self, batch: dict) -> dict:
+        if not getattr(self.method, "rl", True):
+            # sft learns from its demonstrations: the rollouts (possibly none, when every group
+            # had equal rewards) are not used
+            return self._supervised_update({"loss": 0.0, "grad_norm": 0.0, "steps": 0, "skipped": False,
+                                            "reason": "", "version": self.version})
         n = self._check_batch(batch)
         stats = {"loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "grad_norm": 0.0, "steps": int(n),
                  "skipped": False, "reason": "", "version": self.version}
-        if not getattr(self.method, "rl", True):
-            return self._supervised_update(stats)
         if n == 0:
             stats.update(skipped=True, reason="empty batch")
             return stats
