@@ -151,3 +151,27 @@ def test_bring_your_own_model_runs_through_the_real_learner_and_actors(tmp_path)
     s = h.learner_summary(run)
     assert s["version"] >= 1 and s["episodes_accepted"] == 32
     assert (run / "adapters" / "stage-2" / "adapter_model.safetensors").exists()
+
+
+def test_a_following_remote_actor_serves_every_run_of_a_study(tmp_path):
+    """`actor --follow` on a spare machine: it joins each run of a study as the coordinator
+    starts it (no local actors here), and waits for more until it is stopped."""
+    study = tmp_path / "two.toml"
+    study.write_text(f'[study]\nname = "two"\nconfig = "{h.CONFIGS / "fixture.toml"}"\nmethods = ["seqft", "sft"]\n'
+                     'set = ["methods.sft.demos_per_task=4", "methods.sft.steps=4", "methods.sft.batch=32"]\n')
+    port = h.free_port()
+    remote_log = tmp_path / "remote.log"
+    remote = h.actor(port, "remote", remote_log, "--follow", "--envs", "4")
+    log = tmp_path / "study.log"
+    p = h.start(["coordinator", "study", str(study), "--actors", "0", "--listen", f"tcp/127.0.0.1:{port}",
+                 "--out", str(tmp_path / "two")], log)
+    try:
+        assert h.wait(p, 600, log) == 0, log.read_text()[-4000:] + remote_log.read_text()[-3000:]
+        assert remote.poll() is None, remote_log.read_text()[-3000:]    # still there for a next run
+        text = remote_log.read_text()
+        assert text.count("actor joined") == 2 and "two-seqft-s0" in text and "two-sft-s0" in text, text[-3000:]
+        report = (tmp_path / "two" / "report.md").read_text()
+        assert "| seqft |" in report and "| sft |" in report, report
+    finally:
+        remote.send_signal(signal.SIGINT)
+    assert h.wait(remote, 60) == 0

@@ -29,6 +29,10 @@ struct Cli {
     /// Directory for MCAP recordings (when the config has actors.record = true).
     #[arg(long)]
     record_dir: Option<PathBuf>,
+    /// After a run finishes, wait for the coordinator's next run (a study's runs) instead of
+    /// exiting; stop with Ctrl-C. Needs the coordinator's config (no --config).
+    #[arg(long)]
+    follow: bool,
     #[command(subcommand)]
     cmd: Option<Cmd>,
 }
@@ -137,6 +141,7 @@ async fn main() -> Result<()> {
                 envs: cli.envs,
                 python: cli.python,
                 record_dir: cli.record_dir,
+                follow: cli.follow,
             })
             .await
         }

@@ -8,7 +8,7 @@
 use crate::episodes::{self, Episode, RunOptions};
 use crate::host::Host;
 use crate::record::{RecordedEpisode, Recorder};
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_ACTOR};
 use proto::msg::*;
@@ -37,10 +37,13 @@ pub struct WorkerOptions {
     pub python: Option<String>,
     /// Directory for MCAP recordings when the config asks for them.
     pub record_dir: Option<PathBuf>,
+    /// Serve run after run (a study) until stopped, rather than exit when a run finishes.
+    pub follow: bool,
 }
 
-/// Asks `crl/*/config` until a coordinator answers (an actor may start before it).
-async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown) -> Result<Option<RunConfig>> {
+/// Asks `crl/*/config` until a coordinator answers with a run not in `done` (an actor may
+/// start before the coordinator, and a study's next run starts after the last one ends).
+async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown, done: &[String]) -> Result<Option<RunConfig>> {
     let mut warned = false;
     loop {
         if shutdown.requested() {
@@ -48,7 +51,10 @@ async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown) -> Result<O
         }
         if let Some(bytes) = net::request(session, Keys::config_any(), vec![], Duration::from_secs(2)).await? {
             let text = String::from_utf8(bytes).context("the coordinator's config is not UTF-8")?;
-            return Ok(Some(RunConfig::parse(&text, "the coordinator's config", &[])?));
+            let cfg = RunConfig::parse(&text, "the coordinator's config", &[])?;
+            if !done.contains(&cfg.run.name) {
+                return Ok(Some(cfg));
+            }
         }
         if !warned {
             tracing::info!("waiting for a coordinator to answer on crl/*/config");
@@ -58,28 +64,60 @@ async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown) -> Result<O
     }
 }
 
-/// Runs an actor until the run finishes or it is told to stop.
+/// Runs an actor until the run finishes (with `follow`: until told to stop, joining each
+/// next run the coordinator starts) or it is told to stop.
 pub async fn run(opts: WorkerOptions) -> Result<()> {
+    if opts.follow && opts.config.is_some() {
+        bail!("actor --follow takes each run's config from the coordinator: drop --config");
+    }
     let shutdown = Shutdown::install();
     let net_opts = net::NetOptions::peer(opts.connect.clone(), false);
     let session = tokio::select! {
         s = net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
     };
-    let cfg = match &opts.config {
-        Some(path) => RunConfig::load(path, &opts.overrides)?,
-        None => match fetch_config(&session, &shutdown).await? {
-            Some(c) => c,
-            None => return Ok(()),
-        },
-    };
+    let mut done: Vec<String> = vec![];
+    let mut python: Option<PathBuf> = None;
+    loop {
+        let cfg = match &opts.config {
+            Some(path) => RunConfig::load(path, &opts.overrides)?,
+            None => match fetch_config(&session, &shutdown, &done).await? {
+                Some(c) => c,
+                None => return Ok(()),
+            },
+        };
+        // The embedded interpreter starts once per process: a later run must use the same venv.
+        let venv = runtime::python::resolve_venv(opts.python.as_deref().or(Some(cfg.actors.python.as_str())));
+        match &python {
+            None => {
+                runtime::python::init(&venv)?;
+                python = Some(venv);
+            }
+            Some(v) if *v != venv => bail!(
+                "run {} wants the venv {} but this actor embeds {}; start another actor with --python {}",
+                cfg.run.name,
+                venv.display(),
+                v.display(),
+                venv.display()
+            ),
+            Some(_) => {}
+        }
+        serve_run(&session, &opts, &cfg, &shutdown).await?;
+        done.push(cfg.run.name.clone());
+        if !opts.follow || shutdown.requested() {
+            return Ok(());
+        }
+        tracing::info!(actor = %opts.id, "waiting for the coordinator's next run (--follow)");
+    }
+}
+
+/// One run: the actor's liveliness token, simulators and policy, the lease loop.
+async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConfig, shutdown: &Shutdown) -> Result<()> {
     let keys = Keys::new(&cfg.run.name);
     let id = opts.id.clone();
-    let _token = alive::declare(&session, &keys, ROLE_ACTOR, &id).await?;
+    let _token = alive::declare(session, &keys, ROLE_ACTOR, &id).await?;
     tracing::info!(actor = %id, run = %cfg.run.name, suite = %cfg.suite.name, "actor joined");
 
-    let venv = runtime::python::resolve_venv(opts.python.as_deref().or(Some(cfg.actors.python.as_str())));
-    runtime::python::init(&venv)?;
     let host = tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model"))
         .context("building the simulators and the policy")?;
     let slots = opts.envs.unwrap_or(cfg.actors.envs_per_actor) as usize;
@@ -87,7 +125,7 @@ pub async fn run(opts: WorkerOptions) -> Result<()> {
     // The newest adapters seen on the topic; swapped in between episodes.
     let latest: Arc<Mutex<Adapters>> = Arc::default();
     let sub = session.declare_subscriber(keys.adapter()).await.map_err(|e| anyhow!("{e}"))?;
-    {
+    let listener = {
         let latest = latest.clone();
         tokio::spawn(async move {
             while let Ok(sample) = sub.recv_async().await {
@@ -96,14 +134,17 @@ pub async fn run(opts: WorkerOptions) -> Result<()> {
                     Err(e) => tracing::warn!(error = %e, "dropped an undecodable adapter frame"),
                 }
             }
-        });
-    }
+        })
+    };
     let mut recorder = match (&opts.record_dir, cfg.actors.record) {
+        // Following a study, one directory holds every run's recordings: name them by run.
+        (Some(dir), true) if opts.follow => Some(Recorder::create(&dir.join(format!("{}-{id}.mcap", cfg.run.name)))?),
         (Some(dir), true) => Some(Recorder::create(&dir.join(format!("{id}.mcap")))?),
         _ => None,
     };
 
-    let result = serve(&session, &keys, &cfg, &id, &host, slots, &latest, &mut recorder, &shutdown).await;
+    let result = serve(session, &keys, cfg, &id, &host, slots, &latest, &mut recorder, shutdown).await;
+    listener.abort(); // this run's adapters only
     tokio::task::block_in_place(|| host.close());
     if let Some(r) = recorder {
         r.finish()?;
