@@ -8,15 +8,8 @@ use std::path::PathBuf;
 #[derive(Parser)]
 #[command(name = "actor", about = "crl actor: runs simulators and the policy, publishes trajectories")]
 struct Cli {
-    /// Router endpoint(s) of the coordinator.
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-    connect: Vec<String>,
-    /// Run config; by default the coordinator sends its own.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Override a config key: --set section.key=value.
-    #[arg(long = "set")]
-    overrides: Vec<String>,
+    #[command(flatten)]
+    join: runtime::cli::JoinArgs,
     /// Actor id (default: hostname-pid).
     #[arg(long)]
     id: Option<String>,
@@ -89,7 +82,7 @@ async fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Some(Cmd::Rollout { suite, task, policy, episodes, envs, image_size, seed, sample, record, json }) => {
-            let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.config, record, sample, seed, python: cli.python };
+            let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.join.config, record, sample, seed, python: cli.python };
             let r = tokio::task::block_in_place(|| actor::rollout::rollout(&o))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
@@ -134,9 +127,9 @@ async fn main() -> Result<()> {
             let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
             proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
             actor::worker::run(actor::worker::WorkerOptions {
-                connect: cli.connect,
-                config: cli.config,
-                overrides: cli.overrides,
+                connect: cli.join.connect,
+                config: cli.join.config,
+                overrides: cli.join.overrides,
                 id,
                 envs: cli.envs,
                 python: cli.python,

@@ -8,15 +8,8 @@ use std::path::PathBuf;
 #[derive(Parser)]
 #[command(name = "learner", about = "crl learner: GRPO updates of LoRA adapters, published over Zenoh")]
 struct Cli {
-    /// Router endpoint(s).
-    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-    connect: Vec<String>,
-    /// Run config.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Override a config key: --set section.key=value.
-    #[arg(long = "set")]
-    overrides: Vec<String>,
+    #[command(flatten)]
+    join: runtime::cli::JoinArgs,
     /// Run directory.
     #[arg(long)]
     run_dir: Option<PathBuf>,
@@ -59,8 +52,8 @@ async fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Some(Cmd::Pretrain { config }) => {
-            let cfg = match config.or(cli.config) {
-                Some(p) => proto::config::RunConfig::load(&p, &cli.overrides)?,
+            let cfg = match config.or(cli.join.config) {
+                Some(p) => proto::config::RunConfig::load(&p, &cli.join.overrides)?,
                 None => proto::config::RunConfig::default(),
             };
             runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
@@ -69,8 +62,8 @@ async fn main() -> Result<()> {
             Ok(())
         }
         Some(Cmd::BenchUpdate { config, groups, steps, repeats }) => {
-            let cfg = match config.or(cli.config) {
-                Some(p) => proto::config::RunConfig::load(&p, &cli.overrides)?,
+            let cfg = match config.or(cli.join.config) {
+                Some(p) => proto::config::RunConfig::load(&p, &cli.join.overrides)?,
                 None => proto::config::RunConfig::default(),
             };
             runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
@@ -78,9 +71,9 @@ async fn main() -> Result<()> {
             tokio::task::block_in_place(|| learner::bench::run(&cfg, &dir.to_string_lossy(), groups, steps, repeats))
         }
         None => {
-            let config = cli.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;
+            let config = cli.join.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;
             let run_dir = cli.run_dir.unwrap_or_else(|| PathBuf::from("runs").join("learner"));
-            learner::service::run(learner::service::LearnerOptions { connect: cli.connect, config, overrides: cli.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint }).await
+            learner::service::run(learner::service::LearnerOptions { connect: cli.join.connect, config, overrides: cli.join.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint }).await
         }
     }
 }

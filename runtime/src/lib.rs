@@ -1,8 +1,9 @@
 //! What every crl process stands on: a Zenoh session built from the run config
 //! ([`net`]), liveliness ([`alive`]), signals and shutdown ([`shutdown`]), tracing
-//! ([`logging`]) and, for actors and the learner, the embedded Python ([`python`]).
+//! ([`logging`]), the shared command-line flags ([`cli`]) and, for actors and the learner, the embedded Python ([`python`]).
 
 pub mod alive;
+pub mod cli;
 pub mod logging;
 pub mod net;
 #[cfg(feature = "python")]
