@@ -85,6 +85,24 @@ def test_split(name):
         assert len(s.train) == 5 and len(s.held_out) == 5   # the paper's split
 
 
+def test_libero_30_is_the_three_suites_in_sequence():
+    """The paper's 30-task sequence: every task of spatial, object and long, in that order,
+    each env built from its own suite (tasks here are not re-run: test_task covers them)."""
+    try:
+        s = get_suite("libero_30")
+    except ImportError as e:
+        pytest.skip(f"libero_30: {e}; run `make setup-libero` (.venv-libero)")
+    parts = [get_suite(n) for n in ("libero_spatial", "libero_object", "libero_10")]
+    assert s.train == [t for p in parts for t in p.train + p.held_out] and len(s.train) == 30
+    assert s.held_out == []
+    env = s.make(parts[2].held_out[0], image_size=IMAGE, settle_steps=2)
+    try:
+        assert env.suite == "libero_10" and env.horizon == parts[2].task(parts[2].held_out[0]).horizon
+        _check_obs(env.reset(seed=0, init_state=0), env.instruction)
+    finally:
+        env.close()
+
+
 def _check_obs(o: dict, instruction: str):
     rgb = o["rgb"]
     assert rgb.dtype == np.uint8 and rgb.shape == (IMAGE, IMAGE, 3)
