@@ -31,7 +31,7 @@ from .base import Method
 
 class SFT(Method):
     name = "sft"
-    rl = False   # the trainer runs `supervised_step` instead of the GRPO loss
+    rl = False   # Trainer.update runs `_supervised_update` (this `supervised_loss`) instead of GRPO
 
     def __init__(self, config: dict):
         super().__init__(config)
@@ -50,8 +50,8 @@ class SFT(Method):
     def _collect(self, stage: int, tasks: list[str]) -> None:
         from ..pretrain import collect_demos
 
-        # Demonstrations from initial states the evaluation does not start from first:
-        # collect_demos uses states seed+0.. (mod the suite's 50), so offset the seed by stage.
+        # As in pretraining, demonstrations start from initial states 0, 1, ... (mod the suite's
+        # 50); the seed, offset per stage, draws the noise on the executed actions.
         self.data = collect_demos(self.config, list(tasks), self.demos_per_task, self.noise,
                                   int(self.config["run"]["seed"]) + 1000 * (stage + 1), progress=lambda *_: None)
         g, s = self.config["grpo"], self.config["stage"]
