@@ -14,44 +14,25 @@ A method hooks into :class:`crl.trainer.Trainer` at five points, all optional:
 """
 from __future__ import annotations
 
+import importlib
+
 from .base import Method
+
+
+# run.method -> (module, class); seqft and multitask add nothing to the trainer (the multitask
+# oracle differs only in the coordinator's task stream: one stage over every training task).
+METHODS = {"seqft": (".base", "Method"), "multitask": (".base", "Method"),
+           "ewc": (".ewc", "EWC"), "er": (".replay", "ExpertReplay"),
+           "der": (".replay", "DarkExperienceReplay"), "dwe": (".dwe", "DWE"),
+           "slca": (".slca", "SLCA"), "retain": (".retain", "RETAIN"), "sft": (".sft", "SFT")}
 
 
 def make(config: dict) -> Method:
     name = config["run"]["method"]
-    if name in ("seqft", "multitask"):
-        # Sequential fine-tuning adds nothing; the multitask oracle differs only in the
-        # coordinator's task stream (one stage over every training task).
-        return Method(config)
-    if name == "ewc":
-        from .ewc import EWC
-
-        return EWC(config)
-    if name == "er":
-        from .replay import ExpertReplay
-
-        return ExpertReplay(config)
-    if name == "der":
-        from .replay import DarkExperienceReplay
-
-        return DarkExperienceReplay(config)
-    if name == "slca":
-        from .slca import SLCA
-
-        return SLCA(config)
-    if name == "retain":
-        from .retain import RETAIN
-
-        return RETAIN(config)
-    if name == "sft":
-        from .sft import SFT
-
-        return SFT(config)
-    if name == "dwe":
-        from .dwe import DWE
-
-        return DWE(config)
-    raise ValueError(f"unknown method {name!r}: seqft, multitask, ewc, er, der, dwe, slca, retain, sft")
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}: {', '.join(METHODS)}")
+    module, cls = METHODS[name]
+    return getattr(importlib.import_module(module, __name__), cls)(config)
 
 
-__all__ = ["Method", "make"]
+__all__ = ["METHODS", "Method", "make"]
