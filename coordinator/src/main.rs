@@ -40,7 +40,7 @@ enum Cmd {
         #[arg(long)]
         resume: Option<PathBuf>,
     },
-    /// Run methods × seeds of a study one after another and write the Table-1 report.
+    /// Run a study's methods and variants × seeds one after another and write the Table-1 report.
     Study {
         /// Study file (TOML with a [study] section).
         study: PathBuf,

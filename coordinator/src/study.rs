@@ -1,7 +1,7 @@
-//! `coordinator study STUDY`: (methods + named variants) × seeds over one run config, one run after another on
-//! this machine (remote actors may join each run), then the seeds-aggregated table shaped like
-//! the paper's Table 1 in `runs/{study}/report.md`. A run already complete is not run again,
-//! so an interrupted study continues where it stopped.
+//! `coordinator study STUDY`: (methods + named variants) × seeds over one run config, one run
+//! after another on this machine (remote actors may join each run: `actor --follow`), then
+//! the seeds-aggregated table shaped like the paper's Table 1 in `runs/{study}/report.md`. A
+//! run already complete is not run again, so an interrupted study continues where it stopped.
 
 use crate::report;
 use crate::run::{self, StartOptions};
