@@ -15,6 +15,7 @@ import torch
 
 from . import grpo
 from .policies import load_policy
+from .trainer import batch_tensors
 
 
 def plain_grpo_update(config: dict, batch: dict, repeats: int) -> float:
@@ -22,12 +23,7 @@ def plain_grpo_update(config: dict, batch: dict, repeats: int) -> float:
     policy = load_policy(config)
     params = [p for _, p in policy.trainable_parameters()]
     opt = torch.optim.AdamW(params, lr=g["lr"], betas=tuple(g["betas"]), eps=g["eps"], weight_decay=g["weight_decay"])
-    obs = {"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
-           "instruction": list(batch["instruction"])}
-    tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
-    logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
-    adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
-    w = grpo.episode_weights(batch["episode"])
+    obs, tokens, logp_old, adv, w = batch_tensors(batch)
     n = len(adv)
     mb = int(g["minibatch"]) or n
     rng = np.random.default_rng(0)

@@ -34,6 +34,17 @@ log = logging.getLogger("crl.trainer")
 BATCH_KEYS = ("rgb", "proprio", "instruction", "tokens", "logp", "advantages", "episode", "task")
 
 
+def batch_tensors(batch: dict) -> tuple:
+    """An update batch as the loss takes it: (obs, tokens, behaviour log-probs, advantages,
+    per-step weights w_t); the benchmark's plain loop uses the same conversion."""
+    obs = {"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
+           "instruction": list(batch["instruction"])}
+    tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
+    logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
+    adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
+    return obs, tokens, logp_old, adv, grpo.episode_weights(batch["episode"])
+
+
 class Trainer:
     def __init__(self, config: dict, run_dir: str):
         self.config = config
@@ -126,12 +137,7 @@ class Trainer:
             stats.update(skipped=True, reason="empty batch")
             return stats
         g = self.g
-        obs = {"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
-               "instruction": list(batch["instruction"])}
-        tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
-        logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
-        adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
-        weights = grpo.episode_weights(batch["episode"])
+        obs, tokens, logp_old, adv, weights = batch_tensors(batch)
         self.method.observe(self, batch)
         if not (torch.isfinite(logp_old).all() and torch.isfinite(adv).all()):
             return self._skip("non-finite behaviour log-probs or advantages in the batch",
