@@ -26,7 +26,17 @@ from .policies import vla
 # never reused.
 DEFAULTS = {"demos_per_task": 20, "steps": 1000, "seed": 0, "batch_size": 64, "lr": 2e-3,
             "noise": 0.1, "target": 0.5, "eval_every": 500, "eval_states": 8}
-RECIPE_VERSION = 2
+# Per-suite changes to DEFAULTS. Tabletop's place tasks share one scene, so the base must learn
+# to read the instruction: that takes more demos and steps (measured: 40 demos x 6000 steps gave
+# train 0.53 and held-out place-red-plate 0.25 on 16 states; 20 x 1000 gave held-out 0). Its
+# target 0.9 is not reached: it trains all the steps and keeps the best of the evaluations.
+SUITE_RECIPES = {"tabletop": {"demos_per_task": 40, "steps": 6000, "eval_every": 2000, "target": 0.9}}
+RECIPE_VERSION = 3   # 3: FiLM-conditioned CNN, tabletop's shared place scene and its own recipe
+
+
+def recipe(suite: str) -> dict:
+    """The pretraining arguments for ``suite``: DEFAULTS with the suite's changes."""
+    return {**DEFAULTS, **SUITE_RECIPES.get(suite, {})}
 
 
 def pretrain_tasks(config: dict, suite) -> tuple[list[str], list[str]]:
@@ -45,7 +55,7 @@ def base_key(config: dict) -> dict:
 
     s = config["suite"]
     train, _ = pretrain_tasks(config, get_suite(s["name"]))
-    return {"v": RECIPE_VERSION, "recipe": DEFAULTS, "suite": s["name"],
+    return {"v": RECIPE_VERSION, "recipe": recipe(s["name"]), "suite": s["name"],
             "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
             "train": sorted(train)}
 
@@ -180,7 +190,7 @@ def ensure_base(config: dict, progress=print) -> str:
     path = vla.base_path(config)
     if not path.exists():
         progress(f"[pretrain] no base checkpoint at {path}: building it")
-        pretrain(config, path, progress=progress, **DEFAULTS)
+        pretrain(config, path, progress=progress, **recipe(config["suite"]["name"]))
     else:
         progress(f"[pretrain] base checkpoint {path} exists")
     return str(path)
@@ -194,12 +204,12 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="Behaviour-clone the base VLA on scripted demos.")
     ap.add_argument("--suite", default="tabletop")
     ap.add_argument("--out", default="", help="checkpoint path (default .cache/base/{suite}-vla.pt)")
-    ap.add_argument("--demos", type=int, default=DEFAULTS["demos_per_task"], help="demos per training task")
-    ap.add_argument("--steps", type=int, default=DEFAULTS["steps"])
-    ap.add_argument("--seed", type=int, default=DEFAULTS["seed"])
-    ap.add_argument("--lr", type=float, default=DEFAULTS["lr"])
-    ap.add_argument("--noise", type=float, default=DEFAULTS["noise"])
-    ap.add_argument("--target", type=float, default=DEFAULTS["target"])
+    ap.add_argument("--demos", type=int, default=None, help="demos per training task (default: the suite's recipe)")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--noise", type=float, default=None)
+    ap.add_argument("--target", type=float, default=None)
     ap.add_argument("--image-size", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
@@ -210,10 +220,12 @@ def main(argv=None) -> None:
     elif a.suite == "fixture":
         cfg["suite"]["image_size"] = 16
     out = a.out or str(vla.default_base_path(a.suite))
-    pretrain(cfg, out, a.demos, a.steps, a.seed, lr=a.lr, noise=a.noise, target=a.target,
-             batch_size=DEFAULTS["batch_size"], eval_every=DEFAULTS["eval_every"],
-             eval_states=DEFAULTS["eval_states"])
-
+    args = recipe(a.suite)
+    for key, value in (("demos_per_task", a.demos), ("steps", a.steps), ("seed", a.seed), ("lr", a.lr),
+                       ("noise", a.noise), ("target", a.target)):
+        if value is not None:
+            args[key] = value
+    pretrain(cfg, out, progress=print, **args)
 
 if __name__ == "__main__":
     main()

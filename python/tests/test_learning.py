@@ -1,7 +1,8 @@
 """Real learning: GRPO from the base checkpoint raises greedy success on one task's fixed
 initial states (the same 16 of its 50 states for training and evaluation), as FACTS.md's
-probe found (0.23 → 0.5 in 90 s on a fixed set of states). Measured here: place-yellow-plate
-greedy 0.188 → 0.688 after 3 updates and 0.875 after 12 (169 s on 2 cores).
+probe found (0.23 → 0.5 in 90 s on a fixed set of states). Measured here with the recipe-3
+base (FiLM, shared place scene): place-green-plate greedy 0.500 → 0.812 after 8 updates
+(118 s on 2 cores); with the recipe-2 base, place-yellow-plate went 0.188 → 0.750.
 
 Setup (the quickstart's base: 32² camera, width 96 / depth 2 VLA; see configs/quickstart.toml):
 lr 2e-3 instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with
@@ -27,8 +28,8 @@ LR = float(os.environ.get("CRL_LEARNING_LR", "2e-3"))
 ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "8"))
 TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.3"))
 STATES = list(range(int(os.environ.get("CRL_LEARNING_STATES", "16"))))
-QUICKSTART_TASKS = dict(train=["place-red-bowl", "place-yellow-plate", "place-blue-bowl"],
-                        held_out=["place-red-plate", "push-green-left"])
+QUICKSTART_TASKS = dict(train=["push-red-left", "place-green-plate", "push-green-right"],
+                        held_out=["place-red-plate", "place-green-bowl"])
 
 
 def _suite():
@@ -44,7 +45,7 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
 
     torch.set_num_threads(2)
     suite, name = _suite()
-    task = TASK or {"tabletop": "place-yellow-plate", "fixture": "reach-left"}[name]
+    task = TASK or {"tabletop": "place-green-plate", "fixture": "reach-left"}[name]
     extra = {}
     if name == "tabletop":
         extra = dict(suite__train=QUICKSTART_TASKS["train"], suite__held_out=QUICKSTART_TASKS["held_out"],

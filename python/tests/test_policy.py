@@ -224,3 +224,24 @@ def test_mlp_trunk_is_the_small_policy_ablation(tmp_path):
     assert "-mlp-" in base_path(cfg).name          # its own cached base, never the transformer's
     with pytest.raises(ValueError, match="trunk"):
         VLANet(16, 4, trunk="lstm")
+
+
+def test_film_lets_the_instruction_steer_the_cnn():
+    """FiLM starts as the identity (γ = β = 0) and, once trained, changes the image features
+    with the instruction; film = false builds the plain CNN; a non-bool is an error."""
+    torch.manual_seed(0)
+    net = vla.VLANet(16, 4, width=32, depth=1, heads=2, film=True)
+    obs = {"rgb": np.random.default_rng(0).integers(0, 255, (2, 16, 16, 3), dtype=np.uint8),
+           "proprio": np.zeros((2, 4), np.float32),
+           "instruction": ["pick up the red cube", "pick up the blue cube"]}
+    feats = {}
+    hook = net.grid_in.register_forward_hook(lambda m, i, o: feats.__setitem__("grid", i[0].detach()))
+    net(*vla.encode_obs({**obs, "rgb": obs["rgb"][[0, 0]]}))
+    assert torch.allclose(feats["grid"][0], feats["grid"][1])      # identity at init
+    torch.nn.init.normal_(net.film.weight, std=0.5)
+    net(*vla.encode_obs({**obs, "rgb": obs["rgb"][[0, 0]]}))
+    assert not torch.allclose(feats["grid"][0], feats["grid"][1])  # same image, other words
+    hook.remove()
+    assert not hasattr(vla.VLANet(16, 4, width=32, depth=1, heads=2, film=False), "film")
+    with pytest.raises(ValueError, match="film"):
+        vla.check_options({"film": 1})

@@ -137,3 +137,15 @@ def test_creation_is_fast():
     assert (time.perf_counter() - t0) / 8 < 1.0
     for e in envs:
         e.close()
+
+
+def test_place_tasks_share_one_scene_and_pushes_have_their_own():
+    """LIBERO-Goal-style: every place task (held-out ones too) starts from the same 50 states,
+    so only the instruction tells them apart; a push task's layout is its own."""
+    objs = list(T.COLOURS) + list(T.CONTAINERS)
+    red_bowl, red_plate = T._init_states("place-red-bowl"), T._init_states("place-red-plate")
+    assert all(np.allclose(red_bowl[i][0][o], red_plate[i][0][o]) for i in range(50) for o in objs)
+    push_l, push_r = T._init_states("push-red-left"), T._init_states("push-green-right")
+    assert not np.allclose(push_l[0][0]["plate"], red_bowl[0][0]["plate"])
+    assert not np.allclose(push_l[0][0]["plate"], push_r[0][0]["plate"])
+    assert {"place-blue-plate", "place-yellow-bowl"} <= set(SUITE.train)   # colour ≠ target

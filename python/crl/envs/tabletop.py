@@ -7,8 +7,10 @@ seen by one agent-view camera. Two skills:
 * ``place-<colour>-<bowl|plate>``: "pick up the red cube and place it in the bowl";
 * ``push-<colour>-<left|right>``: "push the blue cube to the left of the plate".
 
-Eight tasks train, four are held out: new colour/target combinations of the same skills,
+Ten tasks train, four are held out: new colour/target combinations of the same skills,
 objects and words (e.g. "red ... plate" is never seen in training, "red" and "plate" are).
+Blue and yellow go to both containers in training, so a cube's colour does not imply its
+target: the instruction's target word has to.
 
 Observation: ``rgb`` uint8 [S, S, 3] (``image_size``, default 64), ``proprio`` float32 [4]
 (gripper centre xyz in metres, finger opening in metres), ``instruction`` str.
@@ -23,8 +25,11 @@ gripper command turns from open to closed with a cube between the fingers, a wel
 (``eq_active``) attaches that cube to the hand; opening releases it. Pushing is physical
 (friction, a closed gripper as pusher).
 
-Each task has 50 fixed initial states (a layout drawn from the task name, plus small jitter),
-so ``reset(seed, init_state)`` is deterministic; the scene has no noise, ``seed`` only names
+Each task has 50 fixed initial states (a base layout plus ±2 cm jitter), so
+``reset(seed, init_state)`` is deterministic. Like LIBERO-Goal, **every place task shares one
+scene** (the same 50 states): only the instruction says which cube goes where, so a held-out
+combination is a new instruction in a familiar scene. A push task keeps a layout of its own
+(drawn from its name), since a push needs its cube on the goal's side of the plate; the scene has no noise, ``seed`` only names
 the episode. Perturbations (the paper's Table 2) are per-env options, see :func:`make`.
 """
 from __future__ import annotations
@@ -107,6 +112,7 @@ def _t(name: str) -> _Task:
 
 
 TRAIN = ["place-red-bowl", "place-green-plate", "place-blue-bowl", "place-yellow-plate",
+         "place-blue-plate", "place-yellow-bowl",
          "push-red-left", "push-green-right", "push-blue-left", "push-yellow-right"]
 HELD_OUT = ["place-red-plate", "place-green-bowl", "push-red-right", "push-green-left"]
 TASKS = {n: _t(n) for n in TRAIN + HELD_OUT}
@@ -258,12 +264,14 @@ def _push_goal(task: _Task, plate_xy: np.ndarray) -> np.ndarray:
 
 @lru_cache(maxsize=None)
 def _init_states(name: str) -> tuple:
-    """The task's 50 fixed initial states: a base layout drawn from the task name, then
-    ±2 cm jitter per object and a small cube yaw, each state re-checked for validity.
+    """The task's 50 fixed initial states: a base layout (the place tasks' shared scene, or
+    one drawn from a push task's name), then ±2 cm jitter per object and a small cube yaw
+    (the same for every place task), each state re-checked for validity.
     Returns a tuple of (dict name -> xy, dict colour -> yaw)."""
     task = TASKS[name]
     objs = list(COLOURS) + list(CONTAINERS)
-    rng = _rng("layout", name)
+    place = task.skill == "place"   # a place layout's validity does not depend on the task
+    rng = _rng("scene", "0") if place else _rng("layout", name)
     for _ in range(100000):
         base = {o: np.array([rng.uniform(-0.22, 0.22), rng.uniform(-0.12, 0.14)]) for o in objs}
         if _valid(task, base):
@@ -272,7 +280,7 @@ def _init_states(name: str) -> tuple:
         raise RuntimeError(f"no valid layout for {name}")
     states = []
     for i in range(N_INIT):
-        r = _rng("init", name, i)
+        r = _rng("init", "place", i) if place else _rng("init", name, i)
         for _ in range(10000):
             pos = {o: base[o] + r.uniform(-0.02, 0.02, 2) for o in objs}
             if _valid(task, pos):
@@ -589,7 +597,7 @@ def make(task: str, image_size: int = 64, horizon: int = 0, perturbation: dict |
 
 
 def suite() -> Suite:
-    """The tabletop suite: 8 training tasks, 4 held-out ones."""
+    """The tabletop suite: 10 training tasks, 4 held-out ones."""
     tasks = {n: TaskSpec(n, t.instruction, N_INIT, HORIZON[t.skill]) for n, t in TASKS.items()}
     return Suite(
         name="tabletop",

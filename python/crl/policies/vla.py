@@ -2,11 +2,13 @@
 
 Architecture (~2.2 M parameters at the defaults, width 160 / depth 4 / heads 4)::
 
-    rgb [B,H,W,3] ─ CNN (3 convs, /4) ─┬─ adaptive pool 4×4 → 16 image tokens
-                                       └─ spatial softmax → 1 keypoint token
-    instruction ─ words → hashed char-trigram EmbeddingBag → ≤12 word tokens (unseen words OK)
+    rgb [B,H,W,3] ─ CNN (3 convs, /4, FiLM) ─┬─ adaptive pool 4×4 → 16 image tokens
+                                             └─ spatial softmax → 1 keypoint token
+    instruction ─ ≤12 words → hashed char-trigram EmbeddingBag (unseen words OK) → mean
+                  ├─ 1 instruction token (a bag of words)
+                  └─ FiLM: per-channel (1 + γ, β) of convs 2 and 3
     proprio [B,P] ─ normalised → 1 proprio token
-    [ACT] + image + keypoint + proprio + words ─ pre-LN transformer (depth blocks:
+    [ACT] + image + keypoint + proprio + instruction ─ pre-LN transformer (depth blocks:
         qkv, proj, fc1, fc2 linears) ─ [ACT] output ─ head: Linear(width, 7·256)
 
 The policy distribution is **softmax(logits / temperature)** everywhere (sampling in
@@ -14,6 +16,14 @@ The policy distribution is **softmax(logits / temperature)** everywhere (samplin
 that the ratio π/π_old is exactly 1 for identical weights whatever ``grpo.temperature`` is.
 Greedy takes the argmax (temperature does not change it) and reports the log-prob of that
 token under the same distribution.
+
+FiLM (Perez et al. 2018, as in BC-Z / RT-1) lets the instruction choose what the CNN and its
+keypoints look at: "red cube" and "plate" pick channels, so a new combination of known words
+finds its objects in a known scene (``policy.options.film = false`` turns it off; it starts as
+the identity: γ = β = 0). The trunk sees the instruction as one bag-of-words token, the mean of
+its word embeddings, for the same reason: with one token per word (measured on tabletop,
+10 training tasks) the base read each training sentence as a whole and scored 0 on held-out
+place-red-plate; with the mean it scored 0.56 (16 states).
 
 ``policy.options.trunk = "mlp"`` is the paper's small-policy ablation ("a small CNN policy
 with an MLP head", appendix "Ablation setup"): the same CNN, keypoints, proprio and
@@ -44,7 +54,7 @@ import torch.nn.functional as F
 from .base import ACTION_DIM, N_BINS, tokens_to_actions
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
-DEFAULT_OPTIONS = {"width": 160, "depth": 4, "heads": 4, "trunk": "transformer"}
+DEFAULT_OPTIONS = {"width": 160, "depth": 4, "heads": 4, "trunk": "transformer", "film": True}
 TRUNKS = ("transformer", "mlp")
 DEFAULT_TARGETS = ["qkv", "proj", "fc1", "fc2", "head"]
 MAX_WORDS = 12
@@ -89,10 +99,10 @@ class Block(nn.Module):
         self.fc1 = nn.Linear(width, 4 * width)
         self.fc2 = nn.Linear(4 * width, width)
 
-    def forward(self, x: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, l, w = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(b, l, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=keep[:, None, None, :])
+        y = F.scaled_dot_product_attention(q, k, v)
         x = x + self.proj(y.transpose(1, 2).reshape(b, l, w))
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
 
@@ -101,14 +111,15 @@ class VLANet(nn.Module):
     """The base network: observation → logits [B, 7, n_bins]."""
 
     def __init__(self, image_size: int, proprio_dim: int, width: int = 160, depth: int = 4,
-                 heads: int = 4, n_bins: int = N_BINS, buckets: int = BUCKETS, trunk: str = "transformer"):
+                 heads: int = 4, n_bins: int = N_BINS, buckets: int = BUCKETS, trunk: str = "transformer",
+                 film: bool = False):
         super().__init__()
         if trunk not in TRUNKS:
             raise ValueError(f"policy.options.trunk = {trunk!r}: expected one of {', '.join(TRUNKS)}")
         if trunk == "transformer" and width % heads:
             raise ValueError(f"policy.options: width {width} is not divisible by heads {heads}")
         self.arch = dict(image_size=image_size, proprio_dim=proprio_dim, width=width, depth=depth,
-                         heads=heads, n_bins=n_bins, buckets=buckets, trunk=trunk)
+                         heads=heads, n_bins=n_bins, buckets=buckets, trunk=trunk, film=bool(film))
         self.trunk = trunk
         self.n_bins = n_bins
         c = 64
@@ -117,6 +128,11 @@ class VLANet(nn.Module):
             nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(32, c, 3, stride=1, padding=1), nn.ReLU(),
         )
+        self.use_film = bool(film)
+        if self.use_film:   # instruction -> per-channel (gamma, beta) of conv 2 and conv 3
+            self.film = nn.Linear(width, 2 * (32 + c))
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
         self.grid_in = nn.Linear(c, width)
         self.kp_in = nn.Linear(2 * c, width)
         self.kp_temp = nn.Parameter(torch.zeros(()))  # log temperature of the spatial softmax
@@ -128,7 +144,7 @@ class VLANet(nn.Module):
             self.fc1 = nn.Linear(19 * width, 4 * width)   # 16 grid + keypoint + proprio + words
             self.fc2 = nn.Linear(4 * width, width)
         else:
-            n_tok = 1 + 16 + 1 + 1 + MAX_WORDS
+            n_tok = 1 + 16 + 1 + 1 + 1   # [ACT], image grid, keypoints, proprio, instruction
             self.act_token = nn.Parameter(torch.zeros(1, 1, width))
             self.pos = nn.Parameter(torch.randn(1, n_tok, width) * 0.02)
             self.blocks = nn.ModuleList([Block(width, heads) for _ in range(depth)])
@@ -142,7 +158,16 @@ class VLANet(nn.Module):
         B·MAX_WORDS bags (padding bags empty); word_keep bool [B, MAX_WORDS]."""
         b = rgb.shape[0]
         x = rgb.permute(0, 3, 1, 2).float() / 255.0 - 0.5
-        f = self.cnn(x)  # [B, C, h, w]
+        words = self.words(word_ids, word_offsets).view(b, MAX_WORDS, -1)
+        k = word_keep.float()[..., None]
+        instr = (words * k).sum(1) / k.sum(1).clamp(min=1.0)            # mean of the words
+        if self.use_film:
+            g2, b2, g3, b3 = self.film(instr).split([32, 32, 64, 64], dim=1)
+            f = self.cnn[1](self.cnn[0](x))
+            f = self.cnn[3](self.cnn[2](f) * (1 + g2[..., None, None]) + b2[..., None, None])
+            f = self.cnn[5](self.cnn[4](f) * (1 + g3[..., None, None]) + b3[..., None, None])
+        else:
+            f = self.cnn(x)  # [B, C, h, w]
         grid = F.adaptive_avg_pool2d(f, 4).flatten(2).transpose(1, 2)  # [B, 16, C]
         _, c, h, w = f.shape
         att = torch.softmax(f.flatten(2) * self.kp_temp.exp(), dim=-1).view(b, c, h, w)
@@ -150,19 +175,15 @@ class VLANet(nn.Module):
         xs = torch.linspace(-1, 1, w, device=f.device)
         kp = torch.cat([(att.sum(3) * ys).sum(2), (att.sum(2) * xs).sum(2)], dim=1)  # [B, 2C]
         p = (proprio.float() - self.proprio_mean) / self.proprio_std
-        words = self.words(word_ids, word_offsets).view(b, MAX_WORDS, -1)
         if self.trunk == "mlp":
-            k = word_keep.float()[..., None]
-            instr = (words * k).sum(1) / k.sum(1).clamp(min=1.0)            # mean of the words
             h = torch.cat([self.grid_in(grid).flatten(1), self.kp_in(kp), self.proprio_in(p), instr], 1)
             h = self.fc2(F.gelu(self.fc1(h)))                                # [B, width]
             return self.head(self.ln_f(h)).view(b, ACTION_DIM, self.n_bins)
         tokens = torch.cat([self.act_token.expand(b, -1, -1), self.grid_in(grid),
-                            self.kp_in(kp)[:, None], self.proprio_in(p)[:, None], words], dim=1)
+                            self.kp_in(kp)[:, None], self.proprio_in(p)[:, None], instr[:, None]], dim=1)
         tokens = tokens + self.pos
-        keep = torch.cat([torch.ones(b, 19, dtype=torch.bool, device=f.device), word_keep], dim=1)
         for blk in self.blocks:
-            tokens = blk(tokens, keep)
+            tokens = blk(tokens)
         return self.head(self.ln_f(tokens[:, 0])).view(b, ACTION_DIM, self.n_bins)
 
 
@@ -199,6 +220,8 @@ def default_base_path(suite: str, options: dict | None = None) -> Path:
     suffix = "" if opts == DEFAULT_OPTIONS else f"-w{opts['width']}d{opts['depth']}h{opts['heads']}"
     if opts["trunk"] != "transformer":
         suffix += f"-{opts['trunk']}"
+    if not opts["film"]:
+        suffix += "-nofilm"
     return REPO_ROOT / ".cache" / "base" / f"{suite}-vla{suffix}.pt"
 
 
@@ -230,6 +253,10 @@ def check_options(options: dict | None) -> dict:
         raise ValueError(f"policy.options: unknown key(s) {', '.join(unknown)} for crl.policies.vla "
                          f"(known: {', '.join(DEFAULT_OPTIONS)})")
     for k, v in options.items():
+        if k == "film":
+            if not isinstance(v, bool):
+                raise ValueError(f"policy.options.film = {v!r}: expected true or false")
+            continue
         if k == "trunk":
             if v not in TRUNKS:
                 raise ValueError(f"policy.options.trunk = {v!r}: expected one of {', '.join(TRUNKS)}")
@@ -255,7 +282,7 @@ def load_base_net(path, options: dict | None = None) -> VLANet:
             f"base VLA checkpoint {path} does not exist: build it with `learner pretrain` "
             f"(or `python -m crl.pretrain --suite SUITE --out {path}`)")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    arch = {"trunk": "transformer", **ckpt["arch"]}   # bases saved before the trunk option
+    arch = {"trunk": "transformer", "film": False, **ckpt["arch"]}   # bases saved before the trunk option
     for k, v in (options or {}).items():
         if arch.get(k) != v:
             raise ValueError(f"policy.options.{k} = {v} but base checkpoint {path} has {k} = "
