@@ -225,7 +225,7 @@ def main(argv=None) -> None:
                        ("noise", a.noise), ("target", a.target)):
         if value is not None:
             args[key] = value
-    pretrain(cfg, out, progress=print, **args)
+    pretrain(cfg, out, **args)
 
 if __name__ == "__main__":
     main()

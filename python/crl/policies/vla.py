@@ -282,7 +282,10 @@ def load_base_net(path, options: dict | None = None) -> VLANet:
             f"base VLA checkpoint {path} does not exist: build it with `learner pretrain` "
             f"(or `python -m crl.pretrain --suite SUITE --out {path}`)")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    arch = {"trunk": "transformer", "film": False, **ckpt["arch"]}   # bases saved before the trunk option
+    if "film" not in ckpt["arch"]:   # built before recipe 3: one trunk token per word, no FiLM
+        raise ValueError(f"base checkpoint {path} was built by an older crl (one token per word, no "
+                         f"FiLM) and does not fit this network; rebuild it with `learner pretrain`")
+    arch = dict(ckpt["arch"])
     for k, v in (options or {}).items():
         if arch.get(k) != v:
             raise ValueError(f"policy.options.{k} = {v} but base checkpoint {path} has {k} = "
