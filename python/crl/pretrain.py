@@ -27,8 +27,9 @@ from .policies import vla
 DEFAULTS = {"demos_per_task": 20, "steps": 1000, "seed": 0, "batch_size": 64, "lr": 2e-3,
             "noise": 0.1, "target": 0.5, "eval_every": 500, "eval_states": 8}
 # Per-suite changes to DEFAULTS. Tabletop's place tasks share one scene, so the base must learn
-# to read the instruction: that takes more demos and steps (measured: 40 demos x 6000 steps gave
-# train 0.53 and held-out place-red-plate 0.25 on 16 states; 20 x 1000 gave held-out 0). Its
+# to read the instruction: that takes more demos and steps (measured, quickstart-size VLA, 16
+# states: 40 demos x 6000 steps gave train mean 0.51 and held-out place-red-plate 0.50;
+# session 2's 20 x 1000 on per-task layouts gave held-out 0). Its
 # target 0.9 is not reached: it trains all the steps and keeps the best of the evaluations.
 SUITE_RECIPES = {"tabletop": {"demos_per_task": 40, "steps": 6000, "eval_every": 2000, "target": 0.9}}
 RECIPE_VERSION = 3   # 3: FiLM-conditioned CNN, tabletop's shared place scene and its own recipe

@@ -29,8 +29,8 @@ Each task has 50 fixed initial states (a base layout plus ±2 cm jitter), so
 ``reset(seed, init_state)`` is deterministic. Like LIBERO-Goal, **every place task shares one
 scene** (the same 50 states): only the instruction says which cube goes where, so a held-out
 combination is a new instruction in a familiar scene. A push task keeps a layout of its own
-(drawn from its name), since a push needs its cube on the goal's side of the plate; the scene has no noise, ``seed`` only names
-the episode. Perturbations (the paper's Table 2) are per-env options, see :func:`make`.
+(drawn from its name), since a push needs its cube on the goal's side of the plate. The
+scene has no noise: ``seed`` only names the episode. Perturbations (the paper's Table 2) are per-env options, see :func:`make`.
 """
 from __future__ import annotations
 
