@@ -26,6 +26,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .envs import get_suite
+from .policies import load_policy
+from .policies.base import obs_rows
+from .policies.checkpoint import base_path
+from .policies.vla_net import load_base_net
+from .rollout import collect_demos
+
 
 def effective_rank(m: np.ndarray | torch.Tensor, eps: float = 1e-12) -> float:
     """exp of the entropy of the normalised singular values (0 for a zero matrix)."""
@@ -39,6 +46,7 @@ def effective_rank(m: np.ndarray | torch.Tensor, eps: float = 1e-12) -> float:
 
 
 def nuclear_norm(m: np.ndarray | torch.Tensor) -> float:
+    """Σσ: the sum of the singular values."""
     return float(torch.linalg.svdvals(torch.as_tensor(m, dtype=torch.float64)).sum())
 
 
@@ -54,19 +62,13 @@ def fisher_energy(f: dict[str, torch.Tensor], g: dict[str, torch.Tensor]) -> flo
 
 def _grads(policy, steps: dict, idx) -> dict[str, torch.Tensor]:
     params = dict(policy.trainable_parameters())
-    obs = {"rgb": steps["rgb"][idx], "proprio": steps["proprio"][idx],
-           "instruction": [steps["instruction"][i] for i in idx]}
-    loss = -policy.log_probs(obs, steps["tokens"][idx]).sum(1).mean()
+    loss = -policy.log_probs(obs_rows(steps, idx), steps["tokens"][idx]).sum(1).mean()
     gs = torch.autograd.grad(loss, list(params.values()), allow_unused=True)
     return {k: (g.detach() if g is not None else torch.zeros_like(p)) for (k, p), g in zip(params.items(), gs)}
 
 
 def fisher_energies(config: dict, samples: int = 64, demos: int = 4) -> dict:
     """E_F of each training task's gradient against the pre-training tasks' Fisher, on the base."""
-    from .envs import get_suite
-    from .policies import load_policy
-    from .pretrain import collect_demos
-
     policy = load_policy(config)
     suite = get_suite(config["suite"]["name"])
     pre_tasks = [t for t in suite.train if t != "flaky"]
@@ -85,11 +87,10 @@ def fisher_energies(config: dict, samples: int = 64, demos: int = 4) -> dict:
     return {"per_task": out, "mean": float(np.mean(list(out.values()))) if out else None}
 
 
-def delta_weights(config: dict, adapter_dir: Path) -> dict[str, torch.Tensor]:
-    """ΔW of every adapted 2-D weight between the base and the adapter in ``adapter_dir``."""
-    from .policies import vla
-
-    base = vla.load_base_net(vla.base_path(config), config["policy"].get("options"))
+def delta_weights(config: dict, adapter_dir: Path) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """ΔW of every adapted 2-D weight between the base and the adapter in ``adapter_dir``
+    (and the base's weights W_0)."""
+    base = load_base_net(base_path(config), config["policy"].get("options"))
     w0 = {k: v.detach().clone() for k, v in base.state_dict().items()}
     if (adapter_dir / "adapter_config.json").exists():
         from peft import PeftModel
@@ -104,6 +105,7 @@ def delta_weights(config: dict, adapter_dir: Path) -> dict[str, torch.Tensor]:
 
 
 def geometry(deltas: dict[str, torch.Tensor], w0: dict[str, torch.Tensor]) -> dict:
+    """Table 4's figures: effective rank and nuclear norm of each ΔW, and their spread."""
     er = [effective_rank(d) for d in deltas.values()]
     nn_ = [nuclear_norm(d) for d in deltas.values()]
     rel = [nuclear_norm(d) / max(nuclear_norm(w0[k]), 1e-12) for k, d in deltas.items()]
@@ -114,6 +116,7 @@ def geometry(deltas: dict[str, torch.Tensor], w0: dict[str, torch.Tensor]) -> di
 
 
 def analyze(run_dir: Path) -> dict:
+    """Both analyses of one run (its final adapter), written to analysis.json and report.md."""
     import tomllib
 
     cfg_toml = tomllib.loads((run_dir / "config.toml").read_text())
@@ -140,6 +143,7 @@ def analyze(run_dir: Path) -> dict:
 
 
 def main(argv=None) -> None:
+    """``python -m crl.analysis RUN_DIR`` (what ``coordinator analyze`` runs)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run_dir")
     a = ap.parse_args(argv)

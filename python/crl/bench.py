@@ -13,12 +13,14 @@ import time
 import numpy as np
 import torch
 
-from . import grpo
+from . import envs, grpo
 from .policies import load_policy
+from .policies.base import obs_rows
 from .trainer import batch_tensors
 
 
 def plain_grpo_update(config: dict, batch: dict, repeats: int) -> float:
+    """Samples per second of the GRPO update written as a plain torch loop (the baseline)."""
     g = config["grpo"]
     policy = load_policy(config)
     params = [p for _, p in policy.trainable_parameters()]
@@ -33,8 +35,7 @@ def plain_grpo_update(config: dict, batch: dict, repeats: int) -> float:
             order = rng.permutation(n) if mb < n else np.arange(n)
             for s in range(0, n, mb):
                 idx = order[s:s + mb]
-                sub = {"rgb": obs["rgb"][idx], "proprio": obs["proprio"][idx],
-                       "instruction": [obs["instruction"][i] for i in idx]}
+                sub = obs_rows(obs, idx)
                 it = torch.as_tensor(idx)
                 logp = policy.log_probs(sub, tokens[it])
                 loss, _ = grpo.grpo_loss(logp, logp_old[it], adv[it], w[it], g["clip_low"], g["clip_high"])
@@ -47,8 +48,6 @@ def plain_grpo_update(config: dict, batch: dict, repeats: int) -> float:
 
 def proprio_dim(config: dict) -> int:
     """The suite's proprioception size (from one real reset of its first training task)."""
-    from . import envs
-
     s = envs.get_suite(config["suite"]["name"])
     task = (config["suite"].get("train") or s.train)[0]
     env = envs.make(s.name, task, image_size=config["suite"]["image_size"])

@@ -18,9 +18,11 @@ Usage::
         plot_matrix(c.matrix(), stages=c.status()["stages"])
 
 Everything that handles data (:class:`RunState`, :func:`parse_key`, :func:`decode`,
-:func:`matrix_array`, :func:`matrix_from_rows`, :func:`status_line`, :func:`plot_matrix`,
-:func:`plot_returns`) is a pure function or a plain object, testable without a network;
-:class:`Client` only wires Zenoh callbacks to a :class:`RunState` behind a lock.
+:func:`matrix_array`, :func:`stage_labels`, :func:`matrix_from_rows`, :func:`status_line`,
+:func:`plot_matrix`, :func:`plot_returns`) is a pure function or a plain object, testable
+without a network; :class:`Client` only wires Zenoh callbacks to a :class:`RunState` behind a
+lock. The matrix's table and heatmap are :mod:`crl.success_matrix`'s, shared with
+:mod:`crl.plots`; Zenoh is imported by :func:`connect` only.
 """
 from __future__ import annotations
 
@@ -30,6 +32,8 @@ import math
 import threading
 import time
 from typing import Any, Callable
+
+from .success_matrix import draw_heatmap, matrix_array, stage_labels  # noqa: F401 (stage_labels: re-exported)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -172,41 +176,6 @@ def matrix_from_rows(rows: list[dict]) -> dict | None:
     }
 
 
-def _num(v) -> float:
-    return math.nan if v is None else float(v)
-
-
-def matrix_array(matrix: dict, stages: int | None = None):
-    """The matrix as a ``(1 + stages) × (tasks + held_out)`` float array with its labels:
-    ``(data, row_labels, col_labels)``. Row 0 is the base model, row i the model after stage
-    i; columns are the training tasks then the held-out tasks. Rows not done yet (and values
-    that are null) are NaN. ``stages`` defaults to the number of training tasks (sequential
-    training) or the rows present, whichever is larger."""
-    import numpy as np
-
-    tasks, held = list(matrix.get("tasks", [])), list(matrix.get("held_out", []))
-    S, H = list(matrix.get("S") or []), list(matrix.get("H") or [])
-    n_stages = max(stages if stages is not None else len(tasks), len(S), len(H))
-    ncol = len(tasks) + len(held)
-    data = np.full((1 + n_stages, ncol), np.nan)
-
-    def put(i, s_row, h_row):
-        for j, v in enumerate(list(s_row or [])[: len(tasks)]):
-            data[i, j] = _num(v)
-        for j, v in enumerate(list(h_row or [])[: len(held)]):
-            data[i, len(tasks) + j] = _num(v)
-
-    put(0, matrix.get("S0"), matrix.get("H0"))
-    for i in range(n_stages):
-        put(i + 1, S[i] if i < len(S) else None, H[i] if i < len(H) else None)
-    if n_stages == len(tasks):
-        rows = ["base"] + [f"after {t}" for t in tasks]
-    else:
-        rows = ["base"] + [f"after stage {i + 1}" for i in range(n_stages)]
-    cols = tasks + [f"{h} (held-out)" for h in held]
-    return data, rows, cols
-
-
 def _fmt(v, spec: str = ".2f") -> str:
     return "-" if v is None else format(v, spec)
 
@@ -231,7 +200,6 @@ def plot_matrix(matrix: dict | None, ax=None, stages: int | None = None, title: 
     columns: training tasks, then held-out tasks behind a white line. ``stages``: the total
     number of stages (a status message's ``stages``), so that the matrix fills as it goes."""
     import matplotlib.pyplot as plt
-    import numpy as np
 
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 3.5))
@@ -240,21 +208,7 @@ def plot_matrix(matrix: dict | None, ax=None, stages: int | None = None, title: 
         ax.text(0.5, 0.5, "no success matrix yet", ha="center", va="center", transform=ax.transAxes)
         return ax
     data, rows, cols = matrix_array(matrix, stages)
-    cmap = plt.get_cmap("viridis").with_extremes(bad="#eeeeee")
-    shown = np.ma.masked_invalid(data) if data.size else np.ma.masked_all((1, 1))
-    im = ax.imshow(shown, vmin=0, vmax=1, cmap=cmap, aspect="auto")
-    ax.set_xticks(range(len(cols)), cols, rotation=30, ha="right", fontsize=8)
-    ax.set_yticks(range(len(rows)), rows, fontsize=8)
-    n_train = len(matrix.get("tasks", []))
-    if matrix.get("held_out") and n_train:
-        ax.axvline(n_train - 0.5, color="white", lw=2)
-    for (i, j), v in np.ndenumerate(data):
-        if not math.isnan(v):
-            ax.text(j, i, f"{100 * v:.0f}", ha="center", va="center", fontsize=8,
-                    color="white" if v < 0.6 else "black")
-    if not getattr(ax, "_crl_colorbar", False):   # one colorbar per axes, even when redrawn
-        ax.figure.colorbar(im, ax=ax, label="success rate")
-        ax._crl_colorbar = True
+    draw_heatmap(ax, matrix, data, rows, cols, rotation=30)
     m = matrix.get("metrics") or {}
     shown_metrics = "  ".join(f"{k} {_fmt(m.get(k))}" for k in ("AVG", "NBT", "FWT", "ZS") if k in m)
     ax.set_title(title or ("success matrix" + (f"\n{shown_metrics}" if shown_metrics else "")), fontsize=9)

@@ -1,8 +1,9 @@
 """The resolved run config as the Python side receives it (JSON of proto's ``RunConfig``).
 
 The Rust side (``proto/src/config.rs``) owns the config and its defaults; this module only
-mirrors them so that Python tests and the plain loop (``crl.rl_loop``) can build one without
-Rust. ``default_config(**overrides)`` takes ``section__key=value`` or ``section={...}``.
+mirrors them so that what runs without Rust can build one: the Python tests and the command
+lines of ``crl.rl_loop`` and ``crl.pretrain``. ``default_config(**overrides)`` takes
+``section__key=value`` or ``section={...}``.
 """
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ _DEFAULTS: dict = {
     "run": {"name": "crl", "seed": 0, "method": "seqft", "variant": ""},
     "suite": {"name": "tabletop", "train": [], "held_out": [], "order_seed": None,
               "image_size": 64, "horizon": 0, "perturbations": {}},
-    "policy": {"entry": "crl.policies.vla:make", "base": "", "lora_rank": 32, "lora_alpha": 32,
-               "lora_targets": [], "full_finetune": False, "device": "cpu", "options": {}},
+    "policy": {"entry": "crl.policies.vla:make", "base": "", "base_sha256": "", "lora_rank": 32,
+               "lora_alpha": 32, "lora_targets": [], "full_finetune": False, "device": "cpu",
+               "options": {}},
     "grpo": {"group_size": 8, "groups_per_update": 8, "clip_low": 0.20, "clip_high": 0.28,
              "lr": 2e-5, "betas": [0.9, 0.999], "eps": 1e-5, "weight_decay": 0.0,
              "grad_clip": 1.0, "epochs": 1, "minibatch": 0, "kl": 0.0, "entropy": 0.0,
@@ -21,7 +23,7 @@ _DEFAULTS: dict = {
     "stage": {"episodes_per_task": 10240, "extra_episodes": {}, "eval_init_states": 0,
               "train_init_states": 0, "eval_chunk": 8},
     "actors": {"count": None, "envs_per_actor": 8, "python": "", "lease_timeout_s": 300,
-               "record": False},
+               "record": False, "wait_timeout_s": 0},
     "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False},
     "methods": {"ewc": {"lambda": 1e6, "fisher_samples": 65536},
                 "er": {"weight": 0.03, "trajectories": 10, "batch": 8192},
@@ -33,7 +35,7 @@ _DEFAULTS: dict = {
 
 
 def default_config(**overrides) -> dict:
-    """A fresh config dict with the defaults of ``proto``'s RunConfig (for tests only).
+    """A fresh config dict with the defaults of ``proto``'s RunConfig (for Python-only runs).
 
     ``default_config(suite__name="fixture", grpo__lr=1e-3)`` sets single keys;
     ``default_config(grpo={"lr": 1e-3})`` merges a section. Unknown keys raise KeyError.

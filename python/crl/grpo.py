@@ -9,7 +9,7 @@ Averaging ("each episode counts equally"): the per-token objective is averaged o
 tokens of a step, then over the steps of an episode, then over episodes. A plain token mean
 would weight an episode by its length; with early termination on success, failures (full
 horizon, e.g. 40 steps) would then count ~6× more than successes (~7 steps) and the update
-would mostly push down failure actions (FACTS.md). With a minibatch that holds part of the
+would mostly push down failure actions. With a minibatch that holds part of the
 batch, each step keeps its full-batch weight w_t = 1 / (T_episode · N_episodes) and the
 minibatch loss is the w-weighted mean over its steps, so that the minibatch losses are unbiased
 pieces of the same full-batch objective.

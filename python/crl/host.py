@@ -12,7 +12,8 @@ import logging
 import numpy as np
 
 from . import envs
-from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens
+from .policies import load_policy
+from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens, stack_obs
 
 log = logging.getLogger("crl.host")
 
@@ -34,8 +35,6 @@ class ActorHost:
         self._orig_base: dict = {}
         self.policy = None
         if kind == "model":
-            from .policies import load_policy
-
             self.policy = load_policy(self.config)
             # The untrained adapter acts as the base policy ("base" slot): LoRA starts at ΔW = 0.
             self._base_adapter = self.policy.adapter_state()
@@ -52,29 +51,28 @@ class ActorHost:
         return self._envs[key]
 
     def instruction(self, task: str) -> str:
+        """The task's natural-language instruction (what episodes record)."""
         return self.suite.task(task).instruction
 
     def horizon(self, task: str) -> int:
+        """The episode length limit of ``task`` (``suite.horizon``, else the task's own)."""
         return int(self.env_opts["horizon"] or self.suite.task(task).horizon)
 
     def reset(self, slot: int, task: str, seed: int, init_state: int) -> dict:
+        """Starts an episode of ``task`` in ``slot`` (one env per slot and task, reused)."""
         env = self._env(slot, task)
         self._slot_env[slot] = env
         return env.reset(int(seed), int(init_state))
 
     def step(self, slot: int, action: np.ndarray):
+        """(obs, reward, done, success) of one action in ``slot``'s current env."""
         obs, reward, done, info = self._slot_env[slot].step(action)
         return obs, float(reward), bool(done), bool(info.get("success", False))
 
     def act(self, slots: list[int], obs_list: list[dict], greedy: bool, seed: int):
         """(tokens int64 [B,7], logp float32 [B,7], actions float32 [B,7]) for the batch."""
         if self.kind == "model":
-            batch = {
-                "rgb": np.stack([o["rgb"] for o in obs_list]),
-                "proprio": np.stack([o["proprio"] for o in obs_list]).astype(np.float32),
-                "instruction": [o["instruction"] for o in obs_list],
-            }
-            tokens, logp, actions = self.policy.act(batch, greedy=greedy, seed=seed)
+            tokens, logp, actions = self.policy.act(stack_obs(obs_list), greedy=greedy, seed=seed)
             return (np.ascontiguousarray(tokens, np.int64), np.ascontiguousarray(logp, np.float32),
                     np.ascontiguousarray(actions, np.float32))
         if self.kind == "expert":
@@ -120,6 +118,7 @@ class ActorHost:
                 params[name].copy_(orig + delta.to(orig.dtype))
 
     def close(self) -> None:
+        """Frees every simulator of this host."""
         for env in self._envs.values():
             env.close()
         self._envs.clear()
@@ -139,3 +138,24 @@ def suites_json(extra: list[str] | None = None) -> str:
         except Exception as e:  # a suite whose simulator is missing in this venv
             out[name] = {"error": f"{type(e).__name__}: {e}"}
     return json.dumps(out)
+
+
+def main(argv=None) -> None:
+    """``python -m crl.host suites --out FILE [--include module:function ...]``: the suite
+    catalogue as JSON in FILE (a file of its own, since simulators may print while they
+    import), for the coordinator to check a config against before anything starts."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m crl.host", description=main.__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("suites", help="write the suite catalogue as JSON")
+    s.add_argument("--out", required=True, help="file to write the JSON to")
+    s.add_argument("--include", action="append", default=[], help="a suite named by entry point")
+    a = ap.parse_args(argv)
+    text = suites_json(a.include)
+    with open(a.out, "w") as f:
+        f.write(text)
+
+
+if __name__ == "__main__":
+    main()

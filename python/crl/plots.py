@@ -17,31 +17,20 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .success_matrix import draw_heatmap, matrix_array  # noqa: E402
+
 
 def load(run_dir: str) -> dict:
+    """The run directory's ``success_matrix.json``."""
     with open(os.path.join(run_dir, "success_matrix.json")) as f:
         return json.load(f)
 
 
 def heatmap(m: dict, path: str, title: str) -> None:
     """Rows: base, then after each stage; columns: training tasks, then held-out tasks."""
-    rows = [list(m["S0"]) + list(m["H0"])] + [list(s) + list(h) for s, h in zip(m["S"], m["H"])]
-    data = np.array(rows, dtype=float) if rows and rows[0] else np.zeros((1, 1))
-    cols = list(m["tasks"]) + [f"{h} (held-out)" for h in m["held_out"]]
-    labels = ["base"] + ([f"after {t}" for t in m["tasks"][: len(m["S"])]] if len(m["S"]) > 1 or len(m["tasks"]) == 1
-                         else ["after all tasks"] * len(m["S"]))
-    fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(rows) + 2))
-    im = ax.imshow(data, vmin=0, vmax=1, cmap="viridis", aspect="auto")
-    ax.set_xticks(range(len(cols)), cols, rotation=35, ha="right", fontsize=8)
-    ax.set_yticks(range(len(labels)), labels, fontsize=8)
-    n_train = len(m["tasks"])
-    if m["held_out"]:
-        ax.axvline(n_train - 0.5, color="white", lw=2)
-    for i in range(data.shape[0]):
-        for j in range(data.shape[1]):
-            ax.text(j, i, f"{100 * data[i, j]:.0f}", ha="center", va="center",
-                    color="white" if data[i, j] < 0.6 else "black", fontsize=8)
-    fig.colorbar(im, ax=ax, label="success rate")
+    data, labels, cols = matrix_array(m, len(m["S"]))
+    fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(labels) + 2))
+    draw_heatmap(ax, m, data, labels, cols, rotation=35)
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -83,6 +72,7 @@ def mean_matrix(ms: list[dict]) -> dict:
 
 
 def main(argv=None) -> None:
+    """``python -m crl.plots RUN_DIR [RUN_DIR ...] [--out DIR]`` (what the coordinator runs)."""
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--out", default=None)

@@ -12,65 +12,15 @@ import logging
 import time
 
 import numpy as np
+import torch
 
 from . import grpo
-from .envs import get_suite, make
+from .config import default_config
+from .pretrain import ensure_base
+from .rollout import evaluate, make_envs, run_episodes
+from .trainer import Trainer
 
 log = logging.getLogger("crl.rl_loop")
-
-
-def make_envs(config: dict, task: str, k: int) -> list:
-    s = config["suite"]
-    pert = (s.get("perturbations") or {}).get(task)
-    return [make(s["name"], task, image_size=int(s.get("image_size") or 64),
-                 horizon=int(s.get("horizon") or 0), perturbation=pert) for _ in range(k)]
-
-
-def run_episodes(policy, envs: list, jobs: list[tuple[int, int]], greedy: bool, seed: int = 0,
-                 record: bool = False) -> list[dict]:
-    """Runs ``jobs`` = [(init_state, episode_seed), ...] on ``envs`` in waves of len(envs), all
-    active envs stepped together with one batched ``policy.act``. Returns one dict per job:
-    success, length, and with ``record`` the columns rgb/proprio/instruction/tokens/logp."""
-    out: list[dict] = []
-    call = 0
-    for w0 in range(0, len(jobs), len(envs)):
-        wave = jobs[w0:w0 + len(envs)]
-        eps = []
-        for env, (init, ep_seed) in zip(envs, wave):
-            o = env.reset(int(ep_seed), int(init))
-            eps.append({"init_state": int(init), "seed": int(ep_seed), "obs": o, "done": False,
-                        "success": False, "length": 0, "return": 0.0,
-                        "rgb": [], "proprio": [], "instruction": [], "tokens": [], "logp": []})
-        while True:
-            active = [i for i, e in enumerate(eps) if not e["done"]]
-            if not active:
-                break
-            obs = {"rgb": np.stack([eps[i]["obs"]["rgb"] for i in active]),
-                   "proprio": np.stack([eps[i]["obs"]["proprio"] for i in active]).astype(np.float32),
-                   "instruction": [eps[i]["obs"]["instruction"] for i in active]}
-            tokens, logp, actions = policy.act(obs, greedy, None if greedy else seed * 1_000_003 + call)
-            call += 1
-            for j, i in enumerate(active):
-                e = eps[i]
-                if record:
-                    e["rgb"].append(obs["rgb"][j]); e["proprio"].append(obs["proprio"][j])
-                    e["instruction"].append(obs["instruction"][j]); e["tokens"].append(tokens[j])
-                    e["logp"].append(logp[j])
-                e["obs"], r, done, info = envs[i].step(actions[j])
-                e["return"] += float(r)
-                e["length"] += 1
-                e["success"] = e["success"] or bool(info.get("success", False))
-                e["done"] = bool(done)
-        for e in eps:
-            del e["obs"], e["done"]
-            out.append(e)
-    return out
-
-
-def evaluate(policy, envs: list, init_states, greedy: bool = True) -> float:
-    """Greedy success rate over the given initial states."""
-    eps = run_episodes(policy, envs, [(int(s), 0) for s in init_states], greedy)
-    return float(np.mean([e["success"] for e in eps]))
 
 
 def grpo_batch(episodes: list[dict], group_size: int) -> tuple[dict, dict]:
@@ -109,8 +59,6 @@ def train_task(config: dict, task: str, init_states, iters: int, trainer=None, e
                progress=print) -> dict:
     """GRPO on ``task``: each iteration draws ``groups_per_update`` initial states from
     ``init_states`` and G rollouts of each, then one ``Trainer.update``. Returns a history."""
-    from .trainer import Trainer
-
     g = config["grpo"]
     G, n_groups = int(g["group_size"]), int(g["groups_per_update"])
     trainer = trainer or Trainer(config, run_dir)
@@ -146,10 +94,7 @@ def train_task(config: dict, task: str, init_states, iters: int, trainer=None, e
 
 
 def main(argv=None) -> None:
-    import torch
-
-    from .config import default_config
-
+    """``python -m crl.rl_loop``: GRPO on one task from the suite's base (built if missing)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="tabletop")
     ap.add_argument("--task", required=True)
@@ -166,8 +111,6 @@ def main(argv=None) -> None:
     torch.set_num_threads(a.threads)
     cfg = default_config(suite__name=a.suite, grpo__lr=a.lr, grpo__groups_per_update=a.groups,
                          grpo__epochs=a.epochs, grpo__temperature=a.temperature, run__seed=a.seed)
-    from .pretrain import ensure_base
-
     ensure_base(cfg)
     train_task(cfg, a.task, range(a.states), a.iters, eval_every=a.eval_every)
 

@@ -6,12 +6,12 @@ update, to publish a version), ``end_stage``; ``save_checkpoint`` / ``load_check
 resume. Every call is array-shaped; stats returned are plain floats/ints/bools/str.
 
 Loss composition: ``loss = GRPO loss + Σ term(trainer, minibatch)`` over ``self.loss_terms``,
-callables returning ``(tensor, {name: float})``; continual-learning methods (EWC, replay, …,
-``crl/methods/``) will append their terms there and may replace ``make_optimizer``.
+callables returning ``(tensor, {name: float})`` or ``None``; the continual-learning method
+(``run.method``, :mod:`crl.methods`) is one of them, through its ``loss`` hook.
 
-Optimizer: AdamW(lr, betas, eps, weight_decay) over the policy's trainable parameters,
-re-created at the start of every new stage (a fresh Adam state per task), kept across
-``update`` calls and saved in checkpoints.
+Optimizer: AdamW(lr, betas, eps, weight_decay) over the policy's trainable parameters (or the
+method's ``param_groups``), re-created at the start of every new stage (a fresh Adam state per
+task), kept across ``update`` calls and saved in checkpoints.
 """
 from __future__ import annotations
 
@@ -28,6 +28,7 @@ import torch
 
 from . import grpo, methods
 from .policies import load_policy
+from .policies.base import batch_obs, obs_rows
 
 log = logging.getLogger("crl.trainer")
 
@@ -37,8 +38,7 @@ BATCH_KEYS = ("rgb", "proprio", "instruction", "tokens", "logp", "advantages", "
 def batch_tensors(batch: dict) -> tuple:
     """An update batch as the loss takes it: (obs, tokens, behaviour log-probs, advantages,
     per-step weights w_t); the benchmark's plain loop uses the same conversion."""
-    obs = {"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
-           "instruction": list(batch["instruction"])}
+    obs = batch_obs(batch)
     tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
     logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
     adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
@@ -46,6 +46,8 @@ def batch_tensors(batch: dict) -> tuple:
 
 
 class Trainer:
+    """The learner's policy, optimiser and continual-learning method, driven stage by stage."""
+
     def __init__(self, config: dict, run_dir: str):
         self.config = config
         self.run_dir = Path(run_dir)
@@ -66,9 +68,11 @@ class Trainer:
 
     # -- optimiser
     def params(self) -> list[torch.nn.Parameter]:
+        """The parameters the optimiser updates (and the gradient clip covers)."""
         return [p for _, p in self.policy.trainable_parameters()]
 
     def make_optimizer(self) -> torch.optim.Optimizer:
+        """A fresh AdamW over the method's parameter groups, else over :meth:`params`."""
         g = self.g
         groups = self.method.param_groups(self) or self.params()
         return torch.optim.AdamW(groups, lr=float(g["lr"]), betas=tuple(float(b) for b in g["betas"]),
@@ -76,6 +80,7 @@ class Trainer:
 
     # -- stages
     def begin_stage(self, stage: int, tasks: list[str]) -> None:
+        """Starts training ``tasks``; a new stage gets the method's hook and a fresh optimiser."""
         new = stage != self.stage
         self.stage = int(stage)
         self.tasks = list(tasks)
@@ -85,6 +90,7 @@ class Trainer:
         log.info("stage %d begins: tasks %s (policy version %d)", self.stage, self.tasks, self.version)
 
     def end_stage(self, stage: int, out_dir: str) -> None:
+        """Saves the stage's adapter to ``out_dir`` and runs the method's end-of-stage hook."""
         if hasattr(self.method, "save_adapter"):
             self.method.save_adapter(self, out_dir)
         else:
@@ -93,6 +99,7 @@ class Trainer:
         self.method.end_stage(self, stage, out_dir)
 
     def adapter_state(self) -> tuple[bytes, str]:
+        """(safetensors bytes, config JSON) of the adapter actors should act with now."""
         if hasattr(self.method, "adapter_state"):
             return self.method.adapter_state(self)
         return self.policy.adapter_state()
@@ -125,6 +132,8 @@ class Trainer:
         return stats
 
     def update(self, batch: dict) -> dict:
+        """One GRPO update (epochs × minibatches) on a batch of steps; returns its stats. A
+        non-finite batch, loss or gradient restores the weights and reports ``skipped``."""
         if not getattr(self.method, "rl", True):
             # sft learns from its demonstrations: the rollouts (possibly none, when every group
             # had equal rewards) are not used
@@ -156,8 +165,7 @@ class Trainer:
                 order = self.rng.permutation(n) if mb < n else np.arange(n)
                 for start in range(0, n, mb):
                     idx = order[start:start + mb]
-                    sub = {"rgb": obs["rgb"][idx], "proprio": obs["proprio"][idx],
-                           "instruction": [obs["instruction"][i] for i in idx]}
+                    sub = obs_rows(obs, idx)
                     it = torch.as_tensor(idx)
                     if ent_coef:
                         logp, ent = self.policy.log_probs_entropy(sub, tokens[it])
@@ -229,6 +237,7 @@ class Trainer:
 
     # -- checkpoints
     def save_checkpoint(self, directory: str) -> None:
+        """Adapter, optimiser, method state and counters, so that a run can resume."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.policy.save_adapter(d / "adapter")
@@ -242,6 +251,7 @@ class Trainer:
         os.replace(d / "trainer.json.tmp", d / "trainer.json")  # written last: marks a complete checkpoint
 
     def load_checkpoint(self, directory: str) -> bool:
+        """Resumes from :meth:`save_checkpoint`'s directory; False if it holds no complete one."""
         d = Path(directory)
         if not (d / "trainer.json").exists():
             return False

@@ -147,15 +147,43 @@ def test_matrix_array_defaults_and_odd_shapes():
     assert cc.matrix_array(matrix())[0].shape == (3, 3)
     # Multitask: one stage over every task.
     data, rows, _ = cc.matrix_array(matrix(S=[[1.0, 1.0]], H=[[0.0]]), stages=1)
-    assert data.shape == (2, 3) and rows == ["base", "after stage 1"]
+    assert data.shape == (2, 3) and rows == ["base", "after all tasks"]
     # More rows than announced stages (a resumed run): nothing is cut.
-    assert cc.matrix_array(matrix(S=[[1, 1]] * 3, H=[[0]] * 3), stages=2)[0].shape == (4, 3)
+    data, rows, _ = cc.matrix_array(matrix(S=[[1, 1]] * 3, H=[[0]] * 3), stages=2)
+    assert data.shape == (4, 3) and rows[1:] == ["after stage 1", "after stage 2", "after stage 3"]
     # Nulls and an empty base (before the base evaluation) are NaN.
     data, _, _ = cc.matrix_array(matrix(S0=(), H0=(), S=[[None, 1.0]], H=[[None]]))
     assert np.isnan(data[0]).all() and np.isnan(data[1, 0]) and data[1, 1] == 1.0
     # No held-out tasks.
     data, _, cols = cc.matrix_array({"tasks": TASKS, "held_out": [], "S0": [1, 1], "S": [], "H0": [], "H": []})
     assert data.shape == (3, 2) and cols == TASKS
+
+
+def test_stage_labels_prefer_the_matrix_own_and_compute_the_rest():
+    seq = matrix(S=[[0.75, 1.0]], H=[[0.5]])
+    assert cc.stage_labels(seq) == ["after all tasks"]      # one stage over two tasks: multitask
+    assert cc.stage_labels(seq, stages=2) == ["after reach-left", "after reach-right"]
+    # The coordinator's labels (one per stage of its plan) win; stages it has no label for
+    # are computed.
+    assert cc.stage_labels(dict(seq, stage_labels=["reach-right"]), stages=2) == ["after reach-right"] * 2
+    assert cc.stage_labels(dict(seq, stage_labels=["all tasks", "x"])) == ["after all tasks"]
+    assert cc.stage_labels({"tasks": ["t"], "S": [[1.0]]}) == ["after t"]
+    assert cc.stage_labels(matrix(S=[])) == []
+    _, rows, _ = cc.matrix_array(dict(seq, stage_labels=["reach-left", "reach-right"]), stages=2)
+    assert rows == ["base", "after reach-left", "after reach-right"]
+
+
+def test_plots_draws_the_labels_of_stage_labels(tmp_path, monkeypatch):
+    from crl import plots
+
+    m = matrix(S=[[0.75, 1.0]], H=[[0.5]])
+    seen = []
+    draw = plots.draw_heatmap
+    monkeypatch.setattr(plots, "draw_heatmap", lambda ax, mm, data, rows, cols, rotation:
+                        seen.append(rows) or draw(ax, mm, data, rows, cols, rotation))
+    plots.heatmap(m, str(tmp_path / "m.png"), "t")
+    assert seen == [["base"] + cc.stage_labels(m)] == [["base", "after all tasks"]]
+    assert (tmp_path / "m.png").stat().st_size > 0
 
 
 # --------------------------------------------------------------------------- status line

@@ -1,18 +1,16 @@
 """Real learning: GRPO from the base checkpoint raises greedy success on one task's fixed
-initial states (the same 16 of its 50 states for training and evaluation), as FACTS.md's
-probe found (0.23 → 0.5 in 90 s on a fixed set of states). Measured here with the recipe-3
-base (FiLM, shared place scene): place-green-plate greedy 0.500 → 0.812 after 8 updates
-(118 s on 2 cores); with the recipe-2 base, place-yellow-plate went 0.188 → 0.750.
+initial states (the same 16 of its 50 states for training and evaluation). On tabletop with
+the quickstart's base this test prints place-green-plate greedy 0.500 → 0.812 after 8
+updates (118 s on 2 cores).
 
 Setup (the quickstart's base: 32² camera, width 96 / depth 2 VLA; see configs/quickstart.toml):
 lr 2e-3 instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with
 8192-step batches; for a ~1 M-parameter policy with LoRA rank 32 (B initialised to 0) and
 batches of ~1–2 k steps, 2e-5 moves the policy by far less than the clip range per update.
 Minibatches of 256 steps give several optimizer steps per update. Rollouts sample at
-temperature 0.3: at T = 0.5 (8 states, place-red-bowl) sampled success rose 0.31 → 0.55 while
-greedy stayed at 0.625, and at T = 1 greedy fell; at T = 0.3 the sampled actions stay near the
-greedy path that is evaluated, so what GRPO reinforces is what greedy does. G = 8 and the clip
-0.20/0.28 are the paper's.
+temperature 0.3: the sampled actions stay near the greedy path that is evaluated, so what
+GRPO reinforces is what greedy does (at higher temperatures sampled success can rise while
+greedy success does not). G = 8 and the clip 0.20/0.28 are the paper's.
 """
 import os
 

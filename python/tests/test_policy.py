@@ -58,11 +58,11 @@ def test_load_policy_errors(base_ckpt, tmp_path):
     c = cfg_for(str(tmp_path / "missing.pt"))
     with pytest.raises(FileNotFoundError, match="learner pretrain"):
         load_policy(c)
-    old = torch.load(base_ckpt, weights_only=True)   # a base from before FiLM (no "film" in arch)
-    del old["arch"]["film"]
-    torch.save(old, tmp_path / "old.pt")
+    per_word = torch.load(base_ckpt, weights_only=True)   # a base of the per-word network: no "film" in arch
+    del per_word["arch"]["film"]
+    torch.save(per_word, tmp_path / "per-word.pt")
     with pytest.raises(ValueError, match="older crl.*learner pretrain"):
-        load_policy(cfg_for(str(tmp_path / "old.pt")))
+        load_policy(cfg_for(str(tmp_path / "per-word.pt")))
 
 
 def test_shapes_params_and_unseen_words(base_ckpt):

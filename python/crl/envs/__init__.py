@@ -31,6 +31,7 @@ def register(name: str, entry: str) -> None:
 
 
 def suite_names() -> list[str]:
+    """The registered suites' names, sorted."""
     return sorted(_REGISTRY)
 
 
@@ -58,6 +59,7 @@ def get_suite(name: str) -> Suite:
 
 
 def make(suite: str, task: str, **opts) -> Env:
+    """One environment of ``task`` in ``suite`` (``opts``: image_size, horizon, perturbation, ...)."""
     s = get_suite(suite)
     s.task(task)  # a clear error for an unknown task
     return s.make(task, **opts)

@@ -81,6 +81,7 @@ class Suite:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def task(self, name: str) -> TaskSpec:
+        """The task called ``name`` (an error that lists the suite's tasks otherwise)."""
         if name not in self.tasks:
             raise KeyError(
                 f"unknown task {name!r} in suite {self.name!r}; it has: {', '.join(sorted(self.tasks))}"

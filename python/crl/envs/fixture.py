@@ -62,12 +62,14 @@ class FixtureEnv:
                 "instruction": self.instruction}
 
     def reset(self, seed: int, init_state: int) -> dict:
+        """The fixed initial state ``init_state``; the first observation."""
         self._t = 0
         self._seed = int(seed)
         self.pos = self._init_positions()[int(init_state) % N_INIT].copy()
         return self._obs()
 
     def step(self, action):
+        """One action: (obs, reward, done, info) as :class:`crl.envs.base.Env` says."""
         action = np.asarray(action, np.float32).reshape(ACTION_DIM)
         self._t += 1
         if self.delay:
@@ -80,16 +82,18 @@ class FixtureEnv:
         return self._obs(), float(success), done, {"success": success}
 
     def expert_action(self) -> np.ndarray:
+        """The scripted expert: straight towards the goal (clipped to the action range)."""
         a = np.zeros(ACTION_DIM, np.float32)
         d = (self.goal - self.pos) / 0.25
         a[:2] = np.clip(d, -1, 1)
         return a
 
     def close(self) -> None:
-        pass
+        """Frees the simulator (nothing to free here)."""
 
 
 def suite() -> Suite:
+    """The fixture suite (its registry entry)."""
     tasks = {n: TaskSpec(n, g[1], N_INIT, HORIZON) for n, g in _GOALS.items()}
     return Suite(
         name="fixture",

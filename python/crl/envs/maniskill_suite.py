@@ -134,6 +134,7 @@ class ManiSkillEnv:
         return self._obs(o)
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
+        """One action: (obs, reward, done, info) as :class:`crl.envs.base.Env` says."""
         a = np.clip(np.asarray(action, np.float32).reshape(ACTION_DIM), -1.0, 1.0).copy()
         a[6] = -a[6]  # ManiSkill: +1 opens the gripper
         o, _, _, _, info = self.env.step(a[None])
@@ -143,11 +144,13 @@ class ManiSkillEnv:
         return self._obs(o), float(success), done, {"success": success}
 
     def expert_action(self) -> np.ndarray:
+        """Raises NoExpertError: ManiSkill's demonstrations are not scripted here."""
         raise NoExpertError(
             "no scripted expert for ManiSkill tasks here (ManiSkill's motion-planning "
             "solutions need mplib); use its demonstrations or a pretrained policy")
 
     def close(self) -> None:
+        """Frees the simulator."""
         if self.env is not None:
             self.env.close()
             self.env = None
@@ -161,6 +164,7 @@ def make(task: str, image_size: int = 64, horizon: int = 0, perturbation: dict |
 
 
 def suite() -> Suite:
+    """The ManiSkill suite (its registry entry)."""
     tasks = {n: TaskSpec(n, i, N_INIT, h) for n, (i, h) in TASKS.items()}
     return Suite(
         name="maniskill",

@@ -4,7 +4,7 @@ RoboCasa's kitchen scenes need assets that no package registry carries: the fixt
 (cabinets, sinks, microwaves, coffee machines...) and objects (Objaverse / AI-generated
 meshes, several GB) are fetched by RoboCasa's own script from an external host. Without them
 a RoboCasa env fails at build time with ``FileNotFoundError .../fixtures/cabinets/.../model.xml``
-(seen with praxis-robocasa 1.0.0, rlinf-robocasa365 / rpent-robocasa365 1.0.1; FACTS.md).
+(seen with praxis-robocasa 1.0.0, rlinf-robocasa365 / rpent-robocasa365 1.0.1).
 
 On a machine with internet access::
 
@@ -39,4 +39,5 @@ class RoboCasaUnavailable(RuntimeError):
 
 
 def suite() -> Suite:
+    """The RoboCasa suite's registry entry: it raises, naming what is missing."""
     raise RoboCasaUnavailable(MISSING)

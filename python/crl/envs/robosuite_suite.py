@@ -211,6 +211,7 @@ class RobosuiteEnv:
                 "instruction": self.instruction}
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
+        """One action: (obs, reward, done, info) as :class:`crl.envs.base.Env` says."""
         a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), -1.0, 1.0)
         o, _, _, _ = self.env.step(a)
         self._obs_raw = o
@@ -300,6 +301,7 @@ class RobosuiteEnv:
         return a
 
     def close(self) -> None:
+        """Frees the simulator."""
         if self.env is not None:
             self.env.close()
             self.env = None

@@ -1,6 +1,7 @@
 """Continual-learning methods (paper, appendix "Evaluation Algorithms"), one module each.
 
-A method hooks into :class:`crl.trainer.Trainer` at five points, all optional:
+A method hooks into :class:`crl.trainer.Trainer` through the methods of
+:class:`~crl.methods.base.Method`, each a no-op there, so a method overrides only what it needs:
 
 - ``param_groups(trainer)``: optimiser parameter groups (SLCA's layerwise learning rates);
 - ``begin_stage(trainer, stage, tasks)`` / ``end_stage(trainer, stage, out_dir)``: task
@@ -9,6 +10,11 @@ A method hooks into :class:`crl.trainer.Trainer` at five points, all optional:
 - ``loss(trainer, mb)``: an extra loss term on a minibatch, returning ``(tensor, {stat: float})``;
 - ``adapter_meta(trainer)``: ``(slot, base_delta bytes)`` published with each adapter version;
 - ``state_dict()`` / ``load_state_dict(d)``: what a checkpoint keeps.
+
+The trainer also calls these where a method defines them: ``adapter_state(trainer)`` and
+``save_adapter(trainer, out_dir)`` (DWE's per-task adapters), ``restore(trainer)`` (DWE) and
+``apply_merged(trainer)`` (RETAIN) after a checkpoint load; a method with ``rl = False`` (SFT)
+replaces the GRPO update by ``steps_per_update`` steps of ``supervised_loss(trainer)``.
 
 ``make(config)`` returns the method named by ``run.method``.
 """
@@ -28,6 +34,7 @@ METHODS = {"seqft": (".base", "Method"), "multitask": (".base", "Method"),
 
 
 def make(config: dict) -> Method:
+    """The method object named by ``run.method`` (its module imported on demand)."""
     name = config["run"]["method"]
     if name not in METHODS:
         raise ValueError(f"unknown method {name!r}: {', '.join(METHODS)}")

@@ -12,6 +12,7 @@ from .base import Method
 
 
 class DWE(Method):
+    """One LoRA adapter per task, selected by the task's name (parameter isolation)."""
     name = "dwe"
 
     def __init__(self, config: dict):
@@ -21,6 +22,7 @@ class DWE(Method):
         self._restored: dict = {}  # per-task adapters read from a checkpoint, until restore()
 
     def begin_stage(self, trainer, stage: int, tasks: list[str]) -> None:
+        """Adds the stage's task adapter (once) and makes it the trained and acting one."""
         model = self.model = trainer.policy.model
         task = tasks[0]
         if task not in model.peft_config:
@@ -41,6 +43,7 @@ class DWE(Method):
         return {"active": self.active, "adapters": adapters}
 
     def load_state_dict(self, state: dict) -> None:
+        """Keeps a checkpoint's adapters until :meth:`restore` can put them in the model."""
         self.active = state.get("active", "default")
         self._restored = dict(state.get("adapters", {}))
 
@@ -79,4 +82,5 @@ class DWE(Method):
             os.rmdir(sub)
 
     def adapter_meta(self, trainer) -> tuple[str, bytes]:
+        """The active task's slot: actors keep one adapter per slot."""
         return self.active, b""

@@ -19,10 +19,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..policies.base import batch_obs, obs_rows
 from .base import Method
 
 
 class EWC(Method):
+    """A Fisher-weighted quadratic pull towards the weights of the last task boundary."""
     name = "ewc"
 
     def __init__(self, config: dict):
@@ -36,20 +38,20 @@ class EWC(Method):
         self._kept = 0
 
     def observe(self, trainer, batch: dict) -> None:
+        """Keeps the task's most recent ``fisher_samples`` steps for the Fisher estimate."""
         n = len(batch["advantages"])
-        self._recent.append({"rgb": np.asarray(batch["rgb"]), "proprio": np.asarray(batch["proprio"], np.float32),
-                             "instruction": list(batch["instruction"]), "tokens": np.asarray(batch["tokens"])})
+        self._recent.append({**batch_obs(batch), "tokens": np.asarray(batch["tokens"])})
         self._kept += n
         while self._recent and self._kept - len(self._recent[0]["tokens"]) >= self.samples:
             self._kept -= len(self._recent.pop(0)["tokens"])
 
     def estimate_fisher(self, trainer) -> dict[str, torch.Tensor]:
+        """The diagonal empirical Fisher on the kept steps, one gradient per step."""
         params = dict(trainer.policy.trainable_parameters())
         f = {k: torch.zeros_like(p) for k, p in params.items()}
         steps = [(b, i) for b in self._recent for i in range(len(b["tokens"]))][-self.samples:]
         for b, i in steps:
-            obs = {"rgb": b["rgb"][i:i + 1], "proprio": b["proprio"][i:i + 1], "instruction": [b["instruction"][i]]}
-            logp = trainer.policy.log_probs(obs, b["tokens"][i:i + 1]).sum()
+            logp = trainer.policy.log_probs(obs_rows(b, slice(i, i + 1)), b["tokens"][i:i + 1]).sum()
             grads = torch.autograd.grad(logp, list(params.values()), allow_unused=True)
             for (k, _), g in zip(params.items(), grads):
                 if g is not None:
@@ -57,6 +59,7 @@ class EWC(Method):
         return {k: v / max(len(steps), 1) for k, v in f.items()}
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
+        """Adds the task's Fisher and moves the anchor to the current weights."""
         new = self.estimate_fisher(trainer)
         for k, v in new.items():
             self.fisher[k] = self.fisher.get(k, torch.zeros_like(v)) + v
@@ -64,6 +67,7 @@ class EWC(Method):
         self._recent, self._kept = [], 0
 
     def penalty(self, trainer) -> torch.Tensor:
+        """(λ / 2) Σ F (θ − θ*)² over the trainable parameters."""
         total = torch.zeros(())
         for k, p in trainer.policy.trainable_parameters():
             if k in self.fisher:
@@ -71,14 +75,17 @@ class EWC(Method):
         return 0.5 * self.lam * total
 
     def loss(self, trainer, mb: dict):
+        """The penalty, once a first task has set a Fisher and an anchor."""
         if not self.fisher:
             return None
         pen = self.penalty(trainer)
         return pen, {"ewc_penalty": float(pen.detach())}
 
     def state_dict(self) -> dict:
+        """The summed Fisher and the anchor."""
         return {"fisher": self.fisher, "anchor": self.anchor}
 
     def load_state_dict(self, state: dict) -> None:
+        """Takes back the Fisher and the anchor of a checkpoint."""
         self.fisher = dict(state.get("fisher", {}))
         self.anchor = dict(state.get("anchor", {}))

@@ -17,12 +17,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..policies.base import batch_obs, obs_rows
+from ..rollout import collect_demos
 from .base import Method
-
-
-def _take(store: dict, idx) -> dict:
-    return {"rgb": store["rgb"][idx], "proprio": store["proprio"][idx],
-            "instruction": [store["instruction"][i] for i in idx]}
 
 
 def _cat(stores: list[dict]) -> dict:
@@ -52,7 +49,7 @@ class _Replay(Method):
         store = _cat([self.buffers[t] for t in self.replay_tasks()])
         n = len(store["tokens"])
         idx = self.rng.choice(n, size=min(self.batch, n), replace=False)
-        return {**_take(store, idx), **{k: store[k][idx] for k in store if k not in ("rgb", "proprio", "instruction")}}
+        return {**obs_rows(store, idx), **{k: store[k][idx] for k in store if k not in ("rgb", "proprio", "instruction")}}
 
     def state_dict(self) -> dict:
         return {"buffers": self.buffers}
@@ -62,6 +59,7 @@ class _Replay(Method):
 
 
 class ExpertReplay(_Replay):
+    """ER: behaviour cloning on expert demonstrations of the tasks trained before."""
     name = "er"
     section = "er"
 
@@ -70,8 +68,7 @@ class ExpertReplay(_Replay):
         self.trained: list[str] = []
 
     def begin_stage(self, trainer, stage: int, tasks: list[str]) -> None:
-        from ..pretrain import collect_demos
-
+        """Collects ``trajectories`` demonstrations of each trained task not stored yet."""
         for t in self.trained:
             if t not in self.buffers:
                 d = collect_demos(self.config, [t], self.per_task, 0.0, self.config["run"]["seed"] + stage,
@@ -80,11 +77,13 @@ class ExpertReplay(_Replay):
                                    "instruction": list(d["instruction"]), "tokens": d["tokens"]}
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
+        """Marks the stage's tasks as trained: the next stage replays them."""
         for t in trainer.tasks:
             if t not in self.trained:
                 self.trained.append(t)
 
     def loss(self, trainer, mb: dict):
+        """λ · cross-entropy of the stored expert tokens, on one replay sample."""
         r = self.sample()
         if r is None:
             return None
@@ -94,6 +93,7 @@ class ExpertReplay(_Replay):
 
 
 class DarkExperienceReplay(_Replay):
+    """DER: matching the stored action distributions on earlier tasks' own episodes."""
     name = "der"
     section = "der"
 
@@ -102,16 +102,16 @@ class DarkExperienceReplay(_Replay):
         self._episodes: list[dict] = []   # the current task's most recent episodes
 
     def observe(self, trainer, batch: dict) -> None:
+        """Keeps the task's ``trajectories`` most recent episodes of the update batches."""
         ep = np.asarray(batch["episode"])
+        obs = batch_obs(batch)
         for e in np.unique(ep):
             idx = np.nonzero(ep == e)[0]
-            self._episodes.append({"rgb": np.asarray(batch["rgb"])[idx],
-                                   "proprio": np.asarray(batch["proprio"], np.float32)[idx],
-                                   "instruction": [batch["instruction"][i] for i in idx],
-                                   "task": batch["task"][idx[0]]})
+            self._episodes.append({**obs_rows(obs, idx), "task": batch["task"][idx[0]]})
         self._episodes = self._episodes[-self.per_task:]
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
+        """Stores the kept episodes with the model's log-probabilities at the task's end."""
         if not self._episodes:
             return
         store = _cat([{k: v for k, v in e.items() if k != "task"} for e in self._episodes])
@@ -123,6 +123,7 @@ class DarkExperienceReplay(_Replay):
         self._episodes = []
 
     def loss(self, trainer, mb: dict):
+        """λ · squared distance of the current log-probabilities to the stored ones."""
         r = self.sample()
         if r is None:
             return None

@@ -22,6 +22,7 @@ def lora_layers(model):
 
 
 class RETAIN(Method):
+    """Merges a discounted share of each task's LoRA delta into the base."""
     name = "retain"
 
     def __init__(self, config: dict):
@@ -30,6 +31,7 @@ class RETAIN(Method):
         self.merged: dict[str, torch.Tensor] = {}   # base weight name -> Σ λ ΔW
 
     def merge(self, trainer) -> None:
+        """W_base += λ ΔW for every LoRA layer, then resets the adapter to ΔW = 0."""
         params = dict(trainer.policy.model.named_parameters())
         with torch.no_grad():
             for name, m in lora_layers(trainer.policy.model):
@@ -40,9 +42,11 @@ class RETAIN(Method):
                 m.reset_lora_parameters("default", True)
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
+        """Merges the task's adapter into the base."""
         self.merge(trainer)
 
     def adapter_meta(self, trainer) -> tuple[str, bytes]:
+        """The sum of merged deltas, which actors add to their base weights."""
         if not self.merged:
             return "default", b""
         from safetensors.torch import save
@@ -50,6 +54,7 @@ class RETAIN(Method):
         return "default", save({k: v.contiguous() for k, v in self.merged.items()})
 
     def state_dict(self) -> dict:
+        """The sum of merged deltas per base weight."""
         return {"merged": self.merged}
 
     def load_state_dict(self, state: dict) -> None:
@@ -57,6 +62,7 @@ class RETAIN(Method):
         self.merged = dict(state.get("merged", {}))
 
     def apply_merged(self, trainer) -> None:
+        """Adds the merged deltas to the base weights of a freshly loaded policy."""
         params = dict(trainer.policy.model.named_parameters())
         with torch.no_grad():
             for k, v in self.merged.items():

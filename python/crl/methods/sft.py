@@ -11,7 +11,7 @@ here ``methods.sft.demos_per_task`` (default 86 ≈ 432 / 5), ``steps`` per task
 ``batch`` (256). The paper's appendix contrasts the two gradients: SFT raises the log-prob
 of dataset actions however unlikely they were under π_0, RL reweights what π_0 samples.
 
-The stage loop is unchanged, so the comparison is like for like: actors still roll out the
+The stage loop is the one RL runs, so the comparison is like for like: actors still roll out the
 current policy (the learner's training-success curve) and each of the stage's
 ``episodes_per_task / (group_size · groups_per_update)`` rounds runs
 ``ceil(steps / rounds)`` behaviour-cloning steps in place of the GRPO update. The rollouts'
@@ -26,10 +26,13 @@ import math
 import numpy as np
 import torch
 
+from ..policies.base import obs_rows
+from ..rollout import collect_demos
 from .base import Method
 
 
 class SFT(Method):
+    """The SFT ablation: behaviour cloning on demonstrations in place of the GRPO update."""
     name = "sft"
     rl = False   # Trainer.update runs `_supervised_update` (this `supervised_loss`) instead of GRPO
 
@@ -45,11 +48,10 @@ class SFT(Method):
         self.rng = np.random.default_rng(config["run"]["seed"])
 
     def begin_stage(self, trainer, stage: int, tasks: list[str]) -> None:
+        """Collects the stage's demonstrations and sets the steps per update."""
         self._collect(stage, tasks)
 
     def _collect(self, stage: int, tasks: list[str]) -> None:
-        from ..pretrain import collect_demos
-
         # As in pretraining, demonstrations start from initial states 0, 1, ... (mod the suite's
         # 50); the seed, offset per stage, draws the noise on the executed actions.
         self.data = collect_demos(self.config, list(tasks), self.demos_per_task, self.noise,
@@ -67,14 +69,15 @@ class SFT(Method):
                                "lower methods.sft.noise or check the suite's scripted expert")
         n = len(self.data["tokens"])
         idx = self.rng.choice(n, size=min(self.batch, n), replace=False)
-        obs = {"rgb": self.data["rgb"][idx], "proprio": self.data["proprio"][idx],
-               "instruction": [self.data["instruction"][i] for i in idx]}
+        obs = obs_rows(self.data, idx)
         tokens = torch.as_tensor(self.data["tokens"][idx])
         nll = -trainer.policy.log_probs(obs, tokens).mean()      # mean over steps and 7 tokens
         return nll, {"sft_nll": float(nll.detach())}
 
     def state_dict(self) -> dict:
+        """The steps per update (the demonstrations are collected again on resume)."""
         return {"steps_per_update": self.steps_per_update}
 
     def load_state_dict(self, state: dict) -> None:
+        """Takes back the steps per update."""
         self.steps_per_update = int(state.get("steps_per_update", 1))

@@ -8,13 +8,16 @@ from .base import Method
 
 
 def is_head(name: str) -> bool:
+    """Whether parameter ``name`` belongs to the action head (fast learning rate)."""
     return "head" in name.split(".")
 
 
 class SLCA(Method):
+    """Layerwise learning rates: slow for the trunk, fast for the head."""
     name = "slca"
 
     def param_groups(self, trainer):
+        """Two AdamW groups: the trunk at ``slow_lr``, the head at ``fast_lr``."""
         c = self.config["methods"]["slca"]
         params = trainer.policy.trainable_parameters()
         head = [p for n, p in params if is_head(n)]

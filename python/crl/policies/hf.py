@@ -45,6 +45,7 @@ class HFNet(nn.Module):
         self.arch = {"hidden": hidden, "layers": layers, "heads": heads}
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Action-token logits [B, 7, n_bins] from the last real position's hidden state."""
         h = self.backbone(input_ids=ids, attention_mask=mask).last_hidden_state     # [B, L, H]
         last = (mask.sum(1) - 1).clamp(min=0)
         pooled = h[torch.arange(h.shape[0]), last]
@@ -88,10 +89,12 @@ class HFPolicy(VLAPolicy):
         super().__init__({**config, "policy": pol}, net=net)
 
     def dist_log_probs(self, obs: dict) -> torch.Tensor:
+        """log softmax(logits / temperature) [B, 7, n_bins] of the HF backbone, with gradients."""
         logits = self.model(*encode(obs, self.device))
         return torch.log_softmax(logits.float() / self.temperature, dim=-1)
 
     def logits(self, obs: dict) -> torch.Tensor:
+        """The raw logits [B, 7, n_bins] (no gradients), for inspection."""
         with torch.no_grad():
             return self.model(*encode(obs, self.device))
 

@@ -1,0 +1,122 @@
+"""The base checkpoint's identity: its pretraining recipe, its network options and its path.
+
+A base VLA is built once per (recipe, suite, config fields it depends on, network options) and
+cached under ``.cache/base/``; :func:`base_path` names the file with a short hash of all of
+them (:func:`base_key` plus the options), so that a changed recipe or a changed task list
+never reuses a stale base. The suite's task lists are part of that identity, which is why this
+module, alone among the policy modules, looks up the suite (:func:`crl.envs.get_suite`).
+
+The recipe itself runs in :mod:`crl.pretrain`.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from ..envs import get_suite
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+
+# The base's recipe. Any change here (or in the config fields of :func:`base_key`) changes the
+# checkpoint's file name (a short hash, see :func:`base_path`): a stale base is never reused.
+DEFAULTS = {"demos_per_task": 20, "steps": 1000, "seed": 0, "batch_size": 64, "lr": 2e-3,
+            "noise": 0.1, "target": 0.5, "eval_every": 500, "eval_states": 8}
+# Per-suite changes to DEFAULTS. Tabletop's place tasks share one scene, so the base must learn
+# to read the instruction: that takes more demos and steps. Its target 0.9 is not reached: it
+# trains all the steps and keeps the best of the evaluations (the summary next to the
+# checkpoint, ``.pt.json``, records the success it reached).
+SUITE_RECIPES = {"tabletop": {"demos_per_task": 40, "steps": 6000, "eval_every": 2000, "target": 0.9}}
+# Part of base_key: raised whenever the network or its training data change in a way that the
+# other fields of the key do not show.
+RECIPE_VERSION = 3
+
+# The options of the default network (crl.policies.vla_net.VLANet), ``policy.options`` in a
+# config; they are part of the checkpoint's name.
+DEFAULT_OPTIONS = {"width": 160, "depth": 4, "heads": 4, "trunk": "transformer", "film": True}
+TRUNKS = ("transformer", "mlp")
+
+
+def recipe(suite: str) -> dict:
+    """The pretraining arguments for ``suite``: DEFAULTS with the suite's changes."""
+    return {**DEFAULTS, **SUITE_RECIPES.get(suite, {})}
+
+
+def pretrain_tasks(config: dict, suite) -> tuple[list[str], list[str]]:
+    """(tasks to behaviour-clone, held-out tasks): every training task of the suite plus the
+    config's, minus the config's held-out tasks (so a quickstart with 3 training tasks still
+    gets a base that saw all of the suite's training skills/colours/targets)."""
+    held = list(config["suite"].get("held_out") or suite.held_out)
+    train = list(dict.fromkeys(list(suite.train) + list(config["suite"].get("train") or [])))
+    train = [t for t in train if t not in held and t != "flaky"]  # flaky: the fixture's fault task
+    return train, held
+
+
+def base_key(config: dict) -> dict:
+    """Everything the base checkpoint depends on (hashed into its default file name)."""
+    s = config["suite"]
+    train, _ = pretrain_tasks(config, get_suite(s["name"]))
+    return {"v": RECIPE_VERSION, "recipe": recipe(s["name"]), "suite": s["name"],
+            "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
+            "train": sorted(train)}
+
+
+def check_options(options: dict | None) -> dict:
+    """``policy.options`` validated against DEFAULT_OPTIONS (a clear error for a typo)."""
+    options = dict(options or {})
+    unknown = sorted(set(options) - set(DEFAULT_OPTIONS))
+    if unknown:
+        raise ValueError(f"policy.options: unknown key(s) {', '.join(unknown)} for crl.policies.vla "
+                         f"(known: {', '.join(DEFAULT_OPTIONS)})")
+    for k, v in options.items():
+        if k == "film":
+            if not isinstance(v, bool):
+                raise ValueError(f"policy.options.film = {v!r}: expected true or false")
+            continue
+        if k == "trunk":
+            if v not in TRUNKS:
+                raise ValueError(f"policy.options.trunk = {v!r}: expected one of {', '.join(TRUNKS)}")
+            continue
+        if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            raise ValueError(f"policy.options.{k} = {v!r}: expected a positive integer")
+    return options
+
+
+def default_base_path(suite: str, options: dict | None = None) -> Path:
+    """``.cache/base/{suite}-vla.pt`` under the repo root (non-default options get a suffix)."""
+    opts = {**DEFAULT_OPTIONS, **(options or {})}
+    suffix = "" if opts == DEFAULT_OPTIONS else f"-w{opts['width']}d{opts['depth']}h{opts['heads']}"
+    if opts["trunk"] != "transformer":
+        suffix += f"-{opts['trunk']}"
+    if not opts["film"]:
+        suffix += "-nofilm"
+    return REPO_ROOT / ".cache" / "base" / f"{suite}-vla{suffix}.pt"
+
+
+def base_path(config: dict) -> Path:
+    """``policy.base``, else ``.cache/base/{suite}-vla[-opts]-{hash}.pt`` where the hash covers
+    the pretraining recipe and the config fields the base depends on (image size, horizon,
+    task lists; see :func:`base_key`), so a changed recipe never reuses a stale base."""
+    base = config["policy"].get("base") or ""
+    if base:
+        p = Path(base)
+        return p if p.is_absolute() else REPO_ROOT / p
+    opts = {**DEFAULT_OPTIONS, **check_options(config["policy"].get("options"))}
+    if opts["trunk"] == "transformer":
+        del opts["trunk"]   # only a non-default trunk is part of the key (as in the file name's suffix)
+    key = json.dumps({**base_key(config), "options": opts}, sort_keys=True)
+    tag = hashlib.sha256(key.encode()).hexdigest()[:8]
+    p = default_base_path(config["suite"]["name"], config["policy"].get("options"))
+    return p.with_name(f"{p.stem}-{tag}{p.suffix}")
+
+
+def save_base(net: torch.nn.Module, path, meta: dict | None = None) -> None:
+    """Writes a base network (its ``arch``, weights and ``meta``) to ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
+    torch.save({"arch": net.arch, "state_dict": net.state_dict(), "meta": meta or {}}, tmp)
+    os.replace(tmp, path)

@@ -1,0 +1,229 @@
+"""The default small vision-language-action network (no adapters: :mod:`crl.policies.vla`
+wraps it with PEFT LoRA).
+
+Architecture (~2.2 M parameters at the defaults, width 160 / depth 4 / heads 4)::
+
+    rgb [B,H,W,3] ─ CNN (3 convs, /4, FiLM) ─┬─ adaptive pool 4×4 → 16 image tokens
+                                             └─ spatial softmax → 1 keypoint token
+    instruction ─ ≤12 words → hashed char-trigram EmbeddingBag (unseen words OK) → mean
+                  ├─ 1 instruction token (a bag of words)
+                  └─ FiLM: per-channel (1 + γ, β) of convs 2 and 3
+    proprio [B,P] ─ normalised → 1 proprio token
+    [ACT] + image + keypoint + proprio + instruction ─ pre-LN transformer (depth blocks:
+        qkv, proj, fc1, fc2 linears) ─ [ACT] output ─ head: Linear(width, 7·256)
+
+FiLM (Perez et al. 2018, as in BC-Z / RT-1) lets the instruction choose what the CNN and its
+keypoints look at: "red cube" and "plate" pick channels, so a new combination of known words
+finds its objects in a known scene (``policy.options.film = false`` turns it off; it starts as
+the identity: γ = β = 0). The trunk sees the instruction as one bag-of-words token, the mean of
+its word embeddings, for the same reason: a held-out sentence made of training words is then
+close to the training sentences' tokens, where one token per word would let the trunk read
+each training sentence as a whole.
+
+``policy.options.trunk = "mlp"`` is the paper's small-policy ablation ("a small CNN policy
+with an MLP head", appendix "Ablation setup"): the same CNN, keypoints, proprio and
+instruction features, concatenated (words averaged) into a two-layer MLP (fc1, fc2) and the
+same head: no attention, no token sequence. ``depth`` and ``heads`` are unused there.
+"""
+from __future__ import annotations
+
+import re
+import zlib
+from pathlib import Path
+
+# Triton, which AdamW imports through torch._dynamo, segfaults when it is first imported after
+# MuJoCo has set up its GL context: importing torch._dynamo with the network, before any
+# simulator is built, keeps it first.
+try:
+    import torch._dynamo  # noqa: F401
+except Exception:  # pragma: no cover
+    pass
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .base import ACTION_DIM, N_BINS
+from .checkpoint import TRUNKS
+
+MAX_WORDS = 12
+BUCKETS = 4096
+_WORD_RE = re.compile(r"[a-z0-9]+")
+
+
+# ----------------------------------------------------------------------------- instruction
+def _word_ids(word: str, buckets: int = BUCKETS) -> list[int]:
+    """fastText-style: the word's character trigrams (with < > boundaries) and the word itself,
+    hashed with crc32 (stable across processes, unlike ``hash``)."""
+    w = f"<{word}>"
+    grams = [w[i:i + 3] for i in range(len(w) - 2)] + [w]
+    return [zlib.crc32(g.encode()) % buckets for g in grams]
+
+
+_INSTR_CACHE: dict[str, list[list[int]]] = {}
+
+
+def encode_instruction(text: str) -> list[list[int]]:
+    """Hashed trigram ids of each word (lower-cased, alphanumeric), at most MAX_WORDS words."""
+    ids = _INSTR_CACHE.get(text)
+    if ids is None:
+        words = _WORD_RE.findall(text.lower())[:MAX_WORDS] or ["<empty>"]
+        ids = [_word_ids(w) for w in words]
+        if len(_INSTR_CACHE) < 100_000:
+            _INSTR_CACHE[text] = ids
+    return ids
+
+
+# ----------------------------------------------------------------------------- network
+class Block(nn.Module):
+    """Pre-LN transformer block with plain nn.Linear layers (LoRA targets qkv/proj/fc1/fc2)."""
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.ln1 = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.ln2 = nn.LayerNorm(width)
+        self.fc1 = nn.Linear(width, 4 * width)
+        self.fc2 = nn.Linear(4 * width, width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Self-attention then MLP, each on the layer-normed input and added back."""
+        b, l, w = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, l, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
+        y = F.scaled_dot_product_attention(q, k, v)
+        x = x + self.proj(y.transpose(1, 2).reshape(b, l, w))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+
+
+class VLANet(nn.Module):
+    """The base network: observation → logits [B, 7, n_bins]."""
+
+    def __init__(self, image_size: int, proprio_dim: int, width: int = 160, depth: int = 4,
+                 heads: int = 4, n_bins: int = N_BINS, buckets: int = BUCKETS, trunk: str = "transformer",
+                 film: bool = False):
+        super().__init__()
+        if trunk not in TRUNKS:
+            raise ValueError(f"policy.options.trunk = {trunk!r}: expected one of {', '.join(TRUNKS)}")
+        if trunk == "transformer" and width % heads:
+            raise ValueError(f"policy.options: width {width} is not divisible by heads {heads}")
+        self.arch = dict(image_size=image_size, proprio_dim=proprio_dim, width=width, depth=depth,
+                         heads=heads, n_bins=n_bins, buckets=buckets, trunk=trunk, film=bool(film))
+        self.trunk = trunk
+        self.n_bins = n_bins
+        c = 64
+        self.cnn = nn.Sequential(
+            nn.Conv2d(3, 16, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(32, c, 3, stride=1, padding=1), nn.ReLU(),
+        )
+        self.use_film = bool(film)
+        if self.use_film:   # instruction -> per-channel (gamma, beta) of conv 2 and conv 3
+            self.film = nn.Linear(width, 2 * (32 + c))
+            nn.init.zeros_(self.film.weight)
+            nn.init.zeros_(self.film.bias)
+        self.grid_in = nn.Linear(c, width)
+        self.kp_in = nn.Linear(2 * c, width)
+        self.kp_temp = nn.Parameter(torch.zeros(()))  # log temperature of the spatial softmax
+        self.words = nn.EmbeddingBag(buckets, width, mode="mean")
+        self.proprio_in = nn.Linear(proprio_dim, width)
+        self.register_buffer("proprio_mean", torch.zeros(proprio_dim))
+        self.register_buffer("proprio_std", torch.ones(proprio_dim))
+        if trunk == "mlp":   # the small-policy ablation: concatenated features → MLP → head
+            self.fc1 = nn.Linear(19 * width, 4 * width)   # 16 grid + keypoint + proprio + words
+            self.fc2 = nn.Linear(4 * width, width)
+        else:
+            n_tok = 1 + 16 + 1 + 1 + 1   # [ACT], image grid, keypoints, proprio, instruction
+            self.act_token = nn.Parameter(torch.zeros(1, 1, width))
+            self.pos = nn.Parameter(torch.randn(1, n_tok, width) * 0.02)
+            self.blocks = nn.ModuleList([Block(width, heads) for _ in range(depth)])
+        self.ln_f = nn.LayerNorm(width)
+        self.head = nn.Linear(width, ACTION_DIM * n_bins)
+        nn.init.normal_(self.words.weight, std=0.1)
+
+    def forward(self, rgb: torch.Tensor, proprio: torch.Tensor, word_ids: torch.Tensor,
+                word_offsets: torch.Tensor, word_keep: torch.Tensor) -> torch.Tensor:
+        """rgb uint8 [B,H,W,3]; proprio [B,P]; word_ids/offsets: EmbeddingBag input for
+        B·MAX_WORDS bags (padding bags empty); word_keep bool [B, MAX_WORDS]."""
+        b = rgb.shape[0]
+        x = rgb.permute(0, 3, 1, 2).float() / 255.0 - 0.5
+        words = self.words(word_ids, word_offsets).view(b, MAX_WORDS, -1)
+        k = word_keep.float()[..., None]
+        instr = (words * k).sum(1) / k.sum(1).clamp(min=1.0)            # mean of the words
+        if self.use_film:
+            g2, b2, g3, b3 = self.film(instr).split([32, 32, 64, 64], dim=1)
+            f = self.cnn[1](self.cnn[0](x))
+            f = self.cnn[3](self.cnn[2](f) * (1 + g2[..., None, None]) + b2[..., None, None])
+            f = self.cnn[5](self.cnn[4](f) * (1 + g3[..., None, None]) + b3[..., None, None])
+        else:
+            f = self.cnn(x)  # [B, C, h, w]
+        grid = F.adaptive_avg_pool2d(f, 4).flatten(2).transpose(1, 2)  # [B, 16, C]
+        _, c, h, w = f.shape
+        att = torch.softmax(f.flatten(2) * self.kp_temp.exp(), dim=-1).view(b, c, h, w)
+        ys = torch.linspace(-1, 1, h, device=f.device)
+        xs = torch.linspace(-1, 1, w, device=f.device)
+        kp = torch.cat([(att.sum(3) * ys).sum(2), (att.sum(2) * xs).sum(2)], dim=1)  # [B, 2C]
+        p = (proprio.float() - self.proprio_mean) / self.proprio_std
+        if self.trunk == "mlp":
+            h = torch.cat([self.grid_in(grid).flatten(1), self.kp_in(kp), self.proprio_in(p), instr], 1)
+            h = self.fc2(F.gelu(self.fc1(h)))                                # [B, width]
+            return self.head(self.ln_f(h)).view(b, ACTION_DIM, self.n_bins)
+        tokens = torch.cat([self.act_token.expand(b, -1, -1), self.grid_in(grid),
+                            self.kp_in(kp)[:, None], self.proprio_in(p)[:, None], instr[:, None]], dim=1)
+        tokens = tokens + self.pos
+        for blk in self.blocks:
+            tokens = blk(tokens)
+        return self.head(self.ln_f(tokens[:, 0])).view(b, ACTION_DIM, self.n_bins)
+
+
+def encode_obs(obs: dict, device="cpu") -> tuple:
+    """The network's inputs from an observation batch (numpy/torch/list)."""
+    rgb = torch.as_tensor(np.asarray(obs["rgb"]), device=device)
+    if rgb.dim() == 3:
+        rgb = rgb[None]
+    proprio = torch.as_tensor(np.asarray(obs["proprio"], np.float32), device=device)
+    if proprio.dim() == 1:
+        proprio = proprio[None]
+    instr = obs["instruction"]
+    if isinstance(instr, str):
+        instr = [instr] * rgb.shape[0]
+    flat: list[int] = []
+    offsets: list[int] = []
+    keep = np.zeros((len(instr), MAX_WORDS), bool)
+    for i, text in enumerate(instr):
+        ids = encode_instruction(text)
+        keep[i, :len(ids)] = True
+        for j in range(MAX_WORDS):
+            offsets.append(len(flat))
+            if j < len(ids):
+                flat.extend(ids[j])
+    return (rgb, proprio, torch.tensor(flat, dtype=torch.long, device=device),
+            torch.tensor(offsets, dtype=torch.long, device=device),
+            torch.as_tensor(keep, device=device))
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def load_base_net(path, options: dict | None = None) -> VLANet:
+    """A fresh base network with the weights of checkpoint ``path`` (no adapters)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"base VLA checkpoint {path} does not exist: build it with `learner pretrain` "
+            f"(or `python -m crl.pretrain --suite SUITE --out {path}`)")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if "film" not in ckpt["arch"]:   # the per-word-token network without FiLM: another shape
+        raise ValueError(f"base checkpoint {path} was built by an older crl (one token per word, no "
+                         f"FiLM) and does not fit this network; rebuild it with `learner pretrain`")
+    arch = dict(ckpt["arch"])
+    for k, v in (options or {}).items():
+        if arch.get(k) != v:
+            raise ValueError(f"policy.options.{k} = {v} but base checkpoint {path} has {k} = "
+                             f"{arch.get(k)}; rebuild the base with `learner pretrain`")
+    net = VLANet(**arch)
+    net.load_state_dict(ckpt["state_dict"])
+    net.eval()
+    return net
+
+
+__all__ = ["BUCKETS", "Block", "MAX_WORDS", "VLANet", "encode_instruction", "encode_obs", "load_base_net"]
