@@ -21,7 +21,8 @@ SIMS_MESA_APT := -t bookworm-backports mesa-vulkan-drivers libvulkan1
 
 # $(call sims_venv,DIR,PACKAGES): create DIR from the base interpreter and install PACKAGES,
 # unless DIR/.crl-sims-stamp already lists exactly PACKAGES. triton is removed afterwards
-# (CPU-only; saves 1 GB, and importing it after a GL context has segfaulted, see FACTS.md).
+# (CPU-only; saves 1 GB, and importing it after a GL context has segfaulted, see
+# docs/measurements.md).
 define sims_venv
 	@set -e; want="$(strip $(2))"; \
 	if [ -f $(1)/.crl-sims-stamp ] && [ "$$(cat $(1)/.crl-sims-stamp)" = "$$want" ]; then \

@@ -1,8 +1,8 @@
 // Shared by the build scripts of the crates whose binaries embed Python (actor, learner):
 // `include!`d from their build.rs. It gives the binary an rpath to the venv interpreter's
-// LIBDIR, so that no user sets LD_LIBRARY_PATH: else Debian's system libpython is found first
-// and the venv's packages are missing (FACTS.md). The project root, where `.venv` and
-// `python/` live, comes from runtime's CARGO_MANIFEST_DIR.
+// LIBDIR, so that no user sets LD_LIBRARY_PATH: without it the dynamic loader finds Debian's
+// system libpython first, whose `sys.prefix` is the system's, and the venv's packages are
+// missing. Where `.venv` and `python/` are at run time is `runtime::venv`'s business.
 fn main() {
     let python = std::env::var("PYO3_PYTHON").unwrap_or_else(|_| "python3".into());
     println!("cargo:rerun-if-env-changed=PYO3_PYTHON");

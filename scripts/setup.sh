@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Headless rendering for MuJoCo (EGL / OSMesa); see FACTS.md.
+# Headless rendering for MuJoCo (EGL / OSMesa); see docs/measurements.md.
 APT_PKGS="libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0"
 missing=""
 for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done

@@ -21,8 +21,9 @@ def test_a_miniature_run_writes_the_run_directory_as_designed(tmp_path):
                       "--set", "actors.record=true")
     assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
     m = h.matrix(run)
-    assert set(m) == {"tasks", "held_out", "S0", "S", "H0", "H", "metrics"}
+    assert set(m) == {"tasks", "held_out", "S0", "S", "H0", "H", "metrics", "stage_labels"}
     T, nh = len(m["tasks"]), len(m["held_out"])
+    assert m["stage_labels"] == m["tasks"], "one stage per task, named by it"
     assert T == 3 and nh == 1 and len(m["S0"]) == T and len(m["H0"]) == nh
     assert len(m["S"]) == T and all(len(r) == T for r in m["S"]) and all(len(r) == nh for r in m["H"])
     assert all(0 <= x <= 1 for r in [m["S0"], m["H0"], *m["S"], *m["H"]] for x in r)
@@ -66,6 +67,7 @@ def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
     assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
     m = h.matrix(run)
     assert len(m["S"]) == 1 and len(m["S"][0]) == 2
+    assert m["stage_labels"] == ["all tasks"]
     assert m["metrics"]["NBT"] is None and m["metrics"]["FWT"] is None
     assert m["metrics"]["AVG"] is not None
 

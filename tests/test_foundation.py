@@ -3,6 +3,7 @@ a learner and actors on the numpy fixture suite."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import struct
 import time
@@ -141,3 +142,44 @@ def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path):
     assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
     ids = h.accepted_episodes(run)
     assert len(ids) == len(set(ids)) == STAGES * EPISODES_PER_STAGE
+
+
+def test_the_only_local_actor_killed_comes_back_and_the_run_completes(tmp_path):
+    """SIGKILL the run's only actor mid-training: the coordinator starts it again (after a
+    back-off, counted in the status) and the run completes with every episode once."""
+    import re
+
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    coord_log = run.parent / "run.coordinator.log"
+    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
+               180, "training to start")
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", coord_log.read_text())
+    pid = int(re.search(r'started name="actor-0" pid=(\d+)', plain).group(1))
+    os.kill(pid, signal.SIGKILL)
+    assert h.wait(p, 300, coord_log) == 0, h.logs(run)
+    ids = h.accepted_episodes(run)
+    assert len(ids) == len(set(ids)) == STAGES * EPISODES_PER_STAGE
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", coord_log.read_text())
+    assert "local actor exited; starting it again" in plain and "local actor started again" in plain, plain[-3000:]
+    assert len(h.matrix(run)["S"]) == STAGES
+
+
+def test_an_actor_that_cannot_start_says_why_and_a_run_without_actors_fails_after_its_wait(tmp_path):
+    """The only actor cannot build its policy (its options do not fit the base): it tells the
+    coordinator why before it exits; with no actor alive for `actors.wait_timeout_s` the run
+    fails, naming that reason."""
+    run = tmp_path / "run"
+    port = h.free_port()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "0", "--set", "actors.wait_timeout_s=20")
+    coord_log = run.parent / "run.coordinator.log"
+    h.wait_for(lambda: (run / "logs" / "learner.log").exists(), 120, "the learner to start")
+    log = tmp_path / "broken.log"
+    a = h.actor(port, "broken", log, "--config", str(FIXTURE), "--set", "policy.options={width=48, depth=1, heads=2}")
+    assert h.wait(a, 120, log) != 0
+    assert h.wait(p, 120, coord_log) != 0
+    text = coord_log.read_text()
+    assert "an actor could not start" in text and "broken" in text, text[-3000:]
+    assert "no actor alive for 20 s" in text, text[-3000:]

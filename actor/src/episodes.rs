@@ -4,7 +4,7 @@
 
 use crate::host::{Host, Obs};
 use anyhow::Result;
-use proto::msg::{DType, EpisodeSpec, Tensor};
+use proto::msg::{DType, EpisodeSpec, Tensor, ACTION_DIM};
 
 /// What one finished episode produced.
 #[derive(Debug, Clone)]
@@ -167,8 +167,8 @@ fn finish(ep: Live, success: bool, error: Option<String>, keep_obs: bool) -> Epi
     };
     // Tokens and log-probs include the step whose action ended the episode; the trailing
     // observation after it is not part of any (s, a) pair. Align the columns to the steps.
-    let mut tokens = ep.tokens.finish(DType::I64, vec![7]);
-    let mut logp = ep.logp.finish(DType::F32, vec![7]);
+    let mut tokens = ep.tokens.finish(DType::I64, vec![ACTION_DIM]);
+    let mut logp = ep.logp.finish(DType::F32, vec![ACTION_DIM]);
     truncate(&mut tokens, ep.steps);
     truncate(&mut logp, ep.steps);
     Episode { spec: ep.spec, steps: ep.steps, success, error, obs, tokens, logp, rewards: ep.rewards }
@@ -189,8 +189,8 @@ fn failed(spec: EpisodeSpec, steps: u32, error: String) -> Episode {
         success: false,
         error: Some(error),
         obs: vec![],
-        tokens: Tensor { dtype: DType::I64, shape: vec![0, 7], data: vec![] },
-        logp: Tensor { dtype: DType::F32, shape: vec![0, 7], data: vec![] },
+        tokens: Tensor { dtype: DType::I64, shape: vec![0, ACTION_DIM], data: vec![] },
+        logp: Tensor { dtype: DType::F32, shape: vec![0, ACTION_DIM], data: vec![] },
         rewards: vec![],
     }
 }

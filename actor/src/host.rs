@@ -138,17 +138,60 @@ impl Obs {
 
 /// `crl.host.suites_json(extra)` parsed: every registered suite, plus suites named by entry
 /// point (`module:function`).
-pub fn suites_json_with(extra: &[String]) -> Result<serde_json::Value> {
+pub fn suites_json(extra: &[String]) -> Result<serde_json::Value> {
     let text: String = Python::attach(|py| {
         py.import("crl.host").and_then(|m| m.getattr("suites_json")?.call1((extra.to_vec(),))?.extract()).map_err(err)
     })?;
     Ok(serde_json::from_str(&text)?)
 }
 
-/// `crl.host.suites_json()` parsed.
-pub fn suites_json() -> Result<serde_json::Value> {
-    let text: String = Python::attach(|py| {
-        py.import("crl.host").and_then(|m| m.getattr("suites_json")?.call0()?.extract()).map_err(err)
-    })?;
-    Ok(serde_json::from_str(&text)?)
+/// `actor suites`' output: the catalogue as JSON (`full`: with every task's instruction,
+/// initial states and horizon) or as a list a person reads.
+pub fn describe_suites(catalogue: &serde_json::Value, json: bool, full: bool) -> String {
+    if json && full {
+        return catalogue.to_string();
+    }
+    if json {
+        let slim: serde_json::Map<String, serde_json::Value> = catalogue
+            .as_object()
+            .into_iter()
+            .flatten()
+            .map(|(k, v)| (k.clone(), serde_json::json!({"train": v.get("train"), "held_out": v.get("held_out"), "error": v.get("error")})))
+            .collect();
+        return serde_json::Value::Object(slim).to_string();
+    }
+    let mut out = String::new();
+    for (name, v) in catalogue.as_object().into_iter().flatten() {
+        if let Some(e) = v.get("error") {
+            out += &format!("{name}: unavailable here ({})\n", e.as_str().unwrap_or(""));
+            continue;
+        }
+        out += &format!("{name}\n");
+        for (label, key) in [("train", "train"), ("held-out", "held_out")] {
+            let tasks: Vec<&str> = v[key].as_array().into_iter().flatten().filter_map(|t| t.as_str()).collect();
+            out += &format!("  {label:9} {}\n", tasks.join(", "));
+        }
+    }
+    out.trim_end().to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn suites_are_listed_for_people_and_for_programs() {
+        let c = serde_json::json!({
+            "toy": {"train": ["a", "b"], "held_out": ["h"], "tasks": {"a": {"horizon": 5}}},
+            "robosuite": {"error": "ModuleNotFoundError: robosuite"}
+        });
+        let text = describe_suites(&c, false, false);
+        assert!(text.contains("toy\n  train     a, b\n  held-out  h"), "{text}");
+        assert!(text.contains("robosuite: unavailable here (ModuleNotFoundError: robosuite)"), "{text}");
+        let slim: serde_json::Value = serde_json::from_str(&describe_suites(&c, true, false)).unwrap();
+        assert_eq!(slim["toy"]["train"], serde_json::json!(["a", "b"]));
+        assert!(slim["toy"].get("tasks").is_none());
+        let full: serde_json::Value = serde_json::from_str(&describe_suites(&c, true, true)).unwrap();
+        assert_eq!(full, c);
+    }
 }

@@ -1,5 +1,5 @@
 //! `actor`: join a run (`actor --connect tcp/HOST:7447`), or try a suite locally
-//! (`actor rollout`, `actor suites`).
+//! (`actor rollout`, `actor suites`). Parsing only: the work is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -95,38 +95,15 @@ async fn main() -> Result<()> {
             Ok(())
         }
         Some(Cmd::Suites { json, full, include }) => {
-            let venv = runtime::python::resolve_venv(cli.python.as_deref());
-            runtime::python::init(&venv)?;
-            let s = tokio::task::block_in_place(|| actor::host::suites_json_with(&include))?;
-            if json && full {
-                println!("{s}");
-            } else if json {
-                let slim: serde_json::Map<String, serde_json::Value> = s
-                    .as_object()
-                    .into_iter()
-                    .flatten()
-                    .map(|(k, v)| (k.clone(), serde_json::json!({"train": v.get("train"), "held_out": v.get("held_out"), "error": v.get("error")})))
-                    .collect();
-                println!("{}", serde_json::Value::Object(slim));
-            } else {
-                for (name, v) in s.as_object().into_iter().flatten() {
-                    if let Some(e) = v.get("error") {
-                        println!("{name}: unavailable here ({})", e.as_str().unwrap_or(""));
-                        continue;
-                    }
-                    println!("{name}");
-                    for (label, key) in [("train", "train"), ("held-out", "held_out")] {
-                        let tasks: Vec<&str> = v[key].as_array().into_iter().flatten().filter_map(|t| t.as_str()).collect();
-                        println!("  {label:9} {}", tasks.join(", "));
-                    }
-                }
-            }
+            runtime::python::init(&runtime::venv::resolve(cli.python.as_deref()))?;
+            let catalogue = tokio::task::block_in_place(|| actor::host::suites_json(&include))?;
+            println!("{}", actor::host::describe_suites(&catalogue, json, full));
             Ok(())
         }
         None => {
             let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
             proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
-            actor::worker::run(actor::worker::WorkerOptions {
+            let opts = actor::worker::WorkerOptions {
                 connect: cli.join.connect,
                 config: cli.join.config,
                 overrides: cli.join.overrides,
@@ -135,8 +112,8 @@ async fn main() -> Result<()> {
                 python: cli.python,
                 record_dir: cli.record_dir,
                 follow: cli.follow,
-            })
-            .await
+            };
+            actor::worker::run(opts, runtime::shutdown::Shutdown::on_signals()).await
         }
     }
 }

@@ -70,10 +70,10 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     if let Some(p) = &o.python {
         cfg.actors.python = p.clone();
     }
-    runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
+    runtime::python::init(&runtime::venv::resolve(Some(cfg.actors.python.as_str())))?;
     let host = Host::new(&cfg.to_json(), &o.policy)?;
     let instruction = host.instruction(&o.task)?;
-    let n_init = crate::host::suites_json_with(std::slice::from_ref(&o.suite))?[&o.suite]["tasks"][&o.task]["n_init_states"].as_u64().unwrap_or(1).max(1) as u32;
+    let n_init = crate::host::suites_json(std::slice::from_ref(&o.suite))?[&o.suite]["tasks"][&o.task]["n_init_states"].as_u64().unwrap_or(1).max(1) as u32;
     let specs: Vec<EpisodeSpec> = (0..o.episodes)
         .map(|i| EpisodeSpec { episode_id: i as u64, init_state: i % n_init, seed: o.seed.wrapping_add(i as u64) })
         .collect();

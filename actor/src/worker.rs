@@ -2,8 +2,8 @@
 //!
 //! Work is pulled: an actor asks for one item at a time, so fast actors take more. Before an
 //! item it makes sure it acts with at least the item's adapter version (`max_policy_lag`),
-//! swapping newer adapters in between episodes. Stopped by SIGINT/SIGTERM mid-item, it hands
-//! the lease back so that nothing is lost.
+//! swapping newer adapters in between episodes. Stopped mid-item (its `Shutdown` raised, by
+//! SIGINT/SIGTERM in the binary), it hands the lease back so that nothing is lost.
 
 use crate::episodes::{self, Episode, RunOptions};
 use crate::host::Host;
@@ -13,7 +13,8 @@ use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_ACTOR};
 use proto::msg::*;
 use proto::{decode, encode};
-use runtime::{alive, net, shutdown::Shutdown};
+use runtime::shutdown::{Shutdown, Tasks};
+use runtime::{alive, net};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -64,13 +65,12 @@ async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown, done: &[Str
     }
 }
 
-/// Runs an actor until the run finishes (with `follow`: until told to stop, joining each
-/// next run the coordinator starts) or it is told to stop.
-pub async fn run(opts: WorkerOptions) -> Result<()> {
+/// Runs an actor until the run finishes (with `follow`: until `shutdown`, joining each next
+/// run the coordinator starts) or `shutdown` is raised.
+pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
     if opts.follow && opts.config.is_some() {
         bail!("actor --follow takes each run's config from the coordinator: drop --config");
     }
-    let shutdown = Shutdown::install();
     let net_opts = net::NetOptions::peer(opts.connect.clone(), false);
     let session = tokio::select! {
         s = net::open(&net_opts) => s?,
@@ -87,7 +87,7 @@ pub async fn run(opts: WorkerOptions) -> Result<()> {
             },
         };
         // The embedded interpreter starts once per process: a later run must use the same venv.
-        let venv = runtime::python::resolve_venv(opts.python.as_deref().or(Some(cfg.actors.python.as_str())));
+        let venv = runtime::venv::resolve(opts.python.as_deref().or(Some(cfg.actors.python.as_str())));
         match &python {
             None => {
                 runtime::python::init(&venv)?;
@@ -118,24 +118,35 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     let _token = alive::declare(session, &keys, ROLE_ACTOR, &id).await?;
     tracing::info!(actor = %id, run = %cfg.run.name, suite = %cfg.suite.name, "actor joined");
 
-    let host = tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model"))
-        .context("building the simulators and the policy")?;
+    let built = async {
+        let mut cfg = cfg.clone();
+        runtime::artefact::localise_base(session, &keys, &mut cfg).await?;
+        tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model")).context("building the simulators and the policy")
+    };
+    let host = match built.await {
+        Ok(h) => h,
+        Err(e) => {
+            // Tell the coordinator why before exiting, so that its status and log say it.
+            let event = serde_json::json!({"event": "actor_failed", "actor": id, "error": format!("{e:#}"), "time_ms": runtime::now_ms()});
+            let _ = session.put(keys.actor_metrics(&id), event.to_string()).wait();
+            return Err(e);
+        }
+    };
     let slots = opts.envs.unwrap_or(cfg.actors.envs_per_actor) as usize;
 
     // The newest adapters seen on the topic; swapped in between episodes.
     let latest: Arc<Mutex<Adapters>> = Arc::default();
     let sub = session.declare_subscriber(keys.adapter()).await.map_err(|e| anyhow!("{e}"))?;
-    let listener = {
-        let latest = latest.clone();
-        tokio::spawn(async move {
-            while let Ok(sample) = sub.recv_async().await {
-                match decode::<AdapterVersion>(&sample.payload().to_bytes()) {
-                    Ok(a) => latest.lock().unwrap().offer(a),
-                    Err(e) => tracing::warn!(error = %e, "dropped an undecodable adapter frame"),
-                }
+    let mut tasks = Tasks::new();
+    let l = latest.clone();
+    tasks.spawn("adapter", async move {
+        while let Ok(sample) = sub.recv_async().await {
+            match decode::<AdapterVersion>(&sample.payload().to_bytes()) {
+                Ok(a) => l.lock().unwrap().offer(a),
+                Err(e) => tracing::warn!(error = %e, "dropped an undecodable adapter frame"),
             }
-        })
-    };
+        }
+    });
     let mut recorder = match (&opts.record_dir, cfg.actors.record) {
         // Following a study, one directory holds every run's recordings: name them by run.
         (Some(dir), true) if opts.follow => Some(Recorder::create(&dir.join(format!("{}-{id}.mcap", cfg.run.name)))?),
@@ -144,7 +155,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     };
 
     let result = serve(session, &keys, cfg, &id, &host, slots, &latest, &mut recorder, shutdown).await;
-    listener.abort(); // this run's adapters only
+    tasks.shutdown().await; // this run's adapters only
     tokio::task::block_in_place(|| host.close());
     if let Some(r) = recorder {
         r.finish()?;
@@ -296,7 +307,7 @@ async fn ensure_version(
             adapters.lock().unwrap().loaded.insert(a.slot.clone(), a.version);
             tracing::debug!(version = a.version, slot = %a.slot, "adapter swapped in");
             let event = serde_json::json!({"event": "adapter_applied", "actor": id, "version": a.version, "slot": a.slot, "time_ms": runtime::now_ms()});
-            if let Err(e) = session.put(keys.metrics(&format!("actor/{id}")), event.to_string()).await {
+            if let Err(e) = session.put(keys.actor_metrics(&id), event.to_string()).await {
                 tracing::warn!(error = %e, "publishing adapter_applied");
             }
         }

@@ -1,7 +1,9 @@
-//! Child processes: the learner and the local actors, started from the binaries beside this
-//! one, with their output in `runs/{run}/logs/`, and told to stop if the coordinator dies.
+//! Child processes: the base policy's pretraining, the learner and the local actors, started
+//! from the binaries beside this one, with their output in `runs/{run}/logs/`, and told to
+//! stop if the coordinator dies.
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
+use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 
@@ -20,10 +22,23 @@ pub struct Child {
     pub proc: tokio::process::Child,
     /// Its log file.
     pub log: PathBuf,
+    /// How it was started (to start it again).
+    bin: String,
+    args: Vec<String>,
+    /// Times it was started again after it exited.
+    restarts: u32,
+    /// When it is due to start again, once it has exited.
+    restart_at: Option<std::time::Instant>,
+}
+
+/// How long a child that exited waits before it starts again: 1 s, doubling per restart,
+/// at most a minute (a child that cannot start does not spin).
+pub fn backoff(restarts: u32) -> std::time::Duration {
+    std::time::Duration::from_secs(1u64 << restarts.min(6)).min(std::time::Duration::from_secs(60))
 }
 
 /// Starts `bin` with `args`, output appended to `logs/{name}.log`.
-pub fn start(bin: &str, name: &str, args: &[String], log_dir: &Path) -> Result<Child> {
+fn start(bin: &str, name: &str, args: &[String], log_dir: &Path) -> Result<Child> {
     std::fs::create_dir_all(log_dir)?;
     let log = log_dir.join(format!("{name}.log"));
     let out = std::fs::OpenOptions::new().create(true).append(true).open(&log)?;
@@ -40,11 +55,11 @@ pub fn start(bin: &str, name: &str, args: &[String], log_dir: &Path) -> Result<C
     }
     let proc = cmd.spawn().with_context(|| format!("starting {} (build it with `make build`)", path.display()))?;
     tracing::info!(name, pid = proc.id(), log = %log.display(), "started");
-    Ok(Child { name: name.to_string(), proc, log })
+    Ok(Child { name: name.to_string(), proc, log, bin: bin.to_string(), args: args.to_vec(), restarts: 0, restart_at: None })
 }
 
 /// Sends SIGTERM to a child.
-pub fn terminate(c: &Child) {
+fn terminate(c: &Child) {
     if let Some(pid) = c.proc.id() {
         // SAFETY: plain kill(2) on our own child's pid.
         unsafe {
@@ -54,7 +69,7 @@ pub fn terminate(c: &Child) {
 }
 
 /// Waits up to `secs` for every child to exit, then kills the rest.
-pub async fn reap(children: &mut [Child], secs: u64) {
+async fn reap(children: &mut [Child], secs: u64) {
     let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(secs);
     for c in children.iter_mut() {
         match tokio::time::timeout_at(deadline, c.proc.wait()).await {
@@ -65,5 +80,142 @@ pub async fn reap(children: &mut [Child], secs: u64) {
                 let _ = c.proc.kill().await;
             }
         }
+    }
+}
+
+/// How the learner and local actors of a run are started.
+#[derive(Debug, Clone)]
+pub struct Launch {
+    /// The router endpoint they connect to.
+    pub connect: String,
+    /// The run's resolved config file.
+    pub config: PathBuf,
+    /// The run directory.
+    pub run_dir: PathBuf,
+}
+
+impl Launch {
+    fn logs(&self) -> PathBuf {
+        self.run_dir.join("logs")
+    }
+}
+
+/// The run's child processes.
+pub struct Children {
+    launch: Launch,
+    list: Vec<Child>,
+}
+
+impl Children {
+    /// No children yet.
+    pub fn new(launch: Launch) -> Self {
+        Children { launch, list: vec![] }
+    }
+
+    /// Builds the base policy if it is missing (`learner pretrain`: built once, then cached),
+    /// before any actor needs it. Returns the base checkpoint's path, or `None` for a policy
+    /// that brings its own weights.
+    pub async fn pretrain(&self, shutdown: &Shutdown) -> Result<Option<PathBuf>> {
+        let manifest = self.launch.logs().join("base.json");
+        let _ = std::fs::remove_file(&manifest);
+        let args = ["pretrain".to_string(), "--config".into(), self.launch.config.to_string_lossy().to_string(), "--manifest".into(), manifest.to_string_lossy().to_string()];
+        let mut child = start("learner", "pretrain", &args, &self.launch.logs())?;
+        tracing::info!(log = %child.log.display(), "preparing the base policy (built once, then cached in .cache/base)");
+        tokio::select! {
+            status = child.proc.wait() => {
+                let status = status?;
+                if !status.success() {
+                    bail!("building the base policy failed ({status}); see {}", child.log.display());
+                }
+            }
+            _ = shutdown.wait() => {
+                terminate(&child);
+                bail!("interrupted while building the base policy");
+            }
+        }
+        let text = std::fs::read_to_string(&manifest).with_context(|| format!("`learner pretrain` wrote no {}", manifest.display()))?;
+        let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", manifest.display()))?;
+        Ok(v["base"].as_str().filter(|p| !p.is_empty()).map(PathBuf::from))
+    }
+
+    /// Starts the learner, from the checkpoint of stage `stages_done` when that is not 0.
+    pub fn start_learner(&mut self, stages_done: u32) -> Result<()> {
+        let l = &self.launch;
+        let mut args = vec!["--connect".into(), l.connect.clone(), "--config".into(), l.config.to_string_lossy().to_string(), "--run-dir".into(), l.run_dir.to_string_lossy().to_string()];
+        if stages_done > 0 {
+            args.push("--from-checkpoint".into());
+            args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());
+        }
+        let child = start("learner", "learner", &args, &l.logs())?;
+        self.list.push(child);
+        Ok(())
+    }
+
+    /// Starts `n` local actors of `envs` simulators each, recording into the run directory.
+    pub fn start_actors(&mut self, n: u32, envs: u32) -> Result<()> {
+        for i in 0..n {
+            let l = &self.launch;
+            let mut args = vec!["--connect".into(), l.connect.clone(), "--config".into(), l.config.to_string_lossy().to_string(), "--id".into(), format!("local-{i}")];
+            args.extend(["--envs".into(), envs.to_string()]);
+            args.extend(["--record-dir".into(), l.run_dir.join("recordings").to_string_lossy().to_string()]);
+            let child = start("actor", &format!("actor-{i}"), &args, &l.logs())?;
+            self.list.push(child);
+        }
+        Ok(())
+    }
+
+    /// An error if the learner has exited; a local actor that exited is started again after
+    /// its [`backoff`] (its leases went back to the queue when its liveliness token vanished).
+    pub fn check(&mut self) -> Result<()> {
+        let logs = self.launch.logs();
+        for c in self.list.iter_mut() {
+            if let Some(at) = c.restart_at {
+                if std::time::Instant::now() >= at {
+                    let mut again = start(&c.bin, &c.name, &c.args, &logs)?;
+                    again.restarts = c.restarts + 1;
+                    tracing::info!(name = %c.name, restarts = again.restarts, "local actor started again");
+                    *c = again;
+                }
+                continue;
+            }
+            if let Ok(Some(status)) = c.proc.try_wait() {
+                if c.name == "learner" {
+                    bail!("the learner exited ({status}); see {}", c.log.display());
+                }
+                let wait = backoff(c.restarts);
+                tracing::warn!(name = %c.name, %status, log = %c.log.display(), "local actor exited; starting it again in {wait:?}");
+                c.restart_at = Some(std::time::Instant::now() + wait);
+            }
+        }
+        Ok(())
+    }
+
+    /// Restarts of local actors so far (shown in the status).
+    pub fn actor_restarts(&self) -> u32 {
+        self.list.iter().filter(|c| c.name != "learner").map(|c| c.restarts).sum()
+    }
+
+    /// The learner's log file.
+    pub fn learner_log(&self) -> PathBuf {
+        self.launch.logs().join("learner.log")
+    }
+
+    /// Asks every child to stop (SIGTERM) and waits up to `secs` before killing the rest.
+    pub async fn stop(&mut self, secs: u64) {
+        for c in &self.list {
+            terminate(c);
+        }
+        reap(&mut self.list, secs).await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn restarts_back_off_from_one_second_to_a_minute() {
+        let secs: Vec<u64> = (0..9).map(|k| backoff(k).as_secs()).collect();
+        assert_eq!(secs, vec![1, 2, 4, 8, 16, 32, 60, 60, 60]);
     }
 }

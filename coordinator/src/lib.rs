@@ -1,11 +1,18 @@
-//! The coordinator: owns a run. It embeds the Zenoh router, spawns the learner and local
-//! actors, advances the task stream, hands out work ([`queue`]), fills the success matrix and
-//! computes the paper's metrics ([`metrics`]), and writes the run directory ([`report`]).
+//! The coordinator: owns a run. It embeds the Zenoh router, starts the learner and local
+//! actors ([`children`]), answers and listens on the fabric ([`fabric`]), advances the task
+//! stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the success matrix and
+//! computes the paper's metrics ([`metrics`]), shows progress ([`progress`]), and writes the
+//! run directory ([`state`], [`report`]). [`study`] runs methods × seeds one after another.
 
+pub mod children;
+pub mod fabric;
 pub mod metrics;
+pub mod options;
+pub mod progress;
 pub mod queue;
 pub mod report;
 pub mod run;
-pub mod spawn;
+pub mod seeds;
+pub mod state;
 pub mod study;
 pub mod suites;

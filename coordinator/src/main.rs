@@ -1,8 +1,11 @@
 //! `coordinator start CONFIG` runs a study stage by stage; `coordinator check CONFIG`
-//! validates a config; `coordinator report RUN_DIR...` aggregates runs of several seeds.
+//! validates a config; `coordinator report RUN_DIR...` aggregates runs of several seeds;
+//! `coordinator defaults` prints every config key with its default. Parsing only: the work
+//! is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use runtime::shutdown::Shutdown;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -66,6 +69,12 @@ enum Cmd {
         #[arg(long = "set")]
         overrides: Vec<String>,
     },
+    /// Print every config key with its default value (TOML; --json for the JSON the Python
+    /// side receives).
+    Defaults {
+        #[arg(long)]
+        json: bool,
+    },
     /// Aggregate runs (several seeds, several methods) into one table and plots.
     Report {
         /// Run directories.
@@ -82,30 +91,19 @@ async fn main() -> Result<()> {
     runtime::logging::init();
     match Cli::parse().cmd {
         Cmd::Start { config, actors, envs_per_actor, listen, run_dir, seed, overrides, resume } => {
-            coordinator::run::start(coordinator::run::StartOptions { config, overrides, actors, envs_per_actor, listen, run_dir, seed, resume }).await?;
+            let o = coordinator::options::StartOptions { config, overrides, actors, envs_per_actor, listen, run_dir, seed, resume };
+            coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
         Cmd::Study { study, actors, listen, out } => {
-            coordinator::study::run(&study, actors, listen, out).await?;
+            coordinator::study::run(&study, actors, listen, out, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,
-        Cmd::Check { config, overrides } => {
-            let (cfg, plan) = coordinator::run::check(&config, &overrides)?;
-            println!(
-                "{}: ok — run {:?}, suite {:?}, method {:?}; train {:?}; held-out {:?}",
-                config.display(), cfg.run.name, cfg.suite.name, cfg.run.method, plan.train, plan.held_out
-            );
+        Cmd::Check { config, overrides } => println!("{}", coordinator::run::check_summary(&config, &overrides)?),
+        Cmd::Defaults { json } => {
+            let d = proto::config::RunConfig::default();
+            println!("{}", if json { d.to_json() } else { d.to_toml() });
         }
-        Cmd::Report { runs, out } => {
-            let rows = coordinator::report::aggregate(&runs)?;
-            let table = coordinator::report::table(&rows);
-            println!("{table}");
-            if let Some(out) = out {
-                std::fs::create_dir_all(out.join("plots"))?;
-                std::fs::write(out.join("report.md"), format!("# crl study\n\nMean ± standard error over seeds (success, %).\n\n{table}\n![success matrices](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n"))?;
-                coordinator::report::plots(&runs, Some(&out))?;
-                println!("report: {}", out.join("report.md").display());
-            }
-        }
+        Cmd::Report { runs, out } => println!("{}", coordinator::report::aggregate_report(&runs, out.as_deref())?),
     }
     Ok(())
 }

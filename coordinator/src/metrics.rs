@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-/// `success_matrix.json` (DESIGN.md, "Run directory").
+/// `success_matrix.json` (docs/architecture.md, "Run directory").
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct SuccessMatrix {
     /// Training tasks in stream order (for multitask: all, trained in one stage).
@@ -27,6 +27,10 @@ pub struct SuccessMatrix {
     pub h: Vec<Vec<f64>>,
     /// The metrics of the rows so far.
     pub metrics: Metrics,
+    /// What each stage trains, one label per row of `S` (a task, or "all tasks"): how reports,
+    /// plots and notebooks name the rows.
+    #[serde(default)]
+    pub stage_labels: Vec<String>,
 }
 
 /// AVG, ΔAVG, NBT, FWT, ZS, ΔZS. NBT and FWT are undefined (null) with fewer than two
@@ -105,6 +109,7 @@ mod tests {
             h0: vec![0.3, 0.1],
             h: vec![vec![0.3, 0.2], vec![0.4, 0.2], vec![0.5, 0.3]],
             metrics: Metrics::default(),
+            stage_labels: vec![],
         }
     }
 
@@ -156,6 +161,7 @@ mod tests {
             h0: vec![],
             h: vec![vec![], vec![]],
             metrics: Metrics::default(),
+            stage_labels: vec![],
         };
         let r = m.compute(true);
         assert!(close(r.avg, 0.25));

@@ -17,17 +17,6 @@ struct Out {
     deadline: Instant,
 }
 
-/// Why a lease went back.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Requeue {
-    /// Deadline passed.
-    Expired,
-    /// The actor handed it back.
-    Released,
-    /// The actor's liveliness token vanished.
-    ActorLeft,
-}
-
 /// The queue.
 #[derive(Debug)]
 pub struct WorkQueue {
@@ -35,14 +24,13 @@ pub struct WorkQueue {
     out: BTreeMap<u64, Out>,
     next_lease: u64,
     timeout: Duration,
-    completed: u64,
     finished: bool,
 }
 
 impl WorkQueue {
     /// A queue whose leases last `timeout`.
     pub fn new(timeout: Duration) -> Self {
-        WorkQueue { pending: VecDeque::new(), out: BTreeMap::new(), next_lease: 1, timeout, completed: 0, finished: false }
+        WorkQueue { pending: VecDeque::new(), out: BTreeMap::new(), next_lease: 1, timeout, finished: false }
     }
 
     /// Adds work at the back.
@@ -64,7 +52,6 @@ impl WorkQueue {
         match self.out.get(&lease_id) {
             Some(o) if o.actor == actor => {
                 self.out.remove(&lease_id);
-                self.completed += 1;
                 true
             }
             _ => false,
@@ -118,11 +105,6 @@ impl WorkQueue {
     /// Leases out.
     pub fn out(&self) -> usize {
         self.out.len()
-    }
-
-    /// Leases completed so far.
-    pub fn completed(&self) -> u64 {
-        self.completed
     }
 
     /// Drops everything (the run is over) and answers Finished from now on.

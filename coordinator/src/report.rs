@@ -36,8 +36,8 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
     };
     let _ = writeln!(s, "{}", row("base".into(), &m.s0, &m.h0));
     for (i, (a, b)) in m.s.iter().zip(&m.h).enumerate() {
-        let label = if m.s.len() == 1 && m.tasks.len() > 1 { "all tasks".to_string() } else { format!("{} {}", i + 1, m.tasks.get(i).cloned().unwrap_or_default()) };
-        let _ = writeln!(s, "{}", row(label, a, b));
+        let label = format!("{} {}", i + 1, m.stage_labels.get(i).map(String::as_str).unwrap_or(""));
+        let _ = writeln!(s, "{}", row(label.trim_end().to_string(), a, b));
     }
     let _ = writeln!(s, "\n![success matrix](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n");
     s
@@ -61,20 +61,41 @@ pub fn plots(dirs: &[PathBuf], out: Option<&Path>) -> Result<()> {
 
 /// Runs `python -m MODULE ARGS...` in the project venv, its output passed through.
 pub fn python_module(module: &str, args: &[PathBuf]) -> Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
-    let venv = std::env::var_os("CRL_VENV").map(PathBuf::from).unwrap_or_else(|| root.join(".venv"));
-    let status = std::process::Command::new(venv.join("bin").join("python"))
-        .args(["-m", module])
+    let venv = runtime::venv::resolve(None);
+    let status = runtime::venv::python_module(&venv, module)
         .args(args)
-        .env("PYTHONPATH", root.join("python"))
         .stdout(std::process::Stdio::inherit())
         .stderr(std::process::Stdio::inherit())
         .status()
-        .with_context(|| format!("running python -m {module} (is the venv built? `make setup`)"))?;
+        .with_context(|| format!("running python -m {module} in {} (is the venv built? `make setup`)", venv.display()))?;
     if !status.success() {
         bail!("python -m {module} failed ({status})");
     }
     Ok(())
+}
+
+/// The line `coordinator start` prints when a run completes.
+pub fn summary_line(run: &str, m: &Metrics, dir: &Path) -> String {
+    let fmt = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "null".into());
+    format!(
+        "run {run} complete: AVG {} (ΔAVG {}), NBT {}, FWT {}, ZS {} (ΔZS {})\nreport: {}",
+        fmt(m.avg), fmt(m.d_avg), fmt(m.nbt), fmt(m.fwt), fmt(m.zs), fmt(m.d_zs),
+        dir.join("report.md").display()
+    )
+}
+
+/// `coordinator report RUNS... [--out DIR]`: the seeds-aggregated table, printed, and with
+/// `out` also written to `DIR/report.md` with the plots.
+pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> {
+    let table = table(&aggregate(runs)?);
+    let Some(out) = out else { return Ok(table) };
+    std::fs::create_dir_all(out.join("plots"))?;
+    std::fs::write(
+        out.join("report.md"),
+        format!("# crl study\n\nMean ± standard error over seeds (success, %).\n\n{table}\n![success matrices](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n"),
+    )?;
+    plots(runs, Some(out))?;
+    Ok(format!("{table}\nreport: {}", out.join("report.md").display()))
 }
 
 /// One row of the aggregated table: a method over its seeds.

@@ -4,13 +4,17 @@
 //! run already complete is not run again, so an interrupted study continues where it stopped.
 
 use crate::report;
-use crate::run::{self, StartOptions};
+use crate::options::StartOptions;
+use crate::run;
+use crate::state::RunState;
+use runtime::shutdown::Shutdown;
 use anyhow::{Context, Result};
 use proto::config::StudyConfig;
 use std::path::{Path, PathBuf};
 
-/// Runs the study and writes its report; returns the report's path.
-pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: Option<PathBuf>) -> Result<PathBuf> {
+/// Runs the study and writes its report; returns the report's path. `shutdown` stops the
+/// run in progress (it can be resumed by running the study again).
+pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: Option<PathBuf>, shutdown: Shutdown) -> Result<PathBuf> {
     let s = StudyConfig::load(path)?.study;
     let base = path.parent().unwrap_or(Path::new(".")).join(&s.config);
     let root = out.unwrap_or_else(|| PathBuf::from("runs").join(&s.name));
@@ -30,11 +34,7 @@ pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: 
             k += 1;
             let dir = root.join(format!("{label}-s{seed}"));
             dirs.push(dir.clone());
-            let done = std::fs::read_to_string(dir.join("state.json"))
-                .ok()
-                .and_then(|t| serde_json::from_str::<run::RunState>(&t).ok())
-                .is_some_and(|st| st.finished);
-            if done {
+            if RunState::is_finished(&dir) {
                 tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}) already complete", s.name);
                 continue;
             }
@@ -43,7 +43,7 @@ pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: 
             overrides.extend(row_sets.iter().cloned());
             overrides.push(format!("run.seed={seed}"));
             overrides.push(format!("run.name=\"{}-{label}-s{seed}\"", s.name));
-            run::start(StartOptions { config: Some(base.clone()), overrides, actors, listen: listen.clone(), run_dir: Some(dir), ..Default::default() })
+            run::start(StartOptions { config: Some(base.clone()), overrides, actors, listen: listen.clone(), run_dir: Some(dir), ..Default::default() }, shutdown.clone())
                 .await
                 .with_context(|| format!("study run {label} seed {seed}"))?;
         }

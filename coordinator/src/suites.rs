@@ -1,12 +1,11 @@
-//! The task catalogue, asked of the actor binary (`actor suites --json --full`), so that a
-//! config naming an unknown suite or task fails before anything starts.
+//! The task catalogue, asked of the suite's own venv (`python -m crl.host suites --out FILE`),
+//! so that a config naming an unknown suite or task fails before anything starts.
 
 use anyhow::{anyhow, bail, Context, Result};
 use proto::config::RunConfig;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use std::collections::BTreeMap;
-use std::path::Path;
 
 /// What a run trains and evaluates on.
 #[derive(Debug, Clone, PartialEq)]
@@ -19,24 +18,28 @@ pub struct Plan {
     pub n_init: BTreeMap<String, u32>,
 }
 
-/// Asks `actor_bin` for the catalogue (with `suite` too when it is an entry point).
-pub fn catalogue(actor_bin: &Path, python: &str, suite: &str) -> Result<serde_json::Value> {
-    let mut cmd = std::process::Command::new(actor_bin);
-    if !python.is_empty() {
-        cmd.args(["--python", python]);
+/// The catalogue of every suite the config's venv (`actors.python`) has, plus the config's
+/// suite when it is an entry point (`module:function`). Simulators may print while they
+/// import, so the JSON travels through a file of its own.
+pub fn catalogue(cfg: &RunConfig) -> Result<serde_json::Value> {
+    let venv = runtime::venv::resolve(Some(cfg.actors.python.as_str()));
+    let out = std::env::temp_dir().join(format!("crl-catalogue-{}-{}.json", std::process::id(), runtime::now_ms()));
+    let mut cmd = runtime::venv::python_module(&venv, "crl.host");
+    cmd.arg("suites").arg("--out").arg(&out);
+    if cfg.suite.name.contains(':') {
+        cmd.args(["--include", cfg.suite.name.as_str()]);
     }
-    cmd.args(["suites", "--json", "--full"]);
-    if suite.contains(':') {
-        cmd.args(["--include", suite]);
+    let run = cmd
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .output()
+        .with_context(|| format!("asking {} for the suite catalogue (is the venv built? `make setup`)", venv.display()))?;
+    let text = std::fs::read_to_string(&out);
+    let _ = std::fs::remove_file(&out);
+    if !run.status.success() {
+        bail!("listing the suites in {} failed ({}): {}", venv.display(), run.status, String::from_utf8_lossy(&run.stderr).trim());
     }
-    let out = cmd.output().with_context(|| format!("running {} suites", actor_bin.display()))?;
-    if !out.status.success() {
-        bail!("`actor suites` failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    // Simulators may print to stdout while importing (LIBERO does): the JSON is the last line.
-    let text = String::from_utf8_lossy(&out.stdout);
-    let line = text.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
-    serde_json::from_str(line).context("`actor suites --json` printed no JSON")
+    serde_json::from_str(&text.context("the suite catalogue was not written")?).context("the suite catalogue is not JSON")
 }
 
 /// Resolves the config's suite and tasks against the catalogue: defaults from the suite,

@@ -62,6 +62,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
 /// Runs the comparison and prints one line per repeat and a JSON summary.
 pub fn run(cfg: &RunConfig, run_dir: &str, groups: u32, steps: u32, repeats: u32) -> Result<()> {
     let json = cfg.to_json();
+    trainer::pretrain(&json)?;
     let proprio = trainer::proprio_dim(&json)?;
     let gs = synthetic_groups(cfg, proprio, groups, steps);
     let t = Trainer::new(&json, run_dir)?;

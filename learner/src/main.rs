@@ -1,5 +1,6 @@
 //! `learner`: started by the coordinator (or by hand) to train; `learner pretrain` builds the
-//! base checkpoint from scripted-expert demonstrations.
+//! base checkpoint from scripted-expert demonstrations. Parsing only: the work is the
+//! library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -30,6 +31,10 @@ enum Cmd {
         /// Run config whose suite and policy to pretrain.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Also write `{"base": PATH}` (the checkpoint's path; empty for a policy that brings
+        /// its own weights) to this file.
+        #[arg(long)]
+        manifest: Option<PathBuf>,
     },
     /// Benchmark: GRPO update throughput against a plain PyTorch loop on the same batch.
     BenchUpdate {
@@ -51,29 +56,27 @@ async fn main() -> Result<()> {
     runtime::logging::init();
     let cli = Cli::parse();
     match cli.cmd {
-        Some(Cmd::Pretrain { config }) => {
-            let cfg = match config.or(cli.join.config) {
-                Some(p) => proto::config::RunConfig::load(&p, &cli.join.overrides)?,
-                None => proto::config::RunConfig::default(),
-            };
-            runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
+        Some(Cmd::Pretrain { config, manifest }) => {
+            let cfg = cli.join.config_or_default(config)?;
+            runtime::python::init(&runtime::venv::resolve(Some(cfg.actors.python.as_str())))?;
             let path = tokio::task::block_in_place(|| learner::trainer::pretrain(&cfg.to_json()))?;
+            if let Some(m) = manifest {
+                runtime::files::write_atomic(&m, serde_json::json!({ "base": path }).to_string().as_bytes())?;
+            }
             println!("{path}");
             Ok(())
         }
         Some(Cmd::BenchUpdate { config, groups, steps, repeats }) => {
-            let cfg = match config.or(cli.join.config) {
-                Some(p) => proto::config::RunConfig::load(&p, &cli.join.overrides)?,
-                None => proto::config::RunConfig::default(),
-            };
-            runtime::python::init(&runtime::python::resolve_venv(Some(cfg.actors.python.as_str())))?;
+            let cfg = cli.join.config_or_default(config)?;
+            runtime::python::init(&runtime::venv::resolve(Some(cfg.actors.python.as_str())))?;
             let dir = std::env::temp_dir().join(format!("crl-bench-{}", std::process::id()));
             tokio::task::block_in_place(|| learner::bench::run(&cfg, &dir.to_string_lossy(), groups, steps, repeats))
         }
         None => {
             let config = cli.join.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;
             let run_dir = cli.run_dir.unwrap_or_else(|| PathBuf::from("runs").join("learner"));
-            learner::service::run(learner::service::LearnerOptions { connect: cli.join.connect, config, overrides: cli.join.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint }).await
+            let o = learner::service::LearnerOptions { connect: cli.join.connect, config, overrides: cli.join.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint };
+            learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await
         }
     }
 }

@@ -12,7 +12,8 @@ use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_LEARNER};
 use proto::msg::*;
 use proto::{decode, encode, FrameError};
-use runtime::{alive, shutdown::Shutdown};
+use runtime::alive;
+use runtime::shutdown::{Shutdown, Tasks};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -51,21 +52,22 @@ enum Job {
     Command(LearnerCommand, tokio::sync::oneshot::Sender<LearnerReply>),
 }
 
-/// Runs the learner until the coordinator says Shutdown or a signal arrives.
-pub async fn run(o: LearnerOptions) -> Result<()> {
-    let shutdown = Shutdown::install();
-    let cfg = RunConfig::load(&o.config, &o.overrides)?;
+/// Runs the learner until the coordinator says Shutdown or `shutdown` is raised.
+pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
+    let mut cfg = RunConfig::load(&o.config, &o.overrides)?;
     let keys = Keys::new(&cfg.run.name);
     let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting);
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
     };
+    runtime::artefact::localise_base(&session, &keys, &mut cfg).await?;
     let (tx, rx) = mpsc::channel::<Job>();
+    let mut tasks = Tasks::new();
 
     let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;
     let t = tx.clone();
-    tokio::spawn(async move {
+    tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {
             if t.send(Job::Frame(s.payload().to_bytes().into_owned())).is_err() {
                 break;
@@ -74,7 +76,7 @@ pub async fn run(o: LearnerOptions) -> Result<()> {
     });
     let control = session.declare_queryable(keys.learner_control()).await.map_err(|e| anyhow!("{e}"))?;
     let t = tx.clone();
-    tokio::spawn(async move {
+    tasks.spawn("learner/control", async move {
         while let Ok(q) = control.recv_async().await {
             let reply = match q.payload().map(|p| decode::<LearnerCommand>(&p.to_bytes())) {
                 Some(Ok(cmd)) => {
@@ -93,7 +95,7 @@ pub async fn run(o: LearnerOptions) -> Result<()> {
     let latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>> = Arc::default();
     let latest_q = session.declare_queryable(keys.adapter_latest()).await.map_err(|e| anyhow!("{e}"))?;
     let l = latest.clone();
-    tokio::spawn(async move {
+    tasks.spawn("adapter/latest", async move {
         while let Ok(q) = latest_q.recv_async().await {
             // One reply per adapter slot (DWE has one per task), the current slot last.
             let all: Vec<Vec<u8>> = l.lock().unwrap().values().cloned().collect();
@@ -102,12 +104,12 @@ pub async fn run(o: LearnerOptions) -> Result<()> {
             }
         }
     });
-    let _token = alive::declare(&session, &keys, ROLE_LEARNER, &o.id).await?;
+    let token = alive::declare(&session, &keys, ROLE_LEARNER, &o.id).await?;
 
-    // Signals become a Shutdown command on the same queue.
+    // A raised `shutdown` becomes a Shutdown command on the same queue.
     let t = tx.clone();
     let s = shutdown.clone();
-    tokio::spawn(async move {
+    tasks.spawn("shutdown", async move {
         s.wait().await;
         let (rtx, _rrx) = tokio::sync::oneshot::channel();
         let _ = t.send(Job::Command(LearnerCommand::Shutdown, rtx));
@@ -120,6 +122,8 @@ pub async fn run(o: LearnerOptions) -> Result<()> {
         .spawn(move || Worker::start(cfg, o, worker_session, keys, latest).and_then(|mut w| w.serve(rx)))
         .context("starting the trainer thread")?;
     let result = tokio::task::spawn_blocking(move || worker.join()).await?;
+    tasks.shutdown().await;
+    drop(token);
     let _ = session.close().await;
     result.map_err(|_| anyhow!("the trainer thread panicked"))?
 }
@@ -142,7 +146,7 @@ impl Worker {
     fn start(cfg: RunConfig, o: LearnerOptions, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>) -> Result<Self> {
         let dir = o.run_dir.join("learner");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let venv = runtime::python::resolve_venv(Some(cfg.actors.python.as_str()));
+        let venv = runtime::venv::resolve(Some(cfg.actors.python.as_str()));
         runtime::python::init(&venv)?;
         let trainer = Trainer::new(&cfg.to_json(), &o.run_dir.to_string_lossy()).context("starting the Python trainer")?;
         let mut state = State::default();
@@ -234,8 +238,9 @@ impl Worker {
     fn update(&mut self, groups: &[crate::groups::Group]) -> Result<()> {
         let batch = Batch::from_groups(groups);
         let degenerate = groups.iter().filter(|g| g.is_degenerate()).count();
-        let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>()
-            / groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1) as f32;
+        let n_episodes = groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1);
+        let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>() / n_episodes as f32;
+        let success_rate = groups.iter().flat_map(|g| g.episodes.iter()).filter(|(t, _)| t.success).count() as f64 / n_episodes as f64;
         let start = std::time::Instant::now();
         // The `sft` ablation learns from demonstrations, not from these rewards: every round updates.
         let stats = if batch.is_empty() && self.cfg.run.method != proto::config::Method::Sft {
@@ -259,7 +264,7 @@ impl Worker {
         let line = serde_json::json!({
             "event": "update", "version": self.state.version, "stage": self.state.stage,
             "groups": groups.len(), "degenerate_groups": degenerate, "steps": batch.len(),
-            "mean_return": mean_return, "seconds": start.elapsed().as_secs_f64(),
+            "mean_return": mean_return, "success_rate": success_rate, "seconds": start.elapsed().as_secs_f64(),
             "samples_per_s": batch.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
             "episodes": self.groups.counts.accepted, "stats": stats, "time_ms": runtime::now_ms(),
         });
@@ -313,11 +318,7 @@ impl Worker {
         self.state.counts = self.groups.counts.clone();
         self.state.seen = self.groups.seen().copied().collect();
         self.state.seen.sort_unstable();
-        let path = dir.join("state.json");
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_vec(&self.state)?)?;
-        std::fs::rename(&tmp, &path)?;
-        Ok(())
+        runtime::files::write_atomic(&dir.join("state.json"), &serde_json::to_vec(&self.state)?)
     }
 
     fn write_summary(&mut self) -> Result<()> {

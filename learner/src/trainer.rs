@@ -84,14 +84,12 @@ impl Batch {
 }
 
 impl Trainer {
-    /// `crl.trainer.Trainer(config, run_dir)`, after building the base checkpoint if missing.
+    /// `crl.trainer.Trainer(config, run_dir)`. The base checkpoint must exist ([`pretrain`]
+    /// builds it; the coordinator runs `learner pretrain` before it starts the learner).
     pub fn new(config_json: &str, run_dir: &str) -> Result<Self> {
         Python::attach(|py| {
             let json = py.import("json").map_err(err)?;
             let cfg = json.call_method1("loads", (config_json,)).map_err(err)?;
-            if builds_own_base(config_json) {
-                py.import("crl.pretrain").and_then(|m| m.call_method1("ensure_base", (&cfg,))).map_err(err)?;
-            }
             let obj = py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(err)?;
             Ok(Trainer { obj: obj.unbind() })
         })

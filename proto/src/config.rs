@@ -128,6 +128,10 @@ pub struct PolicySection {
     pub entry: String,
     /// Base checkpoint; empty = the factory's default (built by `learner pretrain`).
     pub base: String,
+    /// The base checkpoint's SHA-256, filled in by the coordinator once the base exists: a
+    /// process on another machine that lacks the file fetches it from the coordinator by
+    /// this hash (`crl/{run}/blob/{sha256}`). Empty: nothing to fetch.
+    pub base_sha256: String,
     /// LoRA rank (paper: 32).
     pub lora_rank: u32,
     /// LoRA alpha.
@@ -147,6 +151,7 @@ impl Default for PolicySection {
         PolicySection {
             entry: "crl.policies.vla:make".into(),
             base: String::new(),
+            base_sha256: String::new(),
             lora_rank: 32,
             lora_alpha: 32,
             lora_targets: vec![],
@@ -257,11 +262,14 @@ pub struct ActorsSection {
     pub lease_timeout_s: u64,
     /// Record trajectories to `runs/{run}/recordings/*.mcap`.
     pub record: bool,
+    /// Seconds a run with work to do and no actor alive waits before it fails; 0 = wait
+    /// for actors to join however long it takes (the status says it is waiting).
+    pub wait_timeout_s: u64,
 }
 
 impl Default for ActorsSection {
     fn default() -> Self {
-        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false }
+        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, wait_timeout_s: 0 }
     }
 }
 

@@ -77,6 +77,8 @@ messages! {
     AdapterVersion = 5,
     LearnerCommand = 6,
     LearnerReply = 7,
+    BlobRequest = 8,
+    BlobReply = 9,
 }
 
 fn bincode_config() -> impl bincode::config::Config {

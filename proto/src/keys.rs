@@ -1,6 +1,6 @@
 //! Every Zenoh key expression crl uses, and nothing else: the one place that knows topic names.
 //!
-//! All keys live under `crl/{run}/`. See DESIGN.md, "Topics".
+//! All keys live under `crl/{run}/`; docs/architecture.md, "Topics", says who publishes what.
 
 /// The key expressions of one run, built once from its name.
 #[derive(Debug, Clone)]
@@ -62,6 +62,11 @@ impl Keys {
     pub fn learner_control(&self) -> String {
         format!("{}/learner/control", self.root)
     }
+    /// An artefact by its SHA-256, answered by the process that owns it (the base checkpoint:
+    /// the coordinator).
+    pub fn blob(&self, sha256: &str) -> String {
+        format!("{}/blob/{sha256}", self.root)
+    }
     /// Coordinator status, JSON.
     pub fn status(&self) -> String {
         format!("{}/status", self.root)
@@ -69,6 +74,14 @@ impl Keys {
     /// A metrics stream, JSON: `metrics/{name}` (e.g. `metrics/success_matrix`, `metrics/learner`).
     pub fn metrics(&self, name: &str) -> String {
         format!("{}/metrics/{name}", self.root)
+    }
+    /// Actor `id`'s events (adapter applied, failed to start), JSON.
+    pub fn actor_metrics(&self, id: &str) -> String {
+        self.metrics(&format!("actor/{id}"))
+    }
+    /// Subscription to every actor's events.
+    pub fn actor_metrics_all(&self) -> String {
+        self.metrics("actor/*")
     }
     /// Subscription to every metrics stream.
     pub fn metrics_all(&self) -> String {

@@ -175,6 +175,10 @@ pub enum WorkReply {
     },
 }
 
+/// Tokens per policy decision: the paper's 7-dimensional action (end-effector delta pose and
+/// gripper), one token per dimension. The width of a trajectory's `tokens` and `logp` rows.
+pub const ACTION_DIM: u32 = 7;
+
 /// One episode of sampled experience, columnar: each field holds every step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Trajectory {
@@ -270,6 +274,39 @@ pub struct AdapterVersion {
     /// name; empty when the base is unchanged.
     #[serde(with = "serde_bytes")]
     pub base_delta: Vec<u8>,
+}
+
+/// Asks an artefact's owner for up to `len` bytes from `offset` of the blob named by its
+/// SHA-256 (lower-case hex): how a spare machine gets what is not in its checkout (the base
+/// checkpoint), in chunks, resuming where a cut link left off.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlobRequest {
+    /// The blob's SHA-256, lower-case hex.
+    pub sha256: String,
+    /// First byte wanted.
+    pub offset: u64,
+    /// Bytes wanted (the owner may send fewer).
+    pub len: u32,
+}
+
+/// The owner's answer to a [`BlobRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum BlobReply {
+    /// Bytes `offset..offset + data.len()` of a blob of `total` bytes.
+    Chunk {
+        /// The blob's size.
+        total: u64,
+        /// Where `data` starts.
+        offset: u64,
+        /// The bytes.
+        #[serde(with = "serde_bytes")]
+        data: Vec<u8>,
+    },
+    /// The owner does not have it (or the range is past its end), and why.
+    Missing {
+        /// Why.
+        reason: String,
+    },
 }
 
 /// What the coordinator tells the learner on `learner/control`.

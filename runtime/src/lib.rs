@@ -1,14 +1,19 @@
-//! What every crl process stands on: a Zenoh session built from the run config
-//! ([`net`]), liveliness ([`alive`]), signals and shutdown ([`shutdown`]), tracing
-//! ([`logging`]), the shared command-line flags ([`cli`]) and, for actors and the learner, the embedded Python ([`python`]).
+//! What every crl process stands on: a Zenoh session built from the run config ([`net`]),
+//! liveliness ([`alive`]), signals, shutdown and owned background tasks ([`shutdown`]),
+//! tracing ([`logging`]), the shared command-line flags ([`cli`]), durable files
+//! ([`files`]), where the checkout and its venvs are ([`venv`]) and, for actors and the
+//! learner, the embedded Python ([`python`]).
 
 pub mod alive;
+pub mod artefact;
 pub mod cli;
+pub mod files;
 pub mod logging;
 pub mod net;
 #[cfg(feature = "python")]
 pub mod python;
 pub mod shutdown;
+pub mod venv;
 
 /// Milliseconds since the Unix epoch (timestamps in status and metrics).
 pub fn now_ms() -> u64 {

@@ -3,7 +3,8 @@
 //! The coordinator runs a router (the rendezvous and the control path). Actors and the
 //! learner run as peers that connect to it, listen on an endpoint of their own, and learn of
 //! each other through the router's gossip, so that bulk data (trajectories, adapters) flows
-//! peer to peer instead of hopping through the router (FACTS.md: a hop halves throughput).
+//! peer to peer instead of hopping through the router (docs/measurements.md: a router hop
+//! halves the throughput of large messages).
 
 use anyhow::{Context, Result};
 
@@ -45,7 +46,6 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
         // actor started before the coordinator waits and connects when it comes up.
         set(&mut c, "connect/timeout_ms", "-1".into())?;
     }
-    // Trajectories of camera frames are large; never drop them under congestion.
     Ok(c)
 }
 
@@ -77,6 +77,16 @@ pub async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>) -> Result<
         .map_err(|e| anyhow::anyhow!("put {key}: {e}"))
 }
 
+/// The replies to a query with `payload`, until `timeout`.
+async fn replies(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    timeout: std::time::Duration,
+) -> Result<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>> {
+    session.get(key).payload(payload).timeout(timeout).await.map_err(|e| anyhow::anyhow!("get {key}: {e}"))
+}
+
 /// Every successful reply to a query (a queryable may answer several times), until `timeout`.
 pub async fn request_all(
     session: &zenoh::Session,
@@ -84,35 +94,37 @@ pub async fn request_all(
     payload: Vec<u8>,
     timeout: std::time::Duration,
 ) -> Result<Vec<Vec<u8>>> {
-    let replies = session.get(key).payload(payload).timeout(timeout).await.map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    let replies = replies(session, key, payload, timeout).await?;
     let mut out = vec![];
     while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            out.push(sample.payload().to_bytes().into_owned());
-        }
+        out.extend(reply_bytes(key, reply));
     }
     Ok(out)
 }
 
-/// Sends a query with a payload and returns the first successful reply's bytes, if any came
-/// before `timeout`.
+/// The first successful reply's bytes, if any came before `timeout`.
 pub async fn request(
     session: &zenoh::Session,
     key: &str,
     payload: Vec<u8>,
     timeout: std::time::Duration,
 ) -> Result<Option<Vec<u8>>> {
-    let replies = session
-        .get(key)
-        .payload(payload)
-        .timeout(timeout)
-        .await
-        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    let replies = replies(session, key, payload, timeout).await?;
     while let Ok(reply) = replies.recv_async().await {
-        match reply.result() {
-            Ok(sample) => return Ok(Some(sample.payload().to_bytes().into_owned())),
-            Err(err) => tracing::warn!(key, error = %String::from_utf8_lossy(&err.payload().to_bytes()), "query answered with an error"),
+        if let Some(bytes) = reply_bytes(key, reply) {
+            return Ok(Some(bytes));
         }
     }
     Ok(None)
+}
+
+/// A reply's payload, or `None` (logged) when the queryable answered with an error.
+fn reply_bytes(key: &str, reply: zenoh::query::Reply) -> Option<Vec<u8>> {
+    match reply.result() {
+        Ok(sample) => Some(sample.payload().to_bytes().into_owned()),
+        Err(err) => {
+            tracing::warn!(key, error = %String::from_utf8_lossy(&err.payload().to_bytes()), "query answered with an error");
+            None
+        }
+    }
 }

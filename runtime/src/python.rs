@@ -8,23 +8,6 @@ use pyo3::prelude::*;
 use pyo3::types::PyList;
 use std::path::{Path, PathBuf};
 
-/// The checkout this binary was built from (baked in by build.rs).
-pub fn project_root() -> PathBuf {
-    std::env::var_os("CRL_PROJECT_ROOT")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default())
-}
-
-/// Which venv to embed: `explicit` (a flag or config key) if given, else `$CRL_VENV`, else the
-/// project's `.venv`.
-pub fn resolve_venv(explicit: Option<&str>) -> PathBuf {
-    match explicit.filter(|s| !s.is_empty()) {
-        // A relative venv (".venv-libero" in a config) is the project's when not found here.
-        Some(p) if Path::new(p).is_relative() && !Path::new(p).exists() => project_root().join(p),
-        Some(p) => PathBuf::from(p),
-        None => std::env::var_os("CRL_VENV").map(PathBuf::from).unwrap_or_else(|| project_root().join(".venv")),
-    }
-}
 
 fn site_packages(venv: &Path) -> Result<PathBuf> {
     let lib = venv.join("lib");
@@ -43,7 +26,7 @@ fn site_packages(venv: &Path) -> Result<PathBuf> {
 /// importable. Sets headless-GL defaults for the simulators.
 pub fn init(venv: &Path) -> Result<()> {
     let site = site_packages(venv)?;
-    let pkg = std::env::var_os("CRL_PYTHON_PATH").map(PathBuf::from).unwrap_or_else(|| project_root().join("python"));
+    let pkg = crate::venv::python_path();
     // SAFETY: called before the interpreter (and any other thread that reads the
     // environment) starts; MUJOCO_GL must be set before mujoco is imported.
     unsafe {

@@ -1,0 +1,237 @@
+//! Content-addressed artefacts over Zenoh: what a process needs that is not in its checkout
+//! (the base checkpoint) is named by its SHA-256, served in chunks by the process that owns
+//! it, and fetched by whoever lacks it into its own cache, resuming a cut transfer where it
+//! stopped and refusing bytes whose hash does not match.
+
+use anyhow::{anyhow, bail, Context, Result};
+use proto::keys::Keys;
+use proto::msg::{BlobReply, BlobRequest};
+use proto::{decode, encode};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Bytes per chunk: large enough to keep a link busy, small enough to resume cheaply.
+pub const CHUNK: u32 = 1 << 20;
+
+/// SHA-256 of a file, lower-case hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = f.read(&mut buf).with_context(|| format!("reading {}", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(format!("{:x}", h.finalize()))
+}
+
+/// This process's cache of fetched artefacts: `$CRL_CACHE_DIR`, else the checkout's `.cache`.
+pub fn cache_dir() -> PathBuf {
+    std::env::var_os("CRL_CACHE_DIR").map(PathBuf::from).unwrap_or_else(|| crate::venv::project_root().join(".cache"))
+}
+
+/// The answer to one request, from the blobs this process owns (hash → file).
+pub fn answer(blobs: &BTreeMap<String, PathBuf>, req: &BlobRequest) -> BlobReply {
+    let Some(path) = blobs.get(&req.sha256) else {
+        return BlobReply::Missing { reason: format!("no artefact {} here", req.sha256) };
+    };
+    let read = || -> std::io::Result<BlobReply> {
+        let mut f = std::fs::File::open(path)?;
+        let total = f.metadata()?.len();
+        if req.offset > total {
+            return Ok(BlobReply::Missing { reason: format!("offset {} is past the end ({total} bytes)", req.offset) });
+        }
+        let len = (req.len.min(CHUNK) as u64).min(total - req.offset) as usize;
+        let mut data = vec![0u8; len];
+        f.seek(SeekFrom::Start(req.offset))?;
+        f.read_exact(&mut data)?;
+        Ok(BlobReply::Chunk { total, offset: req.offset, data })
+    };
+    read().unwrap_or_else(|e| BlobReply::Missing { reason: format!("reading {}: {e}", path.display()) })
+}
+
+/// Serves `blobs` (hash → file) on `crl/{run}/blob/*`: a future that answers requests until
+/// it is dropped (run it as a task).
+pub async fn serve(session: &zenoh::Session, keys: &Keys, blobs: BTreeMap<String, PathBuf>) -> Result<impl std::future::Future<Output = ()>> {
+    let queryable = session.declare_queryable(keys.blob("*")).await.map_err(|e| anyhow!("{e}"))?;
+    for (sha, path) in &blobs {
+        tracing::info!(sha256 = %sha, path = %path.display(), "serving artefact");
+    }
+    Ok(async move {
+        while let Ok(query) = queryable.recv_async().await {
+            let reply = match query.payload().map(|p| decode::<BlobRequest>(&p.to_bytes())) {
+                Some(Ok(req)) => answer(&blobs, &req),
+                Some(Err(e)) => BlobReply::Missing { reason: format!("bad request: {e}") },
+                None => BlobReply::Missing { reason: "empty request".into() },
+            };
+            let _ = query.reply(query.key_expr().clone(), encode(&reply)).await;
+        }
+    })
+}
+
+/// The artefact `sha256` as a file in `cache`: already there (verified), or fetched from its
+/// owner chunk by chunk into `cache/artefacts/{sha256}.partial` (a cut transfer resumes from
+/// what that file holds), verified and renamed. Gives up after `patience` without progress.
+pub async fn fetch(session: &zenoh::Session, keys: &Keys, sha256: &str, cache: &Path, patience: Duration) -> Result<PathBuf> {
+    let dir = cache.join("artefacts");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let dest = dir.join(sha256);
+    if dest.exists() {
+        if sha256_file(&dest)? == sha256 {
+            return Ok(dest);
+        }
+        tracing::warn!(path = %dest.display(), "cached artefact does not match its hash; fetching it again");
+        std::fs::remove_file(&dest)?;
+    }
+    let partial = dir.join(format!("{sha256}.partial"));
+    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&partial).with_context(|| format!("opening {}", partial.display()))?;
+    let mut offset = file.metadata()?.len();
+    let mut last_progress = Instant::now();
+    let mut announced = false;
+    loop {
+        let req = encode(&BlobRequest { sha256: sha256.to_string(), offset, len: CHUNK });
+        let reply = crate::net::request(session, &keys.blob(sha256), req, Duration::from_secs(30)).await?;
+        match reply.map(|b| decode::<BlobReply>(&b)) {
+            Some(Ok(BlobReply::Chunk { total, offset: at, data })) if at == offset => {
+                if !announced {
+                    tracing::info!(sha256, bytes = total, resumed_at = offset, "fetching artefact");
+                    announced = true;
+                }
+                file.write_all(&data)?;
+                offset += data.len() as u64;
+                last_progress = Instant::now();
+                if offset >= total {
+                    break;
+                }
+                if data.is_empty() {
+                    bail!("the owner of artefact {sha256} sent an empty chunk at {offset} of {total}");
+                }
+            }
+            Some(Ok(BlobReply::Missing { reason })) => bail!("artefact {sha256} is not available: {reason}"),
+            Some(Ok(BlobReply::Chunk { offset: at, .. })) => bail!("artefact {sha256}: asked for offset {offset}, got {at}"),
+            Some(Err(e)) => bail!("artefact {sha256}: undecodable reply: {e}"),
+            None => {
+                if last_progress.elapsed() > patience {
+                    bail!("artefact {sha256}: no answer from its owner for {patience:?} (is the coordinator reachable?)");
+                }
+                tracing::warn!(sha256, offset, "no answer for artefact; retrying");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+    file.sync_all()?;
+    drop(file);
+    let got = sha256_file(&partial)?;
+    if got != sha256 {
+        std::fs::remove_file(&partial)?;
+        bail!("refused artefact {sha256}: the bytes received hash to {got}");
+    }
+    std::fs::rename(&partial, &dest)?;
+    tracing::info!(sha256, path = %dest.display(), "artefact fetched and verified");
+    Ok(dest)
+}
+
+/// Points `cfg.policy.base` at a local copy of the base checkpoint: the configured file when
+/// it is here with the right hash, else the copy fetched by `policy.base_sha256` into this
+/// process's cache. Nothing to do when the config names no hash.
+pub async fn localise_base(session: &zenoh::Session, keys: &Keys, cfg: &mut proto::config::RunConfig) -> Result<()> {
+    let sha = cfg.policy.base_sha256.clone();
+    if sha.is_empty() {
+        return Ok(());
+    }
+    let configured = Path::new(&cfg.policy.base);
+    if configured.is_file() && sha256_file(configured)? == sha {
+        return Ok(());
+    }
+    let path = fetch(session, keys, &sha, &cache_dir(), Duration::from_secs(600))
+        .await
+        .with_context(|| format!("getting the base checkpoint {sha} from the coordinator"))?;
+    cfg.policy.base = path.to_string_lossy().to_string();
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_cover_the_file_and_unknown_hashes_or_offsets_are_missing() {
+        let dir = std::env::temp_dir().join(format!("crl-artefact-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("blob");
+        let bytes: Vec<u8> = (0..(CHUNK as usize + 10)).map(|i| (i % 251) as u8).collect();
+        std::fs::write(&p, &bytes).unwrap();
+        let sha = sha256_file(&p).unwrap();
+        assert_eq!(sha.len(), 64);
+        let blobs = BTreeMap::from([(sha.clone(), p.clone())]);
+        let mut got = vec![];
+        let mut offset = 0;
+        loop {
+            match answer(&blobs, &BlobRequest { sha256: sha.clone(), offset, len: u32::MAX }) {
+                BlobReply::Chunk { total, offset: at, data } => {
+                    assert_eq!((total, at), (bytes.len() as u64, offset));
+                    assert!(data.len() <= CHUNK as usize);
+                    offset += data.len() as u64;
+                    got.extend(data);
+                    if offset == total {
+                        break;
+                    }
+                }
+                BlobReply::Missing { reason } => panic!("{reason}"),
+            }
+        }
+        assert_eq!(got, bytes);
+        assert!(matches!(answer(&blobs, &BlobRequest { sha256: "00".into(), offset: 0, len: 8 }), BlobReply::Missing { .. }));
+        assert!(matches!(answer(&blobs, &BlobRequest { sha256: sha, offset: bytes.len() as u64 + 1, len: 8 }), BlobReply::Missing { .. }));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Two real Zenoh sessions on loopback: the owner serves, the other fetches.
+    async fn pair(port: u16) -> (zenoh::Session, zenoh::Session) {
+        let ep = format!("tcp/127.0.0.1:{port}");
+        let owner = crate::net::open(&crate::net::NetOptions { router: true, listen: vec![ep.clone()], connect: vec![], multicast_scouting: false }).await.unwrap();
+        let peer = crate::net::open(&crate::net::NetOptions::peer(vec![ep], false)).await.unwrap();
+        (owner, peer)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_fetch_over_zenoh_resumes_verifies_and_refuses_wrong_bytes() {
+        let dir = std::env::temp_dir().join(format!("crl-fetch-{}", std::process::id()));
+        let (own, cache) = (dir.join("own"), dir.join("cache"));
+        std::fs::create_dir_all(&own).unwrap();
+        let blob = own.join("base.pt");
+        let bytes: Vec<u8> = (0..(2 * CHUNK as usize + 123)).map(|i| (i * 7 % 256) as u8).collect();
+        std::fs::write(&blob, &bytes).unwrap();
+        let sha = sha256_file(&blob).unwrap();
+        // A lying owner: it serves other bytes under the same hash.
+        let liar = own.join("liar.pt");
+        std::fs::write(&liar, b"not the base").unwrap();
+        let keys = Keys::new("artefact-test");
+        let (owner, peer) = pair(17391).await;
+        let mut tasks = crate::shutdown::Tasks::new();
+        tasks.spawn("liar", serve(&owner, &keys, BTreeMap::from([(sha.clone(), liar)])).await.unwrap());
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let e = fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap_err().to_string();
+        assert!(e.contains("refused"), "{e}");
+        assert!(!cache.join("artefacts").join(&sha).exists());
+        tasks.shutdown().await;
+
+        // A transfer cut after one chunk resumes from the partial file.
+        std::fs::write(cache.join("artefacts").join(format!("{sha}.partial")), &bytes[..CHUNK as usize]).unwrap();
+        let mut tasks = crate::shutdown::Tasks::new();
+        tasks.spawn("owner", serve(&owner, &keys, BTreeMap::from([(sha.clone(), blob)])).await.unwrap());
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let got = fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap();
+        assert_eq!(std::fs::read(&got).unwrap(), bytes);
+        // Cached: a second fetch needs no owner.
+        tasks.shutdown().await;
+        assert_eq!(fetch(&peer, &keys, &sha, &cache, Duration::from_secs(1)).await.unwrap(), got);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,158 @@
+"""Spare machines, on one box: network namespaces joined by veth links are the hosts. The
+coordinator (with its router and learner) runs in one; each actor runs in another, from its
+own copy of the built checkout at another path, with an empty cache and the coordinator's
+checkout hidden, so that everything it needs beyond `git clone` + `make build` (the base
+checkpoint) must come over Zenoh."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+import harness as h
+
+pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None or shutil.which("unshare") is None,
+                                reason="network namespaces need root, iproute2 and unshare (CI runs as root)")
+
+FIXTURE = h.CONFIGS / "fixture.toml"
+EPISODES = 2 * 16  # two stages of 16 training episodes
+
+
+def sh(*args: str) -> None:
+    subprocess.run(list(args), check=True, capture_output=True, text=True)
+
+
+class Hosts:
+    """A coordinator host and `n` spare hosts, each spare linked to the coordinator by its own
+    veth pair on its own /24 (`10.231.{k}.1` the coordinator's end, `.2` the spare's)."""
+
+    def __init__(self, n: int):
+        tag = uuid.uuid4().hex[:6]
+        self.coord = f"crlc-{tag}"
+        self.spares = [f"crls{k}-{tag}" for k in range(n)]
+        self.links = []
+        sh("ip", "netns", "add", self.coord)
+        sh("ip", "-n", self.coord, "link", "set", "lo", "up")
+        for k, ns in enumerate(self.spares, start=1):
+            sh("ip", "netns", "add", ns)
+            sh("ip", "-n", ns, "link", "set", "lo", "up")
+            a, b = f"vc{k}-{tag}", f"vs{k}-{tag}"
+            sh("ip", "link", "add", a, "netns", self.coord, "type", "veth", "peer", "name", b, "netns", ns)
+            sh("ip", "-n", self.coord, "addr", "add", f"10.231.{k}.1/24", "dev", a)
+            sh("ip", "-n", ns, "addr", "add", f"10.231.{k}.2/24", "dev", b)
+            sh("ip", "-n", self.coord, "link", "set", a, "up")
+            sh("ip", "-n", ns, "link", "set", b, "up")
+            self.links.append(a)
+
+    def router(self, k: int, port: int) -> str:
+        """The coordinator's endpoint as spare host k (1-based) reaches it."""
+        return f"tcp/10.231.{k}.1:{port}"
+
+    def cut(self, k: int, down: bool) -> None:
+        """Takes spare host k's link down (or back up)."""
+        sh("ip", "-n", self.coord, "link", "set", self.links[k - 1], "down" if down else "up")
+
+    def close(self) -> None:
+        for ns in [self.coord, *self.spares]:
+            subprocess.run(["ip", "netns", "pids", ns], capture_output=True)
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def spare_checkout(dest: Path) -> Path:
+    """What `git clone` + `make build` give a spare machine, at another path: the checkout's files
+    and the built actor. The venv is bind-mounted in when the actor starts (it is the same
+    pinned `requirements.txt` install); the cache starts empty."""
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=h.ROOT,
+                           check=True, capture_output=True).stdout.split(b"\0")
+    for f in filter(None, files):
+        src, dst = h.ROOT / f.decode(), dest / f.decode()
+        if src.is_file():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst)
+    (dest / "target" / "debug").mkdir(parents=True)
+    shutil.copy2(h.BIN / "actor", dest / "target" / "debug" / "actor")
+    (dest / ".venv").mkdir()
+    assert not (dest / ".cache").exists()
+    return dest
+
+
+def in_namespace(ns: str, checkout: Path, argv: list[str], log: Path) -> subprocess.Popen:
+    """Runs `checkout/target/debug/ARGV` in network namespace `ns` and a mount namespace of its
+    own where the coordinator's checkout is hidden under an empty tmpfs."""
+    script = (f"set -e; mount --make-rprivate /; mount --bind {h.ROOT / '.venv'} {checkout / '.venv'}; "
+              f"mount -t tmpfs crl-hidden {h.ROOT}; exec {checkout / 'target' / 'debug'}/{argv[0]} "
+              + " ".join(f"'{a}'" for a in argv[1:]))
+    env = {k: v for k, v in h.env().items() if not k.startswith("CRL_") and k != "PYTHONPATH"}
+    f = open(log, "ab")
+    return subprocess.Popen(["ip", "netns", "exec", ns, "unshare", "-m", "sh", "-c", script], stdout=f,
+                            stderr=subprocess.STDOUT, env=env, cwd="/")
+
+
+@pytest.fixture
+def hosts():
+    hs = Hosts(2)
+    yield hs
+    hs.close()
+
+
+def coordinator_in(hosts: Hosts, run: Path, port: int, *extra: str) -> subprocess.Popen:
+    log = run.parent / f"{run.name}.coordinator.log"
+    f = open(log, "ab")
+    argv = [str(h.BIN / "coordinator"), "start", str(FIXTURE), "--run-dir", str(run),
+            "--listen", f"tcp/0.0.0.0:{port}", "--actors", "0", *extra]
+    return subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=f, stderr=subprocess.STDOUT,
+                            env=h.env(), cwd=h.ROOT)
+
+
+def test_actors_on_spare_hosts_fetch_the_base_and_complete_the_run_through_a_cut_link(tmp_path, hosts):
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.02}, reach-right={delay=0.02}}"]
+    coord = coordinator_in(hosts, run, port, *slow)
+    actors, logs = [], []
+    for k in (1, 2):
+        checkout = spare_checkout(tmp_path / f"spare{k}" / "crl")
+        log = tmp_path / f"spare{k}.log"
+        logs.append((log, checkout))
+        actors.append(in_namespace(hosts.spares[k - 1], checkout,
+                                   ["actor", "--connect", hosts.router(k, port), "--id", f"spare{k}", "--envs", "4"], log))
+    try:
+        # Training has begun: cut spare 2's link for 30 s, then bring it back.
+        h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
+                   300, "training to start on the spare hosts")
+        hosts.cut(2, True)
+        time.sleep(30)
+        hosts.cut(2, False)
+        assert h.wait(coord, 600, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    finally:
+        for a in actors:
+            if a.poll() is None:
+                a.send_signal(signal.SIGTERM)
+                try:
+                    a.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    a.kill()
+    ids = h.accepted_episodes(run)
+    assert len(ids) == EPISODES and len(set(ids)) == len(ids), "every training episode exactly once"
+    m = h.matrix(run)
+    assert len(m["S"]) == 2 and all(len(r) == 2 for r in m["S"]) and len(m["H"]) == 2
+    base = h.ROOT / ".cache" / "base"
+    bases = {sha256(p) for p in base.glob("*.pt")}
+    for log, checkout in logs:
+        text = log.read_text()
+        assert "artefact fetched and verified" in text, text[-3000:]
+        fetched = list((checkout / ".cache" / "artefacts").iterdir())
+        assert len(fetched) == 1 and fetched[0].name in bases, "the spare's own cache holds the coordinator's base, by hash"
+        assert sha256(fetched[0]) == fetched[0].name
+
+
+def sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
