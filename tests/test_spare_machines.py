@@ -131,7 +131,7 @@ def test_actors_on_spare_hosts_fetch_the_base_and_complete_the_run_through_a_cut
         hosts.cut(2, False)
         assert h.wait(coord, 600, run.parent / "run.coordinator.log") == 0, h.logs(run)
     finally:
-        for a in actors:
+        for a in [*actors, coord]:
             if a.poll() is None:
                 a.send_signal(signal.SIGTERM)
                 try:
