@@ -97,7 +97,7 @@ impl Groups {
             self.counts.duplicates += 1;
             return Offer::Duplicate;
         }
-        if t.policy_version + max_policy_lag < version {
+        if t.policy_version.saturating_add(max_policy_lag) < version {
             self.counts.stale += 1;
             return Offer::Stale;
         }
@@ -205,6 +205,8 @@ mod tests {
         assert_eq!(g.offer(traj(1, 1, 3, 1.0), 5, 1), Offer::Stale);
         assert_eq!(g.offer(traj(2, 1, 4, 1.0), 5, 1), Offer::Accepted);
         assert_eq!(g.counts.stale, 1);
+        // A version at the top of the range does not overflow the bound (it is ahead, not stale).
+        assert_ne!(g.offer(traj(3, 2, u64::MAX, 1.0), 5, 1), Offer::Stale);
     }
 
     #[test]

@@ -141,6 +141,14 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    #[test]
+    fn a_forged_shape_is_inconsistent_without_overflowing() {
+        let t = Tensor { dtype: DType::F32, shape: vec![u32::MAX; 4], data: vec![0; 16] };
+        assert_eq!(t.numel(), usize::MAX);
+        assert!(!t.is_consistent());
+        assert!(Tensor::from_f32(vec![2, 2], &[1.0, 2.0, 3.0, 4.0]).is_consistent());
+    }
+
     fn tensor() -> impl Strategy<Value = Tensor> {
         (prop::collection::vec(0u32..5, 0..4), prop::sample::select(vec![DType::U8, DType::F32, DType::I64]))
             .prop_map(|(shape, dtype)| {

@@ -53,13 +53,14 @@ impl Default for Tensor {
 }
 
 impl Tensor {
-    /// Number of elements the shape says.
+    /// Number of elements the shape says; `usize::MAX` for a shape no memory holds (a forged
+    /// frame) instead of an overflow.
     pub fn numel(&self) -> usize {
-        self.shape.iter().map(|&d| d as usize).product()
+        self.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d as usize)).unwrap_or(usize::MAX)
     }
     /// Whether the data length agrees with shape and dtype.
     pub fn is_consistent(&self) -> bool {
-        self.data.len() == self.numel() * self.dtype.size()
+        self.numel().checked_mul(self.dtype.size()) == Some(self.data.len())
     }
     /// A float32 tensor from values.
     pub fn from_f32(shape: Vec<u32>, values: &[f32]) -> Self {

@@ -93,7 +93,7 @@ pub fn array_to_tensor(obj: &Bound<'_, PyAny>) -> Result<Tensor> {
 /// A numpy array holding a copy of `t`'s data, shaped like it.
 pub fn tensor_to_array<'py>(py: Python<'py>, t: &Tensor) -> Result<Bound<'py, PyAny>> {
     if !t.is_consistent() {
-        return Err(anyhow!("tensor of shape {:?} has {} bytes, expected {}", t.shape, t.data.len(), t.numel() * t.dtype.size()));
+        return Err(anyhow!("tensor of shape {:?} has {} bytes, expected {}", t.shape, t.data.len(), t.numel().saturating_mul(t.dtype.size())));
     }
     let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
     fn build<'py, T: numpy::Element + Copy + Default>(py: Python<'py>, data: &[u8], shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
