@@ -183,3 +183,22 @@ def test_an_actor_that_cannot_start_says_why_and_a_run_without_actors_fails_afte
     text = coord_log.read_text()
     assert "an actor could not start" in text and "broken" in text, text[-3000:]
     assert "no actor alive for 20 s" in text, text[-3000:]
+
+
+def test_work_longer_than_its_lease_renews_it_instead_of_running_again(tmp_path):
+    """Leases of 2 s and items of ~3 s (12 steps of 0.25 s): the actor renews its lease while
+    it works, so nothing expires and nothing runs twice."""
+    import re
+
+    run = tmp_path / "run"
+    port = h.free_port()
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.25}, reach-right={delay=0.25}, reach-up-left={delay=0.25}}",
+            "--set", "actors.lease_timeout_s=2", "--set", "stage.episodes_per_task=8", "--set", "suite.train=[\"reach-left\"]"]
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    coord_log = run.parent / "run.coordinator.log"
+    assert h.wait(p, 400, coord_log) == 0, h.logs(run)
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", coord_log.read_text())
+    assert "lease expired" not in plain, plain[-3000:]
+    ids = h.accepted_episodes(run)
+    assert len(ids) == len(set(ids)) == 8
+    assert h.learner_summary(run)["duplicates"] == 0

@@ -221,9 +221,11 @@ async fn serve(
         let mut publish = |ep: Episode| -> Result<()> {
             publish_episode(session, keys, id, item, &instruction, acting, cfg.grpo.group_size, ep, recorder)
         };
+        let mut renewals = renew_while_working(session, keys, id, &lease);
         let done = tokio::task::block_in_place(|| {
             episodes::run(host, &item.task, &item.episodes, opts, &|| shutdown.requested(), &mut publish)
         });
+        renewals.shutdown().await;
         match done {
             Ok(Some(())) => {
                 let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id });
@@ -244,6 +246,25 @@ async fn serve(
         }
     }
     Ok(())
+}
+
+/// Renews `lease` every third of its timeout until the returned tasks are shut down, so
+/// that work longer than the lease is not taken back and run again.
+fn renew_while_working(session: &zenoh::Session, keys: &Keys, id: &str, lease: &Lease) -> Tasks {
+    let mut tasks = Tasks::new();
+    let (session, key, id, lease_id) = (session.clone(), keys.work(), id.to_string(), lease.lease_id);
+    let every = Duration::from_millis((lease.deadline_ms / 3).max(100));
+    tasks.spawn("renew lease", async move {
+        loop {
+            tokio::time::sleep(every).await;
+            let msg = encode(&WorkRequest::Renew { actor: id.clone(), lease_id });
+            match net::request(&session, &key, msg, Duration::from_secs(5)).await {
+                Ok(Some(b)) if matches!(decode::<WorkReply>(&b), Ok(WorkReply::Ack)) => tracing::debug!(lease = lease_id, "lease renewed"),
+                other => tracing::warn!(lease = lease_id, ?other, "lease not renewed"),
+            }
+        }
+    });
+    tasks
 }
 
 /// The adapters this actor knows (newest per slot) and what its policy holds.

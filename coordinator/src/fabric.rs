@@ -235,6 +235,13 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
             }
         }
+        WorkRequest::Renew { actor, lease_id } => {
+            if sh.queue.renew(&actor, lease_id, Instant::now()) {
+                WorkReply::Ack
+            } else {
+                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
+            }
+        }
         WorkRequest::Release { actor, lease_id } => {
             if sh.queue.release(&actor, lease_id) {
                 tracing::info!(actor = %actor, lease = lease_id, "lease handed back");

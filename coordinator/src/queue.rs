@@ -70,6 +70,18 @@ impl WorkQueue {
         }
     }
 
+    /// Gives a lease a full timeout again from `now` (long work renews before its deadline);
+    /// false when it is not out with that actor.
+    pub fn renew(&mut self, actor: &str, lease_id: u64, now: Instant) -> bool {
+        match self.out.get_mut(&lease_id) {
+            Some(o) if o.actor == actor => {
+                o.deadline = now + self.timeout;
+                true
+            }
+            _ => false,
+        }
+    }
+
     /// Takes back every lease past its deadline; returns (lease, work id, actor).
     pub fn expire(&mut self, now: Instant) -> Vec<(u64, u64, String)> {
         let late: Vec<u64> = self.out.iter().filter(|(_, o)| o.deadline <= now).map(|(&id, _)| id).collect();
@@ -135,6 +147,19 @@ mod tests {
             min_policy_version: 0,
             adapter_slot: None,
         }
+    }
+
+    #[test]
+    fn a_renewed_lease_outlives_its_first_deadline_and_only_its_holder_renews() {
+        let mut q = WorkQueue::new(Duration::from_secs(10));
+        q.push(item(1));
+        let t0 = Instant::now();
+        let l = q.lease("a", t0).unwrap();
+        assert!(!q.renew("b", l.lease_id, t0 + Duration::from_secs(8)), "another actor cannot renew it");
+        assert!(q.renew("a", l.lease_id, t0 + Duration::from_secs(8)));
+        assert!(q.expire(t0 + Duration::from_secs(12)).is_empty(), "renewed at 8 s: due at 18 s");
+        assert_eq!(q.expire(t0 + Duration::from_secs(18)).len(), 1);
+        assert!(!q.renew("a", l.lease_id, t0 + Duration::from_secs(19)), "an expired lease is gone");
     }
 
     #[test]

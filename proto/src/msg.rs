@@ -153,6 +153,13 @@ pub enum WorkRequest {
         /// The lease.
         lease_id: u64,
     },
+    /// I am still working on this lease: its deadline starts again from now.
+    Renew {
+        /// Actor id.
+        actor: String,
+        /// The lease.
+        lease_id: u64,
+    },
 }
 
 /// The coordinator's answer on `work`.
