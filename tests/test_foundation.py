@@ -193,7 +193,8 @@ def test_work_longer_than_its_lease_renews_it_instead_of_running_again(tmp_path)
     run = tmp_path / "run"
     port = h.free_port()
     slow = ["--set", "suite.perturbations={reach-left={delay=0.25}, reach-right={delay=0.25}, reach-up-left={delay=0.25}}",
-            "--set", "actors.lease_timeout_s=2", "--set", "stage.episodes_per_task=8", "--set", "suite.train=[\"reach-left\"]"]
+            "--set", "actors.lease_timeout_s=2", "--set", "stage.episodes_per_task=8", "--set", "suite.train=[\"reach-left\"]",
+            "--set", "stage.eval_init_states=4"]
     p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
     coord_log = run.parent / "run.coordinator.log"
     assert h.wait(p, 400, coord_log) == 0, h.logs(run)
