@@ -98,6 +98,11 @@ impl Launch {
     fn logs(&self) -> PathBuf {
         self.run_dir.join("logs")
     }
+
+    /// `--connect ROUTER --config FILE`: how the learner and every local actor join the run.
+    fn join_args(&self) -> Vec<String> {
+        vec!["--connect".into(), self.connect.clone(), "--config".into(), self.config.to_string_lossy().to_string()]
+    }
 }
 
 /// The run's child processes.
@@ -141,7 +146,8 @@ impl Children {
     /// Starts the learner, from the checkpoint of stage `stages_done` when that is not 0.
     pub fn start_learner(&mut self, stages_done: u32) -> Result<()> {
         let l = &self.launch;
-        let mut args = vec!["--connect".into(), l.connect.clone(), "--config".into(), l.config.to_string_lossy().to_string(), "--run-dir".into(), l.run_dir.to_string_lossy().to_string()];
+        let mut args = l.join_args();
+        args.extend(["--run-dir".into(), l.run_dir.to_string_lossy().to_string()]);
         if stages_done > 0 {
             args.push("--from-checkpoint".into());
             args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());
@@ -155,8 +161,8 @@ impl Children {
     pub fn start_actors(&mut self, n: u32, envs: u32) -> Result<()> {
         for i in 0..n {
             let l = &self.launch;
-            let mut args = vec!["--connect".into(), l.connect.clone(), "--config".into(), l.config.to_string_lossy().to_string(), "--id".into(), format!("local-{i}")];
-            args.extend(["--envs".into(), envs.to_string()]);
+            let mut args = l.join_args();
+            args.extend(["--id".into(), format!("local-{i}"), "--envs".into(), envs.to_string()]);
             args.extend(["--record-dir".into(), l.run_dir.join("recordings").to_string_lossy().to_string()]);
             let child = start("actor", &format!("actor-{i}"), &args, &l.logs())?;
             self.list.push(child);
