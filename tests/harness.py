@@ -3,6 +3,7 @@ user would (`coordinator start CONFIG`), and readers for what it writes."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import signal
 import socket
@@ -78,6 +79,28 @@ def learner_summary(run_dir: Path) -> dict:
 
 def accepted_episodes(run_dir: Path) -> list[int]:
     return [int(x) for x in (run_dir / "learner" / "episodes.log").read_text().split()]
+
+
+def recorded_episodes(run_dir: Path) -> dict[Path, list[dict]]:
+    """The `/episodes` messages of every MCAP segment in `recordings/`, by file."""
+    from mcap.reader import make_reader
+
+    out = {}
+    for rec in sorted((run_dir / "recordings").glob("*.mcap")):
+        with open(rec, "rb") as f:
+            out[rec] = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/episodes"]
+    return out
+
+
+def pid_of(log: Path, name: str) -> int:
+    """The pid the coordinator's log gives for child `name` (its latest start)."""
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text())
+    return int(re.findall(rf'started name="{name}" pid=(\d+)', plain)[-1])
+
+
+def plain_log(log: Path) -> str:
+    """A log without its terminal colours."""
+    return re.sub(r"\x1b\[[0-9;]*m", "", log.read_text())
 
 
 def logs(run_dir: Path) -> str:

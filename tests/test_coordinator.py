@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import time
 
@@ -72,28 +73,60 @@ def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
     assert m["metrics"]["AVG"] is not None
 
 
-def test_resume_after_sigkill_gives_the_same_matrix(tmp_path):
-    sets = ["--actors", "1", "--set", 'suite.train=["reach-left","reach-right","reach-up"]',
+def test_a_killed_coordinator_or_learner_changes_nothing_in_the_matrix(tmp_path):
+    """The same deterministic run three times: undisturbed; with the coordinator SIGKILLed in
+    stage 2 and `--resume`d; with the learner SIGKILLed in stage 2 (the coordinator starts it
+    again from stage 1's checkpoint in a new incarnation and runs stage 2 again). All three
+    matrices are equal, no episode id is accepted twice or names two episodes, and the
+    resumed run's recordings continue in new segments."""
+    import collections
+
+    sets = ["--actors", "1", "--set", 'suite.train=["reach-left","reach-right","reach-up"]', "--set", "actors.record=true",
             "--set", "suite.perturbations={reach-right={delay=0.03}, reach-up={delay=0.03}}"]
     whole = tmp_path / "whole"
     p = h.coordinator(FIXTURE, whole, h.free_port(), *sets)
     assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
 
+    def in_stage_2(run):
+        state = run / "state.json"
+        h.wait_for(lambda: state.exists() and json.loads(state.read_text())["stages_done"] >= 1, 300, "stage 1's row")
+        h.wait_for(lambda: len(h.accepted_episodes(run)) >= 20, 120, "stage 2's training")
+
     cut = tmp_path / "cut"
     p = h.coordinator(FIXTURE, cut, h.free_port(), *sets)
-    state = cut / "state.json"
-    h.wait_for(lambda: state.exists() and json.loads(state.read_text())["stages_done"] >= 1, 300, "stage 1's row")
-    time.sleep(1.0)  # into stage 2
+    in_stage_2(cut)
     p.send_signal(signal.SIGKILL)
     p.wait()
-    assert json.loads(state.read_text())["finished"] is False
+    assert json.loads((cut / "state.json").read_text())["finished"] is False
     time.sleep(2.0)  # children stop on their own (PDEATHSIG)
     r = h.coordinator("", cut, h.free_port(), "--resume", str(cut), log=tmp_path / "resume.log")
     # `coordinator start --resume DIR` takes no config argument: drop the empty one.
     assert h.wait(r, 400, tmp_path / "resume.log") == 0, h.logs(cut) + (tmp_path / "resume.log").read_text()[-3000:]
-    a, b = h.matrix(whole), h.matrix(cut)
-    assert a["S0"] == b["S0"] and a["S"] == b["S"] and a["H"] == b["H"]
     assert "resuming" in (tmp_path / "resume.log").read_text()
+    assert json.loads((cut / "state.json").read_text())["epoch"] == 2
+
+    killed = tmp_path / "killed"
+    log = tmp_path / "killed.coordinator.log"
+    p = h.coordinator(FIXTURE, killed, h.free_port(), *sets)
+    in_stage_2(killed)
+    os.kill(h.pid_of(log, "learner"), signal.SIGKILL)
+    assert h.wait(p, 400, log) == 0, h.logs(killed)
+    plain = h.plain_log(log)
+    assert "the learner exited; starting it again" in plain, plain[-3000:]
+
+    a = h.matrix(whole)
+    for run in (cut, killed):
+        b = h.matrix(run)
+        assert (a["S0"], a["S"], a["H"]) == (b["S0"], b["S"], b["H"]), run.name
+        ids = h.accepted_episodes(run)
+        assert len(ids) == len(set(ids)), f"{run.name}: an episode id was accepted twice"
+        named = collections.defaultdict(set)
+        for eps in h.recorded_episodes(run).values():
+            for e in eps:
+                named[e["episode_id"]].add((e["task"], e["init_state"], e["seed"]))
+        assert named and all(len(v) == 1 for v in named.values()), f"{run.name}: an episode id names two episodes"
+    segments = sorted(p.name for p in h.recorded_episodes(cut))
+    assert segments == ["local-0.1.mcap", "local-0.mcap"], segments
 
 
 def test_report_aggregates_seeds_into_a_table(tmp_path):

@@ -8,7 +8,7 @@ use proto::msg::{DType, Tensor};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Simulated time between two control steps in the recording's clock.
 const STEP_NS: u64 = 50_000_000;
@@ -75,12 +75,32 @@ pub struct Recorder {
 }
 
 impl Recorder {
-    /// Creates `path` (and its directory).
+    /// Creates `path` (and its directory), replacing a file there.
     pub fn create(path: &Path) -> Result<Self> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         }
         let file = File::create(path).with_context(|| format!("creating recording {}", path.display()))?;
+        Self::start(file)
+    }
+
+    /// Starts the next segment of the recording `{stem}` in `dir`: `{stem}.mcap`, else the
+    /// first free `{stem}.{n}.mcap`. An actor started again (after a crash, or in a resumed
+    /// run) continues the recording in a new file and never overwrites what was recorded.
+    pub fn create_segment(dir: &Path, stem: &str) -> Result<(Self, PathBuf)> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for n in 0u32.. {
+            let path = if n == 0 { dir.join(format!("{stem}.mcap")) } else { dir.join(format!("{stem}.{n}.mcap")) };
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(file) => return Ok((Self::start(file)?, path)),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(e).with_context(|| format!("creating recording {}", path.display())),
+            }
+        }
+        unreachable!("u32 segments exhausted")
+    }
+
+    fn start(file: File) -> Result<Self> {
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("crl")
@@ -157,5 +177,27 @@ impl Recorder {
     pub fn finish(mut self) -> Result<()> {
         self.writer.finish()?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_restarted_recorder_continues_in_a_new_segment_and_keeps_the_old_one() {
+        let dir = std::env::temp_dir().join(format!("crl-record-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (first, p0) = Recorder::create_segment(&dir, "local-0").unwrap();
+        first.finish().unwrap();
+        let before = std::fs::read(&p0).unwrap();
+        let (second, p1) = Recorder::create_segment(&dir, "local-0").unwrap();
+        second.finish().unwrap();
+        let (_third, p2) = Recorder::create_segment(&dir, "local-0").unwrap(); // killed: never finished
+        assert_eq!(p0.file_name().unwrap(), "local-0.mcap");
+        assert_eq!(p1.file_name().unwrap(), "local-0.1.mcap");
+        assert_eq!(p2.file_name().unwrap(), "local-0.2.mcap");
+        assert_eq!(std::fs::read(&p0).unwrap(), before, "the first segment was not touched");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -149,8 +149,12 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     });
     let mut recorder = match (&opts.record_dir, cfg.actors.record) {
         // Following a study, one directory holds every run's recordings: name them by run.
-        (Some(dir), true) if opts.follow => Some(Recorder::create(&dir.join(format!("{}-{id}.mcap", cfg.run.name)))?),
-        (Some(dir), true) => Some(Recorder::create(&dir.join(format!("{id}.mcap")))?),
+        (Some(dir), true) => {
+            let stem = if opts.follow { format!("{}-{id}", cfg.run.name) } else { id.clone() };
+            let (r, path) = Recorder::create_segment(dir, &stem)?;
+            tracing::info!(recording = %path.display(), "recording episodes");
+            Some(r)
+        }
         _ => None,
     };
 
@@ -191,7 +195,7 @@ async fn serve(
             WorkReply::Idle { retry_ms } => {
                 // Idle: swap in a newer adapter now rather than at the next lease.
                 if latest.lock().unwrap().newer() {
-                    ensure_version(session, keys, id, host, latest, 0, shutdown).await?;
+                    swap_in(session, keys, id, host, latest).await?;
                 }
                 tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))).await;
                 continue;
@@ -207,13 +211,13 @@ async fn serve(
         };
         let item = &lease.item;
         tracing::debug!(actor = %id, lease = lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
-        if !ensure_version(session, keys, id, host, latest, item.min_policy_version, shutdown).await? {
-            release(session, keys, id, lease.lease_id).await;
+        if !ensure_version(session, keys, id, host, latest, item.epoch, item.min_policy_version, shutdown).await? {
+            release(session, keys, id, &lease).await;
             break;
         }
         let (acting, slot) = {
             let a = latest.lock().unwrap();
-            (a.version().unwrap_or(0), item.adapter_slot.clone().unwrap_or_else(|| a.current_slot()))
+            (a.version(item.epoch).unwrap_or(0), item.adapter_slot.clone().unwrap_or_else(|| a.current_slot()))
         };
         tokio::task::block_in_place(|| host.use_slot(&slot))?;
         let instruction = host.instruction(&item.task)?;
@@ -228,19 +232,19 @@ async fn serve(
         renewals.shutdown().await;
         match done {
             Ok(Some(())) => {
-                let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id });
+                let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id, epoch: item.epoch });
                 match net::request(session, &keys.work(), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
                     Some(Ok(WorkReply::Ack)) => {}
-                    other => tracing::warn!(lease = lease.lease_id, ?other, "completion not acknowledged (lease expired?)"),
+                    other => tracing::warn!(lease = lease.lease_id, ?other, "completion not acknowledged: the lease expired, or belongs to an older incarnation of the run"),
                 }
             }
             Ok(None) => {
-                release(session, keys, id, lease.lease_id).await;
+                release(session, keys, id, &lease).await;
                 break;
             }
             Err(e) => {
                 tracing::error!(lease = lease.lease_id, error = %e, "work item failed; handing it back");
-                release(session, keys, id, lease.lease_id).await;
+                release(session, keys, id, &lease).await;
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
         }
@@ -252,12 +256,12 @@ async fn serve(
 /// that work longer than the lease is not taken back and run again.
 fn renew_while_working(session: &zenoh::Session, keys: &Keys, id: &str, lease: &Lease) -> Tasks {
     let mut tasks = Tasks::new();
-    let (session, key, id, lease_id) = (session.clone(), keys.work(), id.to_string(), lease.lease_id);
+    let (session, key, id, lease_id, epoch) = (session.clone(), keys.work(), id.to_string(), lease.lease_id, lease.item.epoch);
     let every = Duration::from_millis((lease.deadline_ms / 3).max(100));
     tasks.spawn("renew lease", async move {
         loop {
             tokio::time::sleep(every).await;
-            let msg = encode(&WorkRequest::Renew { actor: id.clone(), lease_id });
+            let msg = encode(&WorkRequest::Renew { actor: id.clone(), lease_id, epoch });
             match net::request(&session, &key, msg, Duration::from_secs(5)).await {
                 Ok(Some(b)) if matches!(decode::<WorkReply>(&b), Ok(WorkReply::Ack)) => tracing::debug!(lease = lease_id, "lease renewed"),
                 other => tracing::warn!(lease = lease_id, ?other, "lease not renewed"),
@@ -267,38 +271,55 @@ fn renew_while_working(session: &zenoh::Session, keys: &Keys, id: &str, lease: &
     tasks
 }
 
-/// The adapters this actor knows (newest per slot) and what its policy holds.
+/// The adapters this actor knows (newest per slot) and what its policy holds. Adapters are
+/// ordered by (epoch, version): a newer incarnation's adapter replaces an older one's even
+/// when its version number is lower (a resumed learner), and an older incarnation's is
+/// refused.
 #[derive(Default)]
 pub struct Adapters {
-    /// Newest version seen per slot (from the topic or `adapter/latest`).
+    /// Newest adapter seen per slot (from the topic or `adapter/latest`).
     pub seen: BTreeMap<String, AdapterVersion>,
-    /// Version loaded into the policy per slot.
-    pub loaded: BTreeMap<String, u64>,
+    /// (epoch, version) loaded into the policy per slot.
+    pub loaded: BTreeMap<String, (Epoch, u64)>,
 }
 
 impl Adapters {
     fn offer(&mut self, a: AdapterVersion) {
-        if self.seen.get(&a.slot).is_none_or(|c| a.version > c.version) {
-            self.seen.insert(a.slot.clone(), a);
+        match self.seen.get(&a.slot) {
+            Some(c) if a.epoch < c.epoch => {
+                tracing::info!(epoch = a.epoch, version = a.version, current = c.epoch, "refused an adapter of an older incarnation of the run");
+            }
+            Some(c) if (a.epoch, a.version) <= (c.epoch, c.version) => {}
+            _ => {
+                self.seen.insert(a.slot.clone(), a);
+            }
         }
     }
-    /// Highest version loaded into the policy.
-    fn version(&self) -> Option<u64> {
-        self.loaded.values().copied().max()
+    /// Highest version of incarnation `epoch` loaded into the policy.
+    fn version(&self, epoch: Epoch) -> Option<u64> {
+        self.loaded.values().filter(|(e, _)| *e == epoch).map(|(_, v)| *v).max()
     }
-    /// Whether a newer version than loaded is waiting.
+    /// Highest version of `epoch` seen.
+    fn known(&self, epoch: Epoch) -> Option<u64> {
+        self.seen.values().filter(|a| a.epoch == epoch).map(|a| a.version).max()
+    }
+    /// The seen adapters newer than what their slot holds.
+    fn pending(&self) -> Vec<AdapterVersion> {
+        self.seen.values().filter(|a| self.loaded.get(&a.slot).is_none_or(|&l| (a.epoch, a.version) > l)).cloned().collect()
+    }
+    /// Whether a newer adapter than loaded is waiting.
     fn newer(&self) -> bool {
-        self.seen.iter().any(|(s, a)| self.loaded.get(s).is_none_or(|&v| a.version > v))
+        !self.pending().is_empty()
     }
-    /// The slot of the newest version: what acts when a work item names none.
+    /// The slot of the newest adapter: what acts when a work item names none.
     fn current_slot(&self) -> String {
-        self.seen.values().max_by_key(|a| a.version).map(|a| a.slot.clone()).unwrap_or_else(|| "default".into())
+        self.seen.values().max_by_key(|a| (a.epoch, a.version)).map(|a| a.slot.clone()).unwrap_or_else(|| "default".into())
     }
 }
 
 /// Loads every newer adapter into the policy (between episodes) until the policy holds at
-/// least version `min`, asking the learner's `adapter/latest` when the topic has not brought
-/// one. False when told to stop while waiting.
+/// least version `min` of incarnation `epoch`, asking the learner's `adapter/latest` when
+/// the topic has not brought one. False when told to stop while waiting.
 #[allow(clippy::too_many_arguments)]
 async fn ensure_version(
     session: &zenoh::Session,
@@ -306,11 +327,12 @@ async fn ensure_version(
     id: &str,
     host: &Host,
     adapters: &Arc<Mutex<Adapters>>,
+    epoch: Epoch,
     min: u64,
     shutdown: &Shutdown,
 ) -> Result<bool> {
     loop {
-        let known = adapters.lock().unwrap().seen.values().map(|a| a.version).max();
+        let known = adapters.lock().unwrap().known(epoch);
         if known.is_none_or(|v| v < min) {
             for bytes in net::request_all(session, &keys.adapter_latest(), vec![], Duration::from_secs(2)).await? {
                 match decode::<AdapterVersion>(&bytes) {
@@ -319,20 +341,8 @@ async fn ensure_version(
                 }
             }
         }
-        let pending: Vec<AdapterVersion> = {
-            let a = adapters.lock().unwrap();
-            a.seen.values().filter(|v| a.loaded.get(&v.slot).is_none_or(|&l| v.version > l)).cloned().collect()
-        };
-        for a in pending {
-            tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta))?;
-            adapters.lock().unwrap().loaded.insert(a.slot.clone(), a.version);
-            tracing::debug!(version = a.version, slot = %a.slot, "adapter swapped in");
-            let event = serde_json::json!({"event": "adapter_applied", "actor": id, "version": a.version, "slot": a.slot, "time_ms": runtime::now_ms()});
-            if let Err(e) = session.put(keys.actor_metrics(&id), event.to_string()).await {
-                tracing::warn!(error = %e, "publishing adapter_applied");
-            }
-        }
-        if adapters.lock().unwrap().version().is_some_and(|v| v >= min) {
+        swap_in(session, keys, id, host, adapters).await?;
+        if adapters.lock().unwrap().version(epoch).is_some_and(|v| v >= min) {
             return Ok(true);
         }
         if shutdown.requested() {
@@ -342,8 +352,24 @@ async fn ensure_version(
     }
 }
 
-async fn release(session: &zenoh::Session, keys: &Keys, id: &str, lease_id: u64) {
-    let msg = encode(&WorkRequest::Release { actor: id.to_string(), lease_id });
+/// Loads every adapter newer than its slot holds into the policy (between episodes).
+async fn swap_in(session: &zenoh::Session, keys: &Keys, id: &str, host: &Host, adapters: &Arc<Mutex<Adapters>>) -> Result<()> {
+    let pending = adapters.lock().unwrap().pending();
+    for a in pending {
+        tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta))?;
+        adapters.lock().unwrap().loaded.insert(a.slot.clone(), (a.epoch, a.version));
+        tracing::debug!(epoch = a.epoch, version = a.version, slot = %a.slot, "adapter swapped in");
+        let event = serde_json::json!({"event": "adapter_applied", "actor": id, "epoch": a.epoch, "version": a.version, "slot": a.slot, "time_ms": runtime::now_ms()});
+        if let Err(e) = session.put(keys.actor_metrics(id), event.to_string()).await {
+            tracing::warn!(error = %e, "publishing adapter_applied");
+        }
+    }
+    Ok(())
+}
+
+async fn release(session: &zenoh::Session, keys: &Keys, id: &str, lease: &Lease) {
+    let lease_id = lease.lease_id;
+    let msg = encode(&WorkRequest::Release { actor: id.to_string(), lease_id, epoch: lease.item.epoch });
     if let Err(e) = net::request(session, &keys.work(), msg, Duration::from_secs(2)).await {
         tracing::warn!(lease = lease_id, error = %e, "could not hand the lease back; it will expire");
     } else {
@@ -371,6 +397,7 @@ fn publish_episode(
             let rewards = Tensor::from_f32(vec![ep.rewards.len() as u32], &ep.rewards);
             let t = Trajectory {
                 episode_id: ep.spec.episode_id,
+                epoch: item.epoch,
                 work_id: item.work_id,
                 group_size: group_size.min(item.episodes.len() as u32),
                 stage: item.stage,
@@ -392,6 +419,7 @@ fn publish_episode(
         WorkKind::Eval => {
             let r = EvalResult {
                 episode_id: ep.spec.episode_id,
+                epoch: item.epoch,
                 work_id: item.work_id,
                 stage: item.stage,
                 task: item.task.clone(),
@@ -410,4 +438,37 @@ fn publish_episode(
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow!("publishing episode: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn adapter(epoch: Epoch, version: u64, slot: &str) -> AdapterVersion {
+        AdapterVersion { epoch, version, stage: 1, slot: slot.into(), safetensors: vec![], config_json: String::new(), base_delta: vec![] }
+    }
+
+    #[test]
+    fn a_resumed_learners_lower_versions_replace_the_old_incarnations_and_old_ones_are_refused() {
+        let mut a = Adapters::default();
+        a.offer(adapter(1, 9, "default"));
+        a.loaded.insert("default".into(), (1, 9));
+        assert!(!a.newer());
+        // The run resumed: incarnation 2's learner starts again from its checkpoint at 4.
+        a.offer(adapter(2, 4, "default"));
+        assert!(a.newer(), "a newer incarnation's version 4 must replace incarnation 1's 9");
+        assert_eq!(a.known(2), Some(4));
+        assert_eq!(a.version(2), None, "not loaded yet");
+        a.loaded.insert("default".into(), (2, 4));
+        assert_eq!(a.version(2), Some(4));
+        // The old learner's last words arrive late: refused.
+        a.offer(adapter(1, 10, "default"));
+        assert_eq!(a.seen["default"].epoch, 2);
+        assert!(!a.newer());
+        // Within an incarnation, versions only go up.
+        a.offer(adapter(2, 3, "default"));
+        assert_eq!(a.seen["default"].version, 4);
+        a.offer(adapter(2, 5, "task-b"));
+        assert_eq!(a.current_slot(), "task-b");
+    }
 }

@@ -83,6 +83,17 @@ async fn reap(children: &mut [Child], secs: u64) {
     }
 }
 
+/// The learner process exited while the run needed it: the stage in flight is run again by
+/// a learner started from the last stage's checkpoint.
+#[derive(Debug, thiserror::Error)]
+#[error("the learner exited ({status}); see {}", log.display())]
+pub struct LearnerExited {
+    /// How it exited.
+    pub status: String,
+    /// Its log.
+    pub log: PathBuf,
+}
+
 /// How the learner and local actors of a run are started.
 #[derive(Debug, Clone)]
 pub struct Launch {
@@ -143,17 +154,24 @@ impl Children {
         Ok(v["base"].as_str().filter(|p| !p.is_empty()).map(PathBuf::from))
     }
 
-    /// Starts the learner, from the checkpoint of stage `stages_done` when that is not 0.
-    pub fn start_learner(&mut self, stages_done: u32) -> Result<()> {
+    /// Starts the learner of incarnation `epoch`, from the checkpoint of stage `stages_done`
+    /// when that is not 0; a learner that exited before is replaced.
+    pub fn start_learner(&mut self, stages_done: u32, epoch: u64) -> Result<()> {
         let l = &self.launch;
         let mut args = l.join_args();
-        args.extend(["--run-dir".into(), l.run_dir.to_string_lossy().to_string()]);
+        args.extend(["--run-dir".into(), l.run_dir.to_string_lossy().to_string(), "--epoch".into(), epoch.to_string(), "--id".into(), format!("learner-{epoch}")]);
         if stages_done > 0 {
             args.push("--from-checkpoint".into());
             args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());
         }
-        let child = start("learner", "learner", &args, &l.logs())?;
-        self.list.push(child);
+        let mut child = start("learner", "learner", &args, &l.logs())?;
+        match self.list.iter().position(|c| c.name == "learner") {
+            Some(i) => {
+                child.restarts = self.list[i].restarts + 1;
+                self.list[i] = child;
+            }
+            None => self.list.push(child),
+        }
         Ok(())
     }
 
@@ -170,8 +188,9 @@ impl Children {
         Ok(())
     }
 
-    /// An error if the learner has exited; a local actor that exited is started again after
-    /// its [`backoff`] (its leases went back to the queue when its liveliness token vanished).
+    /// A [`LearnerExited`] error if the learner has exited (the run starts it again from its
+    /// checkpoint); a local actor that exited is started again after its [`backoff`] (its
+    /// leases went back to the queue when its liveliness token vanished).
     pub fn check(&mut self) -> Result<()> {
         let logs = self.launch.logs();
         for c in self.list.iter_mut() {
@@ -186,7 +205,7 @@ impl Children {
             }
             if let Ok(Some(status)) = c.proc.try_wait() {
                 if c.name == "learner" {
-                    bail!("the learner exited ({status}); see {}", c.log.display());
+                    return Err(LearnerExited { status: status.to_string(), log: c.log.clone() }.into());
                 }
                 let wait = backoff(c.restarts);
                 tracing::warn!(name = %c.name, %status, log = %c.log.display(), "local actor exited; starting it again in {wait:?}");
@@ -199,6 +218,11 @@ impl Children {
     /// Restarts of local actors so far (shown in the status).
     pub fn actor_restarts(&self) -> u32 {
         self.list.iter().filter(|c| c.name != "learner").map(|c| c.restarts).sum()
+    }
+
+    /// Restarts of the learner so far (shown in the status).
+    pub fn learner_restarts(&self) -> u32 {
+        self.list.iter().filter(|c| c.name == "learner").map(|c| c.restarts).sum()
     }
 
     /// The learner's log file.

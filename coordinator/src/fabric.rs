@@ -23,9 +23,11 @@ pub struct Shared {
     pub queue: WorkQueue,
     /// Actors whose liveliness token is up.
     pub actors: AliveSet,
-    /// Whether the learner's liveliness token is up.
-    pub learner_alive: bool,
-    /// The newest adapter version heard.
+    /// Learners whose liveliness token is up (one id per incarnation: `learner-{epoch}`).
+    pub learners: AliveSet,
+    /// The run's current incarnation: work, results and adapters of another are refused.
+    pub epoch: Epoch,
+    /// The newest adapter version heard in this incarnation.
     pub version: u64,
     /// Evaluation results by episode id (the first result of an episode counts).
     pub eval: HashMap<u64, EvalResult>,
@@ -33,6 +35,8 @@ pub struct Shared {
     pub eval_errors: u64,
     /// Frames that did not decode.
     pub bad_frames: u64,
+    /// Results, completions and adapters of an older incarnation, refused.
+    pub stale: u64,
     /// The success rate of the learner's latest update (for the progress line and status).
     pub recent_success: Option<f64>,
     /// Training episodes completed in the current stage.
@@ -42,12 +46,14 @@ pub struct Shared {
 }
 
 impl Shared {
-    /// Nothing heard yet; leases last `lease_timeout`.
-    pub fn new(lease_timeout: Duration) -> Self {
+    /// Nothing heard yet in incarnation `epoch`; leases last `lease_timeout`.
+    pub fn new(epoch: Epoch, lease_timeout: Duration) -> Self {
         Shared {
+            epoch,
+            stale: 0,
             queue: WorkQueue::new(lease_timeout),
             actors: AliveSet::default(),
-            learner_alive: false,
+            learners: AliveSet::default(),
             version: 0,
             eval: HashMap::new(),
             eval_errors: 0,
@@ -69,10 +75,11 @@ pub struct Fabric {
 
 impl Fabric {
     /// Declares the queryables and subscribers of run `cfg` and starts their handlers;
-    /// `blobs` (hash → file) are the artefacts this coordinator owns (the base checkpoint).
-    pub async fn serve(session: &zenoh::Session, keys: &Keys, cfg: &RunConfig, log: &MetricsLog, blobs: BTreeMap<String, PathBuf>) -> Result<Fabric> {
+    /// `blobs` (hash → file) are the artefacts this coordinator owns (the base checkpoint);
+    /// `epoch` is the run's incarnation.
+    pub async fn serve(session: &zenoh::Session, keys: &Keys, cfg: &RunConfig, log: &MetricsLog, blobs: BTreeMap<String, PathBuf>, epoch: Epoch) -> Result<Fabric> {
         let err = |e: zenoh::Error| anyhow!("{e}");
-        let shared = Arc::new(Mutex::new(Shared::new(Duration::from_secs(cfg.actors.lease_timeout_s))));
+        let shared = Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s))));
         let mut tasks = Tasks::new();
 
         // The resolved config, for actors that join with only --connect.
@@ -113,6 +120,10 @@ impl Fabric {
             while let Ok(s) = eval_sub.recv_async().await {
                 let mut sh = sh.lock().unwrap();
                 match decode::<EvalResult>(&s.payload().to_bytes()) {
+                    Ok(r) if r.epoch != sh.epoch => {
+                        sh.stale += 1;
+                        tracing::info!(episode = r.episode_id, actor = %r.actor, epoch = r.epoch, current = sh.epoch, "refused an evaluation result of another incarnation of the run");
+                    }
                     Ok(r) => {
                         if let Some(e) = &r.error {
                             sh.eval_errors += 1;
@@ -135,7 +146,11 @@ impl Fabric {
             while let Ok(s) = adapter_sub.recv_async().await {
                 if let Ok(a) = decode::<AdapterVersion>(&s.payload().to_bytes()) {
                     let mut sh = sh.lock().unwrap();
-                    sh.version = sh.version.max(a.version);
+                    if a.epoch == sh.epoch {
+                        sh.version = sh.version.max(a.version);
+                    } else {
+                        tracing::debug!(epoch = a.epoch, current = sh.epoch, version = a.version, "ignored an adapter of another incarnation");
+                    }
                 }
             }
         });
@@ -188,7 +203,7 @@ impl Fabric {
         let sh = shared.clone();
         tasks.spawn("alive/learner", async move {
             while let Some(c) = learners.recv().await {
-                sh.lock().unwrap().learner_alive = matches!(c, Change::Joined(_));
+                sh.lock().unwrap().learners.apply(&c);
             }
         });
 
@@ -219,7 +234,16 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
     if sh.queue.is_finished() {
         return WorkReply::Finished;
     }
+    let current = sh.epoch;
+    let stale = |sh: &mut Shared, actor: &str, lease_id: u64, epoch: Epoch| {
+        sh.stale += 1;
+        tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
+        WorkReply::Rejected { reason: format!("lease {lease_id} was given in incarnation {epoch}; the run is at incarnation {current} now") }
+    };
     match req {
+        WorkRequest::Complete { actor, lease_id, epoch } | WorkRequest::Renew { actor, lease_id, epoch } | WorkRequest::Release { actor, lease_id, epoch } if epoch != current => {
+            stale(sh, &actor, lease_id, epoch)
+        }
         WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now()) {
             Some(l) => {
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
@@ -227,7 +251,7 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
             }
             None => WorkReply::Idle { retry_ms: 50 },
         },
-        WorkRequest::Complete { actor, lease_id } => {
+        WorkRequest::Complete { actor, lease_id, .. } => {
             if sh.queue.complete(&actor, lease_id) {
                 sh.train_episodes_done += group;
                 WorkReply::Ack
@@ -235,14 +259,14 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
             }
         }
-        WorkRequest::Renew { actor, lease_id } => {
+        WorkRequest::Renew { actor, lease_id, .. } => {
             if sh.queue.renew(&actor, lease_id, Instant::now()) {
                 WorkReply::Ack
             } else {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
             }
         }
-        WorkRequest::Release { actor, lease_id } => {
+        WorkRequest::Release { actor, lease_id, .. } => {
             if sh.queue.release(&actor, lease_id) {
                 tracing::info!(actor = %actor, lease = lease_id, "lease handed back");
                 WorkReply::Ack
@@ -250,5 +274,46 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor}") }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn item(work_id: u64, epoch: Epoch) -> WorkItem {
+        WorkItem { work_id, epoch, kind: WorkKind::Train, stage: 1, task: "t".into(), episodes: vec![], min_policy_version: 0, adapter_slot: None }
+    }
+
+    #[test]
+    fn a_lease_of_an_older_incarnation_is_refused_by_name() {
+        let mut sh = Shared::new(2, Duration::from_secs(60));
+        sh.queue.push(item(1, 2));
+        let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else { panic!("no lease") };
+        // A resumed coordinator's queue numbers leases from 1 again: the same lease id from
+        // the old incarnation must not complete the new one's work.
+        for old in [
+            WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
+            WorkRequest::Renew { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
+            WorkRequest::Release { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
+        ] {
+            match handle_work(&mut sh, old, 4) {
+                WorkReply::Rejected { reason } => assert!(reason.contains("incarnation 1") && reason.contains("incarnation 2"), "{reason}"),
+                other => panic!("accepted an old incarnation's request: {other:?}"),
+            }
+        }
+        assert_eq!((sh.stale, sh.queue.out(), sh.train_episodes_done), (3, 1, 0));
+        assert_eq!(handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4), WorkReply::Ack);
+        assert_eq!(sh.train_episodes_done, 4);
+    }
+
+    #[test]
+    fn abandoning_the_queue_drops_waiting_and_leased_work() {
+        let mut sh = Shared::new(1, Duration::from_secs(60));
+        sh.queue.push(item(1, 1));
+        sh.queue.push(item(2, 1));
+        let _ = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4);
+        assert_eq!(sh.queue.abandon(), 2);
+        assert!(sh.queue.is_drained());
     }
 }

@@ -119,6 +119,15 @@ impl WorkQueue {
         self.out.len()
     }
 
+    /// Drops every item, waiting or out, and returns how many: a new incarnation issues its
+    /// own work, and what the old one leased is refused when it comes back.
+    pub fn abandon(&mut self) -> usize {
+        let n = self.pending.len() + self.out.len();
+        self.pending.clear();
+        self.out.clear();
+        n
+    }
+
     /// Drops everything (the run is over) and answers Finished from now on.
     pub fn finish(&mut self) {
         self.pending.clear();
@@ -140,6 +149,7 @@ mod tests {
     fn item(work_id: u64) -> WorkItem {
         WorkItem {
             work_id,
+            epoch: 1,
             kind: WorkKind::Train,
             stage: 1,
             task: "t".into(),

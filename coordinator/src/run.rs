@@ -6,7 +6,7 @@
 //! stage (the learner saves its adapter), evaluate every training and held-out task on its
 //! fixed initial states, and record the row.
 
-use crate::children::{Children, Launch};
+use crate::children::{Children, LearnerExited, Launch};
 use crate::fabric::{Fabric, Shared};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
@@ -61,10 +61,13 @@ pub fn check_summary(config: &Path, overrides: &[String]) -> Result<String> {
 
 /// Runs (or resumes) a run until it completes or `shutdown` is raised; returns its directory.
 pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
-    let Resolved { mut cfg, dir, state } = o.resolve()?;
+    let Resolved { mut cfg, dir, mut state } = o.resolve()?;
     let plan = suites::plan(&cfg, &suites::catalogue(&cfg)?)?;
     let run_dir = RunDir::create(&dir)?;
     run_dir.write_config(&cfg.to_toml())?;
+    let epoch = state.new_epoch();
+    run_dir.save_state(&state)?;
+    tracing::info!(epoch, "incarnation of the run");
     let launch = Launch { connect: connect_endpoint(&cfg), config: run_dir.config_path(), run_dir: dir.clone() };
     let children = Children::new(launch);
     // The base first: every actor and the learner need it, and remote ones fetch it by hash.
@@ -80,7 +83,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let keys = Keys::new(&cfg.run.name);
     let session = net::open(&net::NetOptions { router: true, listen: cfg.zenoh.listen.clone(), connect: vec![], multicast_scouting: cfg.zenoh.multicast_scouting }).await?;
     let metrics = run_dir.metrics_log()?;
-    let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs).await?;
+    let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs, epoch).await?;
     let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None };
     let result = match run.start_children() {
         Ok(()) => run.main().await,
@@ -92,6 +95,9 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     run.stop().await;
     result.map(|_| dir)
 }
+
+/// How often in a row the learner may exit during one stage before the run fails.
+const LEARNER_RESTARTS_PER_STAGE: u32 = 3;
 
 /// One label per stage: its task, or "all tasks" for a stage that trains several (multitask).
 fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
@@ -111,41 +117,39 @@ impl Run {
 
     /// The learner and the local actors.
     fn start_children(&mut self) -> Result<()> {
-        self.children.start_learner(self.state.stages_done)?;
+        self.children.start_learner(self.state.stages_done, self.state.epoch)?;
         let n = self.cfg.actors.count.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get() as u32).unwrap_or(1));
         self.children.start_actors(n, self.cfg.actors.envs_per_actor)
     }
 
     async fn main(&mut self) -> Result<()> {
-        self.wait_for_learner().await?;
         let stages: Vec<Vec<String>> = if self.cfg.run.method == Method::Multitask {
             vec![self.plan.train.clone()]
         } else {
             self.plan.train.iter().map(|t| vec![t.clone()]).collect()
         };
-        if !self.state.base_done {
-            self.state.next_episode = self.state.next_episode.max(1);
-            let (s0, h0) = self.evaluate(0).await?;
-            self.state.matrix = SuccessMatrix { tasks: self.plan.train.clone(), held_out: self.plan.held_out.clone(), s0, h0, stage_labels: stage_labels(&stages), ..Default::default() };
-            self.state.base_done = true;
-            self.record_row(0)?;
-        }
         self.state.matrix.stage_labels = stage_labels(&stages); // a state written before labels existed
         self.progress.stages = stages.len();
-        for (i, tasks) in stages.iter().enumerate() {
-            let stage = i as u32 + 1;
-            if stage <= self.state.stages_done {
+        // Stage 0 is the base model's evaluation; stage k trains stages[k - 1].
+        for stage in 0..=stages.len() as u32 {
+            if (stage == 0 && self.state.base_done) || (stage > 0 && stage <= self.state.stages_done) {
                 continue;
             }
-            self.learner(LearnerCommand::BeginStage { stage, tasks: tasks.clone() }).await?;
-            self.train(stage, tasks).await?;
-            let dir = self.dir.path.join("adapters").join(format!("stage-{stage}"));
-            self.learner(LearnerCommand::EndStage { stage, dir: dir.to_string_lossy().to_string() }).await?;
-            let (s, h) = self.evaluate(stage).await?;
-            self.state.matrix.s.push(s);
-            self.state.matrix.h.push(h);
-            self.state.stages_done = stage;
-            self.record_row(stage)?;
+            let mut restarts = 0;
+            loop {
+                let result = match self.wait_for_learner().await {
+                    Ok(()) => self.stage(stage, &stages).await,
+                    Err(e) => Err(e),
+                };
+                match result {
+                    Ok(()) => break,
+                    Err(e) if e.is::<LearnerExited>() && restarts < LEARNER_RESTARTS_PER_STAGE => {
+                        restarts += 1;
+                        self.restart_learner(&e)?;
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
         }
         self.state.finished = true;
         self.dir.save_state(&self.state)?;
@@ -155,15 +159,57 @@ impl Run {
         Ok(())
     }
 
+    /// Runs stage `stage` and records its row: the base evaluation (0), or training
+    /// `stages[stage - 1]`, saving its adapter and evaluating every task.
+    async fn stage(&mut self, stage: u32, stages: &[Vec<String>]) -> Result<()> {
+        if stage == 0 {
+            let (s0, h0) = self.evaluate(0).await?;
+            self.state.matrix = SuccessMatrix { tasks: self.plan.train.clone(), held_out: self.plan.held_out.clone(), s0, h0, stage_labels: stage_labels(stages), ..Default::default() };
+            self.state.base_done = true;
+            return self.record_row(0);
+        }
+        let tasks = &stages[stage as usize - 1];
+        self.learner(LearnerCommand::BeginStage { stage, tasks: tasks.clone() }).await?;
+        self.train(stage, tasks).await?;
+        let dir = self.dir.path.join("adapters").join(format!("stage-{stage}"));
+        self.learner(LearnerCommand::EndStage { stage, dir: dir.to_string_lossy().to_string() }).await?;
+        let (s, h) = self.evaluate(stage).await?;
+        self.state.matrix.s.push(s);
+        self.state.matrix.h.push(h);
+        self.state.stages_done = stage;
+        self.record_row(stage)
+    }
+
+    /// The learner exited: a new incarnation starts a learner from the last recorded stage's
+    /// checkpoint, and the stage in flight runs again from its start. Work of the old
+    /// incarnation is dropped and refused when it comes back, so nothing counts twice.
+    fn restart_learner(&mut self, why: &anyhow::Error) -> Result<()> {
+        let epoch = self.state.new_epoch();
+        self.dir.save_state(&self.state)?;
+        let abandoned = {
+            let mut sh = self.shared();
+            sh.epoch = epoch;
+            sh.version = 0;
+            sh.train_episodes_done = 0;
+            sh.queue.abandon()
+        };
+        tracing::warn!(error = %format!("{why:#}"), epoch, abandoned, from_stage = self.state.stages_done, "the learner exited; starting it again from its last checkpoint, and the stage in flight runs again");
+        self.children.start_learner(self.state.stages_done, epoch)
+    }
+
     async fn wait_for_learner(&mut self) -> Result<()> {
         let start = Instant::now();
         loop {
             self.children.check()?;
-            if self.shared().learner_alive {
-                if let Ok(LearnerReply::Ok { version, .. }) = self.learner_once(LearnerCommand::Ping).await {
-                    let mut sh = self.shared();
-                    sh.version = sh.version.max(version);
-                    return Ok(());
+            if !self.shared().learners.0.is_empty() {
+                match self.learner_once(LearnerCommand::Ping).await {
+                    Ok(LearnerReply::Ok { epoch, version, .. }) if epoch == self.state.epoch => {
+                        let mut sh = self.shared();
+                        sh.version = sh.version.max(version);
+                        return Ok(());
+                    }
+                    Ok(LearnerReply::Ok { epoch, .. }) => tracing::debug!(epoch, current = self.state.epoch, "a learner of another incarnation answered"),
+                    _ => {}
                 }
             }
             self.interrupted()?;
@@ -202,10 +248,19 @@ impl Run {
         Ok(())
     }
 
-    async fn learner_once(&self, cmd: LearnerCommand) -> Result<LearnerReply> {
-        let bytes = net::request(&self.session, &self.keys.learner_control(), encode(&cmd), Duration::from_secs(600))
-            .await?
-            .ok_or_else(|| anyhow!("the learner did not answer {cmd:?}"))?;
+    /// Sends the learner one command and waits for its answer, watching the children
+    /// meanwhile (a learner that dies mid-command is a [`LearnerExited`], not a hang).
+    async fn learner_once(&mut self, cmd: LearnerCommand) -> Result<LearnerReply> {
+        let key = self.keys.learner_control();
+        let request = net::request(&self.session, &key, encode(&cmd), Duration::from_secs(600));
+        tokio::pin!(request);
+        let bytes = loop {
+            tokio::select! {
+                r = &mut request => break r?,
+                _ = tokio::time::sleep(Duration::from_millis(500)) => self.children.check()?,
+            }
+        };
+        let bytes = bytes.ok_or_else(|| anyhow!("the learner did not answer {cmd:?}"))?;
         Ok(decode::<LearnerReply>(&bytes)?)
     }
 
@@ -216,12 +271,14 @@ impl Run {
         }
     }
 
-    fn next_ids(&mut self, n: usize) -> (u64, Vec<u64>) {
-        let work = self.state.next_work;
-        self.state.next_work += 1;
-        let ids = (0..n as u64).map(|i| self.state.next_episode + i).collect();
-        self.state.next_episode += n as u64;
-        (work, ids)
+    /// A work id and `n` episode ids, never used before in this run (the state is saved
+    /// when a new block of ids is reserved).
+    fn next_ids(&mut self, n: usize) -> Result<(u64, Vec<u64>)> {
+        let (work, ids, reserved) = self.state.take_ids(n as u64);
+        if reserved {
+            self.dir.save_state(&self.state)?;
+        }
+        Ok((work, ids))
     }
 
     /// Trains stage `stage` on `tasks`: rounds of `groups_per_update` groups.
@@ -240,11 +297,11 @@ impl Run {
                 let pool = match self.cfg.stage.train_init_states { 0 => n_init, k => k.min(n_init) };
                 let seed = hash_seed(&[self.cfg.run.seed, stage as u64, round as u64, i as u64]);
                 let init_state = (seed % pool as u64) as u32;
-                let (work_id, ids) = self.next_ids(g as usize);
+                let (work_id, ids) = self.next_ids(g as usize)?;
                 let episodes = ids.iter().enumerate().map(|(k, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[seed, k as u64]) }).collect();
                 // DWE trains one adapter per task; every other method trains the current one.
                 let adapter_slot = (self.cfg.run.method == Method::Dwe).then(|| task.clone());
-                let item = WorkItem { work_id, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot };
+                let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot };
                 self.shared().queue.push(item);
             }
             // The round is over when the learner has published the next version.
@@ -252,15 +309,12 @@ impl Run {
                 self.children.check()?;
                 self.check_actors()?;
                 self.interrupted()?;
-                let (v, alive, done) = {
+                let (v, done) = {
                     let sh = self.shared();
-                    (sh.version, sh.learner_alive, sh.train_episodes_done)
+                    (sh.version, sh.train_episodes_done)
                 };
                 if v > version {
                     break;
-                }
-                if !alive {
-                    bail!("the learner is gone; see {}", self.children.learner_log().display());
                 }
                 let eta = progress::eta(started.elapsed(), done, budget as u64);
                 self.status("train", stage, &tasks.join("+"), done, budget as u64);
@@ -283,14 +337,14 @@ impl Run {
             let n = match self.cfg.stage.eval_init_states { 0 => n_init, k => k.min(n_init) };
             let states: Vec<u32> = (0..n).collect();
             for chunk in states.chunks(self.cfg.stage.eval_chunk as usize) {
-                let (work_id, ids) = self.next_ids(chunk.len());
+                let (work_id, ids) = self.next_ids(chunk.len())?;
                 let episodes = chunk
                     .iter()
                     .zip(&ids)
                     .map(|(&init_state, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[self.cfg.run.seed, task_hash(task), init_state as u64]) })
                     .collect();
                 expected.entry(task.clone()).or_default().extend(&ids);
-                let item = WorkItem { work_id, kind: WorkKind::Eval, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: self.eval_slot(stage, task) };
+                let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Eval, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: self.eval_slot(stage, task) };
                 self.shared().queue.push(item);
             }
         }
@@ -357,6 +411,8 @@ impl Run {
     fn status(&self, phase: &str, stage: u32, task: &str, done: u64, total: u64) {
         let mut s = progress::status_json(&self.cfg.run.name, phase, stage, self.progress.stages, task, done, total, &self.shared());
         s["actor_restarts"] = self.children.actor_restarts().into();
+        s["learner_restarts"] = self.children.learner_restarts().into();
+        s["epoch"] = self.state.epoch.into();
         let _ = self.session.put(self.keys.status(), s.to_string()).wait();
     }
 

@@ -22,9 +22,24 @@ pub struct RunState {
     pub next_episode: u64,
     /// Next work id.
     pub next_work: u64,
+    /// Episode ids below this may have been handed out (see [`ID_BLOCK`]).
+    #[serde(default)]
+    pub episodes_reserved: u64,
+    /// Work ids below this may have been handed out.
+    #[serde(default)]
+    pub work_reserved: u64,
+    /// The run's incarnation ([`proto::msg::Epoch`]): raised at every start, resume and
+    /// learner restart.
+    #[serde(default)]
+    pub epoch: u64,
     /// The run is complete.
     pub finished: bool,
 }
+
+/// Ids are handed out from blocks reserved in `state.json` before use: a coordinator killed
+/// between two saves resumes after the whole block, so no episode or work id is ever used
+/// twice (recordings and the learner's accepted set name episodes by id).
+pub const ID_BLOCK: u64 = 1 << 16;
 
 impl RunState {
     /// The state recorded in run directory `dir`.
@@ -32,6 +47,34 @@ impl RunState {
         let path = dir.join("state.json");
         let text = std::fs::read_to_string(&path).with_context(|| format!("{}: nothing to resume", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("{} is not a crl run state", path.display()))
+    }
+
+    /// A new incarnation: the epoch goes up and ids continue after everything reserved
+    /// before. Save the state before handing anything out.
+    pub fn new_epoch(&mut self) -> u64 {
+        self.epoch += 1;
+        self.next_episode = self.next_episode.max(self.episodes_reserved).max(1);
+        self.next_work = self.next_work.max(self.work_reserved);
+        self.epoch
+    }
+
+    /// The next work id and `n` episode ids; true when a new block was reserved, so the state
+    /// must be saved before the ids are used.
+    pub fn take_ids(&mut self, n: u64) -> (u64, Vec<u64>, bool) {
+        let work = self.next_work;
+        self.next_work += 1;
+        let ids = (self.next_episode..self.next_episode + n).collect();
+        self.next_episode += n;
+        let mut reserved = false;
+        if self.next_episode > self.episodes_reserved {
+            self.episodes_reserved = self.next_episode + ID_BLOCK;
+            reserved = true;
+        }
+        if self.next_work > self.work_reserved {
+            self.work_reserved = self.next_work + ID_BLOCK;
+            reserved = true;
+        }
+        (work, ids, reserved)
     }
 
     /// Whether run directory `dir` holds a complete run.
@@ -101,6 +144,24 @@ impl MetricsLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_new_epoch_never_reuses_an_id_handed_out_before_the_last_save() {
+        let mut s = RunState::default();
+        assert_eq!(s.new_epoch(), 1);
+        let (w0, ids0, reserved) = s.take_ids(4);
+        assert!(reserved, "the first ids reserve a block");
+        let saved = s.clone(); // state.json as written then
+        let (_, ids1, reserved) = s.take_ids(4);
+        assert!(!reserved, "ids inside the block need no save");
+        // Killed here: the resumed coordinator starts from `saved`.
+        let mut resumed = saved;
+        assert_eq!(resumed.new_epoch(), 2);
+        let (w2, ids2, _) = resumed.take_ids(4);
+        assert!(w2 > w0);
+        assert!(ids2.iter().all(|id| !ids0.contains(id) && !ids1.contains(id)), "{ids2:?} reuses {ids0:?} or {ids1:?}");
+        assert!(ids0[0] >= 1);
+    }
 
     #[test]
     fn state_round_trips_and_a_missing_one_says_nothing_to_resume() {

@@ -32,6 +32,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
             pool.offer(
                 Trajectory {
                     episode_id: w * g as u64 + e,
+                    epoch: 0,
                     work_id: w,
                     group_size: g,
                     stage: 1,

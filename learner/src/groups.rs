@@ -7,7 +7,7 @@
 //!
 //!   Â_i = (R_i − μ_R) / (σ_R + ε),  μ_R, σ_R the mean and standard deviation of the group's returns.
 
-use proto::msg::Trajectory;
+use proto::msg::{Epoch, Trajectory};
 use std::collections::{BTreeMap, HashSet};
 
 /// ε in the advantage's denominator.
@@ -33,6 +33,8 @@ pub enum Offer {
     Duplicate,
     /// Acted with a policy older than `version − max_policy_lag`: dropped.
     Stale,
+    /// Ran for a work item of another incarnation of the run: dropped.
+    OtherIncarnation,
 }
 
 /// A complete group ready to train on.
@@ -62,6 +64,9 @@ pub struct Counts {
     pub duplicates: u64,
     /// Stale episodes dropped.
     pub stale: u64,
+    /// Episodes of another incarnation of the run dropped.
+    #[serde(default)]
+    pub other_incarnation: u64,
     /// Episodes with simulator errors.
     pub errors: u64,
     /// Groups whose rewards were all equal.
@@ -76,14 +81,16 @@ pub struct Groups {
     pending: BTreeMap<u64, Vec<Trajectory>>,
     ready: Vec<Group>,
     seen: HashSet<u64>,
+    /// The incarnation whose work items this learner trains on.
+    epoch: Epoch,
     /// Counters.
     pub counts: Counts,
 }
 
 impl Groups {
-    /// Remembers ids accepted before a restart.
-    pub fn with_seen(seen: impl IntoIterator<Item = u64>) -> Self {
-        Groups { seen: seen.into_iter().collect(), ..Default::default() }
+    /// Groups for incarnation `epoch`, remembering the ids accepted before a restart.
+    pub fn with_seen(epoch: Epoch, seen: impl IntoIterator<Item = u64>) -> Self {
+        Groups { seen: seen.into_iter().collect(), epoch, ..Default::default() }
     }
 
     /// Every episode id accepted so far.
@@ -93,6 +100,10 @@ impl Groups {
 
     /// Offers a trajectory; completes its group when the last member arrives.
     pub fn offer(&mut self, t: Trajectory, version: u64, max_policy_lag: u64) -> Offer {
+        if t.epoch != self.epoch {
+            self.counts.other_incarnation += 1;
+            return Offer::OtherIncarnation;
+        }
         if self.seen.contains(&t.episode_id) {
             self.counts.duplicates += 1;
             return Offer::Duplicate;
@@ -152,6 +163,7 @@ mod tests {
     fn traj(episode_id: u64, work_id: u64, version: u64, reward: f32) -> Trajectory {
         Trajectory {
             episode_id,
+            epoch: 0,
             work_id,
             group_size: 4,
             stage: 1,
@@ -228,7 +240,19 @@ mod tests {
 
     #[test]
     fn seen_ids_survive_a_restart() {
-        let mut g = Groups::with_seen([5]);
+        let mut g = Groups::with_seen(0, [5]);
         assert_eq!(g.offer(traj(5, 1, 0, 1.0), 0, 0), Offer::Duplicate);
+    }
+
+    #[test]
+    fn episodes_of_another_incarnation_are_dropped_and_counted() {
+        let mut g = Groups::with_seen(3, []);
+        let mut old = traj(1, 1, 0, 1.0);
+        old.epoch = 2;
+        assert_eq!(g.offer(old, 0, 0), Offer::OtherIncarnation);
+        let mut current = traj(1, 1, 0, 1.0);
+        current.epoch = 3;
+        assert_eq!(g.offer(current, 0, 0), Offer::Accepted, "the id was not taken by the refused episode");
+        assert_eq!((g.counts.other_incarnation, g.counts.accepted), (1, 1));
     }
 }

@@ -36,6 +36,9 @@ pub struct LearnerOptions {
     pub id: String,
     /// Resume from this checkpoint (`learner/stage-{k}` or `learner/last`).
     pub from_checkpoint: Option<PathBuf>,
+    /// The run's incarnation, from the coordinator: adapters carry it, and trajectories of
+    /// another are refused.
+    pub epoch: Epoch,
 }
 
 /// What survives a restart, beside the Python checkpoint.
@@ -137,6 +140,7 @@ struct Worker {
     groups: Groups,
     state: State,
     latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>,
+    epoch: Epoch,
     episodes_log: std::fs::File,
     metrics_log: std::fs::File,
     bad_frames: u64,
@@ -158,9 +162,10 @@ impl Worker {
             state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
             tracing::info!(version = state.version, stage = state.stage, episodes = state.seen.len(), checkpoint = %ck.display(), "learner resumed");
         }
-        let groups = Groups::with_seen(state.seen.iter().copied());
+        let groups = Groups::with_seen(o.epoch, state.seen.iter().copied());
         let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name));
         let mut w = Worker {
+            epoch: o.epoch,
             episodes_log: open("episodes.log")?,
             metrics_log: open("metrics.jsonl")?,
             cfg,
@@ -175,7 +180,7 @@ impl Worker {
         };
         w.groups.counts = w.state.counts.clone();
         w.publish_adapter()?;
-        tracing::info!(version = w.state.version, "learner ready");
+        tracing::info!(version = w.state.version, epoch = w.epoch, "learner ready");
         Ok(w)
     }
 
@@ -186,7 +191,7 @@ impl Worker {
                 Job::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
-                        Ok(()) => LearnerReply::Ok { version: self.state.version, episodes: self.groups.counts.accepted },
+                        Ok(()) => LearnerReply::Ok { epoch: self.epoch, version: self.state.version, episodes: self.groups.counts.accepted },
                         Err(e) => {
                             tracing::error!(error = %e, "learner command failed");
                             LearnerReply::Error { reason: format!("{e:#}") }
@@ -218,7 +223,7 @@ impl Worker {
                 return Ok(());
             }
         };
-        let (id, work, actor) = (t.episode_id, t.work_id, t.actor.clone());
+        let (id, work, actor, epoch) = (t.episode_id, t.work_id, t.actor.clone(), t.epoch);
         match self.groups.offer(t, self.state.version, self.cfg.grpo.max_policy_lag) {
             Offer::Accepted => {
                 writeln!(self.episodes_log, "{id}")?;
@@ -226,6 +231,7 @@ impl Worker {
             }
             Offer::Duplicate => tracing::info!(episode = id, work, actor = %actor, "duplicate episode dropped"),
             Offer::Stale => tracing::warn!(episode = id, work, actor = %actor, "stale episode dropped (max_policy_lag)"),
+            Offer::OtherIncarnation => tracing::info!(episode = id, work, actor = %actor, epoch, current = self.epoch, "episode of another incarnation of the run dropped"),
         }
         while let Some(mut groups) = self.groups.take(self.cfg.grpo.groups_per_update as usize) {
             // Arrival order depends on which actor is faster; the batch must not.
@@ -277,7 +283,7 @@ impl Worker {
     fn publish_adapter(&mut self) -> Result<()> {
         let (safetensors, config_json) = self.trainer.adapter_state()?;
         let (slot, base_delta) = self.trainer.adapter_meta()?;
-        let a = AdapterVersion { version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
+        let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
         let bytes = encode(&a);
         self.latest.lock().unwrap().insert(slot, bytes.clone());
         self.session
@@ -325,10 +331,9 @@ impl Worker {
         let c = &self.groups.counts;
         let s = serde_json::json!({
             "version": self.state.version, "episodes_accepted": c.accepted, "duplicates": c.duplicates,
-            "stale": c.stale, "episode_errors": c.errors, "groups": c.groups, "degenerate_groups": c.degenerate_groups,
+            "stale": c.stale, "other_incarnation": c.other_incarnation, "episode_errors": c.errors, "groups": c.groups, "degenerate_groups": c.degenerate_groups,
             "bad_frames": self.bad_frames,
         });
-        std::fs::write(self.run_dir.join("learner").join("summary.json"), serde_json::to_vec_pretty(&s)?)?;
-        Ok(())
+        runtime::files::write_atomic(&self.run_dir.join("learner").join("summary.json"), &serde_json::to_vec_pretty(&s)?)
     }
 }

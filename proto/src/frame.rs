@@ -9,7 +9,7 @@ use serde::{de::DeserializeOwned, Serialize};
 /// First bytes of every crl frame.
 pub const MAGIC: [u8; 4] = *b"CRLW";
 /// Bumped whenever a message's encoding changes.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 /// Magic + version + kind.
 pub const HEADER_LEN: usize = 7;
 
@@ -170,9 +170,10 @@ mod tests {
     }
 
     fn work_item() -> impl Strategy<Value = WorkItem> {
-        (any::<u64>(), any::<bool>(), any::<u32>(), name(), episodes(), any::<u64>(), prop::option::of(name()))
-            .prop_map(|(work_id, train, stage, task, episodes, min_policy_version, adapter_slot)| WorkItem {
+        (any::<u64>(), any::<u64>(), any::<bool>(), any::<u32>(), name(), episodes(), any::<u64>(), prop::option::of(name()))
+            .prop_map(|(work_id, epoch, train, stage, task, episodes, min_policy_version, adapter_slot)| WorkItem {
                 work_id,
+                epoch,
                 kind: if train { WorkKind::Train } else { WorkKind::Eval },
                 stage,
                 task,
@@ -186,10 +187,10 @@ mod tests {
         (
             (any::<u64>(), any::<u64>(), any::<u32>(), any::<u32>(), name(), name(), any::<u32>()),
             (any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
-            (tensor(), tensor(), tensor(), any::<bool>(), prop::option::of(name())),
+            (tensor(), tensor(), tensor(), any::<bool>(), prop::option::of(name()), any::<u64>()),
         )
-            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, rewards, success, error))| Trajectory {
-                episode_id, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, rewards, success, error,
+            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, rewards, success, error, epoch))| Trajectory {
+                episode_id, epoch, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, rewards, success, error,
             })
     }
 
@@ -200,11 +201,12 @@ mod tests {
 
     proptest! {
         #[test]
-        fn work_requests_roundtrip(actor in name(), lease_id in any::<u64>(), which in 0u8..3) {
+        fn work_requests_roundtrip(actor in name(), lease_id in any::<u64>(), epoch in any::<u64>(), which in 0u8..4) {
             roundtrip(match which {
                 0 => WorkRequest::Lease { actor },
-                1 => WorkRequest::Complete { actor, lease_id },
-                _ => WorkRequest::Release { actor, lease_id },
+                1 => WorkRequest::Complete { actor, lease_id, epoch },
+                2 => WorkRequest::Renew { actor, lease_id, epoch },
+                _ => WorkRequest::Release { actor, lease_id, epoch },
             });
         }
 
@@ -223,13 +225,13 @@ mod tests {
         fn trajectories_roundtrip(t in trajectory()) { roundtrip(t); }
 
         #[test]
-        fn eval_results_roundtrip(episode_id in any::<u64>(), work_id in any::<u64>(), stage in any::<u32>(), task in name(), init_state in any::<u32>(), policy_version in any::<u64>(), actor in name(), success in any::<bool>(), steps in any::<u32>(), error in prop::option::of(name())) {
-            roundtrip(EvalResult { episode_id, work_id, stage, task, init_state, policy_version, actor, success, steps, error });
+        fn eval_results_roundtrip(episode_id in any::<u64>(), epoch in any::<u64>(), work_id in any::<u64>(), stage in any::<u32>(), task in name(), init_state in any::<u32>(), policy_version in any::<u64>(), actor in name(), success in any::<bool>(), steps in any::<u32>(), error in prop::option::of(name())) {
+            roundtrip(EvalResult { episode_id, epoch, work_id, stage, task, init_state, policy_version, actor, success, steps, error });
         }
 
         #[test]
-        fn adapters_roundtrip(version in any::<u64>(), stage in any::<u32>(), slot in name(), safetensors in prop::collection::vec(any::<u8>(), 0..64), config_json in name(), base_delta in prop::collection::vec(any::<u8>(), 0..64)) {
-            roundtrip(AdapterVersion { version, stage, slot, safetensors, config_json, base_delta });
+        fn adapters_roundtrip(epoch in any::<u64>(), version in any::<u64>(), stage in any::<u32>(), slot in name(), safetensors in prop::collection::vec(any::<u8>(), 0..64), config_json in name(), base_delta in prop::collection::vec(any::<u8>(), 0..64)) {
+            roundtrip(AdapterVersion { epoch, version, stage, slot, safetensors, config_json, base_delta });
         }
 
         #[test]
@@ -240,7 +242,7 @@ mod tests {
                 2 => LearnerCommand::Shutdown,
                 _ => LearnerCommand::Ping,
             });
-            roundtrip(LearnerReply::Ok { version, episodes });
+            roundtrip(LearnerReply::Ok { epoch: version ^ episodes, version, episodes });
             roundtrip(LearnerReply::Error { reason: dir });
         }
 
@@ -292,7 +294,7 @@ mod tests {
     fn large_tensors_travel_as_bytes() {
         // serde_bytes keeps a frame's size equal to the payload plus a small header.
         let t = Tensor { dtype: DType::U8, shape: vec![40, 64, 64, 3], data: vec![7; 40 * 64 * 64 * 3] };
-        let bytes = encode(&AdapterVersion { version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone(), config_json: String::new(), base_delta: vec![] });
+        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone(), config_json: String::new(), base_delta: vec![] });
         assert!(bytes.len() < t.data.len() + 64);
     }
 }

@@ -92,6 +92,13 @@ pub struct EpisodeSpec {
     pub seed: u64,
 }
 
+/// The run's incarnation: a number the coordinator raises at every start, resume and learner
+/// restart, and persists before it hands anything out. Work items, leases, trajectories,
+/// results and adapter versions carry the one they belong to; a receiver refuses what comes
+/// from an older incarnation (and says so), so that a resumed run's actors switch to the
+/// resumed learner's adapters even though their version numbers are lower.
+pub type Epoch = u64;
+
 /// What a work item asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum WorkKind {
@@ -106,6 +113,8 @@ pub enum WorkKind {
 pub struct WorkItem {
     /// Unique in the run; a train item is one GRPO group.
     pub work_id: u64,
+    /// The incarnation that issued it; its episodes and results carry it on.
+    pub epoch: Epoch,
     /// Train or eval.
     pub kind: WorkKind,
     /// Stage index: 0 is the base model's evaluation, k ≥ 1 the k-th task of the stream.
@@ -145,6 +154,8 @@ pub enum WorkRequest {
         actor: String,
         /// The lease.
         lease_id: u64,
+        /// The incarnation the lease was given in.
+        epoch: Epoch,
     },
     /// I am stopping: put this lease back in the queue now.
     Release {
@@ -152,6 +163,8 @@ pub enum WorkRequest {
         actor: String,
         /// The lease.
         lease_id: u64,
+        /// The incarnation the lease was given in.
+        epoch: Epoch,
     },
     /// I am still working on this lease: its deadline starts again from now.
     Renew {
@@ -159,6 +172,8 @@ pub enum WorkRequest {
         actor: String,
         /// The lease.
         lease_id: u64,
+        /// The incarnation the lease was given in.
+        epoch: Epoch,
     },
 }
 
@@ -192,6 +207,8 @@ pub const ACTION_DIM: u32 = 7;
 pub struct Trajectory {
     /// Unique in the run.
     pub episode_id: u64,
+    /// The incarnation of the work item it ran for.
+    pub epoch: Epoch,
     /// The work item (GRPO group) it belongs to.
     pub work_id: u64,
     /// Episodes in that group.
@@ -244,6 +261,8 @@ impl Trajectory {
 pub struct EvalResult {
     /// Unique in the run.
     pub episode_id: u64,
+    /// The incarnation of the work item it ran for.
+    pub epoch: Epoch,
     /// Work item.
     pub work_id: u64,
     /// Stage whose evaluation this is.
@@ -267,7 +286,9 @@ pub struct EvalResult {
 /// An adapter version published by the learner: PEFT-format weights and config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AdapterVersion {
-    /// Monotonic; 0 is the base policy's (untrained) adapter.
+    /// The learner's incarnation: a newer one replaces every version of an older one.
+    pub epoch: Epoch,
+    /// Monotonic within an epoch; 0 is the base policy's (untrained) adapter.
     pub version: u64,
     /// Stage it was trained in.
     pub stage: u32,
@@ -345,6 +366,8 @@ pub enum LearnerCommand {
 pub enum LearnerReply {
     /// Done; the learner's current adapter version and episodes accepted so far.
     Ok {
+        /// The incarnation the learner was started in.
+        epoch: Epoch,
         /// Current version.
         version: u64,
         /// Unique episodes accepted.
