@@ -2,9 +2,12 @@
 coordinator (with its router and learner) runs in one; each actor runs in another, from its
 own copy of the built checkout at another path, with an empty cache and the coordinator's
 checkout hidden, so that everything it needs beyond `git clone` + `make build` (the base
-checkpoint) must come over Zenoh."""
+checkpoint) must come over Zenoh. Then the faults that happen to such a fleet, one after
+another in one run: a cut link, a SIGKILLed actor, a SIGKILLed learner, a SIGKILLed
+coordinator resumed while the spare actors live on."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -21,7 +24,9 @@ pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None 
                                 reason="network namespaces need root, iproute2 and unshare (CI runs as root)")
 
 FIXTURE = h.CONFIGS / "fixture.toml"
-EPISODES = 2 * 16  # two stages of 16 training episodes
+# Three stages, each slow enough (delayed steps) that a fault lands inside it.
+SETS = ["--set", 'suite.train=["reach-left","reach-right","reach-up"]',
+        "--set", "suite.perturbations={reach-left={delay=0.02}, reach-right={delay=0.02}, reach-up={delay=0.02}}"]
 
 
 def sh(*args: str) -> None:
@@ -101,27 +106,36 @@ def hosts():
     hs.close()
 
 
-def coordinator_in(hosts: Hosts, run: Path, port: int, *extra: str) -> subprocess.Popen:
+def coordinator_in(hosts: Hosts, run: Path, port: int, *extra: str, resume: bool = False) -> subprocess.Popen:
     log = run.parent / f"{run.name}.coordinator.log"
     f = open(log, "ab")
-    argv = [str(h.BIN / "coordinator"), "start", str(FIXTURE), "--run-dir", str(run),
-            "--listen", f"tcp/0.0.0.0:{port}", "--actors", "0", *extra]
+    what = ["--resume", str(run)] if resume else [str(FIXTURE), "--run-dir", str(run), "--actors", "0", *extra]
+    argv = [str(h.BIN / "coordinator"), "start", *what, "--listen", f"tcp/0.0.0.0:{port}"]
     return subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=f, stderr=subprocess.STDOUT,
                             env=h.env(), cwd=h.ROOT)
 
 
-def test_actors_on_spare_hosts_fetch_the_base_and_complete_the_run_through_a_cut_link(tmp_path, hosts):
+def test_spare_hosts_fetch_the_base_and_the_run_survives_a_cut_link_and_killed_processes(tmp_path, hosts):
     run = tmp_path / "run"
+    coord_log = run.parent / "run.coordinator.log"
     port = h.free_port()
-    slow = ["--set", "suite.perturbations={reach-left={delay=0.02}, reach-right={delay=0.02}}"]
-    coord = coordinator_in(hosts, run, port, *slow)
-    actors, logs = [], []
+    coord = coordinator_in(hosts, run, port, *SETS)
+    actors, logs = {}, []
+
+    def start_actor(k: int, checkout: Path, log: Path) -> None:
+        actors[k] = in_namespace(hosts.spares[k - 1], checkout,
+                                 ["actor", "--connect", hosts.router(k, port), "--id", f"spare{k}", "--envs", "4"], log)
+
     for k in (1, 2):
         checkout = spare_checkout(tmp_path / f"spare{k}" / "crl")
         log = tmp_path / f"spare{k}.log"
         logs.append((log, checkout))
-        actors.append(in_namespace(hosts.spares[k - 1], checkout,
-                                   ["actor", "--connect", hosts.router(k, port), "--id", f"spare{k}", "--envs", "4"], log))
+        start_actor(k, checkout, log)
+
+    def stage(k: int) -> bool:
+        state = run / "state.json"
+        return state.exists() and json.loads(state.read_text())["stages_done"] >= k
+
     try:
         # Training has begun: cut spare 2's link for 30 s, then bring it back.
         h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
@@ -129,19 +143,48 @@ def test_actors_on_spare_hosts_fetch_the_base_and_complete_the_run_through_a_cut
         hosts.cut(2, True)
         time.sleep(30)
         hosts.cut(2, False)
-        assert h.wait(coord, 600, run.parent / "run.coordinator.log") == 0, h.logs(run)
+        # Spare 1's actor is SIGKILLed; its user starts it again.
+        actors[1].send_signal(signal.SIGKILL)
+        actors[1].wait()
+        start_actor(1, logs[0][1], logs[0][0])
+        # The learner is SIGKILLed in stage 2: the coordinator starts it again from stage 1's
+        # checkpoint and runs stage 2 again.
+        h.wait_for(lambda: stage(1), 300, "stage 1's row")
+        os.kill(h.pid_of(coord_log, "learner"), signal.SIGKILL)
+        # The coordinator is SIGKILLed after stage 2 and resumed; the spare actors live on and
+        # must switch to the resumed learner's adapters (a new incarnation, lower versions).
+        h.wait_for(lambda: stage(2), 300, "stage 2's row")
+        coord.send_signal(signal.SIGKILL)
+        coord.wait()
+        time.sleep(2.0)  # its learner stops on its own (PDEATHSIG)
+        coord = coordinator_in(hosts, run, port, resume=True)
+        assert h.wait(coord, 600, coord_log) == 0, h.logs(run)
     finally:
-        for a in [*actors, coord]:
+        for a in [*actors.values(), coord]:
             if a.poll() is None:
                 a.send_signal(signal.SIGTERM)
                 try:
                     a.wait(timeout=30)
                 except subprocess.TimeoutExpired:
                     a.kill()
+    plain = h.plain_log(coord_log)
+    assert "the learner exited; starting it again" in plain and "resuming" in plain, plain[-3000:]
     ids = h.accepted_episodes(run)
-    assert len(ids) == EPISODES and len(set(ids)) == len(ids), "every training episode exactly once"
+    assert len(set(ids)) == len(ids), "no training episode id accepted twice"
     m = h.matrix(run)
-    assert len(m["S"]) == 2 and all(len(r) == 2 for r in m["S"]) and len(m["H"]) == 2
+    assert len(m["S"]) == 3 and all(len(r) == 3 for r in m["S"]) and len(m["H"]) == 3
+    # Both spares acted with the last incarnation's adapters (epoch 3: start, learner
+    # restart, resume).
+    events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    for k in (1, 2):
+        assert any(e.get("event") == "adapter_applied" and e.get("actor") == f"spare{k}" and e.get("epoch") == 3
+                   for e in events), f"spare{k} never switched to the resumed learner's adapters"
+    # The same run undisturbed, on loopback, gives the same matrix.
+    whole = tmp_path / "whole"
+    p = h.coordinator(FIXTURE, whole, h.free_port(), "--actors", "2", *SETS)
+    assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
+    a = h.matrix(whole)
+    assert (a["S0"], a["S"], a["H"]) == (m["S0"], m["S"], m["H"]), "the faults changed the matrix"
     base = h.ROOT / ".cache" / "base"
     bases = {sha256(p) for p in base.glob("*.pt")}
     for log, checkout in logs:
