@@ -81,8 +81,10 @@ def test_a_killed_coordinator_or_learner_changes_nothing_in_the_matrix(tmp_path)
     resumed run's recordings continue in new segments."""
     import collections
 
+    # gain 0.2: the base falls short of some goals, so groups have mixed rewards and every
+    # update changes the adapter; the matrices and the last adapter's bytes must still agree.
     sets = ["--actors", "1", "--set", 'suite.train=["reach-left","reach-right","reach-up"]', "--set", "actors.record=true",
-            "--set", "suite.perturbations={reach-right={delay=0.03}, reach-up={delay=0.03}}"]
+            "--set", "suite.perturbations={reach-left={gain=0.2}, reach-right={gain=0.2, delay=0.01}, reach-up={gain=0.2, delay=0.01}}"]
     whole = tmp_path / "whole"
     p = h.coordinator(FIXTURE, whole, h.free_port(), *sets)
     assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
@@ -115,9 +117,12 @@ def test_a_killed_coordinator_or_learner_changes_nothing_in_the_matrix(tmp_path)
     assert "the learner exited; starting it again" in plain, plain[-3000:]
 
     a = h.matrix(whole)
+    assert a["S0"] != [1.0] * 3, "the base must fail somewhere, or nothing is learned and the check is empty"
+    last = lambda run: (run / "adapters" / "stage-3" / "adapter_model.safetensors").read_bytes()  # noqa: E731
     for run in (cut, killed):
         b = h.matrix(run)
         assert (a["S0"], a["S"], a["H"]) == (b["S0"], b["S"], b["H"]), run.name
+        assert last(run) == last(whole), f"{run.name}: the last stage's adapter differs from the undisturbed run's"
         ids = h.accepted_episodes(run)
         assert len(ids) == len(set(ids)), f"{run.name}: an episode id was accepted twice"
         named = collections.defaultdict(set)

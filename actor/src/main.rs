@@ -105,6 +105,7 @@ async fn main() -> Result<()> {
             proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
             let opts = actor::worker::WorkerOptions {
                 connect: cli.join.connect,
+                listen: cli.join.listen,
                 config: cli.join.config,
                 overrides: cli.join.overrides,
                 id,

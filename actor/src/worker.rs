@@ -26,6 +26,8 @@ use zenoh::Wait;
 pub struct WorkerOptions {
     /// Router endpoints.
     pub connect: Vec<String>,
+    /// Endpoint to listen on for peers (None: [`net::NetOptions::peer`]'s choice).
+    pub listen: Option<String>,
     /// Run config file; None = ask the coordinator for it.
     pub config: Option<PathBuf>,
     /// `--set` overrides applied to that file.
@@ -71,7 +73,7 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
     if opts.follow && opts.config.is_some() {
         bail!("actor --follow takes each run's config from the coordinator: drop --config");
     }
-    let net_opts = net::NetOptions::peer(opts.connect.clone(), false);
+    let net_opts = net::NetOptions::peer(opts.connect.clone(), false).listening(opts.listen.clone());
     let session = tokio::select! {
         s = net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),

@@ -99,6 +99,8 @@ pub struct LearnerExited {
 pub struct Launch {
     /// The router endpoint they connect to.
     pub connect: String,
+    /// Where the learner listens for peers (None: its default).
+    pub learner_listen: Option<String>,
     /// The run's resolved config file.
     pub config: PathBuf,
     /// The run directory.
@@ -160,6 +162,9 @@ impl Children {
         let l = &self.launch;
         let mut args = l.join_args();
         args.extend(["--run-dir".into(), l.run_dir.to_string_lossy().to_string(), "--epoch".into(), epoch.to_string(), "--id".into(), format!("learner-{epoch}")]);
+        if let Some(l) = &l.learner_listen {
+            args.extend(["--listen".into(), l.clone()]);
+        }
         if stages_done > 0 {
             args.push("--from-checkpoint".into());
             args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());

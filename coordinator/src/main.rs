@@ -1,7 +1,7 @@
 //! `coordinator start CONFIG` runs a study stage by stage; `coordinator check CONFIG`
 //! validates a config; `coordinator report RUN_DIR...` aggregates runs of several seeds;
-//! `coordinator defaults` prints every config key with its default. Parsing only: the work
-//! is the library's.
+//! `coordinator defaults` prints every config key with its default; `coordinator router`
+//! runs a standalone router from a zenohd config. Parsing only: the work is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -30,6 +30,10 @@ enum Cmd {
         /// Router endpoint (tcp/0.0.0.0:7447 serves other machines).
         #[arg(long)]
         listen: Option<String>,
+        /// Join a standalone router (zenohd, `coordinator router`) instead of running one
+        /// (zenoh.connect).
+        #[arg(long)]
+        connect: Option<String>,
         /// Run directory (default runs/{run.name}).
         #[arg(long)]
         run_dir: Option<PathBuf>,
@@ -42,6 +46,20 @@ enum Cmd {
         /// Continue the run in this directory from its last completed stage.
         #[arg(long)]
         resume: Option<PathBuf>,
+        /// Resume the run directory's run if it is unfinished, else start it (for a service
+        /// manager that restarts the coordinator).
+        #[arg(long = "continue")]
+        continue_run: bool,
+    },
+    /// A standalone Zenoh router from a zenohd config file (deploy/zenohd.json5), for hosts
+    /// without zenohd: the coordinator, learner and actors all connect to it.
+    Router {
+        /// zenohd configuration (JSON5).
+        #[arg(long, default_value = "deploy/zenohd.json5")]
+        config: PathBuf,
+        /// Listen here instead of the file's listen endpoints.
+        #[arg(long)]
+        listen: Option<String>,
     },
     /// Run a study's methods and variants × seeds one after another and write the Table-1 report.
     Study {
@@ -90,8 +108,9 @@ enum Cmd {
 async fn main() -> Result<()> {
     runtime::logging::init();
     match Cli::parse().cmd {
-        Cmd::Start { config, actors, envs_per_actor, listen, run_dir, seed, overrides, resume } => {
-            let o = coordinator::options::StartOptions { config, overrides, actors, envs_per_actor, listen, run_dir, seed, resume };
+        Cmd::Router { config, listen } => runtime::net::router(&config, listen, &Shutdown::on_signals()).await?,
+        Cmd::Start { config, actors, envs_per_actor, listen, connect, run_dir, seed, overrides, resume, continue_run } => {
+            let o = coordinator::options::StartOptions { config, overrides, actors, envs_per_actor, listen, connect, run_dir, seed, resume, continue_run };
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
         Cmd::Study { study, actors, listen, out } => {

@@ -19,12 +19,17 @@ pub struct StartOptions {
     pub envs_per_actor: Option<u32>,
     /// Router endpoint.
     pub listen: Option<String>,
+    /// A standalone router to join instead (`zenoh.connect`).
+    pub connect: Option<String>,
     /// Run directory (default `runs/{run}`).
     pub run_dir: Option<PathBuf>,
     /// Seed.
     pub seed: Option<u64>,
     /// Continue the run in this directory.
     pub resume: Option<PathBuf>,
+    /// Resume the run in the run directory if it holds an unfinished one, else start it (for
+    /// services that restart the coordinator: systemd, Slurm requeues, Kubernetes).
+    pub continue_run: bool,
 }
 
 /// A run ready to start: its config, directory and the state it continues from.
@@ -38,10 +43,25 @@ pub struct Resolved {
 }
 
 impl StartOptions {
+    /// With `continue_run`, the run directory (`--run-dir`, else the config's `runs/{name}`)
+    /// when it holds a run that has not finished.
+    fn unfinished_run(&self) -> Option<PathBuf> {
+        if !self.continue_run {
+            return None;
+        }
+        let dir = match (&self.run_dir, &self.config) {
+            (Some(d), _) => d.clone(),
+            (None, Some(c)) => PathBuf::from("runs").join(RunConfig::load(c, &self.overrides).ok()?.run.name),
+            (None, None) => return None,
+        };
+        (dir.join("state.json").exists() && !RunState::is_finished(&dir)).then_some(dir)
+    }
+
     /// Loads the config and state. A fresh start in a directory that holds another run moves
     /// that run aside (`DIR.old-{ms}`) rather than mixing the two.
     pub fn resolve(&self) -> Result<Resolved> {
-        let (mut cfg, dir, state) = match &self.resume {
+        let resume = self.resume.clone().or_else(|| self.unfinished_run());
+        let (mut cfg, dir, state) = match &resume {
             Some(dir) => {
                 let cfg = RunConfig::load(&dir.join("config.toml"), &self.overrides)?;
                 let state = RunState::load(dir)?;
@@ -75,6 +95,30 @@ impl StartOptions {
         if let Some(l) = &self.listen {
             cfg.zenoh.listen = vec![l.clone()];
         }
+        if let Some(c) = &self.connect {
+            cfg.zenoh.connect = vec![c.clone()];
+        }
         Ok(Resolved { cfg, dir, state })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::state::RunDir;
+
+    #[test]
+    fn continue_resumes_an_unfinished_run_and_starts_a_missing_one() {
+        let dir = std::env::temp_dir().join(format!("crl-continue-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let o = StartOptions { run_dir: Some(dir.clone()), continue_run: true, ..Default::default() };
+        assert_eq!(o.unfinished_run(), None, "nothing there: start it");
+        let rd = RunDir::create(&dir).unwrap();
+        rd.save_state(&RunState { stages_done: 1, base_done: true, ..Default::default() }).unwrap();
+        assert_eq!(o.unfinished_run(), Some(dir.clone()));
+        assert_eq!(StartOptions { continue_run: false, ..o.clone() }.unfinished_run(), None, "only with --continue");
+        rd.save_state(&RunState { finished: true, ..Default::default() }).unwrap();
+        assert_eq!(o.unfinished_run(), None, "a finished run is not resumed");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -68,7 +68,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let epoch = state.new_epoch();
     run_dir.save_state(&state)?;
     tracing::info!(epoch, "incarnation of the run");
-    let launch = Launch { connect: connect_endpoint(&cfg), config: run_dir.config_path(), run_dir: dir.clone() };
+    let launch = Launch { connect: connect_endpoint(&cfg), learner_listen: learner_listen(&cfg), config: run_dir.config_path(), run_dir: dir.clone() };
     let children = Children::new(launch);
     // The base first: every actor and the learner need it, and remote ones fetch it by hash.
     let mut blobs = BTreeMap::new();
@@ -81,7 +81,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
         blobs.insert(sha, base);
     }
     let keys = Keys::new(&cfg.run.name);
-    let session = net::open(&net::NetOptions { router: true, listen: cfg.zenoh.listen.clone(), connect: vec![], multicast_scouting: cfg.zenoh.multicast_scouting }).await?;
+    let session = net::open(&session_options(&cfg)).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs, epoch).await?;
     let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None };
@@ -104,10 +104,29 @@ fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
     stages.iter().map(|t| if t.len() == 1 { t[0].clone() } else { "all tasks".to_string() }).collect()
 }
 
-/// Where local children connect: the first listen endpoint, 0.0.0.0 made loopback.
+/// The coordinator's session: its own router listening on `zenoh.listen`, or, when
+/// `zenoh.connect` names a standalone router (`zenohd`, `coordinator router`), a peer of it.
+fn session_options(cfg: &RunConfig) -> net::NetOptions {
+    if cfg.zenoh.connect.is_empty() {
+        net::NetOptions { router: true, listen: cfg.zenoh.listen.clone(), connect: vec![], multicast_scouting: cfg.zenoh.multicast_scouting }
+    } else {
+        net::NetOptions::peer(cfg.zenoh.connect.clone(), cfg.zenoh.multicast_scouting)
+    }
+}
+
+/// Where local children connect: the standalone router, else the first listen endpoint with
+/// 0.0.0.0 made loopback.
 fn connect_endpoint(cfg: &RunConfig) -> String {
-    let ep = cfg.zenoh.listen.first().cloned().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
+    let ep = cfg.zenoh.connect.first().or(cfg.zenoh.listen.first()).cloned().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
     ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+}
+
+/// Where the learner listens for its peers: on every interface when the run serves other
+/// hosts, so that remote actors send trajectories to it and take adapters from it directly
+/// rather than through the router; else the default (loopback for a local router).
+fn learner_listen(cfg: &RunConfig) -> Option<String> {
+    let endpoints = if cfg.zenoh.connect.is_empty() { &cfg.zenoh.listen } else { &cfg.zenoh.connect };
+    (!net::is_loopback(endpoints)).then(|| "tcp/0.0.0.0:0".to_string())
 }
 
 impl Run {
@@ -443,7 +462,20 @@ mod tests {
         let mut cfg = RunConfig::default();
         cfg.zenoh.listen = vec!["tcp/0.0.0.0:7447".into()];
         assert_eq!(connect_endpoint(&cfg), "tcp/127.0.0.1:7447");
+        assert_eq!(learner_listen(&cfg).as_deref(), Some("tcp/0.0.0.0:0"), "remote actors reach the learner directly");
         cfg.zenoh.listen = vec!["tcp/127.0.0.2:7000".into()];
         assert_eq!(connect_endpoint(&cfg), "tcp/127.0.0.2:7000");
+        cfg.zenoh.listen = vec!["tcp/127.0.0.1:7447".into()];
+        assert_eq!(learner_listen(&cfg), None);
+    }
+
+    #[test]
+    fn a_standalone_router_is_joined_as_a_peer_by_the_coordinator_and_its_children() {
+        let mut cfg = RunConfig::default();
+        cfg.zenoh.connect = vec!["tcp/10.0.0.5:7447".into()];
+        let o = session_options(&cfg);
+        assert!(!o.router && o.connect == cfg.zenoh.connect);
+        assert_eq!(connect_endpoint(&cfg), "tcp/10.0.0.5:7447");
+        assert_eq!(learner_listen(&cfg).as_deref(), Some("tcp/0.0.0.0:0"));
     }
 }

@@ -79,7 +79,7 @@ async fn main() -> Result<()> {
         None => {
             let config = cli.join.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;
             let run_dir = cli.run_dir.unwrap_or_else(|| PathBuf::from("runs").join("learner"));
-            let o = learner::service::LearnerOptions { connect: cli.join.connect, config, overrides: cli.join.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch };
+            let o = learner::service::LearnerOptions { connect: cli.join.connect, listen: cli.join.listen, config, overrides: cli.join.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch };
             learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await
         }
     }

@@ -26,6 +26,8 @@ use zenoh::Wait;
 pub struct LearnerOptions {
     /// Router endpoints.
     pub connect: Vec<String>,
+    /// Endpoint to listen on for peers (None: loopback for a local router).
+    pub listen: Option<String>,
     /// Run config.
     pub config: PathBuf,
     /// `--set` overrides.
@@ -59,7 +61,7 @@ enum Job {
 pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let mut cfg = RunConfig::load(&o.config, &o.overrides)?;
     let keys = Keys::new(&cfg.run.name);
-    let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting);
+    let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting).listening(o.listen.clone());
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),

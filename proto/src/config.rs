@@ -279,7 +279,8 @@ impl Default for ActorsSection {
 pub struct ZenohSection {
     /// Where the coordinator's embedded router listens.
     pub listen: Vec<String>,
-    /// Endpoints actors and the learner connect to.
+    /// A standalone router (zenohd, `coordinator router`) that the coordinator and its
+    /// learner and local actors join instead of the embedded one; empty: embedded.
     pub connect: Vec<String>,
     /// Multicast scouting (off: processes meet through the router).
     pub multicast_scouting: bool,

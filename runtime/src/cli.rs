@@ -15,6 +15,10 @@ pub struct JoinArgs {
     /// Override a config key: --set section.key=value.
     #[arg(long = "set")]
     pub overrides: Vec<String>,
+    /// Endpoint this process listens on for its peers (default: a free port on the interface
+    /// that faces the router; `tcp/0.0.0.0:0` lets other hosts reach it directly).
+    #[arg(long)]
+    pub listen: Option<String>,
 }
 
 impl JoinArgs {

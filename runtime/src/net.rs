@@ -25,10 +25,22 @@ impl NetOptions {
     /// A peer that connects to `connect` and listens on a free port of the interface that
     /// faces it (loopback for a local router, every interface otherwise).
     pub fn peer(connect: Vec<String>, multicast_scouting: bool) -> Self {
-        let local = connect.iter().all(|e| e.contains("127.0.0.1") || e.contains("localhost") || e.contains("[::1]"));
-        let listen = vec![if local { "tcp/127.0.0.1:0".to_string() } else { "tcp/0.0.0.0:0".to_string() }];
+        let listen = vec![if is_loopback(&connect) { "tcp/127.0.0.1:0".to_string() } else { "tcp/0.0.0.0:0".to_string() }];
         NetOptions { router: false, listen, connect, multicast_scouting }
     }
+
+    /// The same, listening on `listen` when given (`--listen`).
+    pub fn listening(mut self, listen: Option<String>) -> Self {
+        if let Some(l) = listen {
+            self.listen = vec![l];
+        }
+        self
+    }
+}
+
+/// Whether every endpoint is on this host's loopback.
+pub fn is_loopback(endpoints: &[String]) -> bool {
+    endpoints.iter().all(|e| e.contains("127.0.0.1") || e.contains("localhost") || e.contains("[::1]"))
 }
 
 /// Builds the Zenoh config for `opts`.
@@ -47,6 +59,27 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
         set(&mut c, "connect/timeout_ms", "-1".into())?;
     }
     Ok(c)
+}
+
+/// Runs a standalone Zenoh router from a `zenohd` configuration file (JSON5, as
+/// `deploy/zenohd.json5`) until `shutdown`: the rendezvous for a coordinator, learner and
+/// actors that all connect to it, for hosts without `zenohd` installed.
+pub async fn router(config_file: &std::path::Path, listen: Option<String>, shutdown: &crate::shutdown::Shutdown) -> Result<()> {
+    let mut c = zenoh::Config::from_file(config_file).map_err(|e| anyhow::anyhow!("{}: {e}", config_file.display()))?;
+    if let Some(l) = listen {
+        c.insert_json5("listen/endpoints", &serde_json::to_string(&[l])?).map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    let mode = c.get_json("mode").unwrap_or_default();
+    if !mode.contains("router") {
+        anyhow::bail!("{} sets mode {mode}: a router config needs mode: \"router\"", config_file.display());
+    }
+    let listen = c.get_json("listen/endpoints").unwrap_or_default();
+    let session = zenoh::open(c).await.map_err(|e| anyhow::anyhow!("{e}")).with_context(|| format!("starting the router of {}", config_file.display()))?;
+    tracing::info!(listen, zid = %session.zid(), "router up");
+    shutdown.wait().await;
+    session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    tracing::info!("router stopped");
+    Ok(())
 }
 
 /// Opens a session. A peer waits here until its router is reachable, saying so once.

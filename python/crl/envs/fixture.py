@@ -36,12 +36,15 @@ class FixtureEnv:
         self.horizon = horizon or HORIZON
         self.image_size = image_size
         perturbation = dict(perturbation or {})
-        unknown = set(perturbation) - {"camera", "delay"}
+        unknown = set(perturbation) - {"camera", "delay", "gain"}
         if unknown:
-            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay")
+            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay, gain")
         self.offset = float(perturbation.get("camera", 0.0))
         # Seconds each step sleeps: lets tests catch an actor in the middle of its work.
         self.delay = float(perturbation.get("delay", 0.0))
+        # How far an action moves the dot, relative to the expert's world: below 1 the base
+        # falls short of some goals within the horizon, so GRPO groups have mixed rewards.
+        self.gain = float(perturbation.get("gain", 1.0))
         self._t = 0
         self._seed = 0
         self.pos = np.zeros(2, np.float32)
@@ -76,7 +79,7 @@ class FixtureEnv:
             time.sleep(self.delay)
         if self.task == "flaky" and self._seed % 3 == 0 and self._t == 2:
             raise RuntimeError(f"fixture simulator fault (task flaky, seed {self._seed}, step 2)")
-        self.pos = np.clip(self.pos + 0.25 * np.clip(action[:2], -1, 1), -1, 1).astype(np.float32)
+        self.pos = np.clip(self.pos + 0.25 * self.gain * np.clip(action[:2], -1, 1), -1, 1).astype(np.float32)
         success = bool(np.linalg.norm(self.pos - self.goal) < 0.2)
         done = success or self._t >= self.horizon
         return self._obs(), float(success), done, {"success": success}

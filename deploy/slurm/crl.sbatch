@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# A crl run on a Slurm allocation: the coordinator (with its router and the learner) on the
+# first node, actors on the others, one per CPU. Submit from the checkout (built with
+# `make build` on a shared file system, or at the same path on every node):
+#
+#   sbatch --nodes=3 deploy/slurm/crl.sbatch configs/quickstart.toml
+#
+# Requeued or restarted (`scontrol requeue`), the job resumes the same run: the run
+# directory is named by the job name, and `--continue` picks the unfinished run up from its
+# last stage. Actors need nothing beyond the checkout: they fetch the base policy by hash.
+#SBATCH --job-name=crl
+#SBATCH --nodes=2
+#SBATCH --ntasks-per-node=1
+#SBATCH --cpus-per-task=8
+#SBATCH --time=24:00:00
+#SBATCH --requeue
+set -euo pipefail
+
+CONFIG=${1:-configs/quickstart.toml}
+CRL_HOME=${CRL_HOME:-${SLURM_SUBMIT_DIR:-$PWD}}
+RUN_DIR=${CRL_RUN_DIR:-$CRL_HOME/runs/${SLURM_JOB_NAME:-crl}}
+PORT=${CRL_PORT:-7447}
+ACTORS_PER_NODE=${CRL_ACTORS_PER_NODE:-${SLURM_CPUS_PER_TASK:-1}}
+cd "$CRL_HOME"
+
+mapfile -t NODES < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
+HEAD=${NODES[0]}
+echo "crl: coordinator on $HEAD:$PORT, actors on ${NODES[*]:1} ($ACTORS_PER_NODE each), run $RUN_DIR"
+
+srun --nodes=1 --ntasks=1 --nodelist="$HEAD" \
+  target/debug/coordinator start "$CONFIG" --listen "tcp/0.0.0.0:$PORT" --run-dir "$RUN_DIR" --actors 0 --continue &
+COORDINATOR=$!
+
+for node in "${NODES[@]:1}"; do
+  srun --nodes=1 --ntasks=1 --nodelist="$node" --export=ALL,CRL_HEAD="$HEAD",CRL_PORT="$PORT",CRL_N="$ACTORS_PER_NODE" \
+    bash -c 'for i in $(seq 0 $((CRL_N - 1))); do OMP_NUM_THREADS=1 target/debug/actor --connect "tcp/$CRL_HEAD:$CRL_PORT" --id "$(hostname)-$i" & done; wait' &
+done
+
+# The run's end: actors hear Finished and exit; the coordinator's status is the job's.
+wait "$COORDINATOR"
+wait
