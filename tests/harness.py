@@ -103,6 +103,17 @@ def plain_log(log: Path) -> str:
     return re.sub(r"\x1b\[[0-9;]*m", "", log.read_text())
 
 
+def stop_all(procs) -> None:
+    """SIGTERM every process still running, then SIGKILL what has not exited in 30 s."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
 def logs(run_dir: Path) -> str:
     out = []
     for p in sorted((run_dir / "logs").glob("*.log")) + sorted(run_dir.parent.glob(f"{run_dir.name}*.log")):

@@ -126,13 +126,7 @@ def test_the_units_run_a_fleet_through_the_standalone_router_and_the_coordinator
         assert "artefact fetched and verified" in actor_log, actor_log[-3000:]
         assert any((coord_home / ".cache" / "base").glob("*.pt")), "the coordinator's host built its own base"
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+        h.stop_all(reversed(procs))
         hosts.close()
 
 

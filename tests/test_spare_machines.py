@@ -193,13 +193,7 @@ def test_spare_hosts_fetch_the_base_and_the_run_survives_a_cut_link_and_killed_p
         hosts.cut(2, False)
         assert h.wait(coord, 600, coord_log) == 0, h.logs(run)
     finally:
-        for a in [*actors.values(), coord]:
-            if a.poll() is None:
-                a.send_signal(signal.SIGTERM)
-                try:
-                    a.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    a.kill()
+        h.stop_all([*actors.values(), coord])
     plain = h.plain_log(coord_log)
     assert "the learner exited; starting it again" in plain and "resuming" in plain, plain[-3000:]
     ids = h.accepted_episodes(run)
