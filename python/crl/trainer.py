@@ -241,14 +241,17 @@ class Trainer:
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.policy.save_adapter(d / "adapter")
+        for f in (d / "adapter").iterdir():
+            _fsync(f)
+        _fsync(d / "adapter")
         torch.save(self.optimizer.state_dict(), d / "optimizer.pt.tmp")
-        os.replace(d / "optimizer.pt.tmp", d / "optimizer.pt")
+        _durable_replace(d / "optimizer.pt.tmp", d / "optimizer.pt")
         torch.save(self.method.state_dict(), d / "method.pt.tmp")
-        os.replace(d / "method.pt.tmp", d / "method.pt")
+        _durable_replace(d / "method.pt.tmp", d / "method.pt")
         state = {"version": self.version, "stage": self.stage, "tasks": self.tasks,
                  "rng": self.rng.bit_generator.state}
         (d / "trainer.json.tmp").write_text(json.dumps(state))
-        os.replace(d / "trainer.json.tmp", d / "trainer.json")  # written last: marks a complete checkpoint
+        _durable_replace(d / "trainer.json.tmp", d / "trainer.json")  # written last: marks a complete checkpoint
 
     def load_checkpoint(self, directory: str) -> bool:
         """Resumes from :meth:`save_checkpoint`'s directory; False if it holds no complete one."""
@@ -277,3 +280,20 @@ class Trainer:
             self.rng.bit_generator.state = state["rng"]
         log.info("resumed from %s: version %d, stage %d", d, self.version, self.stage)
         return True
+
+
+def _fsync(path: Path) -> None:
+    """Flushes a file's (or a directory's entries') bytes to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _durable_replace(tmp: Path, path: Path) -> None:
+    """Renames ``tmp`` over ``path`` once its bytes are on disk, and makes the rename durable
+    (the directory fsynced): after a crash a resume finds the old file or the new, never a torn one."""
+    _fsync(tmp)
+    os.replace(tmp, path)
+    _fsync(path.parent)
