@@ -305,13 +305,17 @@ impl Adapters {
     fn known(&self, epoch: Epoch) -> Option<u64> {
         self.seen.values().filter(|a| a.epoch == epoch).map(|a| a.version).max()
     }
+    /// Whether `a` is newer than what its slot holds.
+    fn is_pending(&self, a: &AdapterVersion) -> bool {
+        self.loaded.get(&a.slot).is_none_or(|&l| (a.epoch, a.version) > l)
+    }
     /// The seen adapters newer than what their slot holds.
     fn pending(&self) -> Vec<AdapterVersion> {
-        self.seen.values().filter(|a| self.loaded.get(&a.slot).is_none_or(|&l| (a.epoch, a.version) > l)).cloned().collect()
+        self.seen.values().filter(|a| self.is_pending(a)).cloned().collect()
     }
-    /// Whether a newer adapter than loaded is waiting.
+    /// Whether a newer adapter than loaded is waiting (asked on every idle reply: no copies).
     fn newer(&self) -> bool {
-        !self.pending().is_empty()
+        self.seen.values().any(|a| self.is_pending(a))
     }
     /// The slot of the newest adapter: what acts when a work item names none.
     fn current_slot(&self) -> String {
