@@ -66,7 +66,7 @@ def test_the_systemd_units_pass_systemd_analyze_verify(tmp_path):
     for u in UNITS:
         (tmp_path / u.name).write_text(installed(u.read_text(), h.ROOT, env))
         names.append(str(tmp_path / u.name.replace("@.service", "@0.service")))
-    assert {u.name for u in UNITS} == {"crl-router.service", "crl-coordinator.service", "crl-actor@.service"}
+    assert {u.name for u in UNITS} == {"crl-router.service", "crl-coordinator.service", "crl-learner.service", "crl-actor@.service"}
     r = subprocess.run(["systemd-analyze", "verify", "--man=no", *names], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 

@@ -87,6 +87,23 @@ def test_garbage_and_foreign_versions_are_counted_and_dropped(tmp_path):
     assert len(h.accepted_episodes(run)) == STAGES * EPISODES_PER_STAGE
 
 
+def test_an_episode_with_a_nan_reward_is_refused_and_its_group_still_trains(tmp_path):
+    """A simulator that returns NaN for some episodes: the learner refuses those episodes
+    (counted, logged with the reason), their groups complete without them, and no update is
+    skipped for a non-finite loss."""
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1",
+                      "--set", "suite.perturbations={reach-left={nan_every=3}, reach-right={nan_every=3}}")
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    s = h.learner_summary(run)
+    assert s["refused"] > 0 and s["episodes_accepted"] == STAGES * EPISODES_PER_STAGE, s
+    log = h.plain_log(run / "logs" / "learner.log")
+    assert "refused a malformed episode: a reward is not finite" in log
+    assert "non-finite loss" not in log
+    updates = [json.loads(line) for line in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
+    assert updates and all(not u["stats"].get("skipped") or "equal rewards" in u["stats"].get("reason", "") for u in updates), updates
+
+
 def test_an_actor_started_before_the_coordinator_waits_and_joins(tmp_path):
     run = tmp_path / "run"
     port = h.free_port()

@@ -1,17 +1,22 @@
 """Spare machines, on one box: network namespaces joined by veth links are the hosts. The
-coordinator (with its router and learner) runs in one; each actor runs in another, from its
-own copy of the built checkout at another path, with an empty cache and the coordinator's
-checkout hidden, so that everything it needs beyond `git clone` + `make build` (the base
-checkpoint) must come over Zenoh. Then the faults that happen to such a fleet, one after
-another in one run: a cut link, a SIGKILLed actor, a SIGKILLed learner, a SIGKILLed
-coordinator resumed while the spare actors live on."""
+coordinator and its router run in one; the learner in another, with a standby learner in a
+third; each actor in another, every one from its own copy of the built checkout at another
+path, with an empty cache and the coordinator's checkout hidden, so that everything beyond
+`git clone` + `make build` (the config, the base checkpoint, a stage's checkpoint) must come
+over Zenoh. Then the faults that happen to such a fleet, one after another in one run: a
+SIGKILLed actor, a SIGKILLed learner (the standby takes over), a SIGKILLed coordinator
+resumed while the spare processes live on, and the serving learner's link cut for 30 s, each
+at a random moment after its mark."""
 from __future__ import annotations
 
 import json
 import os
+import random
+import re
 import shutil
 import signal
 import subprocess
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -113,9 +118,32 @@ def in_namespace(ns: str, checkout: Path, argv: list[str], log: Path, extra_env:
                             stderr=subprocess.STDOUT, env=env, cwd="/")
 
 
+class Supervised:
+    """A process its host's supervisor keeps alive (systemd's `Restart=always`): started again
+    `delay` seconds after it exits (`RestartSec=`), until the test stops it."""
+
+    def __init__(self, start, delay: float = 1.0):
+        self.start, self.delay, self.proc, self.stopped = start, delay, start(), False
+        self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        while True:
+            self.proc.wait()
+            time.sleep(self.delay)
+            if self.stopped:
+                return
+            self.proc = self.start()
+
+    def stop(self) -> None:
+        self.stopped = True
+        h.stop_all([self.proc])
+        self.thread.join(timeout=10)
+
+
 @pytest.fixture
 def hosts():
-    hs = Hosts(2)
+    hs = Hosts(4)
     yield hs
     hs.close()
 
@@ -129,82 +157,121 @@ def coordinator_in(hosts: Hosts, run: Path, port: int, *extra: str, resume: bool
                             env=h.env(), cwd=h.ROOT)
 
 
-def test_spare_hosts_fetch_the_base_and_the_run_survives_a_cut_link_and_killed_processes(tmp_path, hosts):
+def events(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_and_a_cut_link(tmp_path, hosts):
+    hosts.route()  # actors send trajectories to the learner's host directly
     run = tmp_path / "run"
     coord_log = run.parent / "run.coordinator.log"
     port = h.free_port()
-    coord = coordinator_in(hosts, run, port, *SETS)
-    actors, logs = {}, []
+    coord = coordinator_in(hosts, run, port, *SETS, "--set", "learner.remote=true")
+    actors, checkouts = {}, {}
 
-    def start_actor(k: int, checkout: Path, log: Path) -> None:
-        actors[k] = in_namespace(hosts.spares[k - 1], checkout,
-                                 ["actor", "--connect", hosts.router(k, port), "--id", f"spare{k}", "--envs", "4"], log)
+    def start_actor(k: int) -> None:
+        actors[k] = in_namespace(hosts.spares[k - 1], checkouts[k], ["actor", "--connect", hosts.router(k, port),
+                                                                     "--id", f"spare{k}", "--envs", "4"], tmp_path / f"spare{k}.log")
 
     for k in (1, 2):
-        checkout = spare_checkout(tmp_path / f"spare{k}" / "crl")
-        log = tmp_path / f"spare{k}.log"
-        logs.append((log, checkout))
-        start_actor(k, checkout, log)
+        checkouts[k] = spare_checkout(tmp_path / f"spare{k}" / "crl")
+        start_actor(k)
+    # Hosts 3 and 4 each run `learner --connect ROUTER` under a supervisor (crl-learner.service:
+    # RestartSec=5, longer than a standby's 2 s between asks): one takes the run's turn, the
+    # other stands by.
+    learners = {}
+    for k in (3, 4):
+        checkouts[k] = spare_checkout(tmp_path / f"learner{k}" / "crl", bins=("learner",))
+        learners[k] = Supervised(lambda k=k: in_namespace(hosts.spares[k - 1], checkouts[k],
+                                                          ["learner", "--connect", hosts.router(k, port)], tmp_path / f"learner{k}.log"),
+                                 delay=5.0)
 
     def applied(k: int, epoch: int) -> bool:
         """Whether spare k has applied an adapter of incarnation `epoch` (its adapter_applied
         events reach metrics.jsonl through the coordinator)."""
-        events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
         return any(e.get("event") == "adapter_applied" and e.get("actor") == f"spare{k}" and e.get("epoch") == epoch
-                   for e in events)
+                   for e in events(run))
 
     def stage(k: int) -> bool:
         state = run / "state.json"
         return state.exists() and json.loads(state.read_text())["stages_done"] >= k
 
+    # Each fault lands at a random moment after its stage's mark (the seed is printed, so a
+    # failure can be replayed with CRL_FAULT_SEED).
+    seed = int(os.environ.get("CRL_FAULT_SEED", random.randrange(1 << 30)))
+    print(f"fault moments: CRL_FAULT_SEED={seed}")
+    rng = random.Random(seed)
+
+    def pause(most: float = 4.0) -> None:
+        time.sleep(rng.uniform(0.0, most))
+
+    def serving() -> int:
+        """The learner host (3 or 4) assigned the newest incarnation so far."""
+        def newest(k: int) -> int:
+            return max(map(int, re.findall(r"assigned by the coordinator epoch=(\d+)", h.plain_log(tmp_path / f"learner{k}.log"))), default=0)
+        return max((3, 4), key=newest)
+
     try:
-        # Training has begun.
-        h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
-                   300, "training to start on the spare hosts")
-        # The learner listens on every interface: each spare has a TCP link to it of its own, so
-        # trajectories and adapters do not hop through the router.
-        learner = h.pid_of(coord_log, "learner")
+        h.wait_for(lambda: (run / "metrics.jsonl").exists() and any(e.get("event") == "update" for e in events(run)),
+                   300, "the learner's first update")
+        first = serving()
+        # Each spare has a TCP link of its own to the learner's host: trajectories and
+        # adapters do not hop through the router.
 
         def direct_links() -> set[str]:
-            out = subprocess.run(["ip", "netns", "exec", hosts.coord, "ss", "-tnp"], capture_output=True, text=True).stdout
-            return {l.split()[4].rsplit(":", 1)[0] for l in out.splitlines()
-                    if l.startswith("ESTAB") and f"pid={learner}," in l and "10.231." in l}
+            out = subprocess.run(["ip", "netns", "exec", hosts.spares[first - 1], "ss", "-tnp"], capture_output=True, text=True).stdout
+            return {line.split()[4].rsplit(":", 1)[0] for line in out.splitlines()
+                    if line.startswith("ESTAB") and '(("learner",' in line}
 
         h.wait_for(lambda: direct_links() >= {"10.231.1.2", "10.231.2.2"}, 30, "direct links from the spares to the learner")
         # Spare 1's actor is SIGKILLed; its user starts it again.
+        pause()
         actors[1].send_signal(signal.SIGKILL)
         actors[1].wait()
-        start_actor(1, logs[0][1], logs[0][0])
-        # The learner is SIGKILLed as stage 2 begins: the coordinator starts it again from
-        # stage 1's checkpoint and runs stage 2 again.
+        start_actor(1)
+        # The serving learner is SIGKILLed after stage 1: the standby takes the new
+        # incarnation's turn, fetching stage 1's checkpoint from the coordinator.
         h.wait_for(lambda: stage(1), 300, "stage 1's row")
-        os.kill(h.pid_of(coord_log, "learner"), signal.SIGKILL)
-        # The coordinator is SIGKILLed after stage 2 and resumed; the spare actors live on and
-        # must switch to the resumed learner's adapters (a new incarnation, lower versions).
+        pause()
+        learners[first].proc.send_signal(signal.SIGKILL)
+        h.wait_for(lambda: serving() != first, 120, "the standby learner to take over")
+        # The coordinator is SIGKILLed after stage 2 and resumed: the learner and the actors
+        # live on, learn that their incarnation is over, and join the next one.
         h.wait_for(lambda: stage(2), 300, "stage 2's row")
+        pause()
         coord.send_signal(signal.SIGKILL)
         coord.wait()
-        time.sleep(2.0)  # its learner stops on its own (PDEATHSIG)
         coord = coordinator_in(hosts, run, port, resume=True)
-        # Once spare 2 acts for the resumed run, its link is cut for 30 s, then comes back.
         h.wait_for(lambda: applied(2, epoch=3), 300, "spare 2 to take the resumed learner's adapter")
-        hosts.cut(2, True)
+        pause(1.0)  # while stage 3 still trains
+        # The serving learner's link is cut for 30 s: it is presumed dead, the other host's
+        # learner takes over, and once the link is back the cut-off one stops.
+        cut = serving()
+        hosts.cut(cut, True)
         time.sleep(30)
-        hosts.cut(2, False)
+        hosts.cut(cut, False)
         assert h.wait(coord, 600, coord_log) == 0, h.logs(run)
     finally:
+        for s in learners.values():
+            s.stop()
         h.stop_all([*actors.values(), coord])
     plain = h.plain_log(coord_log)
-    assert "the learner exited; starting it again" in plain and "resuming" in plain, plain[-3000:]
-    ids = h.accepted_episodes(run)
-    assert len(set(ids)) == len(ids), "no training episode id accepted twice"
+    assert "resuming" in plain and "the learner on" in plain and "is gone" in plain, plain[-3000:]
+    epoch = json.loads((run / "state.json").read_text())["epoch"]
+    assert epoch >= 4, "start, learner killed, resume, link cut: an incarnation each"
+    # Every training episode id was accepted once, by whichever learner served.
+    ids = [int(x) for k in (3, 4) for x in (checkouts[k] / ".cache" / "runs" / "fixture" / "learner" / "episodes.log").read_text().split()]
+    assert ids and len(set(ids)) == len(ids), "a training episode id was accepted twice"
     m = h.matrix(run)
     assert len(m["S"]) == 3 and all(len(r) == 3 for r in m["S"]) and len(m["H"]) == 3
-    # Both spares acted with the last incarnation's adapters (epoch 3: start, learner
-    # restart, resume).
     for k in (1, 2):
-        assert applied(k, epoch=3), f"spare{k} never switched to the resumed learner's adapters"
-    # The same run undisturbed, on loopback, gives the same matrix.
+        assert applied(k, epoch=epoch), f"spare{k} never switched to the last incarnation's adapters"
+    logs = {k: (tmp_path / f"learner{k}.log").read_text() for k in (3, 4)}
+    assert any(re.search(r"assigned by the coordinator.*resume_stage=\d .*fetched=[1-9]", h.plain_log(tmp_path / f"learner{k}.log"))
+               for k in (3, 4)), "no learner fetched a stage's checkpoint from the coordinator"
+    assert any("the run moved on to incarnation" in t for t in logs.values()), "no superseded learner stopped"
+    # The same run undisturbed, on loopback with a local learner, gives the same matrix and
+    # the same last adapter.
     whole = tmp_path / "whole"
     p = h.coordinator(FIXTURE, whole, h.free_port(), "--actors", "2", *SETS)
     assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
@@ -212,13 +279,12 @@ def test_spare_hosts_fetch_the_base_and_the_run_survives_a_cut_link_and_killed_p
     assert (a["S0"], a["S"], a["H"]) == (m["S0"], m["S"], m["H"]), "the faults changed the matrix"
     last = "adapters/stage-3/adapter_model.safetensors"
     assert (whole / last).read_bytes() == (run / last).read_bytes(), "the faults changed the last adapter"
-    base = h.ROOT / ".cache" / "base"
-    bases = {sha256(p) for p in base.glob("*.pt")}
-    for log, checkout in logs:
-        text = log.read_text()
+    bases = {sha256(p) for p in (h.ROOT / ".cache" / "base").glob("*.pt")}
+    for k, checkout in checkouts.items():
+        text = (tmp_path / (f"spare{k}.log" if k < 3 else f"learner{k}.log")).read_text()
         assert "artefact fetched and verified" in text, text[-3000:]
-        fetched = list((checkout / ".cache" / "artefacts").iterdir())
-        assert len(fetched) == 1 and fetched[0].name in bases, "the spare's own cache holds the coordinator's base, by hash"
+        fetched = [p for p in (checkout / ".cache" / "artefacts").iterdir()]
+        assert len(fetched) == 1 and fetched[0].name in bases, "the host's own cache holds the coordinator's base, by hash"
         assert sha256(fetched[0]) == fetched[0].name
 
 

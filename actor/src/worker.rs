@@ -44,29 +44,6 @@ pub struct WorkerOptions {
     pub follow: bool,
 }
 
-/// Asks `crl/*/config` until a coordinator answers with a run not in `done` (an actor may
-/// start before the coordinator, and a study's next run starts after the last one ends).
-async fn fetch_config(session: &zenoh::Session, shutdown: &Shutdown, done: &[String]) -> Result<Option<RunConfig>> {
-    let mut warned = false;
-    loop {
-        if shutdown.requested() {
-            return Ok(None);
-        }
-        if let Some(bytes) = net::request(session, Keys::config_any(), vec![], Duration::from_secs(2)).await? {
-            let text = String::from_utf8(bytes).context("the coordinator's config is not UTF-8")?;
-            let cfg = RunConfig::parse(&text, "the coordinator's config", &[])?;
-            if !done.contains(&cfg.run.name) {
-                return Ok(Some(cfg));
-            }
-        }
-        if !warned {
-            tracing::info!("waiting for a coordinator to answer on crl/*/config");
-            warned = true;
-        }
-        tokio::time::sleep(Duration::from_millis(500)).await;
-    }
-}
-
 /// Runs an actor until the run finishes (with `follow`: until `shutdown`, joining each next
 /// run the coordinator starts) or `shutdown` is raised.
 pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
@@ -83,7 +60,7 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
     loop {
         let cfg = match &opts.config {
             Some(path) => RunConfig::load(path, &opts.overrides)?,
-            None => match fetch_config(&session, &shutdown, &done).await? {
+            None => match net::fetch_config(&session, &shutdown, &done).await? {
                 Some(c) => c,
                 None => return Ok(()),
             },

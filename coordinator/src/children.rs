@@ -83,15 +83,14 @@ async fn reap(children: &mut [Child], secs: u64) {
     }
 }
 
-/// The learner process exited while the run needed it: the stage in flight is run again by
-/// a learner started from the last stage's checkpoint.
+/// The learner died while the run needed it (a local child exited, or a learner of its own
+/// host vanished): the stage in flight is run again by a learner started from the last
+/// stage's checkpoint.
 #[derive(Debug, thiserror::Error)]
-#[error("the learner exited ({status}); see {}", log.display())]
+#[error("{why}")]
 pub struct LearnerExited {
-    /// How it exited.
-    pub status: String,
-    /// Its log.
-    pub log: PathBuf,
+    /// What happened, and where to look.
+    pub why: String,
 }
 
 /// How the learner and local actors of a run are started.
@@ -133,7 +132,22 @@ impl Children {
     /// Builds the base policy if it is missing (`learner pretrain`: built once, then cached),
     /// before any actor needs it. Returns the base checkpoint's path, or `None` for a policy
     /// that brings its own weights.
-    pub async fn pretrain(&self, shutdown: &Shutdown) -> Result<Option<PathBuf>> {
+    ///
+    /// `key` names what the base depends on (the run's suite and policy sections): a later
+    /// run of the same process with the same key (a study's next method) reuses the answer
+    /// while the checkpoint is still there, without starting Python again.
+    pub async fn pretrain(&self, key: &str, shutdown: &Shutdown) -> Result<Option<PathBuf>> {
+        static KNOWN: std::sync::Mutex<std::collections::BTreeMap<String, Option<PathBuf>>> = std::sync::Mutex::new(std::collections::BTreeMap::new());
+        if let Some(known) = KNOWN.lock().unwrap().get(key).filter(|b| b.as_ref().is_none_or(|p| p.is_file())) {
+            tracing::info!(base = ?known, "base policy as built for an earlier run of this process");
+            return Ok(known.clone());
+        }
+        let base = self.build_base(shutdown).await?;
+        KNOWN.lock().unwrap().insert(key.to_string(), base.clone());
+        Ok(base)
+    }
+
+    async fn build_base(&self, shutdown: &Shutdown) -> Result<Option<PathBuf>> {
         let manifest = self.launch.logs().join("base.json");
         let _ = std::fs::remove_file(&manifest);
         let args = ["pretrain".to_string(), "--config".into(), self.launch.config.to_string_lossy().to_string(), "--manifest".into(), manifest.to_string_lossy().to_string()];
@@ -210,7 +224,7 @@ impl Children {
             }
             if let Ok(Some(status)) = c.proc.try_wait() {
                 if c.name == "learner" {
-                    return Err(LearnerExited { status: status.to_string(), log: c.log.clone() }.into());
+                    return Err(LearnerExited { why: format!("the learner exited ({status}); see {}", c.log.display()) }.into());
                 }
                 let wait = backoff(c.restarts);
                 tracing::warn!(name = %c.name, %status, log = %c.log.display(), "local actor exited; starting it again in {wait:?}");
@@ -223,11 +237,6 @@ impl Children {
     /// Restarts of local actors so far (shown in the status).
     pub fn actor_restarts(&self) -> u32 {
         self.list.iter().filter(|c| c.name != "learner").map(|c| c.restarts).sum()
-    }
-
-    /// Restarts of the learner so far (shown in the status).
-    pub fn learner_restarts(&self) -> u32 {
-        self.list.iter().filter(|c| c.name == "learner").map(|c| c.restarts).sum()
     }
 
     /// The learner's log file.

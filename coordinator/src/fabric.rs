@@ -1,4 +1,5 @@
-//! The coordinator's side of the fabric: it answers `config` and `work`, listens to
+//! The coordinator's side of the fabric: it answers `config`, `work` and `learner/join`,
+//! serves its artefacts, listens to
 //! evaluation results, adapter versions, metrics and liveliness, and expires leases. Each
 //! handler is a task owned by [`Fabric`], which stops and awaits them all at shutdown; what
 //! they learn lands in [`Shared`], which the stage loop reads.
@@ -11,9 +12,9 @@ use proto::keys::{Keys, ROLE_ACTOR, ROLE_COORDINATOR, ROLE_LEARNER};
 use proto::msg::*;
 use proto::{decode, encode};
 use runtime::alive::{self, AliveSet, Change};
+use runtime::artefact::Blobs;
 use runtime::shutdown::Tasks;
-use std::collections::{BTreeMap, HashMap};
-use std::path::PathBuf;
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -43,7 +44,41 @@ pub struct Shared {
     pub train_episodes_done: u64,
     /// The latest actor that reported it could not start, and why.
     pub actor_failure: Option<String>,
+    /// Where the learner of the current incarnation stands, when it runs on a host of its own.
+    pub learner_slot: LearnerSlot,
 }
+
+/// The turn of a learner of its own host (`learner.remote`), handed out on `learner/join`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LearnerSlot {
+    /// The coordinator starts its own learner.
+    Local,
+    /// The incarnation waits for a learner.
+    Open(Turn),
+    /// A learner took the turn.
+    Assigned {
+        /// What it was given (given again if it asks again: the first answer was lost).
+        turn: Turn,
+        /// Where it runs.
+        host: String,
+        /// When it took the turn.
+        at: Instant,
+        /// Whether its liveliness token was seen since.
+        seen: bool,
+    },
+}
+
+/// What the learner of an incarnation starts from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Turn {
+    /// Stages recorded so far: it starts from that stage's checkpoint (0: the base).
+    pub resume_stage: u32,
+    /// The files of `learner/stage-{resume_stage}/`, served by the coordinator.
+    pub checkpoint: Vec<FileHash>,
+}
+
+/// How long an assigned learner may take to declare itself alive before it counts as dead.
+pub const LEARNER_JOIN_GRACE: Duration = Duration::from_secs(60);
 
 impl Shared {
     /// Nothing heard yet in incarnation `epoch`; leases last `lease_timeout`.
@@ -61,6 +96,32 @@ impl Shared {
             recent_success: None,
             train_episodes_done: 0,
             actor_failure: None,
+            learner_slot: LearnerSlot::Local,
+        }
+    }
+
+    /// The learner id of the current incarnation.
+    pub fn learner_id(&self) -> String {
+        format!("learner-{}", self.epoch)
+    }
+
+    /// Why the learner of its own host that took this incarnation's turn counts as dead, if
+    /// it does: its liveliness token came and went (process killed, host down, link cut for
+    /// longer than Zenoh's lease), or it never declared one.
+    pub fn remote_learner_gone(&mut self) -> Option<String> {
+        let id = self.learner_id();
+        let alive = self.learners.0.contains(&id);
+        let LearnerSlot::Assigned { host, at, seen, .. } = &mut self.learner_slot else { return None };
+        if alive {
+            *seen = true;
+            return None;
+        }
+        if *seen {
+            Some(format!("the learner on {host} is gone (its liveliness token vanished: the process died or its link was cut)"))
+        } else if at.elapsed() > LEARNER_JOIN_GRACE {
+            Some(format!("the learner on {host} took the turn but did not declare itself alive within {LEARNER_JOIN_GRACE:?}"))
+        } else {
+            None
         }
     }
 }
@@ -77,7 +138,7 @@ impl Fabric {
     /// Declares the queryables and subscribers of run `cfg` and starts their handlers;
     /// `blobs` (hash → file) are the artefacts this coordinator owns (the base checkpoint);
     /// `epoch` is the run's incarnation.
-    pub async fn serve(session: &zenoh::Session, keys: &Keys, cfg: &RunConfig, log: &MetricsLog, blobs: BTreeMap<String, PathBuf>, epoch: Epoch) -> Result<Fabric> {
+    pub async fn serve(session: &zenoh::Session, keys: &Keys, cfg: &RunConfig, log: &MetricsLog, blobs: Blobs, epoch: Epoch) -> Result<Fabric> {
         let err = |e: zenoh::Error| anyhow!("{e}");
         let shared = Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s))));
         let mut tasks = Tasks::new();
@@ -93,6 +154,24 @@ impl Fabric {
 
         // Artefacts, for machines that lack them.
         tasks.spawn("blob", runtime::artefact::serve(session, keys, blobs).await?);
+
+        // A learner of its own host asks for its turn here.
+        let join_q = session.declare_queryable(keys.learner_join()).await.map_err(err)?;
+        let sh = shared.clone();
+        tasks.spawn("learner/join", async move {
+            while let Ok(q) = join_q.recv_async().await {
+                let reply = match q.payload().map(|p| decode::<LearnerJoin>(&p.to_bytes())) {
+                    Some(Ok(req)) => handle_join(&mut sh.lock().unwrap(), req),
+                    Some(Err(e)) => {
+                        sh.lock().unwrap().bad_frames += 1;
+                        tracing::warn!(error = %e, "dropped a bad frame on learner/join");
+                        continue;
+                    }
+                    None => continue,
+                };
+                let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
+            }
+        });
 
         // Work leases.
         let work_q = session.declare_queryable(keys.work()).await.map_err(err)?;
@@ -229,6 +308,28 @@ impl Fabric {
     }
 }
 
+/// The coordinator's answer to a learner of its own host that asks for its turn, or that
+/// checks whether the incarnation it serves is still the run's.
+pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
+    let epoch = sh.epoch;
+    if let Some(serving) = req.serving {
+        let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
+        return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
+    }
+    let assigned = |turn: &Turn| LearnerAssignment::Assigned { epoch, id: format!("learner-{epoch}"), resume_stage: turn.resume_stage, checkpoint: turn.checkpoint.clone() };
+    match &sh.learner_slot {
+        LearnerSlot::Local => LearnerAssignment::Local,
+        LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
+        LearnerSlot::Assigned { .. } => LearnerAssignment::Busy { epoch },
+        LearnerSlot::Open(turn) => {
+            let a = assigned(turn);
+            tracing::info!(host = %req.host, epoch, resume_stage = turn.resume_stage, "a learner took the run's turn");
+            sh.learner_slot = LearnerSlot::Assigned { turn: turn.clone(), host: req.host, at: Instant::now(), seen: false };
+            a
+        }
+    }
+}
+
 /// The coordinator's answer to one work request.
 pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
     if sh.queue.is_finished() {
@@ -305,6 +406,32 @@ mod tests {
         assert_eq!((sh.stale, sh.queue.out(), sh.train_episodes_done), (3, 1, 0));
         assert_eq!(handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4), WorkReply::Ack);
         assert_eq!(sh.train_episodes_done, 4);
+    }
+
+    #[test]
+    fn a_remote_learner_takes_one_turn_per_incarnation_and_learns_when_it_is_over() {
+        let mut sh = Shared::new(3, Duration::from_secs(60));
+        let ask = |serving| LearnerJoin { host: "h/1".into(), serving };
+        let other = LearnerJoin { host: "g/2".into(), serving: None };
+        assert_eq!(handle_join(&mut sh, ask(None)), LearnerAssignment::Local, "a run with a local learner sends joiners away");
+        let checkpoint = vec![FileHash { path: "learner/stage-1/state.json".into(), sha256: "ab".into(), size: 2 }];
+        sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: checkpoint.clone() });
+        let turn = LearnerAssignment::Assigned { epoch: 3, id: "learner-3".into(), resume_stage: 1, checkpoint };
+        assert_eq!(handle_join(&mut sh, ask(None)), turn);
+        assert_eq!(handle_join(&mut sh, ask(None)), turn, "an answer that was lost is given again to the same learner");
+        assert_eq!(handle_join(&mut sh, other), LearnerAssignment::Busy { epoch: 3 }, "a second learner stands by");
+        assert_eq!(handle_join(&mut sh, ask(Some(3))), LearnerAssignment::Busy { epoch: 3 }, "the serving one goes on");
+        assert_eq!(handle_join(&mut sh, ask(Some(2))), LearnerAssignment::Superseded { epoch: 3 }, "an older one stops");
+        // Its token comes and goes: it is gone, and a new incarnation's turn is open.
+        assert_eq!(sh.remote_learner_gone(), None, "not yet alive, within the grace");
+        sh.learners.apply(&Change::Joined("learner-3".into()));
+        assert_eq!(sh.remote_learner_gone(), None);
+        sh.learners.apply(&Change::Left("learner-3".into()));
+        assert!(sh.remote_learner_gone().unwrap().contains("liveliness token vanished"));
+        sh.epoch = 4;
+        sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: vec![] });
+        assert_eq!(handle_join(&mut sh, ask(Some(3))), LearnerAssignment::Superseded { epoch: 4 }, "the presumed-dead one learns it is over");
+        assert!(matches!(handle_join(&mut sh, ask(None)), LearnerAssignment::Assigned { epoch: 4, .. }));
     }
 
     #[test]

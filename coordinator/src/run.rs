@@ -7,7 +7,7 @@
 //! fixed initial states, and record the row.
 
 use crate::children::{Children, LearnerExited, Launch};
-use crate::fabric::{Fabric, Shared};
+use crate::fabric::{Fabric, LearnerSlot, Shared, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
 use crate::progress::{self, Progress};
@@ -19,6 +19,7 @@ use proto::config::{Method, RunConfig};
 use proto::keys::Keys;
 use proto::msg::*;
 use proto::{decode, encode};
+use runtime::artefact::{self, Blobs};
 use runtime::{net, shutdown::Shutdown};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -41,6 +42,10 @@ struct Run {
     progress: Progress,
     /// Since when no actor has been alive (None: some actor is).
     no_actor_since: Option<Instant>,
+    /// The artefacts this coordinator serves: the base, recorded stage checkpoints.
+    blobs: Blobs,
+    /// Times the learner died and a new incarnation started one (shown in the status).
+    learner_restarts: u32,
 }
 
 /// Resolves the config and the plan without starting anything (`coordinator check`).
@@ -71,20 +76,21 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let launch = Launch { connect: connect_endpoint(&cfg), learner_listen: learner_listen(&cfg), config: run_dir.config_path(), run_dir: dir.clone() };
     let children = Children::new(launch);
     // The base first: every actor and the learner need it, and remote ones fetch it by hash.
-    let mut blobs = BTreeMap::new();
-    if let Some(base) = children.pretrain(&shutdown).await? {
+    let blobs = Blobs::default();
+    let base_key = serde_json::to_string(&(&cfg.suite, &cfg.policy))?;
+    if let Some(base) = children.pretrain(&base_key, &shutdown).await? {
         let base = std::path::absolute(&base)?;
         let sha = runtime::artefact::sha256_file(&base)?;
         cfg.policy.base = base.to_string_lossy().to_string();
         cfg.policy.base_sha256 = sha.clone();
         run_dir.write_config(&cfg.to_toml())?;
-        blobs.insert(sha, base);
+        blobs.lock().unwrap().insert(sha, base);
     }
     let keys = Keys::new(&cfg.run.name);
     let session = net::open(&session_options(&cfg)).await?;
     let metrics = run_dir.metrics_log()?;
-    let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs, epoch).await?;
-    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None };
+    let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
+    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0 };
     let result = match run.start_children() {
         Ok(()) => run.main().await,
         Err(e) => Err(e),
@@ -136,7 +142,7 @@ impl Run {
 
     /// The learner and the local actors.
     fn start_children(&mut self) -> Result<()> {
-        self.children.start_learner(self.state.stages_done, self.state.epoch)?;
+        self.start_learner()?;
         let n = self.cfg.actors.count.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get() as u32).unwrap_or(1));
         self.children.start_actors(n, self.cfg.actors.envs_per_actor)
     }
@@ -190,13 +196,42 @@ impl Run {
         let tasks = &stages[stage as usize - 1];
         self.learner(LearnerCommand::BeginStage { stage, tasks: tasks.clone() }).await?;
         self.train(stage, tasks).await?;
-        let dir = self.dir.path.join("adapters").join(format!("stage-{stage}"));
-        self.learner(LearnerCommand::EndStage { stage, dir: dir.to_string_lossy().to_string() }).await?;
+        let files = self.learner(LearnerCommand::EndStage { stage }).await?;
+        self.keep_stage_files(stage, &files).await?;
         let (s, h) = self.evaluate(stage).await?;
         self.state.matrix.s.push(s);
         self.state.matrix.h.push(h);
         self.state.stages_done = stage;
         self.record_row(stage)
+    }
+
+    /// Makes the stage's adapter and checkpoint files (`files`, from the learner's EndStage)
+    /// present in the run directory, fetching those a learner of its own host wrote, and
+    /// serves the checkpoint to the learners that may start from it. A learner that dies
+    /// before they arrive is a [`LearnerExited`]: the stage runs again.
+    async fn keep_stage_files(&mut self, stage: u32, files: &[FileHash]) -> Result<()> {
+        let fetched = match artefact::collect(&self.session, &self.keys, &self.dir.path, files, Duration::from_secs(60)).await {
+            Ok(n) => n,
+            Err(e) if !self.learner_alive() => {
+                return Err(LearnerExited { why: format!("the learner died before stage {stage}'s files arrived: {e:#}") }.into());
+            }
+            Err(e) => return Err(e.context(format!("fetching stage {stage}'s adapter and checkpoint from the learner"))),
+        };
+        if fetched > 0 {
+            tracing::info!(stage, fetched, files = files.len(), "stage adapter and checkpoint fetched from the learner");
+        }
+        let prefix = format!("learner/stage-{stage}/");
+        let checkpoint: Vec<FileHash> = files.iter().filter(|f| f.path.starts_with(&prefix)).cloned().collect();
+        if checkpoint.iter().all(|f| f.path != format!("{prefix}state.json")) {
+            bail!("the learner's files for stage {stage} hold no {prefix}state.json");
+        }
+        artefact::offer(&self.blobs, &self.dir.path, &checkpoint)
+    }
+
+    /// Whether the current incarnation's learner has its liveliness token up.
+    fn learner_alive(&self) -> bool {
+        let sh = self.shared();
+        sh.learners.0.contains(&sh.learner_id())
     }
 
     /// The learner exited: a new incarnation starts a learner from the last recorded stage's
@@ -213,13 +248,39 @@ impl Run {
             sh.queue.abandon()
         };
         tracing::warn!(error = %format!("{why:#}"), epoch, abandoned, from_stage = self.state.stages_done, "the learner exited; starting it again from its last checkpoint, and the stage in flight runs again");
-        self.children.start_learner(self.state.stages_done, epoch)
+        self.learner_restarts += 1;
+        self.start_learner()
+    }
+
+    /// A learner for the current incarnation, from the last recorded stage's checkpoint: a
+    /// local child, or (`learner.remote`) the turn opened to the first learner that joins,
+    /// with the checkpoint's files served to it.
+    fn start_learner(&mut self) -> Result<()> {
+        let (stages_done, epoch) = (self.state.stages_done, self.state.epoch);
+        if !self.cfg.learner.remote {
+            return self.children.start_learner(stages_done, epoch);
+        }
+        let checkpoint = if stages_done > 0 { artefact::manifest(&self.dir.path, &format!("learner/stage-{stages_done}"))? } else { vec![] };
+        artefact::offer(&self.blobs, &self.dir.path, &checkpoint)?;
+        tracing::info!(epoch, resume_stage = stages_done, "waiting for a learner to join (`learner --connect {}` on its host)", self.cfg.zenoh.connect.first().or(self.cfg.zenoh.listen.first()).map(|e| e.replace("0.0.0.0", "HOST")).unwrap_or_else(|| "tcp/HOST:7447".into()));
+        self.shared().learner_slot = LearnerSlot::Open(Turn { resume_stage: stages_done, checkpoint });
+        Ok(())
+    }
+
+    /// A [`LearnerExited`] when the learner died (a local child exited, or a learner of its
+    /// own host vanished); local actors that exited are started again.
+    fn check_processes(&mut self) -> Result<()> {
+        self.children.check()?;
+        match self.shared().remote_learner_gone() {
+            Some(why) => Err(LearnerExited { why }.into()),
+            None => Ok(()),
+        }
     }
 
     async fn wait_for_learner(&mut self) -> Result<()> {
         let start = Instant::now();
         loop {
-            self.children.check()?;
+            self.check_processes()?;
             if !self.shared().learners.0.is_empty() {
                 match self.learner_once(LearnerCommand::Ping).await {
                     Ok(LearnerReply::Ok { epoch, version, .. }) if epoch == self.state.epoch => {
@@ -233,6 +294,9 @@ impl Run {
             }
             self.interrupted()?;
             if start.elapsed() > Duration::from_secs(1800) {
+                if self.cfg.learner.remote {
+                    bail!("no learner joined in 30 minutes (learner.remote = true): start `learner --connect ROUTER` on the learner's host");
+                }
                 bail!("no learner after 30 minutes; see {}", self.children.learner_log().display());
             }
             self.status("starting", 0, "", 0, 0);
@@ -270,22 +334,26 @@ impl Run {
     /// Sends the learner one command and waits for its answer, watching the children
     /// meanwhile (a learner that dies mid-command is a [`LearnerExited`], not a hang).
     async fn learner_once(&mut self, cmd: LearnerCommand) -> Result<LearnerReply> {
-        let key = self.keys.learner_control();
-        let request = net::request(&self.session, &key, encode(&cmd), Duration::from_secs(600));
+        let key = self.keys.learner_control(self.state.epoch);
+        let session = self.session.clone();
+        let request = net::request(&session, &key, encode(&cmd), Duration::from_secs(600));
         tokio::pin!(request);
         let bytes = loop {
             tokio::select! {
                 r = &mut request => break r?,
-                _ = tokio::time::sleep(Duration::from_millis(500)) => self.children.check()?,
+                _ = tokio::time::sleep(Duration::from_millis(500)) => self.check_processes()?,
             }
         };
         let bytes = bytes.ok_or_else(|| anyhow!("the learner did not answer {cmd:?}"))?;
         Ok(decode::<LearnerReply>(&bytes)?)
     }
 
-    async fn learner(&mut self, cmd: LearnerCommand) -> Result<()> {
+    /// Sends the learner one command; the files it wrote.
+    async fn learner(&mut self, cmd: LearnerCommand) -> Result<Vec<FileHash>> {
         match self.learner_once(cmd.clone()).await? {
-            LearnerReply::Ok { .. } => Ok(()),
+            LearnerReply::Ok { epoch, files, .. } if epoch == self.state.epoch => Ok(files),
+            LearnerReply::Ok { epoch, .. } => Err(LearnerExited { why: format!("a learner of incarnation {epoch} answered {cmd:?} in incarnation {}", self.state.epoch) }.into()),
+            LearnerReply::Stopping => Err(LearnerExited { why: format!("the learner stopped instead of carrying out {cmd:?}") }.into()),
             LearnerReply::Error { reason } => bail!("learner failed {cmd:?}: {reason}"),
         }
     }
@@ -325,7 +393,7 @@ impl Run {
             }
             // The round is over when the learner has published the next version.
             loop {
-                self.children.check()?;
+                self.check_processes()?;
                 self.check_actors()?;
                 self.interrupted()?;
                 let (v, done) = {
@@ -370,7 +438,7 @@ impl Run {
         let total: usize = expected.values().map(Vec::len).sum();
         let started = Instant::now();
         loop {
-            self.children.check()?;
+            self.check_processes()?;
             self.check_actors()?;
             self.interrupted()?;
             let got = {
@@ -430,7 +498,7 @@ impl Run {
     fn status(&self, phase: &str, stage: u32, task: &str, done: u64, total: u64) {
         let mut s = progress::status_json(&self.cfg.run.name, phase, stage, self.progress.stages, task, done, total, &self.shared());
         s["actor_restarts"] = self.children.actor_restarts().into();
-        s["learner_restarts"] = self.children.learner_restarts().into();
+        s["learner_restarts"] = self.learner_restarts.into();
         s["epoch"] = self.state.epoch.into();
         let _ = self.session.put(self.keys.status(), s.to_string()).wait();
     }

@@ -69,6 +69,10 @@ pub struct Counts {
     pub other_incarnation: u64,
     /// Episodes with simulator errors.
     pub errors: u64,
+    /// Episodes refused as malformed (a NaN, a wrong shape): kept in their group as failed
+    /// members so that the group completes, never trained on.
+    #[serde(default)]
+    pub refused: u64,
     /// Groups whose rewards were all equal.
     pub degenerate_groups: u64,
     /// Groups released.

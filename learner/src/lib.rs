@@ -3,9 +3,10 @@
 //!
 //! [`groups`] is the pure bookkeeping (dedup by episode id, staleness, group completion,
 //! GRPO advantages); [`trainer`] the typed face of `crl.trainer.Trainer`; [`service`] the
-//! process on the fabric.
+//! process on the fabric; [`join`] how a learner of its own host is assigned its turn.
 
 pub mod bench;
 pub mod groups;
+pub mod join;
 pub mod service;
 pub mod trainer;

@@ -1,6 +1,7 @@
-//! `learner`: started by the coordinator (or by hand) to train; `learner pretrain` builds the
-//! base checkpoint from scripted-expert demonstrations. Parsing only: the work is the
-//! library's.
+//! `learner`: started by the coordinator to train, or on a host of its own with `learner
+//! --connect tcp/HOST:7447` (config, incarnation and checkpoint from the coordinator);
+//! `learner pretrain` builds the base checkpoint from scripted-expert demonstrations.
+//! Parsing only: the work is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -11,7 +12,7 @@ use std::path::PathBuf;
 struct Cli {
     #[command(flatten)]
     join: runtime::cli::JoinArgs,
-    /// Run directory.
+    /// Run directory (default: runs/learner; joined with --connect alone: CACHE/runs/RUN).
     #[arg(long)]
     run_dir: Option<PathBuf>,
     /// Learner id.
@@ -77,9 +78,7 @@ async fn main() -> Result<()> {
             tokio::task::block_in_place(|| learner::bench::run(&cfg, &dir.to_string_lossy(), groups, steps, repeats))
         }
         None => {
-            let config = cli.join.config.ok_or_else(|| anyhow::anyhow!("--config CONFIG is required (or use `learner pretrain`)"))?;
-            let run_dir = cli.run_dir.unwrap_or_else(|| PathBuf::from("runs").join("learner"));
-            let o = learner::service::LearnerOptions { connect: cli.join.connect, listen: cli.join.listen, config, overrides: cli.join.overrides, run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch };
+            let o = learner::service::LearnerOptions { connect: cli.join.connect, listen: cli.join.listen, config: cli.join.config, overrides: cli.join.overrides, run_dir: cli.run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch };
             learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await
         }
     }

@@ -1,23 +1,26 @@
 //! The learner process on the fabric.
 //!
 //! One thread owns the Python trainer and does everything in order: it takes trajectories
-//! (from the subscriber) and commands (from `learner/control`) off one queue, so that a stage
-//! never ends in the middle of an update. Adapters go out on `adapter`; the newest is also
-//! served on `adapter/latest` for actors that join late.
+//! (from the subscriber) and commands (from `learner/control/{epoch}`) off one queue, so that
+//! a stage never ends in the middle of an update. Adapters go out on `adapter`; the newest is
+//! also served on `adapter/latest` for actors that join late. A stage's adapter and
+//! checkpoint files are served as artefacts, so that a coordinator on another host fetches
+//! them; a learner of its own host joins through [`crate::join`].
 
 use crate::groups::{Counts, Groups, Offer};
 use crate::trainer::{Batch, Trainer};
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_LEARNER};
 use proto::msg::*;
 use proto::{decode, encode, FrameError};
-use runtime::alive;
+use runtime::{alive, artefact};
 use runtime::shutdown::{Shutdown, Tasks};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use zenoh::Wait;
 
@@ -28,12 +31,14 @@ pub struct LearnerOptions {
     pub connect: Vec<String>,
     /// Endpoint to listen on for peers (None: loopback for a local router).
     pub listen: Option<String>,
-    /// Run config.
-    pub config: PathBuf,
+    /// Run config; None: a learner of its own host, which takes the coordinator's config and
+    /// is assigned its incarnation and checkpoint ([`crate::join`]).
+    pub config: Option<PathBuf>,
     /// `--set` overrides.
     pub overrides: Vec<String>,
-    /// The run directory (adapters, checkpoints, logs).
-    pub run_dir: PathBuf,
+    /// The run directory (adapters, checkpoints, logs); None: `runs/learner`, or for a
+    /// learner of its own host `{cache}/runs/{run}`.
+    pub run_dir: Option<PathBuf>,
     /// Learner id.
     pub id: String,
     /// Resume from this checkpoint (`learner/stage-{k}` or `learner/last`).
@@ -58,15 +63,38 @@ enum Job {
 }
 
 /// Runs the learner until the coordinator says Shutdown or `shutdown` is raised.
-pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
-    let mut cfg = RunConfig::load(&o.config, &o.overrides)?;
-    let keys = Keys::new(&cfg.run.name);
-    let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), cfg.zenoh.multicast_scouting).listening(o.listen.clone());
+pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
+    let local = o.config.as_ref().map(|p| RunConfig::load(p, &o.overrides)).transpose()?;
+    let scouting = local.as_ref().is_some_and(|c| c.zenoh.multicast_scouting);
+    let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), scouting).listening(o.listen.clone());
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
     };
-    runtime::artefact::localise_base(&session, &keys, &mut cfg).await?;
+    let remote = local.is_none();
+    let mut cfg = match local {
+        Some(cfg) => cfg,
+        None => {
+            if !o.overrides.is_empty() {
+                bail!("--set needs --config: a learner that joins with --connect alone takes the coordinator's config as it is");
+            }
+            match runtime::net::fetch_config(&session, &shutdown, &[]).await? {
+                Some(cfg) => cfg,
+                None => return Ok(()),
+            }
+        }
+    };
+    let keys = Keys::new(&cfg.run.name);
+    let run_dir = o.run_dir.clone().unwrap_or_else(|| if remote { artefact::cache_dir().join("runs").join(&cfg.run.name) } else { PathBuf::from("runs").join("learner") });
+    o.run_dir = Some(run_dir.clone());
+    // The base first (it may be large): the turn taken next is watched for a sign of life.
+    artefact::localise_base(&session, &keys, &mut cfg).await?;
+    if remote {
+        match crate::join::join(&session, &keys, &run_dir, &shutdown).await? {
+            Some(a) => (o.epoch, o.id, o.from_checkpoint) = (a.epoch, a.id, a.from_checkpoint),
+            None => return Ok(()),
+        }
+    }
     let (tx, rx) = mpsc::channel::<Job>();
     let mut tasks = Tasks::new();
 
@@ -79,7 +107,7 @@ pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             }
         }
     });
-    let control = session.declare_queryable(keys.learner_control()).await.map_err(|e| anyhow!("{e}"))?;
+    let control = session.declare_queryable(keys.learner_control(o.epoch)).await.map_err(|e| anyhow!("{e}"))?;
     let t = tx.clone();
     tasks.spawn("learner/control", async move {
         while let Ok(q) = control.recv_async().await {
@@ -89,7 +117,7 @@ pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
                     if t.send(Job::Command(cmd, rtx)).is_err() {
                         break;
                     }
-                    rrx.await.unwrap_or(LearnerReply::Error { reason: "learner stopping".into() })
+                    rrx.await.unwrap_or(LearnerReply::Stopping)
                 }
                 Some(Err(e)) => LearnerReply::Error { reason: format!("bad command frame: {e}") },
                 None => LearnerReply::Error { reason: "empty command".into() },
@@ -110,6 +138,13 @@ pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         }
     });
     let token = alive::declare(&session, &keys, ROLE_LEARNER, &o.id).await?;
+    // A stage's adapter and checkpoint, for a coordinator that lacks them.
+    let blobs = artefact::Blobs::default();
+    tasks.spawn("blob", artefact::serve(&session, &keys, blobs.clone()).await?);
+    let superseded = Arc::new(AtomicU64::new(0));
+    if remote {
+        tasks.spawn("learner/join", crate::join::watch(session.clone(), keys.clone(), o.epoch, superseded.clone(), shutdown.clone()));
+    }
 
     // A raised `shutdown` becomes a Shutdown command on the same queue.
     let t = tx.clone();
@@ -124,13 +159,17 @@ pub async fn run(o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let worker_session = session.clone();
     let worker = std::thread::Builder::new()
         .name("trainer".into())
-        .spawn(move || Worker::start(cfg, o, worker_session, keys, latest).and_then(|mut w| w.serve(rx)))
+        .spawn(move || Worker::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx)))
         .context("starting the trainer thread")?;
     let result = tokio::task::spawn_blocking(move || worker.join()).await?;
     tasks.shutdown().await;
     drop(token);
     let _ = session.close().await;
-    result.map_err(|_| anyhow!("the trainer thread panicked"))?
+    result.map_err(|_| anyhow!("the trainer thread panicked"))??;
+    match superseded.load(Ordering::SeqCst) {
+        0 => Ok(()),
+        now => bail!("the run moved on to incarnation {now} without this learner; start it again to join that incarnation"),
+    }
 }
 
 struct Worker {
@@ -143,18 +182,19 @@ struct Worker {
     state: State,
     latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>,
     epoch: Epoch,
+    blobs: artefact::Blobs,
     episodes_log: std::fs::File,
     metrics_log: std::fs::File,
     bad_frames: u64,
 }
 
 impl Worker {
-    fn start(cfg: RunConfig, o: LearnerOptions, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>) -> Result<Self> {
-        let dir = o.run_dir.join("learner");
+    fn start(cfg: RunConfig, o: LearnerOptions, run_dir: PathBuf, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>, blobs: artefact::Blobs) -> Result<Self> {
+        let dir = run_dir.join("learner");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let venv = runtime::venv::resolve(Some(cfg.actors.python.as_str()));
         runtime::python::init(&venv)?;
-        let trainer = Trainer::new(&cfg.to_json(), &o.run_dir.to_string_lossy()).context("starting the Python trainer")?;
+        let trainer = Trainer::new(&cfg.to_json(), &run_dir.to_string_lossy()).context("starting the Python trainer")?;
         let mut state = State::default();
         if let Some(ck) = &o.from_checkpoint {
             if !trainer.load_checkpoint(&ck.join("trainer").to_string_lossy())? {
@@ -168,10 +208,11 @@ impl Worker {
         let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name));
         let mut w = Worker {
             epoch: o.epoch,
+            blobs,
             episodes_log: open("episodes.log")?,
             metrics_log: open("metrics.jsonl")?,
             cfg,
-            run_dir: o.run_dir,
+            run_dir,
             session,
             keys,
             trainer,
@@ -193,7 +234,7 @@ impl Worker {
                 Job::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
-                        Ok(()) => LearnerReply::Ok { epoch: self.epoch, version: self.state.version, episodes: self.groups.counts.accepted },
+                        Ok(files) => LearnerReply::Ok { epoch: self.epoch, version: self.state.version, episodes: self.groups.counts.accepted, files },
                         Err(e) => {
                             tracing::error!(error = %e, "learner command failed");
                             LearnerReply::Error { reason: format!("{e:#}") }
@@ -225,6 +266,17 @@ impl Worker {
                 return Ok(());
             }
         };
+        let mut t = t;
+        if let Err(why) = t.check(self.cfg.grpo.group_size) {
+            // The episode is dropped, not its group: it stays a member that is not trained on.
+            self.groups.counts.refused += 1;
+            tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, refused = self.groups.counts.refused, "refused a malformed episode: {why}");
+            if t.group_size != self.cfg.grpo.group_size {
+                return Ok(());
+            }
+            t.error = Some(format!("refused by the learner: {why}"));
+            t.obs.clear();
+        }
         let (id, work, actor, epoch) = (t.episode_id, t.work_id, t.actor.clone(), t.epoch);
         match self.groups.offer(t, self.state.version, self.cfg.grpo.max_policy_lag) {
             Offer::Accepted => {
@@ -295,7 +347,8 @@ impl Worker {
             .map_err(|e| anyhow!("publishing adapter: {e}"))
     }
 
-    fn on_command(&mut self, cmd: LearnerCommand) -> Result<()> {
+    /// Carries out `cmd`; the files it wrote (relative to the run directory), now served.
+    fn on_command(&mut self, cmd: LearnerCommand) -> Result<Vec<FileHash>> {
         match cmd {
             LearnerCommand::BeginStage { stage, tasks } => {
                 self.state.stage = stage;
@@ -308,14 +361,19 @@ impl Worker {
                 self.publish_adapter()?;
                 tracing::info!(stage, ?tasks, "stage begins");
             }
-            LearnerCommand::EndStage { stage, dir } => {
-                self.trainer.end_stage(stage, &dir)?;
+            LearnerCommand::EndStage { stage } => {
+                let adapter = format!("adapters/stage-{stage}");
+                self.trainer.end_stage(stage, &self.run_dir.join(&adapter).to_string_lossy())?;
                 self.checkpoint(&format!("stage-{stage}"))?;
-                tracing::info!(stage, dir, version = self.state.version, "stage adapter saved");
+                let mut files = artefact::manifest(&self.run_dir, &adapter)?;
+                files.extend(artefact::manifest(&self.run_dir, &format!("learner/stage-{stage}"))?);
+                artefact::offer(&self.blobs, &self.run_dir, &files)?;
+                tracing::info!(stage, dir = %self.run_dir.join(&adapter).display(), files = files.len(), version = self.state.version, "stage adapter and checkpoint saved");
+                return Ok(files);
             }
             LearnerCommand::Shutdown | LearnerCommand::Ping => {}
         }
-        Ok(())
+        Ok(vec![])
     }
 
     /// Saves the trainer (adapter, optimiser) and this state under `learner/{name}/`.
@@ -333,7 +391,7 @@ impl Worker {
         let c = &self.groups.counts;
         let s = serde_json::json!({
             "version": self.state.version, "episodes_accepted": c.accepted, "duplicates": c.duplicates,
-            "stale": c.stale, "other_incarnation": c.other_incarnation, "episode_errors": c.errors, "groups": c.groups, "degenerate_groups": c.degenerate_groups,
+            "stale": c.stale, "other_incarnation": c.other_incarnation, "episode_errors": c.errors, "refused": c.refused, "groups": c.groups, "degenerate_groups": c.degenerate_groups,
             "bad_frames": self.bad_frames,
         });
         runtime::files::write_atomic(&self.run_dir.join("learner").join("summary.json"), &serde_json::to_vec_pretty(&s)?)

@@ -26,6 +26,8 @@ pub struct RunConfig {
     pub actors: ActorsSection,
     /// Network endpoints.
     pub zenoh: ZenohSection,
+    /// Where the learner runs.
+    pub learner: LearnerSection,
     /// Each continual-learning method's own hyperparameters.
     pub methods: MethodsSection,
 }
@@ -271,6 +273,16 @@ impl Default for ActorsSection {
     fn default() -> Self {
         ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, wait_timeout_s: 0 }
     }
+}
+
+/// `[learner]`
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerSection {
+    /// The learner runs on a host of its own (`learner --connect tcp/HOST:7447` there, kept
+    /// alive by that host's supervisor): the coordinator starts none, waits for one to join,
+    /// and treats its vanished liveliness token as its death. Default: a local child.
+    pub remote: bool,
 }
 
 /// `[zenoh]`
@@ -587,6 +599,19 @@ fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The loader meets text from anywhere (a file, `--set`, the coordinator's config
+        /// over the wire): arbitrary text and arbitrary keys and values in real sections
+        /// give a config or an error, never a panic.
+        #[test]
+        fn arbitrary_configs_and_overrides_never_panic(text in "\\PC{0,200}", section in "(run|suite|policy|grpo|stage|actors|zenoh|learner|methods\\.ewc|x)", key in "(name|seed|method|train|held_out|image_size|horizon|lora_rank|group_size|lr|betas|epochs|episodes_per_task|eval_chunk|count|envs_per_actor|listen|connect|remote|lambda|[a-z_]{1,12})", value in "(-?[0-9]{1,25}|\"[^\"]{0,8}\"|true|\\[1, 2\\]|\\{a = 1\\}|1e999|nan)") {
+            let _ = RunConfig::parse(&text, "fuzz.toml", &[]);
+            let _ = RunConfig::parse(&format!("[{section}]\n{key} = {value}\n"), "fuzz.toml", &[]);
+            let _ = RunConfig::parse("", "fuzz.toml", &[format!("{section}.{key}={value}"), text.clone()]);
+        }
+    }
 
     #[test]
     fn empty_config_has_the_papers_defaults() {

@@ -9,7 +9,7 @@ use serde::{de::DeserializeOwned, Serialize};
 /// First bytes of every crl frame.
 pub const MAGIC: [u8; 4] = *b"CRLW";
 /// Bumped whenever a message's encoding changes.
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 /// Magic + version + kind.
 pub const HEADER_LEN: usize = 7;
 
@@ -79,6 +79,8 @@ messages! {
     LearnerReply = 7,
     BlobRequest = 8,
     BlobReply = 9,
+    LearnerJoin = 10,
+    LearnerAssignment = 11,
 }
 
 fn bincode_config() -> impl bincode::config::Config {
@@ -237,13 +239,22 @@ mod tests {
         #[test]
         fn learner_messages_roundtrip(stage in any::<u32>(), tasks in prop::collection::vec(name(), 0..3), dir in name(), version in any::<u64>(), episodes in any::<u64>(), which in 0u8..4) {
             roundtrip(match which {
-                0 => LearnerCommand::BeginStage { stage, tasks },
-                1 => LearnerCommand::EndStage { stage, dir: dir.clone() },
+                0 => LearnerCommand::BeginStage { stage, tasks: tasks.clone() },
+                1 => LearnerCommand::EndStage { stage },
                 2 => LearnerCommand::Shutdown,
                 _ => LearnerCommand::Ping,
             });
-            roundtrip(LearnerReply::Ok { epoch: version ^ episodes, version, episodes });
-            roundtrip(LearnerReply::Error { reason: dir });
+            let files = tasks.clone().iter().map(|t| FileHash { path: format!("learner/stage-{stage}/{t}"), sha256: dir.clone(), size: episodes }).collect::<Vec<_>>();
+            roundtrip(LearnerReply::Ok { epoch: version ^ episodes, version, episodes, files: files.clone() });
+            roundtrip(LearnerReply::Error { reason: dir.clone() });
+            roundtrip(LearnerReply::Stopping);
+            roundtrip(LearnerJoin { host: dir.clone(), serving: (which > 1).then_some(version) });
+            roundtrip(match which {
+                0 => LearnerAssignment::Assigned { epoch: version, id: dir, resume_stage: stage, checkpoint: files },
+                1 => LearnerAssignment::Busy { epoch: version },
+                2 => LearnerAssignment::Superseded { epoch: version },
+                _ => LearnerAssignment::Local,
+            });
         }
 
         #[test]
@@ -255,7 +266,7 @@ mod tests {
         }
 
         #[test]
-        fn arbitrary_bodies_behind_a_valid_header_never_panic(body in prop::collection::vec(any::<u8>(), 0..256), kind in 0u8..10) {
+        fn arbitrary_bodies_behind_a_valid_header_never_panic(body in prop::collection::vec(any::<u8>(), 0..256), kind in 0u8..13) {
             let mut bytes = MAGIC.to_vec();
             bytes.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
             bytes.push(kind);
@@ -263,7 +274,42 @@ mod tests {
             let _ = decode::<Trajectory>(&bytes);
             let _ = decode::<EvalResult>(&bytes);
             let _ = decode::<LearnerCommand>(&bytes);
+            let _ = decode::<LearnerAssignment>(&bytes);
         }
+    }
+
+    #[test]
+    fn a_trajectory_that_cannot_be_trained_on_says_why() {
+        let good = Trajectory {
+            episode_id: 1, epoch: 1, work_id: 1, group_size: 4, stage: 1, task: "t".into(), instruction: "i".into(),
+            init_state: 0, seed: 0, policy_version: 0, actor: "a".into(),
+            obs: vec![("proprio".into(), Tensor::from_f32(vec![2, 3], &[0.0; 6]))],
+            tokens: Tensor { dtype: DType::I64, shape: vec![2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] },
+            logp: Tensor::from_f32(vec![2, ACTION_DIM], &[-0.5; 2 * ACTION_DIM as usize]),
+            rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
+            success: true, error: None,
+        };
+        assert_eq!(good.check(4), Ok(()));
+        let refused = |f: &dyn Fn(&mut Trajectory), why: &str| {
+            let mut t = good.clone();
+            f(&mut t);
+            let e = t.check(4).unwrap_err();
+            assert!(e.contains(why), "{e}");
+        };
+        refused(&|t| t.group_size = 1 << 30, "group_size");
+        refused(&|t| t.rewards = Tensor::from_f32(vec![2], &[0.0, f32::NAN]), "not finite");
+        refused(&|t| t.logp = Tensor::from_f32(vec![2, ACTION_DIM], &[f32::INFINITY; 2 * ACTION_DIM as usize]), "log-probability");
+        refused(&|t| t.logp = Tensor::from_f32(vec![2, ACTION_DIM], &[0.5; 2 * ACTION_DIM as usize]), "above 0");
+        refused(&|t| t.tokens.shape = vec![2, 3], "tokens");
+        refused(&|t| t.tokens.data[0..8].copy_from_slice(&(-3i64).to_le_bytes()), "negative");
+        refused(&|t| t.obs[0].1 = Tensor::from_f32(vec![3, 2], &[0.0; 6]), "obs proprio");
+        refused(&|t| t.obs[0].1.shape = vec![u32::MAX, u32::MAX, u32::MAX], "obs proprio");
+        refused(&|t| t.rewards = Tensor::from_f32(vec![1, 2], &[0.0, 0.0]), "rewards");
+        // An episode the simulator ended is not trained on: its columns are not checked.
+        let mut errored = good.clone();
+        errored.rewards = Tensor::from_f32(vec![1], &[f32::NAN]);
+        errored.error = Some("the simulator raised".into());
+        assert_eq!(errored.check(4), Ok(()));
     }
 
     #[test]

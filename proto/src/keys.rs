@@ -58,12 +58,20 @@ impl Keys {
     pub fn adapter_latest(&self) -> String {
         format!("{}/adapter/latest", self.root)
     }
-    /// The learner's queryable for stage control (begin/end stage, shutdown).
-    pub fn learner_control(&self) -> String {
-        format!("{}/learner/control", self.root)
+    /// The queryable for stage control (begin/end stage, shutdown) of the learner serving
+    /// incarnation `epoch`: a learner presumed dead that comes back never takes its
+    /// successor's commands.
+    pub fn learner_control(&self, epoch: crate::msg::Epoch) -> String {
+        format!("{}/learner/control/{epoch}", self.root)
     }
-    /// An artefact by its SHA-256, answered by the process that owns it (the base checkpoint:
-    /// the coordinator).
+    /// The coordinator's queryable where a learner on its own host learns which incarnation
+    /// it serves and from which checkpoint ([`crate::msg::LearnerJoin`]).
+    pub fn learner_join(&self) -> String {
+        format!("{}/learner/join", self.root)
+    }
+    /// An artefact by its SHA-256, answered by every process that holds it (the base
+    /// checkpoint and recorded stage checkpoints: the coordinator; a stage's new files: the
+    /// learner that wrote them).
     pub fn blob(&self, sha256: &str) -> String {
         format!("{}/blob/{sha256}", self.root)
     }

@@ -254,6 +254,51 @@ impl Trajectory {
     pub fn ret(&self) -> f32 {
         self.rewards.to_f32().map(|r| r.iter().sum()).unwrap_or(0.0)
     }
+
+    /// Why this decodable trajectory cannot be trained on, if it cannot: a group size other
+    /// than the run's `group_size`, a column whose bytes disagree with its shape or whose rows
+    /// are not the episode's steps, tokens or log-probs not `[T, ACTION_DIM]`, a negative
+    /// token, a log-probability above 0, or a reward or log-probability that is not finite.
+    pub fn check(&self, group_size: u32) -> Result<(), String> {
+        if self.group_size != group_size {
+            return Err(format!("group_size {} where the run's is {group_size}", self.group_size));
+        }
+        if self.error.is_some() {
+            return Ok(()); // not trained on: its columns may be partial
+        }
+        let steps = self.rewards.numel();
+        let column = |name: &str, t: &Tensor, dtype: DType, width: Option<u32>| -> Result<(), String> {
+            if t.dtype != dtype || !t.is_consistent() {
+                return Err(format!("{name}: {:?} {:?} with {} bytes is not a {dtype:?} array of that shape", t.dtype, t.shape, t.data.len()));
+            }
+            if t.shape.first().map(|&n| n as usize) != Some(steps) {
+                return Err(format!("{name}: shape {:?} does not start with the episode's {steps} steps", t.shape));
+            }
+            if width.is_some_and(|w| t.shape.len() != 2 || t.shape[1] != w) {
+                return Err(format!("{name}: shape {:?} is not [{steps}, {}]", t.shape, width.unwrap_or(0)));
+            }
+            Ok(())
+        };
+        column("rewards", &self.rewards, DType::F32, None)?;
+        if self.rewards.shape.len() != 1 {
+            return Err(format!("rewards: shape {:?} is not [T]", self.rewards.shape));
+        }
+        column("tokens", &self.tokens, DType::I64, Some(ACTION_DIM))?;
+        column("logp", &self.logp, DType::F32, Some(ACTION_DIM))?;
+        for (name, t) in &self.obs {
+            column(&format!("obs {name}"), t, t.dtype, None)?;
+        }
+        if self.rewards.to_f32().unwrap_or_default().iter().any(|r| !r.is_finite()) {
+            return Err("a reward is not finite".into());
+        }
+        if self.logp.to_f32().unwrap_or_default().iter().any(|l| !l.is_finite() || *l > 1e-4) {
+            return Err("a log-probability is not finite or is above 0".into());
+        }
+        if self.tokens.data.chunks_exact(8).any(|c| i64::from_le_bytes(c.try_into().unwrap()) < 0) {
+            return Err("a negative action token".into());
+        }
+        Ok(())
+    }
 }
 
 /// The outcome of one evaluation episode.
@@ -348,12 +393,12 @@ pub enum LearnerCommand {
         /// Tasks trained in this stage.
         tasks: Vec<String>,
     },
-    /// Stage `stage` is over: save its adapter under `dir` and run end-of-task method hooks.
+    /// Stage `stage` is over: save its adapter under the learner's `adapters/stage-{k}` and
+    /// its checkpoint under `learner/stage-{k}`, run end-of-task method hooks, and answer with
+    /// the files written (the coordinator fetches those it lacks).
     EndStage {
         /// Stage index.
         stage: u32,
-        /// Directory for `adapters/stage-{k}`.
-        dir: String,
     },
     /// The run is over: checkpoint and exit.
     Shutdown,
@@ -372,10 +417,70 @@ pub enum LearnerReply {
         version: u64,
         /// Unique episodes accepted.
         episodes: u64,
+        /// Files the command wrote, relative to the learner's run directory and served by it
+        /// as artefacts (EndStage: the stage's adapter and checkpoint; otherwise none).
+        files: Vec<FileHash>,
     },
     /// Failed, with why.
     Error {
         /// Why.
         reason: String,
     },
+    /// The learner is stopping (signalled) and will not carry the command out: a learner
+    /// started again, or another host's, takes over.
+    Stopping,
+}
+
+/// One file of a run directory named by its content: how a stage's adapter and checkpoint
+/// travel between a learner on its own host and the coordinator that keeps the run.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct FileHash {
+    /// Path relative to the run directory, `/`-separated (`learner/stage-1/state.json`).
+    pub path: String,
+    /// SHA-256 of its bytes, lower-case hex.
+    pub sha256: String,
+    /// Size in bytes.
+    pub size: u64,
+}
+
+/// A learner asks the coordinator on `learner/join` which incarnation it serves; a serving
+/// learner asks again now and then to learn whether it still does.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnerJoin {
+    /// Where the learner runs (host name and process id), for the coordinator's log.
+    pub host: String,
+    /// The incarnation this learner serves, once it was assigned one.
+    pub serving: Option<Epoch>,
+}
+
+/// The coordinator's answer to a [`LearnerJoin`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum LearnerAssignment {
+    /// Serve incarnation `epoch` as `id`, starting from the checkpoint of stage
+    /// `resume_stage` (0: from the base policy), whose files are `checkpoint`.
+    Assigned {
+        /// The run's incarnation.
+        epoch: Epoch,
+        /// The learner id (`learner-{epoch}`).
+        id: String,
+        /// Stages recorded so far.
+        resume_stage: u32,
+        /// `learner/stage-{resume_stage}/…`, served by the coordinator.
+        checkpoint: Vec<FileHash>,
+    },
+    /// Incarnation `epoch` is being served: by another learner, to one that asks for a turn
+    /// (it stands by and asks again; it takes over when that one dies), or by the asker, to a
+    /// serving learner that checks.
+    Busy {
+        /// The incarnation being served.
+        epoch: Epoch,
+    },
+    /// The incarnation this learner serves is over (it was presumed dead, or the coordinator
+    /// restarted): it must stop, and may join again.
+    Superseded {
+        /// The run's current incarnation.
+        epoch: Epoch,
+    },
+    /// This run's coordinator starts its own learner (`learner.remote = false`).
+    Local,
 }

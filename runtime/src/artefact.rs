@@ -1,17 +1,21 @@
 //! Content-addressed artefacts over Zenoh: what a process needs that is not in its checkout
-//! (the base checkpoint) is named by its SHA-256, served in chunks by the process that owns
-//! it, and fetched by whoever lacks it into its own cache, resuming a cut transfer where it
-//! stopped and refusing bytes whose hash does not match.
+//! (the base checkpoint, a stage's adapter and checkpoint) is named by its SHA-256, served
+//! in chunks by every process that holds it, and fetched by whoever lacks it, resuming a
+//! cut transfer where it stopped and refusing bytes whose hash does not match.
 
 use anyhow::{anyhow, bail, Context, Result};
 use proto::keys::Keys;
-use proto::msg::{BlobReply, BlobRequest};
+use proto::msg::{BlobReply, BlobRequest, FileHash};
 use proto::{decode, encode};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+/// The artefacts a process serves (hash → file); it may add more while it serves them.
+pub type Blobs = Arc<Mutex<BTreeMap<String, PathBuf>>>;
 
 /// Bytes per chunk: large enough to keep a link busy, small enough to resume cheaply.
 pub const CHUNK: u32 = 1 << 20;
@@ -58,15 +62,18 @@ pub fn answer(blobs: &BTreeMap<String, PathBuf>, req: &BlobRequest) -> BlobReply
 
 /// Serves `blobs` (hash → file) on `crl/{run}/blob/*`: a future that answers requests until
 /// it is dropped (run it as a task).
-pub async fn serve(session: &zenoh::Session, keys: &Keys, blobs: BTreeMap<String, PathBuf>) -> Result<impl std::future::Future<Output = ()>> {
+pub async fn serve(session: &zenoh::Session, keys: &Keys, blobs: Blobs) -> Result<impl std::future::Future<Output = ()>> {
     let queryable = session.declare_queryable(keys.blob("*")).await.map_err(|e| anyhow!("{e}"))?;
-    for (sha, path) in &blobs {
+    for (sha, path) in blobs.lock().unwrap().iter() {
         tracing::info!(sha256 = %sha, path = %path.display(), "serving artefact");
     }
     Ok(async move {
         while let Ok(query) = queryable.recv_async().await {
             let reply = match query.payload().map(|p| decode::<BlobRequest>(&p.to_bytes())) {
-                Some(Ok(req)) => answer(&blobs, &req),
+                Some(Ok(req)) => {
+                    let blobs = blobs.lock().unwrap().clone();
+                    tokio::task::block_in_place(|| answer(&blobs, &req))
+                }
                 Some(Err(e)) => BlobReply::Missing { reason: format!("bad request: {e}") },
                 None => BlobReply::Missing { reason: "empty request".into() },
             };
@@ -75,28 +82,35 @@ pub async fn serve(session: &zenoh::Session, keys: &Keys, blobs: BTreeMap<String
     })
 }
 
-/// The artefact `sha256` as a file in `cache`: already there (verified), or fetched from its
-/// owner chunk by chunk into `cache/artefacts/{sha256}.partial` (a cut transfer resumes from
-/// what that file holds), verified and renamed. Gives up after `patience` without progress.
+/// The artefact `sha256` as a file in `cache/artefacts/` (see [`fetch_into`]).
 pub async fn fetch(session: &zenoh::Session, keys: &Keys, sha256: &str, cache: &Path, patience: Duration) -> Result<PathBuf> {
-    let dir = cache.join("artefacts");
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let dest = dir.join(sha256);
+    let dest = cache.join("artefacts").join(sha256);
+    fetch_into(session, keys, sha256, &dest, patience).await?;
+    Ok(dest)
+}
+
+/// Makes `dest` hold the artefact `sha256`: already there (verified), or fetched from any
+/// holder chunk by chunk into `{dest}.partial` (a cut transfer resumes from what that file
+/// holds), verified, fsynced and renamed. Gives up after `patience` without progress.
+pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, dest: &Path, patience: Duration) -> Result<()> {
+    let dir = dest.parent().with_context(|| format!("{} has no directory", dest.display()))?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     if dest.exists() {
-        if sha256_file(&dest)? == sha256 {
-            return Ok(dest);
+        if sha256_file(dest)? == sha256 {
+            return Ok(());
         }
-        tracing::warn!(path = %dest.display(), "cached artefact does not match its hash; fetching it again");
-        std::fs::remove_file(&dest)?;
+        tracing::warn!(path = %dest.display(), "file does not match its artefact's hash; fetching it again");
+        std::fs::remove_file(dest)?;
     }
-    let partial = dir.join(format!("{sha256}.partial"));
+    let partial = PathBuf::from(format!("{}.partial", dest.display()));
     let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&partial).with_context(|| format!("opening {}", partial.display()))?;
     let mut offset = file.metadata()?.len();
     let mut last_progress = Instant::now();
     let mut announced = false;
     loop {
         let req = encode(&BlobRequest { sha256: sha256.to_string(), offset, len: CHUNK });
-        let reply = crate::net::request(session, &keys.blob(sha256), req, Duration::from_secs(30)).await?;
+        // Every holder answers; the first chunk wins (one that lacks the blob says Missing).
+        let reply = crate::net::request_first(session, &keys.blob(sha256), req, Duration::from_secs(30), |b| matches!(decode::<BlobReply>(b), Ok(BlobReply::Chunk { .. }))).await?;
         match reply.map(|b| decode::<BlobReply>(&b)) {
             Some(Ok(BlobReply::Chunk { total, offset: at, data })) if at == offset => {
                 if !announced {
@@ -132,9 +146,69 @@ pub async fn fetch(session: &zenoh::Session, keys: &Keys, sha256: &str, cache: &
         std::fs::remove_file(&partial)?;
         bail!("refused artefact {sha256}: the bytes received hash to {got}");
     }
-    std::fs::rename(&partial, &dest)?;
+    std::fs::rename(&partial, dest)?;
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).with_context(|| format!("syncing {}", dir.display()))?;
     tracing::info!(sha256, path = %dest.display(), "artefact fetched and verified");
-    Ok(dest)
+    Ok(())
+}
+
+/// Every file under `root/rel` (recursively, sorted), named relative to `root` with its hash:
+/// what a learner answers EndStage with, and what a resumed learner is sent.
+pub fn manifest(root: &Path, rel: &str) -> Result<Vec<FileHash>> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<FileHash>) -> Result<()> {
+        let mut entries: Vec<_> = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?.collect::<std::io::Result<_>>()?;
+        entries.sort_by_key(|e| e.file_name());
+        for e in entries {
+            let p = e.path();
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.ends_with(".tmp") || name.ends_with(".partial") || name.starts_with('.') {
+                continue;
+            }
+            if e.file_type()?.is_dir() {
+                walk(root, &p, out)?;
+            } else {
+                let rel = p.strip_prefix(root)?.components().map(|c| c.as_os_str().to_string_lossy().to_string()).collect::<Vec<_>>().join("/");
+                out.push(FileHash { path: rel, sha256: sha256_file(&p)?, size: e.metadata()?.len() });
+            }
+        }
+        Ok(())
+    }
+    let mut out = vec![];
+    walk(root, &root.join(rel), &mut out)?;
+    Ok(out)
+}
+
+/// The file `f` names under `root`, refusing a path that would leave it (`..`, absolute).
+pub fn place(root: &Path, f: &FileHash) -> Result<PathBuf> {
+    let rel = Path::new(&f.path);
+    if f.path.is_empty() || !rel.components().all(|c| matches!(c, std::path::Component::Normal(_))) {
+        bail!("refused artefact path {:?}: it must be relative and stay inside the run directory", f.path);
+    }
+    Ok(root.join(rel))
+}
+
+/// Makes every file of `files` present under `root` with its hash, fetching those missing or
+/// different from whoever holds them; returns how many were fetched.
+pub async fn collect(session: &zenoh::Session, keys: &Keys, root: &Path, files: &[FileHash], patience: Duration) -> Result<usize> {
+    let mut fetched = 0;
+    for f in files {
+        let dest = place(root, f)?;
+        if dest.is_file() && sha256_file(&dest)? == f.sha256 {
+            continue;
+        }
+        fetch_into(session, keys, &f.sha256, &dest, patience).await.with_context(|| format!("getting {}", f.path))?;
+        fetched += 1;
+    }
+    Ok(fetched)
+}
+
+/// Adds `files` (under `root`) to the artefacts `blobs` serves.
+pub fn offer(blobs: &Blobs, root: &Path, files: &[FileHash]) -> Result<()> {
+    let mut b = blobs.lock().unwrap();
+    for f in files {
+        b.insert(f.sha256.clone(), place(root, f)?);
+    }
+    Ok(())
 }
 
 /// Points `cfg.policy.base` at a local copy of the base checkpoint: the configured file when
@@ -215,23 +289,54 @@ mod tests {
         let keys = Keys::new("artefact-test");
         let (owner, peer) = pair(17391).await;
         let mut tasks = crate::shutdown::Tasks::new();
-        tasks.spawn("liar", serve(&owner, &keys, BTreeMap::from([(sha.clone(), liar)])).await.unwrap());
+        tasks.spawn("liar", serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), liar)])))).await.unwrap());
         tokio::time::sleep(Duration::from_millis(500)).await;
         let e = fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap_err().to_string();
         assert!(e.contains("refused"), "{e}");
         assert!(!cache.join("artefacts").join(&sha).exists());
         tasks.shutdown().await;
 
-        // A transfer cut after one chunk resumes from the partial file.
+        // A transfer cut after one chunk resumes from the partial file; a holder without the
+        // blob (here the fetcher's own, answering first) does not stop it.
         std::fs::write(cache.join("artefacts").join(format!("{sha}.partial")), &bytes[..CHUNK as usize]).unwrap();
         let mut tasks = crate::shutdown::Tasks::new();
-        tasks.spawn("owner", serve(&owner, &keys, BTreeMap::from([(sha.clone(), blob)])).await.unwrap());
+        tasks.spawn("owner", serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), blob)])))).await.unwrap());
+        tasks.spawn("empty", serve(&peer, &keys, Blobs::default()).await.unwrap());
         tokio::time::sleep(Duration::from_millis(500)).await;
         let got = fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap();
         assert_eq!(std::fs::read(&got).unwrap(), bytes);
         // Cached: a second fetch needs no owner.
         tasks.shutdown().await;
         assert_eq!(fetch(&peer, &keys, &sha, &cache, Duration::from_secs(1)).await.unwrap(), got);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_directory_travels_by_its_manifest_and_paths_stay_inside_the_root() {
+        let dir = std::env::temp_dir().join(format!("crl-collect-{}", std::process::id()));
+        let (theirs, ours) = (dir.join("learner-host"), dir.join("run"));
+        std::fs::create_dir_all(theirs.join("learner/stage-1/trainer/adapter")).unwrap();
+        std::fs::write(theirs.join("learner/stage-1/state.json"), b"{}").unwrap();
+        std::fs::write(theirs.join("learner/stage-1/trainer/adapter/w.safetensors"), vec![7u8; 3000]).unwrap();
+        std::fs::write(theirs.join("learner/stage-1/trainer/.x.tmp1"), b"half").unwrap();
+        let files = manifest(&theirs, "learner/stage-1").unwrap();
+        let paths: Vec<&str> = files.iter().map(|f| f.path.as_str()).collect();
+        assert_eq!(paths, ["learner/stage-1/state.json", "learner/stage-1/trainer/adapter/w.safetensors"], "sorted, relative, no temporaries");
+        let keys = Keys::new("collect-test");
+        let (owner, peer) = pair(17392).await;
+        let blobs = Blobs::default();
+        offer(&blobs, &theirs, &files).unwrap();
+        let mut tasks = crate::shutdown::Tasks::new();
+        tasks.spawn("owner", serve(&owner, &keys, blobs).await.unwrap());
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        assert_eq!(collect(&peer, &keys, &ours, &files, Duration::from_secs(10)).await.unwrap(), 2);
+        assert_eq!(manifest(&ours, "learner/stage-1").unwrap(), files);
+        assert_eq!(collect(&peer, &keys, &ours, &files, Duration::from_secs(1)).await.unwrap(), 0, "present files are not fetched again");
+        tasks.shutdown().await;
+        for bad in ["../escape", "/etc/passwd", ""] {
+            let f = FileHash { path: bad.into(), sha256: files[0].sha256.clone(), size: 2 };
+            assert!(place(&ours, &f).unwrap_err().to_string().contains("inside the run directory"), "{bad}");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

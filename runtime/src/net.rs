@@ -110,14 +110,30 @@ pub async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>) -> Result<
         .map_err(|e| anyhow::anyhow!("put {key}: {e}"))
 }
 
-/// The replies to a query with `payload`, until `timeout`.
+/// The replies to a query with `payload` from the queryables `target` picks, until `timeout`.
 async fn replies(
     session: &zenoh::Session,
     key: &str,
     payload: Vec<u8>,
     timeout: std::time::Duration,
-) -> Result<zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>> {
-    session.get(key).payload(payload).timeout(timeout).await.map_err(|e| anyhow::anyhow!("get {key}: {e}"))
+    target: zenoh::query::QueryTarget,
+) -> Result<tokio::sync::mpsc::UnboundedReceiver<zenoh::query::Reply>> {
+    let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+    // No consolidation: every reply is an answer of its own (several adapter slots from one
+    // learner, an artefact from several holders), never merged by key. A caller that stopped
+    // listening after the answer it wanted drops the later replies, silently.
+    session
+        .get(key)
+        .payload(payload)
+        .target(target)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(timeout)
+        .callback(move |reply| {
+            let _ = tx.send(reply);
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("get {key}: {e}"))?;
+    Ok(rx)
 }
 
 /// Every successful reply to a query (a queryable may answer several times), until `timeout`.
@@ -127,9 +143,9 @@ pub async fn request_all(
     payload: Vec<u8>,
     timeout: std::time::Duration,
 ) -> Result<Vec<Vec<u8>>> {
-    let replies = replies(session, key, payload, timeout).await?;
+    let mut replies = replies(session, key, payload, timeout, zenoh::query::QueryTarget::BestMatching).await?;
     let mut out = vec![];
-    while let Ok(reply) = replies.recv_async().await {
+    while let Some(reply) = replies.recv().await {
         out.extend(reply_bytes(key, reply));
     }
     Ok(out)
@@ -142,13 +158,32 @@ pub async fn request(
     payload: Vec<u8>,
     timeout: std::time::Duration,
 ) -> Result<Option<Vec<u8>>> {
-    let replies = replies(session, key, payload, timeout).await?;
-    while let Ok(reply) = replies.recv_async().await {
+    first_wanted(replies(session, key, payload, timeout, zenoh::query::QueryTarget::BestMatching).await?, key, |_| true).await
+}
+
+/// The first reply that `wanted` accepts, asking every queryable on `key` (several processes
+/// may serve it, some without what is asked for); else the last reply, if any came.
+pub async fn request_first(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    timeout: std::time::Duration,
+    wanted: impl Fn(&[u8]) -> bool,
+) -> Result<Option<Vec<u8>>> {
+    first_wanted(replies(session, key, payload, timeout, zenoh::query::QueryTarget::All).await?, key, wanted).await
+}
+
+async fn first_wanted(mut replies: tokio::sync::mpsc::UnboundedReceiver<zenoh::query::Reply>, key: &str, wanted: impl Fn(&[u8]) -> bool) -> Result<Option<Vec<u8>>> {
+    let mut last = None;
+    while let Some(reply) = replies.recv().await {
         if let Some(bytes) = reply_bytes(key, reply) {
-            return Ok(Some(bytes));
+            if wanted(&bytes) {
+                return Ok(Some(bytes));
+            }
+            last = Some(bytes);
         }
     }
-    Ok(None)
+    Ok(last)
 }
 
 /// A reply's payload, or `None` (logged) when the queryable answered with an error.
@@ -159,5 +194,29 @@ fn reply_bytes(key: &str, reply: zenoh::query::Reply) -> Option<Vec<u8>> {
             tracing::warn!(key, error = %String::from_utf8_lossy(&err.payload().to_bytes()), "query answered with an error");
             None
         }
+    }
+}
+
+/// Asks `crl/*/config` until a coordinator answers with a run not in `done` (an actor or a
+/// learner of its own host may start before the coordinator, and a study's next run starts
+/// after the last one ends).
+pub async fn fetch_config(session: &zenoh::Session, shutdown: &crate::shutdown::Shutdown, done: &[String]) -> Result<Option<proto::config::RunConfig>> {
+    let mut warned = false;
+    loop {
+        if shutdown.requested() {
+            return Ok(None);
+        }
+        if let Some(bytes) = request(session, proto::keys::Keys::config_any(), vec![], std::time::Duration::from_secs(2)).await? {
+            let text = String::from_utf8(bytes).context("the coordinator's config is not UTF-8")?;
+            let cfg = proto::config::RunConfig::parse(&text, "the coordinator's config", &[])?;
+            if !done.contains(&cfg.run.name) {
+                return Ok(Some(cfg));
+            }
+        }
+        if !warned {
+            tracing::info!("waiting for a coordinator to answer on crl/*/config");
+            warned = true;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
     }
 }

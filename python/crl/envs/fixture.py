@@ -36,15 +36,18 @@ class FixtureEnv:
         self.horizon = horizon or HORIZON
         self.image_size = image_size
         perturbation = dict(perturbation or {})
-        unknown = set(perturbation) - {"camera", "delay", "gain"}
+        unknown = set(perturbation) - {"camera", "delay", "gain", "nan_every"}
         if unknown:
-            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay, gain")
+            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay, gain, nan_every")
         self.offset = float(perturbation.get("camera", 0.0))
         # Seconds each step sleeps: lets tests catch an actor in the middle of its work.
         self.delay = float(perturbation.get("delay", 0.0))
         # How far an action moves the dot, relative to the expert's world: below 1 the base
         # falls short of some goals within the horizon, so GRPO groups have mixed rewards.
         self.gain = float(perturbation.get("gain", 1.0))
+        # Episodes whose seed is a multiple of this get a NaN reward on their first step: a
+        # simulator gone numerically bad, whose episode the learner must refuse (0: never).
+        self.nan_every = int(perturbation.get("nan_every", 0))
         self._t = 0
         self._seed = 0
         self.pos = np.zeros(2, np.float32)
@@ -82,7 +85,10 @@ class FixtureEnv:
         self.pos = np.clip(self.pos + 0.25 * self.gain * np.clip(action[:2], -1, 1), -1, 1).astype(np.float32)
         success = bool(np.linalg.norm(self.pos - self.goal) < 0.2)
         done = success or self._t >= self.horizon
-        return self._obs(), float(success), done, {"success": success}
+        reward = float(success)
+        if self.nan_every and self._seed % self.nan_every == 0 and self._t == 1:
+            reward = float("nan")
+        return self._obs(), reward, done, {"success": success}
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert: straight towards the goal (clipped to the action range)."""
