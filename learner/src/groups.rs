@@ -8,7 +8,7 @@
 //!   Â_i = (R_i − μ_R) / (σ_R + ε),  μ_R, σ_R the mean and standard deviation of the group's returns.
 
 use proto::msg::{Epoch, Trajectory};
-use std::collections::{BTreeMap, HashSet};
+use std::collections::BTreeMap;
 
 /// ε in the advantage's denominator.
 pub const ADV_EPS: f32 = 1e-6;
@@ -79,12 +79,69 @@ pub struct Counts {
     pub groups: u64,
 }
 
+/// A set of ids kept as disjoint inclusive ranges (start → end): episode ids come from
+/// contiguous blocks, so the learner's memory of the ids it accepted, and the copy in each
+/// checkpoint, stay a handful of ranges however long the run.
+#[derive(Debug, Default, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(transparent)]
+pub struct IdRanges(BTreeMap<u64, u64>);
+
+impl IdRanges {
+    /// Whether `id` is in the set.
+    pub fn contains(&self, id: u64) -> bool {
+        self.0.range(..=id).next_back().is_some_and(|(_, &end)| id <= end)
+    }
+
+    /// Adds `id`, merging it with the ranges it touches; false if it was there.
+    pub fn insert(&mut self, id: u64) -> bool {
+        if self.contains(id) {
+            return false;
+        }
+        let (mut start, mut end) = (id, id);
+        if let Some((&s, &e)) = self.0.range(..id).next_back() {
+            if e.checked_add(1) == Some(id) {
+                start = s;
+            }
+        }
+        if let Some(after) = id.checked_add(1).and_then(|next| self.0.remove(&next)) {
+            end = after;
+        }
+        self.0.insert(start, end);
+        true
+    }
+
+    /// How many ids.
+    pub fn len(&self) -> u64 {
+        self.0.iter().map(|(s, e)| e - s + 1).sum()
+    }
+
+    /// Whether it holds no id.
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// How many ranges hold them.
+    pub fn ranges(&self) -> usize {
+        self.0.len()
+    }
+}
+
+impl FromIterator<u64> for IdRanges {
+    fn from_iter<I: IntoIterator<Item = u64>>(ids: I) -> Self {
+        let mut set = IdRanges::default();
+        for id in ids {
+            set.insert(id);
+        }
+        set
+    }
+}
+
 /// Pending groups and the set of episode ids seen.
 #[derive(Debug, Default)]
 pub struct Groups {
     pending: BTreeMap<u64, Vec<Trajectory>>,
     ready: Vec<Group>,
-    seen: HashSet<u64>,
+    seen: IdRanges,
     /// The incarnation whose work items this learner trains on.
     epoch: Epoch,
     /// Counters.
@@ -93,13 +150,13 @@ pub struct Groups {
 
 impl Groups {
     /// Groups for incarnation `epoch`, remembering the ids accepted before a restart.
-    pub fn with_seen(epoch: Epoch, seen: impl IntoIterator<Item = u64>) -> Self {
-        Groups { seen: seen.into_iter().collect(), epoch, ..Default::default() }
+    pub fn with_seen(epoch: Epoch, seen: IdRanges) -> Self {
+        Groups { seen, epoch, ..Default::default() }
     }
 
     /// Every episode id accepted so far.
-    pub fn seen(&self) -> impl Iterator<Item = &u64> {
-        self.seen.iter()
+    pub fn seen(&self) -> &IdRanges {
+        &self.seen
     }
 
     /// Offers a trajectory; completes its group when the last member arrives.
@@ -108,7 +165,7 @@ impl Groups {
             self.counts.other_incarnation += 1;
             return Offer::OtherIncarnation;
         }
-        if self.seen.contains(&t.episode_id) {
+        if self.seen.contains(t.episode_id) {
             self.counts.duplicates += 1;
             return Offer::Duplicate;
         }
@@ -244,13 +301,13 @@ mod tests {
 
     #[test]
     fn seen_ids_survive_a_restart() {
-        let mut g = Groups::with_seen(0, [5]);
+        let mut g = Groups::with_seen(0, [5].into_iter().collect());
         assert_eq!(g.offer(traj(5, 1, 0, 1.0), 0, 0), Offer::Duplicate);
     }
 
     #[test]
     fn episodes_of_another_incarnation_are_dropped_and_counted() {
-        let mut g = Groups::with_seen(3, []);
+        let mut g = Groups::with_seen(3, IdRanges::default());
         let mut old = traj(1, 1, 0, 1.0);
         old.epoch = 2;
         assert_eq!(g.offer(old, 0, 0), Offer::OtherIncarnation);
@@ -258,5 +315,22 @@ mod tests {
         current.epoch = 3;
         assert_eq!(g.offer(current, 0, 0), Offer::Accepted, "the id was not taken by the refused episode");
         assert_eq!((g.counts.other_incarnation, g.counts.accepted), (1, 1));
+    }
+
+    #[test]
+    fn accepted_ids_compact_to_ranges() {
+        let mut ids = IdRanges::default();
+        for id in (100..200).rev().chain(0..50).chain([u64::MAX, u64::MAX - 1, 60]) {
+            assert!(ids.insert(id), "{id}");
+        }
+        assert!(!ids.insert(150) && !ids.insert(0) && !ids.insert(u64::MAX));
+        assert_eq!((ids.len(), ids.ranges()), (153, 4), "{ids:?}");
+        assert!(ids.contains(49) && !ids.contains(50) && ids.contains(60) && !ids.contains(61) && ids.contains(199) && !ids.contains(200));
+        for id in 50..60 {
+            ids.insert(id);
+        }
+        assert_eq!(ids.ranges(), 3, "filling the gap merges both sides: {ids:?}");
+        let text = serde_json::to_string(&ids).unwrap();
+        assert_eq!(serde_json::from_str::<IdRanges>(&text).unwrap(), ids, "a checkpoint keeps the ranges: {text}");
     }
 }

@@ -54,7 +54,9 @@ struct State {
     version: u64,
     stage: u32,
     counts: Counts,
-    seen: Vec<u64>,
+    /// Episode ids accepted so far.
+    #[serde(default)]
+    accepted: crate::groups::IdRanges,
 }
 
 enum Job {
@@ -86,7 +88,6 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     };
     let keys = Keys::new(&cfg.run.name);
     let run_dir = o.run_dir.clone().unwrap_or_else(|| if remote { artefact::cache_dir().join("runs").join(&cfg.run.name) } else { PathBuf::from("runs").join("learner") });
-    o.run_dir = Some(run_dir.clone());
     // The base first (it may be large): the turn taken next is watched for a sign of life.
     artefact::localise_base(&session, &keys, &mut cfg).await?;
     if remote {
@@ -202,9 +203,9 @@ impl Worker {
             }
             let path = ck.join("state.json");
             state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
-            tracing::info!(version = state.version, stage = state.stage, episodes = state.seen.len(), checkpoint = %ck.display(), "learner resumed");
+            tracing::info!(version = state.version, stage = state.stage, episodes = state.accepted.len(), checkpoint = %ck.display(), "learner resumed");
         }
-        let groups = Groups::with_seen(o.epoch, state.seen.iter().copied());
+        let groups = Groups::with_seen(o.epoch, state.accepted.clone());
         let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name));
         let mut w = Worker {
             epoch: o.epoch,
@@ -382,8 +383,7 @@ impl Worker {
         std::fs::create_dir_all(&dir)?;
         self.trainer.save_checkpoint(&dir.join("trainer").to_string_lossy())?;
         self.state.counts = self.groups.counts.clone();
-        self.state.seen = self.groups.seen().copied().collect();
-        self.state.seen.sort_unstable();
+        self.state.accepted = self.groups.seen().clone();
         runtime::files::write_atomic(&dir.join("state.json"), &serde_json::to_vec(&self.state)?)
     }
 
