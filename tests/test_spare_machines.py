@@ -288,6 +288,49 @@ def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_
         assert sha256(fetched[0]) == fetched[0].name
 
 
+def test_the_quickstart_runs_across_hosts_with_exact_episode_accounting(tmp_path):
+    """The quickstart config (tabletop suite, the quickstart's base) on four hosts: the
+    coordinator with its router, a learner on a host of its own, two actors on two more, each
+    from its own checkout with an empty cache. One GRPO round per task and 8 evaluation states
+    per task keep it short; the matrix is complete, and every training episode id was
+    trained on once."""
+    hosts = Hosts(3)
+    try:
+        hosts.route()
+        run, port = tmp_path / "run", h.free_port()
+        log = tmp_path / "run.coordinator.log"
+        argv = [str(h.BIN / "coordinator"), "start", str(h.ROOT / "configs" / "quickstart.toml"), "--run-dir", str(run),
+                "--actors", "0", "--set", "learner.remote=true", "--set", "stage.episodes_per_task=64",
+                "--set", "stage.eval_init_states=8", "--listen", f"tcp/0.0.0.0:{port}"]
+        coord = subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=open(log, "ab"), stderr=subprocess.STDOUT,
+                                 env=h.env(), cwd=h.ROOT)
+        procs, checkouts = [coord], {}
+        for k in (1, 2, 3):
+            bins = ("learner",) if k == 3 else ("actor",)
+            checkouts[k] = spare_checkout(tmp_path / f"host{k}" / "crl", bins=bins)
+            argv = ["learner", "--connect", hosts.router(k, port)] if k == 3 else \
+                ["actor", "--connect", hosts.router(k, port), "--id", f"spare{k}", "--envs", "8"]
+            procs.append(in_namespace(hosts.spares[k - 1], checkouts[k], argv, tmp_path / f"host{k}.log",
+                                      extra_env={"OMP_NUM_THREADS": "1"} if k < 3 else None))
+        try:
+            assert h.wait(coord, 900, log) == 0, h.logs(run)
+        finally:
+            h.stop_all(procs)
+    finally:
+        hosts.close()
+    m = h.matrix(run)
+    assert len(m["S0"]) == 3 and len(m["S"]) == 3 and all(len(r) == 3 for r in m["S"]) and len(m["H"]) == 3
+    assert all(len(r) == 2 for r in [m["H0"], *m["H"]])
+    ids = [int(x) for x in (checkouts[3] / ".cache" / "runs" / "quickstart" / "learner" / "episodes.log").read_text().split()]
+    assert len(ids) == len(set(ids)) == 3 * 64, "every training episode trained on once"
+    summary = json.loads((checkouts[3] / ".cache" / "runs" / "quickstart" / "learner" / "summary.json").read_text())
+    assert (summary["duplicates"], summary["refused"], summary["bad_frames"]) == (0, 0, 0), summary
+    for k in (1, 2):
+        assert "artefact fetched and verified" in (tmp_path / f"host{k}.log").read_text()
+    for stage in (1, 2, 3):
+        assert (run / "adapters" / f"stage-{stage}" / "adapter_model.safetensors").exists(), "fetched from the learner's host"
+
+
 def sha256(path: Path) -> str:
     import hashlib
 
