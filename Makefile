@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-adapter bench-learner release clean
+.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-adapter bench-learner fuzz release clean
 
 include mk/sims.mk
 
@@ -42,6 +42,12 @@ bench-adapter: setup
 
 bench-actor: setup
 	$(PY) benches/actor_steps.py
+
+# The frame decoder and the config loader against 10^6 arbitrary inputs each (make test runs
+# proptest's default 256).
+fuzz: setup
+	PROPTEST_CASES=1000000 cargo test --release -p crl-proto --test decode_fuzz
+	PROPTEST_CASES=1000000 cargo test --release -p crl-proto arbitrary_configs_and_overrides_never_panic
 
 release: setup
 	cargo build --release --workspace

@@ -7,6 +7,7 @@ import re
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -135,3 +136,81 @@ def write_config(path: Path, base: str = "fixture.toml", extra: str = "", sets: 
 
 if str(ROOT / "python") not in sys.path:
     sys.path.insert(0, str(ROOT / "python"))
+
+
+# A peer that sends well-formed nonsense: crl frames written here by hand (magic, protocol
+# version, kind, bincode body with variable-length integers, as proto/src/frame.rs), so that
+# a test can forge any message a buggy or hostile peer could send.
+_FRAME_RS = (ROOT / "proto" / "src" / "frame.rs").read_text()
+PROTOCOL_VERSION = int(re.search(r"PROTOCOL_VERSION: u16 = (\d+);", _FRAME_RS).group(1))
+KIND = {name: int(k) for name, k in re.findall(r"^\s+(\w+) = (\d+),$", _FRAME_RS, re.M)}
+
+
+def _varint(n: int) -> bytes:
+    if n < 251:
+        return bytes([n])
+    for tag, fmt, top in ((251, "<H", 1 << 16), (252, "<I", 1 << 32), (253, "<Q", 1 << 64)):
+        if n < top:
+            return bytes([tag]) + struct.pack(fmt, n)
+    raise ValueError(n)
+
+
+def _text(s: str | bytes) -> bytes:
+    b = s.encode() if isinstance(s, str) else s
+    return _varint(len(b)) + b
+
+
+def _body(f) -> bytes:
+    if f is None:
+        return b"\x00"
+    if isinstance(f, bool):
+        return bytes([f])
+    if isinstance(f, int):
+        return _varint(f)
+    if isinstance(f, tuple):
+        return b"".join(_body(x) for x in f)
+    if isinstance(f, list):
+        return _varint(len(f)) + b"".join(_body(x) for x in f)
+    return _text(f)
+
+
+def frame(kind: str, *fields) -> bytes:
+    """A frame of message `kind` whose body is `fields` in declaration order: int → varint
+    (an enum's variant index too), bool → one byte, str/bytes → length-prefixed, None →
+    Option::None, list → length-prefixed elements, tuple → its fields in a row."""
+    return b"CRLW" + struct.pack("<H", PROTOCOL_VERSION) + bytes([KIND[kind]]) + _body(fields)
+
+
+def eval_result(episode_id: int, epoch: int, work_id: int, stage: int, task: str, init_state: int,
+                policy_version: int, actor: str, success: bool, steps: int) -> bytes:
+    return frame("EvalResult", episode_id, epoch, work_id, stage, task, init_state, policy_version, actor, success, steps, None)
+
+
+def f32_tensor(shape: list[int], values: list[float]) -> tuple:
+    """A `Tensor` of dtype F32 (variant 1)."""
+    return (1, shape, struct.pack(f"<{len(values)}f", *values))
+
+
+def trajectory(episode_id: int, epoch: int, work_id: int, group_size: int, stage: int, task: str,
+               policy_version: int, actor: str) -> bytes:
+    """A one-step episode with finite values (it passes the learner's shape checks)."""
+    tokens = (2, [1, 7], struct.pack("<7q", *[0] * 7))
+    return frame("Trajectory", episode_id, epoch, work_id, group_size, stage, task, "", 0, 0, policy_version, actor,
+                 [], tokens, f32_tensor([1, 7], [-1.0] * 7), f32_tensor([1], [1.0]), True, None)
+
+
+def adapter_version(epoch: int, version: int, stage: int, slot: str, safetensors: bytes, config_json: str) -> bytes:
+    return frame("AdapterVersion", epoch, version, stage, slot, safetensors, config_json, b"")
+
+
+def inject(port: int, puts: list[tuple[str, bytes]]) -> None:
+    """Puts each (key, bytes) from a plain Zenoh client on the run's router."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    with zenoh.open(conf) as z:
+        for key, data in puts:
+            z.put(key, data)
+        time.sleep(1.0)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import struct
 import os
 import signal
 import time
@@ -73,11 +74,11 @@ def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
     assert m["metrics"]["AVG"] is not None
 
 
-def test_a_killed_coordinator_or_learner_changes_nothing_in_the_matrix(tmp_path):
-    """The same deterministic run three times: undisturbed; with the coordinator SIGKILLed in
+def test_a_killed_coordinator_or_learner_or_a_forging_peer_changes_nothing_in_the_matrix(tmp_path):
+    """The same deterministic run four times: undisturbed; with the coordinator SIGKILLed in
     stage 2 and `--resume`d; with the learner SIGKILLed in stage 2 (the coordinator starts it
-    again from stage 1's checkpoint in a new incarnation and runs stage 2 again). All three
-    matrices are equal, no episode id is accepted twice or names two episodes, and the
+    again from stage 1's checkpoint in a new incarnation and runs stage 2 again); with a peer
+    that sends garbage and well-formed nonsense in stage 2. All four matrices are equal, no episode id is accepted twice or names two episodes, and the
     resumed run's recordings continue in new segments."""
     import collections
 
@@ -116,10 +117,40 @@ def test_a_killed_coordinator_or_learner_changes_nothing_in_the_matrix(tmp_path)
     plain = h.plain_log(log)
     assert "the learner exited; starting it again" in plain, plain[-3000:]
 
+    # A peer on the router that sends garbage, another protocol version, a frame above the
+    # limit, and well-formed nonsense: an episode of a task the stage does not train, an
+    # evaluation result for no open episode, and an adapter of the current incarnation that
+    # jumps to version 2⁶⁴−1 with weights that do not load.
+    forged = tmp_path / "forged"
+    port = h.free_port()
+    log = tmp_path / "forged.coordinator.log"
+    p = h.coordinator(FIXTURE, forged, port, *sets, "--set", "zenoh.max_frame_mb=1")
+    in_stage_2(forged)
+    epoch = json.loads((forged / "state.json").read_text())["epoch"]
+    h.inject(port, [
+        ("crl/fixture/traj/intruder", b"definitely not a frame"),
+        ("crl/fixture/traj/intruder", b"CRLW" + struct.pack("<H", 99) + bytes([3]) + b"\x00" * 32),
+        ("crl/fixture/traj/intruder", h.frame("Trajectory", b"\x00" * (3 << 19))),
+        ("crl/fixture/traj/intruder", h.trajectory(10**12, epoch, 1, 4, 2, "reach-up", 10**6, "intruder")),
+        ("crl/fixture/eval/intruder", h.eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "intruder", True, 1)),
+        ("crl/fixture/adapter", h.adapter_version(epoch, 2**64 - 1, 2, "default", b"not safetensors", "{}")),
+    ])
+    assert h.wait(p, 400, log) == 0, h.logs(forged)
+    assert h.learner_summary(forged)["bad_frames"] == 3
+    learner = h.plain_log(forged / "logs" / "learner.log")
+    assert "protocol version mismatch: frame has v99" in learner and "frame too large" in learner, learner[-3000:]
+    assert "refused an episode of a stage or task not being trained" in learner, learner[-3000:]
+    assert h.learner_summary(forged)["refused"] == 1
+    plain = h.plain_log(log)
+    assert "refused an evaluation result: no open evaluation episode has this id" in plain, plain[-3000:]
+    assert "refused an adapter version that jumps ahead" in plain, plain[-3000:]
+    actor = "\n".join(h.plain_log(f) for f in (forged / "logs").glob("actor*.log"))
+    assert "refused an adapter that does not load" in actor, actor[-3000:]
+
     a = h.matrix(whole)
     assert a["S0"] != [1.0] * 3, "the base must fail somewhere, or nothing is learned and the check is empty"
     last = lambda run: (run / "adapters" / "stage-3" / "adapter_model.safetensors").read_bytes()  # noqa: E731
-    for run in (cut, killed):
+    for run in (cut, killed, forged):
         b = h.matrix(run)
         assert (a["S0"], a["S"], a["H"]) == (b["S0"], b["S"], b["H"]), run.name
         assert last(run) == last(whole), f"{run.name}: the last stage's adapter differs from the undisturbed run's"

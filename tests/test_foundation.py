@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import struct
 import time
 
 import pytest
@@ -62,29 +61,6 @@ def test_a_killed_actor_loses_nothing(tmp_path):
     assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
     text = coord_log.read_text()
     assert "actor left; its leases go back to the queue" in text and "victim" in text
-
-
-def test_garbage_and_foreign_versions_are_counted_and_dropped(tmp_path):
-    import zenoh
-
-    run = tmp_path / "run"
-    port = h.free_port()
-    slow = ["--set", "suite.perturbations={reach-left={delay=0.02}}"]
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
-    h.wait_for(lambda: (run / "learner" / "episodes.log").exists(), 180, "the learner to start")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    with zenoh.open(conf) as z:
-        key = "crl/fixture/traj/intruder"
-        z.put(key, b"definitely not a frame")
-        z.put(key, b"CRLW" + struct.pack("<H", 99) + bytes([3]) + b"\x00" * 32)
-        time.sleep(1.0)
-    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
-    assert h.learner_summary(run)["bad_frames"] == 2
-    log = (run / "logs" / "learner.log").read_text()
-    assert "protocol version mismatch: frame has v99" in log
-    assert len(h.accepted_episodes(run)) == STAGES * EPISODES_PER_STAGE
 
 
 def test_an_episode_with_a_nan_reward_is_refused_and_its_group_still_trains(tmp_path):

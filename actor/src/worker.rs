@@ -65,6 +65,7 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
                 None => return Ok(()),
             },
         };
+        cfg.zenoh.apply_frame_limit();
         // The embedded interpreter starts once per process: a later run must use the same venv.
         let venv = runtime::venv::resolve(opts.python.as_deref().or(Some(cfg.actors.python.as_str())));
         match &python {
@@ -260,6 +261,8 @@ pub struct Adapters {
     pub seen: BTreeMap<String, AdapterVersion>,
     /// (epoch, version) loaded into the policy per slot.
     pub loaded: BTreeMap<String, (Epoch, u64)>,
+    /// Adapters that did not load, refused.
+    pub refused: u64,
 }
 
 impl Adapters {
@@ -273,6 +276,15 @@ impl Adapters {
                 self.seen.insert(a.slot.clone(), a);
             }
         }
+    }
+    /// Forgets `a`, which did not load (its slot falls back to what the learner serves);
+    /// the number refused so far.
+    fn refuse(&mut self, a: &AdapterVersion) -> u64 {
+        if self.seen.get(&a.slot).is_some_and(|s| (s.epoch, s.version) == (a.epoch, a.version)) {
+            self.seen.remove(&a.slot);
+        }
+        self.refused += 1;
+        self.refused
     }
     /// Highest version of incarnation `epoch` loaded into the policy.
     fn version(&self, epoch: Epoch) -> Option<u64> {
@@ -339,7 +351,13 @@ async fn ensure_version(
 async fn swap_in(session: &zenoh::Session, keys: &Keys, id: &str, host: &Host, adapters: &Arc<Mutex<Adapters>>) -> Result<()> {
     let pending = adapters.lock().unwrap().pending();
     for a in pending {
-        tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta))?;
+        if let Err(e) = tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta)) {
+            // Not the learner's (a forged or corrupted frame): the policy keeps what it has,
+            // and the learner's own adapter is asked for again.
+            let refused = adapters.lock().unwrap().refuse(&a);
+            tracing::warn!(epoch = a.epoch, version = a.version, slot = %a.slot, refused, error = %format!("{e:#}"), "refused an adapter that does not load; the policy keeps the one it has");
+            continue;
+        }
         adapters.lock().unwrap().loaded.insert(a.slot.clone(), (a.epoch, a.version));
         tracing::debug!(epoch = a.epoch, version = a.version, slot = %a.slot, "adapter swapped in");
         let event = serde_json::json!({"event": "adapter_applied", "actor": id, "epoch": a.epoch, "version": a.version, "slot": a.slot, "time_ms": runtime::now_ms()});
@@ -453,5 +471,20 @@ mod tests {
         assert_eq!(a.seen["default"].version, 4);
         a.offer(adapter(2, 5, "task-b"));
         assert_eq!(a.current_slot(), "task-b");
+    }
+
+    #[test]
+    fn an_adapter_that_does_not_load_is_forgotten_and_the_loaded_one_stays() {
+        let mut a = Adapters::default();
+        a.offer(adapter(2, 4, "default"));
+        a.loaded.insert("default".into(), (2, 4));
+        let forged = adapter(2, u64::MAX, "default");
+        a.offer(forged.clone());
+        assert!(a.newer());
+        assert_eq!(a.refuse(&forged), 1);
+        assert!(!a.newer(), "nothing left to load");
+        assert_eq!((a.version(2), a.known(2)), (Some(4), None), "the loaded version stands; the learner is asked again");
+        a.offer(adapter(2, 5, "default"));
+        assert!(a.newer(), "the learner's next version loads as usual");
     }
 }

@@ -28,10 +28,24 @@ pub struct Shared {
     pub learners: AliveSet,
     /// The run's current incarnation: work, results and adapters of another are refused.
     pub epoch: Epoch,
-    /// The newest adapter version heard in this incarnation.
+    /// The newest adapter version of this incarnation: from the learner's answers, and from
+    /// the adapter topic when a version there is the next one.
     pub version: u64,
+    /// Adapters on the topic whose version jumped ahead of the next one (forged, or the
+    /// versions between were lost): refused, and the learner is asked for its version.
+    pub refused_adapters: u64,
+    /// Whether the learner should be asked for its version (a jump was heard).
+    pub version_unsure: bool,
+    /// Whether the learner of this incarnation has told its version yet: until it has, the
+    /// topic's versions are not taken (a restarted learner starts from its checkpoint's).
+    pub version_known: bool,
     /// Evaluation results by episode id (the first result of an episode counts).
     pub eval: HashMap<u64, EvalResult>,
+    /// The evaluation episodes issued and not yet pruned, by episode id: a result must match
+    /// one of them.
+    pub eval_open: HashMap<u64, OpenEval>,
+    /// Evaluation results refused because they match no open evaluation episode.
+    pub refused_results: u64,
     /// Evaluation episodes whose simulator raised (counted as failures).
     pub eval_errors: u64,
     /// Frames that did not decode.
@@ -46,6 +60,21 @@ pub struct Shared {
     pub actor_failure: Option<String>,
     /// Where the learner of the current incarnation stands, when it runs on a host of its own.
     pub learner_slot: LearnerSlot,
+}
+
+/// An evaluation episode the coordinator issued: what its result must say.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpenEval {
+    /// The work item it is part of.
+    pub work_id: u64,
+    /// The stage being evaluated.
+    pub stage: u32,
+    /// The task.
+    pub task: String,
+    /// The fixed initial state.
+    pub init_state: u32,
+    /// The adapter version it must run with, at least.
+    pub min_policy_version: u64,
 }
 
 /// The turn of a learner of its own host (`learner.remote`), handed out on `learner/join`.
@@ -90,13 +119,72 @@ impl Shared {
             actors: AliveSet::default(),
             learners: AliveSet::default(),
             version: 0,
+            refused_adapters: 0,
+            version_unsure: false,
+            version_known: false,
             eval: HashMap::new(),
+            eval_open: HashMap::new(),
+            refused_results: 0,
             eval_errors: 0,
             bad_frames: 0,
             recent_success: None,
             train_episodes_done: 0,
             actor_failure: None,
             learner_slot: LearnerSlot::Local,
+        }
+    }
+
+    /// Keeps an evaluation result if it answers an open evaluation episode of this
+    /// incarnation (the first answer counts); counts and logs it otherwise.
+    pub fn offer_eval(&mut self, r: EvalResult) {
+        if r.epoch != self.epoch {
+            self.stale += 1;
+            tracing::info!(episode = r.episode_id, actor = %r.actor, epoch = r.epoch, current = self.epoch, "refused an evaluation result of another incarnation of the run");
+            return;
+        }
+        let why = match self.eval_open.get(&r.episode_id) {
+            None => Some("no open evaluation episode has this id (a late answer to an evaluation already recorded, or a forged one)".to_string()),
+            Some(o) if (o.work_id, o.stage, o.task.as_str(), o.init_state) != (r.work_id, r.stage, r.task.as_str(), r.init_state) => Some(format!(
+                "it says work {} stage {} task {} state {}, the episode was issued as work {} stage {} task {} state {}",
+                r.work_id, r.stage, r.task, r.init_state, o.work_id, o.stage, o.task, o.init_state
+            )),
+            Some(o) if r.policy_version < o.min_policy_version => Some(format!("it ran adapter version {}, the evaluation needs {} or later", r.policy_version, o.min_policy_version)),
+            Some(_) => None,
+        };
+        if let Some(why) = why {
+            self.refused_results += 1;
+            tracing::warn!(episode = r.episode_id, actor = %r.actor, refused = self.refused_results, "refused an evaluation result: {why}");
+            return;
+        }
+        if let Some(e) = &r.error {
+            self.eval_errors += 1;
+            tracing::warn!(task = %r.task, episode = r.episode_id, actor = %r.actor, error = %e, "evaluation episode failed in the simulator (counted as a failure)");
+        }
+        self.eval.entry(r.episode_id).or_insert(r);
+    }
+
+    /// Takes the version of an adapter heard on the topic: the learner publishes one version
+    /// after another, so a version of this incarnation beyond the next one is refused and
+    /// the learner, which knows, is asked instead.
+    pub fn offer_adapter(&mut self, a: &AdapterVersion) {
+        if a.epoch != self.epoch {
+            tracing::debug!(epoch = a.epoch, current = self.epoch, version = a.version, "ignored an adapter of another incarnation");
+        } else if !self.version_known {
+            tracing::debug!(version = a.version, "an adapter before the learner told its version; it is asked");
+        } else if a.version <= self.version.saturating_add(1) {
+            self.version = self.version.max(a.version);
+        } else {
+            self.refused_adapters += 1;
+            self.version_unsure = true;
+            tracing::warn!(version = a.version, current = self.version, refused = self.refused_adapters, "refused an adapter version that jumps ahead of the next one; asking the learner for its version");
+        }
+    }
+
+    /// The learner's own answer: its incarnation and version.
+    pub fn learner_says(&mut self, epoch: Epoch, version: u64) {
+        if epoch == self.epoch {
+            self.version = self.version.max(version);
+            self.version_known = true;
         }
     }
 
@@ -199,17 +287,7 @@ impl Fabric {
             while let Ok(s) = eval_sub.recv_async().await {
                 let mut sh = sh.lock().unwrap();
                 match decode::<EvalResult>(&s.payload().to_bytes()) {
-                    Ok(r) if r.epoch != sh.epoch => {
-                        sh.stale += 1;
-                        tracing::info!(episode = r.episode_id, actor = %r.actor, epoch = r.epoch, current = sh.epoch, "refused an evaluation result of another incarnation of the run");
-                    }
-                    Ok(r) => {
-                        if let Some(e) = &r.error {
-                            sh.eval_errors += 1;
-                            tracing::warn!(task = %r.task, episode = r.episode_id, actor = %r.actor, error = %e, "evaluation episode failed in the simulator (counted as a failure)");
-                        }
-                        sh.eval.entry(r.episode_id).or_insert(r);
-                    }
+                    Ok(r) => sh.offer_eval(r),
                     Err(e) => {
                         sh.bad_frames += 1;
                         tracing::warn!(error = %e, "dropped a bad frame on eval/*");
@@ -224,12 +302,7 @@ impl Fabric {
         tasks.spawn("adapter", async move {
             while let Ok(s) = adapter_sub.recv_async().await {
                 if let Ok(a) = decode::<AdapterVersion>(&s.payload().to_bytes()) {
-                    let mut sh = sh.lock().unwrap();
-                    if a.epoch == sh.epoch {
-                        sh.version = sh.version.max(a.version);
-                    } else {
-                        tracing::debug!(epoch = a.epoch, current = sh.epoch, version = a.version, "ignored an adapter of another incarnation");
-                    }
+                    sh.lock().unwrap().offer_adapter(&a);
                 }
             }
         });
@@ -432,6 +505,51 @@ mod tests {
         sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: vec![] });
         assert_eq!(handle_join(&mut sh, ask(Some(3))), LearnerAssignment::Superseded { epoch: 4 }, "the presumed-dead one learns it is over");
         assert!(matches!(handle_join(&mut sh, ask(None)), LearnerAssignment::Assigned { epoch: 4, .. }));
+    }
+
+    #[test]
+    fn only_results_that_answer_an_open_evaluation_episode_count() {
+        let mut sh = Shared::new(2, Duration::from_secs(60));
+        sh.eval_open.insert(7, OpenEval { work_id: 3, stage: 1, task: "t".into(), init_state: 4, min_policy_version: 5 });
+        let good = EvalResult { episode_id: 7, epoch: 2, work_id: 3, stage: 1, task: "t".into(), init_state: 4, policy_version: 5, actor: "a".into(), success: true, steps: 9, error: None };
+        let refused = |f: &dyn Fn(&mut EvalResult)| {
+            let mut r = good.clone();
+            f(&mut r);
+            r
+        };
+        for bad in [
+            refused(&|r| r.episode_id = 8),
+            refused(&|r| r.task = "u".into()),
+            refused(&|r| r.init_state = 0),
+            refused(&|r| r.work_id = 1),
+            refused(&|r| r.stage = 2),
+            refused(&|r| r.policy_version = 4),
+        ] {
+            sh.offer_eval(bad);
+        }
+        sh.offer_eval(refused(&|r| r.epoch = 1));
+        assert!(sh.eval.is_empty());
+        assert_eq!((sh.refused_results, sh.stale), (6, 1));
+        sh.offer_eval(good.clone());
+        sh.offer_eval(refused(&|r| r.success = false));
+        assert_eq!(sh.eval[&7], good, "the first answer counts");
+    }
+
+    #[test]
+    fn adapter_versions_on_the_topic_advance_one_at_a_time() {
+        let mut sh = Shared::new(2, Duration::from_secs(60));
+        let a = |epoch, version| AdapterVersion { epoch, version, stage: 1, slot: "default".into(), safetensors: vec![], config_json: String::new(), base_delta: vec![] };
+        sh.offer_adapter(&a(2, 40));
+        assert_eq!((sh.version, sh.refused_adapters), (0, 0), "not taken before the learner tells its version");
+        sh.learner_says(2, 0);
+        sh.offer_adapter(&a(2, 1));
+        sh.offer_adapter(&a(2, 1));
+        sh.offer_adapter(&a(1, 2));
+        assert_eq!((sh.version, sh.refused_adapters, sh.version_unsure), (1, 0, false));
+        sh.offer_adapter(&a(2, u64::MAX));
+        assert_eq!((sh.version, sh.refused_adapters, sh.version_unsure), (1, 1, true));
+        sh.offer_adapter(&a(2, 2));
+        assert_eq!(sh.version, 2);
     }
 
     #[test]

@@ -7,7 +7,7 @@
 //! fixed initial states, and record the row.
 
 use crate::children::{Children, LearnerExited, Launch};
-use crate::fabric::{Fabric, LearnerSlot, Shared, Turn};
+use crate::fabric::{Fabric, LearnerSlot, OpenEval, Shared, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
 use crate::progress::{self, Progress};
@@ -87,6 +87,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
         blobs.lock().unwrap().insert(sha, base);
     }
     let keys = Keys::new(&cfg.run.name);
+    cfg.zenoh.apply_frame_limit();
     let session = net::open(&session_options(&cfg)).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
@@ -244,6 +245,7 @@ impl Run {
             let mut sh = self.shared();
             sh.epoch = epoch;
             sh.version = 0;
+            sh.version_known = false;
             sh.train_episodes_done = 0;
             sh.queue.abandon()
         };
@@ -284,8 +286,7 @@ impl Run {
             if !self.shared().learners.0.is_empty() {
                 match self.learner_once(LearnerCommand::Ping).await {
                     Ok(LearnerReply::Ok { epoch, version, .. }) if epoch == self.state.epoch => {
-                        let mut sh = self.shared();
-                        sh.version = sh.version.max(version);
+                        self.shared().learner_says(epoch, version);
                         return Ok(());
                     }
                     Ok(LearnerReply::Ok { epoch, .. }) => tracing::debug!(epoch, current = self.state.epoch, "a learner of another incarnation answered"),
@@ -334,9 +335,14 @@ impl Run {
     /// Sends the learner one command and waits for its answer, watching the children
     /// meanwhile (a learner that dies mid-command is a [`LearnerExited`], not a hang).
     async fn learner_once(&mut self, cmd: LearnerCommand) -> Result<LearnerReply> {
+        self.learner_within(cmd, Duration::from_secs(600)).await
+    }
+
+    /// [`Self::learner_once`] with an answer due within `timeout`.
+    async fn learner_within(&mut self, cmd: LearnerCommand, timeout: Duration) -> Result<LearnerReply> {
         let key = self.keys.learner_control(self.state.epoch);
         let session = self.session.clone();
-        let request = net::request(&session, &key, encode(&cmd), Duration::from_secs(600));
+        let request = net::request(&session, &key, encode(&cmd), timeout);
         tokio::pin!(request);
         let bytes = loop {
             tokio::select! {
@@ -348,10 +354,26 @@ impl Run {
         Ok(decode::<LearnerReply>(&bytes)?)
     }
 
+    /// The learner's adapter version, from its own answer to a Ping. No answer (a cut link,
+    /// a learner in a long update) is not an error: the topic or the next ask will tell, and
+    /// a learner that died is a [`LearnerExited`].
+    async fn ask_version(&mut self) -> Result<()> {
+        match self.learner_within(LearnerCommand::Ping, Duration::from_secs(10)).await {
+            Ok(LearnerReply::Ok { epoch, version, .. }) => self.shared().learner_says(epoch, version),
+            Ok(_) => {}
+            Err(e) if e.is::<LearnerExited>() => return Err(e),
+            Err(e) => tracing::debug!(error = %format!("{e:#}"), "no answer to a version ping; asking again later"),
+        }
+        Ok(())
+    }
+
     /// Sends the learner one command; the files it wrote.
     async fn learner(&mut self, cmd: LearnerCommand) -> Result<Vec<FileHash>> {
         match self.learner_once(cmd.clone()).await? {
-            LearnerReply::Ok { epoch, files, .. } if epoch == self.state.epoch => Ok(files),
+            LearnerReply::Ok { epoch, files, version, .. } if epoch == self.state.epoch => {
+                self.shared().learner_says(epoch, version);
+                Ok(files)
+            }
             LearnerReply::Ok { epoch, .. } => Err(LearnerExited { why: format!("a learner of incarnation {epoch} answered {cmd:?} in incarnation {}", self.state.epoch) }.into()),
             LearnerReply::Stopping => Err(LearnerExited { why: format!("the learner stopped instead of carrying out {cmd:?}") }.into()),
             LearnerReply::Error { reason } => bail!("learner failed {cmd:?}: {reason}"),
@@ -392,6 +414,7 @@ impl Run {
                 self.shared().queue.push(item);
             }
             // The round is over when the learner has published the next version.
+            let mut asked = Instant::now();
             loop {
                 self.check_processes()?;
                 self.check_actors()?;
@@ -402,6 +425,13 @@ impl Run {
                 };
                 if v > version {
                     break;
+                }
+                // A version jump on the topic (or a quiet while): the learner says where it is.
+                let unsure = std::mem::take(&mut self.shared().version_unsure);
+                if unsure || asked.elapsed() > Duration::from_secs(10) {
+                    self.ask_version().await?;
+                    asked = Instant::now();
+                    continue;
                 }
                 let eta = progress::eta(started.elapsed(), done, budget as u64);
                 self.status("train", stage, &tasks.join("+"), done, budget as u64);
@@ -432,7 +462,11 @@ impl Run {
                     .collect();
                 expected.entry(task.clone()).or_default().extend(&ids);
                 let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Eval, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: self.eval_slot(stage, task) };
-                self.shared().queue.push(item);
+                let mut sh = self.shared();
+                for e in &item.episodes {
+                    sh.eval_open.insert(e.episode_id, OpenEval { work_id, stage, task: task.clone(), init_state: e.init_state, min_policy_version: version });
+                }
+                sh.queue.push(item);
             }
         }
         let total: usize = expected.values().map(Vec::len).sum();
@@ -455,13 +489,16 @@ impl Run {
             drop(sh);
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        let sh = self.shared();
+        let mut sh = self.shared();
         let rate = |task: &String| {
             let ids = &expected[task];
             ids.iter().filter(|id| sh.eval[id].success).count() as f64 / ids.len() as f64
         };
         let s = self.plan.train.iter().map(rate).collect();
         let h = self.plan.held_out.iter().map(rate).collect();
+        // The stage's results are in its row now: a late duplicate of one is refused.
+        sh.eval.clear();
+        sh.eval_open.clear();
         Ok((s, h))
     }
 

@@ -67,6 +67,9 @@ enum Job {
 /// Runs the learner until the coordinator says Shutdown or `shutdown` is raised.
 pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let local = o.config.as_ref().map(|p| RunConfig::load(p, &o.overrides)).transpose()?;
+    if let Some(c) = &local {
+        c.zenoh.apply_frame_limit();
+    }
     let scouting = local.as_ref().is_some_and(|c| c.zenoh.multicast_scouting);
     let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), scouting).listening(o.listen.clone());
     let session = tokio::select! {
@@ -87,6 +90,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         }
     };
     let keys = Keys::new(&cfg.run.name);
+    cfg.zenoh.apply_frame_limit();
     let run_dir = o.run_dir.clone().unwrap_or_else(|| if remote { artefact::cache_dir().join("runs").join(&cfg.run.name) } else { PathBuf::from("runs").join("learner") });
     // The base first (it may be large): the turn taken next is watched for a sign of life.
     artefact::localise_base(&session, &keys, &mut cfg).await?;
@@ -187,6 +191,9 @@ struct Worker {
     episodes_log: std::fs::File,
     metrics_log: std::fs::File,
     bad_frames: u64,
+    /// The tasks of the stage being trained (from `BeginStage`): an episode of another task
+    /// or stage is not this round's.
+    stage_tasks: Vec<String>,
 }
 
 impl Worker {
@@ -221,6 +228,7 @@ impl Worker {
             state,
             latest,
             bad_frames: 0,
+            stage_tasks: vec![],
         };
         w.groups.counts = w.state.counts.clone();
         w.publish_adapter()?;
@@ -268,6 +276,12 @@ impl Worker {
             }
         };
         let mut t = t;
+        if t.epoch == self.epoch && (t.stage != self.state.stage || !self.stage_tasks.contains(&t.task)) {
+            // No work item of this incarnation asks for it: nonsense from a buggy or hostile peer.
+            self.groups.counts.refused += 1;
+            tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, stage = t.stage, task = %t.task, training_stage = self.state.stage, tasks = ?self.stage_tasks, refused = self.groups.counts.refused, "refused an episode of a stage or task not being trained");
+            return Ok(());
+        }
         if let Err(why) = t.check(self.cfg.grpo.group_size) {
             // The episode is dropped, not its group: it stays a member that is not trained on.
             self.groups.counts.refused += 1;
@@ -353,6 +367,7 @@ impl Worker {
         match cmd {
             LearnerCommand::BeginStage { stage, tasks } => {
                 self.state.stage = stage;
+                self.stage_tasks = tasks.clone();
                 let dropped = self.groups.clear_pending();
                 if dropped > 0 {
                     tracing::warn!(dropped, "partial groups of the previous stage dropped");

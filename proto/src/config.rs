@@ -296,11 +296,21 @@ pub struct ZenohSection {
     pub connect: Vec<String>,
     /// Multicast scouting (off: processes meet through the router).
     pub multicast_scouting: bool,
+    /// The largest message any process of the run accepts, in MiB: a larger frame is refused
+    /// unread (counted as a bad frame). Sized for the largest legitimate message.
+    pub max_frame_mb: u32,
 }
 
 impl Default for ZenohSection {
     fn default() -> Self {
-        ZenohSection { listen: vec!["tcp/127.0.0.1:7447".into()], connect: vec![], multicast_scouting: false }
+        ZenohSection { listen: vec!["tcp/127.0.0.1:7447".into()], connect: vec![], multicast_scouting: false, max_frame_mb: (crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20) as u32 }
+    }
+}
+
+impl ZenohSection {
+    /// Makes this process refuse frames above `max_frame_mb`.
+    pub fn apply_frame_limit(&self) {
+        crate::frame::set_max_frame_bytes((self.max_frame_mb as usize) << 20);
     }
 }
 
@@ -548,6 +558,9 @@ impl RunConfig {
         }
         if self.stage.eval_chunk == 0 {
             return Err("stage.eval_chunk must be at least 1".into());
+        }
+        if !(1..=4096).contains(&self.zenoh.max_frame_mb) {
+            return Err(format!("zenoh.max_frame_mb = {}: expected 1 to 4096 (MiB; default {})", self.zenoh.max_frame_mb, crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20));
         }
         for (task, v) in &self.stage.extra_episodes {
             if v.as_integer().filter(|n| *n >= 0).is_none() {

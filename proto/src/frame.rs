@@ -12,6 +12,22 @@ pub const MAGIC: [u8; 4] = *b"CRLW";
 pub const PROTOCOL_VERSION: u16 = 3;
 /// Magic + version + kind.
 pub const HEADER_LEN: usize = 7;
+/// The largest frame a process decodes unless the run config says otherwise
+/// (`zenoh.max_frame_mb`): room for the largest legitimate message, an adapter with RETAIN's
+/// merged deltas or a long episode of camera frames, far below what would exhaust memory.
+pub const DEFAULT_MAX_FRAME_BYTES: usize = 256 << 20;
+
+static MAX_FRAME_BYTES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(DEFAULT_MAX_FRAME_BYTES);
+
+/// Sets the process's frame limit (from `zenoh.max_frame_mb`, once the run config is known).
+pub fn set_max_frame_bytes(limit: usize) {
+    MAX_FRAME_BYTES.store(limit, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The process's frame limit: a larger frame is refused before any of it is decoded.
+pub fn max_frame_bytes() -> usize {
+    MAX_FRAME_BYTES.load(std::sync::atomic::Ordering::Relaxed)
+}
 
 /// Why bytes are not a message.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -19,6 +35,14 @@ pub enum FrameError {
     /// Fewer bytes than a header.
     #[error("frame too short: {0} bytes, a header needs {HEADER_LEN}")]
     TooShort(usize),
+    /// More bytes than the frame limit.
+    #[error("frame too large: {size} bytes, the limit is {limit} (raise zenoh.max_frame_mb on every process if such messages are legitimate)")]
+    TooLarge {
+        /// The frame's size.
+        size: usize,
+        /// The limit.
+        limit: usize,
+    },
     /// Not a crl frame at all.
     #[error("not a crl frame: magic {0:02x?}, expected {MAGIC:02x?}")]
     BadMagic([u8; 4]),
@@ -89,6 +113,24 @@ fn bincode_config() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<{ 1 << 30 }>()
 }
 
+/// Decodes a body with an allocation cap proportional to its size: bincode reserves what a
+/// length prefix claims before it reads the bytes, so a 20-byte frame that claims a 1 GiB
+/// string would otherwise reserve 1 GiB. The cap is a type-level constant, so bodies go by
+/// size class (×16 apart), each class capped at 64× its largest body: a legitimate body
+/// claims at most a few times its length (varint integers are claimed at their in-memory
+/// size), a forged one at most 64 × 16 × its length, and never more than 1 GiB.
+fn decode_body<M: Message>(body: &[u8]) -> Result<(M, usize), bincode::error::DecodeError> {
+    macro_rules! capped {
+        ($($max:literal),*) => {
+            $(if body.len() <= $max {
+                return bincode::serde::decode_from_slice(body, bincode::config::standard().with_limit::<{ $max * 64 }>());
+            })*
+        };
+    }
+    capped!(4096, 65536, 1048576, 16777216);
+    bincode::serde::decode_from_slice(body, bincode_config())
+}
+
 /// Encodes a message as a frame.
 pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     let mut out = Vec::with_capacity(64);
@@ -118,8 +160,16 @@ pub fn peek_kind(bytes: &[u8]) -> Result<u8, FrameError> {
     Ok(bytes[6])
 }
 
-/// Decodes a frame that must hold an `M`.
+/// Decodes a frame that must hold an `M`, within the process's frame limit.
 pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, FrameError> {
+    decode_within(bytes, max_frame_bytes())
+}
+
+/// Decodes a frame that must hold an `M` and be at most `limit` bytes long.
+pub fn decode_within<M: Message>(bytes: &[u8], limit: usize) -> Result<M, FrameError> {
+    if bytes.len() > limit {
+        return Err(FrameError::TooLarge { size: bytes.len(), limit });
+    }
     let kind = peek_kind(bytes)?;
     if kind != M::KIND {
         return Err(match kind_name(kind) {
@@ -127,7 +177,7 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, FrameError> {
             None => FrameError::UnknownKind(kind),
         });
     }
-    let (msg, used) = bincode::serde::decode_from_slice(&bytes[HEADER_LEN..], bincode_config())
+    let (msg, used) = decode_body::<M>(&bytes[HEADER_LEN..])
         .map_err(|e| FrameError::Body { kind: M::NAME, reason: e.to_string() })?;
     if used != bytes.len() - HEADER_LEN {
         return Err(FrameError::Body {
@@ -310,6 +360,38 @@ mod tests {
         errored.rewards = Tensor::from_f32(vec![1], &[f32::NAN]);
         errored.error = Some("the simulator raised".into());
         assert_eq!(errored.check(4), Ok(()));
+    }
+
+    #[test]
+    fn a_frame_above_the_limit_is_refused_before_decoding() {
+        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "s".into(), safetensors: vec![0; 4096], config_json: String::new(), base_delta: vec![] });
+        assert!(decode_within::<AdapterVersion>(&bytes, bytes.len()).is_ok());
+        let err = decode_within::<AdapterVersion>(&bytes, 1024).unwrap_err();
+        assert_eq!(err, FrameError::TooLarge { size: bytes.len(), limit: 1024 });
+        assert!(err.to_string().contains("zenoh.max_frame_mb"), "{err}");
+    }
+
+    #[test]
+    fn the_wire_format_is_what_tests_harness_py_writes_by_hand() {
+        // tests/harness.py `eval_result(10**12, 1, 5, 2, "reach-left", 0, 3, "intruder", True, 4)`.
+        let hex = "43524c57030004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
+        let bytes: Vec<u8> = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap()).collect();
+        let r = EvalResult { episode_id: 1_000_000_000_000, epoch: 1, work_id: 5, stage: 2, task: "reach-left".into(), init_state: 0, policy_version: 3, actor: "intruder".into(), success: true, steps: 4, error: None };
+        assert_eq!(decode::<EvalResult>(&bytes), Ok(r.clone()));
+        assert_eq!(encode(&r), bytes);
+        // `trajectory(9, 1, 5, 4, 2, "reach-up", 3, "intruder")`: one step, tensors included.
+        let hex = "43524c5703000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf010101040000803f0100";
+        let bytes: Vec<u8> = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap()).collect();
+        let t = Trajectory {
+            episode_id: 9, epoch: 1, work_id: 5, group_size: 4, stage: 2, task: "reach-up".into(), instruction: String::new(),
+            init_state: 0, seed: 0, policy_version: 3, actor: "intruder".into(), obs: vec![],
+            tokens: Tensor { dtype: DType::I64, shape: vec![1, ACTION_DIM], data: vec![0; 8 * ACTION_DIM as usize] },
+            logp: Tensor::from_f32(vec![1, ACTION_DIM], &[-1.0; ACTION_DIM as usize]),
+            rewards: Tensor::from_f32(vec![1], &[1.0]),
+            success: true, error: None,
+        };
+        assert_eq!(decode::<Trajectory>(&bytes), Ok(t.clone()));
+        assert_eq!(t.check(4), Ok(()), "it passes the shape checks: only its stage and task give it away");
     }
 
     #[test]

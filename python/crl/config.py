@@ -24,7 +24,7 @@ _DEFAULTS: dict = {
               "train_init_states": 0, "eval_chunk": 8},
     "actors": {"count": None, "envs_per_actor": 8, "python": "", "lease_timeout_s": 300,
                "record": False, "wait_timeout_s": 0},
-    "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False},
+    "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False, "max_frame_mb": 256},
     "learner": {"remote": False},
     "methods": {"ewc": {"lambda": 1e6, "fisher_samples": 65536},
                 "er": {"weight": 0.03, "trajectories": 10, "batch": 8192},

@@ -15,27 +15,33 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from .config import default_config
 from .envs import get_suite
 from .policies.base import obs_rows
-from .policies.checkpoint import (DEFAULT_OPTIONS, base_path, check_options, default_base_path,
-                                  pretrain_tasks, recipe, save_base)
-from .policies.vla import VLAPolicy
-from .policies.vla_net import VLANet, encode_obs
-from .rollout import collect_demos, evaluate_tasks
+from .policies.checkpoint import (DEFAULT_OPTIONS, REPO_ROOT, base_path, check_options,
+                                  default_base_path, pretrain_tasks, recipe, save_base, shipped_base)
 
 
 def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000, seed: int = 0,
              batch_size: int = 64, lr: float = 2e-3, noise: float = 0.1, target: float = 0.3,
              eval_every: int = 200, eval_states: int = 8, progress=print) -> dict:
     """Builds and saves the base VLA; returns a summary (success rates, steps, wall time)."""
+    # Imported here, not above: `learner pretrain` on a base that exists needs none of them.
+    import torch
+    import torch.nn.functional as F
+
+    from . import dynamo_first  # noqa: F401  (before any simulator: see the module)
+    from .policies.vla import VLAPolicy
+    from .policies.vla_net import VLANet, encode_obs
+    from .rollout import collect_demos, evaluate_tasks
+
     t0 = time.time()
     suite = get_suite(config["suite"]["name"])
     train, held = pretrain_tasks(config, suite)
@@ -104,13 +110,26 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
 
 
 def ensure_base(config: dict, progress=print) -> str:
-    """The base checkpoint's path (``policy.base`` or the default), built if missing."""
+    """The base checkpoint's path (``policy.base`` or the default): copied from the bases the
+    checkout ships when one has its name, built if missing (``CRL_BUILD_BASE=1`` builds it
+    even when one is shipped)."""
     path = base_path(config)
-    if not path.exists():
+    shipped = None if os.environ.get("CRL_BUILD_BASE") == "1" else shipped_base(path)
+    if path.exists():
+        progress(f"[pretrain] base checkpoint {path} exists")
+    elif shipped is not None and not config["policy"].get("base"):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+        shutil.copyfile(shipped, tmp)
+        os.replace(tmp, path)
+        summary = Path(str(shipped) + ".json")
+        if summary.exists():
+            shutil.copyfile(summary, str(path) + ".json")
+        progress(f"[pretrain] base checkpoint {path} copied from the checkout's {shipped.relative_to(REPO_ROOT)} "
+                 "(CRL_BUILD_BASE=1 builds it instead)")
+    else:
         progress(f"[pretrain] no base checkpoint at {path}: building it")
         pretrain(config, path, progress=progress, **recipe(config["suite"]["name"]))
-    else:
-        progress(f"[pretrain] base checkpoint {path} exists")
     return str(path)
 
 
@@ -128,6 +147,8 @@ def main(argv=None) -> None:
     ap.add_argument("--image-size", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
+    import torch
+
     torch.set_num_threads(a.threads)
     cfg = default_config(suite__name=a.suite)
     if a.image_size:

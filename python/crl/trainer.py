@@ -26,6 +26,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from . import dynamo_first  # noqa: F401  (before any simulator: see the module)
 from . import grpo, methods
 from .policies import load_policy
 from .policies.base import batch_obs, obs_rows
@@ -265,7 +266,7 @@ class Trainer:
         else:
             data, cfg = (a / "model.safetensors").read_bytes(), (a / "crl_full_finetune.json").read_text()
         if (d / "method.pt").exists():
-            self.method.load_state_dict(torch.load(d / "method.pt", weights_only=False))
+            self.method.load_state_dict(torch.load(d / "method.pt", weights_only=True))
             if hasattr(self.method, "apply_merged"):
                 self.method.apply_merged(self)  # RETAIN: the base carries the merged deltas
         self.policy.load_adapter_state(data, cfg)

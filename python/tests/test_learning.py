@@ -51,6 +51,10 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
     cfg = default_config(run__seed=0, suite__name=name, suite__image_size=32 if name == "tabletop" else 16,
                          grpo__lr=LR, grpo__group_size=8, grpo__groups_per_update=8, grpo__epochs=2,
                          grpo__minibatch=256, grpo__temperature=TEMPERATURE, **extra)
+    if name == "tabletop":
+        from crl.policies.checkpoint import base_path, shipped_base
+        assert shipped_base(base_path(cfg)), ("the quickstart's base ships with the checkout: build it with "
+                                              "CRL_BUILD_BASE=1 and copy it into assets/base/")
     ensure_base(cfg)
     torch.manual_seed(0)
     hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=300, run_dir=str(tmp_path))

@@ -151,6 +151,28 @@ def test_replay_loss_has_its_weight_and_draws_only_from_earlier_tasks(tmp_path, 
     assert not s["skipped"]
 
 
+@pytest.mark.parametrize("method", ["er", "der"])
+def test_a_replay_checkpoint_loads_as_weights_only_and_resumes_what_it_replays(tmp_path, method):
+    """The checkpoint after task 1 (before its replay data would be gathered for task 2)
+    loads with ``torch.load(weights_only=True)``, and the resumed learner replays task 1."""
+    m = {**default_config()["methods"]}
+    m[method] = {"weight": 0.03, "trajectories": 2, "batch": 16}
+    t = Trainer(config(method, methods=m), str(tmp_path))
+    t.begin_stage(1, ["reach-left"])
+    t.update(batch("reach-left"))
+    t.end_stage(1, str(tmp_path / "stage-1"))
+    t.save_checkpoint(str(tmp_path / "ckpt"))
+    torch.load(tmp_path / "ckpt" / "method.pt", weights_only=True)   # no pickled code
+    r = Trainer(config(method, methods=m), str(tmp_path / "r"))
+    assert r.load_checkpoint(str(tmp_path / "ckpt"))
+    r.begin_stage(2, ["reach-right"])
+    assert list(r.method.buffers) == (["reach-left"] if method == "er" else ["stage-1"])
+    t.begin_stage(2, ["reach-right"])
+    for k, v in t.method.buffers[list(t.method.buffers)[0]].items():
+        w = r.method.buffers[list(r.method.buffers)[0]][k]
+        assert (list(v) == list(w)) if k == "instruction" else (type(w) is np.ndarray and np.array_equal(v, w)), k
+
+
 def test_sft_learns_the_current_tasks_demonstrations_instead_of_the_rl_loss(tmp_path):
     """The `sft` ablation: each round is behaviour cloning on demonstrations of the stage's
     task (their log-likelihood rises); the rollout batch's advantages are not used (a batch

@@ -250,3 +250,27 @@ def test_film_lets_the_instruction_steer_the_cnn():
     assert not hasattr(vla.VLANet(16, 4, width=32, depth=1, heads=2, film=False), "film")
     with pytest.raises(ValueError, match="film"):
         vla.check_options({"film": 1})
+
+
+def test_every_shipped_base_was_built_by_its_recipe(tmp_path, monkeypatch):
+    """The bases in assets/base/ carry the recipe their name's hash stands for, load as
+    weights only, and ensure_base copies one into the cache instead of building it."""
+    from pathlib import Path
+
+    from crl.policies import checkpoint
+    from crl.pretrain import ensure_base
+
+    shipped = sorted(checkpoint.SHIPPED_DIR.glob("*.pt"))
+    assert shipped, f"no base in {checkpoint.SHIPPED_DIR}"
+    for p in shipped:
+        summary = json.loads(Path(str(p) + ".json").read_text())
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+        assert ckpt["meta"]["args"] == summary["args"]
+        r = checkpoint.recipe(summary["suite"])
+        assert {k: r[k] for k in summary["args"]} == summary["args"], p.name
+    fake = tmp_path / "cache" / shipped[0].name
+    monkeypatch.setattr("crl.pretrain.base_path", lambda cfg: fake)
+    monkeypatch.delenv("CRL_BUILD_BASE", raising=False)
+    said = []
+    assert ensure_base({"policy": {}, "suite": {"name": "tabletop"}}, progress=said.append) == str(fake)
+    assert fake.read_bytes() == shipped[0].read_bytes() and "copied from the checkout" in said[0], said

@@ -53,6 +53,9 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
     set(&mut c, "listen/endpoints", serde_json::to_string(&opts.listen)?)?;
     set(&mut c, "connect/endpoints", serde_json::to_string(&opts.connect)?)?;
     set(&mut c, "scouting/multicast/enabled", opts.multicast_scouting.to_string())?;
+    // Zenoh itself stops reassembling a message above the frame limit (plus room for its own
+    // headers), so that an oversized one is never held in memory whole.
+    set(&mut c, "transport/link/rx/max_message_size", (proto::frame::max_frame_bytes() + (1 << 20)).to_string())?;
     if !opts.router {
         // Keep retrying until the router answers (Zenoh's peer default, made explicit): an
         // actor started before the coordinator waits and connects when it comes up.

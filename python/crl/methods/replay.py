@@ -52,10 +52,14 @@ class _Replay(Method):
         return {**obs_rows(store, idx), **{k: store[k][idx] for k in store if k not in ("rgb", "proprio", "instruction")}}
 
     def state_dict(self) -> dict:
-        return {"buffers": self.buffers}
+        """The stored steps, as tensors (a checkpoint loads with ``weights_only=True``)."""
+        return {"buffers": {t: {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in b.items()}
+                            for t, b in self.buffers.items()}}
 
     def load_state_dict(self, state: dict) -> None:
-        self.buffers = dict(state.get("buffers", {}))
+        """Takes back the stored steps as numpy arrays."""
+        self.buffers = {t: {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in b.items()}
+                        for t, b in state.get("buffers", {}).items()}
 
 
 class ExpertReplay(_Replay):
@@ -81,6 +85,16 @@ class ExpertReplay(_Replay):
         for t in trainer.tasks:
             if t not in self.trained:
                 self.trained.append(t)
+
+    def state_dict(self) -> dict:
+        """The stored demonstrations and the tasks trained so far (a run resumed after a
+        stage's end collects that stage's demonstrations at the next stage's start)."""
+        return {**super().state_dict(), "trained": list(self.trained)}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Takes back the demonstrations and the tasks trained."""
+        super().load_state_dict(state)
+        self.trained = list(state.get("trained", []))
 
     def loss(self, trainer, mb: dict):
         """λ · cross-entropy of the stored expert tokens, on one replay sample."""

@@ -15,8 +15,6 @@ import json
 import os
 from pathlib import Path
 
-import torch
-
 from ..envs import get_suite
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
@@ -96,6 +94,19 @@ def default_base_path(suite: str, options: dict | None = None) -> Path:
     return REPO_ROOT / ".cache" / "base" / f"{suite}-vla{suffix}.pt"
 
 
+# Bases that come with the checkout (``assets/base/``), built by :mod:`crl.pretrain` with the
+# recipe their file name's hash names: a fresh clone copies one into ``.cache/base/`` instead
+# of spending a quarter of an hour building it. A changed recipe or config changes the name,
+# so a shipped base is never used for what it was not built for.
+SHIPPED_DIR = REPO_ROOT / "assets" / "base"
+
+
+def shipped_base(path: Path) -> Path | None:
+    """The shipped base with ``path``'s file name, if the checkout has one."""
+    p = SHIPPED_DIR / Path(path).name
+    return p if p.exists() else None
+
+
 def base_path(config: dict) -> Path:
     """``policy.base``, else ``.cache/base/{suite}-vla[-opts]-{hash}.pt`` where the hash covers
     the pretraining recipe and the config fields the base depends on (image size, horizon,
@@ -118,5 +129,7 @@ def save_base(net: torch.nn.Module, path, meta: dict | None = None) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + f".tmp{os.getpid()}")
+    import torch   # here: finding a base's name and path needs no torch, and `learner pretrain` starts fast
+
     torch.save({"arch": net.arch, "state_dict": net.state_dict(), "meta": meta or {}}, tmp)
     os.replace(tmp, path)

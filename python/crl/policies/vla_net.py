@@ -31,13 +31,6 @@ import re
 import zlib
 from pathlib import Path
 
-# Triton, which AdamW imports through torch._dynamo, segfaults when it is first imported after
-# MuJoCo has set up its GL context: importing torch._dynamo with the network, before any
-# simulator is built, keeps it first.
-try:
-    import torch._dynamo  # noqa: F401
-except Exception:  # pragma: no cover
-    pass
 import numpy as np
 import torch
 import torch.nn as nn
