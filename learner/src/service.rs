@@ -90,7 +90,10 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         }
     };
     let keys = Keys::new(&cfg.run.name);
-    cfg.zenoh.apply_frame_limit();
+    if remote {
+        // A config from the coordinator arrives after the session opened: its limit applies now.
+        cfg.zenoh.apply_frame_limit();
+    }
     let run_dir = o.run_dir.clone().unwrap_or_else(|| if remote { artefact::cache_dir().join("runs").join(&cfg.run.name) } else { PathBuf::from("runs").join("learner") });
     // The base first (it may be large): the turn taken next is watched for a sign of life.
     artefact::localise_base(&session, &keys, &mut cfg).await?;

@@ -371,17 +371,21 @@ mod tests {
         assert!(err.to_string().contains("zenoh.max_frame_mb"), "{err}");
     }
 
+    fn unhex(hex: &str) -> Vec<u8> {
+        (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap()).collect()
+    }
+
     #[test]
     fn the_wire_format_is_what_tests_harness_py_writes_by_hand() {
         // tests/harness.py `eval_result(10**12, 1, 5, 2, "reach-left", 0, 3, "intruder", True, 4)`.
         let hex = "43524c57030004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
-        let bytes: Vec<u8> = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap()).collect();
+        let bytes = unhex(hex);
         let r = EvalResult { episode_id: 1_000_000_000_000, epoch: 1, work_id: 5, stage: 2, task: "reach-left".into(), init_state: 0, policy_version: 3, actor: "intruder".into(), success: true, steps: 4, error: None };
         assert_eq!(decode::<EvalResult>(&bytes), Ok(r.clone()));
         assert_eq!(encode(&r), bytes);
         // `trajectory(9, 1, 5, 4, 2, "reach-up", 3, "intruder")`: one step, tensors included.
         let hex = "43524c5703000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf010101040000803f0100";
-        let bytes: Vec<u8> = (0..hex.len()).step_by(2).map(|i| u8::from_str_radix(&hex[i..i + 2], 16).unwrap()).collect();
+        let bytes = unhex(hex);
         let t = Trajectory {
             episode_id: 9, epoch: 1, work_id: 5, group_size: 4, stage: 2, task: "reach-up".into(), instruction: String::new(),
             init_state: 0, seed: 0, policy_version: 3, actor: "intruder".into(), obs: vec![],
