@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-adapter bench-learner fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
 
 include mk/sims.mk
 
@@ -32,7 +32,10 @@ test-integration: setup
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml
 
-bench: bench-actor bench-adapter bench-learner
+bench: bench-actor bench-cores bench-adapter bench-learner bench-leases
+
+bench-leases: setup
+	target/debug/coordinator bench-leases
 
 bench-learner: setup
 	target/debug/learner bench-update --config configs/quickstart.toml
@@ -42,6 +45,9 @@ bench-adapter: setup
 
 bench-actor: setup
 	$(PY) benches/actor_steps.py
+
+bench-cores: setup
+	$(PY) benches/cores.py
 
 # The frame decoder and the config loader against 10^6 arbitrary inputs each (make test runs
 # proptest's default 256).

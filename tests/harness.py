@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import os
+import random
 import signal
 import socket
 import struct
@@ -19,10 +20,26 @@ CONFIGS = Path(__file__).resolve().parent / "configs"
 PY = ROOT / ".venv" / "bin" / "python"
 
 
+_GIVEN: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free port below the kernel's ephemeral range (32768–60999), so that no outgoing
+    connection or bind-to-0 (a Zenoh client's local port, a Jupyter kernel's sockets) takes it
+    between now and the moment a process listens on it."""
+    rng = random.Random()
+    for _ in range(1000):
+        port = rng.randrange(20000, 32000)
+        if port in _GIVEN:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            _GIVEN.add(port)
+            return port
+    raise RuntimeError("no free port in 20000-32000 on 127.0.0.1")
 
 
 def env() -> dict:

@@ -31,11 +31,33 @@ def slow_run_with_an_extra_actor(tmp_path, actor_id):
     return run, p, extra, log
 
 
-def test_two_actors_deliver_every_episode_exactly_once(tmp_path):
+def cpu_list(text):
+    """The CPUs of a list such as "0-2,5"."""
+    out = set()
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out.update(range(int(a), int(b or a) + 1))
+    return out
+
+
+def test_two_actors_deliver_every_episode_exactly_once_on_disjoint_cores(tmp_path):
     run = tmp_path / "run"
     port = h.free_port()
     p = h.coordinator(FIXTURE, run, port, "--actors", "2")
     assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    # Each local actor was pinned to its own share of the CPUs and sized torch to it; the
+    # learner (its updates take turns with the rollouts at max_policy_lag 0) has them all.
+    cpus = sorted(os.sched_getaffinity(0))
+    each = max(1, len(cpus) // 2)
+    shares = []
+    for i in range(2):
+        line = next(ln for ln in h.plain_log(run / "logs" / f"actor-{i}.log").splitlines() if "simulators and policy ready" in ln)
+        fields = dict(f.split("=", 1) for f in line.split() if "=" in f)
+        shares.append(cpu_list(fields["cpus"]))
+        assert len(shares[i]) == each and int(fields["torch_threads"]) == each, line
+    assert len(cpus) < 2 or not shares[0] & shares[1], f"actors share CPUs: {shares}"
+    learner = next(ln for ln in h.plain_log(run / "logs" / "learner.log").splitlines() if "embedded python ready" in ln)
+    assert f"threads={len(cpus)}" in learner, learner
     ids = h.accepted_episodes(run)
     assert len(ids) == STAGES * EPISODES_PER_STAGE
     assert len(set(ids)) == len(ids), "an episode was accepted twice"
@@ -46,6 +68,21 @@ def test_two_actors_deliver_every_episode_exactly_once(tmp_path):
     # Both actors did work: each one's log shows it leased items until the run finished.
     for i in range(2):
         assert "run finished" in (run / "logs" / f"actor-{i}.log").read_text()
+
+
+def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_updates(tmp_path):
+    """grpo.max_policy_lag = 1: round r + 1 is leased before round r's update, so some update
+    trains on episodes acted with the previous adapter (policy_lag 1, never more); nothing is
+    dropped as stale and every episode is trained on once."""
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "2", "--set", "grpo.max_policy_lag=1")
+    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    ids = h.accepted_episodes(run)
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
+    updates = [json.loads(line) for line in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
+    lags = [u["policy_lag"] for u in updates if u["event"] == "update"]
+    assert len(lags) == STAGES * 2 and max(lags) == 1, lags
+    assert "stale episode dropped" not in h.plain_log(run / "logs" / "learner.log")
 
 
 def test_a_killed_actor_loses_nothing(tmp_path):

@@ -52,6 +52,11 @@ impl Host {
         })
     }
 
+    /// Threads of the policy's torch pool (0 without torch).
+    pub fn torch_threads(&self) -> Result<u32> {
+        Python::attach(|py| self.obj.bind(py).call_method0("torch_threads").and_then(|v| v.extract()).map_err(err))
+    }
+
     /// The instruction of `task`.
     pub fn instruction(&self, task: &str) -> Result<String> {
         Python::attach(|py| self.obj.bind(py).call_method1("instruction", (task,)).and_then(|v| v.extract()).map_err(err))

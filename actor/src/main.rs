@@ -80,6 +80,7 @@ fn hostname() -> String {
 async fn main() -> Result<()> {
     runtime::logging::init();
     let cli = Cli::parse();
+    runtime::cores::set_threads(cli.join.threads);
     match cli.cmd {
         Some(Cmd::Rollout { suite, task, policy, episodes, envs, image_size, seed, sample, record, json }) => {
             let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.join.config, record, sample, seed, python: cli.python };

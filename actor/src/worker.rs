@@ -113,6 +113,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
         }
     };
     let slots = opts.envs.unwrap_or(cfg.actors.envs_per_actor) as usize;
+    tracing::info!(actor = %id, envs = slots, torch_threads = host.torch_threads()?, cpus = %runtime::cores::format_cpus(&runtime::cores::available()), "simulators and policy ready");
 
     // The newest adapters seen on the topic; swapped in between episodes.
     let latest: Arc<Mutex<Adapters>> = Arc::default();

@@ -3,6 +3,8 @@
 //! stop if the coordinator dies.
 
 use anyhow::{bail, Context, Result};
+use proto::config::{parse_cpus, ActorsSection, LearnerSection};
+use runtime::cores::{self, Share};
 use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -25,6 +27,8 @@ pub struct Child {
     /// How it was started (to start it again).
     bin: String,
     args: Vec<String>,
+    /// The CPUs it is pinned to (None: any), again at a restart.
+    pin: Option<Vec<usize>>,
     /// Times it was started again after it exited.
     restarts: u32,
     /// When it is due to start again, once it has exited.
@@ -37,25 +41,52 @@ pub fn backoff(restarts: u32) -> std::time::Duration {
     std::time::Duration::from_secs(1u64 << restarts.min(6)).min(std::time::Duration::from_secs(60))
 }
 
-/// Starts `bin` with `args`, output appended to `logs/{name}.log`.
-fn start(bin: &str, name: &str, args: &[String], log_dir: &Path) -> Result<Child> {
+/// Starts `bin` with `args`, output appended to `logs/{name}.log`, pinned to the CPUs `pin`
+/// when given.
+fn start(bin: &str, name: &str, args: &[String], pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
     std::fs::create_dir_all(log_dir)?;
     let log = log_dir.join(format!("{name}.log"));
     let out = std::fs::OpenOptions::new().create(true).append(true).open(&log)?;
     let path = bin_dir().join(bin);
     let mut cmd = tokio::process::Command::new(&path);
     cmd.args(args).stdin(Stdio::null()).stdout(out.try_clone()?).stderr(out).kill_on_drop(true);
-    // SAFETY: prctl is async-signal-safe; it only asks the kernel to send SIGTERM to the
-    // child when this process dies, so that a killed coordinator leaves no orphans.
+    let cpus = pin.map(<[usize]>::to_vec);
+    let pinned = cpus.clone();
+    // SAFETY: prctl and sched_setaffinity are async-signal-safe; prctl only asks the kernel to
+    // send SIGTERM to the child when this process dies (a killed coordinator leaves no
+    // orphans), and the affinity set here is inherited by every thread the child starts.
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
+            match &pinned {
+                Some(c) => cores::pin(c),
+                None => Ok(()),
+            }
         });
     }
-    let proc = cmd.spawn().with_context(|| format!("starting {} (build it with `make build`)", path.display()))?;
-    tracing::info!(name, pid = proc.id(), log = %log.display(), "started");
-    Ok(Child { name: name.to_string(), proc, log, bin: bin.to_string(), args: args.to_vec(), restarts: 0, restart_at: None })
+    let proc = cmd.spawn().with_context(|| match &cpus {
+        Some(c) => format!("starting {} pinned to CPUs {} (build it with `make build`; check actors.cpus / learner.cpus against `nproc`)", path.display(), cores::format_cpus(c)),
+        None => format!("starting {} (build it with `make build`)", path.display()),
+    })?;
+    let on = cpus.as_deref().map(cores::format_cpus).unwrap_or_else(|| "any".into());
+    tracing::info!(name, pid = proc.id(), cpus = %on, log = %log.display(), "started");
+    Ok(Child { name: name.to_string(), proc, log, bin: bin.to_string(), args: args.to_vec(), pin: cpus, restarts: 0, restart_at: None })
+}
+
+/// This host's CPUs shared among `n` local actors: `actors.cpus` if set, else disjoint shares
+/// of the CPUs the coordinator may run on; `actors.threads` each, else one per CPU of a share.
+pub fn actor_shares(a: &ActorsSection, n: u32) -> Vec<Share> {
+    let pinned: Vec<Vec<usize>> = a.cpus.iter().filter_map(|c| parse_cpus(c).ok()).collect();
+    cores::plan(&cores::available(), n as usize, a.threads as usize, &pinned)
+}
+
+/// The local learner's share and whether it is pinned: `learner.cpus` when set (pinned),
+/// else every CPU of the coordinator; `learner.threads`, else one per CPU of the share.
+pub fn learner_share(l: &LearnerSection) -> (Share, bool) {
+    let pinned = parse_cpus(&l.cpus).ok();
+    let cpus = pinned.clone().unwrap_or_else(cores::available);
+    let threads = if l.threads > 0 { l.threads as usize } else { cpus.len() };
+    (Share { cpus, threads }, pinned.is_some())
 }
 
 /// Sends SIGTERM to a child.
@@ -151,7 +182,7 @@ impl Children {
         let manifest = self.launch.logs().join("base.json");
         let _ = std::fs::remove_file(&manifest);
         let args = ["pretrain".to_string(), "--config".into(), self.launch.config.to_string_lossy().to_string(), "--manifest".into(), manifest.to_string_lossy().to_string()];
-        let mut child = start("learner", "pretrain", &args, &self.launch.logs())?;
+        let mut child = start("learner", "pretrain", &args, None, &self.launch.logs())?;
         tracing::info!(log = %child.log.display(), "preparing the base policy (built once, then cached in .cache/base)");
         tokio::select! {
             status = child.proc.wait() => {
@@ -170,11 +201,13 @@ impl Children {
         Ok(v["base"].as_str().filter(|p| !p.is_empty()).map(PathBuf::from))
     }
 
-    /// Starts the learner of incarnation `epoch`, from the checkpoint of stage `stages_done`
-    /// when that is not 0; a learner that exited before is replaced.
-    pub fn start_learner(&mut self, stages_done: u32, epoch: u64) -> Result<()> {
+    /// Starts the learner of incarnation `epoch` with its share of the CPUs, from the
+    /// checkpoint of stage `stages_done` when that is not 0; a learner that exited before is
+    /// replaced.
+    pub fn start_learner(&mut self, stages_done: u32, epoch: u64, share: &Share, pinned: bool) -> Result<()> {
         let l = &self.launch;
         let mut args = l.join_args();
+        args.extend(["--threads".into(), share.threads.to_string()]);
         args.extend(["--run-dir".into(), l.run_dir.to_string_lossy().to_string(), "--epoch".into(), epoch.to_string(), "--id".into(), format!("learner-{epoch}")]);
         if let Some(l) = &l.learner_listen {
             args.extend(["--listen".into(), l.clone()]);
@@ -183,7 +216,7 @@ impl Children {
             args.push("--from-checkpoint".into());
             args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());
         }
-        let mut child = start("learner", "learner", &args, &l.logs())?;
+        let mut child = start("learner", "learner", &args, pinned.then_some(share.cpus.as_slice()), &l.logs())?;
         match self.list.iter().position(|c| c.name == "learner") {
             Some(i) => {
                 child.restarts = self.list[i].restarts + 1;
@@ -194,14 +227,15 @@ impl Children {
         Ok(())
     }
 
-    /// Starts `n` local actors of `envs` simulators each, recording into the run directory.
-    pub fn start_actors(&mut self, n: u32, envs: u32) -> Result<()> {
-        for i in 0..n {
+    /// Starts one local actor of `envs` simulators per share, pinned to it and with its
+    /// thread count, recording into the run directory.
+    pub fn start_actors(&mut self, shares: &[Share], envs: u32) -> Result<()> {
+        for (i, share) in shares.iter().enumerate() {
             let l = &self.launch;
             let mut args = l.join_args();
-            args.extend(["--id".into(), format!("local-{i}"), "--envs".into(), envs.to_string()]);
+            args.extend(["--id".into(), format!("local-{i}"), "--envs".into(), envs.to_string(), "--threads".into(), share.threads.to_string()]);
             args.extend(["--record-dir".into(), l.run_dir.join("recordings").to_string_lossy().to_string()]);
-            let child = start("actor", &format!("actor-{i}"), &args, &l.logs())?;
+            let child = start("actor", &format!("actor-{i}"), &args, Some(&share.cpus), &l.logs())?;
             self.list.push(child);
         }
         Ok(())
@@ -215,7 +249,7 @@ impl Children {
         for c in self.list.iter_mut() {
             if let Some(at) = c.restart_at {
                 if std::time::Instant::now() >= at {
-                    let mut again = start(&c.bin, &c.name, &c.args, &logs)?;
+                    let mut again = start(&c.bin, &c.name, &c.args, c.pin.as_deref(), &logs)?;
                     again.restarts = c.restarts + 1;
                     tracing::info!(name = %c.name, restarts = again.restarts, "local actor started again");
                     *c = again;

@@ -2,8 +2,10 @@
 //! actors ([`children`]), answers and listens on the fabric ([`fabric`]), advances the task
 //! stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the success matrix and
 //! computes the paper's metrics ([`metrics`]), shows progress ([`progress`]), and writes the
-//! run directory ([`state`], [`report`]). [`study`] runs methods × seeds one after another.
+//! run directory ([`state`], [`report`]). [`study`] runs methods × seeds one after another;
+//! [`bench`] measures the lease path with many simulated actors.
 
+pub mod bench;
 pub mod children;
 pub mod fabric;
 pub mod metrics;

@@ -1,7 +1,8 @@
 //! `coordinator start CONFIG` runs a study stage by stage; `coordinator check CONFIG`
 //! validates a config; `coordinator report RUN_DIR...` aggregates runs of several seeds;
 //! `coordinator defaults` prints every config key with its default; `coordinator router`
-//! runs a standalone router from a zenohd config. Parsing only: the work is the library's.
+//! runs a standalone router from a zenohd config; `coordinator bench-leases` measures the
+//! lease path. Parsing only: the work is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -93,6 +94,19 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Benchmark: leases per second through the coordinator's fabric with many simulated
+    /// actors over Zenoh, against bare Zenoh queries of the same shape (one JSON line).
+    BenchLeases {
+        /// Simulated actors.
+        #[arg(long, default_value_t = 1000)]
+        actors: usize,
+        /// Work items to lease and complete.
+        #[arg(long, default_value_t = 20000)]
+        items: u64,
+        /// Client sessions the actors share.
+        #[arg(long, default_value_t = 10)]
+        sessions: usize,
+    },
     /// Aggregate runs (several seeds, several methods) into one table and plots.
     Report {
         /// Run directories.
@@ -122,6 +136,7 @@ async fn main() -> Result<()> {
             let d = proto::config::RunConfig::default();
             println!("{}", if json { d.to_json() } else { d.to_toml() });
         }
+        Cmd::BenchLeases { actors, items, sessions } => println!("{}", coordinator::bench::run(actors, items, sessions).await?),
         Cmd::Report { runs, out } => println!("{}", coordinator::report::aggregate_report(&runs, out.as_deref())?),
     }
     Ok(())

@@ -74,11 +74,14 @@ pub fn python_module(module: &str, args: &[PathBuf]) -> Result<()> {
     Ok(())
 }
 
-/// The line `coordinator start` prints when a run completes.
-pub fn summary_line(run: &str, m: &Metrics, dir: &Path) -> String {
+/// The line `coordinator start` prints when a run completes, with the wall time since this
+/// coordinator started it (a resumed run: since the resume).
+pub fn summary_line(run: &str, m: &Metrics, dir: &Path, took: std::time::Duration) -> String {
     let fmt = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "null".into());
+    let s = took.as_secs();
     format!(
-        "run {run} complete: AVG {} (ΔAVG {}), NBT {}, FWT {}, ZS {} (ΔZS {})\nreport: {}",
+        "run {run} complete in {} min {} s: AVG {} (ΔAVG {}), NBT {}, FWT {}, ZS {} (ΔZS {})\nreport: {}",
+        s / 60, s % 60,
         fmt(m.avg), fmt(m.d_avg), fmt(m.nbt), fmt(m.fwt), fmt(m.zs), fmt(m.d_zs),
         dir.join("report.md").display()
     )

@@ -6,7 +6,7 @@
 //! stage (the learner saves its adapter), evaluate every training and held-out task on its
 //! fixed initial states, and record the row.
 
-use crate::children::{Children, LearnerExited, Launch};
+use crate::children::{self, Children, LearnerExited, Launch};
 use crate::fabric::{Fabric, LearnerSlot, OpenEval, Shared, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
@@ -46,6 +46,8 @@ struct Run {
     blobs: Blobs,
     /// Times the learner died and a new incarnation started one (shown in the status).
     learner_restarts: u32,
+    /// When this coordinator started the run (the summary line says how long it took).
+    began: Instant,
 }
 
 /// Resolves the config and the plan without starting anything (`coordinator check`).
@@ -66,6 +68,7 @@ pub fn check_summary(config: &Path, overrides: &[String]) -> Result<String> {
 
 /// Runs (or resumes) a run until it completes or `shutdown` is raised; returns its directory.
 pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
+    let began = Instant::now();
     let Resolved { mut cfg, dir, mut state } = o.resolve()?;
     let plan = suites::plan(&cfg, &suites::catalogue(&cfg)?)?;
     let run_dir = RunDir::create(&dir)?;
@@ -91,7 +94,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let session = net::open(&session_options(&cfg)).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
-    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0 };
+    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0, began };
     let result = match run.start_children() {
         Ok(()) => run.main().await,
         Err(e) => Err(e),
@@ -144,8 +147,9 @@ impl Run {
     /// The learner and the local actors.
     fn start_children(&mut self) -> Result<()> {
         self.start_learner()?;
-        let n = self.cfg.actors.count.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get() as u32).unwrap_or(1));
-        self.children.start_actors(n, self.cfg.actors.envs_per_actor)
+        let n = self.cfg.actors.count.unwrap_or_else(|| runtime::cores::available().len() as u32);
+        let shares = children::actor_shares(&self.cfg.actors, n);
+        self.children.start_actors(&shares, self.cfg.actors.envs_per_actor)
     }
 
     async fn main(&mut self) -> Result<()> {
@@ -181,7 +185,7 @@ impl Run {
         self.dir.save_state(&self.state)?;
         self.progress.finish();
         crate::report::write(&self.dir.path, &self.cfg, &self.state.matrix)?;
-        println!("{}", crate::report::summary_line(&self.cfg.run.name, &self.state.matrix.metrics, &self.dir.path));
+        println!("{}", crate::report::summary_line(&self.cfg.run.name, &self.state.matrix.metrics, &self.dir.path, self.began.elapsed()));
         Ok(())
     }
 
@@ -260,7 +264,8 @@ impl Run {
     fn start_learner(&mut self) -> Result<()> {
         let (stages_done, epoch) = (self.state.stages_done, self.state.epoch);
         if !self.cfg.learner.remote {
-            return self.children.start_learner(stages_done, epoch);
+            let (share, pinned) = children::learner_share(&self.cfg.learner);
+            return self.children.start_learner(stages_done, epoch, &share, pinned);
         }
         let checkpoint = if stages_done > 0 { artefact::manifest(&self.dir.path, &format!("learner/stage-{stages_done}"))? } else { vec![] };
         artefact::offer(&self.blobs, &self.dir.path, &checkpoint)?;
@@ -390,16 +395,23 @@ impl Run {
         Ok((work, ids))
     }
 
-    /// Trains stage `stage` on `tasks`: rounds of `groups_per_update` groups.
+    /// Trains stage `stage` on `tasks`: rounds of `groups_per_update` groups, one adapter
+    /// version per round. Round r goes to the queue once the learner is at most
+    /// `grpo.max_policy_lag` versions behind it: at lag 0 rounds are strictly on-policy (act,
+    /// then update); at lag 1 actors roll out round r + 1 with the previous adapter while the
+    /// learner updates on round r (the behaviour log-probs keep the ratio exact).
     async fn train(&mut self, stage: u32, tasks: &[String]) -> Result<()> {
         let g = self.cfg.grpo.group_size;
         let u = self.cfg.grpo.groups_per_update;
+        let lag = self.cfg.grpo.max_policy_lag;
         let budget: u32 = tasks.iter().map(|t| self.cfg.episodes_for(t)).sum();
         let rounds = budget.div_ceil(g * u).max(1);
         let started = Instant::now();
         self.shared().train_episodes_done = 0;
+        let first = self.shared().version;
         for round in 0..rounds {
-            let version = self.shared().version;
+            let due = (first + round as u64).saturating_sub(lag).max(first);
+            self.wait_for_version(due, stage, tasks, started, budget).await?;
             for i in 0..u {
                 let task = &tasks[((round * u + i) as usize) % tasks.len()];
                 let n_init = self.plan.n_init[task];
@@ -410,38 +422,43 @@ impl Run {
                 let episodes = ids.iter().enumerate().map(|(k, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[seed, k as u64]) }).collect();
                 // DWE trains one adapter per task; every other method trains the current one.
                 let adapter_slot = (self.cfg.run.method == Method::Dwe).then(|| task.clone());
-                let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot };
+                let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: due, adapter_slot };
                 self.shared().queue.push(item);
             }
-            // The round is over when the learner has published the next version.
-            let mut asked = Instant::now();
-            loop {
-                self.check_processes()?;
-                self.check_actors()?;
-                self.interrupted()?;
-                let (v, done) = {
-                    let sh = self.shared();
-                    (sh.version, sh.train_episodes_done)
-                };
-                if v > version {
-                    break;
-                }
-                // A version jump on the topic (or a quiet while): the learner says where it is.
-                let unsure = std::mem::take(&mut self.shared().version_unsure);
-                if unsure || asked.elapsed() > Duration::from_secs(10) {
-                    self.ask_version().await?;
-                    asked = Instant::now();
-                    continue;
-                }
-                let eta = progress::eta(started.elapsed(), done, budget as u64);
-                self.status("train", stage, &tasks.join("+"), done, budget as u64);
-                let sh = self.fabric.shared.lock().unwrap();
-                self.progress.show(stage, &tasks.join("+"), done, budget as u64, &sh, eta);
-                drop(sh);
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
         }
-        Ok(())
+        // The stage is trained when the learner has published its last round's version.
+        self.wait_for_version(first + rounds as u64, stage, tasks, started, budget).await
+    }
+
+    /// Waits, showing training progress, until the learner has published adapter version
+    /// `target`; asks the learner where it is after a version jump on the topic or a quiet
+    /// while.
+    async fn wait_for_version(&mut self, target: u64, stage: u32, tasks: &[String], started: Instant, budget: u32) -> Result<()> {
+        let mut asked = Instant::now();
+        loop {
+            self.check_processes()?;
+            self.check_actors()?;
+            self.interrupted()?;
+            let (v, done) = {
+                let sh = self.shared();
+                (sh.version, sh.train_episodes_done)
+            };
+            if v >= target {
+                return Ok(());
+            }
+            let unsure = std::mem::take(&mut self.shared().version_unsure);
+            if unsure || asked.elapsed() > Duration::from_secs(10) {
+                self.ask_version().await?;
+                asked = Instant::now();
+                continue;
+            }
+            let eta = progress::eta(started.elapsed(), done, budget as u64);
+            self.status("train", stage, &tasks.join("+"), done, budget as u64);
+            let sh = self.fabric.shared.lock().unwrap();
+            self.progress.show(stage, &tasks.join("+"), done, budget as u64, &sh, eta);
+            drop(sh);
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
     }
 
     /// Evaluates every training and held-out task on its fixed initial states.

@@ -60,6 +60,7 @@ enum Cmd {
 async fn main() -> Result<()> {
     runtime::logging::init();
     let cli = Cli::parse();
+    runtime::cores::set_threads(cli.join.threads);
     match cli.cmd {
         Some(Cmd::Pretrain { config, manifest }) => {
             let cfg = cli.join.config_or_default(config)?;

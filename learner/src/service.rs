@@ -319,6 +319,9 @@ impl Worker {
         let n_episodes = groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1);
         let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>() / n_episodes as f32;
         let success_rate = groups.iter().flat_map(|g| g.episodes.iter()).filter(|(t, _)| t.success).count() as f64 / n_episodes as f64;
+        // Versions between the adapter an episode acted with and the one this update trains
+        // (at most grpo.max_policy_lag; 0 throughout for on-policy rounds).
+        let policy_lag = groups.iter().flat_map(|g| g.episodes.iter()).map(|(t, _)| self.state.version.saturating_sub(t.policy_version)).max().unwrap_or(0);
         let start = std::time::Instant::now();
         // The `sft` ablation learns from demonstrations, not from these rewards: every round updates.
         let stats = if batch.is_empty() && self.cfg.run.method != proto::config::Method::Sft {
@@ -342,7 +345,7 @@ impl Worker {
         let line = serde_json::json!({
             "event": "update", "version": self.state.version, "stage": self.state.stage,
             "groups": groups.len(), "degenerate_groups": degenerate, "steps": batch.len(),
-            "mean_return": mean_return, "success_rate": success_rate, "seconds": start.elapsed().as_secs_f64(),
+            "mean_return": mean_return, "success_rate": success_rate, "policy_lag": policy_lag, "seconds": start.elapsed().as_secs_f64(),
             "samples_per_s": batch.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
             "episodes": self.groups.counts.accepted, "stats": stats, "time_ms": runtime::now_ms(),
         });

@@ -267,11 +267,16 @@ pub struct ActorsSection {
     /// Seconds a run with work to do and no actor alive waits before it fails; 0 = wait
     /// for actors to join however long it takes (the status says it is waiting).
     pub wait_timeout_s: u64,
+    /// Torch/OpenMP threads of each local actor; 0 = one per CPU of its share.
+    pub threads: u32,
+    /// CPU lists ("0-1") that local actor k is pinned to, taken in turn; empty = disjoint
+    /// shares of the coordinator's CPUs, as many whole CPUs each as fit.
+    pub cpus: Vec<String>,
 }
 
 impl Default for ActorsSection {
     fn default() -> Self {
-        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, wait_timeout_s: 0 }
+        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, wait_timeout_s: 0, threads: 0, cpus: vec![] }
     }
 }
 
@@ -283,6 +288,12 @@ pub struct LearnerSection {
     /// alive by that host's supervisor): the coordinator starts none, waits for one to join,
     /// and treats its vanished liveliness token as its death. Default: a local child.
     pub remote: bool,
+    /// Torch/OpenMP threads of the local learner; 0 = one per CPU it is pinned to, else one
+    /// per CPU of the coordinator (at `grpo.max_policy_lag` 0 the learner's updates and the
+    /// actors' rollouts take turns, so it shares the actors' CPUs without fighting them).
+    pub threads: u32,
+    /// A CPU list ("2-3") the local learner is pinned to; empty = not pinned.
+    pub cpus: String,
 }
 
 /// `[zenoh]`
@@ -556,6 +567,12 @@ impl RunConfig {
         if self.actors.envs_per_actor == 0 {
             return Err("actors.envs_per_actor must be at least 1".into());
         }
+        for (i, c) in self.actors.cpus.iter().enumerate() {
+            parse_cpus(c).map_err(|e| format!("actors.cpus[{i}]: {e}"))?;
+        }
+        if !self.learner.cpus.is_empty() {
+            parse_cpus(&self.learner.cpus).map_err(|e| format!("learner.cpus: {e}"))?;
+        }
         if self.stage.eval_chunk == 0 {
             return Err("stage.eval_chunk must be at least 1".into());
         }
@@ -587,6 +604,49 @@ impl RunConfig {
     }
 }
 
+/// CPUs a CPU list may name (the kernel's `CPU_SETSIZE`).
+pub const MAX_CPUS: usize = 1024;
+
+/// Parses a CPU list as `taskset -c` and /proc write them: `"0-3,6"`.
+pub fn parse_cpus(s: &str) -> Result<Vec<usize>, String> {
+    let bad = || format!("CPU list {s:?}: expected numbers and ranges such as \"0-3,6\"");
+    let mut out = vec![];
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let (a, b) = match part.split_once('-') {
+            Some((a, b)) => (a.trim().parse::<usize>().map_err(|_| bad())?, b.trim().parse::<usize>().map_err(|_| bad())?),
+            None => {
+                let a = part.parse::<usize>().map_err(|_| bad())?;
+                (a, a)
+            }
+        };
+        if a > b || b >= MAX_CPUS {
+            return Err(bad());
+        }
+        out.extend(a..=b);
+    }
+    out.sort_unstable();
+    out.dedup();
+    if out.is_empty() {
+        return Err(bad());
+    }
+    Ok(out)
+}
+
+/// A CPU list in the form [`parse_cpus`] reads (`[0, 1, 2, 5]` → `"0-2,5"`).
+pub fn format_cpus(cpus: &[usize]) -> String {
+    let mut parts: Vec<String> = vec![];
+    let mut i = 0;
+    while i < cpus.len() {
+        let mut j = i;
+        while j + 1 < cpus.len() && cpus[j + 1] == cpus[j] + 1 {
+            j += 1;
+        }
+        parts.push(if i == j { cpus[i].to_string() } else { format!("{}-{}", cpus[i], cpus[j]) });
+        i = j + 1;
+    }
+    parts.join(",")
+}
+
 /// Sets `a.b.c = value` in a TOML table, creating sections as needed.
 fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
     let (path, raw) = o.split_once('=').ok_or_else(|| ConfigError::BadOverride(o.into()))?;
@@ -611,6 +671,18 @@ fn apply_override(table: &mut toml::Table, o: &str) -> Result<(), ConfigError> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn cpu_lists_read_and_write_as_taskset_does() {
+        assert_eq!(super::parse_cpus("0-3,6").unwrap(), vec![0, 1, 2, 3, 6]);
+        assert_eq!(super::parse_cpus(" 2 , 0-1 ,1").unwrap(), vec![0, 1, 2]);
+        for bad in ["", "a", "3-1", "1-", "-2", "99999"] {
+            let e = super::parse_cpus(bad).unwrap_err();
+            assert!(e.contains("0-3,6"), "{bad}: {e}");
+        }
+        assert_eq!(super::format_cpus(&[0, 1, 2, 5, 7, 8]), "0-2,5,7-8");
+        assert_eq!(super::parse_cpus(&super::format_cpus(&[0, 1, 2, 5, 7, 8])).unwrap(), vec![0, 1, 2, 5, 7, 8]);
+    }
+
     use super::*;
     use proptest::prelude::*;
 
@@ -691,6 +763,10 @@ mod tests {
         assert!(err.contains("group_size") && err.contains("8"), "{err}");
         let err = RunConfig::parse("[run]\nname = \"a/b\"\n", "x", &[]).unwrap_err().to_string();
         assert!(err.contains("run.name"), "{err}");
+        let err = RunConfig::parse("[actors]\ncpus = [\"0\", \"1-\"]\n", "x", &[]).unwrap_err().to_string();
+        assert!(err.contains("actors.cpus[1]") && err.contains("0-3,6"), "{err}");
+        let err = RunConfig::parse("[learner]\ncpus = \"x\"\n", "x", &[]).unwrap_err().to_string();
+        assert!(err.contains("learner.cpus"), "{err}");
     }
 
     #[test]

@@ -35,12 +35,20 @@ class ActorHost:
         self._orig_base: dict = {}
         self.policy = None
         if kind == "model":
-            self.policy = load_policy(self.config)
+            self.policy = load_policy(self.config, acting_only=True)
             # The untrained adapter acts as the base policy ("base" slot): LoRA starts at ΔW = 0.
             self._base_adapter = self.policy.adapter_state()
         elif kind not in ("expert", "random"):
             raise ValueError(f"unknown policy kind {kind!r}: use model, expert or random")
         self._rng = np.random.default_rng(self.config["run"]["seed"])
+
+    def torch_threads(self) -> int:
+        """Threads of torch's intra-op pool (0 when this host's policy does not use torch): what
+        the actor's share of the cores sized (``OMP_NUM_THREADS``)."""
+        import sys
+
+        torch = sys.modules.get("torch")
+        return int(torch.get_num_threads()) if torch is not None else 0
 
     def _env(self, slot: int, task: str):
         key = (slot, task)

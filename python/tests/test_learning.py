@@ -1,7 +1,7 @@
 """Real learning: GRPO from the base checkpoint raises greedy success on one task's fixed
 initial states (the same 16 of its 50 states for training and evaluation). On tabletop with
 the quickstart's base this test prints place-green-plate greedy 0.500 → 0.812 after 8
-updates (118 s on 2 cores).
+updates (330 s within `make test` on 2 cores: 512 rollouts in one process).
 
 Setup (the quickstart's base: 32² camera, width 96 / depth 2 VLA; see configs/quickstart.toml):
 lr 2e-3 instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with

@@ -121,6 +121,53 @@ def test_adapter_bytes_round_trip(base_ckpt):
         c.load_adapter_state(data, cfg_json)
 
 
+def test_an_actors_policy_acts_as_pefts_without_importing_it(base_ckpt):
+    """Actors build the policy acting_only (crl.policies.lora, no PEFT): the same parameter
+    names, the same adapter bytes accepted, and the same distribution as PEFT's forward."""
+    trained = load_policy(cfg_for(base_ckpt))  # the learner's: PEFT
+    perturb_adapter(trained)
+    data, cfg_json = trained.adapter_state()
+    actor = load_policy(cfg_for(base_ckpt), acting_only=True)
+    assert actor.peft_config is None and type(actor.model).__module__ == "crl.policies.lora"
+    # PEFT's parameters carry the adapter's name ("lora_A.default.weight"), its state dict does not.
+    assert ({n for n, _ in actor.model.named_parameters()}
+            == {n.replace(".default.", ".") for n, _ in trained.model.named_parameters()})
+    obs = obs_batch()
+    assert not torch.allclose(actor.dist_log_probs(obs), trained.dist_log_probs(obs))
+    actor.load_adapter_state(data, cfg_json)
+    torch.testing.assert_close(actor.dist_log_probs(obs), trained.dist_log_probs(obs), atol=1e-5, rtol=1e-5)
+    # Its own (untrained) adapter is the base policy, in a form the learner's policy loads.
+    fresh = load_policy(cfg_for(base_ckpt), acting_only=True)
+    own, own_cfg = fresh.adapter_state()
+    trained.load_adapter_state(own, own_cfg)
+    base = load_policy(cfg_for(base_ckpt))
+    with torch.no_grad(), base.model.disable_adapter():
+        torch.testing.assert_close(trained.dist_log_probs(obs), base.dist_log_probs(obs), atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="does not match"):
+        load_policy(cfg_for(base_ckpt, policy__lora_rank=8), acting_only=True).load_adapter_state(data, cfg_json)
+    from safetensors.torch import load, save
+
+    with pytest.raises(ValueError, match="missing adapter keys"):
+        actor.load_adapter_state(save(dict(list(load(data).items())[1:])), cfg_json)
+
+
+def test_an_actor_host_starts_without_peft_transformers_or_dynamo(base_ckpt):
+    """What an actor process imports to act: not PEFT (~6 s of CPU per start), nor what it
+    pulls in."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import json, sys; from crl.host import ActorHost; h = ActorHost(sys.argv[1]); "
+            "print(json.dumps([m for m in ('peft', 'transformers', 'torch._dynamo') if m in sys.modules]))")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(cfg_for(base_ckpt))], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+
+
 def test_save_adapter_loads_with_peft(base_ckpt, tmp_path):
     from peft import PeftModel
 

@@ -19,6 +19,10 @@ pub struct JoinArgs {
     /// that faces the router; `tcp/0.0.0.0:0` lets other hosts reach it directly).
     #[arg(long)]
     pub listen: Option<String>,
+    /// Threads for torch, OpenMP and BLAS (default: $OMP_NUM_THREADS, else one per CPU this
+    /// process may run on; the coordinator gives its local children their share).
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 impl JoinArgs {

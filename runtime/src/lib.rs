@@ -1,12 +1,14 @@
 //! What every crl process stands on: a Zenoh session built from the run config ([`net`]),
 //! liveliness ([`alive`]), signals, shutdown and owned background tasks ([`shutdown`]),
-//! tracing ([`logging`]), the shared command-line flags ([`cli`]), durable files
+//! tracing ([`logging`]), the shared command-line flags ([`cli`]), thread and CPU shares
+//! ([`cores`]), durable files
 //! ([`files`]), where the checkout and its venvs are ([`venv`]) and, for actors and the
 //! learner, the embedded Python ([`python`]).
 
 pub mod alive;
 pub mod artefact;
 pub mod cli;
+pub mod cores;
 pub mod files;
 pub mod logging;
 pub mod net;

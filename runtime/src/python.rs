@@ -23,13 +23,19 @@ fn site_packages(venv: &Path) -> Result<PathBuf> {
 }
 
 /// Starts the interpreter (once per process) with the venv's packages and crl's `python/`
-/// importable. Sets headless-GL defaults for the simulators.
+/// importable. Sizes torch's, OpenMP's and BLAS's pools to this process's share of the cores
+/// ([`crate::cores::threads`]) and sets headless-GL defaults for the simulators.
 pub fn init(venv: &Path) -> Result<()> {
     let site = site_packages(venv)?;
     let pkg = crate::venv::python_path();
+    let threads = crate::cores::threads();
     // SAFETY: called before the interpreter (and any other thread that reads the
-    // environment) starts; MUJOCO_GL must be set before mujoco is imported.
+    // environment) starts; MUJOCO_GL must be set before mujoco is imported, the thread
+    // counts before torch is.
     unsafe {
+        for (k, v) in crate::cores::thread_env(threads) {
+            std::env::set_var(k, v);
+        }
         if std::env::var_os("MUJOCO_GL").is_none() {
             std::env::set_var("MUJOCO_GL", "egl");
         }
@@ -46,7 +52,7 @@ pub fn init(venv: &Path) -> Result<()> {
         Ok(())
     })
     .map_err(|e| anyhow!("embedding Python from {}: {}", venv.display(), format_err(&e)))?;
-    tracing::debug!(venv = %venv.display(), site = %site.display(), "embedded python ready");
+    tracing::info!(venv = %venv.display(), threads, cpus = %crate::cores::format_cpus(&crate::cores::available()), "embedded python ready");
     Ok(())
 }
 

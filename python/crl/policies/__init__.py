@@ -2,11 +2,14 @@
 
 The factory is called with the **whole** resolved run config (it needs ``suite.name`` for the
 default base checkpoint and ``grpo.temperature`` for its sampling distribution), and returns an
-object with the :class:`~crl.policies.base.Policy` protocol.
+object with the :class:`~crl.policies.base.Policy` protocol. A factory that takes an
+``acting_only`` keyword is told when the policy will only act and load adapters (an actor's),
+so that it can skip what only training needs (crl's VLA skips importing PEFT).
 """
 from __future__ import annotations
 
 import importlib
+import inspect
 
 from .base import ACTION_DIM, N_BINS, Policy, actions_to_tokens, tokens_to_actions
 
@@ -32,10 +35,14 @@ def resolve_entry(entry: str):
     return factory
 
 
-def load_policy(config: dict) -> Policy:
-    """Builds the policy the run config names: ``factory(config)``."""
+def load_policy(config: dict, acting_only: bool = False) -> Policy:
+    """Builds the policy the run config names: ``factory(config)``, with ``acting_only`` for a
+    factory that takes it."""
     entry = config.get("policy", {}).get("entry") or "crl.policies.vla:make"
-    return resolve_entry(entry)(config)
+    factory = resolve_entry(entry)
+    if acting_only and "acting_only" in inspect.signature(factory).parameters:
+        return factory(config, acting_only=True)
+    return factory(config)
 
 
 __all__ = ["ACTION_DIM", "N_BINS", "Policy", "actions_to_tokens", "tokens_to_actions",

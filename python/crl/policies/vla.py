@@ -10,6 +10,8 @@ token under the same distribution.
 LoRA: ``peft.get_peft_model`` with ``policy.lora_rank`` / ``lora_alpha`` on
 ``policy.lora_targets`` (default: the trunk's linear layers and the head). With
 ``policy.full_finetune`` every weight trains and the "adapter" is the whole state dict.
+An actor builds the policy with ``acting_only=True``: the same LoRA forward and parameter
+names from :mod:`crl.policies.lora`, without importing PEFT.
 
 The network and checkpoint names are re-exported here (``from crl.policies.vla import
 VLANet, base_path``), the module that ``policy.entry = "crl.policies.vla:make"`` names.
@@ -40,7 +42,7 @@ def _json_default(o):
 class VLAPolicy:
     """The :class:`~crl.policies.base.Policy` of a (LoRA-adapted) :class:`VLANet`."""
 
-    def __init__(self, config: dict, net: VLANet | None = None):
+    def __init__(self, config: dict, net: VLANet | None = None, acting_only: bool = False):
         pol = config["policy"]
         self.options = check_options(pol.get("options"))
         self.device = torch.device(pol.get("device") or "cpu")
@@ -53,18 +55,24 @@ class VLAPolicy:
         self.n_bins = net.n_bins
         self.arch = dict(net.arch)
         self.full_finetune = bool(pol.get("full_finetune", False))
+        self.peft_config = None
         if self.full_finetune:
             self.model = net
-            self.peft_config = None
         else:
-            from peft import LoraConfig, get_peft_model
-
             names = {n.rsplit(".", 1)[-1] for n, _ in net.named_modules()}
             targets = list(pol.get("lora_targets") or [t for t in DEFAULT_TARGETS if t in names])
-            self.peft_config = LoraConfig(r=int(pol.get("lora_rank", 32)),
-                                          lora_alpha=int(pol.get("lora_alpha", 32)),
-                                          target_modules=targets, lora_dropout=0.0, bias="none")
-            self.model = get_peft_model(net, self.peft_config)
+            rank, alpha = int(pol.get("lora_rank", 32)), int(pol.get("lora_alpha", 32))
+            if acting_only:
+                from .lora import LoRAModel
+
+                self.model = LoRAModel(net, rank, alpha, targets)
+            else:
+                from peft import LoraConfig, get_peft_model
+
+                self.peft_config = LoraConfig(r=rank, lora_alpha=alpha, target_modules=targets,
+                                              lora_dropout=0.0, bias="none")
+                self.model = get_peft_model(net, self.peft_config)
+            self.lora_rank, self.lora_targets = rank, sorted(targets)
         self.model.to(self.device)
         self.model.eval()  # no dropout/batch-norm anywhere: train and eval forward are identical
 
@@ -107,6 +115,8 @@ class VLAPolicy:
         """log π_base(token|obs) with the adapter disabled (for a KL term); None without LoRA."""
         if self.full_finetune:
             return None
+        if self.peft_config is None:
+            raise RuntimeError("reference_log_probs needs the PEFT model: this policy was built acting_only")
         with torch.no_grad(), self.model.disable_adapter():
             return self.log_probs(obs, tokens)
 
@@ -127,15 +137,19 @@ class VLAPolicy:
     # -- adapters
     def _state_dict(self) -> dict:
         if self.full_finetune:
-            return {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
-        from peft import get_peft_model_state_dict
+            state = self.model.state_dict()
+        elif self.peft_config is None:
+            state = self.model.adapter_state_dict()
+        else:
+            from peft import get_peft_model_state_dict
 
-        return {k: v.detach().cpu().contiguous() for k, v in get_peft_model_state_dict(self.model).items()}
+            state = get_peft_model_state_dict(self.model)
+        return {k: v.detach().cpu().contiguous() for k, v in state.items()}
 
     def _config_json(self) -> str:
         if self.full_finetune:
             return json.dumps({"crl_full_finetune": True, "arch": self.arch}, indent=2, sort_keys=True)
-        cfg = self.model.peft_config["default"].to_dict()
+        cfg = self.model.config() if self.peft_config is None else self.model.peft_config["default"].to_dict()
         return json.dumps(cfg, indent=2, sort_keys=True, default=_json_default)
 
     def adapter_state(self) -> tuple[bytes, str]:
@@ -157,12 +171,14 @@ class VLAPolicy:
             return
         if cfg.get("crl_full_finetune"):
             raise ValueError("load_adapter_state: this policy has LoRA adapters but the state is a full model")
-        mine = self.model.peft_config["default"]
-        if cfg and (int(cfg.get("r", mine.r)) != mine.r
-                    or sorted(cfg.get("target_modules") or []) != sorted(mine.target_modules)):
+        if cfg and (int(cfg.get("r", self.lora_rank)) != self.lora_rank
+                    or sorted(cfg.get("target_modules") or []) != self.lora_targets):
             raise ValueError(f"load_adapter_state: adapter config (r={cfg.get('r')}, targets="
-                             f"{cfg.get('target_modules')}) does not match this policy's (r={mine.r}, "
-                             f"targets={sorted(mine.target_modules)})")
+                             f"{cfg.get('target_modules')}) does not match this policy's (r={self.lora_rank}, "
+                             f"targets={self.lora_targets})")
+        if self.peft_config is None:
+            self.model.load_adapter_state_dict(state)
+            return
         from peft import set_peft_model_state_dict
 
         result = set_peft_model_state_dict(self.model, state)
@@ -184,12 +200,14 @@ class VLAPolicy:
             (directory / "model.safetensors").write_bytes(data)
             (directory / "crl_full_finetune.json").write_text(cfg)
             return
+        if self.peft_config is None:
+            raise RuntimeError("save_adapter needs the PEFT model: this policy was built acting_only")
         self.model.save_pretrained(str(directory))
 
 
-def make(config: dict) -> VLAPolicy:
+def make(config: dict, acting_only: bool = False) -> VLAPolicy:
     """The factory named by ``policy.entry = "crl.policies.vla:make"``."""
-    return VLAPolicy(config)
+    return VLAPolicy(config, acting_only=acting_only)
 
 
 __all__ = ["DEFAULT_OPTIONS", "DEFAULT_TARGETS", "MAX_WORDS", "VLANet", "VLAPolicy", "base_path",
