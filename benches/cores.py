@@ -34,11 +34,12 @@ def actor_bin() -> str:
 
 def rollouts(n: int, envs: int, episodes: int, pinned: bool, task: str) -> float:
     """Total steps/s of `n` `actor rollout` processes started together."""
+    cpus = sorted(os.sched_getaffinity(0))
     procs = []
     for k in range(n):
         cmd = [actor_bin()]
         if pinned:
-            cmd = ["taskset", "-c", str(sorted(os.sched_getaffinity(0))[k % len(os.sched_getaffinity(0))]), *cmd, "--threads", "1"]
+            cmd = ["taskset", "-c", str(cpus[k % len(cpus)]), *cmd, "--threads", "1"]
         cmd += ["--config", str(ROOT / "configs/quickstart.toml"), "rollout", "--suite", "tabletop", "--task", task,
                 "--policy", "model", "--sample", "--episodes", str(episodes), "--envs", str(envs), "--image-size", "32",
                 "--seed", str(k), "--json"]

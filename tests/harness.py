@@ -112,8 +112,7 @@ def recorded_episodes(run_dir: Path) -> dict[Path, list[dict]]:
 
 def pid_of(log: Path, name: str) -> int:
     """The pid the coordinator's log gives for child `name` (its latest start)."""
-    plain = re.sub(r"\x1b\[[0-9;]*m", "", log.read_text())
-    return int(re.findall(rf'started name="{name}" pid=(\d+)', plain)[-1])
+    return int(re.findall(rf'started name="{name}" pid=(\d+)', plain_log(log))[-1])
 
 
 def plain_log(log: Path) -> str:

@@ -83,6 +83,7 @@ fn free_port() -> Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
+/// The rates of `leases` done in `wall` time with `cpu` CPU-seconds.
 fn rate(leases: u64, wall: Duration, cpu: f64) -> Rate {
     Rate { leases, leases_per_s: leases as f64 / wall.as_secs_f64().max(1e-9), cpu_s_per_1000: cpu * 1000.0 / leases.max(1) as f64 }
 }

@@ -3,7 +3,7 @@
 //! stop if the coordinator dies.
 
 use anyhow::{bail, Context, Result};
-use proto::config::{parse_cpus, ActorsSection, LearnerSection};
+use proto::config::{ActorsSection, LearnerSection};
 use runtime::cores::{self, Share};
 use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
@@ -75,18 +75,19 @@ fn start(bin: &str, name: &str, args: &[String], pin: Option<&[usize]>, log_dir:
 
 /// This host's CPUs shared among `n` local actors: `actors.cpus` if set, else disjoint shares
 /// of the CPUs the coordinator may run on; `actors.threads` each, else one per CPU of a share.
-pub fn actor_shares(a: &ActorsSection, n: u32) -> Vec<Share> {
-    let pinned: Vec<Vec<usize>> = a.cpus.iter().filter_map(|c| parse_cpus(c).ok()).collect();
-    cores::plan(&cores::available(), n as usize, a.threads as usize, &pinned)
+pub fn actor_shares(a: &ActorsSection, n: u32) -> Result<Vec<Share>> {
+    let pinned = a.cpu_lists().map_err(anyhow::Error::msg)?;
+    Ok(cores::plan(&cores::available(), n as usize, a.threads as usize, &pinned))
 }
 
 /// The local learner's share and whether it is pinned: `learner.cpus` when set (pinned),
 /// else every CPU of the coordinator; `learner.threads`, else one per CPU of the share.
-pub fn learner_share(l: &LearnerSection) -> (Share, bool) {
-    let pinned = parse_cpus(&l.cpus).ok();
-    let cpus = pinned.clone().unwrap_or_else(cores::available);
+pub fn learner_share(l: &LearnerSection) -> Result<(Share, bool)> {
+    let pinned = l.cpu_list().map_err(anyhow::Error::msg)?;
+    let is_pinned = pinned.is_some();
+    let cpus = pinned.unwrap_or_else(cores::available);
     let threads = if l.threads > 0 { l.threads as usize } else { cpus.len() };
-    (Share { cpus, threads }, pinned.is_some())
+    Ok((Share { cpus, threads }, is_pinned))
 }
 
 /// Sends SIGTERM to a child.

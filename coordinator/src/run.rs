@@ -148,7 +148,7 @@ impl Run {
     fn start_children(&mut self) -> Result<()> {
         self.start_learner()?;
         let n = self.cfg.actors.count.unwrap_or_else(|| runtime::cores::available().len() as u32);
-        let shares = children::actor_shares(&self.cfg.actors, n);
+        let shares = children::actor_shares(&self.cfg.actors, n)?;
         self.children.start_actors(&shares, self.cfg.actors.envs_per_actor)
     }
 
@@ -264,7 +264,7 @@ impl Run {
     fn start_learner(&mut self) -> Result<()> {
         let (stages_done, epoch) = (self.state.stages_done, self.state.epoch);
         if !self.cfg.learner.remote {
-            let (share, pinned) = children::learner_share(&self.cfg.learner);
+            let (share, pinned) = children::learner_share(&self.cfg.learner)?;
             return self.children.start_learner(stages_done, epoch, &share, pinned);
         }
         let checkpoint = if stages_done > 0 { artefact::manifest(&self.dir.path, &format!("learner/stage-{stages_done}"))? } else { vec![] };
@@ -434,6 +434,7 @@ impl Run {
     /// `target`; asks the learner where it is after a version jump on the topic or a quiet
     /// while.
     async fn wait_for_version(&mut self, target: u64, stage: u32, tasks: &[String], started: Instant, budget: u32) -> Result<()> {
+        let label = tasks.join("+");
         let mut asked = Instant::now();
         loop {
             self.check_processes()?;
@@ -453,9 +454,9 @@ impl Run {
                 continue;
             }
             let eta = progress::eta(started.elapsed(), done, budget as u64);
-            self.status("train", stage, &tasks.join("+"), done, budget as u64);
+            self.status("train", stage, &label, done, budget as u64);
             let sh = self.fabric.shared.lock().unwrap();
-            self.progress.show(stage, &tasks.join("+"), done, budget as u64, &sh, eta);
+            self.progress.show(stage, &label, done, budget as u64, &sh, eta);
             drop(sh);
             tokio::time::sleep(Duration::from_millis(20)).await;
         }

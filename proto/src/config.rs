@@ -280,6 +280,13 @@ impl Default for ActorsSection {
     }
 }
 
+impl ActorsSection {
+    /// `cpus` read: one CPU list per pinned local actor (empty: none pinned by hand).
+    pub fn cpu_lists(&self) -> Result<Vec<Vec<usize>>, String> {
+        self.cpus.iter().enumerate().map(|(i, c)| parse_cpus(c).map_err(|e| format!("actors.cpus[{i}]: {e}"))).collect()
+    }
+}
+
 /// `[learner]`
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -294,6 +301,16 @@ pub struct LearnerSection {
     pub threads: u32,
     /// A CPU list ("2-3") the local learner is pinned to; empty = not pinned.
     pub cpus: String,
+}
+
+impl LearnerSection {
+    /// `cpus` read: the CPUs the local learner is pinned to (None: not pinned).
+    pub fn cpu_list(&self) -> Result<Option<Vec<usize>>, String> {
+        if self.cpus.is_empty() {
+            return Ok(None);
+        }
+        parse_cpus(&self.cpus).map(Some).map_err(|e| format!("learner.cpus: {e}"))
+    }
 }
 
 /// `[zenoh]`
@@ -567,12 +584,8 @@ impl RunConfig {
         if self.actors.envs_per_actor == 0 {
             return Err("actors.envs_per_actor must be at least 1".into());
         }
-        for (i, c) in self.actors.cpus.iter().enumerate() {
-            parse_cpus(c).map_err(|e| format!("actors.cpus[{i}]: {e}"))?;
-        }
-        if !self.learner.cpus.is_empty() {
-            parse_cpus(&self.learner.cpus).map_err(|e| format!("learner.cpus: {e}"))?;
-        }
+        self.actors.cpu_lists()?;
+        self.learner.cpu_list()?;
         if self.stage.eval_chunk == 0 {
             return Err("stage.eval_chunk must be at least 1".into());
         }

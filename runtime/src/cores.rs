@@ -9,6 +9,8 @@
 
 use std::sync::OnceLock;
 
+pub use proto::config::{format_cpus, parse_cpus};
+
 /// The thread count this process's Python pools get, set once from `--threads`.
 static THREADS: OnceLock<usize> = OnceLock::new();
 
@@ -26,8 +28,6 @@ pub fn available() -> Vec<usize> {
     }
     (0..std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).collect()
 }
-
-pub use proto::config::{format_cpus, parse_cpus};
 
 /// One local child's share of the host: the CPUs it is pinned to and its pools' threads.
 #[derive(Debug, Clone, PartialEq, Eq)]
