@@ -15,12 +15,14 @@ setup:
 
 build: setup
 
-test: setup
+test:
+	@scripts/setup.sh --tests
 	cargo test --workspace
 	$(PY) -m pytest -q python/tests
 	$(PY) -m pytest -q tests
 
-test-rust: setup
+test-rust:
+	@scripts/setup.sh --tests
 	cargo test --workspace
 
 test-python: setup

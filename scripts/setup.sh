@@ -2,8 +2,20 @@
 # One-time setup of a fresh Debian machine for crl, idempotent: system GL libraries (apt, as
 # root; otherwise it prints the command), the project venv with pinned packages, the Rust
 # build. Run again, it skips what is done.
+#
+#   scripts/setup.sh           the binaries
+#   scripts/setup.sh --tests   the binaries and every test target (what `make test` runs): one
+#                              build, since the tests' dependencies (proptest) change the
+#                              features of crates Zenoh shares, and a plain build followed by
+#                              `cargo test` would compile Zenoh twice
 set -euo pipefail
 cd "$(dirname "$0")/.."
+targets=""
+case "${1:-}" in
+  "") ;;
+  --tests) targets="--all-targets" ;;
+  *) echo "scripts/setup.sh: unknown argument $1 (the one it takes: --tests)" >&2; exit 2 ;;
+esac
 
 # Headless rendering for MuJoCo (EGL / OSMesa); see docs/measurements.md.
 APT_PKGS="libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0"
@@ -35,5 +47,5 @@ if ! command -v cargo >/dev/null; then
   echo "[setup] cargo not found: install Rust from https://rustup.rs" >&2
   exit 1
 fi
-echo "[setup] cargo build"
-cargo build --quiet --workspace
+echo "[setup] cargo build $targets"
+cargo build --quiet --workspace $targets

@@ -92,8 +92,7 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     net.eval()
     held_sr = evaluate_tasks(policy, config, held, states, envs_cache)
     for envs in envs_cache.values():
-        for e in envs:
-            e.close()
+        envs.close()
     summary = {"suite": suite.name, "path": str(out_path), "steps": step, "demo_steps": n,
                "demos": data["episodes"], "params": sum(p.numel() for p in net.parameters()),
                "train_success": train_sr, "held_out_success": held_sr,

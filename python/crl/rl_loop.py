@@ -56,14 +56,26 @@ def grpo_batch(episodes: list[dict], group_size: int) -> tuple[dict, dict]:
 
 def train_task(config: dict, task: str, init_states, iters: int, trainer=None, envs=None,
                eval_every: int = 0, time_limit_s: float = 0.0, run_dir: str = "/tmp/crl-rl-loop",
-               progress=print) -> dict:
+               progress=print, processes: int = 1) -> dict:
     """GRPO on ``task``: each iteration draws ``groups_per_update`` initial states from
-    ``init_states`` and G rollouts of each, then one ``Trainer.update``. Returns a history."""
+    ``init_states`` and G rollouts of each, then one ``Trainer.update``. Returns a history.
+    Without ``envs``, builds them (in ``processes`` worker processes when > 1) and frees them."""
     g = config["grpo"]
-    G, n_groups = int(g["group_size"]), int(g["groups_per_update"])
     trainer = trainer or Trainer(config, run_dir)
     trainer.begin_stage(0, [task])
-    envs = envs or make_envs(config, task, min(G * n_groups, 32))
+    own_envs = envs is None
+    if own_envs:
+        envs = make_envs(config, task, min(int(g["group_size"]) * int(g["groups_per_update"]), 32), processes)
+    try:
+        return _train(config, task, init_states, iters, trainer, envs, eval_every, time_limit_s, progress)
+    finally:
+        if own_envs:
+            envs.close()
+
+
+def _train(config, task, init_states, iters, trainer, envs, eval_every, time_limit_s, progress) -> dict:
+    """:func:`train_task`'s loop over built envs."""
+    G, n_groups = int(config["grpo"]["group_size"]), int(config["grpo"]["groups_per_update"])
     rng = np.random.default_rng(int(config["run"]["seed"]))
     init_states = list(init_states)
     t0 = time.time()
@@ -106,13 +118,14 @@ def main(argv=None) -> None:
     ap.add_argument("--temperature", type=float, default=1.0)
     ap.add_argument("--eval-every", type=int, default=4)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--processes", type=int, default=1, help="env worker processes (1: envs in this process)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg = default_config(suite__name=a.suite, grpo__lr=a.lr, grpo__groups_per_update=a.groups,
                          grpo__epochs=a.epochs, grpo__temperature=a.temperature, run__seed=a.seed)
     ensure_base(cfg)
-    train_task(cfg, a.task, range(a.states), a.iters, eval_every=a.eval_every)
+    train_task(cfg, a.task, range(a.states), a.iters, eval_every=a.eval_every, processes=a.processes)
 
 
 if __name__ == "__main__":

@@ -13,15 +13,141 @@ from .envs import make
 from .policies.base import actions_to_tokens, stack_obs
 
 
-def make_envs(config: dict, task: str, k: int) -> list:
-    """``k`` envs of ``task`` as the config sets them up (image size, horizon, perturbation)."""
+def make_envs(config: dict, task: str, k: int, processes: int = 1) -> "Envs":
+    """``k`` envs of ``task`` as the config sets them up (image size, horizon, perturbation):
+    in this process, or with ``processes`` > 1 spread over that many worker processes."""
+    if processes > 1:
+        return ProcessEnvs(config, task, k, processes)
+    return Envs([_make_env(config, task) for _ in range(k)])
+
+
+def _make_env(config: dict, task: str):
+    """One env of ``task`` as the config sets it up."""
     s = config["suite"]
     pert = (s.get("perturbations") or {}).get(task)
-    return [make(s["name"], task, image_size=int(s.get("image_size") or 64),
-                 horizon=int(s.get("horizon") or 0), perturbation=pert) for _ in range(k)]
+    return make(s["name"], task, image_size=int(s.get("image_size") or 64),
+                horizon=int(s.get("horizon") or 0), perturbation=pert)
 
 
-def run_episodes(policy, envs: list, jobs: list[tuple[int, int]], greedy: bool, seed: int = 0,
+class Envs:
+    """Envs of one task stepped as a batch: what :func:`run_episodes` drives. This one holds
+    them in this process and steps them one after another."""
+
+    def __init__(self, envs: list):
+        self.envs = envs
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def reset(self, jobs: list[tuple[int, int, int]]) -> list[dict]:
+        """[(env index, episode seed, initial state)] -> their first observations."""
+        return [self.envs[i].reset(seed, init) for i, seed, init in jobs]
+
+    def step(self, idx: list[int], actions) -> list[tuple[dict, float, bool, dict]]:
+        """One action for each env in ``idx`` -> (obs, reward, done, info) for each."""
+        return [self.envs[i].step(a) for i, a in zip(idx, actions)]
+
+    def close(self) -> None:
+        """Frees every simulator."""
+        for e in self.envs:
+            e.close()
+
+
+class ProcessEnvs(Envs):
+    """The same batch, its envs split over worker processes that step in parallel (the
+    simulators' physics and rendering, not the policy, are a rollout's cost on CPU: ~10 ms a
+    step at 32² against ~1 ms per env for a batched forward). Workers import the simulator,
+    never torch; they are spawned, not forked, so no GL or torch state is inherited."""
+
+    def __init__(self, config: dict, task: str, k: int, processes: int):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        n = max(1, min(processes, k))
+        self.owner = [(i % n, i // n) for i in range(k)]  # env i -> (worker, its slot there)
+        self.pipes, self.procs = [], []
+        for w in range(n):
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_env_worker, args=(child, config, task, len(range(w, k, n))), daemon=True)
+            p.start()
+            child.close()
+            self.pipes.append(parent)
+            self.procs.append(p)
+        built = [pipe.recv() for pipe in self.pipes]
+        failed = [why for ok, why in built if not ok]
+        if failed:
+            self.close()
+            raise RuntimeError(f"an env worker process failed: {failed[0]}")
+
+    def __len__(self) -> int:
+        return len(self.owner)
+
+    def _answer(self, pipe):
+        ok, value = pipe.recv()
+        if not ok:
+            raise RuntimeError(f"an env worker process failed: {value}")
+        return value
+
+    def _scatter(self, cmd: str, rows: list[tuple[int, tuple]]) -> list:
+        """Sends each worker its rows [(env index, args)], then gathers the answers in order."""
+        per = {}
+        for pos, (i, args) in enumerate(rows):
+            w, slot = self.owner[i]
+            per.setdefault(w, []).append((pos, slot, args))
+        for w, items in per.items():
+            self.pipes[w].send((cmd, [(slot, args) for _, slot, args in items]))
+        out = [None] * len(rows)
+        for w, items in per.items():
+            for (pos, _, _), value in zip(items, self._answer(self.pipes[w])):
+                out[pos] = value
+        return out
+
+    def reset(self, jobs):
+        return self._scatter("reset", [(i, (seed, init)) for i, seed, init in jobs])
+
+    def step(self, idx, actions):
+        return self._scatter("step", [(i, (np.asarray(a),)) for i, a in zip(idx, actions)])
+
+    def close(self) -> None:
+        for pipe, p in zip(self.pipes, self.procs):
+            try:
+                pipe.send(("close", []))
+                pipe.close()
+            except OSError:
+                pass
+            p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+
+
+def _env_worker(pipe, config: dict, task: str, k: int) -> None:
+    """A :class:`ProcessEnvs` worker: builds ``k`` envs, then answers reset/step/close."""
+    try:
+        envs = [_make_env(config, task) for _ in range(k)]
+        pipe.send((True, None))
+    except Exception as e:  # the parent raises it with the worker's message
+        pipe.send((False, f"{type(e).__name__}: {e}"))
+        return
+    while True:
+        try:
+            cmd, rows = pipe.recv()
+        except EOFError:
+            cmd, rows = "close", []
+        if cmd == "close":
+            for e in envs:
+                e.close()
+            return
+        try:
+            if cmd == "reset":
+                value = [envs[slot].reset(int(seed), int(init)) for slot, (seed, init) in rows]
+            else:
+                value = [envs[slot].step(a) for slot, (a,) in rows]
+            pipe.send((True, value))
+        except Exception as e:
+            pipe.send((False, f"{type(e).__name__}: {e}"))
+
+
+def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, seed: int = 0,
                  record: bool = False) -> list[dict]:
     """Runs ``jobs`` = [(init_state, episode_seed), ...] on ``envs`` in waves of len(envs), all
     active envs stepped together with one batched ``policy.act``. Returns one dict per job:
@@ -30,12 +156,11 @@ def run_episodes(policy, envs: list, jobs: list[tuple[int, int]], greedy: bool, 
     call = 0
     for w0 in range(0, len(jobs), len(envs)):
         wave = jobs[w0:w0 + len(envs)]
-        eps = []
-        for env, (init, ep_seed) in zip(envs, wave):
-            o = env.reset(int(ep_seed), int(init))
-            eps.append({"init_state": int(init), "seed": int(ep_seed), "obs": o, "done": False,
-                        "success": False, "length": 0, "return": 0.0,
-                        "rgb": [], "proprio": [], "instruction": [], "tokens": [], "logp": []})
+        first = envs.reset([(i, int(ep_seed), int(init)) for i, (init, ep_seed) in enumerate(wave)])
+        eps = [{"init_state": int(init), "seed": int(ep_seed), "obs": o, "done": False,
+                "success": False, "length": 0, "return": 0.0,
+                "rgb": [], "proprio": [], "instruction": [], "tokens": [], "logp": []}
+               for (init, ep_seed), o in zip(wave, first)]
         while True:
             active = [i for i, e in enumerate(eps) if not e["done"]]
             if not active:
@@ -43,13 +168,14 @@ def run_episodes(policy, envs: list, jobs: list[tuple[int, int]], greedy: bool, 
             obs = stack_obs([eps[i]["obs"] for i in active])
             tokens, logp, actions = policy.act(obs, greedy, None if greedy else seed * 1_000_003 + call)
             call += 1
-            for j, i in enumerate(active):
+            results = envs.step(active, actions)
+            for j, (i, (o, r, done, info)) in enumerate(zip(active, results)):
                 e = eps[i]
                 if record:
                     e["rgb"].append(obs["rgb"][j]); e["proprio"].append(obs["proprio"][j])
                     e["instruction"].append(obs["instruction"][j]); e["tokens"].append(tokens[j])
                     e["logp"].append(logp[j])
-                e["obs"], r, done, info = envs[i].step(actions[j])
+                e["obs"] = o
                 e["return"] += float(r)
                 e["length"] += 1
                 e["success"] = e["success"] or bool(info.get("success", False))
@@ -60,7 +186,7 @@ def run_episodes(policy, envs: list, jobs: list[tuple[int, int]], greedy: bool, 
     return out
 
 
-def evaluate(policy, envs: list, init_states, greedy: bool = True) -> float:
+def evaluate(policy, envs: Envs, init_states, greedy: bool = True) -> float:
     """Greedy success rate over the given initial states."""
     eps = run_episodes(policy, envs, [(int(s), 0) for s in init_states], greedy)
     return float(np.mean([e["success"] for e in eps]))
@@ -85,7 +211,7 @@ def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: fl
     cols = {"rgb": [], "proprio": [], "instruction": [], "tokens": [], "task": []}
     n_ok = 0
     for task in tasks:
-        env = make_envs(config, task, 1)[0]
+        env = _make_env(config, task)
         for i in range(demos_per_task):
             obs = env.reset(seed + i, i)
             ep = {k: [] for k in cols}

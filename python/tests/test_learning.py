@@ -1,7 +1,7 @@
 """Real learning: GRPO from the base checkpoint raises greedy success on one task's fixed
 initial states (the same 16 of its 50 states for training and evaluation). On tabletop with
 the quickstart's base this test prints place-green-plate greedy 0.500 → 0.812 after 8
-updates (330 s within `make test` on 2 cores: 512 rollouts in one process).
+updates (512 rollouts, the simulators in two worker processes beside the trainer's).
 
 Setup (the quickstart's base: 32² camera, width 96 / depth 2 VLA; see configs/quickstart.toml):
 lr 2e-3 instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with
@@ -57,7 +57,7 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
                                               "CRL_BUILD_BASE=1 and copy it into assets/base/")
     ensure_base(cfg)
     torch.manual_seed(0)
-    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=300, run_dir=str(tmp_path))
+    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=300, run_dir=str(tmp_path), processes=2)
     print(f"{name}/{task}: greedy success {hist['before']:.3f} -> {hist['after']:.3f} "
           f"in {hist['wall_s']:.0f} s")
     assert hist["after"] - hist["before"] >= 0.15 - 1e-9, hist
