@@ -48,6 +48,8 @@ struct Run {
     learner_restarts: u32,
     /// When this coordinator started the run (the summary line says how long it took).
     began: Instant,
+    /// Whether actors and the learner have been told that the run is over.
+    released: bool,
 }
 
 /// Resolves the config and the plan without starting anything (`coordinator check`).
@@ -94,7 +96,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let session = net::open(&session_options(&cfg)).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
-    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0, began };
+    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0, began, released: false };
     let result = match run.start_children() {
         Ok(()) => run.main().await,
         Err(e) => Err(e),
@@ -184,6 +186,8 @@ impl Run {
         self.state.finished = true;
         self.dir.save_state(&self.state)?;
         self.progress.finish();
+        // The children wind down while the report and its plots are drawn.
+        self.release().await;
         crate::report::write(&self.dir.path, &self.cfg, &self.state.matrix)?;
         println!("{}", crate::report::summary_line(&self.cfg.run.name, &self.state.matrix.metrics, &self.dir.path, self.began.elapsed()));
         Ok(())
@@ -558,18 +562,29 @@ impl Run {
         let _ = self.session.put(self.keys.status(), s.to_string()).wait();
     }
 
-    /// Ends the run: actors are told Finished, the learner checkpoints and exits, the
-    /// children and the fabric's handlers stop.
-    async fn stop(&mut self) {
+    /// Tells actors the run is over (Finished to every lease request from now on) and, when
+    /// it completed or was asked to stop, the learner to checkpoint and exit. Once per run.
+    async fn release(&mut self) {
+        if std::mem::replace(&mut self.released, true) {
+            return;
+        }
         self.shared().queue.finish();
         if self.state.finished || self.shutdown.requested() {
             if let Err(e) = self.learner_once(LearnerCommand::Shutdown).await {
                 tracing::warn!(error = %e, "learner did not acknowledge shutdown");
             }
         }
+    }
+
+    /// Ends the run: [`Run::release`], then the children (given a moment to leave on their
+    /// own after Finished) and the fabric's handlers stop.
+    async fn stop(&mut self) {
+        self.release().await;
         self.status(if self.state.finished { "done" } else { "stopped" }, self.state.stages_done, "", 0, 0);
-        // Give actors a moment to hear Finished, then ask the rest to stop.
-        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let leaving = Instant::now();
+        while !self.shared().actors.0.is_empty() && leaving.elapsed() < Duration::from_millis(1500) {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
         self.children.stop(20).await;
         let _ = self.dir.save_state(&self.state);
         self.fabric.shutdown().await;
