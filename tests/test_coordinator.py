@@ -212,6 +212,32 @@ def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):
         assert 0.0 <= a["fisher_energy"]["mean"] <= 1.0
 
 
+def test_a_run_logs_its_updates_and_rows_to_tensorboard_and_wandb(tmp_path):
+    """logging.backends: the coordinator runs crl.loggers beside the run; TensorBoard's own
+    reader finds the learner's updates and every stage's metrics and matrix image, and W&B
+    holds an offline run named in logs/loggers.json (the id a resume continues)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--set", "grpo.temperature=3.0",
+                      "--set", 'logging.backends=["tensorboard","wandb"]')
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    updates = [json.loads(l) for l in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
+    acc = EventAccumulator(str(run / "tb"), size_guidance={"images": 0, "scalars": 0})
+    acc.Reload()
+    assert [s.step for s in acc.Scalars("learner/success_rate")] == list(range(1, len(updates) + 1))
+    trained = [u for u in updates if not u["stats"].get("skipped")]
+    assert trained and len(acc.Scalars("learner/loss")) == len(trained)
+    assert {t for u in updates for t in u["tasks"]} == {"reach-left", "reach-right"}
+    assert len(acc.Scalars("train/reach-right/success_rate")) == sum("reach-right" in u["tasks"] for u in updates)
+    m = h.matrix(run)
+    assert [(s.step, s.value) for s in acc.Scalars("metrics/AVG")][-1] == (2, m["metrics"]["AVG"])
+    assert [i.step for i in acc.Images("success_matrix")] == [0, 1, 2]
+    wandb_id = json.loads((run / "logs" / "loggers.json").read_text())["wandb_id"]
+    assert list((run / "wandb").glob(f"offline-run-*-{wandb_id}/run-{wandb_id}.wandb")), h.logs(run)
+    assert "events logged to tensorboard, wandb" in (run / "logs" / "loggers.log").read_text()
+
+
 def test_bring_your_own_model_runs_through_the_real_learner_and_actors(tmp_path):
     """policy.entry names a transformers model wrapped by PEFT: rollouts, GRPO updates and
     adapter versions over Zenoh, as for crl's own VLA."""

@@ -44,12 +44,26 @@ pub fn backoff(restarts: u32) -> std::time::Duration {
 /// Starts `bin` with `args`, output appended to `logs/{name}.log`, pinned to the CPUs `pin`
 /// when given.
 fn start(bin: &str, name: &str, args: &[String], pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
+    let path = bin_dir().join(bin);
+    let mut cmd = std::process::Command::new(&path);
+    cmd.args(args);
+    let mut child = spawn(cmd, name, pin, log_dir).with_context(|| match pin {
+        Some(c) => format!("starting {} pinned to CPUs {} (build it with `make build`; check actors.cpus / learner.cpus against `nproc`)", path.display(), cores::format_cpus(c)),
+        None => format!("starting {} (build it with `make build`)", path.display()),
+    })?;
+    child.bin = bin.to_string();
+    child.args = args.to_vec();
+    Ok(child)
+}
+
+/// Spawns `cmd` as the child `name`: output appended to `logs/{name}.log`, pinned to `pin`
+/// when given, and told to stop when the coordinator dies.
+fn spawn(cmd: std::process::Command, name: &str, pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
     std::fs::create_dir_all(log_dir)?;
     let log = log_dir.join(format!("{name}.log"));
     let out = std::fs::OpenOptions::new().create(true).append(true).open(&log)?;
-    let path = bin_dir().join(bin);
-    let mut cmd = tokio::process::Command::new(&path);
-    cmd.args(args).stdin(Stdio::null()).stdout(out.try_clone()?).stderr(out).kill_on_drop(true);
+    let mut cmd = tokio::process::Command::from(cmd);
+    cmd.stdin(Stdio::null()).stdout(out.try_clone()?).stderr(out).kill_on_drop(true);
     let cpus = pin.map(<[usize]>::to_vec);
     let pinned = cpus.clone();
     // SAFETY: prctl and sched_setaffinity are async-signal-safe; prctl only asks the kernel to
@@ -64,13 +78,10 @@ fn start(bin: &str, name: &str, args: &[String], pin: Option<&[usize]>, log_dir:
             }
         });
     }
-    let proc = cmd.spawn().with_context(|| match &cpus {
-        Some(c) => format!("starting {} pinned to CPUs {} (build it with `make build`; check actors.cpus / learner.cpus against `nproc`)", path.display(), cores::format_cpus(c)),
-        None => format!("starting {} (build it with `make build`)", path.display()),
-    })?;
+    let proc = cmd.spawn()?;
     let on = cpus.as_deref().map(cores::format_cpus).unwrap_or_else(|| "any".into());
     tracing::info!(name, pid = proc.id(), cpus = %on, log = %log.display(), "started");
-    Ok(Child { name: name.to_string(), proc, log, bin: bin.to_string(), args: args.to_vec(), pin: cpus, restarts: 0, restart_at: None })
+    Ok(Child { name: name.to_string(), proc, log, bin: String::new(), args: vec![], pin: cpus, restarts: 0, restart_at: None })
 }
 
 /// This host's CPUs shared among `n` local actors: `actors.cpus` if set, else disjoint shares
@@ -153,12 +164,35 @@ impl Launch {
 pub struct Children {
     launch: Launch,
     list: Vec<Child>,
+    /// `python -m crl.loggers` (when `logging.backends` names any).
+    loggers: Option<Child>,
 }
 
 impl Children {
     /// No children yet.
     pub fn new(launch: Launch) -> Self {
-        Children { launch, list: vec![] }
+        Children { launch, list: vec![], loggers: None }
+    }
+
+    /// Starts `python -m crl.loggers RUN_DIR` in the project's venv: the run's metrics stream
+    /// into TensorBoard and W&B while it runs ([`Children::stop_loggers`] at the end).
+    pub fn start_loggers(&mut self) -> Result<()> {
+        let venv = runtime::venv::resolve(None);
+        let mut cmd = runtime::venv::python_module(&venv, "crl.loggers");
+        cmd.arg(&self.launch.run_dir);
+        let child = spawn(cmd, "loggers", None, &self.launch.logs())
+            .with_context(|| format!("starting python -m crl.loggers in {} (is the venv built? `make setup`)", venv.display()))?;
+        self.loggers = Some(child);
+        Ok(())
+    }
+
+    /// Lets the loggers read the metrics stream to its end and close their files (SIGTERM),
+    /// waiting up to `secs`.
+    pub async fn stop_loggers(&mut self, secs: u64) {
+        if let Some(c) = self.loggers.take() {
+            terminate(&c);
+            reap(&mut [c], secs).await;
+        }
     }
 
     /// Builds the base policy if it is missing (`learner pretrain`: built once, then cached),

@@ -146,8 +146,11 @@ impl Run {
         self.fabric.shared.lock().unwrap()
     }
 
-    /// The learner and the local actors.
+    /// The learner, the local actors, and the loggers when `logging.backends` names any.
     fn start_children(&mut self) -> Result<()> {
+        if !self.cfg.logging.backends.is_empty() {
+            self.children.start_loggers()?;
+        }
         self.start_learner()?;
         let n = self.cfg.actors.count.unwrap_or_else(|| runtime::cores::available().len() as u32);
         let shares = children::actor_shares(&self.cfg.actors, n)?;
@@ -586,6 +589,7 @@ impl Run {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         self.children.stop(20).await;
+        self.children.stop_loggers(60).await;
         let _ = self.dir.save_state(&self.state);
         self.fabric.shutdown().await;
     }

@@ -321,6 +321,16 @@ impl Worker {
         let success_rate = groups.iter().flat_map(|g| g.episodes.iter()).filter(|(t, _)| t.success).count() as f64 / n_episodes as f64;
         // Versions between the adapter an episode acted with and the one this update trains
         // (at most grpo.max_policy_lag; 0 throughout for on-policy rounds).
+        // Per task (a multitask stage trains several at once): episodes' mean return and success.
+        let mut per_task: std::collections::BTreeMap<&str, (f64, f64, f64)> = Default::default();
+        for (t, _) in groups.iter().flat_map(|g| g.episodes.iter()) {
+            let e = per_task.entry(t.task.as_str()).or_default();
+            *e = (e.0 + 1.0, e.1 + t.ret() as f64, e.2 + f64::from(u8::from(t.success)));
+        }
+        let tasks: serde_json::Map<String, serde_json::Value> = per_task
+            .iter()
+            .map(|(task, (n, ret, ok))| (task.to_string(), serde_json::json!({"mean_return": ret / n, "success_rate": ok / n})))
+            .collect();
         let policy_lag = groups.iter().flat_map(|g| g.episodes.iter()).map(|(t, _)| self.state.version.saturating_sub(t.policy_version)).max().unwrap_or(0);
         let start = std::time::Instant::now();
         // The `sft` ablation learns from demonstrations, not from these rewards: every round updates.
@@ -347,7 +357,7 @@ impl Worker {
             "groups": groups.len(), "degenerate_groups": degenerate, "steps": batch.len(),
             "mean_return": mean_return, "success_rate": success_rate, "policy_lag": policy_lag, "seconds": start.elapsed().as_secs_f64(),
             "samples_per_s": batch.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
-            "episodes": self.groups.counts.accepted, "stats": stats, "time_ms": runtime::now_ms(),
+            "episodes": self.groups.counts.accepted, "tasks": tasks, "stats": stats, "time_ms": runtime::now_ms(),
         });
         writeln!(self.metrics_log, "{line}")?;
         self.session.put(self.keys.metrics("learner"), line.to_string()).wait().map_err(|e| anyhow!("{e}"))?;

@@ -26,6 +26,7 @@ _DEFAULTS: dict = {
                "record": False, "wait_timeout_s": 0, "threads": 0, "cpus": []},
     "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False, "max_frame_mb": 256},
     "learner": {"remote": False, "threads": 0, "cpus": ""},
+    "logging": {"backends": [], "wandb_project": "crl"},
     "methods": {"ewc": {"lambda": 1e6, "fisher_samples": 65536},
                 "er": {"weight": 0.03, "trajectories": 10, "batch": 8192},
                 "der": {"weight": 0.03, "trajectories": 10, "batch": 8192},

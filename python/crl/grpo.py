@@ -55,6 +55,7 @@ def grpo_loss(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, wei
     a = adv[:, None]
     surrogate = torch.min(ratio * a, torch.clamp(ratio, 1.0 - clip_low, 1.0 + clip_high) * a)
     loss = -(surrogate.mean(1) * w).sum()                         # tokens → steps → episodes
+    kl = None
     if kl_coef:
         ref = logp_old if logp_ref is None else logp_ref
         d = ref - logp                                            # k3 estimator of KL(π_θ‖π_ref)
@@ -65,7 +66,10 @@ def grpo_loss(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, wei
     with torch.no_grad():
         clipped = ((ratio < 1.0 - clip_low) | (ratio > 1.0 + clip_high)).float()
         stats = {"clip_frac": (clipped.mean(1) * w).sum(),
-                 "approx_kl": (((ratio - 1.0) - log_ratio).mean(1) * w).sum()}  # CleanRL's k3
+                 "approx_kl": (((ratio - 1.0) - log_ratio).mean(1) * w).sum(),  # CleanRL's k3
+                 "ratio": (ratio.mean(1) * w).sum()}
         if entropy is not None:
             stats["entropy"] = (entropy.mean(1) * w).sum()
+        if kl is not None:
+            stats["kl_ref"] = (kl.mean(1) * w).sum()
     return loss, stats

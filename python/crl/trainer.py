@@ -197,6 +197,9 @@ class Trainer:
                     totals["loss"] += loss.item()
                     totals["clip_frac"] += s["clip_frac"].item()
                     totals["approx_kl"] += s["approx_kl"].item()
+                    for k in ("ratio", "entropy", "kl_ref"):  # the last two when the loss has them
+                        if k in s:
+                            totals[k] = totals.get(k, 0.0) + s[k].item()
                     totals["grad_norm"] += gn.item()
                     count += 1
         finally:

@@ -47,6 +47,8 @@ def test_grpo_loss_hand_computed():
     assert stats["clip_frac"].item() == pytest.approx(1.0)
     # approx_kl (k3) = (ρ − 1) − log ρ: step0 e^.5 − 1.5 = 0.148721, steps 1, 2: e^-.5 − .5 = 0.106531
     assert stats["approx_kl"].item() == pytest.approx(0.25 * 0.148721 + 0.75 * 0.106531, abs=1e-5)
+    # the mean ratio the loggers show: 0.25 · e^0.5 + 0.75 · e^-0.5
+    assert stats["ratio"].item() == pytest.approx(0.25 * math.exp(0.5) + 0.75 * e, abs=1e-6)
     loss.backward()
     # gradient flows only through the unclipped term: d/dlogp of −w ρ A = −0.25 · e^-0.5 at step 1
     np.testing.assert_allclose(logp.grad.numpy()[:, 0], [0.0, -0.25 * e, 0.0], atol=1e-6)
