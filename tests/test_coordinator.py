@@ -238,6 +238,45 @@ def test_a_run_logs_its_updates_and_rows_to_tensorboard_and_wandb(tmp_path):
     assert "events logged to tensorboard, wandb" in (run / "logs" / "loggers.log").read_text()
 
 
+def test_evaluation_videos_show_each_task_at_each_stage_and_render_again_from_the_recordings(tmp_path):
+    """actors.videos_per_eval = 1: local actors record the evaluation episodes of state 0 with
+    their frames; the run ends with one MP4 per task and stage, as long as the episode, linked
+    from report.md; `coordinator videos` renders the same from the recordings afterwards."""
+    import av
+    from mcap.reader import make_reader
+
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--set", "actors.videos_per_eval=1")
+    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    m = h.matrix(run)
+    tasks = m["tasks"] + m["held_out"]
+    expected = {f"stage-{s}/{t}-state0.mp4" for s in range(len(m["tasks"]) + 1) for t in tasks}
+    made = {str(p.relative_to(run / "videos")) for p in (run / "videos").rglob("*.mp4")}
+    assert made == expected
+    steps = {}
+    for path in (run / "recordings").glob("*.mcap"):
+        with open(path, "rb") as f:
+            for _, ch, msg in make_reader(f).iter_messages(topics=["/episodes"]):
+                e = json.loads(msg.data)
+                assert e["kind"] == "eval" and e["init_state"] == 0  # nothing else is recorded
+                steps.setdefault((e["stage"], e["task"]), e["steps"])
+    for (stage, task), n in steps.items():
+        with av.open(str(run / "videos" / f"stage-{stage}" / f"{task}-state0.mp4")) as v:
+            frames = [f.to_ndarray(format="rgb24") for f in v.decode(video=0)]
+        assert len(frames) == n and frames[0].shape[:2] == (128, 128)
+    report = (run / "report.md").read_text()
+    section = report[report.index("## Videos"):]
+    for t in tasks:
+        row = next(l for l in section.splitlines() if l.startswith(f"| {t} |"))
+        assert row.count("](videos/stage-") == len(m["tasks"]) + 1, row
+    for p in (run / "videos").rglob("*.mp4"):
+        p.unlink()
+    r = h.run_cli("coordinator", "videos", str(run))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert {str(p.relative_to(run / "videos")) for p in (run / "videos").rglob("*.mp4")} == expected
+    assert (run / "report.md").read_text().count("## Videos") == 1
+
+
 def test_bring_your_own_model_runs_through_the_real_learner_and_actors(tmp_path):
     """policy.entry names a transformers model wrapped by PEFT: rollouts, GRPO updates and
     adapter versions over Zenoh, as for crl's own VLA."""

@@ -15,7 +15,7 @@ const STEP_NS: u64 = 50_000_000;
 
 const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"encoding":{"type":"string"},"step":{"type":"integer"},"data":{"type":"string","contentEncoding":"base64"}}}"#;
 const STEP_SCHEMA: &str = r#"{"title":"crl.Step","type":"object","properties":{"episode_id":{"type":"integer"},"t":{"type":"integer"},"tokens":{"type":"array"},"logp":{"type":"array"},"reward":{"type":"number"},"proprio":{"type":"array"}}}"#;
-const EPISODE_SCHEMA: &str = r#"{"title":"crl.Episode","type":"object","properties":{"episode_id":{"type":"integer"},"task":{"type":"string"},"instruction":{"type":"string"},"init_state":{"type":"integer"},"seed":{"type":"integer"},"policy_version":{"type":"integer"},"success":{"type":"boolean"},"steps":{"type":"integer"},"error":{"type":["string","null"]}}}"#;
+const EPISODE_SCHEMA: &str = r#"{"title":"crl.Episode","type":"object","properties":{"episode_id":{"type":"integer"},"task":{"type":"string"},"instruction":{"type":"string"},"init_state":{"type":"integer"},"seed":{"type":"integer"},"policy_version":{"type":"integer"},"stage":{"type":"integer"},"kind":{"type":"string"},"success":{"type":"boolean"},"steps":{"type":"integer"},"error":{"type":["string","null"]}}}"#;
 
 /// One episode as the recorder needs it.
 pub struct RecordedEpisode<'a> {
@@ -31,6 +31,10 @@ pub struct RecordedEpisode<'a> {
     pub seed: u64,
     /// Adapter version.
     pub policy_version: u64,
+    /// The stage it belongs to (0 outside a run).
+    pub stage: u32,
+    /// "train", "eval", or "rollout" (`actor rollout`, outside a run).
+    pub kind: &'a str,
     /// Success.
     pub success: bool,
     /// Error, if any.
@@ -47,7 +51,7 @@ pub struct RecordedEpisode<'a> {
 
 impl<'a> RecordedEpisode<'a> {
     /// The recording of an episode the actor ran.
-    pub fn of(ep: &'a crate::episodes::Episode, task: &'a str, instruction: &'a str, policy_version: u64) -> Self {
+    pub fn of(ep: &'a crate::episodes::Episode, task: &'a str, instruction: &'a str, policy_version: u64, stage: u32, kind: &'a str) -> Self {
         RecordedEpisode {
             episode_id: ep.spec.episode_id,
             task,
@@ -55,6 +59,8 @@ impl<'a> RecordedEpisode<'a> {
             init_state: ep.spec.init_state,
             seed: ep.spec.seed,
             policy_version,
+            stage,
+            kind,
             success: ep.success,
             error: ep.error.as_deref(),
             obs: &ep.obs,
@@ -67,11 +73,42 @@ impl<'a> RecordedEpisode<'a> {
 
 /// An open MCAP file.
 pub struct Recorder {
+    /// Which episodes it takes: every one (`actors.record`), or only evaluation episodes of
+    /// initial states below `actors.videos_per_eval` (what the videos need).
+    pub scope: RecordScope,
     writer: mcap::Writer<BufWriter<File>>,
     schemas: HashMap<&'static str, u16>,
     channels: HashMap<String, u16>,
     sequence: u32,
     clock_ns: u64,
+}
+
+/// Which episodes a run's recorder takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordScope {
+    /// Every episode (`actors.record = true`, and `actor rollout --record`).
+    All,
+    /// Evaluation episodes of initial states below this (`actors.videos_per_eval`).
+    EvalStatesBelow(u32),
+}
+
+impl RecordScope {
+    /// The scope of a run's config; None when it records nothing.
+    pub fn of(a: &proto::config::ActorsSection) -> Option<Self> {
+        if a.record {
+            Some(RecordScope::All)
+        } else {
+            (a.videos_per_eval > 0).then_some(RecordScope::EvalStatesBelow(a.videos_per_eval))
+        }
+    }
+
+    /// Whether an episode of initial state `init_state` in work of kind `eval` is recorded.
+    pub fn takes(&self, eval: bool, init_state: u32) -> bool {
+        match *self {
+            RecordScope::All => true,
+            RecordScope::EvalStatesBelow(n) => eval && init_state < n,
+        }
+    }
 }
 
 impl Recorder {
@@ -109,7 +146,7 @@ impl Recorder {
         for (name, data) in [("foxglove.RawImage", RAW_IMAGE_SCHEMA), ("crl.Step", STEP_SCHEMA), ("crl.Episode", EPISODE_SCHEMA)] {
             schemas.insert(name, writer.add_schema(name, "jsonschema", data.as_bytes())?);
         }
-        Ok(Recorder { writer, schemas, channels: HashMap::new(), sequence: 0, clock_ns: runtime::now_ms() * 1_000_000 })
+        Ok(Recorder { scope: RecordScope::All, writer, schemas, channels: HashMap::new(), sequence: 0, clock_ns: runtime::now_ms() * 1_000_000 })
     }
 
     fn channel(&mut self, topic: &str, schema: &'static str) -> Result<u16> {
@@ -166,7 +203,8 @@ impl Recorder {
         let ch = self.channel("/episodes", "crl.Episode")?;
         let msg = serde_json::json!({
             "episode_id": ep.episode_id, "task": ep.task, "instruction": ep.instruction, "init_state": ep.init_state,
-            "seed": ep.seed, "policy_version": ep.policy_version, "success": ep.success, "steps": steps, "error": ep.error,
+            "seed": ep.seed, "policy_version": ep.policy_version, "stage": ep.stage, "kind": ep.kind,
+            "success": ep.success, "steps": steps, "error": ep.error,
         });
         self.write(ch, end, &msg)?;
         self.clock_ns = end + STEP_NS;

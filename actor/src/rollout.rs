@@ -90,7 +90,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         steps += ep.steps as u64;
         errors += ep.error.is_some() as u32;
         if let Some(r) = recorder.as_mut() {
-            r.episode(&RecordedEpisode::of(&ep, &o.task, &instruction, 0))?;
+            r.episode(&RecordedEpisode::of(&ep, &o.task, &instruction, 0, 0, "rollout"))?;
         }
         Ok(())
     })?;

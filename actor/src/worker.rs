@@ -7,7 +7,7 @@
 
 use crate::episodes::{self, Episode, RunOptions};
 use crate::host::Host;
-use crate::record::{RecordedEpisode, Recorder};
+use crate::record::{RecordScope, RecordedEpisode, Recorder};
 use anyhow::{anyhow, bail, Context, Result};
 use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_ACTOR};
@@ -128,12 +128,13 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
             }
         }
     });
-    let mut recorder = match (&opts.record_dir, cfg.actors.record) {
+    let mut recorder = match (&opts.record_dir, RecordScope::of(&cfg.actors)) {
         // Following a study, one directory holds every run's recordings: name them by run.
-        (Some(dir), true) => {
+        (Some(dir), Some(scope)) => {
             let stem = if opts.follow { format!("{}-{id}", cfg.run.name) } else { id.clone() };
-            let (r, path) = Recorder::create_segment(dir, &stem)?;
-            tracing::info!(recording = %path.display(), "recording episodes");
+            let (mut r, path) = Recorder::create_segment(dir, &stem)?;
+            r.scope = scope;
+            tracing::info!(recording = %path.display(), ?scope, "recording episodes");
             Some(r)
         }
         _ => None,
@@ -202,7 +203,10 @@ async fn serve(
         };
         tokio::task::block_in_place(|| host.use_slot(&slot))?;
         let instruction = host.instruction(&item.task)?;
-        let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs: item.kind == WorkKind::Train, slots };
+        // Evaluation episodes keep their frames only when they are recorded (for videos).
+        let recorded = |e: &proto::msg::EpisodeSpec| recorder.as_ref().is_some_and(|r| r.scope.takes(true, e.init_state));
+        let keep_obs = item.kind == WorkKind::Train || item.episodes.iter().any(recorded);
+        let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs, slots };
         let mut publish = |ep: Episode| -> Result<()> {
             publish_episode(session, keys, id, item, &instruction, acting, cfg.grpo.group_size, ep, recorder)
         };
@@ -391,8 +395,9 @@ fn publish_episode(
     ep: Episode,
     recorder: &mut Option<Recorder>,
 ) -> Result<()> {
-    if let Some(r) = recorder.as_mut() {
-        r.episode(&RecordedEpisode::of(&ep, &item.task, instruction, policy_version))?;
+    let eval = item.kind == WorkKind::Eval;
+    if let Some(r) = recorder.as_mut().filter(|r| r.scope.takes(eval, ep.spec.init_state)) {
+        r.episode(&RecordedEpisode::of(&ep, &item.task, instruction, policy_version, item.stage, if eval { "eval" } else { "train" }))?;
     }
     let (key, bytes) = match item.kind {
         WorkKind::Train => {

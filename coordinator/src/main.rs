@@ -82,6 +82,15 @@ enum Cmd {
         /// Run directory.
         run: PathBuf,
     },
+    /// Render a recorded run's evaluation episodes as MP4 videos (`runs/X/videos/`), linked
+    /// from its report.md (the run needs `actors.videos_per_eval` or `actors.record`).
+    Videos {
+        /// Run directory.
+        run: PathBuf,
+        /// Episodes per task and stage (initial states 0..N-1).
+        #[arg(long, default_value_t = 1)]
+        per_task: u32,
+    },
     /// Validate a config (keys, suite, tasks) without running anything.
     Check {
         config: PathBuf,
@@ -131,6 +140,7 @@ async fn main() -> Result<()> {
             coordinator::study::run(&study, actors, listen, out, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,
+        Cmd::Videos { run, per_task } => coordinator::report::videos(&run, per_task)?,
         Cmd::Check { config, overrides } => println!("{}", coordinator::run::check_summary(&config, &overrides)?),
         Cmd::Defaults { json } => {
             let d = proto::config::RunConfig::default();

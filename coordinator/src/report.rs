@@ -59,6 +59,12 @@ pub fn plots(dirs: &[PathBuf], out: Option<&Path>) -> Result<()> {
     python_module("crl.plots", &args)
 }
 
+/// Runs `python -m crl.videos RUN_DIR --per-task N`: the recorded evaluation episodes as
+/// MP4, linked from the run's report.md.
+pub fn videos(run: &Path, per_task: u32) -> Result<()> {
+    python_module("crl.videos", &[run.to_path_buf(), "--per-task".into(), per_task.to_string().into()])
+}
+
 /// Runs `python -m MODULE ARGS...` in the project venv, its output passed through.
 pub fn python_module(module: &str, args: &[PathBuf]) -> Result<()> {
     let venv = runtime::venv::resolve(None);

@@ -192,6 +192,11 @@ impl Run {
         // The children wind down while the report and its plots are drawn.
         self.release().await;
         crate::report::write(&self.dir.path, &self.cfg, &self.state.matrix)?;
+        if self.cfg.actors.videos_per_eval > 0 {
+            // After the actors have closed their recordings (released above, stopped here).
+            self.children.stop(20).await;
+            crate::report::videos(&self.dir.path, self.cfg.actors.videos_per_eval)?;
+        }
         println!("{}", crate::report::summary_line(&self.cfg.run.name, &self.state.matrix.metrics, &self.dir.path, self.began.elapsed()));
         Ok(())
     }

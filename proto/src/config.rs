@@ -266,6 +266,10 @@ pub struct ActorsSection {
     pub lease_timeout_s: u64,
     /// Record trajectories to `runs/{run}/recordings/*.mcap`.
     pub record: bool,
+    /// Evaluation episodes per task and stage that local actors record with their frames
+    /// (those of initial states 0..N-1) and the coordinator renders as MP4 under
+    /// `runs/{run}/videos/`, linked from `report.md`; 0 = none.
+    pub videos_per_eval: u32,
     /// Seconds a run with work to do and no actor alive waits before it fails; 0 = wait
     /// for actors to join however long it takes (the status says it is waiting).
     pub wait_timeout_s: u64,
@@ -278,7 +282,7 @@ pub struct ActorsSection {
 
 impl Default for ActorsSection {
     fn default() -> Self {
-        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, wait_timeout_s: 0, threads: 0, cpus: vec![] }
+        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, videos_per_eval: 0, wait_timeout_s: 0, threads: 0, cpus: vec![] }
     }
 }
 
