@@ -1,5 +1,6 @@
 """examples/live_metrics.ipynb executed with nbclient against a real miniature run: it
-connects to the coordinator's router, follows the run to its end, and leaves a figure."""
+connects to the coordinator's router, follows the run to its end, leaves a figure (matrix,
+returns, learning curves) and shows the newest stage's evaluation videos."""
 from __future__ import annotations
 
 import json
@@ -34,7 +35,7 @@ def test_the_notebook_follows_a_live_run(tmp_path, kernel, monkeypatch):
     port = h.free_port()
     out = tmp_path / "received.json"
     log = run.parent / "run.coordinator.log"
-    p = h.coordinator(h.CONFIGS / "fixture.toml", run, port, "--actors", "1", *SLOW)
+    p = h.coordinator(h.CONFIGS / "fixture.toml", run, port, "--actors", "1", "--set", "actors.videos_per_eval=1", *SLOW)
     try:
         # The kernel inherits these; the notebook reads them in its parameters cell.
         monkeypatch.setenv("CRL_ENDPOINT", f"tcp/127.0.0.1:{port}")
@@ -71,3 +72,11 @@ def test_the_notebook_follows_a_live_run(tmp_path, kernel, monkeypatch):
     assert len(images) == 1, loop.outputs
     text = "".join(o.get("text", "") for o in loop.outputs if o.get("output_type") == "stream")
     assert "[fixture] done" in text and "run finished" in text, text
+
+    # Then the newest stage's evaluation videos, one per task, embedded.
+    cell = next(c for c in nb.cells if c.cell_type == "code" and "latest_videos(" in c.source)
+    html = [o["data"]["text/html"] for o in cell.outputs if o.get("output_type") == "display_data" and "text/html" in o.get("data", {})]
+    videos = [x for x in html if "<video" in x]
+    assert len(videos) == len(m["tasks"]) + len(m["held_out"]), cell.outputs
+    assert all("data:video/mp4;base64," in v for v in videos)
+    assert any(f"stage-{len(m['tasks'])}" in x for x in html)

@@ -567,6 +567,8 @@ impl Run {
         s["actor_restarts"] = self.children.actor_restarts().into();
         s["learner_restarts"] = self.learner_restarts.into();
         s["epoch"] = self.state.epoch.into();
+        // Where the run directory is on the coordinator's host (a notebook there shows its videos).
+        s["dir"] = self.dir.path.to_string_lossy().to_string().into();
         let _ = self.session.put(self.keys.status(), s.to_string()).wait();
     }
 

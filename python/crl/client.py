@@ -31,6 +31,7 @@ import json
 import math
 import threading
 import time
+from pathlib import Path
 from typing import Any, Callable
 
 from .success_matrix import draw_heatmap, matrix_array, stage_labels  # noqa: F401 (stage_labels: re-exported)
@@ -233,6 +234,40 @@ def plot_returns(updates: list[dict], ax=None):
     if not xs:
         ax.text(0.5, 0.5, "no updates yet", ha="center", va="center", transform=ax.transAxes)
     return ax
+
+
+def plot_learning(updates: list[dict], ax=None):
+    """Learning curves: each task's success rate in the learner's training rollouts over
+    updates (x: policy version), from the update events' per-task figures."""
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5, 3))
+    curves: dict[str, tuple[list, list]] = {}
+    for u in updates:
+        for task, t in (u.get("tasks") or {}).items():
+            xs, ys = curves.setdefault(task, ([], []))
+            xs.append(u.get("version"))
+            ys.append(t.get("success_rate"))
+    for task, (xs, ys) in sorted(curves.items()):
+        ax.plot(xs, ys, marker="o", ms=3, lw=1, label=task)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("learner update (policy version)")
+    ax.set_ylabel("training success rate")
+    ax.set_title("learning curves", fontsize=9)
+    if curves:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no updates yet", ha="center", va="center", transform=ax.transAxes)
+    return ax
+
+
+def latest_videos(status: dict | None) -> list[Path]:
+    """The newest stage's evaluation videos of a run (``actors.videos_per_eval``), when its
+    run directory (``status["dir"]``) is on this host; empty otherwise."""
+    d = Path((status or {}).get("dir") or "") / "videos"
+    stages = sorted(d.glob("stage-*"), key=lambda p: int(p.name.split("-")[1])) if d.is_dir() else []
+    return sorted(stages[-1].glob("*.mp4")) if stages else []
 
 
 # --------------------------------------------------------------------------- network

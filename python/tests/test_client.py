@@ -320,3 +320,23 @@ def test_finished(phase, done):
     assert c.finished() is False
     z.put("crl/f/status", b(status(phase)))
     assert c.finished() is done
+
+
+def test_learning_curves_are_one_line_per_task_over_versions():
+    updates = [{"version": 1, "tasks": {"a": {"success_rate": 0.25}}},
+               {"version": 2, "tasks": {"a": {"success_rate": 0.5}, "b": {"success_rate": 0.0}}},
+               {"version": 3, "mean_return": 1.0}]  # no per-task figures: no point
+    ax = cc.plot_learning(updates)
+    lines = {l.get_label(): (list(l.get_xdata()), list(l.get_ydata())) for l in ax.get_lines()}
+    assert lines == {"a": ([1, 2], [0.25, 0.5]), "b": ([2], [0.0])}
+    plt.close("all")
+
+
+def test_latest_videos_are_the_highest_stage_on_this_host(tmp_path):
+    assert cc.latest_videos(None) == [] and cc.latest_videos({"dir": str(tmp_path)}) == []
+    for stage in (2, 10, 9):
+        (tmp_path / "videos" / f"stage-{stage}").mkdir(parents=True)
+        for t in ("b", "a"):
+            (tmp_path / "videos" / f"stage-{stage}" / f"{t}-state0.mp4").write_bytes(b"")
+    assert [p.relative_to(tmp_path).as_posix() for p in cc.latest_videos({"dir": str(tmp_path)})] == \
+        ["videos/stage-10/a-state0.mp4", "videos/stage-10/b-state0.mp4"]
