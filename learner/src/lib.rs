@@ -3,10 +3,12 @@
 //!
 //! [`groups`] is the pure bookkeeping (dedup by episode id, staleness, group completion,
 //! GRPO advantages); [`trainer`] the typed face of `crl.trainer.Trainer`; [`service`] the
-//! process on the fabric; [`join`] how a learner of its own host is assigned its turn.
+//! process on the fabric; [`join`] how a learner of its own host is assigned its turn;
+//! [`inbox`] the trainer thread's bounded queue.
 
 pub mod bench;
 pub mod groups;
+pub mod inbox;
 pub mod join;
 pub mod service;
 pub mod trainer;

@@ -8,6 +8,7 @@
 //! them; a learner of its own host joins through [`crate::join`].
 
 use crate::groups::{Counts, Groups, Offer};
+use crate::inbox;
 use crate::trainer::{Batch, Trainer};
 use anyhow::{anyhow, bail, Context, Result};
 use proto::config::RunConfig;
@@ -21,7 +22,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::{Arc, Mutex};
 use zenoh::Wait;
 
 /// How the learner was started.
@@ -103,14 +104,14 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             None => return Ok(()),
         }
     }
-    let (tx, rx) = mpsc::channel::<Job>();
+    let (tx, rx) = inbox::bounded::<Job>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update));
     let mut tasks = Tasks::new();
 
     let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;
     let t = tx.clone();
     tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {
-            if t.send(Job::Frame(s.payload().to_bytes().into_owned())).is_err() {
+            if !t.put(Job::Frame(s.payload().to_bytes().into_owned())) {
                 break;
             }
         }
@@ -122,7 +123,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             let reply = match q.payload().map(|p| decode::<LearnerCommand>(&p.to_bytes())) {
                 Some(Ok(cmd)) => {
                     let (rtx, rrx) = tokio::sync::oneshot::channel();
-                    if t.send(Job::Command(cmd, rtx)).is_err() {
+                    if !t.put(Job::Command(cmd, rtx)) {
                         break;
                     }
                     rrx.await.unwrap_or(LearnerReply::Stopping)
@@ -160,8 +161,9 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     tasks.spawn("shutdown", async move {
         s.wait().await;
         let (rtx, _rrx) = tokio::sync::oneshot::channel();
-        let _ = t.send(Job::Command(LearnerCommand::Shutdown, rtx));
+        let _ = t.put(Job::Command(LearnerCommand::Shutdown, rtx));
     });
+    let inbox_full = tx.full_counter();
     drop(tx);
 
     let worker_session = session.clone();
@@ -170,6 +172,10 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         .spawn(move || Worker::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx)))
         .context("starting the trainer thread")?;
     let result = tokio::task::spawn_blocking(move || worker.join()).await?;
+    let waited = inbox_full.load(Ordering::Relaxed);
+    if waited > 0 {
+        tracing::info!(times = waited, "trajectories waited for a full inbox (back-pressure on the actors)");
+    }
     tasks.shutdown().await;
     drop(token);
     let _ = session.close().await;
@@ -239,7 +245,7 @@ impl Worker {
         Ok(w)
     }
 
-    fn serve(&mut self, rx: mpsc::Receiver<Job>) -> Result<()> {
+    fn serve(&mut self, rx: std::sync::mpsc::Receiver<Job>) -> Result<()> {
         while let Ok(job) = rx.recv() {
             match job {
                 Job::Frame(bytes) => self.on_frame(&bytes)?,
