@@ -195,7 +195,10 @@ impl Run {
         if self.cfg.actors.videos_per_eval > 0 {
             // After the actors have closed their recordings (released above, stopped here).
             self.children.stop(20).await;
-            crate::report::videos(&self.dir.path, self.cfg.actors.videos_per_eval)?;
+            if let Err(e) = crate::report::videos(&self.dir.path, self.cfg.actors.videos_per_eval) {
+                // The run itself is complete and recorded; the videos can be rendered again later.
+                tracing::error!(error = %format!("{e:#}"), run = %self.dir.path.display(), "rendering the evaluation videos failed; `coordinator videos RUN_DIR` renders them from the recordings");
+            }
         }
         println!("{}", crate::report::summary_line(&self.cfg.run.name, &self.state.matrix.metrics, &self.dir.path, self.began.elapsed()));
         Ok(())

@@ -25,7 +25,7 @@ IMPORT_LAYERS: list[tuple[str, list[str]]] = [
     ("trainer", ["crl.trainer"]),
     ("base builder", ["crl.pretrain"]),
     ("entry points", ["crl.rl_loop", "crl.analysis", "crl.bench", "crl.host", "crl.plots", "crl.client",
-                      "crl.loggers"]),
+                      "crl.loggers", "crl.videos"]),
 ]
 
 # Edges that the layers allow but the design does not: (importing package, imported package,
