@@ -38,9 +38,11 @@ if [ ! -f "$stamp" ] || ! cmp -s requirements.txt "$stamp"; then
   [ -x .venv/bin/python ] || { echo "[setup] creating .venv with $($PY --version)"; $PY -m venv .venv; }
   echo "[setup] installing Python packages (torch is large: about 2 minutes the first time)"
   # uv installs the same pinned wheels as pip, downloading and unpacking in parallel: 92 s
-  # from an empty cache here against pip's 198 s.
+  # from an empty cache here against pip's 198 s. Bytecode is compiled at install, as pip
+  # does: without it, and with PYTHONDONTWRITEBYTECODE set, every process start compiles
+  # torch and transformers from source (a learner took 35 s to be ready instead of 14).
   .venv/bin/pip install -q uv
-  .venv/bin/uv pip install -q --python .venv/bin/python -r requirements.txt
+  .venv/bin/uv pip install -q --compile-bytecode --python .venv/bin/python -r requirements.txt
   cp requirements.txt "$stamp"
 fi
 
