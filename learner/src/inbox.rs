@@ -49,12 +49,7 @@ impl<T> Inbox<T> {
         }
     }
 
-    /// Times a producer found the inbox full.
-    pub fn full_count(&self) -> u64 {
-        self.full.load(Ordering::Relaxed)
-    }
-
-    /// The same count, readable once every sender is gone.
+    /// Times a producer found the inbox full, readable once every sender is gone.
     pub fn full_counter(&self) -> Arc<AtomicU64> {
         self.full.clone()
     }
@@ -86,10 +81,10 @@ mod tests {
         for v in 0..20 {
             assert!(inbox.put(v));
         }
-        let full = inbox.full_count();
+        let full = inbox.full_counter();
         drop(inbox);
         assert_eq!(consumer.join().unwrap(), (0..20).collect::<Vec<_>>());
-        assert!(full > 0, "the producer never waited");
+        assert!(full.load(Ordering::Relaxed) > 0, "the producer never waited");
     }
 
     #[test]

@@ -325,10 +325,8 @@ impl Worker {
         let n_episodes = groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1);
         let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>() / n_episodes as f32;
         let success_rate = groups.iter().flat_map(|g| g.episodes.iter()).filter(|(t, _)| t.success).count() as f64 / n_episodes as f64;
-        // Versions between the adapter an episode acted with and the one this update trains
-        // (at most grpo.max_policy_lag; 0 throughout for on-policy rounds).
         // Per task (a multitask stage trains several at once): episodes' mean return and success.
-        let mut per_task: std::collections::BTreeMap<&str, (f64, f64, f64)> = Default::default();
+        let mut per_task: BTreeMap<&str, (f64, f64, f64)> = BTreeMap::new();
         for (t, _) in groups.iter().flat_map(|g| g.episodes.iter()) {
             let e = per_task.entry(t.task.as_str()).or_default();
             *e = (e.0 + 1.0, e.1 + t.ret() as f64, e.2 + f64::from(u8::from(t.success)));
@@ -337,6 +335,8 @@ impl Worker {
             .iter()
             .map(|(task, (n, ret, ok))| (task.to_string(), serde_json::json!({"mean_return": ret / n, "success_rate": ok / n})))
             .collect();
+        // Versions between the adapter an episode acted with and the one this update trains
+        // (at most grpo.max_policy_lag; 0 throughout for on-policy rounds).
         let policy_lag = groups.iter().flat_map(|g| g.episodes.iter()).map(|(t, _)| self.state.version.saturating_sub(t.policy_version)).max().unwrap_or(0);
         let start = std::time::Instant::now();
         // The `sft` ablation learns from demonstrations, not from these rewards: every round updates.
