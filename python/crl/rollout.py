@@ -121,9 +121,10 @@ class ProcessEnvs(Envs):
 
 
 def _env_worker(pipe, config: dict, task: str, k: int) -> None:
-    """A :class:`ProcessEnvs` worker: builds ``k`` envs, then answers reset/step/close."""
+    """A :class:`ProcessEnvs` worker: its ``k`` envs as an :class:`Envs`, answering
+    reset/step/close for them."""
     try:
-        envs = [_make_env(config, task) for _ in range(k)]
+        local = Envs([_make_env(config, task) for _ in range(k)])
         pipe.send((True, None))
     except Exception as e:  # the parent raises it with the worker's message
         pipe.send((False, f"{type(e).__name__}: {e}"))
@@ -134,14 +135,13 @@ def _env_worker(pipe, config: dict, task: str, k: int) -> None:
         except EOFError:
             cmd, rows = "close", []
         if cmd == "close":
-            for e in envs:
-                e.close()
+            local.close()
             return
         try:
             if cmd == "reset":
-                value = [envs[slot].reset(int(seed), int(init)) for slot, (seed, init) in rows]
+                value = local.reset([(slot, int(seed), int(init)) for slot, (seed, init) in rows])
             else:
-                value = [envs[slot].step(a) for slot, (a,) in rows]
+                value = local.step([slot for slot, _ in rows], [a for _, (a,) in rows])
             pipe.send((True, value))
         except Exception as e:
             pipe.send((False, f"{type(e).__name__}: {e}"))
