@@ -28,13 +28,12 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
 
-from .success_matrix import draw_heatmap, matrix_array, stage_labels  # noqa: F401 (stage_labels: re-exported)
+from .success_matrix import draw_heatmap, matrix_array, matrix_from_rows, stage_labels  # noqa: F401 (re-exported)
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -155,26 +154,6 @@ class RunState:
         """How many messages of each topic were taken in."""
         s = self._pick(run)
         return dict(s["counts"]) if s else {t: 0 for t in TOPICS}
-
-
-def matrix_from_rows(rows: list[dict]) -> dict | None:
-    """A ``success_matrix``-shaped dict from ``metrics/row`` events (stage 0 = base); stages
-    not heard are left out from the end, and gaps are filled with NaN rows."""
-    if not rows:
-        return None
-    by_stage = {int(r["stage"]): r for r in rows}
-    last = rows[-1]
-    tasks, held = list(last.get("tasks", [])), list(last.get("held_out", []))
-    nan_s, nan_h = [math.nan] * len(tasks), [math.nan] * len(held)
-    base = by_stage.get(0, {})
-    n = max(by_stage)
-    return {
-        "tasks": tasks, "held_out": held,
-        "S0": list(base.get("success", nan_s)), "H0": list(base.get("held_out_success", nan_h)),
-        "S": [list(by_stage.get(i, {}).get("success", nan_s)) for i in range(1, n + 1)],
-        "H": [list(by_stage.get(i, {}).get("held_out_success", nan_h)) for i in range(1, n + 1)],
-        "metrics": dict(by_stage[n].get("metrics") or {}),
-    }
 
 
 def _fmt(v, spec: str = ".2f") -> str:

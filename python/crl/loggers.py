@@ -116,14 +116,9 @@ class Loggers:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .success_matrix import draw_heatmap, matrix_array
+        from .success_matrix import draw_heatmap, matrix_array, matrix_from_rows
 
-        last = self.rows[stage]
-        rows = [self.rows.get(i) for i in range(stage + 1)]
-        base = rows[0] or {}
-        m = {"tasks": last.get("tasks") or [], "held_out": last.get("held_out") or [],
-             "S0": base.get("success"), "H0": base.get("held_out_success"),
-             "S": [(r or {}).get("success") for r in rows[1:]], "H": [(r or {}).get("held_out_success") for r in rows[1:]]}
+        m = matrix_from_rows([self.rows[i] for i in sorted(self.rows) if i <= stage])
         data, labels, cols = matrix_array(m)
         fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(labels) + 2))
         draw_heatmap(ax, m, data, labels, cols, rotation=35)

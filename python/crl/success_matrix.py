@@ -37,6 +37,26 @@ def stage_labels(matrix: dict, stages: int | None = None) -> list[str]:
     return [f"after {label}" for label in given + computed[len(given):]]
 
 
+def matrix_from_rows(rows: list[dict]) -> dict | None:
+    """A ``success_matrix``-shaped dict from ``metrics/row`` events (stage 0 = base); stages
+    not heard are left out from the end, and gaps are filled with NaN rows."""
+    if not rows:
+        return None
+    by_stage = {int(r["stage"]): r for r in rows}
+    last = rows[-1]
+    tasks, held = list(last.get("tasks", [])), list(last.get("held_out", []))
+    nan_s, nan_h = [math.nan] * len(tasks), [math.nan] * len(held)
+    base = by_stage.get(0, {})
+    n = max(by_stage)
+    return {
+        "tasks": tasks, "held_out": held,
+        "S0": list(base.get("success", nan_s)), "H0": list(base.get("held_out_success", nan_h)),
+        "S": [list(by_stage.get(i, {}).get("success", nan_s)) for i in range(1, n + 1)],
+        "H": [list(by_stage.get(i, {}).get("held_out_success", nan_h)) for i in range(1, n + 1)],
+        "metrics": dict(by_stage[n].get("metrics") or {}),
+    }
+
+
 def matrix_array(matrix: dict, stages: int | None = None):
     """The matrix as a ``(1 + stages) × (tasks + held_out)`` float array with its labels:
     ``(data, row_labels, col_labels)``. Row 0 is the base model, row i the model after stage
