@@ -116,14 +116,10 @@ class Loggers:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from .success_matrix import draw_heatmap, matrix_array, matrix_from_rows
+        from .success_matrix import heatmap_figure, matrix_from_rows
 
         m = matrix_from_rows([self.rows[i] for i in sorted(self.rows) if i <= stage])
-        data, labels, cols = matrix_array(m)
-        fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(labels) + 2))
-        draw_heatmap(ax, m, data, labels, cols, rotation=35)
-        ax.set_title(f"success after stage {stage}")
-        fig.tight_layout()
+        fig = heatmap_figure(m, f"success after stage {stage}")
         if self.tb is not None:
             self.tb.add_figure("success_matrix", fig, stage, close=False)
         if self.wandb is not None:

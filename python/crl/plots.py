@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .success_matrix import draw_heatmap, matrix_array  # noqa: E402
+from .success_matrix import heatmap_figure  # noqa: E402
 
 
 def load(run_dir: str) -> dict:
@@ -28,11 +28,7 @@ def load(run_dir: str) -> dict:
 
 def heatmap(m: dict, path: str, title: str) -> None:
     """Rows: base, then after each stage; columns: training tasks, then held-out tasks."""
-    data, labels, cols = matrix_array(m, len(m["S"]))
-    fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(labels) + 2))
-    draw_heatmap(ax, m, data, labels, cols, rotation=35)
-    ax.set_title(title)
-    fig.tight_layout()
+    fig = heatmap_figure(m, title, len(m["S"]))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -109,3 +109,16 @@ def draw_heatmap(ax, matrix: dict, data, rows: list[str], cols: list[str], rotat
         ax.figure.colorbar(im, ax=ax, label="success rate")
         ax._crl_colorbar = True
     return im
+
+
+def heatmap_figure(matrix: dict, title: str, stages: int | None = None):
+    """A figure of the heatmap alone, sized to the matrix (the run's plot and the loggers'
+    image per stage); the caller saves or logs it and closes it."""
+    import matplotlib.pyplot as plt
+
+    data, rows, cols = matrix_array(matrix, stages)
+    fig, ax = plt.subplots(figsize=(1.1 * max(4, len(cols)) + 2, 0.6 * len(rows) + 2))
+    draw_heatmap(ax, matrix, data, rows, cols, rotation=35)
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig

@@ -174,12 +174,12 @@ def test_stage_labels_prefer_the_matrix_own_and_compute_the_rest():
 
 
 def test_plots_draws_the_labels_of_stage_labels(tmp_path, monkeypatch):
-    from crl import plots
+    from crl import plots, success_matrix
 
     m = matrix(S=[[0.75, 1.0]], H=[[0.5]])
     seen = []
-    draw = plots.draw_heatmap
-    monkeypatch.setattr(plots, "draw_heatmap", lambda ax, mm, data, rows, cols, rotation:
+    draw = success_matrix.draw_heatmap
+    monkeypatch.setattr(success_matrix, "draw_heatmap", lambda ax, mm, data, rows, cols, rotation:
                         seen.append(rows) or draw(ax, mm, data, rows, cols, rotation))
     plots.heatmap(m, str(tmp_path / "m.png"), "t")
     assert seen == [["base"] + cc.stage_labels(m)] == [["base", "after all tasks"]]
