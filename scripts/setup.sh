@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One-time setup of a fresh Debian machine for crl, idempotent: system GL libraries (apt, as
+# One-time setup of a fresh Debian machine for crl, idempotent: system GL libraries and openssl (apt, as
 # root; otherwise it prints the command), the project venv with pinned packages, the Rust
 # build. Run again, it skips what is done.
 #
@@ -17,8 +17,9 @@ case "${1:-}" in
   *) echo "scripts/setup.sh: unknown argument $1 (the one it takes: --tests)" >&2; exit 2 ;;
 esac
 
-# Headless rendering for MuJoCo (EGL / OSMesa); see docs/measurements.md.
-APT_PKGS="libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0"
+# Headless rendering for MuJoCo (EGL / OSMesa; see docs/measurements.md), and openssl for a
+# secured run's certificates (`coordinator gen-certs`).
+APT_PKGS="libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0 openssl"
 missing=""
 for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
 if [ -n "$missing" ]; then

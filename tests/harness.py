@@ -57,10 +57,11 @@ def start(args: list[str], log: Path, **kw) -> subprocess.Popen:
                             env=env(), cwd=ROOT, **kw)
 
 
-def coordinator(config: str | Path, run_dir: Path, port: int, *extra: str, log: Path | None = None) -> subprocess.Popen:
+def coordinator(config: str | Path, run_dir: Path, port: int, *extra: str, log: Path | None = None,
+                scheme: str = "tcp") -> subprocess.Popen:
     cfg = [str(config)] if str(config) else []
     return start(["coordinator", "start", *cfg, "--run-dir", str(run_dir),
-                  "--listen", f"tcp/127.0.0.1:{port}", *extra], log or run_dir.parent / f"{run_dir.name}.coordinator.log")
+                  "--listen", f"{scheme}/127.0.0.1:{port}", *extra], log or run_dir.parent / f"{run_dir.name}.coordinator.log")
 
 
 def actor(port: int, actor_id: str, log: Path, *extra: str) -> subprocess.Popen:
@@ -230,3 +231,81 @@ def inject(port: int, puts: list[tuple[str, bytes]]) -> None:
         for key, data in puts:
             z.put(key, data)
         time.sleep(1.0)
+
+
+#: What every message the intruders of :func:`intrude_on_a_secured_run` send carries, so
+#: that a watcher can tell whether one of them got through.
+MARK = b"intruder-mark"
+
+
+def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int, run: str = "fixture") -> dict:
+    """Peers without the right credentials try, on a secured run's router, what an
+    unsecured one lets anybody do; a watcher (the run's read-only identity) records every
+    sample and liveliness change meanwhile. Returns who connected, the replies the intruders
+    got, and what the watcher saw.
+
+    - a plain TCP client, a TLS client without a certificate, and one whose certificate
+      (CN ``learner``) another CA signed: none may connect;
+    - the run's own ``actor-rogue`` certificate: it publishes an adapter, puts trajectories,
+      results and learner metrics under other names, commands the learner to shut down,
+      answers the work and control queries, and holds a learner's liveliness token; then,
+      on its own keys, a trajectory, a result and a work request in ``local-0``'s name.
+    """
+    import zenoh
+    from crl.client import zenoh_config
+
+    tls = f"tls/127.0.0.1:{port}"
+    seen: list[tuple[str, bytes]] = []
+    watcher = zenoh.open(zenoh_config(tls, str(certs)))
+    subs = [watcher.declare_subscriber(f"crl/{run}/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes()))),
+            watcher.liveliness().declare_subscriber(f"crl/{run}/alive/**", lambda s: seen.append((f"alive {s.kind} {s.key_expr}", b"")))]
+
+    def bare(endpoint: str, files: dict[str, Path]):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"client"')
+        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        c.insert_json5("connect/timeout_ms", "2000")
+        c.insert_json5("scouting/multicast/enabled", "false")
+        for k, f in files.items():
+            c.insert_json5(f"transport/link/tls/{k}", json.dumps(str(f)))
+        if "connect_certificate" in files:
+            c.insert_json5("transport/link/tls/enable_mtls", "true")
+        return c
+
+    connected = []
+    for name, conf in [("plain TCP", bare(f"tcp/127.0.0.1:{port}", {})),
+                       ("TLS without a certificate", bare(tls, {"root_ca_certificate": certs / "ca.pem"})),
+                       ("another CA's learner", bare(tls, {"root_ca_certificate": certs / "ca.pem",
+                                                           "connect_certificate": other_ca / "learner.pem",
+                                                           "connect_private_key": other_ca / "learner.key"}))]:
+        try:
+            s = zenoh.open(conf)
+        except Exception:  # zenoh.ZError: the router refused the link
+            continue
+        connected.append(name)
+        s.put(f"crl/{run}/adapter", MARK)
+        s.close()
+
+    rogue = zenoh.open(zenoh_config(tls, str(certs), "actor-rogue"))
+    k = f"crl/{run}"
+    for key in ("adapter", "traj/local-0", "eval/local-0", "metrics/learner", "status"):
+        rogue.put(f"{k}/{key}", MARK)
+    rogue.put(f"{k}/adapter", adapter_version(epoch, 2, 2, "default", MARK, "{}"))
+    control = list(rogue.get(f"{k}/learner/control/{epoch}", payload=frame("LearnerCommand", 2), timeout=3))
+    rogue.put(f"{k}/traj/rogue", trajectory(10**12, epoch, 1, 4, 2, "reach-left", 10**6, "local-0"))
+    rogue.put(f"{k}/eval/rogue", eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "local-0", True, 1))
+    work = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=frame("WorkRequest", 0, "local-0"), timeout=3) if r.ok]
+    # Declared after its own queries, which they would answer inside its own session.
+    answering = [rogue.declare_queryable(f"{k}/{key}", lambda q: q.reply(q.key_expr, MARK))
+                 for key in ("work/*", f"learner/control/{epoch}", "adapter/latest")]
+    token = rogue.liveliness().declare_token(f"{k}/alive/learner/rogue")
+    time.sleep(3.0)  # the queryables stay declared while the run's actor asks for work
+    token.undeclare()
+    for q in answering:
+        q.undeclare()
+    time.sleep(1.0)
+    rogue.close()
+    for sub in subs:
+        sub.undeclare()
+    watcher.close()
+    return {"connected": connected, "control_replies": len(control), "work": work, "seen": seen}

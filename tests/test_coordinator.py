@@ -74,12 +74,14 @@ def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
     assert m["metrics"]["AVG"] is not None
 
 
-def test_a_killed_coordinator_or_learner_or_a_forging_peer_changes_nothing_in_the_matrix(tmp_path):
-    """The same deterministic run four times: undisturbed; with the coordinator SIGKILLed in
+def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_changes_nothing_in_the_matrix(tmp_path):
+    """The same deterministic run five times: undisturbed; with the coordinator SIGKILLed in
     stage 2 and `--resume`d; with the learner SIGKILLed in stage 2 (the coordinator starts it
     again from stage 1's checkpoint in a new incarnation and runs stage 2 again); with a peer
-    that sends garbage and well-formed nonsense in stage 2. All four matrices are equal, no episode id is accepted twice or names two episodes, and the
-    resumed run's recordings continue in new segments."""
+    that sends garbage and well-formed nonsense in stage 2; secured (`zenoh.security = "tls"`)
+    with intruders in stage 2 that the router or the checks refuse. All five matrices are
+    equal, no episode id is accepted twice or names two episodes, and the resumed run's
+    recordings continue in new segments."""
     import collections
 
     # gain 0.2: the base falls short of some goals, so groups have mixed rewards and every
@@ -147,10 +149,37 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_changes_nothing_in_th
     actor = "\n".join(h.plain_log(f) for f in (forged / "logs").glob("actor*.log"))
     assert "refused an adapter that does not load" in actor, actor[-3000:]
 
+    # Secured: mutual TLS and per-identity access control, with the certificates of
+    # `coordinator gen-certs` (a rogue actor's among them) and another CA's.
+    secured = tmp_path / "secured"
+    certs, other_ca = tmp_path / "certs", tmp_path / "other-ca"
+    made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue")
+    assert made.returncode == 0 and "actor-rogue" in made.stdout, made.stdout + made.stderr
+    assert h.run_cli("coordinator", "gen-certs", str(other_ca)).returncode == 0
+    port = h.free_port()
+    log = tmp_path / "secured.coordinator.log"
+    p = h.coordinator(FIXTURE, secured, port, *sets, "--set", 'zenoh.security="tls"', "--set", f'zenoh.certs="{certs}"', scheme="tls")
+    in_stage_2(secured)
+    epoch = json.loads((secured / "state.json").read_text())["epoch"]
+    got = h.intrude_on_a_secured_run(port, certs, other_ca, epoch)
+    assert h.wait(p, 400, log) == 0, h.logs(secured)
+    assert got["connected"] == [], f"the router let these in: {got['connected']}"
+    assert got["control_replies"] == 0, "an actor's certificate reached the learner's control"
+    leaked = sorted({key for key, payload in got["seen"] if h.MARK in payload or "alive/learner/rogue" in key})
+    assert leaked == [], f"an intruder's messages reached the run: {leaked}"
+    assert any(key.endswith("/traj/rogue") for key, _ in got["seen"]), "the watcher saw nothing: the check is empty"
+    assert any(b"speaks for" in w for w in got["work"]), got["work"]
+    plain = h.plain_log(log)
+    assert "secured run: mutual TLS" in plain and "refused an evaluation result in another actor's name" in plain, plain[-3000:]
+    assert "the learner exited" not in plain and "learner is gone" not in plain, plain[-3000:]
+    assert "refused an episode in another actor's name" in h.plain_log(secured / "logs" / "learner.log")
+    assert h.learner_summary(secured)["refused"] == 1 and h.learner_summary(secured)["bad_frames"] == 0
+    assert "tls/127.0.0.1" in (secured / "config.toml").read_text() and "BEGIN" not in (secured / "config.toml").read_text()
+
     a = h.matrix(whole)
     assert a["S0"] != [1.0] * 3, "the base must fail somewhere, or nothing is learned and the check is empty"
     last = lambda run: (run / "adapters" / "stage-3" / "adapter_model.safetensors").read_bytes()  # noqa: E731
-    for run in (cut, killed, forged):
+    for run in (cut, killed, forged, secured):
         b = h.matrix(run)
         assert (a["S0"], a["S"], a["H"]) == (b["S0"], b["S"], b["H"]), run.name
         assert last(run) == last(whole), f"{run.name}: the last stage's adapter differs from the undisturbed run's"

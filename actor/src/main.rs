@@ -102,7 +102,11 @@ async fn main() -> Result<()> {
             Ok(())
         }
         None => {
-            let id = cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+            // A secured run's actor is who its certificate says.
+            let id = match &cli.join.certs {
+                Some(dir) => runtime::certs::actor_of(dir, cli.id.as_deref())?,
+                None => cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id())),
+            };
             proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
             let opts = actor::worker::WorkerOptions {
                 connect: cli.join.connect,
@@ -114,6 +118,7 @@ async fn main() -> Result<()> {
                 python: cli.python,
                 record_dir: cli.record_dir,
                 follow: cli.follow,
+                certs: cli.join.certs,
             };
             actor::worker::run(opts, runtime::shutdown::Shutdown::on_signals()).await
         }

@@ -42,6 +42,8 @@ pub struct WorkerOptions {
     pub record_dir: Option<PathBuf>,
     /// Serve run after run (a study) until stopped, rather than exit when a run finishes.
     pub follow: bool,
+    /// A secured run's certificates (the actor's own is `actor-{id}`).
+    pub certs: Option<PathBuf>,
 }
 
 /// Runs an actor until the run finishes (with `follow`: until `shutdown`, joining each next
@@ -50,7 +52,8 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
     if opts.follow && opts.config.is_some() {
         bail!("actor --follow takes each run's config from the coordinator: drop --config");
     }
-    let net_opts = net::NetOptions::peer(opts.connect.clone(), false).listening(opts.listen.clone());
+    let who = proto::acl::Identity::Actor(opts.id.clone());
+    let net_opts = net::joining(opts.connect.clone(), opts.listen.clone(), false, opts.certs.as_deref(), &who)?;
     let session = tokio::select! {
         s = net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
@@ -165,7 +168,7 @@ async fn serve(
     let timeout = Duration::from_secs(5);
     while !shutdown.requested() {
         let ask = encode(&WorkRequest::Lease { actor: id.to_string() });
-        let reply = match net::request(session, &keys.work(), ask, timeout).await? {
+        let reply = match net::request(session, &keys.work(id), ask, timeout).await? {
             None => {
                 tokio::time::sleep(Duration::from_millis(500)).await;
                 continue;
@@ -218,7 +221,7 @@ async fn serve(
         match done {
             Ok(Some(())) => {
                 let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id, epoch: item.epoch });
-                match net::request(session, &keys.work(), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
+                match net::request(session, &keys.work(id), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
                     Some(Ok(WorkReply::Ack)) => {}
                     other => tracing::warn!(lease = lease.lease_id, ?other, "completion not acknowledged: the lease expired, or belongs to an older incarnation of the run"),
                 }
@@ -241,7 +244,7 @@ async fn serve(
 /// that work longer than the lease is not taken back and run again.
 fn renew_while_working(session: &zenoh::Session, keys: &Keys, id: &str, lease: &Lease) -> Tasks {
     let mut tasks = Tasks::new();
-    let (session, key, id, lease_id, epoch) = (session.clone(), keys.work(), id.to_string(), lease.lease_id, lease.item.epoch);
+    let (session, key, id, lease_id, epoch) = (session.clone(), keys.work(id), id.to_string(), lease.lease_id, lease.item.epoch);
     let every = Duration::from_millis((lease.deadline_ms / 3).max(100));
     tasks.spawn("renew lease", async move {
         loop {
@@ -376,7 +379,7 @@ async fn swap_in(session: &zenoh::Session, keys: &Keys, id: &str, host: &Host, a
 async fn release(session: &zenoh::Session, keys: &Keys, id: &str, lease: &Lease) {
     let lease_id = lease.lease_id;
     let msg = encode(&WorkRequest::Release { actor: id.to_string(), lease_id, epoch: lease.item.epoch });
-    if let Err(e) = net::request(session, &keys.work(), msg, Duration::from_secs(2)).await {
+    if let Err(e) = net::request(session, &keys.work(id), msg, Duration::from_secs(2)).await {
         tracing::warn!(lease = lease_id, error = %e, "could not hand the lease back; it will expire");
     } else {
         tracing::info!(lease = lease_id, "lease handed back");

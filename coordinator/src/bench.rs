@@ -48,8 +48,9 @@ fn item(work_id: u64, group: u64) -> WorkItem {
 }
 
 /// `actors` simulated actors spread over `sessions` client sessions lease and complete
-/// until `key` answers anything but a lease; returns the leases done and the wall time.
-async fn drive(endpoint: &str, key: String, actors: usize, sessions: usize) -> Result<(u64, Duration)> {
+/// until their key (`key(actor)`) answers anything but a lease; returns the leases done and
+/// the wall time.
+async fn drive(endpoint: &str, key: impl Fn(&str) -> String, actors: usize, sessions: usize) -> Result<(u64, Duration)> {
     let mut clients = vec![];
     for _ in 0..sessions.max(1) {
         clients.push(net::open(&NetOptions::peer(vec![endpoint.to_string()], false)).await?);
@@ -59,9 +60,9 @@ async fn drive(endpoint: &str, key: String, actors: usize, sessions: usize) -> R
     let mut tasks = tokio::task::JoinSet::new();
     for a in 0..actors {
         let session = clients[a % clients.len()].clone();
-        let (key, done) = (key.clone(), done.clone());
+        let actor = format!("sim-{a}");
+        let (key, done) = (key(&actor), done.clone());
         tasks.spawn(async move {
-            let actor = format!("sim-{a}");
             loop {
                 let ask = encode(&WorkRequest::Lease { actor: actor.clone() });
                 let Some(bytes) = net::request(&session, &key, ask, Duration::from_secs(30)).await? else { return Err(anyhow!("no reply to a lease request")) };
@@ -94,12 +95,11 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
     let group = cfg.grpo.group_size as u64;
     let keys = Keys::new("bench");
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
-    let router = net::open(&NetOptions { router: true, listen: vec![endpoint.clone()], connect: vec![], multicast_scouting: false }).await?;
+    let router = net::open(&NetOptions::router(vec![endpoint.clone()], false)).await?;
 
     // Baseline: a queryable that answers every query with a lease of the same size, until
     // `items` leases were handed out, then with Idle.
-    let bare_key = "crl/bench/bare".to_string();
-    let bare_q = router.declare_queryable(&bare_key).await.map_err(|e| anyhow!("{e}"))?;
+    let bare_q = router.declare_queryable("crl/bench/bare/*").await.map_err(|e| anyhow!("{e}"))?;
     let handed = Arc::new(AtomicU64::new(0));
     let h = handed.clone();
     let bare = tokio::spawn(async move {
@@ -115,7 +115,7 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
         }
     });
     let cpu0 = cpu_seconds();
-    let (n_bare, wall_bare) = drive(&endpoint, bare_key, actors, sessions).await?;
+    let (n_bare, wall_bare) = drive(&endpoint, |a| format!("crl/bench/bare/{a}"), actors, sessions).await?;
     let bare_rate = rate(n_bare, wall_bare, cpu_seconds() - cpu0);
     bare.abort();
 
@@ -130,7 +130,7 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
         }
     }
     let cpu0 = cpu_seconds();
-    let (n_fabric, wall_fabric) = drive(&endpoint, keys.work(), actors, sessions).await?;
+    let (n_fabric, wall_fabric) = drive(&endpoint, |a| keys.work(a), actors, sessions).await?;
     let fabric_rate = rate(n_fabric, wall_fabric, cpu_seconds() - cpu0);
     std::fs::remove_dir_all(&dir).ok();
     if n_fabric != items || n_bare != items {

@@ -84,6 +84,11 @@ fn spawn(cmd: std::process::Command, name: &str, pin: Option<&[usize]>, log_dir:
     Ok(Child { name: name.to_string(), proc, log, bin: String::new(), args: vec![], pin: cpus, restarts: 0, restart_at: None })
 }
 
+/// The id of the coordinator's `i`-th local actor.
+pub fn local_actor_id(i: u32) -> String {
+    format!("local-{i}")
+}
+
 /// This host's CPUs shared among `n` local actors: `actors.cpus` if set, else disjoint shares
 /// of the CPUs the coordinator may run on; `actors.threads` each, else one per CPU of a share.
 pub fn actor_shares(a: &ActorsSection, n: u32) -> Result<Vec<Share>> {
@@ -147,6 +152,8 @@ pub struct Launch {
     pub config: PathBuf,
     /// The run directory.
     pub run_dir: PathBuf,
+    /// A secured run's certificates, which every child presents (`--certs`).
+    pub certs: Option<PathBuf>,
 }
 
 impl Launch {
@@ -154,9 +161,14 @@ impl Launch {
         self.run_dir.join("logs")
     }
 
-    /// `--connect ROUTER --config FILE`: how the learner and every local actor join the run.
+    /// `--connect ROUTER --config FILE` (and `--certs DIR`): how the learner and every local
+    /// actor join the run.
     fn join_args(&self) -> Vec<String> {
-        vec!["--connect".into(), self.connect.clone(), "--config".into(), self.config.to_string_lossy().to_string()]
+        let mut args = vec!["--connect".into(), self.connect.clone(), "--config".into(), self.config.to_string_lossy().to_string()];
+        if let Some(dir) = &self.certs {
+            args.extend(["--certs".into(), dir.to_string_lossy().to_string()]);
+        }
+        args
     }
 }
 
@@ -268,7 +280,7 @@ impl Children {
         for (i, share) in shares.iter().enumerate() {
             let l = &self.launch;
             let mut args = l.join_args();
-            args.extend(["--id".into(), format!("local-{i}"), "--envs".into(), envs.to_string(), "--threads".into(), share.threads.to_string()]);
+            args.extend(["--id".into(), local_actor_id(i as u32), "--envs".into(), envs.to_string(), "--threads".into(), share.threads.to_string()]);
             args.extend(["--record-dir".into(), l.run_dir.join("recordings").to_string_lossy().to_string()]);
             let child = start("actor", &format!("actor-{i}"), &args, Some(&share.cpus), &l.logs())?;
             self.list.push(child);

@@ -50,6 +50,9 @@ pub struct Shared {
     pub eval_errors: u64,
     /// Frames that did not decode.
     pub bad_frames: u64,
+    /// Work requests and evaluation results that speak for another actor than the one whose
+    /// key they came on, refused.
+    pub impersonations: u64,
     /// Results, completions and adapters of an older incarnation, refused.
     pub stale: u64,
     /// The success rate of the learner's latest update (for the progress line and status).
@@ -127,6 +130,7 @@ impl Shared {
             refused_results: 0,
             eval_errors: 0,
             bad_frames: 0,
+            impersonations: 0,
             recent_success: None,
             train_episodes_done: 0,
             actor_failure: None,
@@ -262,12 +266,18 @@ impl Fabric {
         });
 
         // Work leases.
-        let work_q = session.declare_queryable(keys.work()).await.map_err(err)?;
+        let work_q = session.declare_queryable(keys.work_all()).await.map_err(err)?;
         let sh = shared.clone();
         let group = cfg.grpo.group_size as u64;
         tasks.spawn("work", async move {
             while let Ok(q) = work_q.recv_async().await {
+                let asker = Keys::last_chunk(q.key_expr().as_str()).to_string();
                 let reply = match q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes())) {
+                    Some(Ok(req)) if req.actor() != asker => {
+                        sh.lock().unwrap().impersonations += 1;
+                        tracing::warn!(key = %q.key_expr(), actor = req.actor(), "refused a work request in another actor's name");
+                        WorkReply::Rejected { reason: format!("a request on {} speaks for {:?}: an actor asks only as itself", q.key_expr(), req.actor()) }
+                    }
                     Some(Ok(req)) => handle_work(&mut sh.lock().unwrap(), req, group),
                     Some(Err(e)) => {
                         sh.lock().unwrap().bad_frames += 1;
@@ -286,7 +296,12 @@ impl Fabric {
         tasks.spawn("eval", async move {
             while let Ok(s) = eval_sub.recv_async().await {
                 let mut sh = sh.lock().unwrap();
+                let sender = Keys::last_chunk(s.key_expr().as_str());
                 match decode::<EvalResult>(&s.payload().to_bytes()) {
+                    Ok(r) if r.actor != sender => {
+                        sh.impersonations += 1;
+                        tracing::warn!(key = %s.key_expr(), actor = %r.actor, "refused an evaluation result in another actor's name");
+                    }
                     Ok(r) => sh.offer_eval(r),
                     Err(e) => {
                         sh.bad_frames += 1;

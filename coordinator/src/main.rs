@@ -1,11 +1,13 @@
 //! `coordinator start CONFIG` runs a study stage by stage; `coordinator check CONFIG`
 //! validates a config; `coordinator report RUN_DIR...` aggregates runs of several seeds;
-//! `coordinator defaults` prints every config key with its default; `coordinator router`
+//! `coordinator defaults` prints every config key with its default; `coordinator gen-certs
+//! DIR` makes a secured run's certificates; `coordinator router`
 //! runs a standalone router from a zenohd config; `coordinator bench-leases` measures the
 //! lease path. Parsing only: the work is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
+use proto::acl::Identity;
 use runtime::shutdown::Shutdown;
 use std::path::PathBuf;
 
@@ -91,6 +93,19 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         per_task: u32,
     },
+    /// Make a secured run's CA and certificates in DIR (what is there already is kept): the
+    /// coordinator's (valid for each --host), the learner's, a watcher's (notebooks) and one per
+    /// --actor. Copy ca.pem and actor-ID.pem/.key to the actor's machine.
+    GenCerts {
+        /// Directory for ca.pem/ca.key and {name}.pem/{name}.key (zenoh.certs).
+        dir: PathBuf,
+        /// A name or address actors dial to reach the coordinator (repeat for several).
+        #[arg(long = "host")]
+        hosts: Vec<String>,
+        /// An actor id to make a certificate for (repeat for several).
+        #[arg(long = "actor")]
+        actors: Vec<String>,
+    },
     /// Validate a config (keys, suite, tasks) without running anything.
     Check {
         config: PathBuf,
@@ -131,6 +146,16 @@ enum Cmd {
 async fn main() -> Result<()> {
     runtime::logging::init();
     match Cli::parse().cmd {
+        Cmd::GenCerts { dir, hosts, actors } => {
+            for a in &actors {
+                proto::keys::validate_chunk("actor id", a).map_err(anyhow::Error::msg)?;
+            }
+            let mut who = vec![Identity::Coordinator, Identity::Learner, Identity::Watcher];
+            who.extend(actors.into_iter().map(Identity::Actor));
+            let made = runtime::certs::ensure(&dir, &who, &hosts)?;
+            let kept: Vec<String> = who.iter().filter(|w| !made.contains(w)).map(Identity::cn).collect();
+            println!("{}: made {}{}", dir.display(), if made.is_empty() { "nothing".into() } else { made.iter().map(Identity::cn).collect::<Vec<_>>().join(", ") }, if kept.is_empty() { String::new() } else { format!("; kept {}", kept.join(", ")) });
+        }
         Cmd::Router { config, listen } => runtime::net::router(&config, listen, &Shutdown::on_signals()).await?,
         Cmd::Start { config, actors, envs_per_actor, listen, connect, run_dir, seed, overrides, resume, continue_run } => {
             let o = coordinator::options::StartOptions { config, overrides, actors, envs_per_actor, listen, connect, run_dir, seed, resume, continue_run };

@@ -3,7 +3,7 @@
 
 use crate::state::RunState;
 use anyhow::{anyhow, bail, Result};
-use proto::config::RunConfig;
+use proto::config::{RunConfig, Security};
 use std::path::PathBuf;
 
 /// `coordinator start` flags.
@@ -97,6 +97,11 @@ impl StartOptions {
         }
         if let Some(c) = &self.connect {
             cfg.zenoh.connect = vec![c.clone()];
+        }
+        cfg.zenoh.check_security().map_err(|e| anyhow!("{e}"))?;
+        if cfg.zenoh.security == Security::Tls {
+            // The resolved config names the directory wherever the run is resumed from.
+            cfg.zenoh.certs = std::path::absolute(&cfg.zenoh.certs)?.to_string_lossy().to_string();
         }
         Ok(Resolved { cfg, dir, state })
     }

@@ -15,12 +15,13 @@ use crate::seeds::{hash_seed, task_hash};
 use crate::state::{MetricsLog, RunDir, RunState};
 use crate::suites::{self, Plan};
 use anyhow::{anyhow, bail, Result};
-use proto::config::{Method, RunConfig};
+use proto::acl::Identity;
+use proto::config::{Method, RunConfig, Security};
 use proto::keys::Keys;
 use proto::msg::*;
 use proto::{decode, encode};
 use runtime::artefact::{self, Blobs};
-use runtime::{net, shutdown::Shutdown};
+use runtime::{certs, net, shutdown::Shutdown};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::MutexGuard;
@@ -55,6 +56,7 @@ struct Run {
 /// Resolves the config and the plan without starting anything (`coordinator check`).
 pub fn check(config: &Path, overrides: &[String]) -> Result<(RunConfig, Plan)> {
     let cfg = RunConfig::load(config, overrides)?;
+    cfg.zenoh.check_security().map_err(|e| anyhow!("{}: {e}", config.display()))?;
     let plan = suites::plan(&cfg, &suites::catalogue(&cfg)?)?;
     Ok((cfg, plan))
 }
@@ -78,7 +80,8 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let epoch = state.new_epoch();
     run_dir.save_state(&state)?;
     tracing::info!(epoch, "incarnation of the run");
-    let launch = Launch { connect: connect_endpoint(&cfg), learner_listen: learner_listen(&cfg), config: run_dir.config_path(), run_dir: dir.clone() };
+    let secured = (cfg.zenoh.security == Security::Tls).then(|| PathBuf::from(&cfg.zenoh.certs));
+    let launch = Launch { connect: connect_endpoint(&cfg), learner_listen: learner_listen(&cfg), config: run_dir.config_path(), run_dir: dir.clone(), certs: secured };
     let children = Children::new(launch);
     // The base first: every actor and the learner need it, and remote ones fetch it by hash.
     let blobs = Blobs::default();
@@ -93,7 +96,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     }
     let keys = Keys::new(&cfg.run.name);
     cfg.zenoh.apply_frame_limit();
-    let session = net::open(&session_options(&cfg)).await?;
+    let session = net::open(&session_options(&cfg)?).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
     let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0, began, released: false };
@@ -118,12 +121,46 @@ fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
 
 /// The coordinator's session: its own router listening on `zenoh.listen`, or, when
 /// `zenoh.connect` names a standalone router (`zenohd`, `coordinator router`), a peer of it.
-fn session_options(cfg: &RunConfig) -> net::NetOptions {
-    if cfg.zenoh.connect.is_empty() {
-        net::NetOptions { router: true, listen: cfg.zenoh.listen.clone(), connect: vec![], multicast_scouting: cfg.zenoh.multicast_scouting }
-    } else {
-        net::NetOptions::peer(cfg.zenoh.connect.clone(), cfg.zenoh.multicast_scouting)
+/// A secured run's router speaks mutual TLS only and enforces [`proto::acl`]'s access control
+/// for every identity whose certificate is in `zenoh.certs` (made there now for itself, the
+/// learner and the local actors when missing).
+fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
+    if !cfg.zenoh.connect.is_empty() {
+        return Ok(net::NetOptions::peer(cfg.zenoh.connect.clone(), cfg.zenoh.multicast_scouting));
     }
+    let router = net::NetOptions::router(cfg.zenoh.listen.clone(), cfg.zenoh.multicast_scouting);
+    if cfg.zenoh.security == Security::None {
+        return Ok(router);
+    }
+    let dir = Path::new(&cfg.zenoh.certs);
+    let mut who = vec![Identity::Coordinator, Identity::Learner];
+    who.extend((0..local_actor_count(cfg)).map(|i| Identity::Actor(children::local_actor_id(i))));
+    let dialled = listen_hosts(&cfg.zenoh.listen);
+    let mut hosts = dialled.clone();
+    hosts.extend(std::fs::read_to_string("/etc/hostname").ok().map(|h| h.trim().to_string()).filter(|h| !h.is_empty()));
+    certs::ensure(dir, &who, &hosts)?;
+    let names = certs::names(&dir.join(format!("{}.pem", Identity::Coordinator.cn())))?;
+    for h in dialled.iter().filter(|h| !certs::covers(&names, h)) {
+        tracing::warn!(host = %h, certs = %dir.display(), "coordinator.pem is not valid for {h}, so actors that dial it fail the TLS check: remove coordinator.pem and coordinator.key and run `coordinator gen-certs DIR --host {h}`");
+    }
+    let identities = certs::identities(dir)?;
+    tracing::info!(certs = %dir.display(), identities = %identities.iter().map(Identity::cn).collect::<Vec<_>>().join(","), "secured run: mutual TLS, each identity limited to its role's keys");
+    Ok(router.secured(Some(certs::Tls::of(dir, &Identity::Coordinator)?), Some(proto::acl::access_control(&cfg.run.name, &identities))))
+}
+
+/// The hosts in `tls/HOST:PORT` endpoints that actors may dial (not a wildcard address).
+fn listen_hosts(endpoints: &[String]) -> Vec<String> {
+    endpoints
+        .iter()
+        .filter_map(|e| e.split_once('/').map(|(_, rest)| rest.split('#').next().unwrap_or(rest)))
+        .filter_map(|hp| hp.rsplit_once(':').map(|(h, _)| h.trim_start_matches('[').trim_end_matches(']').to_string()))
+        .filter(|h| h != "0.0.0.0" && h != "::")
+        .collect()
+}
+
+/// How many local actors the coordinator starts: `actors.count`, else one per CPU it may use.
+fn local_actor_count(cfg: &RunConfig) -> u32 {
+    cfg.actors.count.unwrap_or_else(|| runtime::cores::available().len() as u32)
 }
 
 /// Where local children connect: the standalone router, else the first listen endpoint with
@@ -137,6 +174,9 @@ fn connect_endpoint(cfg: &RunConfig) -> String {
 /// hosts, so that remote actors send trajectories to it and take adapters from it directly
 /// rather than through the router; else the default (loopback for a local router).
 fn learner_listen(cfg: &RunConfig) -> Option<String> {
+    if cfg.zenoh.security == Security::Tls {
+        return None; // a client of the router: it listens for nobody
+    }
     let endpoints = if cfg.zenoh.connect.is_empty() { &cfg.zenoh.listen } else { &cfg.zenoh.connect };
     (!net::is_loopback(endpoints)).then(|| "tcp/0.0.0.0:0".to_string())
 }
@@ -152,7 +192,7 @@ impl Run {
             self.children.start_loggers()?;
         }
         self.start_learner()?;
-        let n = self.cfg.actors.count.unwrap_or_else(|| runtime::cores::available().len() as u32);
+        let n = local_actor_count(&self.cfg);
         let shares = children::actor_shares(&self.cfg.actors, n)?;
         self.children.start_actors(&shares, self.cfg.actors.envs_per_actor)
     }
@@ -625,9 +665,30 @@ mod tests {
     fn a_standalone_router_is_joined_as_a_peer_by_the_coordinator_and_its_children() {
         let mut cfg = RunConfig::default();
         cfg.zenoh.connect = vec!["tcp/10.0.0.5:7447".into()];
-        let o = session_options(&cfg);
+        let o = session_options(&cfg).unwrap();
         assert!(!o.router && o.connect == cfg.zenoh.connect);
         assert_eq!(connect_endpoint(&cfg), "tcp/10.0.0.5:7447");
         assert_eq!(learner_listen(&cfg).as_deref(), Some("tcp/0.0.0.0:0"));
+    }
+
+    #[test]
+    fn a_secured_router_is_made_valid_for_the_hosts_it_listens_on_and_its_children_are_clients() {
+        let dir = std::env::temp_dir().join(format!("crl-secured-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut cfg = RunConfig::default();
+        cfg.zenoh.security = Security::Tls;
+        cfg.zenoh.certs = dir.to_string_lossy().to_string();
+        cfg.zenoh.listen = vec!["tls/0.0.0.0:7447".into(), "tls/10.1.2.3:7447".into(), "tls/[::1]:7448".into()];
+        cfg.actors.count = Some(2);
+        assert_eq!(listen_hosts(&cfg.zenoh.listen), ["10.1.2.3", "::1"]);
+        let o = session_options(&cfg).unwrap();
+        assert!(o.router && o.tls.is_some());
+        let acl = o.acl.unwrap();
+        let subjects: Vec<&str> = acl["subjects"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+        assert_eq!(subjects, ["learner", "actor-local-0", "actor-local-1"], "the coordinator needs no rule: it is the router");
+        assert!(certs::covers(&certs::names(&dir.join("coordinator.pem")).unwrap(), "10.1.2.3"));
+        assert_eq!(connect_endpoint(&cfg), "tls/127.0.0.1:7447");
+        assert_eq!(learner_listen(&cfg), None);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

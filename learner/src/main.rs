@@ -79,7 +79,7 @@ async fn main() -> Result<()> {
             tokio::task::block_in_place(|| learner::bench::run(&cfg, &dir.to_string_lossy(), groups, steps, repeats))
         }
         None => {
-            let o = learner::service::LearnerOptions { connect: cli.join.connect, listen: cli.join.listen, config: cli.join.config, overrides: cli.join.overrides, run_dir: cli.run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch };
+            let o = learner::service::LearnerOptions { connect: cli.join.connect, listen: cli.join.listen, config: cli.join.config, overrides: cli.join.overrides, run_dir: cli.run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch, certs: cli.join.certs };
             learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await
         }
     }

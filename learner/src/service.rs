@@ -47,6 +47,8 @@ pub struct LearnerOptions {
     /// The run's incarnation, from the coordinator: adapters carry it, and trajectories of
     /// another are refused.
     pub epoch: Epoch,
+    /// A secured run's certificates (the learner's own is `learner`).
+    pub certs: Option<PathBuf>,
 }
 
 /// What survives a restart, beside the Python checkpoint.
@@ -61,7 +63,7 @@ struct State {
 }
 
 enum Job {
-    Frame(Vec<u8>),
+    Frame { sender: String, bytes: Vec<u8> },
     Command(LearnerCommand, tokio::sync::oneshot::Sender<LearnerReply>),
 }
 
@@ -72,7 +74,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         c.zenoh.apply_frame_limit();
     }
     let scouting = local.as_ref().is_some_and(|c| c.zenoh.multicast_scouting);
-    let net_opts = runtime::net::NetOptions::peer(o.connect.clone(), scouting).listening(o.listen.clone());
+    let net_opts = runtime::net::joining(o.connect.clone(), o.listen.clone(), scouting, o.certs.as_deref(), &proto::acl::Identity::Learner)?;
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
@@ -111,7 +113,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let t = tx.clone();
     tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {
-            if !t.put(Job::Frame(s.payload().to_bytes().into_owned())) {
+            if !t.put(Job::Frame { sender: Keys::last_chunk(s.key_expr().as_str()).to_string(), bytes: s.payload().to_bytes().into_owned() }) {
                 break;
             }
         }
@@ -248,7 +250,7 @@ impl Worker {
     fn serve(&mut self, rx: std::sync::mpsc::Receiver<Job>) -> Result<()> {
         while let Ok(job) = rx.recv() {
             match job {
-                Job::Frame(bytes) => self.on_frame(&bytes)?,
+                Job::Frame { sender, bytes } => self.on_frame(&sender, &bytes)?,
                 Job::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
@@ -271,7 +273,8 @@ impl Worker {
         Ok(())
     }
 
-    fn on_frame(&mut self, bytes: &[u8]) -> Result<()> {
+    /// Takes one frame that actor `sender` put on its `traj/{sender}` key.
+    fn on_frame(&mut self, sender: &str, bytes: &[u8]) -> Result<()> {
         let t = match decode::<Trajectory>(bytes) {
             Ok(t) => t,
             Err(e) => {
@@ -285,6 +288,13 @@ impl Worker {
             }
         };
         let mut t = t;
+        if t.actor != sender {
+            // Only the sender's own key is its to put on (the router's access control, with
+            // `zenoh.security = "tls"`): an episode in another's name is nobody's.
+            self.groups.counts.refused += 1;
+            tracing::warn!(episode = t.episode_id, key_actor = sender, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode in another actor's name");
+            return Ok(());
+        }
         if t.epoch == self.epoch && (t.stage != self.state.stage || !self.stage_tasks.contains(&t.task)) {
             // No work item of this incarnation asks for it: nonsense from a buggy or hostile peer.
             self.groups.counts.refused += 1;

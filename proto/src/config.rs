@@ -333,15 +333,65 @@ pub struct ZenohSection {
     /// The largest message any process of the run accepts, in MiB: a larger frame is refused
     /// unread (counted as a bad frame). Sized for the largest legitimate message.
     pub max_frame_mb: u32,
+    /// "none" (plain TCP, for loopback or a network only the run's machines reach) or "tls":
+    /// mutual TLS on every link, only `tls/` endpoints, and the router's access control
+    /// ([`crate::acl`]) granting each certificate its role's keys.
+    pub security: Security,
+    /// With `security = "tls"`: the directory of the run's CA and certificates
+    /// (`coordinator gen-certs DIR`); the coordinator makes what is missing there for itself,
+    /// the learner and its local actors.
+    pub certs: String,
 }
 
 impl Default for ZenohSection {
     fn default() -> Self {
-        ZenohSection { listen: vec!["tcp/127.0.0.1:7447".into()], connect: vec![], multicast_scouting: false, max_frame_mb: (crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20) as u32 }
+        ZenohSection {
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: vec![],
+            multicast_scouting: false,
+            max_frame_mb: (crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20) as u32,
+            security: Security::None,
+            certs: "certs".into(),
+        }
     }
 }
 
+/// How the run's links are secured (`zenoh.security`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Security {
+    /// Plain TCP, no authentication: loopback, or a network only the run's machines reach.
+    None,
+    /// Mutual TLS with the run's CA, and per-role access control at the router.
+    Tls,
+}
+
 impl ZenohSection {
+    /// Checks that the endpoints fit the security profile: once the command line's
+    /// `--listen`/`--connect` are applied (a config may say `security = "tls"` and leave the
+    /// endpoint to the command line).
+    pub fn check_security(&self) -> Result<(), String> {
+        match self.security {
+            Security::Tls => {
+                if let Some(e) = self.listen.iter().find(|e| !e.starts_with("tls/")) {
+                    return Err(format!("zenoh.listen has {e:?} with zenoh.security = \"tls\": listen on tls/HOST:PORT (e.g. --listen tls/0.0.0.0:7447)"));
+                }
+                if !self.connect.is_empty() {
+                    return Err("zenoh.security = \"tls\" with zenoh.connect: the access control lives in the coordinator's own router; leave zenoh.connect empty".into());
+                }
+                if self.certs.is_empty() {
+                    return Err("zenoh.security = \"tls\" needs zenoh.certs, the directory of `coordinator gen-certs DIR`".into());
+                }
+            }
+            Security::None => {
+                if let Some(e) = self.listen.iter().chain(&self.connect).find(|e| e.starts_with("tls/")) {
+                    return Err(format!("zenoh endpoint {e:?} needs zenoh.security = \"tls\" (and zenoh.certs)"));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Makes this process refuse frames above `max_frame_mb`.
     pub fn apply_frame_limit(&self) {
         crate::frame::set_max_frame_bytes((self.max_frame_mb as usize) << 20);

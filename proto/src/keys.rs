@@ -21,9 +21,15 @@ impl Keys {
         Keys { root: format!("crl/{run}") }
     }
 
-    /// The coordinator's queryable: actors `get` it to lease, complete and release work.
-    pub fn work(&self) -> String {
-        format!("{}/work", self.root)
+    /// Where actor `actor` asks the coordinator to lease, complete and release work: the id
+    /// is in the key, so that the router's access control lets each actor ask only as itself
+    /// (the coordinator refuses a request whose `actor` is not the key's).
+    pub fn work(&self, actor: &str) -> String {
+        format!("{}/work/{actor}", self.root)
+    }
+    /// The coordinator's work queryable, for every actor.
+    pub fn work_all(&self) -> String {
+        format!("{}/work/*", self.root)
     }
     /// The coordinator's queryable that answers with the resolved run config (TOML), so that
     /// `actor --connect HOST` needs nothing else.
@@ -63,6 +69,10 @@ impl Keys {
     /// successor's commands.
     pub fn learner_control(&self, epoch: crate::msg::Epoch) -> String {
         format!("{}/learner/control/{epoch}", self.root)
+    }
+    /// The stage control of every incarnation (what the learner's certificate may answer).
+    pub fn learner_control_any(&self) -> String {
+        format!("{}/learner/control/*", self.root)
     }
     /// The coordinator's queryable where a learner on its own host learns which incarnation
     /// it serves and from which checkpoint ([`crate::msg::LearnerJoin`]).
@@ -129,7 +139,7 @@ mod tests {
     #[test]
     fn keys_live_under_the_run() {
         let k = Keys::new("r1");
-        assert_eq!(k.work(), "crl/r1/work");
+        assert_eq!(k.work("a-1"), "crl/r1/work/a-1");
         assert_eq!(k.traj("a-1"), "crl/r1/traj/a-1");
         assert_eq!(k.alive(ROLE_ACTOR, "a-1"), "crl/r1/alive/actor/a-1");
         assert_eq!(Keys::last_chunk(&k.alive(ROLE_ACTOR, "a-1")), "a-1");

@@ -2,9 +2,10 @@
 //!
 //! Coordinator, actors and learner meet only on the wire (Zenoh). This crate is the one place
 //! that defines what is said there: the message types ([`msg`]), the key expressions they are
-//! said on ([`keys`]), how a message becomes bytes ([`frame`]) and the run configuration every
+//! said on ([`keys`]), who may say it in a secured run ([`acl`]), how a message becomes bytes ([`frame`]) and the run configuration every
 //! process reads ([`config`]).
 
+pub mod acl;
 pub mod config;
 pub mod frame;
 pub mod keys;

@@ -177,6 +177,15 @@ pub enum WorkRequest {
     },
 }
 
+impl WorkRequest {
+    /// The actor the request speaks for (it must be the one in its key, [`crate::keys::Keys::work`]).
+    pub fn actor(&self) -> &str {
+        match self {
+            WorkRequest::Lease { actor } | WorkRequest::Complete { actor, .. } | WorkRequest::Release { actor, .. } | WorkRequest::Renew { actor, .. } => actor,
+        }
+    }
+}
+
 /// The coordinator's answer on `work`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum WorkReply {

@@ -385,16 +385,39 @@ class Client:
         self.close()
 
 
-def connect(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 10.0) -> Client:
-    """A :class:`Client` connected as a Zenoh client to the router at ``endpoint`` (the
-    coordinator's ``--listen``). Retries for up to ``timeout`` seconds, so a notebook may be
-    started just before the coordinator; multicast scouting is off."""
+def zenoh_config(endpoint: str, certs: str | None = None, identity: str = "watcher"):
+    """The Zenoh config of a client of the router at ``endpoint``, multicast scouting off.
+    With ``certs`` (a secured run's directory from ``coordinator gen-certs``, holding
+    ``ca.pem`` and ``{identity}.pem``/``.key``) the link is mutual TLS and the router grants
+    the identity's role: a ``watcher`` reads the run's topics and says nothing."""
     import zenoh
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    if certs is not None:
+        d = Path(certs)
+        for f in ("ca.pem", f"{identity}.pem", f"{identity}.key"):
+            if not (d / f).is_file():
+                raise FileNotFoundError(f"{d / f} is missing: copy it from the coordinator's "
+                                        f"`coordinator gen-certs` directory")
+        conf.insert_json5("transport/link/protocols", '["tls"]')
+        conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(d / "ca.pem")))
+        conf.insert_json5("transport/link/tls/connect_certificate", json.dumps(str(d / f"{identity}.pem")))
+        conf.insert_json5("transport/link/tls/connect_private_key", json.dumps(str(d / f"{identity}.key")))
+        conf.insert_json5("transport/link/tls/enable_mtls", "true")
+    return conf
+
+
+def connect(endpoint: str = DEFAULT_ENDPOINT, timeout: float = 10.0, certs: str | None = None) -> Client:
+    """A :class:`Client` connected as a Zenoh client to the router at ``endpoint`` (the
+    coordinator's ``--listen``; ``tls/HOST:7447`` with ``certs`` for a secured run, see
+    :func:`zenoh_config`). Retries for up to ``timeout`` seconds, so a notebook may be
+    started just before the coordinator; multicast scouting is off."""
+    import zenoh
+
+    conf = zenoh_config(endpoint, certs)
     end = time.monotonic() + timeout
     while True:
         try:

@@ -269,7 +269,7 @@ mod tests {
     /// Two real Zenoh sessions on loopback: the owner serves, the other fetches.
     async fn pair(port: u16) -> (zenoh::Session, zenoh::Session) {
         let ep = format!("tcp/127.0.0.1:{port}");
-        let owner = crate::net::open(&crate::net::NetOptions { router: true, listen: vec![ep.clone()], connect: vec![], multicast_scouting: false }).await.unwrap();
+        let owner = crate::net::open(&crate::net::NetOptions::router(vec![ep.clone()], false)).await.unwrap();
         let peer = crate::net::open(&crate::net::NetOptions::peer(vec![ep], false)).await.unwrap();
         (owner, peer)
     }

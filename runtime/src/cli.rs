@@ -23,6 +23,10 @@ pub struct JoinArgs {
     /// process may run on; the coordinator gives its local children their share).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// A secured run's certificates (`coordinator gen-certs`): the run's ca.pem and this
+    /// process's own pair; the link is mutual TLS to a `tls/` endpoint.
+    #[arg(long)]
+    pub certs: Option<PathBuf>,
 }
 
 impl JoinArgs {

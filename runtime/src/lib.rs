@@ -1,4 +1,5 @@
 //! What every crl process stands on: a Zenoh session built from the run config ([`net`]),
+//! the certificates of a secured run ([`certs`]),
 //! liveliness ([`alive`]), signals, shutdown and owned background tasks ([`shutdown`]),
 //! tracing ([`logging`]), the shared command-line flags ([`cli`]), thread and CPU shares
 //! ([`cores`]), durable files
@@ -7,6 +8,7 @@
 
 pub mod alive;
 pub mod artefact;
+pub mod certs;
 pub mod cli;
 pub mod cores;
 pub mod files;

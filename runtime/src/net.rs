@@ -19,6 +19,12 @@ pub struct NetOptions {
     pub connect: Vec<String>,
     /// Multicast scouting (off unless configured).
     pub multicast_scouting: bool,
+    /// Mutual TLS with these files (`zenoh.security = "tls"`): only `tls/` links, and a
+    /// process other than the router joins as a client of it, so that every message passes
+    /// the router's access control (peers that met directly would bypass it).
+    pub tls: Option<crate::certs::Tls>,
+    /// The router's `access_control` section ([`proto::acl::access_control`]).
+    pub acl: Option<serde_json::Value>,
 }
 
 impl NetOptions {
@@ -26,7 +32,26 @@ impl NetOptions {
     /// faces it (loopback for a local router, every interface otherwise).
     pub fn peer(connect: Vec<String>, multicast_scouting: bool) -> Self {
         let listen = vec![if is_loopback(&connect) { "tcp/127.0.0.1:0".to_string() } else { "tcp/0.0.0.0:0".to_string() }];
-        NetOptions { router: false, listen, connect, multicast_scouting }
+        NetOptions { router: false, listen, connect, multicast_scouting, tls: None, acl: None }
+    }
+
+    /// The coordinator's embedded router, listening on `listen`.
+    pub fn router(listen: Vec<String>, multicast_scouting: bool) -> Self {
+        NetOptions { router: true, listen, connect: vec![], multicast_scouting, tls: None, acl: None }
+    }
+
+    /// The same over mutual TLS with `tls` when given: a client of the router (no listener
+    /// of its own, no scouting), or the router enforcing `acl`.
+    pub fn secured(mut self, tls: Option<crate::certs::Tls>, acl: Option<serde_json::Value>) -> Self {
+        if tls.is_some() {
+            if !self.router {
+                self.listen.clear();
+            }
+            self.multicast_scouting = false;
+        }
+        self.tls = tls;
+        self.acl = acl;
+        self
     }
 
     /// The same, listening on `listen` when given (`--listen`).
@@ -35,6 +60,29 @@ impl NetOptions {
             self.listen = vec![l];
         }
         self
+    }
+}
+
+/// How an actor or a learner joins the router at `connect`: a peer (listening on `listen`,
+/// else [`NetOptions::peer`]'s choice), or, with `certs` (a secured run), a mutual-TLS client
+/// presenting `who`'s certificate.
+pub fn joining(connect: Vec<String>, listen: Option<String>, scouting: bool, certs: Option<&std::path::Path>, who: &proto::acl::Identity) -> Result<NetOptions> {
+    match certs {
+        None => {
+            if let Some(e) = connect.iter().find(|e| e.starts_with("tls/")) {
+                anyhow::bail!("--connect {e} is a TLS endpoint: give this process its certificates with --certs DIR (made by `coordinator gen-certs`)");
+            }
+            Ok(NetOptions::peer(connect, scouting).listening(listen))
+        }
+        Some(dir) => {
+            if let Some(e) = connect.iter().find(|e| !e.starts_with("tls/")) {
+                anyhow::bail!("--certs needs a TLS endpoint: --connect {} instead of {e}", e.replacen("tcp/", "tls/", 1));
+            }
+            if listen.is_some() {
+                anyhow::bail!("--listen does not apply with --certs: a process of a secured run reaches the others only through the router");
+            }
+            Ok(NetOptions::peer(connect, false).secured(Some(crate::certs::Tls::of(dir, who)?), None))
+        }
     }
 }
 
@@ -49,13 +97,35 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
     let set = |c: &mut zenoh::Config, k: &str, v: String| {
         c.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("zenoh config {k} = {v}: {e}"))
     };
-    set(&mut c, "mode", if opts.router { "\"router\"".into() } else { "\"peer\"".into() })?;
+    let mode = match (opts.router, opts.tls.is_some()) {
+        (true, _) => "router",
+        (false, true) => "client",
+        (false, false) => "peer",
+    };
+    set(&mut c, "mode", format!("{mode:?}"))?;
     set(&mut c, "listen/endpoints", serde_json::to_string(&opts.listen)?)?;
     set(&mut c, "connect/endpoints", serde_json::to_string(&opts.connect)?)?;
     set(&mut c, "scouting/multicast/enabled", opts.multicast_scouting.to_string())?;
     // Zenoh itself stops reassembling a message above the frame limit (plus room for its own
     // headers), so that an oversized one is never held in memory whole.
     set(&mut c, "transport/link/rx/max_message_size", (proto::frame::max_frame_bytes() + (1 << 20)).to_string())?;
+    if let Some(t) = &opts.tls {
+        let file = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy()).expect("a path serialises");
+        set(&mut c, "transport/link/protocols", r#"["tls"]"#.into())?;
+        set(&mut c, "transport/link/tls/root_ca_certificate", file(&t.ca))?;
+        if opts.router {
+            set(&mut c, "transport/link/tls/listen_certificate", file(&t.cert))?;
+            set(&mut c, "transport/link/tls/listen_private_key", file(&t.key))?;
+            set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+        } else {
+            set(&mut c, "transport/link/tls/connect_certificate", file(&t.cert))?;
+            set(&mut c, "transport/link/tls/connect_private_key", file(&t.key))?;
+            set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+        }
+    }
+    if let Some(acl) = &opts.acl {
+        set(&mut c, "access_control", acl.to_string())?;
+    }
     if !opts.router {
         // Keep retrying until the router answers (Zenoh's peer default, made explicit): an
         // actor started before the coordinator waits and connects when it comes up.
