@@ -209,11 +209,11 @@ def f32_tensor(shape: list[int], values: list[float]) -> tuple:
 
 
 def trajectory(episode_id: int, epoch: int, work_id: int, group_size: int, stage: int, task: str,
-               policy_version: int, actor: str) -> bytes:
+               policy_version: int, actor: str, lease_tag: bytes = b"") -> bytes:
     """A one-step episode with finite values (it passes the learner's shape checks)."""
     tokens = (2, [1, 7], struct.pack("<7q", *[0] * 7))
     return frame("Trajectory", episode_id, epoch, work_id, group_size, stage, task, "", 0, 0, policy_version, actor,
-                 [], tokens, f32_tensor([1, 7], [-1.0] * 7), f32_tensor([1], [1.0]), True, None)
+                 [], tokens, f32_tensor([1, 7], [-1.0] * 7), f32_tensor([1], [1.0]), True, None, lease_tag)
 
 
 def adapter_version(epoch: int, version: int, stage: int, slot: str, safetensors: bytes, config_json: str) -> bytes:
@@ -238,7 +238,7 @@ def inject(port: int, puts: list[tuple[str, bytes]]) -> None:
 MARK = b"intruder-mark"
 
 
-def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int, run: str = "fixture") -> dict:
+def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int, tasks: list[str], run: str = "fixture") -> dict:
     """Peers without the right credentials try, on a secured run's router, what an
     unsecured one lets anybody do; a watcher (the run's read-only identity) records every
     sample and liveliness change meanwhile. Returns who connected, the replies the intruders
@@ -248,8 +248,9 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
       (CN ``learner``) another CA signed: none may connect;
     - the run's own ``actor-rogue`` certificate: it publishes an adapter, puts trajectories,
       results and learner metrics under other names, commands the learner to shut down,
-      answers the work and control queries, and holds a learner's liveliness token; then,
-      on its own keys, a trajectory, a result and a work request in ``local-0``'s name.
+      answers the work and control queries, and holds a learner's liveliness token; on its
+      own keys, a trajectory, a result and a work request in ``local-0``'s name, and
+      trajectories in its own name for work it was never leased (one per stage of ``tasks``).
     """
     import zenoh
     from crl.client import zenoh_config
@@ -272,6 +273,24 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
             c.insert_json5("transport/link/tls/enable_mtls", "true")
         return c
 
+    rogue = zenoh.open(zenoh_config(tls, str(certs), "actor-rogue"))
+    k = f"crl/{run}"
+    for key in ("adapter", "traj/local-0", "eval/local-0", "metrics/learner", "status"):
+        rogue.put(f"{k}/{key}", MARK)
+    rogue.put(f"{k}/adapter", adapter_version(epoch, 2, 2, "default", MARK, "{}"))
+    rogue.put(f"{k}/traj/rogue", trajectory(10**12, epoch, 1, 4, 2, "reach-left", 10**6, "local-0"))
+    # In its own name but under no lease of its: one per stage, so that whichever stage the
+    # learner trains, one passes the stage check and meets the lease check.
+    for stage, task in enumerate(tasks, start=1):
+        rogue.put(f"{k}/traj/rogue", trajectory(10**12 + stage, epoch, 10**9, 4, stage, task, 10**6, "rogue", b"\x00" * 32))
+    rogue.put(f"{k}/eval/rogue", eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "local-0", True, 1))
+    control = list(rogue.get(f"{k}/learner/control/{epoch}", payload=frame("LearnerCommand", 2), timeout=3))
+    work = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=frame("WorkRequest", 0, "local-0"), timeout=3) if r.ok]
+    # Declared after its own queries, which they would answer inside its own session.
+    answering = [rogue.declare_queryable(f"{k}/{key}", lambda q: q.reply(q.key_expr, MARK))
+                 for key in ("work/*", f"learner/control/{epoch}", "adapter/latest")]
+    token = rogue.liveliness().declare_token(f"{k}/alive/learner/rogue")
+
     connected = []
     for name, conf in [("plain TCP", bare(f"tcp/127.0.0.1:{port}", {})),
                        ("TLS without a certificate", bare(tls, {"root_ca_certificate": certs / "ca.pem"})),
@@ -286,19 +305,6 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
         s.put(f"crl/{run}/adapter", MARK)
         s.close()
 
-    rogue = zenoh.open(zenoh_config(tls, str(certs), "actor-rogue"))
-    k = f"crl/{run}"
-    for key in ("adapter", "traj/local-0", "eval/local-0", "metrics/learner", "status"):
-        rogue.put(f"{k}/{key}", MARK)
-    rogue.put(f"{k}/adapter", adapter_version(epoch, 2, 2, "default", MARK, "{}"))
-    control = list(rogue.get(f"{k}/learner/control/{epoch}", payload=frame("LearnerCommand", 2), timeout=3))
-    rogue.put(f"{k}/traj/rogue", trajectory(10**12, epoch, 1, 4, 2, "reach-left", 10**6, "local-0"))
-    rogue.put(f"{k}/eval/rogue", eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "local-0", True, 1))
-    work = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=frame("WorkRequest", 0, "local-0"), timeout=3) if r.ok]
-    # Declared after its own queries, which they would answer inside its own session.
-    answering = [rogue.declare_queryable(f"{k}/{key}", lambda q: q.reply(q.key_expr, MARK))
-                 for key in ("work/*", f"learner/control/{epoch}", "adapter/latest")]
-    token = rogue.liveliness().declare_token(f"{k}/alive/learner/rogue")
     time.sleep(3.0)  # the queryables stay declared while the run's actor asks for work
     token.undeclare()
     for q in answering:

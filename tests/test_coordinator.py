@@ -161,7 +161,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     p = h.coordinator(FIXTURE, secured, port, *sets, "--set", 'zenoh.security="tls"', "--set", f'zenoh.certs="{certs}"', scheme="tls")
     in_stage_2(secured)
     epoch = json.loads((secured / "state.json").read_text())["epoch"]
-    got = h.intrude_on_a_secured_run(port, certs, other_ca, epoch)
+    got = h.intrude_on_a_secured_run(port, certs, other_ca, epoch, ["reach-left", "reach-right", "reach-up"])
     assert h.wait(p, 400, log) == 0, h.logs(secured)
     assert got["connected"] == [], f"the router let these in: {got['connected']}"
     assert got["control_replies"] == 0, "an actor's certificate reached the learner's control"
@@ -172,8 +172,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     plain = h.plain_log(log)
     assert "secured run: mutual TLS" in plain and "refused an evaluation result in another actor's name" in plain, plain[-3000:]
     assert "the learner exited" not in plain and "learner is gone" not in plain, plain[-3000:]
-    assert "refused an episode in another actor's name" in h.plain_log(secured / "logs" / "learner.log")
-    assert h.learner_summary(secured)["refused"] == 1 and h.learner_summary(secured)["bad_frames"] == 0
+    learner = h.plain_log(secured / "logs" / "learner.log")
+    assert "refused an episode in another actor's name" in learner, learner[-3000:]
+    assert "refused an episode that no lease of its work item to its actor covers" in learner, learner[-3000:]
+    assert h.learner_summary(secured)["refused"] == 4 and h.learner_summary(secured)["bad_frames"] == 0
     assert "tls/127.0.0.1" in (secured / "config.toml").read_text() and "BEGIN" not in (secured / "config.toml").read_text()
 
     a = h.matrix(whole)

@@ -211,7 +211,7 @@ async fn serve(
         let keep_obs = item.kind == WorkKind::Train || item.episodes.iter().any(recorded);
         let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs, slots };
         let mut publish = |ep: Episode| -> Result<()> {
-            publish_episode(session, keys, id, item, &instruction, acting, cfg.grpo.group_size, ep, recorder)
+            publish_episode(session, keys, id, &lease, &instruction, acting, cfg.grpo.group_size, ep, recorder)
         };
         let mut renewals = renew_while_working(session, keys, id, &lease);
         let done = tokio::task::block_in_place(|| {
@@ -391,13 +391,14 @@ fn publish_episode(
     session: &zenoh::Session,
     keys: &Keys,
     id: &str,
-    item: &WorkItem,
+    lease: &Lease,
     instruction: &str,
     policy_version: u64,
     group_size: u32,
     ep: Episode,
     recorder: &mut Option<Recorder>,
 ) -> Result<()> {
+    let item = &lease.item;
     let eval = item.kind == WorkKind::Eval;
     if let Some(r) = recorder.as_mut().filter(|r| r.scope.takes(eval, ep.spec.init_state)) {
         r.episode(&RecordedEpisode::of(&ep, &item.task, instruction, policy_version, item.stage, if eval { "eval" } else { "train" }))?;
@@ -423,6 +424,7 @@ fn publish_episode(
                 rewards,
                 success: ep.success,
                 error: ep.error,
+                lease_tag: lease.tag.clone(),
             };
             (keys.traj(id), encode(&t))
         }

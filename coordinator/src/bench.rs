@@ -107,7 +107,7 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
             let reply = match q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes())) {
                 Some(Ok(WorkRequest::Lease { .. })) => {
                     let n = h.fetch_add(1, Ordering::Relaxed);
-                    if n < items { WorkReply::Lease(Lease { lease_id: n + 1, deadline_ms: 300_000, item: item(n, group) }) } else { WorkReply::Idle { retry_ms: 50 } }
+                    if n < items { WorkReply::Lease(Lease { lease_id: n + 1, deadline_ms: 300_000, item: item(n, group), tag: vec![0; 32] }) } else { WorkReply::Idle { retry_ms: 50 } }
                 }
                 _ => WorkReply::Ack,
             };

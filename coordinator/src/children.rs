@@ -4,6 +4,7 @@
 
 use anyhow::{bail, Context, Result};
 use proto::config::{ActorsSection, LearnerSection};
+use proto::msg::LeaseKey;
 use runtime::cores::{self, Share};
 use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
@@ -44,9 +45,15 @@ pub fn backoff(restarts: u32) -> std::time::Duration {
 /// Starts `bin` with `args`, output appended to `logs/{name}.log`, pinned to the CPUs `pin`
 /// when given.
 fn start(bin: &str, name: &str, args: &[String], pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
+    start_with(bin, name, args, &[], pin, log_dir)
+}
+
+/// [`start`] with environment variables `env` (secrets, which a command line would show).
+fn start_with(bin: &str, name: &str, args: &[String], env: &[(&str, String)], pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
     let path = bin_dir().join(bin);
     let mut cmd = std::process::Command::new(&path);
     cmd.args(args);
+    cmd.envs(env.iter().map(|(k, v)| (k, v)));
     let mut child = spawn(cmd, name, pin, log_dir).with_context(|| match pin {
         Some(c) => format!("starting {} pinned to CPUs {} (build it with `make build`; check actors.cpus / learner.cpus against `nproc`)", path.display(), cores::format_cpus(c)),
         None => format!("starting {} (build it with `make build`)", path.display()),
@@ -249,9 +256,9 @@ impl Children {
     }
 
     /// Starts the learner of incarnation `epoch` with its share of the CPUs, from the
-    /// checkpoint of stage `stages_done` when that is not 0; a learner that exited before is
-    /// replaced.
-    pub fn start_learner(&mut self, stages_done: u32, epoch: u64, share: &Share, pinned: bool) -> Result<()> {
+    /// checkpoint of stage `stages_done` when that is not 0, holding `lease_key` (in its
+    /// environment); a learner that exited before is replaced.
+    pub fn start_learner(&mut self, stages_done: u32, epoch: u64, share: &Share, pinned: bool, lease_key: &LeaseKey) -> Result<()> {
         let l = &self.launch;
         let mut args = l.join_args();
         args.extend(["--threads".into(), share.threads.to_string()]);
@@ -263,7 +270,8 @@ impl Children {
             args.push("--from-checkpoint".into());
             args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());
         }
-        let mut child = start("learner", "learner", &args, pinned.then_some(share.cpus.as_slice()), &l.logs())?;
+        let env = [(LeaseKey::ENV, lease_key.to_hex())];
+        let mut child = start_with("learner", "learner", &args, &env, pinned.then_some(share.cpus.as_slice()), &l.logs())?;
         match self.list.iter().position(|c| c.name == "learner") {
             Some(i) => {
                 child.restarts = self.list[i].restarts + 1;

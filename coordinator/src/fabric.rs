@@ -6,7 +6,7 @@
 
 use crate::queue::WorkQueue;
 use crate::state::MetricsLog;
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, Context, Result};
 use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_ACTOR, ROLE_COORDINATOR, ROLE_LEARNER};
 use proto::msg::*;
@@ -63,6 +63,8 @@ pub struct Shared {
     pub actor_failure: Option<String>,
     /// Where the learner of the current incarnation stands, when it runs on a host of its own.
     pub learner_slot: LearnerSlot,
+    /// Tags each lease; the learner holds it too and checks every trajectory's tag.
+    pub lease_key: LeaseKey,
 }
 
 /// An evaluation episode the coordinator issued: what its result must say.
@@ -114,8 +116,9 @@ pub const LEARNER_JOIN_GRACE: Duration = Duration::from_secs(60);
 
 impl Shared {
     /// Nothing heard yet in incarnation `epoch`; leases last `lease_timeout`.
-    pub fn new(epoch: Epoch, lease_timeout: Duration) -> Self {
+    pub fn new(epoch: Epoch, lease_timeout: Duration, lease_key: LeaseKey) -> Self {
         Shared {
+            lease_key,
             epoch,
             stale: 0,
             queue: WorkQueue::new(lease_timeout),
@@ -232,7 +235,8 @@ impl Fabric {
     /// `epoch` is the run's incarnation.
     pub async fn serve(session: &zenoh::Session, keys: &Keys, cfg: &RunConfig, log: &MetricsLog, blobs: Blobs, epoch: Epoch) -> Result<Fabric> {
         let err = |e: zenoh::Error| anyhow!("{e}");
-        let shared = Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s))));
+        let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
+        let shared = Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)));
         let mut tasks = Tasks::new();
 
         // The resolved config, for actors that join with only --connect.
@@ -404,7 +408,8 @@ pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
         let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
         return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
     }
-    let assigned = |turn: &Turn| LearnerAssignment::Assigned { epoch, id: format!("learner-{epoch}"), resume_stage: turn.resume_stage, checkpoint: turn.checkpoint.clone() };
+    let lease_key = sh.lease_key.bytes().to_vec();
+    let assigned = |turn: &Turn| LearnerAssignment::Assigned { epoch, id: format!("learner-{epoch}"), resume_stage: turn.resume_stage, checkpoint: turn.checkpoint.clone(), lease_key: lease_key.clone() };
     match &sh.learner_slot {
         LearnerSlot::Local => LearnerAssignment::Local,
         LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
@@ -434,7 +439,8 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
             stale(sh, &actor, lease_id, epoch)
         }
         WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now()) {
-            Some(l) => {
+            Some(mut l) => {
+                l.tag = sh.lease_key.tag(l.item.epoch, l.item.work_id, &actor);
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
                 WorkReply::Lease(l)
             }
@@ -476,9 +482,10 @@ mod tests {
 
     #[test]
     fn a_lease_of_an_older_incarnation_is_refused_by_name() {
-        let mut sh = Shared::new(2, Duration::from_secs(60));
+        let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         sh.queue.push(item(1, 2));
         let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else { panic!("no lease") };
+        assert_eq!(l.tag, sh.lease_key.tag(2, 1, "a"), "the lease is tagged for its actor, item and incarnation");
         // A resumed coordinator's queue numbers leases from 1 again: the same lease id from
         // the old incarnation must not complete the new one's work.
         for old in [
@@ -498,13 +505,13 @@ mod tests {
 
     #[test]
     fn a_remote_learner_takes_one_turn_per_incarnation_and_learns_when_it_is_over() {
-        let mut sh = Shared::new(3, Duration::from_secs(60));
+        let mut sh = Shared::new(3, Duration::from_secs(60), LeaseKey::random().unwrap());
         let ask = |serving| LearnerJoin { host: "h/1".into(), serving };
         let other = LearnerJoin { host: "g/2".into(), serving: None };
         assert_eq!(handle_join(&mut sh, ask(None)), LearnerAssignment::Local, "a run with a local learner sends joiners away");
         let checkpoint = vec![FileHash { path: "learner/stage-1/state.json".into(), sha256: "ab".into(), size: 2 }];
         sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: checkpoint.clone() });
-        let turn = LearnerAssignment::Assigned { epoch: 3, id: "learner-3".into(), resume_stage: 1, checkpoint };
+        let turn = LearnerAssignment::Assigned { epoch: 3, id: "learner-3".into(), resume_stage: 1, checkpoint, lease_key: sh.lease_key.bytes().to_vec() };
         assert_eq!(handle_join(&mut sh, ask(None)), turn);
         assert_eq!(handle_join(&mut sh, ask(None)), turn, "an answer that was lost is given again to the same learner");
         assert_eq!(handle_join(&mut sh, other), LearnerAssignment::Busy { epoch: 3 }, "a second learner stands by");
@@ -524,7 +531,7 @@ mod tests {
 
     #[test]
     fn only_results_that_answer_an_open_evaluation_episode_count() {
-        let mut sh = Shared::new(2, Duration::from_secs(60));
+        let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         sh.eval_open.insert(7, OpenEval { work_id: 3, stage: 1, task: "t".into(), init_state: 4, min_policy_version: 5 });
         let good = EvalResult { episode_id: 7, epoch: 2, work_id: 3, stage: 1, task: "t".into(), init_state: 4, policy_version: 5, actor: "a".into(), success: true, steps: 9, error: None };
         let refused = |f: &dyn Fn(&mut EvalResult)| {
@@ -552,7 +559,7 @@ mod tests {
 
     #[test]
     fn adapter_versions_on_the_topic_advance_one_at_a_time() {
-        let mut sh = Shared::new(2, Duration::from_secs(60));
+        let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         let a = |epoch, version| AdapterVersion { epoch, version, stage: 1, slot: "default".into(), safetensors: vec![], config_json: String::new(), base_delta: vec![] };
         sh.offer_adapter(&a(2, 40));
         assert_eq!((sh.version, sh.refused_adapters), (0, 0), "not taken before the learner tells its version");
@@ -569,7 +576,7 @@ mod tests {
 
     #[test]
     fn abandoning_the_queue_drops_waiting_and_leased_work() {
-        let mut sh = Shared::new(1, Duration::from_secs(60));
+        let mut sh = Shared::new(1, Duration::from_secs(60), LeaseKey::random().unwrap());
         sh.queue.push(item(1, 1));
         sh.queue.push(item(2, 1));
         let _ = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4);

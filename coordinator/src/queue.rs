@@ -44,7 +44,7 @@ impl WorkQueue {
         let lease_id = self.next_lease;
         self.next_lease += 1;
         self.out.insert(lease_id, Out { item: item.clone(), actor: actor.to_string(), deadline: now + self.timeout });
-        Some(Lease { lease_id, deadline_ms: self.timeout.as_millis() as u64, item })
+        Some(Lease { lease_id, deadline_ms: self.timeout.as_millis() as u64, item, tag: vec![] })
     }
 
     /// Marks a lease done; false when it is not out with that actor (expired and re-leased).

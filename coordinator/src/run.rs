@@ -320,7 +320,8 @@ impl Run {
         let (stages_done, epoch) = (self.state.stages_done, self.state.epoch);
         if !self.cfg.learner.remote {
             let (share, pinned) = children::learner_share(&self.cfg.learner)?;
-            return self.children.start_learner(stages_done, epoch, &share, pinned);
+            let key = self.shared().lease_key.clone();
+            return self.children.start_learner(stages_done, epoch, &share, pinned, &key);
         }
         let checkpoint = if stages_done > 0 { artefact::manifest(&self.dir.path, &format!("learner/stage-{stages_done}"))? } else { vec![] };
         artefact::offer(&self.blobs, &self.dir.path, &checkpoint)?;

@@ -51,6 +51,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
                     rewards: Tensor::from_f32(vec![steps], &rewards),
                     success: e % 2 == 1,
                     error: None,
+                    lease_tag: vec![],
                 },
                 0,
                 0,

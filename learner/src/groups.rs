@@ -240,6 +240,7 @@ mod tests {
             rewards: Tensor::from_f32(vec![1], &[reward]),
             success: reward > 0.0,
             error: None,
+            lease_tag: vec![],
         }
     }
 

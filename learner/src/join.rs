@@ -5,7 +5,7 @@
 
 use anyhow::{bail, Context, Result};
 use proto::keys::Keys;
-use proto::msg::{Epoch, LearnerAssignment, LearnerJoin};
+use proto::msg::{Epoch, LearnerAssignment, LearnerJoin, LeaseKey};
 use proto::{decode, encode};
 use runtime::shutdown::Shutdown;
 use runtime::{artefact, net};
@@ -23,6 +23,8 @@ pub struct Assignment {
     pub id: String,
     /// `run_dir/learner/stage-{k}` once fetched; None: start from the base policy.
     pub from_checkpoint: Option<PathBuf>,
+    /// The incarnation's lease key.
+    pub lease_key: LeaseKey,
 }
 
 /// How often a learner asks (while it waits for a turn, and while it serves).
@@ -58,13 +60,14 @@ pub async fn join(session: &zenoh::Session, keys: &Keys, run_dir: &Path, shutdow
             return Ok(None);
         }
         match ask(session, keys, None).await? {
-            Some(LearnerAssignment::Assigned { epoch, id, resume_stage, checkpoint }) => {
+            Some(LearnerAssignment::Assigned { epoch, id, resume_stage, checkpoint, lease_key }) => {
+                let lease_key = LeaseKey::from_bytes(&lease_key).map_err(anyhow::Error::msg).context("the coordinator's assignment")?;
                 let fetched = artefact::collect(session, keys, run_dir, &checkpoint, Duration::from_secs(600))
                     .await
                     .with_context(|| format!("fetching the checkpoint of stage {resume_stage} from the coordinator"))?;
                 tracing::info!(epoch, id, resume_stage, files = checkpoint.len(), fetched, run_dir = %run_dir.display(), "assigned by the coordinator");
                 let from_checkpoint = (resume_stage > 0).then(|| run_dir.join("learner").join(format!("stage-{resume_stage}")));
-                return Ok(Some(Assignment { epoch, id, from_checkpoint }));
+                return Ok(Some(Assignment { epoch, id, from_checkpoint, lease_key }));
             }
             Some(LearnerAssignment::Busy { epoch }) => say(format!("another learner serves incarnation {epoch} of the run; standing by")),
             Some(LearnerAssignment::Superseded { epoch }) => say(format!("the coordinator is at incarnation {epoch}; asking again")),

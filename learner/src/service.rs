@@ -49,6 +49,10 @@ pub struct LearnerOptions {
     pub epoch: Epoch,
     /// A secured run's certificates (the learner's own is `learner`).
     pub certs: Option<PathBuf>,
+    /// The coordinator's lease key (a local learner's comes in [`LeaseKey::ENV`], a learner
+    /// of its own host's with its assignment): a trajectory must carry the tag of a lease of
+    /// its work item to its sender. None: not checked (said at start).
+    pub lease_key: Option<LeaseKey>,
 }
 
 /// What survives a restart, beside the Python checkpoint.
@@ -102,7 +106,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     artefact::localise_base(&session, &keys, &mut cfg).await?;
     if remote {
         match crate::join::join(&session, &keys, &run_dir, &shutdown).await? {
-            Some(a) => (o.epoch, o.id, o.from_checkpoint) = (a.epoch, a.id, a.from_checkpoint),
+            Some(a) => (o.epoch, o.id, o.from_checkpoint, o.lease_key) = (a.epoch, a.id, a.from_checkpoint, Some(a.lease_key)),
             None => return Ok(()),
         }
     }
@@ -205,6 +209,8 @@ struct Worker {
     /// The tasks of the stage being trained (from `BeginStage`): an episode of another task
     /// or stage is not this round's.
     stage_tasks: Vec<String>,
+    /// Checks that each trajectory ran under a lease of its work item to its sender.
+    lease_key: Option<LeaseKey>,
 }
 
 impl Worker {
@@ -225,7 +231,11 @@ impl Worker {
         }
         let groups = Groups::with_seen(o.epoch, state.accepted.clone());
         let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name));
+        if o.lease_key.is_none() {
+            tracing::warn!("no lease key ({}): trajectories are not checked against the coordinator's leases", LeaseKey::ENV);
+        }
         let mut w = Worker {
+            lease_key: o.lease_key.clone(),
             epoch: o.epoch,
             blobs,
             episodes_log: open("episodes.log")?,
@@ -299,6 +309,12 @@ impl Worker {
             // No work item of this incarnation asks for it: nonsense from a buggy or hostile peer.
             self.groups.counts.refused += 1;
             tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, stage = t.stage, task = %t.task, training_stage = self.state.stage, tasks = ?self.stage_tasks, refused = self.groups.counts.refused, "refused an episode of a stage or task not being trained");
+            return Ok(());
+        }
+        if t.epoch == self.epoch && self.lease_key.as_ref().is_some_and(|k| !k.admits(&t)) {
+            // Not work the coordinator leased to this actor (a made-up work item, or another's).
+            self.groups.counts.refused += 1;
+            tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode that no lease of its work item to its actor covers");
             return Ok(());
         }
         if let Err(why) = t.check(self.cfg.grpo.group_size) {

@@ -9,7 +9,7 @@ use serde::{de::DeserializeOwned, Serialize};
 /// First bytes of every crl frame.
 pub const MAGIC: [u8; 4] = *b"CRLW";
 /// Bumped whenever a message's encoding changes.
-pub const PROTOCOL_VERSION: u16 = 3;
+pub const PROTOCOL_VERSION: u16 = 4;
 /// Magic + version + kind.
 pub const HEADER_LEN: usize = 7;
 /// The largest frame a process decodes unless the run config says otherwise
@@ -239,10 +239,10 @@ mod tests {
         (
             (any::<u64>(), any::<u64>(), any::<u32>(), any::<u32>(), name(), name(), any::<u32>()),
             (any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
-            (tensor(), tensor(), tensor(), any::<bool>(), prop::option::of(name()), any::<u64>()),
+            (tensor(), tensor(), tensor(), any::<bool>(), prop::option::of(name()), any::<u64>(), prop::collection::vec(any::<u8>(), 0..33)),
         )
-            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, rewards, success, error, epoch))| Trajectory {
-                episode_id, epoch, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, rewards, success, error,
+            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, rewards, success, error, epoch, lease_tag))| Trajectory {
+                episode_id, epoch, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, rewards, success, error, lease_tag,
             })
     }
 
@@ -265,7 +265,7 @@ mod tests {
         #[test]
         fn work_replies_roundtrip(item in work_item(), lease_id in any::<u64>(), deadline_ms in any::<u64>(), which in 0u8..5, reason in name()) {
             roundtrip(match which {
-                0 => WorkReply::Lease(Lease { lease_id, deadline_ms, item }),
+                0 => WorkReply::Lease(Lease { lease_id, deadline_ms, item, tag: reason.clone().into_bytes() }),
                 1 => WorkReply::Idle { retry_ms: deadline_ms },
                 2 => WorkReply::Finished,
                 3 => WorkReply::Ack,
@@ -300,7 +300,7 @@ mod tests {
             roundtrip(LearnerReply::Stopping);
             roundtrip(LearnerJoin { host: dir.clone(), serving: (which > 1).then_some(version) });
             roundtrip(match which {
-                0 => LearnerAssignment::Assigned { epoch: version, id: dir, resume_stage: stage, checkpoint: files },
+                0 => LearnerAssignment::Assigned { epoch: version, id: dir.clone(), resume_stage: stage, checkpoint: files, lease_key: dir.into_bytes() },
                 1 => LearnerAssignment::Busy { epoch: version },
                 2 => LearnerAssignment::Superseded { epoch: version },
                 _ => LearnerAssignment::Local,
@@ -337,7 +337,7 @@ mod tests {
             tokens: Tensor { dtype: DType::I64, shape: vec![2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] },
             logp: Tensor::from_f32(vec![2, ACTION_DIM], &[-0.5; 2 * ACTION_DIM as usize]),
             rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
-            success: true, error: None,
+            success: true, error: None, lease_tag: vec![],
         };
         assert_eq!(good.check(4), Ok(()));
         let refused = |f: &dyn Fn(&mut Trajectory), why: &str| {
@@ -378,13 +378,13 @@ mod tests {
     #[test]
     fn the_wire_format_is_what_tests_harness_py_writes_by_hand() {
         // tests/harness.py `eval_result(10**12, 1, 5, 2, "reach-left", 0, 3, "intruder", True, 4)`.
-        let hex = "43524c57030004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
+        let hex = "43524c57040004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
         let bytes = unhex(hex);
         let r = EvalResult { episode_id: 1_000_000_000_000, epoch: 1, work_id: 5, stage: 2, task: "reach-left".into(), init_state: 0, policy_version: 3, actor: "intruder".into(), success: true, steps: 4, error: None };
         assert_eq!(decode::<EvalResult>(&bytes), Ok(r.clone()));
         assert_eq!(encode(&r), bytes);
         // `trajectory(9, 1, 5, 4, 2, "reach-up", 3, "intruder")`: one step, tensors included.
-        let hex = "43524c5703000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf010101040000803f0100";
+        let hex = "43524c5704000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf010101040000803f010000";
         let bytes = unhex(hex);
         let t = Trajectory {
             episode_id: 9, epoch: 1, work_id: 5, group_size: 4, stage: 2, task: "reach-up".into(), instruction: String::new(),
@@ -392,7 +392,7 @@ mod tests {
             tokens: Tensor { dtype: DType::I64, shape: vec![1, ACTION_DIM], data: vec![0; 8 * ACTION_DIM as usize] },
             logp: Tensor::from_f32(vec![1, ACTION_DIM], &[-1.0; ACTION_DIM as usize]),
             rewards: Tensor::from_f32(vec![1], &[1.0]),
-            success: true, error: None,
+            success: true, error: None, lease_tag: vec![],
         };
         assert_eq!(decode::<Trajectory>(&bytes), Ok(t.clone()));
         assert_eq!(t.check(4), Ok(()), "it passes the shape checks: only its stage and task give it away");

@@ -138,6 +138,81 @@ pub struct Lease {
     pub deadline_ms: u64,
     /// The work.
     pub item: WorkItem,
+    /// [`LeaseKey::tag`] of (incarnation, work item, actor): every trajectory of the item
+    /// carries it back, so that the learner takes only work the coordinator leased to its
+    /// sender.
+    #[serde(with = "serde_bytes")]
+    pub tag: Vec<u8>,
+}
+
+/// The secret the coordinator and the learner share (never an actor): the coordinator tags
+/// each lease with it, the learner checks the tag of each trajectory.
+#[derive(Clone, PartialEq, Eq)]
+pub struct LeaseKey(Vec<u8>);
+
+impl std::fmt::Debug for LeaseKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("LeaseKey(…)") // a secret is never printed
+    }
+}
+
+impl LeaseKey {
+    /// The environment variable that hands a local learner its key (never a flag: the
+    /// command line of a process is world-readable).
+    pub const ENV: &'static str = "CRL_LEASE_KEY";
+
+    /// A fresh random key (32 bytes from the kernel).
+    pub fn random() -> std::io::Result<LeaseKey> {
+        let mut b = vec![0u8; 32];
+        std::io::Read::read_exact(&mut std::fs::File::open("/dev/urandom")?, &mut b)?;
+        Ok(LeaseKey(b))
+    }
+
+    /// The key as hex (for [`LeaseKey::ENV`]).
+    pub fn to_hex(&self) -> String {
+        self.0.iter().map(|b| format!("{b:02x}")).collect()
+    }
+
+    /// A key from its hex form.
+    pub fn from_hex(s: &str) -> Result<LeaseKey, String> {
+        let s = s.trim();
+        if s.len() != 64 || !s.bytes().all(|c| c.is_ascii_hexdigit()) {
+            return Err(format!("{}: expected 64 hex digits", Self::ENV));
+        }
+        Ok(LeaseKey((0..32).map(|i| u8::from_str_radix(&s[2 * i..2 * i + 2], 16).expect("checked hex")).collect()))
+    }
+
+    /// The key's bytes (for the learner's assignment).
+    pub fn bytes(&self) -> &[u8] {
+        &self.0
+    }
+
+    /// From bytes received in a [`LearnerAssignment`].
+    pub fn from_bytes(b: &[u8]) -> Result<LeaseKey, String> {
+        (b.len() == 32).then(|| LeaseKey(b.to_vec())).ok_or_else(|| format!("a lease key has 32 bytes, not {}", b.len()))
+    }
+
+    fn mac(&self, epoch: Epoch, work_id: u64, actor: &str) -> hmac::Hmac<sha2::Sha256> {
+        use hmac::Mac;
+        let mut m = hmac::Hmac::<sha2::Sha256>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        m.update(&epoch.to_le_bytes());
+        m.update(&work_id.to_le_bytes());
+        m.update(actor.as_bytes());
+        m
+    }
+
+    /// HMAC-SHA256 of (incarnation, work item, actor): what [`Lease::tag`] holds.
+    pub fn tag(&self, epoch: Epoch, work_id: u64, actor: &str) -> Vec<u8> {
+        use hmac::Mac;
+        self.mac(epoch, work_id, actor).finalize().into_bytes().to_vec()
+    }
+
+    /// Whether `t` carries the tag of a lease of its work item to its actor (compared in
+    /// constant time).
+    pub fn admits(&self, t: &Trajectory) -> bool {
+        use hmac::Mac;
+        self.mac(t.epoch, t.work_id, &t.actor).verify_slice(&t.lease_tag).is_ok()
+    }
 }
 
 /// What an actor asks of the coordinator's `work` queryable.
@@ -248,6 +323,9 @@ pub struct Trajectory {
     pub success: bool,
     /// A simulator error that ended the episode early; such episodes are not trained on.
     pub error: Option<String>,
+    /// The tag of the lease it ran under ([`Lease::tag`]).
+    #[serde(with = "serde_bytes")]
+    pub lease_tag: Vec<u8>,
 }
 
 impl Trajectory {
@@ -476,6 +554,9 @@ pub enum LearnerAssignment {
         resume_stage: u32,
         /// `learner/stage-{resume_stage}/…`, served by the coordinator.
         checkpoint: Vec<FileHash>,
+        /// The incarnation's [`LeaseKey`] bytes, to check trajectories with.
+        #[serde(with = "serde_bytes")]
+        lease_key: Vec<u8>,
     },
     /// Incarnation `epoch` is being served: by another learner, to one that asks for a turn
     /// (it stands by and asks again; it takes over when that one dies), or by the asker, to a
@@ -492,4 +573,34 @@ pub enum LearnerAssignment {
     },
     /// This run's coordinator starts its own learner (`learner.remote = false`).
     Local,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn traj(actor: &str, work_id: u64, epoch: Epoch, lease_tag: Vec<u8>) -> Trajectory {
+        Trajectory {
+            episode_id: 1, epoch, work_id, group_size: 2, stage: 1, task: "t".into(), instruction: String::new(), init_state: 0, seed: 0,
+            policy_version: 0, actor: actor.into(), obs: vec![], tokens: Tensor::from_f32(vec![0], &[]), logp: Tensor::from_f32(vec![0], &[]),
+            rewards: Tensor::from_f32(vec![0], &[]), success: false, error: None, lease_tag,
+        }
+    }
+
+    #[test]
+    fn a_lease_tag_admits_only_its_own_work_item_actor_incarnation_and_key() {
+        let key = LeaseKey::random().unwrap();
+        let tag = key.tag(3, 17, "gpu1");
+        assert_eq!(tag.len(), 32);
+        assert!(key.admits(&traj("gpu1", 17, 3, tag.clone())));
+        assert!(!key.admits(&traj("gpu2", 17, 3, tag.clone())), "another actor");
+        assert!(!key.admits(&traj("gpu1", 18, 3, tag.clone())), "another work item");
+        assert!(!key.admits(&traj("gpu1", 17, 4, tag.clone())), "another incarnation");
+        assert!(!key.admits(&traj("gpu1", 17, 3, vec![])), "no tag");
+        assert!(!LeaseKey::random().unwrap().admits(&traj("gpu1", 17, 3, tag)), "another key");
+        assert_eq!(LeaseKey::from_hex(&key.to_hex()).unwrap(), key);
+        assert_eq!(LeaseKey::from_bytes(key.bytes()).unwrap(), key);
+        assert!(LeaseKey::from_hex("abc").is_err() && LeaseKey::from_bytes(&[1, 2]).is_err());
+        assert_eq!(format!("{key:?}"), "LeaseKey(…)", "a key is never printed");
+    }
 }

@@ -101,11 +101,11 @@ fn seeds() -> Vec<Vec<u8>> {
             init_state: 0, seed: 0, policy_version: 0, actor: "a".into(),
             obs: vec![("rgb".into(), Tensor { dtype: DType::U8, shape: vec![2, 2, 2, 3], data: vec![0; 24] })],
             tokens: Tensor { dtype: DType::I64, shape: vec![2, 7], data: vec![0; 112] }, logp: t.clone(), rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
-            success: true, error: None,
+            success: true, error: None, lease_tag: vec![0; 32],
         }),
         seed(&AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: vec![1; 40], config_json: "{}".into(), base_delta: vec![] }),
         seed(&LearnerReply::Ok { epoch: 1, version: 2, episodes: 3, files: vec![FileHash { path: "p".into(), sha256: "s".into(), size: 1 }] }),
-        seed(&LearnerAssignment::Assigned { epoch: 1, id: "learner-1".into(), resume_stage: 0, checkpoint: vec![] }),
+        seed(&LearnerAssignment::Assigned { epoch: 1, id: "learner-1".into(), resume_stage: 0, checkpoint: vec![], lease_key: vec![7; 32] }),
     ]
 }
 
