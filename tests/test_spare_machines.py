@@ -335,3 +335,47 @@ def sha256(path: Path) -> str:
     import hashlib
 
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_a_secured_run_across_hosts_needs_only_each_hosts_own_certificate(tmp_path):
+    """`zenoh.security = "tls"` across hosts: the coordinator's host makes the certificates
+    (`coordinator gen-certs --host ADDR --actor ID`); a learner on a host of its own and an
+    actor on another get nothing but `ca.pem` and their own pair, copied into their own
+    checkouts (the coordinator's directory hidden). Both join over mutual TLS, the actor as
+    the id its certificate names, the learner with the lease key from its assignment, and the
+    run completes with every trajectory's lease tag verified."""
+    hosts = Hosts(2)
+    try:
+        certs = tmp_path / "coordinator-certs"
+        made = h.run_cli("coordinator", "gen-certs", str(certs), "--host", "10.231.1.1", "--host", "10.231.2.1", "--actor", "spare1")
+        assert made.returncode == 0, made.stdout + made.stderr
+        run, port = tmp_path / "run", h.free_port()
+        log = tmp_path / "run.coordinator.log"
+        argv = [str(h.BIN / "coordinator"), "start", str(FIXTURE), "--run-dir", str(run), "--actors", "0",
+                "--set", "learner.remote=true", "--set", "zenoh.security=tls", "--set", f"zenoh.certs={certs}",
+                "--listen", f"tls/0.0.0.0:{port}"]
+        coord = subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=open(log, "ab"), stderr=subprocess.STDOUT,
+                                 env=h.env(), cwd=h.ROOT)
+        procs, checkouts = [coord], {}
+        for k, (binary, cn) in {1: ("actor", "actor-spare1"), 2: ("learner", "learner")}.items():
+            checkouts[k] = spare_checkout(tmp_path / f"host{k}" / "crl", bins=(binary,))
+            (checkouts[k] / "certs").mkdir()
+            for f in ("ca.pem", f"{cn}.pem", f"{cn}.key"):
+                shutil.copy2(certs / f, checkouts[k] / "certs" / f)
+            argv = [binary, "--connect", f"tls/10.231.{k}.1:{port}", "--certs", "certs", *(["--envs", "4"] if k == 1 else [])]
+            procs.append(in_namespace(hosts.spares[k - 1], checkouts[k], argv, tmp_path / f"host{k}.log", hide=(certs,)))
+        try:
+            assert h.wait(coord, 400, log) == 0, h.logs(run) + "".join((tmp_path / f"host{k}.log").read_text()[-2000:] for k in (1, 2))
+        finally:
+            h.stop_all(procs)
+    finally:
+        hosts.close()
+    m = h.matrix(run)
+    assert len(m["S"]) == 2 and all(len(r) == 2 for r in m["S"]) and len(m["H"]) == 2
+    assert "secured run: mutual TLS" in h.plain_log(log)
+    actor = h.plain_log(tmp_path / "host1.log")
+    assert "actor joined" in actor and "actor=spare1" in actor and "artefact fetched and verified" in actor, actor[-3000:]
+    learner = h.plain_log(tmp_path / "host2.log")
+    assert "assigned by the coordinator" in learner and "no lease key" not in learner, learner[-3000:]
+    summary = json.loads((checkouts[2] / ".cache" / "runs" / "fixture" / "learner" / "summary.json").read_text())
+    assert (summary["episodes_accepted"], summary["refused"], summary["bad_frames"]) == (32, 0, 0), summary
