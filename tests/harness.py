@@ -172,6 +172,29 @@ def _varint(n: int) -> bytes:
     raise ValueError(n)
 
 
+def _read_varint(b: bytes, i: int) -> tuple[int, int]:
+    """The variable-length integer at ``b[i:]`` and the index after it (inverse of ``_varint``)."""
+    tag = b[i]
+    if tag < 251:
+        return tag, i + 1
+    n = {251: 2, 252: 4, 253: 8}[tag]
+    return int.from_bytes(b[i + 1:i + 1 + n], "little"), i + 1 + n
+
+
+def lease_of(reply: bytes) -> dict | None:
+    """A ``WorkReply::Lease`` frame's lease id, work id, epoch and kind (None for any other reply)."""
+    i = 7  # magic, protocol version, message kind
+    variant, i = _read_varint(reply, i)
+    if variant != 0:
+        return None
+    lease_id, i = _read_varint(reply, i)
+    _deadline, i = _read_varint(reply, i)
+    work_id, i = _read_varint(reply, i)
+    epoch, i = _read_varint(reply, i)
+    kind, i = _read_varint(reply, i)
+    return {"lease_id": lease_id, "work_id": work_id, "epoch": epoch, "kind": ["train", "eval"][kind]}
+
+
 def _text(s: str | bytes) -> bytes:
     b = s.encode() if isinstance(s, str) else s
     return _varint(len(b)) + b
@@ -249,8 +272,9 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
     - the run's own ``actor-rogue`` certificate: it publishes an adapter, puts trajectories,
       results and learner metrics under other names, commands the learner to shut down,
       answers the work and control queries, and holds a learner's liveliness token; on its
-      own keys, a trajectory, a result and a work request in ``local-0``'s name, and
-      trajectories in its own name for work it was never leased (one per stage of ``tasks``).
+      own keys, a trajectory, a result and a work request in ``local-0``'s name,
+      trajectories in its own name for work it was never leased (one per stage of ``tasks``),
+      and a lease of its own that it completes without publishing anything.
     """
     import zenoh
     from crl.client import zenoh_config
@@ -286,6 +310,16 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
     rogue.put(f"{k}/eval/rogue", eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "local-0", True, 1))
     control = list(rogue.get(f"{k}/learner/control/{epoch}", payload=frame("LearnerCommand", 2), timeout=3))
     work = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=frame("WorkRequest", 0, "local-0"), timeout=3) if r.ok]
+    # Work it leases in its own name and completes without publishing an episode: the
+    # coordinator must find that it never arrived and run it again.
+    hollow, end = None, time.monotonic() + 20
+    while hollow is None and time.monotonic() < end:
+        replies = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=frame("WorkRequest", 0, "rogue"), timeout=3) if r.ok]
+        hollow = next(filter(None, map(lease_of, replies)), None)
+        time.sleep(0.02)
+    if hollow is not None:
+        done = frame("WorkRequest", 1, "rogue", hollow["lease_id"], hollow["epoch"])
+        hollow["ack"] = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=done, timeout=3) if r.ok]
     # Declared after its own queries, which they would answer inside its own session.
     answering = [rogue.declare_queryable(f"{k}/{key}", lambda q: q.reply(q.key_expr, MARK))
                  for key in ("work/*", f"learner/control/{epoch}", "adapter/latest")]
@@ -314,4 +348,4 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
     for sub in subs:
         sub.undeclare()
     watcher.close()
-    return {"connected": connected, "control_replies": len(control), "work": work, "seen": seen}
+    return {"connected": connected, "control_replies": len(control), "work": work, "hollow": hollow, "seen": seen}

@@ -169,8 +169,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert leaked == [], f"an intruder's messages reached the run: {leaked}"
     assert any(key.endswith("/traj/rogue") for key, _ in got["seen"]), "the watcher saw nothing: the check is empty"
     assert any(b"speaks for" in w for w in got["work"]), got["work"]
+    assert got["hollow"] is not None and got["hollow"]["ack"], f"the rogue never leased work of its own: {got['hollow']}"
     plain = h.plain_log(log)
     assert "secured run: mutual TLS" in plain and "refused an evaluation result in another actor's name" in plain, plain[-3000:]
+    assert "completed work whose episodes never arrived" in plain and f"work={got['hollow']['work_id']}" in plain, plain[-3000:]
     assert "the learner exited" not in plain and "learner is gone" not in plain, plain[-3000:]
     learner = h.plain_log(secured / "logs" / "learner.log")
     assert "refused an episode in another actor's name" in learner, learner[-3000:]

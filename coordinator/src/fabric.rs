@@ -14,7 +14,7 @@ use proto::{decode, encode};
 use runtime::alive::{self, AliveSet, Change};
 use runtime::artefact::Blobs;
 use runtime::shutdown::Tasks;
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -65,6 +65,11 @@ pub struct Shared {
     pub learner_slot: LearnerSlot,
     /// Tags each lease; the learner holds it too and checks every trajectory's tag.
     pub lease_key: LeaseKey,
+    /// Work completed in the current phase (a stage's training, or an evaluation), with
+    /// when: its episodes must then be heard of ([`Shared::requeue_unheard`]).
+    pub completed: BTreeMap<u64, (WorkItem, Instant)>,
+    /// Completed work run again because its episodes never arrived.
+    pub requeued: u64,
 }
 
 /// An evaluation episode the coordinator issued: what its result must say.
@@ -119,6 +124,8 @@ impl Shared {
     pub fn new(epoch: Epoch, lease_timeout: Duration, lease_key: LeaseKey) -> Self {
         Shared {
             lease_key,
+            completed: BTreeMap::new(),
+            requeued: 0,
             epoch,
             stale: 0,
             queue: WorkQueue::new(lease_timeout),
@@ -168,6 +175,25 @@ impl Shared {
             tracing::warn!(task = %r.task, episode = r.episode_id, actor = %r.actor, error = %e, "evaluation episode failed in the simulator (counted as a failure)");
         }
         self.eval.entry(r.episode_id).or_insert(r);
+    }
+
+    /// Puts back in the queue the work completed at least `grace` ago whose episodes `heard`
+    /// does not account for (its actor completed the lease without publishing them, or they
+    /// were lost on the way), so that a phase never waits for what will not come; returns
+    /// how many.
+    pub fn requeue_unheard(&mut self, grace: Duration, heard: &dyn Fn(&Shared, &WorkItem) -> bool) -> usize {
+        let now = Instant::now();
+        let lost: Vec<u64> = self.completed.iter().filter(|(_, (item, at))| now.duration_since(*at) >= grace && !heard(self, item)).map(|(id, _)| *id).collect();
+        for id in &lost {
+            let (item, _) = self.completed.remove(id).expect("listed above");
+            tracing::warn!(work = id, task = %item.task, kind = ?item.kind, "completed work whose episodes never arrived (its actor completed the lease without publishing them, or they were lost): running it again");
+            if item.kind == WorkKind::Train {
+                self.train_episodes_done = self.train_episodes_done.saturating_sub(item.episodes.len() as u64);
+            }
+            self.queue.push(item);
+        }
+        self.requeued += lost.len() as u64;
+        lost.len()
     }
 
     /// Takes the version of an adapter heard on the topic: the learner publishes one version
@@ -447,8 +473,9 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
             None => WorkReply::Idle { retry_ms: 50 },
         },
         WorkRequest::Complete { actor, lease_id, .. } => {
-            if sh.queue.complete(&actor, lease_id) {
+            if let Some(item) = sh.queue.complete(&actor, lease_id) {
                 sh.train_episodes_done += group;
+                sh.completed.insert(item.work_id, (item, Instant::now()));
                 WorkReply::Ack
             } else {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
@@ -572,6 +599,26 @@ mod tests {
         assert_eq!((sh.version, sh.refused_adapters, sh.version_unsure), (1, 1, true));
         sh.offer_adapter(&a(2, 2));
         assert_eq!(sh.version, 2);
+    }
+
+    #[test]
+    fn completed_work_that_was_never_heard_of_runs_again() {
+        let mut sh = Shared::new(1, Duration::from_secs(60), LeaseKey::random().unwrap());
+        let mut train = item(1, 1);
+        train.episodes = (0..4).map(|k| EpisodeSpec { episode_id: 10 + k, init_state: 0, seed: k }).collect();
+        sh.queue.push(train);
+        sh.queue.push(WorkItem { kind: WorkKind::Eval, ..item(2, 1) });
+        for _ in 0..2 {
+            let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else { panic!("no lease") };
+            assert_eq!(handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 1 }, 4), WorkReply::Ack);
+        }
+        assert_eq!((sh.completed.len(), sh.train_episodes_done), (2, 8));
+        assert_eq!(sh.requeue_unheard(Duration::from_secs(60), &|_, _| false), 0, "not before the grace is over");
+        assert_eq!(sh.requeue_unheard(Duration::ZERO, &|_, i| i.kind == WorkKind::Eval), 1, "the train item's group never closed");
+        assert_eq!((sh.queue.pending(), sh.requeued, sh.train_episodes_done), (1, 1, 4));
+        let WorkReply::Lease(again) = handle_work(&mut sh, WorkRequest::Lease { actor: "b".into() }, 4) else { panic!("not requeued") };
+        assert_eq!((again.item.work_id, again.item.episodes.len()), (1, 4), "the same work, so its episodes are the same");
+        assert_eq!(sh.requeue_unheard(Duration::ZERO, &|_, _| true), 0);
     }
 
     #[test]

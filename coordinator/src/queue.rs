@@ -47,14 +47,12 @@ impl WorkQueue {
         Some(Lease { lease_id, deadline_ms: self.timeout.as_millis() as u64, item, tag: vec![] })
     }
 
-    /// Marks a lease done; false when it is not out with that actor (expired and re-leased).
-    pub fn complete(&mut self, actor: &str, lease_id: u64) -> bool {
+    /// Marks a lease done and gives its item back; None when it is not out with that actor
+    /// (expired and re-leased).
+    pub fn complete(&mut self, actor: &str, lease_id: u64) -> Option<WorkItem> {
         match self.out.get(&lease_id) {
-            Some(o) if o.actor == actor => {
-                self.out.remove(&lease_id);
-                true
-            }
-            _ => false,
+            Some(o) if o.actor == actor => self.out.remove(&lease_id).map(|o| o.item),
+            _ => None,
         }
     }
 
@@ -180,10 +178,10 @@ mod tests {
         }
         let now = Instant::now();
         let a1 = q.lease("fast", now).unwrap();
-        assert!(q.complete("fast", a1.lease_id));
+        assert!(q.complete("fast", a1.lease_id).is_some());
         let a2 = q.lease("fast", now).unwrap();
         let b1 = q.lease("slow", now).unwrap();
-        assert!(q.complete("fast", a2.lease_id));
+        assert!(q.complete("fast", a2.lease_id).is_some());
         let a3 = q.lease("fast", now).unwrap();
         assert_eq!((a1.item.work_id, a2.item.work_id, b1.item.work_id, a3.item.work_id), (0, 1, 2, 3));
         assert!(q.lease("fast", now).is_none());
@@ -201,7 +199,7 @@ mod tests {
         let back = q.expire(t0 + Duration::from_secs(11));
         assert_eq!(back, vec![(l.lease_id, 1, "a".to_string())]);
         // The late completion of an expired lease is refused; the re-lease gets a new id.
-        assert!(!q.complete("a", l.lease_id));
+        assert!(q.complete("a", l.lease_id).is_none());
         let again = q.lease("b", t0).unwrap();
         assert_eq!(again.item.work_id, 1);
         assert_ne!(again.lease_id, l.lease_id);
@@ -220,7 +218,7 @@ mod tests {
         let back = q.actor_left("dead");
         assert_eq!(back.len(), 2);
         assert_eq!(q.pending(), 2);
-        assert!(q.complete("alive", alive.lease_id));
+        assert!(q.complete("alive", alive.lease_id).is_some());
         let ids: Vec<u64> = (0..2).map(|_| q.lease("alive", now).unwrap().item.work_id).collect();
         assert_eq!(ids, vec![0, 1], "requeued in their original order");
     }

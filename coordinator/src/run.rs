@@ -111,6 +111,11 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     result.map(|_| dir)
 }
 
+/// How long completed work may go unheard of (its trajectories not in a group the learner
+/// closed, its results not in) before it runs again; also how long training waits without a
+/// new version before it asks the learner where it is.
+const QUIET: Duration = Duration::from_secs(10);
+
 /// How often in a row the learner may exit during one stage before the run fails.
 const LEARNER_RESTARTS_PER_STAGE: u32 = 3;
 
@@ -306,6 +311,7 @@ impl Run {
             sh.version = 0;
             sh.version_known = false;
             sh.train_episodes_done = 0;
+            sh.completed.clear();
             sh.queue.abandon()
         };
         tracing::warn!(error = %format!("{why:#}"), epoch, abandoned, from_stage = self.state.stages_done, "the learner exited; starting it again from its last checkpoint, and the stage in flight runs again");
@@ -418,14 +424,19 @@ impl Run {
     /// The learner's adapter version, from its own answer to a Ping. No answer (a cut link,
     /// a learner in a long update) is not an error: the topic or the next ask will tell, and
     /// a learner that died is a [`LearnerExited`].
-    async fn ask_version(&mut self) -> Result<()> {
+    /// Asks the learner for its version; the work ids of the groups it has closed in this
+    /// stage, when this incarnation's learner answered.
+    async fn ask_version(&mut self) -> Result<Option<Vec<u64>>> {
         match self.learner_within(LearnerCommand::Ping, Duration::from_secs(10)).await {
-            Ok(LearnerReply::Ok { epoch, version, .. }) => self.shared().learner_says(epoch, version),
+            Ok(LearnerReply::Ok { epoch, version, closed, .. }) => {
+                self.shared().learner_says(epoch, version);
+                return Ok((epoch == self.state.epoch).then_some(closed));
+            }
             Ok(_) => {}
             Err(e) if e.is::<LearnerExited>() => return Err(e),
             Err(e) => tracing::debug!(error = %format!("{e:#}"), "no answer to a version ping; asking again later"),
         }
-        Ok(())
+        Ok(None)
     }
 
     /// Sends the learner one command; the files it wrote.
@@ -464,6 +475,7 @@ impl Run {
         let rounds = budget.div_ceil(g * u).max(1);
         let started = Instant::now();
         self.shared().train_episodes_done = 0;
+        self.shared().completed.clear();
         let first = self.shared().version;
         for round in 0..rounds {
             let due = (first + round as u64).saturating_sub(lag).max(first);
@@ -504,8 +516,12 @@ impl Run {
                 return Ok(());
             }
             let unsure = std::mem::take(&mut self.shared().version_unsure);
-            if unsure || asked.elapsed() > Duration::from_secs(10) {
-                self.ask_version().await?;
+            if unsure || asked.elapsed() > QUIET {
+                if let Some(closed) = self.ask_version().await? {
+                    // The answer comes after every frame that reached the learner before the
+                    // question: a group completed a while ago and not closed will not be.
+                    self.shared().requeue_unheard(QUIET, &|_, item| item.kind != WorkKind::Train || closed.contains(&item.work_id));
+                }
                 asked = Instant::now();
                 continue;
             }
@@ -522,6 +538,7 @@ impl Run {
     async fn evaluate(&mut self, stage: u32) -> Result<(Vec<f64>, Vec<f64>)> {
         let version = self.shared().version;
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
+        self.shared().completed.clear();
         let mut expected: BTreeMap<String, Vec<u64>> = BTreeMap::new();
         for task in &tasks {
             let n_init = self.plan.n_init[task];
@@ -545,6 +562,7 @@ impl Run {
         }
         let total: usize = expected.values().map(Vec::len).sum();
         let started = Instant::now();
+        let mut looked = Instant::now();
         loop {
             self.check_processes()?;
             self.check_actors()?;
@@ -555,6 +573,10 @@ impl Run {
             };
             if got == total {
                 break;
+            }
+            if looked.elapsed() > QUIET {
+                self.shared().requeue_unheard(QUIET, &|sh, item| item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.eval.contains_key(&e.episode_id)));
+                looked = Instant::now();
             }
             let eta = progress::eta(started.elapsed(), got as u64, total as u64);
             self.status("eval", stage, "all tasks", got as u64, total as u64);

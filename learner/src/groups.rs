@@ -141,6 +141,9 @@ impl FromIterator<u64> for IdRanges {
 pub struct Groups {
     pending: BTreeMap<u64, Vec<Trajectory>>,
     ready: Vec<Group>,
+    /// Work ids of the groups closed since the stage began (the coordinator's check that
+    /// completed work reached the learner).
+    closed: Vec<u64>,
     seen: IdRanges,
     /// The incarnation whose work items this learner trains on.
     epoch: Epoch,
@@ -183,6 +186,7 @@ impl Groups {
         if members.len() >= size {
             let members = self.pending.remove(&work_id).unwrap();
             self.ready.push(Self::close(work_id, members));
+            self.closed.push(work_id);
             self.counts.groups += 1;
             if self.ready.last().unwrap().is_degenerate() {
                 self.counts.degenerate_groups += 1;
@@ -208,10 +212,17 @@ impl Groups {
         (self.ready.len() >= n).then(|| self.ready.drain(..n).collect())
     }
 
-    /// Drops pending partial groups that can no longer be used (e.g. at a stage end).
+    /// Work ids of the groups closed since [`Groups::clear_pending`].
+    pub fn closed(&self) -> &[u64] {
+        &self.closed
+    }
+
+    /// Drops pending partial groups that can no longer be used, and forgets which groups
+    /// closed (at a stage's start).
     pub fn clear_pending(&mut self) -> usize {
         let n = self.pending.len();
         self.pending.clear();
+        self.closed.clear();
         n
     }
 }
@@ -268,6 +279,7 @@ mod tests {
         assert_eq!(g.offer(traj(4, 10, 0, 1.0), 0, 0), Offer::Accepted);
         let groups = g.take(1).unwrap();
         assert_eq!(groups[0].episodes.len(), 4);
+        assert_eq!(g.closed(), [10], "a closed group stays listed after it is taken");
         assert_eq!(g.counts.accepted, 4);
         assert_eq!(g.counts.duplicates, 1);
         assert!(g.take(1).is_none());

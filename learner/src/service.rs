@@ -264,7 +264,7 @@ impl Worker {
                 Job::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
-                        Ok(files) => LearnerReply::Ok { epoch: self.epoch, version: self.state.version, episodes: self.groups.counts.accepted, files },
+                        Ok(files) => LearnerReply::Ok { epoch: self.epoch, version: self.state.version, episodes: self.groups.counts.accepted, files, closed: self.groups.closed().to_vec() },
                         Err(e) => {
                             tracing::error!(error = %e, "learner command failed");
                             LearnerReply::Error { reason: format!("{e:#}") }

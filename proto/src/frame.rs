@@ -295,7 +295,7 @@ mod tests {
                 _ => LearnerCommand::Ping,
             });
             let files = tasks.clone().iter().map(|t| FileHash { path: format!("learner/stage-{stage}/{t}"), sha256: dir.clone(), size: episodes }).collect::<Vec<_>>();
-            roundtrip(LearnerReply::Ok { epoch: version ^ episodes, version, episodes, files: files.clone() });
+            roundtrip(LearnerReply::Ok { epoch: version ^ episodes, version, episodes, files: files.clone(), closed: vec![version, episodes] });
             roundtrip(LearnerReply::Error { reason: dir.clone() });
             roundtrip(LearnerReply::Stopping);
             roundtrip(LearnerJoin { host: dir.clone(), serving: (which > 1).then_some(version) });

@@ -507,6 +507,9 @@ pub enum LearnerReply {
         /// Files the command wrote, relative to the learner's run directory and served by it
         /// as artefacts (EndStage: the stage's adapter and checkpoint; otherwise none).
         files: Vec<FileHash>,
+        /// The work ids of every group it has closed in the stage being trained: the
+        /// coordinator runs again completed work that is not among them.
+        closed: Vec<u64>,
     },
     /// Failed, with why.
     Error {

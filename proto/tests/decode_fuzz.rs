@@ -104,7 +104,7 @@ fn seeds() -> Vec<Vec<u8>> {
             success: true, error: None, lease_tag: vec![0; 32],
         }),
         seed(&AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: vec![1; 40], config_json: "{}".into(), base_delta: vec![] }),
-        seed(&LearnerReply::Ok { epoch: 1, version: 2, episodes: 3, files: vec![FileHash { path: "p".into(), sha256: "s".into(), size: 1 }] }),
+        seed(&LearnerReply::Ok { epoch: 1, version: 2, episodes: 3, files: vec![FileHash { path: "p".into(), sha256: "s".into(), size: 1 }], closed: vec![4, 5] }),
         seed(&LearnerAssignment::Assigned { epoch: 1, id: "learner-1".into(), resume_stage: 0, checkpoint: vec![], lease_key: vec![7; 32] }),
     ]
 }
