@@ -246,11 +246,9 @@ def adapter_version(epoch: int, version: int, stage: int, slot: str, safetensors
 def inject(port: int, puts: list[tuple[str, bytes]]) -> None:
     """Puts each (key, bytes) from a plain Zenoh client on the run's router."""
     import zenoh
+    from crl.client import zenoh_config
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    with zenoh.open(conf) as z:
+    with zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}")) as z:
         for key, data in puts:
             z.put(key, data)
         time.sleep(1.0)
@@ -286,11 +284,9 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
             watcher.liveliness().declare_subscriber(f"crl/{run}/alive/**", lambda s: seen.append((f"alive {s.kind} {s.key_expr}", b"")))]
 
     def bare(endpoint: str, files: dict[str, Path]):
-        c = zenoh.Config()
-        c.insert_json5("mode", '"client"')
-        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        """A client with exactly these TLS files (``zenoh_config`` takes a whole identity)."""
+        c = zenoh_config(endpoint)
         c.insert_json5("connect/timeout_ms", "2000")
-        c.insert_json5("scouting/multicast/enabled", "false")
         for k, f in files.items():
             c.insert_json5(f"transport/link/tls/{k}", json.dumps(str(f)))
         if "connect_certificate" in files:

@@ -144,13 +144,14 @@ fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
     let mut hosts = dialled.clone();
     hosts.extend(std::fs::read_to_string("/etc/hostname").ok().map(|h| h.trim().to_string()).filter(|h| !h.is_empty()));
     certs::ensure(dir, &who, &hosts)?;
-    let names = certs::names(&dir.join(format!("{}.pem", Identity::Coordinator.cn())))?;
+    let tls = certs::Tls::of(dir, &Identity::Coordinator)?;
+    let names = certs::names(&tls.cert)?;
     for h in dialled.iter().filter(|h| !certs::covers(&names, h)) {
         tracing::warn!(host = %h, certs = %dir.display(), "coordinator.pem is not valid for {h}, so actors that dial it fail the TLS check: remove coordinator.pem and coordinator.key and run `coordinator gen-certs DIR --host {h}`");
     }
     let identities = certs::identities(dir)?;
     tracing::info!(certs = %dir.display(), identities = %identities.iter().map(Identity::cn).collect::<Vec<_>>().join(","), "secured run: mutual TLS, each identity limited to its role's keys");
-    Ok(router.secured(Some(certs::Tls::of(dir, &Identity::Coordinator)?), Some(proto::acl::access_control(&cfg.run.name, &identities))))
+    Ok(router.secured(tls, Some(proto::acl::access_control(&cfg.run.name, &identities))))
 }
 
 /// The hosts in `tls/HOST:PORT` endpoints that actors may dial (not a wildcard address).

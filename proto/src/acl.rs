@@ -79,21 +79,16 @@ pub fn access_control(run: &str, identities: &[Identity]) -> Value {
         json!({ "id": "receive", "messages": ALL_MESSAGES, "flows": ["egress"], "permission": "allow", "key_exprs": ["crl/**"] }),
         allow("read", &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], &["crl/**".into()]),
         allow("fetch", &["query"], &[Keys::config_any().into(), k.config(), k.blob("*"), k.adapter_latest()]),
-        allow(
-            "learner",
-            &["put"],
-            &[k.adapter(), k.metrics("learner")],
-        ),
+        allow("learner", &["put"], &[k.adapter(), k.metrics("learner")]),
         allow("learner-asks", &["query"], &[k.learner_join()]),
         allow("learner-answers", &["declare_queryable", "reply"], &[k.learner_control_any(), k.adapter_latest(), k.blob("*")]),
         allow("learner-alive", &["liveliness_token"], &[k.alive_role(ROLE_LEARNER)]),
     ];
     let mut subjects = vec![];
     let mut policies = vec![];
-    let member = |rules: &[&str]| rules.iter().map(|r| r.to_string()).chain(["receive".into(), "read".into(), "fetch".into()]).collect::<Vec<String>>();
     for who in identities {
         let cn = who.cn();
-        let own: Vec<String> = match who {
+        let mut granted: Vec<String> = match who {
             Identity::Coordinator => continue,
             Identity::Watcher => vec![],
             Identity::Learner => vec!["learner".into(), "learner-asks".into(), "learner-answers".into(), "learner-alive".into()],
@@ -105,9 +100,10 @@ pub fn access_control(run: &str, identities: &[Identity]) -> Value {
                 vec![speak, ask, alive]
             }
         };
+        // What every identity may do, beside its own.
+        granted.extend(["receive", "read", "fetch"].map(String::from));
         subjects.push(json!({ "id": cn, "cert_common_names": [cn] }));
-        let refs: Vec<&str> = own.iter().map(String::as_str).collect();
-        policies.push(json!({ "id": cn, "rules": member(&refs), "subjects": [cn] }));
+        policies.push(json!({ "id": cn, "rules": granted, "subjects": [cn] }));
     }
     json!({ "enabled": true, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies })
 }

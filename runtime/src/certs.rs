@@ -111,7 +111,8 @@ pub fn ensure(dir: &Path, who: &[Identity], hosts: &[String]) -> Result<Vec<Iden
         openssl(&["req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-subj", &format!("/CN={cn}"), "-keyout", path(&key), "-out", path(&csr)])?;
         private(&key)?;
         let signed = openssl(&[
-            "x509", "-req", "-in", path(&csr), "-CA", path(&ca), "-CAkey", path(&ca_key), "-set_serial", &serial(), "-days", DAYS, "-extfile", path(&ext), "-out", path(&cert),
+            // No serial file: OpenSSL 3 gives each certificate a random serial of its own.
+            "x509", "-req", "-in", path(&csr), "-CA", path(&ca), "-CAkey", path(&ca_key), "-days", DAYS, "-extfile", path(&ext), "-out", path(&cert),
         ]);
         let _ = std::fs::remove_file(&csr);
         let _ = std::fs::remove_file(&ext);
@@ -137,16 +138,6 @@ pub fn covers(names: &[String], host: &str) -> bool {
 
 fn path(p: &Path) -> &str {
     p.to_str().expect("certificate paths are UTF-8")
-}
-
-/// A random serial number (a certificate's serial must be unique per CA).
-fn serial() -> String {
-    let mut b = [0u8; 16];
-    if let Ok(mut f) = std::fs::File::open("/dev/urandom") {
-        let _ = std::io::Read::read_exact(&mut f, &mut b);
-    }
-    b[0] &= 0x7f;
-    format!("0x{}", b.iter().map(|x| format!("{x:02x}")).collect::<String>())
 }
 
 /// Only the owner may read a private key.

@@ -40,16 +40,14 @@ impl NetOptions {
         NetOptions { router: true, listen, connect: vec![], multicast_scouting, tls: None, acl: None }
     }
 
-    /// The same over mutual TLS with `tls` when given: a client of the router (no listener
-    /// of its own, no scouting), or the router enforcing `acl`.
-    pub fn secured(mut self, tls: Option<crate::certs::Tls>, acl: Option<serde_json::Value>) -> Self {
-        if tls.is_some() {
-            if !self.router {
-                self.listen.clear();
-            }
-            self.multicast_scouting = false;
+    /// The same over mutual TLS with `tls`: a client of the router (no listener of its own,
+    /// no scouting), or the router enforcing `acl`.
+    pub fn secured(mut self, tls: crate::certs::Tls, acl: Option<serde_json::Value>) -> Self {
+        if !self.router {
+            self.listen.clear();
         }
-        self.tls = tls;
+        self.multicast_scouting = false;
+        self.tls = Some(tls);
         self.acl = acl;
         self
     }
@@ -81,7 +79,7 @@ pub fn joining(connect: Vec<String>, listen: Option<String>, scouting: bool, cer
             if listen.is_some() {
                 anyhow::bail!("--listen does not apply with --certs: a process of a secured run reaches the others only through the router");
             }
-            Ok(NetOptions::peer(connect, false).secured(Some(crate::certs::Tls::of(dir, who)?), None))
+            Ok(NetOptions::peer(connect, false).secured(crate::certs::Tls::of(dir, who)?, None))
         }
     }
 }
@@ -113,15 +111,10 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
         let file = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy()).expect("a path serialises");
         set(&mut c, "transport/link/protocols", r#"["tls"]"#.into())?;
         set(&mut c, "transport/link/tls/root_ca_certificate", file(&t.ca))?;
-        if opts.router {
-            set(&mut c, "transport/link/tls/listen_certificate", file(&t.cert))?;
-            set(&mut c, "transport/link/tls/listen_private_key", file(&t.key))?;
-            set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
-        } else {
-            set(&mut c, "transport/link/tls/connect_certificate", file(&t.cert))?;
-            set(&mut c, "transport/link/tls/connect_private_key", file(&t.key))?;
-            set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
-        }
+        set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+        let side = if opts.router { "listen" } else { "connect" };
+        set(&mut c, &format!("transport/link/tls/{side}_certificate"), file(&t.cert))?;
+        set(&mut c, &format!("transport/link/tls/{side}_private_key"), file(&t.key))?;
     }
     if let Some(acl) = &opts.acl {
         set(&mut c, "access_control", acl.to_string())?;
