@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration quickstart bench bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration test-fleet quickstart bench bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
 
 include mk/sims.mk
 
@@ -30,6 +30,12 @@ test-python: setup
 
 test-integration: setup
 	$(PY) -m pytest -q tests
+
+# The spare-machines test on the quickstart itself (as root: network namespaces): the full
+# quickstart across four namespaces undisturbed, then again through a killed actor, learner
+# and coordinator and a cut link; `make test` runs the same test on the fixture config.
+test-fleet: setup
+	CRL_FLEET=quickstart $(PY) -m pytest -q tests/test_spare_machines.py -k survives
 
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml

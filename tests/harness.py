@@ -92,6 +92,27 @@ def matrix(run_dir: Path) -> dict:
     return json.loads((run_dir / "success_matrix.json").read_text())
 
 
+def evaluated_once(run_dir: Path, states: int) -> int:
+    """Checks `eval/stage-{k}.json` of every row of the matrix: exactly one counted result per
+    (stage, task, initial state) for the first `states` states, from episode ids never used
+    twice in the run, and the row's success rates are those results'. Returns how many
+    results there were."""
+    m = matrix(run_dir)
+    tasks = m["tasks"] + m["held_out"]
+    rows = [m["S0"] + m["H0"]] + [s + held for s, held in zip(m["S"], m["H"])]
+    ids = []
+    for stage, row in enumerate(rows):
+        results = json.loads((run_dir / "eval" / f"stage-{stage}.json").read_text())
+        keys = [(r["task"], r["init_state"]) for r in results]
+        assert sorted(keys) == sorted((t, s) for t in tasks for s in range(states)), f"stage {stage}: {keys}"
+        assert all(r["stage"] == stage for r in results)
+        rates = [sum(r["success"] for r in results if r["task"] == t) / states for t in tasks]
+        assert rates == row, f"stage {stage}: the results say {rates}, the matrix {row}"
+        ids += [r["episode_id"] for r in results]
+    assert len(ids) == len(set(ids)), "an evaluation episode id counted twice"
+    return len(ids)
+
+
 def learner_summary(run_dir: Path) -> dict:
     return json.loads((run_dir / "learner" / "summary.json").read_text())
 

@@ -183,7 +183,9 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     a = h.matrix(whole)
     assert a["S0"] != [1.0] * 3, "the base must fail somewhere, or nothing is learned and the check is empty"
     last = lambda run: (run / "adapters" / "stage-3" / "adapter_model.safetensors").read_bytes()  # noqa: E731
+    h.evaluated_once(whole, 8)
     for run in (cut, killed, forged, secured):
+        h.evaluated_once(run, 8)
         b = h.matrix(run)
         assert (a["S0"], a["S"], a["H"]) == (b["S0"], b["S"], b["H"]), run.name
         assert last(run) == last(whole), f"{run.name}: the last stage's adapter differs from the undisturbed run's"

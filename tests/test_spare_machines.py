@@ -3,10 +3,11 @@ coordinator and its router run in one; the learner in another, with a standby le
 third; each actor in another, every one from its own copy of the built checkout at another
 path, with an empty cache and the coordinator's checkout hidden, so that everything beyond
 `git clone` + `make build` (the config, the base checkpoint, a stage's checkpoint) must come
-over Zenoh. Then the faults that happen to such a fleet, one after another in one run: a
-SIGKILLed actor, a SIGKILLed learner (the standby takes over), a SIGKILLed coordinator
-resumed while the spare processes live on, and the serving learner's link cut for 30 s, each
-at a random moment after its mark."""
+over Zenoh. The fleet runs undisturbed, then again through the faults that happen to such a
+fleet, one after another in one run: a SIGKILLed actor, a SIGKILLed learner (the standby
+takes over), a SIGKILLed coordinator resumed while the spare processes live on, and the
+serving learner's link cut for 30 s, each at a random moment after its mark. `make test`
+runs it on the fixture config; `make test-fleet` (CRL_FLEET=quickstart) on the quickstart."""
 from __future__ import annotations
 
 import json
@@ -18,7 +19,9 @@ import signal
 import subprocess
 import threading
 import time
+import tomllib
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -141,6 +144,25 @@ class Supervised:
         self.thread.join(timeout=10)
 
 
+@dataclass
+class Fleet:
+    """What the faulted fleet runs: a config, its overrides, and how far after its mark a
+    fault may land (uniformly at random, up to about half of one stage)."""
+    name: str
+    config: Path
+    sets: list[str]
+    envs: int
+    spread: float
+    timeout: float
+
+
+FLEETS = {
+    "fixture": Fleet("fixture", FIXTURE, SETS, envs=4, spread=4.0, timeout=600),
+    # `make test-fleet`: the quickstart itself, full budget (~20 min on 2 cores).
+    "quickstart": Fleet("quickstart", h.ROOT / "configs" / "quickstart.toml", [], envs=8, spread=40.0, timeout=1800),
+}
+
+
 @pytest.fixture
 def hosts():
     hs = Hosts(4)
@@ -148,10 +170,11 @@ def hosts():
     hs.close()
 
 
-def coordinator_in(hosts: Hosts, run: Path, port: int, *extra: str, resume: bool = False) -> subprocess.Popen:
+def coordinator_in(hosts: Hosts, run: Path, port: int, fleet: Fleet | None = None, resume: bool = False) -> subprocess.Popen:
     log = run.parent / f"{run.name}.coordinator.log"
     f = open(log, "ab")
-    what = ["--resume", str(run)] if resume else [str(FIXTURE), "--run-dir", str(run), "--actors", "0", *extra]
+    what = ["--resume", str(run)] if resume else [str(fleet.config), "--run-dir", str(run), "--actors", "0", *fleet.sets,
+                                                   "--set", "learner.remote=true"]
     argv = [str(h.BIN / "coordinator"), "start", *what, "--listen", f"tcp/0.0.0.0:{port}"]
     return subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=f, stderr=subprocess.STDOUT,
                             env=h.env(), cwd=h.ROOT)
@@ -161,60 +184,116 @@ def events(run: Path) -> list[dict]:
     return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_and_a_cut_link(tmp_path, hosts):
-    hosts.route()  # actors send trajectories to the learner's host directly
-    run = tmp_path / "run"
-    coord_log = run.parent / "run.coordinator.log"
-    port = h.free_port()
-    coord = coordinator_in(hosts, run, port, *SETS, "--set", "learner.remote=true")
-    actors, checkouts = {}, {}
+class FleetRun:
+    """One run of `fleet` on `hosts`: the coordinator and its router on the hub, an actor on
+    each of spares 1 and 2 and a supervised learner on each of spares 3 and 4
+    (crl-learner.service: RestartSec=5, longer than a standby's 2 s between asks: one takes
+    the run's turn, the other stands by), every spare from its own checkout under `root`."""
 
-    def start_actor(k: int) -> None:
-        actors[k] = in_namespace(hosts.spares[k - 1], checkouts[k], ["actor", "--connect", hosts.router(k, port),
-                                                                     "--id", f"spare{k}", "--envs", "4"], tmp_path / f"spare{k}.log")
+    def __init__(self, hosts: Hosts, root: Path, fleet: Fleet):
+        self.hosts, self.root, self.fleet = hosts, root, fleet
+        self.run, self.port = root / "run", h.free_port()
+        self.coord_log = root / "run.coordinator.log"
+        root.mkdir(parents=True)
+        self.coord = coordinator_in(hosts, self.run, self.port, fleet)
+        self.actors, self.checkouts, self.learners = {}, {}, {}
+        for k in (1, 2):
+            self.checkouts[k] = spare_checkout(root / f"spare{k}" / "crl")
+            self.start_actor(k)
+        for k in (3, 4):
+            self.checkouts[k] = spare_checkout(root / f"learner{k}" / "crl", bins=("learner",))
+            self.learners[k] = Supervised(lambda k=k: in_namespace(hosts.spares[k - 1], self.checkouts[k],
+                                                                   ["learner", "--connect", hosts.router(k, self.port)], self.log(k)),
+                                          delay=5.0)
 
-    for k in (1, 2):
-        checkouts[k] = spare_checkout(tmp_path / f"spare{k}" / "crl")
-        start_actor(k)
-    # Hosts 3 and 4 each run `learner --connect ROUTER` under a supervisor (crl-learner.service:
-    # RestartSec=5, longer than a standby's 2 s between asks): one takes the run's turn, the
-    # other stands by.
-    learners = {}
-    for k in (3, 4):
-        checkouts[k] = spare_checkout(tmp_path / f"learner{k}" / "crl", bins=("learner",))
-        learners[k] = Supervised(lambda k=k: in_namespace(hosts.spares[k - 1], checkouts[k],
-                                                          ["learner", "--connect", hosts.router(k, port)], tmp_path / f"learner{k}.log"),
-                                 delay=5.0)
+    def log(self, k: int) -> Path:
+        return self.root / (f"spare{k}.log" if k < 3 else f"learner{k}.log")
 
-    def applied(k: int, epoch: int) -> bool:
+    def start_actor(self, k: int) -> None:
+        self.actors[k] = in_namespace(self.hosts.spares[k - 1], self.checkouts[k],
+                                      ["actor", "--connect", self.hosts.router(k, self.port), "--id", f"spare{k}",
+                                       "--envs", str(self.fleet.envs)], self.log(k), extra_env={"OMP_NUM_THREADS": "1"})
+
+    def resume(self) -> None:
+        """SIGKILLs the coordinator and starts it again with `--resume`."""
+        self.coord.send_signal(signal.SIGKILL)
+        self.coord.wait()
+        self.coord = coordinator_in(self.hosts, self.run, self.port, resume=True)
+
+    def applied(self, k: int, epoch: int) -> bool:
         """Whether spare k has applied an adapter of incarnation `epoch` (its adapter_applied
         events reach metrics.jsonl through the coordinator)."""
         return any(e.get("event") == "adapter_applied" and e.get("actor") == f"spare{k}" and e.get("epoch") == epoch
-                   for e in events(run))
+                   for e in events(self.run))
 
-    def stage(k: int) -> bool:
-        state = run / "state.json"
+    def stage(self, k: int) -> bool:
+        state = self.run / "state.json"
         return state.exists() and json.loads(state.read_text())["stages_done"] >= k
 
-    # Each fault lands at a random moment after its stage's mark (the seed is printed, so a
-    # failure can be replayed with CRL_FAULT_SEED).
+    def serving(self) -> int:
+        """The learner host (3 or 4) assigned the newest incarnation so far."""
+        def newest(k: int) -> int:
+            return max(map(int, re.findall(r"assigned by the coordinator epoch=(\d+)", h.plain_log(self.log(k)))), default=0)
+        return max((3, 4), key=newest)
+
+    def finish(self) -> None:
+        try:
+            assert h.wait(self.coord, self.fleet.timeout, self.coord_log) == 0, h.logs(self.run)
+        finally:
+            self.stop()
+
+    def stop(self) -> None:
+        for s in self.learners.values():
+            s.stop()
+        h.stop_all([*self.actors.values(), self.coord])
+
+    def accepted(self) -> list[int]:
+        """Every training episode id a learner of the run accepted, whichever host served."""
+        logs = [self.checkouts[k] / ".cache" / "runs" / self.fleet.name / "learner" / "episodes.log" for k in (3, 4)]
+        return [int(x) for log in logs if log.exists() for x in log.read_text().split()]
+
+    def check_accounting(self) -> None:
+        """A full matrix; every training episode id trained on once; one counted evaluation
+        result per (stage, task, initial state)."""
+        cfg = tomllib.loads((self.run / "config.toml").read_text())
+        tasks = len(cfg["suite"]["train"])
+        m = h.matrix(self.run)
+        assert len(m["S"]) == tasks and all(len(r) == tasks for r in m["S"]) and len(m["H"]) == tasks
+        ids = self.accepted()
+        assert ids and len(set(ids)) == len(ids), "a training episode id was accepted twice"
+        assert len(ids) >= tasks * cfg["stage"]["episodes_per_task"]
+        h.evaluated_once(self.run, cfg["stage"]["eval_init_states"])
+
+
+def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_and_a_cut_link(tmp_path, hosts):
+    """The fleet of `CRL_FLEET` (the fixture by default; `make test-fleet` runs the quickstart)
+    undisturbed, then again with a fault at a random moment after each mark (the seed is
+    printed; CRL_FAULT_SEED replays it): an actor SIGKILLed and started again by its user, the
+    serving learner SIGKILLed (the standby takes over from the last stage's checkpoint), the
+    coordinator SIGKILLed and resumed while the spares live on, the serving learner's link cut
+    for 30 s. Both runs account for every episode exactly; the faulted one's matrix and last
+    adapter equal the undisturbed one's."""
+    fleet = FLEETS[os.environ.get("CRL_FLEET", "fixture")]
+    hosts.route()  # actors send trajectories to the learner's host directly
+    whole = FleetRun(hosts, tmp_path / "whole", fleet)
+    whole.finish()
+    whole.check_accounting()
+    assert len(whole.accepted()) == len(h.matrix(whole.run)["tasks"]) * tomllib.loads(
+        (whole.run / "config.toml").read_text())["stage"]["episodes_per_task"], "undisturbed: each episode once, none redone"
+
     seed = int(os.environ.get("CRL_FAULT_SEED", random.randrange(1 << 30)))
     print(f"fault moments: CRL_FAULT_SEED={seed}")
     rng = random.Random(seed)
 
-    def pause(most: float = 4.0) -> None:
+    def pause(most: float = fleet.spread) -> None:
         time.sleep(rng.uniform(0.0, most))
 
-    def serving() -> int:
-        """The learner host (3 or 4) assigned the newest incarnation so far."""
-        def newest(k: int) -> int:
-            return max(map(int, re.findall(r"assigned by the coordinator epoch=(\d+)", h.plain_log(tmp_path / f"learner{k}.log"))), default=0)
-        return max((3, 4), key=newest)
-
+    f = FleetRun(hosts, tmp_path / "faulted", fleet)
+    run = f.run
     try:
         h.wait_for(lambda: (run / "metrics.jsonl").exists() and any(e.get("event") == "update" for e in events(run)),
                    300, "the learner's first update")
-        first = serving()
+        first = f.serving()
         # Each spare has a TCP link of its own to the learner's host: trajectories and
         # adapters do not hop through the router.
 
@@ -226,109 +305,55 @@ def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_
         h.wait_for(lambda: direct_links() >= {"10.231.1.2", "10.231.2.2"}, 30, "direct links from the spares to the learner")
         # Spare 1's actor is SIGKILLed; its user starts it again.
         pause()
-        actors[1].send_signal(signal.SIGKILL)
-        actors[1].wait()
-        start_actor(1)
+        f.actors[1].send_signal(signal.SIGKILL)
+        f.actors[1].wait()
+        f.start_actor(1)
         # The serving learner is SIGKILLed after stage 1: the standby takes the new
         # incarnation's turn, fetching stage 1's checkpoint from the coordinator.
-        h.wait_for(lambda: stage(1), 300, "stage 1's row")
+        h.wait_for(lambda: f.stage(1), fleet.timeout, "stage 1's row")
         pause()
-        learners[first].proc.send_signal(signal.SIGKILL)
-        h.wait_for(lambda: serving() != first, 120, "the standby learner to take over")
+        f.learners[first].proc.send_signal(signal.SIGKILL)
+        h.wait_for(lambda: f.serving() != first, 120, "the standby learner to take over")
         # The coordinator is SIGKILLed after stage 2 and resumed: the learner and the actors
         # live on, learn that their incarnation is over, and join the next one.
-        h.wait_for(lambda: stage(2), 300, "stage 2's row")
+        h.wait_for(lambda: f.stage(2), fleet.timeout, "stage 2's row")
         pause()
-        coord.send_signal(signal.SIGKILL)
-        coord.wait()
-        coord = coordinator_in(hosts, run, port, resume=True)
-        h.wait_for(lambda: applied(2, epoch=3), 300, "spare 2 to take the resumed learner's adapter")
-        pause(1.0)  # while stage 3 still trains
+        f.resume()
+        h.wait_for(lambda: f.applied(2, epoch=3), 300, "spare 2 to take the resumed learner's adapter")
+        pause(fleet.spread / 4)  # while stage 3 still trains
         # The serving learner's link is cut for 30 s: it is presumed dead, the other host's
         # learner takes over, and once the link is back the cut-off one stops.
-        cut = serving()
+        cut = f.serving()
         hosts.cut(cut, True)
         time.sleep(30)
         hosts.cut(cut, False)
-        assert h.wait(coord, 600, coord_log) == 0, h.logs(run)
-    finally:
-        for s in learners.values():
-            s.stop()
-        h.stop_all([*actors.values(), coord])
-    plain = h.plain_log(coord_log)
+    except BaseException:
+        f.stop()
+        raise
+    f.finish()
+    plain = h.plain_log(f.coord_log)
     assert "resuming" in plain and "the learner on" in plain and "is gone" in plain, plain[-3000:]
     epoch = json.loads((run / "state.json").read_text())["epoch"]
     assert epoch >= 4, "start, learner killed, resume, link cut: an incarnation each"
-    # Every training episode id was accepted once, by whichever learner served.
-    ids = [int(x) for k in (3, 4) for x in (checkouts[k] / ".cache" / "runs" / "fixture" / "learner" / "episodes.log").read_text().split()]
-    assert ids and len(set(ids)) == len(ids), "a training episode id was accepted twice"
-    m = h.matrix(run)
-    assert len(m["S"]) == 3 and all(len(r) == 3 for r in m["S"]) and len(m["H"]) == 3
+    f.check_accounting()
     for k in (1, 2):
-        assert applied(k, epoch=epoch), f"spare{k} never switched to the last incarnation's adapters"
-    logs = {k: (tmp_path / f"learner{k}.log").read_text() for k in (3, 4)}
-    assert any(re.search(r"assigned by the coordinator.*resume_stage=\d .*fetched=[1-9]", h.plain_log(tmp_path / f"learner{k}.log"))
+        assert f.applied(k, epoch=epoch), f"spare{k} never switched to the last incarnation's adapters"
+    logs = {k: f.log(k).read_text() for k in (3, 4)}
+    assert any(re.search(r"assigned by the coordinator.*resume_stage=\d .*fetched=[1-9]", h.plain_log(f.log(k)))
                for k in (3, 4)), "no learner fetched a stage's checkpoint from the coordinator"
     assert any("the run moved on to incarnation" in t for t in logs.values()), "no superseded learner stopped"
-    # The same run undisturbed, on loopback with a local learner, gives the same matrix and
-    # the same last adapter.
-    whole = tmp_path / "whole"
-    p = h.coordinator(FIXTURE, whole, h.free_port(), "--actors", "2", *SETS)
-    assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
-    a = h.matrix(whole)
+    a, m = h.matrix(whole.run), h.matrix(run)
+    assert a["S0"] != [1.0] * len(a["S0"]), "the base must fail somewhere, or nothing is learned and the check is empty"
     assert (a["S0"], a["S"], a["H"]) == (m["S0"], m["S"], m["H"]), "the faults changed the matrix"
-    last = "adapters/stage-3/adapter_model.safetensors"
-    assert (whole / last).read_bytes() == (run / last).read_bytes(), "the faults changed the last adapter"
+    last = f"adapters/stage-{len(m['S'])}/adapter_model.safetensors"
+    assert (whole.run / last).read_bytes() == (run / last).read_bytes(), "the faults changed the last adapter"
     bases = {sha256(p) for p in (h.ROOT / ".cache" / "base").glob("*.pt")}
-    for k, checkout in checkouts.items():
-        text = (tmp_path / (f"spare{k}.log" if k < 3 else f"learner{k}.log")).read_text()
+    for k, checkout in f.checkouts.items():
+        text = f.log(k).read_text()
         assert "artefact fetched and verified" in text, text[-3000:]
         fetched = [p for p in (checkout / ".cache" / "artefacts").iterdir()]
         assert len(fetched) == 1 and fetched[0].name in bases, "the host's own cache holds the coordinator's base, by hash"
         assert sha256(fetched[0]) == fetched[0].name
-
-
-def test_the_quickstart_runs_across_hosts_with_exact_episode_accounting(tmp_path):
-    """The quickstart config (tabletop suite, the quickstart's base) on four hosts: the
-    coordinator with its router, a learner on a host of its own, two actors on two more, each
-    from its own checkout with an empty cache. One GRPO round per task and 8 evaluation states
-    per task keep it short; the matrix is complete, and every training episode id was
-    trained on once."""
-    hosts = Hosts(3)
-    try:
-        hosts.route()
-        run, port = tmp_path / "run", h.free_port()
-        log = tmp_path / "run.coordinator.log"
-        argv = [str(h.BIN / "coordinator"), "start", str(h.ROOT / "configs" / "quickstart.toml"), "--run-dir", str(run),
-                "--actors", "0", "--set", "learner.remote=true", "--set", "stage.episodes_per_task=64",
-                "--set", "stage.eval_init_states=8", "--listen", f"tcp/0.0.0.0:{port}"]
-        coord = subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=open(log, "ab"), stderr=subprocess.STDOUT,
-                                 env=h.env(), cwd=h.ROOT)
-        procs, checkouts = [coord], {}
-        for k in (1, 2, 3):
-            bins = ("learner",) if k == 3 else ("actor",)
-            checkouts[k] = spare_checkout(tmp_path / f"host{k}" / "crl", bins=bins)
-            argv = ["learner", "--connect", hosts.router(k, port)] if k == 3 else \
-                ["actor", "--connect", hosts.router(k, port), "--id", f"spare{k}", "--envs", "8"]
-            procs.append(in_namespace(hosts.spares[k - 1], checkouts[k], argv, tmp_path / f"host{k}.log",
-                                      extra_env={"OMP_NUM_THREADS": "1"} if k < 3 else None))
-        try:
-            assert h.wait(coord, 900, log) == 0, h.logs(run)
-        finally:
-            h.stop_all(procs)
-    finally:
-        hosts.close()
-    m = h.matrix(run)
-    assert len(m["S0"]) == 3 and len(m["S"]) == 3 and all(len(r) == 3 for r in m["S"]) and len(m["H"]) == 3
-    assert all(len(r) == 2 for r in [m["H0"], *m["H"]])
-    ids = [int(x) for x in (checkouts[3] / ".cache" / "runs" / "quickstart" / "learner" / "episodes.log").read_text().split()]
-    assert len(ids) == len(set(ids)) == 3 * 64, "every training episode trained on once"
-    summary = json.loads((checkouts[3] / ".cache" / "runs" / "quickstart" / "learner" / "summary.json").read_text())
-    assert (summary["duplicates"], summary["refused"], summary["bad_frames"]) == (0, 0, 0), summary
-    for k in (1, 2):
-        assert "artefact fetched and verified" in (tmp_path / f"host{k}.log").read_text()
-    for stage in (1, 2, 3):
-        assert (run / "adapters" / f"stage-{stage}" / "adapter_model.safetensors").exists(), "fetched from the learner's host"
 
 
 def sha256(path: Path) -> str:

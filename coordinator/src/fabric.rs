@@ -46,6 +46,9 @@ pub struct Shared {
     pub eval_open: HashMap<u64, OpenEval>,
     /// Evaluation results refused because they match no open evaluation episode.
     pub refused_results: u64,
+    /// Second results for an evaluation episode that already had one (a lease run again
+    /// whose first run was heard after all): not counted.
+    pub duplicate_results: u64,
     /// Evaluation episodes whose simulator raised (counted as failures).
     pub eval_errors: u64,
     /// Frames that did not decode.
@@ -138,6 +141,7 @@ impl Shared {
             eval: HashMap::new(),
             eval_open: HashMap::new(),
             refused_results: 0,
+            duplicate_results: 0,
             eval_errors: 0,
             bad_frames: 0,
             impersonations: 0,
@@ -170,11 +174,16 @@ impl Shared {
             tracing::warn!(episode = r.episode_id, actor = %r.actor, refused = self.refused_results, "refused an evaluation result: {why}");
             return;
         }
+        if self.eval.contains_key(&r.episode_id) {
+            self.duplicate_results += 1;
+            tracing::info!(episode = r.episode_id, actor = %r.actor, duplicates = self.duplicate_results, "a second result for an evaluation episode: the first counts");
+            return;
+        }
         if let Some(e) = &r.error {
             self.eval_errors += 1;
             tracing::warn!(task = %r.task, episode = r.episode_id, actor = %r.actor, error = %e, "evaluation episode failed in the simulator (counted as a failure)");
         }
-        self.eval.entry(r.episode_id).or_insert(r);
+        self.eval.insert(r.episode_id, r);
     }
 
     /// Puts back in the queue the work completed at least `grace` ago whose episodes `heard`
@@ -582,6 +591,7 @@ mod tests {
         sh.offer_eval(good.clone());
         sh.offer_eval(refused(&|r| r.success = false));
         assert_eq!(sh.eval[&7], good, "the first answer counts");
+        assert_eq!(sh.duplicate_results, 1);
     }
 
     #[test]

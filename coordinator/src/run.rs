@@ -593,6 +593,8 @@ impl Run {
         };
         let s = self.plan.train.iter().map(rate).collect();
         let h = self.plan.held_out.iter().map(rate).collect();
+        let counted: Vec<&EvalResult> = tasks.iter().flat_map(|t| &expected[t]).map(|id| &sh.eval[id]).collect();
+        self.dir.save_evaluation(stage, &counted)?;
         // The stage's results are in its row now: a late duplicate of one is refused.
         sh.eval.clear();
         sh.eval_open.clear();

@@ -3,6 +3,7 @@
 //! written whole, in order, by one writer).
 
 use crate::metrics::SuccessMatrix;
+use proto::msg::EvalResult;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -117,6 +118,15 @@ impl RunDir {
     /// Writes `success_matrix.json`.
     pub fn save_matrix(&self, m: &SuccessMatrix) -> Result<()> {
         runtime::files::write_atomic(&self.path.join("success_matrix.json"), &serde_json::to_vec_pretty(m)?)
+    }
+
+    /// Writes `eval/stage-{stage}.json`: the result that counted for each (task, initial
+    /// state) of the stage's evaluation, so that a row of the matrix can be traced to its
+    /// episodes (and a user sees which initial states fail).
+    pub fn save_evaluation(&self, stage: u32, results: &[&EvalResult]) -> Result<()> {
+        let dir = self.path.join("eval");
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        runtime::files::write_atomic(&dir.join(format!("stage-{stage}.json")), &serde_json::to_vec_pretty(results)?)
     }
 
     /// Opens `metrics.jsonl` for appending.
