@@ -47,6 +47,19 @@ if [ ! -f "$stamp" ] || ! cmp -s requirements.txt "$stamp"; then
   cp requirements.txt "$stamp"
 fi
 
+# With --tests: the lerobot package in a venv of its own, to read exported datasets back
+# (requirements-lerobot.txt says why --no-deps); its wheels mostly come from uv's cache.
+if [ -n "$targets" ]; then
+  lstamp=.venv-lerobot/.crl-requirements
+  if [ ! -f "$lstamp" ] || ! cmp -s requirements-lerobot.txt "$lstamp"; then
+    echo "[setup] .venv-lerobot (lerobot 0.4.4, for the dataset readback test)"
+    [ -x .venv-lerobot/bin/python ] || .venv/bin/uv venv -q -p .venv/bin/python .venv-lerobot
+    .venv/bin/uv pip install -q --compile-bytecode --python .venv-lerobot/bin/python -r requirements-lerobot.txt
+    .venv/bin/uv pip install -q --compile-bytecode --python .venv-lerobot/bin/python --no-deps lerobot==0.4.4
+    cp requirements-lerobot.txt "$lstamp"
+  fi
+fi
+
 # Rust (debug build; `make release` for measurements).
 if ! command -v cargo >/dev/null; then
   echo "[setup] cargo not found: install Rust from https://rustup.rs" >&2

@@ -93,6 +93,20 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         per_task: u32,
     },
+    /// Write a run's recorded episodes (`runs/X/recordings/*.mcap`, or MCAP files of
+    /// `actor rollout --record`) as a LeRobotDataset v3.0: Parquet frames, an MP4 per camera,
+    /// the task instructions; readable by the `lerobot` package, usable as `suite.demos`.
+    Export {
+        /// Run directory, recordings directory or MCAP file(s).
+        #[arg(required = true)]
+        recordings: Vec<PathBuf>,
+        /// The dataset directory to write (must not exist yet).
+        #[arg(long)]
+        lerobot: PathBuf,
+        /// Only successful episodes (what demonstrations are).
+        #[arg(long)]
+        successful: bool,
+    },
     /// Make a secured run's CA and certificates in DIR (what is there already is kept): the
     /// coordinator's (valid for each --host), the learner's, a watcher's (notebooks) and one per
     /// --actor. Copy ca.pem and actor-ID.pem/.key to the actor's machine.
@@ -166,6 +180,14 @@ async fn main() -> Result<()> {
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,
         Cmd::Videos { run, per_task } => coordinator::report::videos(&run, per_task)?,
+        Cmd::Export { recordings, lerobot, successful } => {
+            let mut args: Vec<PathBuf> = vec!["export".into(), "--out".into(), lerobot];
+            if successful {
+                args.push("--successful".into());
+            }
+            args.extend(recordings);
+            coordinator::report::python_module("crl.lerobot", &args)?
+        }
         Cmd::Check { config, overrides } => println!("{}", coordinator::run::check_summary(&config, &overrides)?),
         Cmd::Defaults { json } => {
             let d = proto::config::RunConfig::default();

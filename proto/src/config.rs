@@ -108,6 +108,10 @@ pub struct SuiteSection {
     pub horizon: u32,
     /// Per-task perturbations: `{ task = { camera = .., lighting = .., base = .. } }`.
     pub perturbations: toml::Table,
+    /// Demonstrations from files instead of the scripted expert (for the base's pretraining,
+    /// ER, sft, Fisher energy): a LeRobotDataset v3.0 directory, or LIBERO's HDF5
+    /// demonstration files (one file or a directory of them); empty = the scripted expert.
+    pub demos: String,
 }
 
 impl Default for SuiteSection {
@@ -120,6 +124,7 @@ impl Default for SuiteSection {
             image_size: 64,
             horizon: 0,
             perturbations: toml::Table::new(),
+            demos: String::new(),
         }
     }
 }

@@ -12,7 +12,7 @@ import copy
 _DEFAULTS: dict = {
     "run": {"name": "crl", "seed": 0, "method": "seqft", "variant": ""},
     "suite": {"name": "tabletop", "train": [], "held_out": [], "order_seed": None,
-              "image_size": 64, "horizon": 0, "perturbations": {}},
+              "image_size": 64, "horizon": 0, "perturbations": {}, "demos": ""},
     "policy": {"entry": "crl.policies.vla:make", "base": "", "base_sha256": "", "lora_rank": 32,
                "lora_alpha": 32, "lora_targets": [], "full_finetune": False, "device": "cpu",
                "options": {}},

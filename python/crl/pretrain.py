@@ -1,4 +1,5 @@
-"""The base VLA: behaviour cloning on a few scripted-expert demonstrations per training task.
+"""The base VLA: behaviour cloning on a few scripted-expert demonstrations per training task
+(or on demonstration files, ``suite.demos``: :mod:`crl.demos`).
 
 As in the paper (appendix "Experiment Setup"), the base is SFT on a small amount of in-domain
 data so that its success on the training tasks is neither near 0 nor near 100 %: a few demos
@@ -25,8 +26,9 @@ import numpy as np
 from .config import default_config
 from .envs import get_suite
 from .policies.base import obs_rows
-from .policies.checkpoint import (DEFAULT_OPTIONS, REPO_ROOT, base_path, check_options,
-                                  default_base_path, pretrain_tasks, recipe, save_base, shipped_base)
+from .policies.checkpoint import (DEFAULT_OPTIONS, REPO_ROOT, base_path, check_options, default_base_path,
+                                  demos_fingerprint, demos_source, pretrain_tasks, recipe, save_base,
+                                  shipped_base)
 
 
 def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000, seed: int = 0,
@@ -94,7 +96,8 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     for envs in envs_cache.values():
         envs.close()
     summary = {"suite": suite.name, "path": str(out_path), "steps": step, "demo_steps": n,
-               "demos": data["episodes"], "params": sum(p.numel() for p in net.parameters()),
+               "demos": data["episodes"], "demos_from": _demos_from(config),
+               "params": sum(p.numel() for p in net.parameters()),
                "train_success": train_sr, "held_out_success": held_sr,
                "train_mean": float(np.mean(list(train_sr.values()))),
                "held_out_mean": float(np.mean(list(held_sr.values()))) if held_sr else None,
@@ -106,6 +109,13 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     progress(f"[pretrain] saved {out_path}: train {summary['train_mean']:.3f}, held-out "
              f"{summary['held_out_mean']}, {summary['wall_s']} s")
     return summary
+
+
+def _demos_from(config: dict):
+    """Where the demonstrations came from: ``suite.demos`` (its path and fingerprint) or the
+    suite's scripted expert."""
+    src = demos_source(config)
+    return {"path": str(src), "fingerprint": demos_fingerprint(src)} if src else "scripted expert"
 
 
 def ensure_base(config: dict, progress=print) -> str:

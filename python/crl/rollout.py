@@ -1,5 +1,5 @@
 """Episodes of a policy in a suite's simulators: building envs, lockstep rollouts, greedy
-evaluation and scripted-expert demonstrations.
+evaluation and scripted-expert demonstrations (or demonstrations from files: :mod:`crl.demos`).
 
 What the plain GRPO loop (:mod:`crl.rl_loop`), the base's pretraining (:mod:`crl.pretrain`),
 the demonstration-based methods (``er``, ``sft``) and the analysis share; the distributed
@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import demos
 from .envs import make
 from .policies.base import actions_to_tokens, stack_obs
+from .policies.checkpoint import demos_source
 
 
 def make_envs(config: dict, task: str, k: int, processes: int = 1) -> "Envs":
@@ -206,7 +208,16 @@ def evaluate_tasks(policy, config: dict, tasks: list[str], init_states, envs_cac
 def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: float, seed: int,
                   progress=print) -> dict:
     """Expert rollouts (executed: expert + N(0, noise) on dims 0–5; labelled: the clean expert
-    action) from initial states 0..demos_per_task-1 of each task; successful episodes only."""
+    action) from initial states 0..demos_per_task-1 of each task; successful episodes only.
+    With ``suite.demos``, the first ``demos_per_task`` successful demonstrations of each task
+    from those files instead (:mod:`crl.demos`; ``noise`` and ``seed`` do not apply)."""
+    path = demos_source(config)
+    if path is not None:
+        data = demos.load(config, tasks, demos_per_task)
+        env = _make_env(config, tasks[0])
+        demos.check_proprio(data, env.reset(0, 0)["proprio"].shape[0], path)
+        env.close()
+        return data
     rng = np.random.default_rng(seed)
     cols = {"rgb": [], "proprio": [], "instruction": [], "tokens": [], "task": []}
     n_ok = 0

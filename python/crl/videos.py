@@ -12,11 +12,11 @@ work ran again), the lower episode id is kept.
 from __future__ import annotations
 
 import argparse
-import base64
-import json
 from pathlib import Path
 
 import numpy as np
+
+from .lerobot import recorded_episodes
 
 FPS = 20
 MIN_SIDE = 128
@@ -24,55 +24,17 @@ MIN_SIDE = 128
 
 def eval_episodes(recordings: Path, per_task: int) -> dict[tuple[int, str, int], dict]:
     """{(stage, task, init_state): {"episode_id", "success", "frames": [H×W×3 uint8]}} for the
-    evaluation episodes of initial states below ``per_task`` in every recording."""
-    from mcap.reader import make_reader
-
+    evaluation episodes of initial states below ``per_task`` in every recording (the first
+    camera's frames)."""
     found: dict[tuple[int, str, int], dict] = {}
     for path in sorted(recordings.glob("*.mcap")):
-        frames: list[np.ndarray] = []
-        camera = None
-        with open(path, "rb") as f:
-            try:
-                messages = list(make_reader(f).iter_messages())
-            except Exception as e:  # an actor killed mid-write leaves a file without its summary
-                print(f"[videos] {path.name}: read up to a damaged end ({type(e).__name__}: {e})")
-                f.seek(0)
-                messages = _readable_prefix(f)
-        for _schema, channel, message in messages:
-            topic = channel.topic
-            if "/camera/" in topic:
-                camera = camera or topic.rsplit("/", 1)[1]
-                if topic.endswith("/" + camera):
-                    m = json.loads(message.data)
-                    frames.append(np.frombuffer(base64.b64decode(m["data"]), np.uint8).reshape(m["height"], m["width"], 3))
-            elif topic == "/episodes":
-                e = json.loads(message.data)
-                key = (int(e.get("stage", 0)), e["task"], int(e["init_state"]))
-                if e.get("kind") == "eval" and e["init_state"] < per_task and frames:
-                    if key not in found or e["episode_id"] < found[key]["episode_id"]:
-                        found[key] = {"episode_id": e["episode_id"], "success": bool(e["success"]), "frames": frames}
-                frames, camera = [], None
+        for e in recorded_episodes(path):
+            key = (int(e["stage"]), e["task"], int(e["init_state"]))
+            if e["kind"] == "eval" and e["init_state"] < per_task and e["cameras"]:
+                if key not in found or e["episode_id"] < found[key]["episode_id"]:
+                    found[key] = {"episode_id": e["episode_id"], "success": bool(e["success"]),
+                                  "frames": next(iter(e["cameras"].values()))}
     return found
-
-
-def _readable_prefix(f) -> list:
-    """The messages of an MCAP file up to where it stops being readable."""
-    from mcap.stream_reader import StreamReader
-    from mcap.records import Channel, Message, Schema
-
-    schemas, channels, out = {}, {}, []
-    try:
-        for r in StreamReader(f, skip_magic=False).records:
-            if isinstance(r, Schema):
-                schemas[r.id] = r
-            elif isinstance(r, Channel):
-                channels[r.id] = r
-            elif isinstance(r, Message):
-                ch = channels[r.channel_id]
-                out.append((schemas.get(ch.schema_id), ch, r))
-    except Exception:
-        pass
-    return out
 
 
 def write_mp4(path: Path, frames: list[np.ndarray]) -> None:

@@ -200,8 +200,8 @@ class LiberoEnv:
     def expert_action(self) -> np.ndarray:
         """Raises NoExpertError: LIBERO's demonstrations are recorded, not scripted."""
         raise NoExpertError(
-            "LIBERO has no scripted expert: use its human demonstrations (LIBERO datasets) "
-            "or a pretrained policy")
+            "LIBERO has no scripted expert: point suite.demos at its human demonstrations "
+            "(the *_demo.hdf5 files, or a LeRobotDataset of them), or use a pretrained policy")
 
     def close(self) -> None:
         """Frees the simulator."""

@@ -57,9 +57,40 @@ def base_key(config: dict) -> dict:
     """Everything the base checkpoint depends on (hashed into its default file name)."""
     s = config["suite"]
     train, _ = pretrain_tasks(config, get_suite(s["name"]))
-    return {"v": RECIPE_VERSION, "recipe": recipe(s["name"]), "suite": s["name"],
-            "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
-            "train": sorted(train)}
+    key = {"v": RECIPE_VERSION, "recipe": recipe(s["name"]), "suite": s["name"],
+           "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
+           "train": sorted(train)}
+    path = demos_source(config)
+    if path is not None:
+        key["demos"] = demos_fingerprint(path)  # a base cloned from files, not the expert
+    return key
+
+
+def demos_source(config: dict) -> Path | None:
+    """``suite.demos`` as a path (demonstrations from files, :mod:`crl.demos`), or None when
+    the suite's scripted expert is to be used; an error that names the key when the path does
+    not exist."""
+    p = str(config.get("suite", {}).get("demos") or "")
+    if not p:
+        return None
+    path = Path(p).expanduser()
+    if not path.exists():
+        raise FileNotFoundError(f"suite.demos = {p!r}: no such file or directory (a LeRobotDataset v3.0 directory, "
+                                "or LIBERO .hdf5 demonstration files; `coordinator export RUN --lerobot DIR` writes the former)")
+    return path
+
+
+def demos_fingerprint(path: Path) -> str:
+    """A short hash of the demonstration files' names and sizes (and LeRobot's info.json): the
+    base checkpoint built from them is cached under a name that changes when they do."""
+    path = Path(path)
+    files = sorted(p for p in ([path] if path.is_file() else path.rglob("*")) if p.is_file())
+    h = hashlib.sha256()
+    for p in files:
+        h.update(f"{p.relative_to(path) if p != path else p.name}:{p.stat().st_size}\n".encode())
+        if p.name == "info.json":
+            h.update(p.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def check_options(options: dict | None) -> dict:
