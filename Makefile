@@ -15,11 +15,12 @@ setup:
 
 build: setup
 
+# --durations: the slowest tests' times in the log, to see where make test's time goes
 test:
 	@scripts/setup.sh --tests
 	cargo test --workspace
-	$(PY) -m pytest -q python/tests
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=8 python/tests
+	$(PY) -m pytest -q --durations=12 tests
 
 test-rust:
 	@scripts/setup.sh --tests

@@ -247,29 +247,42 @@ def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):
         assert 0.0 <= a["fisher_energy"]["mean"] <= 1.0
 
 
-def test_a_run_logs_its_updates_and_rows_to_tensorboard_and_wandb(tmp_path):
+def test_a_run_logs_its_updates_and_rows_to_tensorboard_and_wandb_across_a_resume(tmp_path):
     """logging.backends: the coordinator runs crl.loggers beside the run; TensorBoard's own
-    reader finds the learner's updates and every stage's metrics and matrix image, and W&B
-    holds an offline run named in logs/loggers.json (the id a resume continues)."""
+    reader finds the learner's updates (with entropy and KL to the base, measured for the
+    loggers) and every stage's metrics and matrix image, and W&B holds an offline run named in
+    logs/loggers.json. The coordinator (and with it the loggers) is SIGKILLed in stage 2 and
+    resumed: the same W&B run and the same steps go on, with no step missing."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run = tmp_path / "run"
+    slow = "suite.perturbations={reach-left={delay=0.02}, reach-right={delay=0.02}}"
     p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--set", "grpo.temperature=3.0",
-                      "--set", 'logging.backends=["tensorboard","wandb"]')
-    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
-    updates = [json.loads(l) for l in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
+                      "--set", 'logging.backends=["tensorboard","wandb"]', "--set", slow)
+    state = run / "state.json"
+    h.wait_for(lambda: state.exists() and json.loads(state.read_text())["stages_done"] >= 1, 300, "stage 1's row")
+    before = json.loads((run / "logs" / "loggers.json").read_text())
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    time.sleep(2.0)  # children stop on their own (PDEATHSIG)
+    r = h.coordinator("", run, h.free_port(), "--resume", str(run), log=tmp_path / "resume.log")
+    assert h.wait(r, 300, tmp_path / "resume.log") == 0, h.logs(run) + (tmp_path / "resume.log").read_text()[-3000:]
+    after = json.loads((run / "logs" / "loggers.json").read_text())
+    assert after["wandb_id"] == before["wandb_id"] and after["updates"] > before["updates"], (before, after)
+    wandb_id = after["wandb_id"]
+    runs = sorted((run / "wandb").glob("offline-run-*"))
+    assert len(runs) == 2 and all(d.name.endswith(wandb_id) and (d / f"run-{wandb_id}.wandb").exists() for d in runs), runs
     acc = EventAccumulator(str(run / "tb"), size_guidance={"images": 0, "scalars": 0})
     acc.Reload()
-    assert [s.step for s in acc.Scalars("learner/success_rate")] == list(range(1, len(updates) + 1))
-    trained = [u for u in updates if not u["stats"].get("skipped")]
-    assert trained and len(acc.Scalars("learner/loss")) == len(trained)
+    steps = [s.step for s in acc.Scalars("learner/success_rate")]
+    assert sorted(set(steps)) == list(range(1, after["updates"] + 1)), steps
+    assert acc.Scalars("learner/loss") and acc.Scalars("learner/entropy") and acc.Scalars("learner/kl_ref")
+    updates = [json.loads(line) for line in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
     assert {t for u in updates for t in u["tasks"]} == {"reach-left", "reach-right"}
-    assert len(acc.Scalars("train/reach-right/success_rate")) == sum("reach-right" in u["tasks"] for u in updates)
+    assert acc.Scalars("train/reach-right/success_rate")
     m = h.matrix(run)
     assert [(s.step, s.value) for s in acc.Scalars("metrics/AVG")][-1] == (2, m["metrics"]["AVG"])
-    assert [i.step for i in acc.Images("success_matrix")] == [0, 1, 2]
-    wandb_id = json.loads((run / "logs" / "loggers.json").read_text())["wandb_id"]
-    assert list((run / "wandb").glob(f"offline-run-*-{wandb_id}/run-{wandb_id}.wandb")), h.logs(run)
+    assert sorted({i.step for i in acc.Images("success_matrix")}) == [0, 1, 2]
     assert "events logged to tensorboard, wandb" in (run / "logs" / "loggers.log").read_text()
 
 

@@ -43,6 +43,18 @@ def episode_weights(episode) -> torch.Tensor:
     return (1.0 / (counts[inverse].double() * counts.numel())).float()
 
 
+def kl_k3(logp: torch.Tensor, logp_ref: torch.Tensor) -> torch.Tensor:
+    """Per-token k3 estimator of KL(π_θ ‖ π_ref) from sampled tokens' log-probs:
+    exp(d) − d − 1 with d = log π_ref − log π_θ (≥ 0, unbiased)."""
+    d = logp_ref - logp
+    return torch.exp(d) - d - 1.0
+
+
+def step_mean(x: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """A per-token quantity [N, 7] averaged as the loss averages: tokens → steps (weights w_t)."""
+    return (x.mean(1) * (weights / weights.sum())).sum()
+
+
 def grpo_loss(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, weights: torch.Tensor,
               clip_low: float = 0.20, clip_high: float = 0.28, kl_coef: float = 0.0,
               logp_ref: torch.Tensor | None = None, entropy: torch.Tensor | None = None,
@@ -57,9 +69,7 @@ def grpo_loss(logp: torch.Tensor, logp_old: torch.Tensor, adv: torch.Tensor, wei
     loss = -(surrogate.mean(1) * w).sum()                         # tokens → steps → episodes
     kl = None
     if kl_coef:
-        ref = logp_old if logp_ref is None else logp_ref
-        d = ref - logp                                            # k3 estimator of KL(π_θ‖π_ref)
-        kl = torch.exp(d) - d - 1.0
+        kl = kl_k3(logp, logp_old if logp_ref is None else logp_ref)
         loss = loss + kl_coef * (kl.mean(1) * w).sum()
     if entropy_coef and entropy is not None:
         loss = loss - entropy_coef * (entropy.mean(1) * w).sum()

@@ -5,7 +5,8 @@ of the run writes through the coordinator, the one the notebook watches) and wri
 into the backends of ``[logging] backends`` in ``RUN_DIR/config.toml``:
 
 - each learner ``update``: ``learner/*`` (loss, clip fraction, mean ratio, approximate KL,
-  gradient norm, entropy and KL to the reference when the loss computes them, mean return,
+  gradient norm, entropy and KL to the base — the loss's when ``grpo.entropy`` / ``grpo.kl``
+  use them, else measured by the trainer after the update, for the loggers — mean return,
   success rate, policy lag, samples/s) and ``train/{task}/success_rate`` and
   ``train/{task}/mean_return``, at step = the run's update count;
 - each stage's ``row``: ``metrics/{AVG,NBT,FWT,ZS,dAVG,dZS}``, ``eval/{task}`` (success of
@@ -16,7 +17,9 @@ TensorBoard writes under ``RUN_DIR/tb/``; W&B under ``RUN_DIR/wandb/``, offline 
 ``WANDB_API_KEY`` is set (``WANDB_MODE`` decides when given; ``wandb sync RUN_DIR/wandb``
 uploads an offline run later), with the run config as the W&B config. How far the stream was
 read, the update count and the W&B run id are kept in ``RUN_DIR/logs/loggers.json``, so a
-resumed run continues the same event files' steps and the same W&B run, logging nothing twice.
+resumed run continues the same event files' steps and the same W&B run, logging nothing twice
+after a stop; after a SIGKILL, the events read since the last save (one poll) are logged again
+at the same steps, and none is lost.
 
 The coordinator starts this beside the run when ``logging.backends`` is not empty and sends it
 SIGTERM at the end: it then reads the stream to its end, flushes and exits.

@@ -61,6 +61,9 @@ class Trainer:
         self.stage = -1
         self.tasks: list[str] = []
         self.loss_terms: list[Callable] = []
+        # Entropy and KL to the base are measured after each update for the loggers
+        # (logging.backends) even when the loss does not use them.
+        self.watched = bool(config.get("logging", {}).get("backends"))
         # The continual-learning method (run.method): its hooks are called at the task
         # boundaries, on every batch, in the loss and for the optimiser's parameter groups.
         self.method = methods.make(config)
@@ -207,9 +210,34 @@ class Trainer:
             self.optimizer.zero_grad(set_to_none=True)
         for k, v in totals.items():
             stats[k] = v / max(count, 1)
+        if self.watched and count:
+            stats.update({k: v for k, v in self._distribution_stats(obs, tokens, weights, mb).items() if k not in stats})
         self.version += 1
         stats["version"] = self.version
         return stats
+
+    def _distribution_stats(self, obs: dict, tokens: torch.Tensor, weights: torch.Tensor, mb: int) -> dict:
+        """The updated policy's entropy and its KL to the base (k3, adapter disabled; not for
+        a full fine-tune) on the update's batch, averaged as the loss averages: what the
+        loggers show when the loss itself does not compute them (``grpo.entropy`` and
+        ``grpo.kl`` are 0). One forward pass (two with the base) over the batch, in
+        minibatches, only when ``logging.backends`` is set."""
+        if not hasattr(self.policy, "log_probs_entropy"):
+            return {}  # a policy of your own that offers only the protocol's log_probs
+        ent_sum, kl_sum, has_ref = 0.0, 0.0, hasattr(self.policy, "reference_log_probs")
+        with torch.no_grad():
+            for start in range(0, len(weights), mb):
+                idx = np.arange(start, min(start + mb, len(weights)))
+                sub, it = obs_rows(obs, idx), torch.as_tensor(idx)
+                logp, ent = self.policy.log_probs_entropy(sub, tokens[it])
+                share = weights[it].sum() / weights.sum()
+                ent_sum += float(grpo.step_mean(ent, weights[it]) * share)
+                ref = self.policy.reference_log_probs(sub, tokens[it]) if has_ref else None
+                if ref is None:
+                    has_ref = False
+                else:
+                    kl_sum += float(grpo.step_mean(grpo.kl_k3(logp, ref), weights[it]) * share)
+        return {"entropy": ent_sum, **({"kl_ref": kl_sum} if has_ref else {})}
 
     def _supervised_update(self, stats: dict) -> dict:
         """The ``sft`` ablation's round: ``method.steps_per_update`` behaviour-cloning steps on

@@ -216,3 +216,28 @@ def test_dwe_checkpoint_keeps_every_tasks_adapter(tmp_path):
         b = get_peft_model_state_dict(r.policy.model, adapter_name=task)
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), task
     assert r.adapter_meta()[0] == "reach-right" and r.adapter_state() == t.adapter_state()
+
+
+def test_with_loggers_every_update_reports_entropy_and_kl_to_the_base(tmp_path):
+    """logging.backends set: after each update the trainer measures the policy's entropy and
+    its KL to the base (adapter disabled) on the update's batch, averaged as the loss averages
+    (tokens, then steps by w_t); without loggers (and with grpo.entropy = grpo.kl = 0) it
+    spends no forward pass on them."""
+    from crl.trainer import batch_tensors
+
+    plain = Trainer(config("seqft"), str(tmp_path / "plain"))
+    plain.begin_stage(1, ["reach-left"])
+    s = plain.update(batch())
+    assert "entropy" not in s and "kl_ref" not in s
+    t = Trainer(config("seqft", logging={"backends": ["tensorboard"]}), str(tmp_path / "watched"))
+    t.begin_stage(1, ["reach-left"])
+    b = batch()
+    s = t.update(b)
+    obs, tokens, _, _, w = batch_tensors(b)
+    with torch.no_grad():
+        logp, ent = t.policy.log_probs_entropy(obs, tokens)
+        d = t.policy.reference_log_probs(obs, tokens) - logp
+    w = w / w.sum()
+    assert s["entropy"] == pytest.approx(float((ent.mean(1) * w).sum()), rel=1e-5)
+    assert s["kl_ref"] == pytest.approx(float(((torch.exp(d) - d - 1).mean(1) * w).sum()), rel=1e-4)
+    assert s["kl_ref"] > 0, "the update moved the adapter away from the base"
