@@ -75,10 +75,13 @@ def write(out: Path, episodes: list[Episode], fps: int = FPS) -> dict:
                          "actors.videos_per_eval, or `actor rollout --record`)")
     first = episodes[0]
     cams = sorted(first.cameras)
+    def shape(e: Episode):
+        return sorted((k, v.shape[1:]) for k, v in e.cameras.items()), e.state.shape[1:]
+
     for e in episodes:
-        if sorted(e.cameras) != cams or e.state.shape[1:] != first.state.shape[1:]:
-            raise ValueError(f"episodes differ in cameras or state size ({sorted(e.cameras)} {e.state.shape[1:]} "
-                             f"vs {cams} {first.state.shape[1:]}): export them into separate datasets")
+        if shape(e) != shape(first):
+            raise ValueError(f"episodes differ in cameras, frame size or state size ({shape(e)} vs {shape(first)}, "
+                             f"task {e.meta.get('task', e.instruction)!r}): export them into separate datasets")
     tasks = list(dict.fromkeys(e.instruction for e in episodes))
     task_index = {t: i for i, t in enumerate(tasks)}
     (out / "meta").mkdir(parents=True)

@@ -41,6 +41,10 @@ def test_a_written_dataset_reads_back_the_same_in_crl_and_in_lerobot(tmp_path):
     assert info["codebase_version"] == "v3.0" and info["total_frames"] == sum(map(len, eps))
     with pytest.raises(FileExistsError):
         lerobot.write(tmp_path / "ds", eps)
+    small = synthetic(1)[0]
+    small.cameras["rgb"] = small.cameras["rgb"][:, :8, :8]
+    with pytest.raises(ValueError, match="frame size"):
+        lerobot.write(tmp_path / "mixed", [eps[0], small])
     back = lerobot.read(tmp_path / "ds")
     assert [e.instruction for e in back] == [e.instruction for e in eps]
     for a, b in zip(eps, back):
