@@ -57,7 +57,8 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
                                               "CRL_BUILD_BASE=1 and copy it into assets/base/")
     ensure_base(cfg)
     torch.manual_seed(0)
-    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=300, run_dir=str(tmp_path), processes=2)
+    # The budget is ITERS updates, not seconds: a loaded machine takes longer, never learns less.
+    hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=0, run_dir=str(tmp_path), processes=2)
     print(f"{name}/{task}: greedy success {hist['before']:.3f} -> {hist['after']:.3f} "
           f"in {hist['wall_s']:.0f} s")
     assert hist["after"] - hist["before"] >= 0.15 - 1e-9, hist
