@@ -254,10 +254,11 @@ def f32_tensor(shape: list[int], values: list[float]) -> tuple:
 
 def trajectory(episode_id: int, epoch: int, work_id: int, group_size: int, stage: int, task: str,
                policy_version: int, actor: str, lease_tag: bytes = b"") -> bytes:
-    """A one-step episode with finite values (it passes the learner's shape checks)."""
+    """A one-step episode (one decision of one env step) with finite values (it passes the
+    learner's shape checks)."""
     tokens = (2, [1, 7], struct.pack("<7q", *[0] * 7))
     return frame("Trajectory", episode_id, epoch, work_id, group_size, stage, task, "", 0, 0, policy_version, actor,
-                 [], tokens, f32_tensor([1, 7], [-1.0] * 7), f32_tensor([1], [1.0]), True, None, lease_tag)
+                 [], tokens, f32_tensor([1, 7], [-1.0] * 7), [1], f32_tensor([1], [1.0]), True, None, lease_tag)
 
 
 def adapter_version(epoch: int, version: int, stage: int, slot: str, safetensors: bytes, config_json: str) -> bytes:

@@ -1,6 +1,8 @@
-//! Running episodes K at a time: reset each slot, one batched policy call per step, step each
-//! slot, and gather each episode's columns. A simulator that raises ends only its own
-//! episode, reported with the error; the slot is reset for the next one.
+//! Running episodes K at a time: reset each slot, one batched policy call per decision, each
+//! slot then executes its decision's chunk of actions step by step (stopping inside the chunk
+//! at success, termination or the horizon), and gather each episode's columns. A simulator
+//! that raises ends only its own episode, reported with the error; the slot is reset for the
+//! next one.
 
 use crate::host::{Host, Obs};
 use anyhow::Result;
@@ -11,20 +13,54 @@ use proto::msg::{DType, EpisodeSpec, Tensor, ACTION_DIM};
 pub struct Episode {
     /// Which episode.
     pub spec: EpisodeSpec,
-    /// Steps taken.
+    /// Env steps taken.
     pub steps: u32,
     /// Task achieved.
     pub success: bool,
     /// Simulator error that ended it.
     pub error: Option<String>,
-    /// Observation columns `[T, ...]` (empty unless asked for).
+    /// Observation columns `[T, ...]`, one row per env step (empty unless asked for).
     pub obs: Vec<(String, Tensor)>,
-    /// Tokens i64 [T, D].
+    /// What each decision sampled, `[N, ...]`.
     pub tokens: Tensor,
-    /// Behaviour log-probs f32 [T, D].
+    /// Behaviour log-probability factors f32 `[N, L]`.
     pub logp: Tensor,
+    /// Env steps each decision executed.
+    pub decision_steps: Vec<u32>,
+    /// The executed actions f32 `[T, D]`, one per env step.
+    pub actions: Tensor,
     /// Rewards f32 [T].
     pub rewards: Vec<f32>,
+}
+
+impl Episode {
+    /// The observation each decision saw, `[N, ...]`: the rows of [`Episode::obs`] where a
+    /// decision started (all of them when every decision executed one step).
+    pub fn decision_obs(&self) -> Vec<(String, Tensor)> {
+        if self.decision_steps.iter().all(|&s| s == 1) {
+            return self.obs.clone();
+        }
+        let mut starts = Vec::with_capacity(self.decision_steps.len());
+        let mut t = 0usize;
+        for &s in &self.decision_steps {
+            starts.push(t);
+            t += s as usize;
+        }
+        self.obs
+            .iter()
+            .map(|(k, col)| {
+                let rows = col.shape.first().copied().unwrap_or(0) as usize;
+                let row_bytes = if rows == 0 { 0 } else { col.data.len() / rows };
+                let mut data = Vec::with_capacity(starts.len() * row_bytes);
+                for &r in starts.iter().filter(|&&r| r < rows) {
+                    data.extend_from_slice(&col.data[r * row_bytes..(r + 1) * row_bytes]);
+                }
+                let mut shape = col.shape.clone();
+                shape[0] = (data.len() / row_bytes.max(1)) as u32;
+                (k.clone(), Tensor { dtype: col.dtype, shape, data })
+            })
+            .collect()
+    }
 }
 
 /// Appends rows to a time-major column.
@@ -37,10 +73,12 @@ struct Column {
 }
 
 impl Column {
-    fn push(&mut self, t: &Tensor, row: Option<usize>) {
-        let row_shape: Vec<u32> = if row.is_some() { t.shape[1..].to_vec() } else { t.shape.clone() };
+    /// Appends row `index` of `t` viewed as `[n, row...]` where `row` is `t`'s shape after its
+    /// first `lead` dimensions (`lead` 0: the whole tensor is one row).
+    fn push(&mut self, t: &Tensor, lead: usize, index: usize) {
+        let row_shape: Vec<u32> = t.shape[lead.min(t.shape.len())..].to_vec();
         let row_bytes = row_shape.iter().map(|&d| d as usize).product::<usize>() * t.dtype.size();
-        let start = row.unwrap_or(0) * row_bytes;
+        let start = index * row_bytes;
         self.data.extend_from_slice(&t.data[start..start + row_bytes]);
         self.dtype = Some(t.dtype);
         self.row_shape = row_shape;
@@ -60,6 +98,8 @@ struct Live {
     cols: Vec<(String, Column)>,
     tokens: Column,
     logp: Column,
+    decision_steps: Vec<u32>,
+    actions: Column,
     rewards: Vec<f32>,
     steps: u32,
 }
@@ -97,6 +137,8 @@ pub fn run(
                     cols: vec![],
                     tokens: Column::default(),
                     logp: Column::default(),
+                    decision_steps: vec![],
+                    actions: Column::default(),
                     rewards: vec![],
                     steps: 0,
                 })),
@@ -108,7 +150,8 @@ pub fn run(
             }
         }
         let wave_seed = wave.first().map(|s| s.seed).unwrap_or(0);
-        for t in 0..horizon {
+        let mut decision = 0u64;
+        loop {
             if stop() {
                 return Ok(None);
             }
@@ -117,43 +160,57 @@ pub fn run(
                 break;
             }
             let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
-            let act = host.act(&slots, &obs, opts.greedy, wave_seed.wrapping_mul(1_000_003).wrapping_add(t as u64))?;
+            let act = host.act(&slots, &obs, opts.greedy, wave_seed.wrapping_mul(1_000_003).wrapping_add(decision))?;
+            decision += 1;
+            let chunk = act.chunk();
             for (row, &slot) in slots.iter().enumerate() {
                 let ep = live[slot].as_mut().unwrap();
-                if opts.keep_obs {
-                    let arrays = ep.obs.arrays()?;
-                    if ep.cols.is_empty() {
-                        ep.cols = arrays.iter().map(|(k, _)| (k.clone(), Column::default())).collect();
-                    }
-                    for ((_, col), (_, a)) in ep.cols.iter_mut().zip(arrays.iter()) {
-                        col.push(a, None);
-                    }
-                }
-                ep.tokens.push(&act.tokens, Some(row));
-                ep.logp.push(&act.logp, Some(row));
-                match host.step(slot, &act.actions, row) {
-                    Ok(out) => {
-                        ep.rewards.push(out.reward);
-                        ep.steps += 1;
-                        ep.obs = out.obs;
-                        if out.done || out.success || ep.steps >= horizon {
-                            let ep = live[slot].take().unwrap();
-                            on_episode(finish(ep, out.success, None, opts.keep_obs))?;
+                ep.tokens.push(&act.tokens, 1, row);
+                ep.logp.push(&act.logp, 1, row);
+                let mut executed = 0u32;
+                let mut ended = None;
+                for h in 0..chunk {
+                    if opts.keep_obs {
+                        let arrays = ep.obs.arrays()?;
+                        if ep.cols.is_empty() {
+                            ep.cols = arrays.iter().map(|(k, _)| (k.clone(), Column::default())).collect();
+                        }
+                        for ((_, col), (_, a)) in ep.cols.iter_mut().zip(arrays.iter()) {
+                            col.push(a, 0, 0);
                         }
                     }
-                    Err(e) => {
-                        tracing::error!(task, episode = ep.spec.episode_id, step = ep.steps, error = %e, "simulator raised in step; episode reported and slot reset");
-                        let ep = live[slot].take().unwrap();
-                        let steps = ep.steps;
-                        let spec = ep.spec.clone();
-                        on_episode(failed(spec, steps, format!("step {steps}: {e}")))?;
+                    ep.actions.push(&act.executed, 2, row * chunk + h);
+                    match host.step(slot, &act.actions, row, h) {
+                        Ok(out) => {
+                            ep.rewards.push(out.reward);
+                            ep.steps += 1;
+                            executed += 1;
+                            ep.obs = out.obs;
+                            if out.done || out.success || ep.steps >= horizon {
+                                ended = Some(Ok(out.success));
+                                break;
+                            }
+                        }
+                        Err(e) => {
+                            tracing::error!(task, episode = ep.spec.episode_id, step = ep.steps, error = %e, "simulator raised in step; episode reported and slot reset");
+                            ended = Some(Err(format!("step {}: {e}", ep.steps)));
+                            break;
+                        }
                     }
                 }
+                ep.decision_steps.push(executed);
+                match ended {
+                    Some(Ok(success)) => {
+                        let ep = live[slot].take().unwrap();
+                        on_episode(finish(ep, success, None, opts.keep_obs))?;
+                    }
+                    Some(Err(why)) => {
+                        let ep = live[slot].take().unwrap();
+                        on_episode(failed(ep.spec, ep.steps, why))?;
+                    }
+                    None => {}
+                }
             }
-        }
-        // Episodes still running at the horizon end unsuccessful.
-        for ep in live.into_iter().flatten() {
-            on_episode(finish(ep, false, None, opts.keep_obs))?;
         }
     }
     Ok(Some(()))
@@ -165,20 +222,17 @@ fn finish(ep: Live, success: bool, error: Option<String>, keep_obs: bool) -> Epi
     } else {
         vec![]
     };
-    // Tokens and log-probs include the step whose action ended the episode; the trailing
-    // observation after it is not part of any (s, a) pair. Align the columns to the steps.
-    let mut tokens = ep.tokens.finish(DType::I64, vec![ACTION_DIM]);
-    let mut logp = ep.logp.finish(DType::F32, vec![ACTION_DIM]);
-    truncate(&mut tokens, ep.steps);
-    truncate(&mut logp, ep.steps);
-    Episode { spec: ep.spec, steps: ep.steps, success, error, obs, tokens, logp, rewards: ep.rewards }
-}
-
-fn truncate(t: &mut Tensor, rows: u32) {
-    if t.shape[0] > rows {
-        let row_bytes = t.data.len() / t.shape[0] as usize;
-        t.data.truncate(rows as usize * row_bytes);
-        t.shape[0] = rows;
+    Episode {
+        spec: ep.spec,
+        steps: ep.steps,
+        success,
+        error,
+        obs,
+        tokens: ep.tokens.finish(DType::I64, vec![ACTION_DIM]),
+        logp: ep.logp.finish(DType::F32, vec![ACTION_DIM]),
+        decision_steps: ep.decision_steps,
+        actions: ep.actions.finish(DType::F32, vec![ACTION_DIM]),
+        rewards: ep.rewards,
     }
 }
 
@@ -191,6 +245,28 @@ fn failed(spec: EpisodeSpec, steps: u32, error: String) -> Episode {
         obs: vec![],
         tokens: Tensor { dtype: DType::I64, shape: vec![0, ACTION_DIM], data: vec![] },
         logp: Tensor { dtype: DType::F32, shape: vec![0, ACTION_DIM], data: vec![] },
+        decision_steps: vec![],
+        actions: Tensor { dtype: DType::F32, shape: vec![0, ACTION_DIM], data: vec![] },
         rewards: vec![],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_decisions_observation_is_the_step_where_its_chunk_started() {
+        let spec = EpisodeSpec { episode_id: 1, init_state: 0, seed: 0 };
+        let mut ep = failed(spec, 0, String::new());
+        // 6 env steps of a 1-value observation (the step index), decided in chunks of 3, 2, 1
+        ep.obs = vec![("proprio".into(), Tensor::from_f32(vec![6, 1], &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]))];
+        ep.decision_steps = vec![3, 2, 1];
+        let d = ep.decision_obs();
+        assert_eq!(d[0].1.shape, vec![3, 1]);
+        assert_eq!(d[0].1.to_f32().unwrap(), vec![0.0, 3.0, 5.0]);
+        // one step per decision: every observation, as it was
+        ep.decision_steps = vec![1; 6];
+        assert_eq!(ep.decision_obs(), ep.obs);
     }
 }

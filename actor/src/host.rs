@@ -24,12 +24,22 @@ pub struct StepOut {
 
 /// The policy's answer for a batch: rows follow the slots asked.
 pub struct ActOut {
-    /// i64 [B, D].
+    /// What each decision sampled, [B, ...] (i64 tokens or an f32 denoising chain).
     pub tokens: Tensor,
-    /// f32 [B, D].
+    /// Behaviour log-probability factors, f32 [B, L].
     pub logp: Tensor,
-    /// Python array of actions, f32 [B, D], indexed per row when stepping.
+    /// The actions to execute, f32 [B, H, D]: a chunk of H env steps per decision (H = 1 for
+    /// a single-action head).
+    pub executed: Tensor,
+    /// The same actions as the Python array, indexed per row and chunk step when stepping.
     pub actions: Py<PyAny>,
+}
+
+impl ActOut {
+    /// H: env steps each decision of this batch asks for.
+    pub fn chunk(&self) -> usize {
+        self.executed.shape.get(1).copied().unwrap_or(1).max(1) as usize
+    }
 }
 
 /// The embedded `ActorHost`.
@@ -76,10 +86,10 @@ impl Host {
         })
     }
 
-    /// Steps slot `slot` with row `row` of `actions`.
-    pub fn step(&self, slot: usize, actions: &Py<PyAny>, row: usize) -> Result<StepOut> {
+    /// Steps slot `slot` with action `h` of the chunk in row `row` of `actions` [B, H, D].
+    pub fn step(&self, slot: usize, actions: &Py<PyAny>, row: usize, h: usize) -> Result<StepOut> {
         Python::attach(|py| {
-            let a = actions.bind(py).get_item(row).map_err(err)?;
+            let a = actions.bind(py).get_item(row).and_then(|r| r.get_item(h)).map_err(err)?;
             let r = self.obj.bind(py).call_method1("step", (slot, a)).map_err(err)?;
             let (obs, reward, done, success): (Bound<PyAny>, f32, bool, bool) = r.extract().map_err(err)?;
             Ok(StepOut { obs: Obs(obs.unbind()), reward, done, success })
@@ -92,7 +102,11 @@ impl Host {
             let list = PyList::new(py, obs.iter().map(|o| o.0.bind(py))).map_err(err)?;
             let r = self.obj.bind(py).call_method1("act", (slots.to_vec(), list, greedy, seed)).map_err(err)?;
             let (tokens, logp, actions): (Bound<PyAny>, Bound<PyAny>, Bound<PyAny>) = r.extract().map_err(err)?;
-            Ok(ActOut { tokens: array_to_tensor(&tokens)?, logp: array_to_tensor(&logp)?, actions: actions.unbind() })
+            let executed = array_to_tensor(&actions)?;
+            if executed.shape.len() != 3 || executed.shape[0] as usize != slots.len() {
+                return Err(anyhow!("the policy's actions have shape {:?}: expected [{}, H, D] (a chunk of H actions per decision)", executed.shape, slots.len()));
+            }
+            Ok(ActOut { tokens: array_to_tensor(&tokens)?, logp: array_to_tensor(&logp)?, executed, actions: actions.unbind() })
         })
     }
 

@@ -4,7 +4,7 @@
 
 use anyhow::{Context, Result};
 use base64::Engine;
-use proto::msg::{DType, Tensor};
+use proto::msg::{DType, Tensor, ACTION_DIM};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 const STEP_NS: u64 = 50_000_000;
 
 const RAW_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.RawImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},"width":{"type":"integer"},"height":{"type":"integer"},"encoding":{"type":"string"},"step":{"type":"integer"},"data":{"type":"string","contentEncoding":"base64"}}}"#;
-const STEP_SCHEMA: &str = r#"{"title":"crl.Step","type":"object","properties":{"episode_id":{"type":"integer"},"t":{"type":"integer"},"tokens":{"type":"array"},"logp":{"type":"array"},"reward":{"type":"number"},"proprio":{"type":"array"}}}"#;
+const STEP_SCHEMA: &str = r#"{"title":"crl.Step","type":"object","properties":{"episode_id":{"type":"integer"},"t":{"type":"integer"},"decision":{"type":"integer"},"tokens":{"type":"array"},"logp":{"type":"array"},"action":{"type":"array"},"reward":{"type":"number"},"proprio":{"type":"array"}}}"#;
 const EPISODE_SCHEMA: &str = r#"{"title":"crl.Episode","type":"object","properties":{"episode_id":{"type":"integer"},"task":{"type":"string"},"instruction":{"type":"string"},"init_state":{"type":"integer"},"seed":{"type":"integer"},"policy_version":{"type":"integer"},"stage":{"type":"integer"},"kind":{"type":"string"},"success":{"type":"boolean"},"steps":{"type":"integer"},"error":{"type":["string","null"]}}}"#;
 
 /// One episode as the recorder needs it.
@@ -41,10 +41,14 @@ pub struct RecordedEpisode<'a> {
     pub error: Option<&'a str>,
     /// Observation columns.
     pub obs: &'a [(String, Tensor)],
-    /// Tokens.
+    /// What each decision sampled, [N, ...].
     pub tokens: &'a Tensor,
-    /// Log-probs.
+    /// Log-probability factors per decision, [N, L].
     pub logp: &'a Tensor,
+    /// Env steps per decision.
+    pub decision_steps: &'a [u32],
+    /// The executed actions, f32 [T, D].
+    pub actions: &'a Tensor,
     /// Rewards.
     pub rewards: &'a [f32],
 }
@@ -66,6 +70,8 @@ impl<'a> RecordedEpisode<'a> {
             obs: &ep.obs,
             tokens: &ep.tokens,
             logp: &ep.logp,
+            decision_steps: &ep.decision_steps,
+            actions: &ep.actions,
             rewards: &ep.rewards,
         }
     }
@@ -169,9 +175,24 @@ impl Recorder {
     pub fn episode(&mut self, ep: &RecordedEpisode) -> Result<()> {
         let start = self.clock_ns;
         let steps = ep.rewards.len();
-        let d = if steps > 0 { ep.tokens.numel() / steps } else { 0 };
-        let tokens: Vec<i64> = ep.tokens.data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect();
+        // Step t belongs to decision i at chunk position h; a token sample's row holds the
+        // chunk's tokens in order, so step t's tokens are its h-th slice of ACTION_DIM.
+        let mut at = Vec::with_capacity(steps);
+        for (i, &s) in ep.decision_steps.iter().enumerate() {
+            at.extend((0..s as usize).map(|h| (i, h)));
+        }
+        let d = ACTION_DIM as usize;
+        let tokens: Vec<i64> = if ep.tokens.dtype == DType::I64 {
+            ep.tokens.data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()
+        } else {
+            vec![]
+        };
+        let decisions = ep.decision_steps.len().max(1);
+        let tok_row = tokens.len() / decisions;
         let logp = ep.logp.to_f32().unwrap_or_default();
+        let logp_row = logp.len() / decisions;
+        let actions = ep.actions.to_f32().unwrap_or_default();
+
         let proprio = ep.obs.iter().find(|(k, _)| k == "proprio").and_then(|(_, t)| t.to_f32().map(|v| (v, t.shape.get(1).copied().unwrap_or(0) as usize)));
         for t in 0..steps {
             let t_ns = start + t as u64 * STEP_NS;
@@ -191,10 +212,16 @@ impl Recorder {
             }
             let ch = self.channel(&format!("/{}/step", ep.task), "crl.Step")?;
             let p = proprio.as_ref().map(|(v, n)| v[t * n..(t + 1) * n].to_vec()).unwrap_or_default();
+            let (i, h) = at.get(t).copied().unwrap_or((0, 0));
+            let part = |row: usize| i * row + h * d..i * row + (h + 1) * d;
+            let step_tokens: &[i64] = if tok_row >= (h + 1) * d { &tokens[part(tok_row)] } else { &[] };
+            // per-token log-probs (token heads) follow their tokens; a chain's are per decision
+            let step_logp: &[f32] = if logp_row == tok_row && tok_row >= (h + 1) * d { &logp[part(logp_row)] } else { &[] };
             let msg = serde_json::json!({
-                "episode_id": ep.episode_id, "t": t,
-                "tokens": &tokens.get(t * d..(t + 1) * d).unwrap_or(&[]),
-                "logp": &logp.get(t * d..(t + 1) * d).unwrap_or(&[]),
+                "episode_id": ep.episode_id, "t": t, "decision": i,
+                "tokens": step_tokens,
+                "logp": step_logp,
+                "action": actions.get(t * d..(t + 1) * d).unwrap_or(&[]),
                 "reward": ep.rewards[t], "proprio": p,
             });
             self.write(ch, t_ns, &msg)?;

@@ -48,6 +48,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
                     ],
                     tokens: Tensor { dtype: DType::I64, shape: vec![steps, 7], data: tokens },
                     logp: Tensor::from_f32(vec![steps, 7], &vec![-(256f32.ln()); t * 7]),
+                    decision_steps: vec![1; t],
                     rewards: Tensor::from_f32(vec![steps], &rewards),
                     success: e % 2 == 1,
                     error: None,

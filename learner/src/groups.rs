@@ -248,6 +248,7 @@ mod tests {
             obs: vec![],
             tokens: Tensor { dtype: DType::I64, shape: vec![1, 7], data: vec![0; 56] },
             logp: Tensor::from_f32(vec![1, 7], &[0.0; 7]),
+            decision_steps: vec![1],
             rewards: Tensor::from_f32(vec![1], &[reward]),
             success: reward > 0.0,
             error: None,

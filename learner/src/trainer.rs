@@ -18,22 +18,23 @@ pub struct Trainer {
     obj: Py<PyAny>,
 }
 
-/// One update's batch: every step of every trained episode, columnar.
+/// One update's batch: every decision of every trained episode, columnar (a row is one
+/// policy decision: one env step, or a chunk of them).
 #[derive(Debug, Default)]
 pub struct Batch {
     /// Observation columns, concatenated over episodes.
     pub obs: BTreeMap<String, Tensor>,
-    /// Instruction per step.
+    /// Instruction per decision.
     pub instruction: Vec<String>,
-    /// Task per step.
+    /// Task per decision.
     pub task: Vec<String>,
-    /// i64 [N, D].
+    /// The decisions' samples [N, ...].
     pub tokens: Tensor,
-    /// f32 [N, D].
+    /// Behaviour log-probability factors, f32 [N, L].
     pub logp: Tensor,
-    /// Per step: its episode's group advantage.
+    /// Per decision: its episode's group advantage.
     pub advantages: Vec<f32>,
-    /// Per step: index of its episode in the batch.
+    /// Per decision: index of its episode in the batch.
     pub episode: Vec<i64>,
 }
 
@@ -46,6 +47,11 @@ fn append(dst: &mut Tensor, src: &Tensor) {
     dst.shape[0] += src.shape[0];
 }
 
+/// Whether `src`'s rows can follow `dst`'s (same dtype and row shape, or `dst` still empty).
+fn same_rows(dst: &Tensor, src: &Tensor) -> bool {
+    dst.shape.first().copied().unwrap_or(0) == 0 || (dst.dtype == src.dtype && dst.shape.get(1..) == src.shape.get(1..))
+}
+
 impl Batch {
     /// The batch of `groups`, leaving out degenerate groups (zero advantage: no gradient).
     pub fn from_groups(groups: &[Group]) -> Batch {
@@ -53,8 +59,12 @@ impl Batch {
         let mut n_ep = 0i64;
         for g in groups.iter().filter(|g| !g.is_degenerate()) {
             for (t, adv) in &g.episodes {
-                let steps = t.len();
+                let steps = t.decisions();
                 if steps == 0 {
+                    continue;
+                }
+                if !same_rows(&b.tokens, &t.tokens) || !same_rows(&b.logp, &t.logp) {
+                    tracing::warn!(episode = t.episode_id, actor = %t.actor, tokens = ?t.tokens.shape, logp = ?t.logp.shape, batch_tokens = ?b.tokens.shape, "episode left out of the update: its decisions are shaped unlike the batch's (another policy head?)");
                     continue;
                 }
                 for (k, col) in &t.obs {
@@ -72,7 +82,7 @@ impl Batch {
         b
     }
 
-    /// Steps in the batch.
+    /// Decisions in the batch.
     pub fn len(&self) -> usize {
         self.advantages.len()
     }

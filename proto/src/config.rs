@@ -153,6 +153,55 @@ pub struct PolicySection {
     pub device: String,
     /// Options for the factory (width, depth …); the factory rejects keys it does not know.
     pub options: toml::Table,
+    /// The small VLA's action head: how a decision is sampled (the paper's three families).
+    pub head: Head,
+    /// H, actions per decision for the `chunked` and `flow` heads; 0 = the head's default.
+    pub chunk: u32,
+    /// The `flow` head's sampler.
+    pub flow: FlowSection,
+}
+
+/// `policy.head`: one decision of the small VLA.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Head {
+    /// 7 action tokens decoded in parallel, one env step per decision.
+    #[default]
+    Parallel,
+    /// 7 action tokens decoded one after another, each conditioned on the previous (OpenVLA).
+    Ar,
+    /// A chunk of H future actions of 7 tokens each, decoded in parallel (OpenVLA-OFT).
+    Chunked,
+    /// A flow-matching chunk of H continuous actions, sampled by Flow-SDE (π0 with RLinf).
+    Flow,
+}
+
+impl Head {
+    /// The config's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Head::Parallel => "parallel",
+            Head::Ar => "ar",
+            Head::Chunked => "chunked",
+            Head::Flow => "flow",
+        }
+    }
+}
+
+/// `[policy.flow]`: the flow head's denoising (Flow-SDE for rollouts, the ODE for evaluation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlowSection {
+    /// Denoising steps S (each a Gaussian transition of the sampled chain).
+    pub steps: u32,
+    /// Flow-SDE's noise level (RLinf `noise_level`): the transitions' standard deviation scale.
+    pub noise_level: f64,
+}
+
+impl Default for FlowSection {
+    fn default() -> Self {
+        FlowSection { steps: 4, noise_level: 0.5 }
+    }
 }
 
 impl Default for PolicySection {
@@ -167,6 +216,9 @@ impl Default for PolicySection {
             full_finetune: false,
             device: "cpu".into(),
             options: toml::Table::new(),
+            head: Head::Parallel,
+            chunk: 0,
+            flow: FlowSection::default(),
         }
     }
 }
@@ -195,8 +247,14 @@ pub struct GrpoSection {
     pub grad_clip: f64,
     /// Passes over each batch.
     pub epochs: u32,
-    /// Steps per minibatch; 0 = the whole batch.
+    /// Decisions per minibatch (one optimiser step each); 0 = the whole batch.
     pub minibatch: u32,
+    /// Decisions per forward/backward pass, their gradients accumulated over the minibatch
+    /// (memory, not maths: the same update); 0 = the whole minibatch.
+    pub micro_batch: u32,
+    /// How the loss averages: each episode equally (`episode_mean`) or each token (RLinf's
+    /// `token_mean`).
+    pub loss_agg: LossAgg,
     /// KL coefficient β.
     pub kl: f64,
     /// Entropy bonus.
@@ -221,12 +279,25 @@ impl Default for GrpoSection {
             grad_clip: 1.0,
             epochs: 1,
             minibatch: 0,
+            micro_batch: 0,
+            loss_agg: LossAgg::EpisodeMean,
             kl: 0.0,
             entropy: 0.0,
             temperature: 1.0,
             max_policy_lag: 0,
         }
     }
+}
+
+/// `grpo.loss_agg`: the weight of each decision in the GRPO loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LossAgg {
+    /// Tokens → decisions → episodes: every episode counts the same whatever its length.
+    #[default]
+    EpisodeMean,
+    /// Every token of the batch counts the same (long episodes weigh more).
+    TokenMean,
 }
 
 /// `[stage]`
@@ -669,6 +740,15 @@ impl RunConfig {
         if self.grpo.groups_per_update == 0 {
             return Err("grpo.groups_per_update must be at least 1".into());
         }
+        if self.policy.head == Head::Flow && self.policy.flow.steps == 0 {
+            return Err("policy.flow.steps = 0: the flow head needs at least 1 denoising step (π0: 10; RLinf's Flow-SDE rollouts: 4)".into());
+        }
+        if !(self.policy.flow.noise_level.is_finite() && self.policy.flow.noise_level >= 0.0) {
+            return Err(format!("policy.flow.noise_level = {}: must be a finite number ≥ 0", self.policy.flow.noise_level));
+        }
+        if self.policy.chunk > 1 && matches!(self.policy.head, Head::Parallel | Head::Ar) {
+            return Err(format!("policy.chunk = {} with policy.head = \"{}\": only the chunked and flow heads act in chunks", self.policy.chunk, self.policy.head.name()));
+        }
         if !(self.grpo.clip_low > 0.0 && self.grpo.clip_high > 0.0) {
             return Err("grpo.clip_low and grpo.clip_high must be positive (paper: 0.20 / 0.28)".into());
         }
@@ -816,6 +896,19 @@ mod tests {
         assert_eq!(c.methods.slca.slow_lr, 4e-6);
         assert_eq!(c.methods.retain.merge, 0.5);
         assert_eq!(c.run.method, Method::Seqft);
+        assert_eq!((c.policy.head, c.policy.chunk, c.grpo.loss_agg), (Head::Parallel, 0, LossAgg::EpisodeMean));
+    }
+
+    #[test]
+    fn heads_and_their_samplers_are_checked() {
+        let c = RunConfig::parse("[policy]\nhead = \"flow\"\nchunk = 4\n[policy.flow]\nsteps = 8\n[grpo]\nloss_agg = \"token_mean\"\nmicro_batch = 64\n", "h.toml", &[]).unwrap();
+        assert_eq!((c.policy.head, c.policy.chunk, c.policy.flow.steps, c.grpo.loss_agg, c.grpo.micro_batch), (Head::Flow, 4, 8, LossAgg::TokenMean, 64));
+        let err = RunConfig::parse("[policy]\nhead = \"diffusion\"\n", "h.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("diffusion") && err.contains("chunked"), "names the heads there are: {err}");
+        let err = RunConfig::parse("[policy]\nhead = \"ar\"\nchunk = 8\n", "h.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("policy.chunk = 8") && err.contains("\"ar\""), "{err}");
+        let err = RunConfig::parse("[policy]\nhead = \"flow\"\n[policy.flow]\nsteps = 0\n", "h.toml", &[]).unwrap_err().to_string();
+        assert!(err.contains("policy.flow.steps"), "{err}");
     }
 
     #[test]

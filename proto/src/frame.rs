@@ -9,7 +9,7 @@ use serde::{de::DeserializeOwned, Serialize};
 /// First bytes of every crl frame.
 pub const MAGIC: [u8; 4] = *b"CRLW";
 /// Bumped whenever a message's encoding changes.
-pub const PROTOCOL_VERSION: u16 = 4;
+pub const PROTOCOL_VERSION: u16 = 5;
 /// Magic + version + kind.
 pub const HEADER_LEN: usize = 7;
 /// The largest frame a process decodes unless the run config says otherwise
@@ -239,10 +239,10 @@ mod tests {
         (
             (any::<u64>(), any::<u64>(), any::<u32>(), any::<u32>(), name(), name(), any::<u32>()),
             (any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
-            (tensor(), tensor(), tensor(), any::<bool>(), prop::option::of(name()), any::<u64>(), prop::collection::vec(any::<u8>(), 0..33)),
+            (tensor(), tensor(), prop::collection::vec(any::<u32>(), 0..5), tensor(), any::<bool>(), prop::option::of(name()), any::<u64>(), prop::collection::vec(any::<u8>(), 0..33)),
         )
-            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, rewards, success, error, epoch, lease_tag))| Trajectory {
-                episode_id, epoch, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, rewards, success, error, lease_tag,
+            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, decision_steps, rewards, success, error, epoch, lease_tag))| Trajectory {
+                episode_id, epoch, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, decision_steps, rewards, success, error, lease_tag,
             })
     }
 
@@ -336,6 +336,7 @@ mod tests {
             obs: vec![("proprio".into(), Tensor::from_f32(vec![2, 3], &[0.0; 6]))],
             tokens: Tensor { dtype: DType::I64, shape: vec![2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] },
             logp: Tensor::from_f32(vec![2, ACTION_DIM], &[-0.5; 2 * ACTION_DIM as usize]),
+            decision_steps: vec![1, 1],
             rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
             success: true, error: None, lease_tag: vec![],
         };
@@ -355,6 +356,26 @@ mod tests {
         refused(&|t| t.obs[0].1 = Tensor::from_f32(vec![3, 2], &[0.0; 6]), "obs proprio");
         refused(&|t| t.obs[0].1.shape = vec![u32::MAX, u32::MAX, u32::MAX], "obs proprio");
         refused(&|t| t.rewards = Tensor::from_f32(vec![1, 2], &[0.0, 0.0]), "rewards");
+        refused(&|t| t.decision_steps = vec![1, 0], "0 env steps");
+        refused(&|t| t.decision_steps = vec![1, 2], "add up to 3");
+        refused(&|t| t.decision_steps = vec![2], "1 rows");
+        refused(&|t| t.logp = Tensor::from_f32(vec![2], &[-0.5; 2]), "logp");
+        refused(&|t| t.tokens = Tensor { dtype: DType::U8, shape: vec![2, 7], data: vec![0; 14] }, "neither");
+        // A chunk: one decision of 3 tokens' rows executed for both steps.
+        let mut chunk = good.clone();
+        chunk.tokens = Tensor { dtype: DType::I64, shape: vec![1, 2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] };
+        chunk.logp = Tensor::from_f32(vec![1, 2 * ACTION_DIM], &[-0.5; 2 * ACTION_DIM as usize]);
+        chunk.obs = vec![("proprio".into(), Tensor::from_f32(vec![1, 3], &[0.0; 3]))];
+        chunk.decision_steps = vec![2];
+        assert_eq!(chunk.check(4), Ok(()));
+        // A flow chain: continuous samples, log-densities may be above 0 but must be finite.
+        let mut flow = chunk.clone();
+        flow.tokens = Tensor::from_f32(vec![1, 3, 2, ACTION_DIM], &[0.25; 6 * ACTION_DIM as usize]);
+        flow.logp = Tensor::from_f32(vec![1, 2], &[3.5, 4.0]);
+        assert_eq!(flow.check(4), Ok(()));
+        let mut bad = flow.clone();
+        bad.tokens = Tensor::from_f32(vec![1, 3, 2, ACTION_DIM], &[f32::NAN; 6 * ACTION_DIM as usize]);
+        assert!(bad.check(4).unwrap_err().contains("continuous sample"));
         // An episode the simulator ended is not trained on: its columns are not checked.
         let mut errored = good.clone();
         errored.rewards = Tensor::from_f32(vec![1], &[f32::NAN]);
@@ -378,19 +399,20 @@ mod tests {
     #[test]
     fn the_wire_format_is_what_tests_harness_py_writes_by_hand() {
         // tests/harness.py `eval_result(10**12, 1, 5, 2, "reach-left", 0, 3, "intruder", True, 4)`.
-        let hex = "43524c57040004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
+        let hex = "43524c57050004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
         let bytes = unhex(hex);
         let r = EvalResult { episode_id: 1_000_000_000_000, epoch: 1, work_id: 5, stage: 2, task: "reach-left".into(), init_state: 0, policy_version: 3, actor: "intruder".into(), success: true, steps: 4, error: None };
         assert_eq!(decode::<EvalResult>(&bytes), Ok(r.clone()));
         assert_eq!(encode(&r), bytes);
         // `trajectory(9, 1, 5, 4, 2, "reach-up", 3, "intruder")`: one step, tensors included.
-        let hex = "43524c5704000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf010101040000803f010000";
+        let hex = "43524c5705000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf0101010101040000803f010000";
         let bytes = unhex(hex);
         let t = Trajectory {
             episode_id: 9, epoch: 1, work_id: 5, group_size: 4, stage: 2, task: "reach-up".into(), instruction: String::new(),
             init_state: 0, seed: 0, policy_version: 3, actor: "intruder".into(), obs: vec![],
             tokens: Tensor { dtype: DType::I64, shape: vec![1, ACTION_DIM], data: vec![0; 8 * ACTION_DIM as usize] },
             logp: Tensor::from_f32(vec![1, ACTION_DIM], &[-1.0; ACTION_DIM as usize]),
+            decision_steps: vec![1],
             rewards: Tensor::from_f32(vec![1], &[1.0]),
             success: true, error: None, lease_tag: vec![],
         };

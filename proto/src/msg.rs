@@ -282,11 +282,15 @@ pub enum WorkReply {
     },
 }
 
-/// Tokens per policy decision: the paper's 7-dimensional action (end-effector delta pose and
-/// gripper), one token per dimension. The width of a trajectory's `tokens` and `logp` rows.
+/// The paper's action: 7 dimensions (end-effector delta pose and gripper). A decision's
+/// sample is built of rows of this width: 7 tokens, a chunk of 7-token actions, or a chain of
+/// continuous chunks.
 pub const ACTION_DIM: u32 = 7;
 
-/// One episode of sampled experience, columnar: each field holds every step.
+/// One episode of sampled experience, columnar. The policy decides `N` times; decision `i`
+/// executed `decision_steps[i]` env steps (1 for a single-action head, up to the chunk size
+/// for a chunked or flow head, fewer when the episode ended inside the chunk). Observation
+/// and decision columns hold one row per decision, `rewards` one value per env step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Trajectory {
     /// Unique in the run.
@@ -311,13 +315,18 @@ pub struct Trajectory {
     pub policy_version: u64,
     /// Actor id.
     pub actor: String,
-    /// Observation columns by name (`rgb`: u8 [T,H,W,3]; `proprio`: f32 [T,P]).
+    /// Observation columns by name, the observation each decision saw (`rgb`: u8 [N,H,W,3];
+    /// `proprio`: f32 [N,P]).
     pub obs: Vec<(String, Tensor)>,
-    /// Action tokens, i64 [T, D].
+    /// What each decision sampled, [N, ...]: action tokens i64 (`[N, 7]`, or `[N, H, 7]` for
+    /// a chunk), or the f32 denoising chain of a flow head (`[N, S+1, H, 7]`).
     pub tokens: Tensor,
-    /// Behaviour log-probs of those tokens, f32 [T, D].
+    /// Behaviour log-probability factors of each sample, f32 [N, L]: one per token, per chunk
+    /// token or per denoising transition; the learner recomputes exactly these.
     pub logp: Tensor,
-    /// Rewards, f32 [T].
+    /// Env steps each decision executed (each ≥ 1; they add up to the rewards' length).
+    pub decision_steps: Vec<u32>,
+    /// Rewards, f32 [T], one per env step.
     pub rewards: Tensor,
     /// Whether the task was achieved.
     pub success: bool,
@@ -329,13 +338,17 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
-    /// Number of steps.
+    /// Number of env steps.
     pub fn len(&self) -> usize {
         self.rewards.numel()
     }
     /// Whether it has no steps.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+    /// Number of policy decisions (rows of the observation and decision columns).
+    pub fn decisions(&self) -> usize {
+        self.decision_steps.len()
     }
     /// Episodic return.
     pub fn ret(&self) -> f32 {
@@ -344,8 +357,10 @@ impl Trajectory {
 
     /// Why this decodable trajectory cannot be trained on, if it cannot: a group size other
     /// than the run's `group_size`, a column whose bytes disagree with its shape or whose rows
-    /// are not the episode's steps, tokens or log-probs not `[T, ACTION_DIM]`, a negative
-    /// token, a log-probability above 0, or a reward or log-probability that is not finite.
+    /// are not the episode's decisions, decision steps that are 0 or do not add up to the
+    /// rewards, log-probs not `[N, L]`, tokens neither i64 nor f32, a negative token, a token
+    /// log-probability above 0, or a reward, log-probability or continuous sample that is not
+    /// finite.
     pub fn check(&self, group_size: u32) -> Result<(), String> {
         if self.group_size != group_size {
             return Err(format!("group_size {} where the run's is {group_size}", self.group_size));
@@ -354,35 +369,62 @@ impl Trajectory {
             return Ok(()); // not trained on: its columns may be partial
         }
         let steps = self.rewards.numel();
-        let column = |name: &str, t: &Tensor, dtype: DType, width: Option<u32>| -> Result<(), String> {
+        let decisions = self.decisions();
+        let column = |name: &str, t: &Tensor, dtype: DType, rows: usize| -> Result<(), String> {
             if t.dtype != dtype || !t.is_consistent() {
                 return Err(format!("{name}: {:?} {:?} with {} bytes is not a {dtype:?} array of that shape", t.dtype, t.shape, t.data.len()));
             }
-            if t.shape.first().map(|&n| n as usize) != Some(steps) {
-                return Err(format!("{name}: shape {:?} does not start with the episode's {steps} steps", t.shape));
-            }
-            if width.is_some_and(|w| t.shape.len() != 2 || t.shape[1] != w) {
-                return Err(format!("{name}: shape {:?} is not [{steps}, {}]", t.shape, width.unwrap_or(0)));
+            if t.shape.first().map(|&n| n as usize) != Some(rows) {
+                return Err(format!("{name}: shape {:?} does not start with the episode's {rows} rows", t.shape));
             }
             Ok(())
         };
-        column("rewards", &self.rewards, DType::F32, None)?;
+        column("rewards", &self.rewards, DType::F32, steps)?;
         if self.rewards.shape.len() != 1 {
             return Err(format!("rewards: shape {:?} is not [T]", self.rewards.shape));
         }
-        column("tokens", &self.tokens, DType::I64, Some(ACTION_DIM))?;
-        column("logp", &self.logp, DType::F32, Some(ACTION_DIM))?;
+        if self.decision_steps.contains(&0) {
+            return Err("a decision of 0 env steps".into());
+        }
+        let executed: u64 = self.decision_steps.iter().map(|&s| s as u64).sum();
+        if executed != steps as u64 {
+            return Err(format!("decision_steps add up to {executed} env steps, the rewards to {steps}"));
+        }
+        if !matches!(self.tokens.dtype, DType::I64 | DType::F32) {
+            return Err(format!("tokens: {:?} is neither i64 tokens nor an f32 chain", self.tokens.dtype));
+        }
+        column("tokens", &self.tokens, self.tokens.dtype, decisions)?;
+        if self.tokens.shape.len() < 2 {
+            return Err(format!("tokens: shape {:?} is not [N, ...]", self.tokens.shape));
+        }
+        column("logp", &self.logp, DType::F32, decisions)?;
+        if self.logp.shape.len() != 2 || self.logp.shape[1] == 0 {
+            return Err(format!("logp: shape {:?} is not [{decisions}, L]", self.logp.shape));
+        }
         for (name, t) in &self.obs {
-            column(&format!("obs {name}"), t, t.dtype, None)?;
+            column(&format!("obs {name}"), t, t.dtype, decisions)?;
         }
         if self.rewards.to_f32().unwrap_or_default().iter().any(|r| !r.is_finite()) {
             return Err("a reward is not finite".into());
         }
-        if self.logp.to_f32().unwrap_or_default().iter().any(|l| !l.is_finite() || *l > 1e-4) {
-            return Err("a log-probability is not finite or is above 0".into());
+        let logp = self.logp.to_f32().unwrap_or_default();
+        if logp.iter().any(|l| !l.is_finite()) {
+            return Err("a log-probability is not finite".into());
         }
-        if self.tokens.data.chunks_exact(8).any(|c| i64::from_le_bytes(c.try_into().unwrap()) < 0) {
-            return Err("a negative action token".into());
+        match self.tokens.dtype {
+            DType::I64 => {
+                if logp.iter().any(|l| *l > 1e-4) {
+                    return Err("a token's log-probability is above 0".into());
+                }
+                if self.tokens.data.chunks_exact(8).any(|c| i64::from_le_bytes(c.try_into().unwrap()) < 0) {
+                    return Err("a negative action token".into());
+                }
+            }
+            _ => {
+                if self.tokens.to_f32().unwrap_or_default().iter().any(|x| !x.is_finite()) {
+                    return Err("a continuous sample is not finite".into());
+                }
+            }
         }
         Ok(())
     }
@@ -586,7 +628,7 @@ mod tests {
         Trajectory {
             episode_id: 1, epoch, work_id, group_size: 2, stage: 1, task: "t".into(), instruction: String::new(), init_state: 0, seed: 0,
             policy_version: 0, actor: actor.into(), obs: vec![], tokens: Tensor::from_f32(vec![0], &[]), logp: Tensor::from_f32(vec![0], &[]),
-            rewards: Tensor::from_f32(vec![0], &[]), success: false, error: None, lease_tag,
+            decision_steps: vec![], rewards: Tensor::from_f32(vec![0], &[]), success: false, error: None, lease_tag,
         }
     }
 

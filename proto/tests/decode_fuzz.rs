@@ -100,7 +100,7 @@ fn seeds() -> Vec<Vec<u8>> {
             episode_id: 1, epoch: 1, work_id: 1, group_size: 4, stage: 1, task: "t".into(), instruction: "i".into(),
             init_state: 0, seed: 0, policy_version: 0, actor: "a".into(),
             obs: vec![("rgb".into(), Tensor { dtype: DType::U8, shape: vec![2, 2, 2, 3], data: vec![0; 24] })],
-            tokens: Tensor { dtype: DType::I64, shape: vec![2, 7], data: vec![0; 112] }, logp: t.clone(), rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
+            tokens: Tensor { dtype: DType::I64, shape: vec![2, 7], data: vec![0; 112] }, logp: t.clone(), decision_steps: vec![1, 1], rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
             success: true, error: None, lease_tag: vec![0; 32],
         }),
         seed(&AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: vec![1; 40], config_json: "{}".into(), base_delta: vec![] }),

@@ -35,7 +35,7 @@ from .policies.checkpoint import demos_source
 
 def load(config: dict, tasks: list[str], per_task: int) -> dict:
     """Demonstrations of ``tasks`` from ``suite.demos``, in :func:`crl.rollout.collect_demos`'s
-    columns: {"rgb", "proprio", "instruction", "tokens", "task", "episodes"}. Prints one line
+    columns: {"rgb", "proprio", "instruction", "tokens", "task", "episode", "episodes"}. Prints one line
     (in the log of whichever process learns from them) saying how many came from where."""
     path = demos_source(config)
     suite = get_suite(config["suite"]["name"])
@@ -55,9 +55,12 @@ def load(config: dict, tasks: list[str], per_task: int) -> dict:
         have = sorted({e.instruction for e in episodes})
         raise ValueError(f"suite.demos = {str(path)!r} has no successful demonstration of {', '.join(missing)} "
                          f"(instructions {[suite.task(t).instruction for t in missing]}); it has: {have}")
-    cols = {"rgb": [], "proprio": [], "instruction": [], "tokens": [], "task": []}
+    cols = {"rgb": [], "proprio": [], "instruction": [], "tokens": [], "task": [], "episode": []}
+    index = 0
     for task, eps in chosen.items():
         for e in eps:
+            cols["episode"] += [index] * len(e)
+            index += 1
             cam = e.cameras.get("rgb", next(iter(e.cameras.values())))
             cols["rgb"].append(_resize(cam, size))
             cols["proprio"].append(e.state)
@@ -68,7 +71,7 @@ def load(config: dict, tasks: list[str], per_task: int) -> dict:
     print(f"[demos] {n} demonstrations of {', '.join(tasks)} from {path} ({len(cols['task'])} steps)", flush=True)
     return {"rgb": np.concatenate(cols["rgb"]), "proprio": np.concatenate(cols["proprio"]).astype(np.float32),
             "instruction": cols["instruction"], "tokens": np.concatenate(cols["tokens"]).astype(np.int64),
-            "task": cols["task"], "episodes": n}
+            "task": cols["task"], "episode": np.asarray(cols["episode"], np.int64), "episodes": n}
 
 
 def check_proprio(data: dict, env_proprio: int, path) -> None:

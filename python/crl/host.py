@@ -13,7 +13,7 @@ import numpy as np
 
 from . import envs
 from .policies import load_policy
-from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens, stack_obs
+from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens, as_chunks, stack_obs
 
 log = logging.getLogger("crl.host")
 
@@ -78,17 +78,20 @@ class ActorHost:
         return obs, float(reward), bool(done), bool(info.get("success", False))
 
     def act(self, slots: list[int], obs_list: list[dict], greedy: bool, seed: int):
-        """(tokens int64 [B,7], logp float32 [B,7], actions float32 [B,7]) for the batch."""
+        """(sample [B, ...], logp float32 [B, L], actions float32 [B, H, 7]) for the batch: the
+        policy protocol's :meth:`~crl.policies.base.Policy.act`, the sample int64 tokens or a
+        float32 denoising chain; H actions per decision, executed one env step at a time."""
         if self.kind == "model":
-            tokens, logp, actions = self.policy.act(stack_obs(obs_list), greedy=greedy, seed=seed)
-            return (np.ascontiguousarray(tokens, np.int64), np.ascontiguousarray(logp, np.float32),
-                    np.ascontiguousarray(actions, np.float32))
+            sample, logp, actions = self.policy.act(stack_obs(obs_list), greedy=greedy, seed=seed)
+            sample = np.asarray(sample)
+            sample = np.ascontiguousarray(sample, np.float32 if sample.dtype.kind == "f" else np.int64)
+            return sample, np.ascontiguousarray(logp, np.float32), as_chunks(actions)
         if self.kind == "expert":
             actions = np.stack([self._slot_env[s].expert_action() for s in slots]).astype(np.float32)
         else:
             actions = self._rng.uniform(-1, 1, size=(len(slots), ACTION_DIM)).astype(np.float32)
         tokens = actions_to_tokens(actions, N_BINS)
-        return tokens, np.zeros(tokens.shape, np.float32), actions
+        return tokens, np.zeros(tokens.shape, np.float32), as_chunks(actions)
 
     def set_adapter(self, safetensors: bytes, config_json: str, slot: str = "default",
                     base_delta: bytes = b"") -> None:

@@ -380,6 +380,14 @@ def _readable_prefix(f) -> list:
     return out
 
 
+def _executed(steps: list[dict]) -> np.ndarray:
+    """The actions a recorded episode executed, float32 [T, 7]: each step's ``action`` (what
+    the env stepped with, whatever the policy's head), else its tokens' bin centres."""
+    if all(len(s.get("action") or []) for s in steps):
+        return np.asarray([s["action"] for s in steps], np.float32)
+    return tokens_to_actions(np.asarray([s["tokens"] for s in steps], np.int64))
+
+
 def recorded(paths: list[Path], successful: bool = False) -> list[Episode]:
     """The episodes of crl's MCAP recordings (files, or directories of them, or run
     directories: their ``recordings/``), in recording order; only successful ones with
@@ -402,7 +410,7 @@ def recorded(paths: list[Path], successful: bool = False) -> list[Episode]:
                 out.append(Episode(
                     instruction=e["instruction"],
                     state=np.asarray([s["proprio"] for s in e["steps"]], np.float32),
-                    action=tokens_to_actions(np.asarray([s["tokens"] for s in e["steps"]], np.int64)),
+                    action=_executed(e["steps"]),
                     cameras=e["cameras"], reward=np.asarray([s["reward"] for s in e["steps"]], np.float32),
                     success=bool(e["success"]),
                     meta={"task": e["task"], "init_state": int(e["init_state"]), "episode_id": int(e["episode_id"]),

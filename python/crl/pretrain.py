@@ -6,9 +6,11 @@ data so that its success on the training tasks is neither near 0 nor near 100 %:
 per task, DART-style noise on the executed actions (the labels are the expert's clean actions,
 so the data shows recoveries from near misses), and early stopping once the mean greedy
 success over the training tasks reaches ``target`` (checked on a fixed set of initial states).
-Everything is seeded: the same arguments give the same checkpoint. The recipe and the
-checkpoint's name are :mod:`crl.policies.checkpoint`'s; the demonstrations and evaluations
-are :mod:`crl.rollout`'s.
+Each action head (``policy.head``) clones the same demonstrations with its own target and loss
+(``policy.demo_targets``, ``policy.bc_loss``: cross-entropy of the tokens, of a chunk's tokens,
+or π0's flow matching on a chunk of actions). Everything is seeded: the same arguments give the
+same checkpoint. The recipe and the checkpoint's name are :mod:`crl.policies.checkpoint`'s; the
+demonstrations and evaluations are :mod:`crl.rollout`'s.
 
     python -m crl.pretrain --suite tabletop --out .cache/base/tabletop-vla.pt
 """
@@ -26,9 +28,9 @@ import numpy as np
 from .config import default_config
 from .envs import get_suite
 from .policies.base import obs_rows
-from .policies.checkpoint import (DEFAULT_OPTIONS, REPO_ROOT, base_path, check_options, default_base_path,
-                                  demos_fingerprint, demos_source, pretrain_tasks, recipe, save_base,
-                                  shipped_base)
+from .policies.checkpoint import (DEFAULT_OPTIONS, HEADS, REPO_ROOT, base_path, check_options, default_base_path,
+                                  demos_fingerprint, demos_source, head_identity, head_options, pretrain_tasks,
+                                  recipe, save_base, shipped_base)
 
 
 def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000, seed: int = 0,
@@ -37,11 +39,10 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     """Builds and saves the base VLA; returns a summary (success rates, steps, wall time)."""
     # Imported here, not above: `learner pretrain` on a base that exists needs none of them.
     import torch
-    import torch.nn.functional as F
 
     from . import dynamo_first  # noqa: F401  (before any simulator: see the module)
     from .policies.vla import VLAPolicy
-    from .policies.vla_net import VLANet, encode_obs
+    from .policies.vla_net import VLANet
     from .rollout import collect_demos, evaluate_tasks
 
     t0 = time.time()
@@ -51,7 +52,8 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     data = collect_demos(config, train, demos_per_task, noise, seed, progress)
     n, p_dim = len(data["tokens"]), data["proprio"].shape[1]
     opts = {**DEFAULT_OPTIONS, **check_options(config["policy"].get("options"))}
-    net = VLANet(int(data["rgb"].shape[1]), p_dim, **opts)
+    head = head_options(config)
+    net = VLANet(int(data["rgb"].shape[1]), p_dim, **opts, head=head["head"], chunk=head["chunk"])
     net.proprio_mean.copy_(torch.as_tensor(data["proprio"].mean(0)))
     net.proprio_std.copy_(torch.as_tensor(data["proprio"].std(0) + 1e-3))
     policy = VLAPolicy({**config, "policy": {**config["policy"], "full_finetune": True}}, net=net)
@@ -60,7 +62,7 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / 50) * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s, steps) / steps))))
     gen = np.random.default_rng(seed)
-    tokens = torch.as_tensor(data["tokens"])
+    targets = policy.demo_targets(data)   # the head's: tokens, token chunks or action chunks
     envs_cache: dict = {}
     states = list(range(eval_states))
     best = None
@@ -70,8 +72,7 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
         idx = gen.integers(0, n, batch_size)
         obs = obs_rows(data, idx)
         net.train()
-        logits = net(*encode_obs(obs))
-        loss = F.cross_entropy(logits.reshape(-1, net.n_bins), tokens[idx].reshape(-1))
+        loss = policy.bc_loss(obs, targets[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -104,6 +105,8 @@ def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000
                "eval_states": eval_states, "history": history, "wall_s": round(time.time() - t0, 1),
                "args": {"demos_per_task": demos_per_task, "steps": steps, "seed": seed, "lr": lr,
                         "noise": noise, "target": target, "batch_size": batch_size}}
+    if head_identity(head):
+        summary["head"] = head_identity(head)
     save_base(net, out_path, meta=summary)
     Path(str(out_path) + ".json").write_text(json.dumps(summary, indent=2))
     progress(f"[pretrain] saved {out_path}: train {summary['train_mean']:.3f}, held-out "
@@ -154,17 +157,20 @@ def main(argv=None) -> None:
     ap.add_argument("--noise", type=float, default=None)
     ap.add_argument("--target", type=float, default=None)
     ap.add_argument("--image-size", type=int, default=0)
+    ap.add_argument("--head", choices=HEADS, default="parallel", help="the action head (policy.head)")
+    ap.add_argument("--chunk", type=int, default=0, help="policy.chunk (0: the head's default)")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args(argv)
     import torch
 
     torch.set_num_threads(a.threads)
     cfg = default_config(suite__name=a.suite)
+    cfg["policy"].update(head=a.head, chunk=a.chunk)
     if a.image_size:
         cfg["suite"]["image_size"] = a.image_size
     elif a.suite == "fixture":
         cfg["suite"]["image_size"] = 16
-    out = a.out or str(default_base_path(a.suite))
+    out = a.out or str(default_base_path(a.suite, head=head_options(cfg)))
     args = recipe(a.suite)
     for key, value in (("demos_per_task", a.demos), ("steps", a.steps), ("seed", a.seed), ("lr", a.lr),
                        ("noise", a.noise), ("target", a.target)):

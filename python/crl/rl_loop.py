@@ -37,7 +37,7 @@ def grpo_batch(episodes: list[dict], group_size: int) -> tuple[dict, dict]:
             if a == 0.0:
                 continue  # no signal; skip the compute
             idx = g0 + j
-            t = e["length"]
+            t = len(e["tokens"])   # decisions: a chunk is one row
             cols["rgb"].extend(e["rgb"]); cols["proprio"].extend(e["proprio"])
             cols["instruction"].extend(e["instruction"]); cols["tokens"].extend(e["tokens"])
             cols["logp"].extend(e["logp"]); cols["advantages"].extend([a] * t)
@@ -47,7 +47,7 @@ def grpo_batch(episodes: list[dict], group_size: int) -> tuple[dict, dict]:
     if not cols["advantages"]:
         return {}, info
     batch = {"rgb": np.stack(cols["rgb"]), "proprio": np.stack(cols["proprio"]).astype(np.float32),
-             "instruction": cols["instruction"], "tokens": np.stack(cols["tokens"]).astype(np.int64),
+             "instruction": cols["instruction"], "tokens": np.stack(cols["tokens"]),
              "logp": np.stack(cols["logp"]).astype(np.float32),
              "advantages": np.asarray(cols["advantages"], np.float32),
              "episode": np.asarray(cols["episode"], np.int64), "task": cols["task"]}

@@ -11,7 +11,7 @@ import numpy as np
 
 from . import demos
 from .envs import make
-from .policies.base import actions_to_tokens, stack_obs
+from .policies.base import actions_to_tokens, as_chunks, stack_obs
 from .policies.checkpoint import demos_source
 
 
@@ -152,16 +152,18 @@ def _env_worker(pipe, config: dict, task: str, k: int) -> None:
 def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, seed: int = 0,
                  record: bool = False) -> list[dict]:
     """Runs ``jobs`` = [(init_state, episode_seed), ...] on ``envs`` in waves of len(envs), all
-    active envs stepped together with one batched ``policy.act``. Returns one dict per job:
-    success, length, and with ``record`` the columns rgb/proprio/instruction/tokens/logp."""
+    active envs deciding together with one batched ``policy.act``; each env then executes its
+    decision's chunk of H actions step by step, stopping inside the chunk when its episode
+    ends. Returns one dict per job: success, length (env steps), and with ``record`` one row
+    per decision of rgb/proprio/instruction/tokens/logp plus ``decision_steps``."""
     out: list[dict] = []
     call = 0
     for w0 in range(0, len(jobs), len(envs)):
         wave = jobs[w0:w0 + len(envs)]
         first = envs.reset([(i, int(ep_seed), int(init)) for i, (init, ep_seed) in enumerate(wave)])
         eps = [{"init_state": int(init), "seed": int(ep_seed), "obs": o, "done": False,
-                "success": False, "length": 0, "return": 0.0,
-                "rgb": [], "proprio": [], "instruction": [], "tokens": [], "logp": []}
+                "success": False, "length": 0, "return": 0.0, "rgb": [], "proprio": [],
+                "instruction": [], "tokens": [], "logp": [], "decision_steps": []}
                for (init, ep_seed), o in zip(wave, first)]
         while True:
             active = [i for i, e in enumerate(eps) if not e["done"]]
@@ -169,19 +171,28 @@ def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, 
                 break
             obs = stack_obs([eps[i]["obs"] for i in active])
             tokens, logp, actions = policy.act(obs, greedy, None if greedy else seed * 1_000_003 + call)
+            actions = as_chunks(actions)
             call += 1
-            results = envs.step(active, actions)
-            for j, (i, (o, r, done, info)) in enumerate(zip(active, results)):
+            for j, i in enumerate(active):
                 e = eps[i]
                 if record:
                     e["rgb"].append(obs["rgb"][j]); e["proprio"].append(obs["proprio"][j])
                     e["instruction"].append(obs["instruction"][j]); e["tokens"].append(tokens[j])
                     e["logp"].append(logp[j])
-                e["obs"] = o
-                e["return"] += float(r)
-                e["length"] += 1
-                e["success"] = e["success"] or bool(info.get("success", False))
-                e["done"] = bool(done)
+                e["decision_steps"].append(0)
+            for h in range(actions.shape[1]):
+                going = [(j, i) for j, i in enumerate(active) if not eps[i]["done"]]
+                if not going:
+                    break
+                results = envs.step([i for _, i in going], [actions[j, h] for j, _ in going])
+                for (j, i), (o, r, done, info) in zip(going, results):
+                    e = eps[i]
+                    e["obs"] = o
+                    e["return"] += float(r)
+                    e["length"] += 1
+                    e["decision_steps"][-1] += 1
+                    e["success"] = e["success"] or bool(info.get("success", False))
+                    e["done"] = bool(done)
         for e in eps:
             del e["obs"], e["done"]
             out.append(e)
@@ -208,7 +219,8 @@ def evaluate_tasks(policy, config: dict, tasks: list[str], init_states, envs_cac
 def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: float, seed: int,
                   progress=print) -> dict:
     """Expert rollouts (executed: expert + N(0, noise) on dims 0–5; labelled: the clean expert
-    action) from initial states 0..demos_per_task-1 of each task; successful episodes only.
+    action) from initial states 0..demos_per_task-1 of each task; successful episodes only,
+    each step with its episode's index (``episode``: a chunked head's targets stop at it).
     With ``suite.demos``, the first ``demos_per_task`` successful demonstrations of each task
     from those files instead (:mod:`crl.demos`; ``noise`` and ``seed`` do not apply)."""
     path = demos_source(config)
@@ -219,7 +231,7 @@ def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: fl
         env.close()
         return data
     rng = np.random.default_rng(seed)
-    cols = {"rgb": [], "proprio": [], "instruction": [], "tokens": [], "task": []}
+    cols = {"rgb": [], "proprio": [], "instruction": [], "tokens": [], "task": [], "episode": []}
     n_ok = 0
     for task in tasks:
         env = _make_env(config, task)
@@ -231,7 +243,7 @@ def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: fl
                 a = np.asarray(env.expert_action(), np.float32)
                 ep["rgb"].append(obs["rgb"]); ep["proprio"].append(obs["proprio"])
                 ep["instruction"].append(obs["instruction"]); ep["tokens"].append(actions_to_tokens(a))
-                ep["task"].append(task)
+                ep["task"].append(task); ep["episode"].append(n_ok)
                 ex = a.copy()
                 ex[:6] += rng.normal(0.0, noise, 6).astype(np.float32)
                 obs, r, done, info = env.step(np.clip(ex, -1, 1))
@@ -246,4 +258,4 @@ def collect_demos(config: dict, tasks: list[str], demos_per_task: int, noise: fl
     progress(f"[pretrain] demos: {n_ok}/{len(tasks) * demos_per_task} successful, {len(cols['tokens'])} steps")
     return {"rgb": np.stack(cols["rgb"]), "proprio": np.stack(cols["proprio"]).astype(np.float32),
             "instruction": cols["instruction"], "tokens": np.stack(cols["tokens"]).astype(np.int64),
-            "task": cols["task"], "episodes": n_ok}
+            "task": cols["task"], "episode": np.asarray(cols["episode"], np.int64), "episodes": n_ok}

@@ -36,14 +36,16 @@ log = logging.getLogger("crl.trainer")
 BATCH_KEYS = ("rgb", "proprio", "instruction", "tokens", "logp", "advantages", "episode", "task")
 
 
-def batch_tensors(batch: dict) -> tuple:
-    """An update batch as the loss takes it: (obs, tokens, behaviour log-probs, advantages,
-    per-step weights w_t); the benchmark's plain loop uses the same conversion."""
+def batch_tensors(batch: dict, loss_agg: str = "episode_mean") -> tuple:
+    """An update batch as the loss takes it: (obs, samples, behaviour log-probs, advantages,
+    per-decision weights w_t of ``grpo.loss_agg``); the benchmark's plain loop uses the same
+    conversion. Samples are long tokens, or a float denoising chain (the flow head)."""
     obs = batch_obs(batch)
-    tokens = torch.as_tensor(np.asarray(batch["tokens"]), dtype=torch.long)
+    sample = np.asarray(batch["tokens"])
+    tokens = torch.as_tensor(sample, dtype=torch.float32 if sample.dtype.kind == "f" else torch.long)
     logp_old = torch.as_tensor(np.asarray(batch["logp"], np.float32))
     adv = torch.as_tensor(np.asarray(batch["advantages"], np.float32))
-    return obs, tokens, logp_old, adv, grpo.episode_weights(batch["episode"])
+    return obs, tokens, logp_old, adv, grpo.decision_weights(batch["episode"], loss_agg)
 
 
 class Trainer:
@@ -150,7 +152,7 @@ class Trainer:
             stats.update(skipped=True, reason="empty batch")
             return stats
         g = self.g
-        obs, tokens, logp_old, adv, weights = batch_tensors(batch)
+        obs, tokens, logp_old, adv, weights = batch_tensors(batch, str(g.get("loss_agg") or "episode_mean"))
         self.method.observe(self, batch)
         if not (torch.isfinite(logp_old).all() and torch.isfinite(adv).all()):
             return self._skip("non-finite behaviour log-probs or advantages in the batch",
@@ -160,6 +162,7 @@ class Trainer:
         if kl_coef:
             logp_ref = self.policy.reference_log_probs(obs, tokens)
         mb = int(g.get("minibatch", 0)) or n
+        micro = int(g.get("micro_batch", 0)) or mb
         snapshot = self._snapshot()
         totals = {"loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "grad_norm": 0.0}
         count = 0
@@ -169,40 +172,32 @@ class Trainer:
                 order = self.rng.permutation(n) if mb < n else np.arange(n)
                 for start in range(0, n, mb):
                     idx = order[start:start + mb]
-                    sub = obs_rows(obs, idx)
-                    it = torch.as_tensor(idx)
-                    if ent_coef:
-                        logp, ent = self.policy.log_probs_entropy(sub, tokens[it])
-                    else:
-                        logp, ent = self.policy.log_probs(sub, tokens[it]), None
-                    loss, s = grpo.grpo_loss(logp, logp_old[it], adv[it], weights[it],
-                                             float(g["clip_low"]), float(g["clip_high"]), kl_coef,
-                                             None if logp_ref is None else logp_ref[it], ent, ent_coef)
-                    for term in self.loss_terms:
-                        out = term(self, {"obs": sub, "tokens": tokens[it], "index": idx, "batch": batch})
-                        if out is None:
-                            continue
-                        extra, extra_stats = out
-                        loss = loss + extra
-                        for k, v in extra_stats.items():
-                            totals[k] = totals.get(k, 0.0) + float(v)
-                    if not torch.isfinite(loss):
-                        return self._skip(f"non-finite loss ({loss.item()}) at epoch {_epoch}, "
-                                          f"minibatch {start // mb}", snapshot, stats)
                     self.optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
+                    # Gradient accumulation: micro-batch m's loss is scaled by its share of the
+                    # minibatch's weight, so the summed gradients are the minibatch's.
+                    w_mb = weights[torch.as_tensor(idx)].sum()
+                    step_totals: dict[str, float] = {}
+                    for m0 in range(0, len(idx), micro):
+                        part = idx[m0:m0 + micro]
+                        it = torch.as_tensor(part)
+                        share = weights[it].sum() / w_mb
+                        loss, s = self._minibatch_loss(obs_rows(obs, part), tokens[it], logp_old[it], adv[it],
+                                                       weights[it], part, batch, kl_coef, ent_coef,
+                                                       None if logp_ref is None else logp_ref[it])
+                        if not torch.isfinite(loss):
+                            return self._skip(f"non-finite loss ({loss.item()}) at epoch {_epoch}, "
+                                              f"minibatch {start // mb}", snapshot, stats)
+                        (loss * share).backward()
+                        for k, v in s.items():
+                            step_totals[k] = step_totals.get(k, 0.0) + float(v) * float(share)
                     clip = float(g.get("grad_clip", 0.0)) or math.inf
                     gn = torch.nn.utils.clip_grad_norm_(self.params(), clip)
                     if not torch.isfinite(gn):
                         return self._skip(f"non-finite gradient norm ({gn.item()}) at epoch {_epoch}, "
                                           f"minibatch {start // mb}", snapshot, stats)
                     self.optimizer.step()
-                    totals["loss"] += loss.item()
-                    totals["clip_frac"] += s["clip_frac"].item()
-                    totals["approx_kl"] += s["approx_kl"].item()
-                    for k in ("ratio", "entropy", "kl_ref"):  # the last two when the loss has them
-                        if k in s:
-                            totals[k] = totals.get(k, 0.0) + s[k].item()
+                    for k, v in step_totals.items():
+                        totals[k] = totals.get(k, 0.0) + v
                     totals["grad_norm"] += gn.item()
                     count += 1
         finally:
@@ -215,6 +210,28 @@ class Trainer:
         self.version += 1
         stats["version"] = self.version
         return stats
+
+    def _minibatch_loss(self, sub: dict, tokens, logp_old, adv, weights, idx, batch: dict, kl_coef: float,
+                        ent_coef: float, logp_ref) -> tuple[torch.Tensor, dict]:
+        """The GRPO loss of some decisions plus every loss term (the method's), and their stats
+        as floats: loss, clip_frac, approx_kl, ratio (entropy, kl_ref when the loss has them)
+        and each term's own."""
+        if ent_coef:
+            logp, ent = self.policy.log_probs_entropy(sub, tokens)
+        else:
+            logp, ent = self.policy.log_probs(sub, tokens), None
+        loss, s = grpo.grpo_loss(logp, logp_old, adv, weights, float(self.g["clip_low"]),
+                                 float(self.g["clip_high"]), kl_coef, logp_ref, ent, ent_coef)
+        out = {k: float(v) for k, v in s.items()}
+        for term in self.loss_terms:
+            extra = term(self, {"obs": sub, "tokens": tokens, "index": idx, "batch": batch})
+            if extra is None:
+                continue
+            value, extra_stats = extra
+            loss = loss + value
+            out.update({k: float(v) for k, v in extra_stats.items()})
+        out["loss"] = float(loss.detach())
+        return loss, out
 
     def _distribution_stats(self, obs: dict, tokens: torch.Tensor, weights: torch.Tensor, mb: int) -> dict:
         """The updated policy's entropy and its KL to the base (k3, adapter disabled; not for

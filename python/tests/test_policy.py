@@ -71,7 +71,7 @@ def test_shapes_params_and_unseen_words(base_ckpt):
     tokens, logp, actions = p.act(obs, greedy=False, seed=3)
     assert tokens.shape == (6, 7) and tokens.dtype == np.int64
     assert logp.shape == (6, 7) and logp.dtype == np.float32 and (logp <= 0).all()
-    assert actions.shape == (6, 7) and (np.abs(actions) <= 1).all()
+    assert actions.shape == (6, 1, 7) and (np.abs(actions) <= 1).all()   # one env step per decision
     t2, l2, _ = p.act(obs, greedy=False, seed=3)
     np.testing.assert_array_equal(tokens, t2)                     # seeded sampling is reproducible
     total, trainable = p.num_parameters()
@@ -271,7 +271,7 @@ def test_mlp_trunk_is_the_small_policy_ablation(tmp_path):
     obs = {"rgb": rng.integers(0, 255, (5, 16, 16, 3), dtype=np.uint8),
            "proprio": rng.normal(size=(5, 4)).astype(np.float32), "instruction": ["move the dot to the left"] * 5}
     tokens, logp, actions = pol.act(obs, greedy=False, seed=3)
-    assert tokens.shape == (5, 7) and actions.shape == (5, 7)
+    assert tokens.shape == (5, 7) and actions.shape == (5, 1, 7)
     assert float((pol.log_probs(obs, torch.as_tensor(tokens)) - torch.as_tensor(logp)).abs().max()) < 1e-5
     assert "-mlp-" in base_path(cfg).name          # its own cached base, never the transformer's
     with pytest.raises(ValueError, match="trunk"):

@@ -47,3 +47,38 @@ def test_a_worker_that_cannot_build_its_envs_says_why():
     cfg = default_config(suite__name="fixture", suite__image_size=16)
     with pytest.raises(RuntimeError, match="an env worker process failed: .*no-such-task"):
         ProcessEnvs(cfg, "no-such-task", 2, 2)
+
+
+class _ChunkOfExpertActions:
+    """A chunk policy for the rollout loop: H copies of the fixture expert's first action
+    (towards the goal, from proprio = [position, goal]), tokens [B, H, 7] and one log-prob per
+    chunk token, as the chunked head returns them."""
+
+    chunk = 4
+
+    def act(self, obs, greedy, seed=None):
+        b = len(obs["instruction"])
+        p = np.asarray(obs["proprio"])
+        actions = np.zeros((b, self.chunk, 7), np.float32)
+        actions[:, :, :2] = np.clip((p[:, 2:4] - p[:, :2]) / 0.25, -1, 1)[:, None] * 0.5
+        tokens = np.zeros((b, self.chunk, 7), np.int64)
+        return tokens, np.full((b, self.chunk * 7), -0.5, np.float32), actions
+
+
+def test_a_chunk_is_executed_step_by_step_and_stops_at_success_inside_it():
+    from crl.rollout import run_episodes
+
+    cfg = default_config(suite__name="fixture", suite__image_size=16)
+    envs = make_envs(cfg, "reach-left", 3)
+    try:
+        eps = run_episodes(_ChunkOfExpertActions(), envs, [(s, s) for s in range(3)], greedy=False, record=True)
+    finally:
+        envs.close()
+    for e in eps:
+        assert e["success"], e["length"]
+        # one row per decision, each decision as many env steps as it ran; the last decision
+        # ended inside its chunk at success unless success fell on the chunk's last step
+        assert len(e["tokens"]) == len(e["decision_steps"]) == len(e["rgb"])
+        assert sum(e["decision_steps"]) == e["length"]
+        assert all(s == 4 for s in e["decision_steps"][:-1]) and 1 <= e["decision_steps"][-1] <= 4
+    assert any(e["decision_steps"][-1] < 4 for e in eps), [e["decision_steps"] for e in eps]

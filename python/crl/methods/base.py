@@ -1,5 +1,28 @@
-"""The no-op method: sequential fine-tuning (and the base class of the others)."""
+"""The no-op method: sequential fine-tuning (and the base class of the others), and the
+behaviour-cloning term the demonstration-based methods share."""
 from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def demo_targets(policy, demos: dict) -> np.ndarray:
+    """Each demonstration step's target in the sample format of the policy's head: its tokens
+    (``parallel``, ``ar``), the chunk of tokens it starts (``chunked``) or the chunk of
+    continuous actions (``flow``); a policy without ``demo_targets`` learns the step's tokens."""
+    if hasattr(policy, "demo_targets"):
+        return np.asarray(policy.demo_targets(demos))
+    return np.asarray(demos["tokens"])
+
+
+def demo_nll(policy, obs: dict, targets) -> torch.Tensor:
+    """Behaviour cloning of ``targets``: −mean log π(target | obs) over decisions and factors
+    for a token target (the rollouts' distribution, temperature included), the head's own
+    supervised loss (flow matching) for a continuous one."""
+    t = np.asarray(targets)
+    if t.dtype.kind == "f":
+        return policy.bc_loss(obs, torch.as_tensor(t))
+    return -policy.log_probs(obs, torch.as_tensor(t, dtype=torch.long)).mean()
 
 
 class Method:

@@ -19,7 +19,7 @@ import torch
 
 from ..policies.base import batch_obs, obs_rows
 from ..rollout import collect_demos
-from .base import Method
+from .base import Method, demo_nll, demo_targets
 
 
 def _cat(stores: list[dict]) -> dict:
@@ -78,7 +78,8 @@ class ExpertReplay(_Replay):
                 d = collect_demos(self.config, [t], self.per_task, 0.0, self.config["run"]["seed"] + stage,
                                   progress=lambda *_: None)
                 self.buffers[t] = {"rgb": d["rgb"], "proprio": d["proprio"].astype(np.float32),
-                                   "instruction": list(d["instruction"]), "tokens": d["tokens"]}
+                                   "instruction": list(d["instruction"]),
+                                   "tokens": demo_targets(trainer.policy, d)}
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
         """Marks the stage's tasks as trained: the next stage replays them."""
@@ -97,12 +98,12 @@ class ExpertReplay(_Replay):
         self.trained = list(state.get("trained", []))
 
     def loss(self, trainer, mb: dict):
-        """λ · cross-entropy of the stored expert tokens, on one replay sample."""
+        """λ · behaviour cloning of the stored expert targets (cross-entropy of their tokens), on
+        one replay sample."""
         r = self.sample()
         if r is None:
             return None
-        logp = trainer.policy.log_probs(r, r["tokens"])         # [B, 7]
-        ce = -logp.mean()
+        ce = demo_nll(trainer.policy, r, r["tokens"])
         return self.weight * ce, {"replay_bc": float(ce.detach())}
 
 
@@ -113,6 +114,9 @@ class DarkExperienceReplay(_Replay):
 
     def __init__(self, config: dict):
         super().__init__(config)
+        if config.get("policy", {}).get("head") == "flow":
+            raise ValueError("run.method = \"der\" matches the stored action-token distributions, which the "
+                             "flow head (policy.head = \"flow\") does not have: use a token head or run.method = \"er\"")
         self._episodes: list[dict] = []   # the current task's most recent episodes
 
     def observe(self, trainer, batch: dict) -> None:
@@ -121,7 +125,8 @@ class DarkExperienceReplay(_Replay):
         obs = batch_obs(batch)
         for e in np.unique(ep):
             idx = np.nonzero(ep == e)[0]
-            self._episodes.append({**obs_rows(obs, idx), "task": batch["task"][idx[0]]})
+            self._episodes.append({**obs_rows(obs, idx), "tokens": np.asarray(batch["tokens"])[idx],
+                                   "task": batch["task"][idx[0]]})
         self._episodes = self._episodes[-self.per_task:]
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
@@ -129,10 +134,9 @@ class DarkExperienceReplay(_Replay):
         if not self._episodes:
             return
         store = _cat([{k: v for k, v in e.items() if k != "task"} for e in self._episodes])
-        with torch.no_grad():
-            z = trainer.policy.dist_log_probs(store).detach().cpu().numpy()   # [N, 7, bins]
+        with torch.no_grad():   # the ar head's distributions follow the tokens it decoded
+            z = trainer.policy.dist_log_probs(store, store["tokens"]).detach().cpu().numpy()   # [N, L, bins]
         store["z"] = z.astype(np.float32)
-        store["tokens"] = z.argmax(-1)
         self.buffers[f"stage-{stage}"] = store
         self._episodes = []
 
@@ -141,6 +145,6 @@ class DarkExperienceReplay(_Replay):
         r = self.sample()
         if r is None:
             return None
-        cur = trainer.policy.dist_log_probs(r)
+        cur = trainer.policy.dist_log_probs(r, r["tokens"])
         mse = ((cur - torch.as_tensor(r["z"])) ** 2).mean()
         return self.weight * mse, {"replay_logit_mse": float(mse.detach())}

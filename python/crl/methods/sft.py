@@ -28,7 +28,7 @@ import torch
 
 from ..policies.base import obs_rows
 from ..rollout import collect_demos
-from .base import Method
+from .base import Method, demo_nll, demo_targets
 
 
 class SFT(Method):
@@ -69,9 +69,10 @@ class SFT(Method):
                                "lower methods.sft.noise or check the suite's scripted expert")
         n = len(self.data["tokens"])
         idx = self.rng.choice(n, size=min(self.batch, n), replace=False)
+        if "targets" not in self.data:
+            self.data["targets"] = demo_targets(trainer.policy, self.data)
         obs = obs_rows(self.data, idx)
-        tokens = torch.as_tensor(self.data["tokens"][idx])
-        nll = -trainer.policy.log_probs(obs, tokens).mean()      # mean over steps and 7 tokens
+        nll = demo_nll(trainer.policy, obs, self.data["targets"][idx])   # mean over steps and factors
         return nll, {"sft_nll": float(nll.detach())}
 
     def state_dict(self) -> dict:

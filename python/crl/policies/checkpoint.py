@@ -37,6 +37,18 @@ RECIPE_VERSION = 3
 DEFAULT_OPTIONS = {"width": 160, "depth": 4, "heads": 4, "trunk": "transformer", "film": True}
 TRUNKS = ("transformer", "mlp")
 
+# The action heads (``policy.head``, see :mod:`crl.policies.vla_net`) and what ``policy.chunk =
+# 0`` means for each: H, the env steps one decision covers. "parallel" (the default) and "ar"
+# decode one action of 7 tokens; "chunked" (OpenVLA-OFT) 8 actions of 7 tokens; "flow" (π0)
+# one continuous action: on the fixture suite a flow base of chunk 4 ended its 1000 steps at
+# 8× the flow-matching loss of chunk 1 and reached less (sampled success 0.81-0.92 against
+# 1.0, held-out greedy 0.875 against 1.0).
+HEADS = ("parallel", "ar", "chunked", "flow")
+DEFAULT_CHUNK = {"parallel": 1, "ar": 1, "chunked": 8, "flow": 1}
+# ``policy.flow``: S Euler steps of the denoising chain and the Flow-SDE noise level (RLinf's
+# π0 defaults, examples/embodiment/config/model/pi0.yaml: num_steps 4, noise_level 0.5).
+DEFAULT_FLOW = {"steps": 4, "noise_level": 0.5}
+
 
 def recipe(suite: str) -> dict:
     """The pretraining arguments for ``suite``: DEFAULTS with the suite's changes."""
@@ -60,6 +72,9 @@ def base_key(config: dict) -> dict:
     key = {"v": RECIPE_VERSION, "recipe": recipe(s["name"]), "suite": s["name"],
            "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
            "train": sorted(train)}
+    head = head_identity(head_options(config))
+    if head:
+        key["head"] = head   # parallel adds nothing: its bases keep their names
     path = demos_source(config)
     if path is not None:
         key["demos"] = demos_fingerprint(path)  # a base cloned from files, not the expert
@@ -114,14 +129,58 @@ def check_options(options: dict | None) -> dict:
     return options
 
 
-def default_base_path(suite: str, options: dict | None = None) -> Path:
-    """``.cache/base/{suite}-vla.pt`` under the repo root (non-default options get a suffix)."""
+def head_options(config: dict) -> dict:
+    """``policy.head``, ``policy.chunk`` and ``policy.flow`` resolved with their defaults and
+    validated: {"head", "chunk" (H, never 0), "steps" (S), "noise_level"}."""
+    pol = config.get("policy", {})
+    head = pol.get("head") or "parallel"
+    if head not in HEADS:
+        raise ValueError(f"policy.head = {head!r}: expected one of {', '.join(HEADS)}")
+    chunk = pol.get("chunk") or 0
+    if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 0:
+        raise ValueError(f"policy.chunk = {chunk!r}: expected a non-negative integer (0: the head's default)")
+    chunk = chunk or DEFAULT_CHUNK[head]
+    if head in ("parallel", "ar") and chunk != 1:
+        raise ValueError(f"policy.chunk = {chunk}: the {head} head decodes one action per decision "
+                         "(chunk 0 or 1; policy.head = \"chunked\" or \"flow\" predict chunks)")
+    flow = dict(pol.get("flow") or {})
+    unknown = sorted(set(flow) - set(DEFAULT_FLOW))
+    if unknown:
+        raise ValueError(f"policy.flow: unknown key(s) {', '.join(unknown)} (known: {', '.join(DEFAULT_FLOW)})")
+    steps = flow.get("steps") or DEFAULT_FLOW["steps"]
+    noise = DEFAULT_FLOW["noise_level"] if flow.get("noise_level") is None else flow["noise_level"]
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
+        raise ValueError(f"policy.flow.steps = {steps!r}: expected a positive integer")
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not noise >= 0:
+        raise ValueError(f"policy.flow.noise_level = {noise!r}: expected a non-negative number")
+    return {"head": head, "chunk": int(chunk), "steps": int(steps), "noise_level": float(noise)}
+
+
+def head_identity(head: dict | None) -> dict:
+    """What of :func:`head_options` the base depends on: nothing for the parallel head (its
+    bases keep their names), else head and chunk, and for flow the steps its evaluation ran
+    (the noise level only changes the sampling GRPO does, never the base)."""
+    if not head or head["head"] == "parallel":
+        return {}
+    out = {"head": head["head"], "chunk": head["chunk"]}
+    if head["head"] == "flow":
+        out["steps"] = head["steps"]
+    return out
+
+
+def default_base_path(suite: str, options: dict | None = None, head: dict | None = None) -> Path:
+    """``.cache/base/{suite}-vla.pt`` under the repo root (non-default options and a head other
+    than parallel, as :func:`head_options` resolves it, get a suffix)."""
     opts = {**DEFAULT_OPTIONS, **(options or {})}
     suffix = "" if opts == DEFAULT_OPTIONS else f"-w{opts['width']}d{opts['depth']}h{opts['heads']}"
     if opts["trunk"] != "transformer":
         suffix += f"-{opts['trunk']}"
     if not opts["film"]:
         suffix += "-nofilm"
+    ident = head_identity(head)
+    if ident:
+        suffix += {"ar": "-ar", "chunked": f"-chunked{ident['chunk']}",
+                   "flow": f"-flow{ident['chunk']}s{ident.get('steps')}"}[ident["head"]]
     return REPO_ROOT / ".cache" / "base" / f"{suite}-vla{suffix}.pt"
 
 
@@ -139,9 +198,10 @@ def shipped_base(path: Path) -> Path | None:
 
 
 def base_path(config: dict) -> Path:
-    """``policy.base``, else ``.cache/base/{suite}-vla[-opts]-{hash}.pt`` where the hash covers
-    the pretraining recipe and the config fields the base depends on (image size, horizon,
-    task lists; see :func:`base_key`), so a changed recipe never reuses a stale base."""
+    """``policy.base``, else ``.cache/base/{suite}-vla[-opts][-head]-{hash}.pt`` where the hash
+    covers the pretraining recipe and the config fields the base depends on (image size,
+    horizon, task lists, a head other than parallel; see :func:`base_key`), so a changed recipe
+    never reuses a stale base."""
     base = config["policy"].get("base") or ""
     if base:
         p = Path(base)
@@ -151,7 +211,7 @@ def base_path(config: dict) -> Path:
         del opts["trunk"]   # only a non-default trunk is part of the key (as in the file name's suffix)
     key = json.dumps({**base_key(config), "options": opts}, sort_keys=True)
     tag = hashlib.sha256(key.encode()).hexdigest()[:8]
-    p = default_base_path(config["suite"]["name"], config["policy"].get("options"))
+    p = default_base_path(config["suite"]["name"], config["policy"].get("options"), head_options(config))
     return p.with_name(f"{p.stem}-{tag}{p.suffix}")
 
 

@@ -88,15 +88,10 @@ class HFPolicy(VLAPolicy):
             pol["lora_targets"] = ["q_proj", "v_proj", "head"]
         super().__init__({**config, "policy": pol}, net=net)
 
-    def dist_log_probs(self, obs: dict) -> torch.Tensor:
-        """log softmax(logits / temperature) [B, 7, n_bins] of the HF backbone, with gradients."""
-        logits = self.model(*encode(obs, self.device))
-        return torch.log_softmax(logits.float() / self.temperature, dim=-1)
-
-    def logits(self, obs: dict) -> torch.Tensor:
-        """The raw logits [B, 7, n_bins] (no gradients), for inspection."""
-        with torch.no_grad():
-            return self.model(*encode(obs, self.device))
+    def _raw_logits(self, obs: dict, sample=None) -> torch.Tensor:
+        """The HF backbone's logits [B, 7, n_bins] with gradients: what sampling, log-probs,
+        behaviour cloning and inspection are computed from (the inherited parallel head)."""
+        return self.model(*encode(obs, self.device))
 
 
 def make(config: dict) -> HFPolicy:
