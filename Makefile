@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration test-fleet quickstart bench bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
 
 include mk/sims.mk
 
@@ -37,6 +37,11 @@ test-integration: setup
 # and coordinator and a cut link; `make test` runs the same test on the fixture config.
 test-fleet: setup
 	CRL_FLEET=quickstart $(PY) -m pytest -q tests/test_spare_machines.py -k survives
+
+# The learning test with each head other than parallel (make test's): GRPO from that head's
+# tabletop base (built on first use) raises greedy success on one task.
+test-heads: setup
+	for head in ar chunked flow; do CRL_LEARNING_HEAD=$$head $(PY) -m pytest -q -s python/tests/test_learning.py || exit 1; done
 
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml

@@ -386,14 +386,14 @@ impl Worker {
         self.publish_adapter()?;
         let line = serde_json::json!({
             "event": "update", "version": self.state.version, "stage": self.state.stage,
-            "groups": groups.len(), "degenerate_groups": degenerate, "steps": batch.len(),
+            "groups": groups.len(), "degenerate_groups": degenerate, "decisions": batch.len(), "steps": batch.env_steps,
             "mean_return": mean_return, "success_rate": success_rate, "policy_lag": policy_lag, "seconds": start.elapsed().as_secs_f64(),
             "samples_per_s": batch.len() as f64 / start.elapsed().as_secs_f64().max(1e-9),
             "episodes": self.groups.counts.accepted, "tasks": tasks, "stats": stats, "time_ms": runtime::now_ms(),
         });
         writeln!(self.metrics_log, "{line}")?;
         self.session.put(self.keys.metrics("learner"), line.to_string()).wait().map_err(|e| anyhow!("{e}"))?;
-        tracing::info!(version = self.state.version, steps = batch.len(), groups = groups.len(), degenerate, mean_return, "update");
+        tracing::info!(version = self.state.version, decisions = batch.len(), steps = batch.env_steps, groups = groups.len(), degenerate, mean_return, "update");
         Ok(())
     }
 

@@ -36,6 +36,8 @@ pub struct Batch {
     pub advantages: Vec<f32>,
     /// Per decision: index of its episode in the batch.
     pub episode: Vec<i64>,
+    /// Env steps the batch's decisions executed (its decisions, for a single-action head).
+    pub env_steps: usize,
 }
 
 fn append(dst: &mut Tensor, src: &Tensor) {
@@ -76,6 +78,7 @@ impl Batch {
                 b.task.extend(std::iter::repeat_n(t.task.clone(), steps));
                 b.advantages.extend(std::iter::repeat_n(*adv, steps));
                 b.episode.extend(std::iter::repeat_n(n_ep, steps));
+                b.env_steps += t.len();
                 n_ep += 1;
             }
         }

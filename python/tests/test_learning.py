@@ -24,7 +24,12 @@ SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
 TASK = os.environ.get("CRL_LEARNING_TASK", "")
 LR = float(os.environ.get("CRL_LEARNING_LR", "2e-3"))
 ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "8"))
-TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.3"))
+# policy.head: `make test` learns with the parallel head, `make test-heads` with each other
+# one (their tabletop bases are built on first use, 15–20 minutes each here).
+HEAD = os.environ.get("CRL_LEARNING_HEAD", "parallel")
+# A chunk of 8 actions sampled at 0.3 is nearly the same chunk in every rollout of a group
+# (most groups then have equal returns and no gradient): the chunked head samples warmer.
+TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.6" if HEAD == "chunked" else "0.3"))
 STATES = list(range(int(os.environ.get("CRL_LEARNING_STATES", "16"))))
 QUICKSTART_TASKS = dict(train=["push-red-left", "place-green-plate", "push-green-right"],
                         held_out=["place-red-plate", "place-green-bowl"])
@@ -50,8 +55,8 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
                      policy__options={"width": 96, "depth": 2, "heads": 4})
     cfg = default_config(run__seed=0, suite__name=name, suite__image_size=32 if name == "tabletop" else 16,
                          grpo__lr=LR, grpo__group_size=8, grpo__groups_per_update=8, grpo__epochs=2,
-                         grpo__minibatch=256, grpo__temperature=TEMPERATURE, **extra)
-    if name == "tabletop":
+                         grpo__minibatch=256, grpo__temperature=TEMPERATURE, policy__head=HEAD, **extra)
+    if name == "tabletop" and HEAD == "parallel":
         from crl.policies.checkpoint import base_path, shipped_base
         assert shipped_base(base_path(cfg)), ("the quickstart's base ships with the checkout: build it with "
                                               "CRL_BUILD_BASE=1 and copy it into assets/base/")
@@ -59,6 +64,6 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
     torch.manual_seed(0)
     # The budget is ITERS updates, not seconds: a loaded machine takes longer, never learns less.
     hist = train_task(cfg, task, STATES, ITERS, eval_every=0, time_limit_s=0, run_dir=str(tmp_path), processes=2)
-    print(f"{name}/{task}: greedy success {hist['before']:.3f} -> {hist['after']:.3f} "
+    print(f"{name}/{task} ({HEAD} head): greedy success {hist['before']:.3f} -> {hist['after']:.3f} "
           f"in {hist['wall_s']:.0f} s")
     assert hist["after"] - hist["before"] >= 0.15 - 1e-9, hist
