@@ -27,9 +27,7 @@ ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "8"))
 # policy.head: `make test` learns with the parallel head, `make test-heads` with each other
 # one (their tabletop bases are built on first use, 15–20 minutes each here).
 HEAD = os.environ.get("CRL_LEARNING_HEAD", "parallel")
-# A chunk of 8 actions sampled at 0.3 is nearly the same chunk in every rollout of a group
-# (most groups then have equal returns and no gradient): the chunked head samples warmer.
-TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.6" if HEAD == "chunked" else "0.3"))
+TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.3"))
 STATES = list(range(int(os.environ.get("CRL_LEARNING_STATES", "16"))))
 QUICKSTART_TASKS = dict(train=["push-red-left", "place-green-plate", "push-green-right"],
                         held_out=["place-red-plate", "place-green-bowl"])
@@ -48,7 +46,9 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
 
     torch.set_num_threads(2)
     suite, name = _suite()
-    task = TASK or {"tabletop": "place-green-plate", "fixture": "reach-left"}[name]
+    # The flow head's base already succeeds on 15 of place-green-plate's 16 states: nothing to
+    # raise there, so it learns on place-red-bowl (a training task of the suite as well).
+    task = TASK or {"tabletop": "place-red-bowl" if HEAD == "flow" else "place-green-plate", "fixture": "reach-left"}[name]
     extra = {}
     if name == "tabletop":
         extra = dict(suite__train=QUICKSTART_TASKS["train"], suite__held_out=QUICKSTART_TASKS["held_out"],
