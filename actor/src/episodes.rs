@@ -33,34 +33,32 @@ pub struct Episode {
     pub rewards: Vec<f32>,
 }
 
-impl Episode {
-    /// The observation each decision saw, `[N, ...]`: the rows of [`Episode::obs`] where a
-    /// decision started (all of them when every decision executed one step).
-    pub fn decision_obs(&self) -> Vec<(String, Tensor)> {
-        if self.decision_steps.iter().all(|&s| s == 1) {
-            return self.obs.clone();
-        }
-        let mut starts = Vec::with_capacity(self.decision_steps.len());
-        let mut t = 0usize;
-        for &s in &self.decision_steps {
-            starts.push(t);
-            t += s as usize;
-        }
-        self.obs
-            .iter()
-            .map(|(k, col)| {
-                let rows = col.shape.first().copied().unwrap_or(0) as usize;
-                let row_bytes = if rows == 0 { 0 } else { col.data.len() / rows };
-                let mut data = Vec::with_capacity(starts.len() * row_bytes);
-                for &r in starts.iter().filter(|&&r| r < rows) {
-                    data.extend_from_slice(&col.data[r * row_bytes..(r + 1) * row_bytes]);
-                }
-                let mut shape = col.shape.clone();
-                shape[0] = (data.len() / row_bytes.max(1)) as u32;
-                (k.clone(), Tensor { dtype: col.dtype, shape, data })
-            })
-            .collect()
+/// The observation each decision saw, `[N, ...]`, from an episode's observation columns
+/// `[T, ...]`: the rows where a decision started. When every decision executed one step they
+/// are all of them, handed back without a copy.
+pub fn decision_obs(obs: Vec<(String, Tensor)>, decision_steps: &[u32]) -> Vec<(String, Tensor)> {
+    if decision_steps.iter().all(|&s| s == 1) {
+        return obs;
     }
+    let mut starts = Vec::with_capacity(decision_steps.len());
+    let mut t = 0usize;
+    for &s in decision_steps {
+        starts.push(t);
+        t += s as usize;
+    }
+    obs.into_iter()
+        .map(|(k, col)| {
+            let rows = col.shape.first().copied().unwrap_or(0) as usize;
+            let row_bytes = if rows == 0 { 0 } else { col.data.len() / rows };
+            let mut data = Vec::with_capacity(starts.len() * row_bytes);
+            for &r in starts.iter().filter(|&&r| r < rows) {
+                data.extend_from_slice(&col.data[r * row_bytes..(r + 1) * row_bytes]);
+            }
+            let mut shape = col.shape;
+            shape[0] = (data.len() / row_bytes.max(1)) as u32;
+            (k, Tensor { dtype: col.dtype, shape, data })
+        })
+        .collect()
 }
 
 /// Appends rows to a time-major column.
@@ -261,12 +259,10 @@ mod tests {
         let mut ep = failed(spec, 0, String::new());
         // 6 env steps of a 1-value observation (the step index), decided in chunks of 3, 2, 1
         ep.obs = vec![("proprio".into(), Tensor::from_f32(vec![6, 1], &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]))];
-        ep.decision_steps = vec![3, 2, 1];
-        let d = ep.decision_obs();
+        let d = decision_obs(ep.obs.clone(), &[3, 2, 1]);
         assert_eq!(d[0].1.shape, vec![3, 1]);
         assert_eq!(d[0].1.to_f32().unwrap(), vec![0.0, 3.0, 5.0]);
         // one step per decision: every observation, as it was
-        ep.decision_steps = vec![1; 6];
-        assert_eq!(ep.decision_obs(), ep.obs);
+        assert_eq!(decision_obs(ep.obs.clone(), &[1; 6]), ep.obs);
     }
 }

@@ -36,9 +36,9 @@ pub struct ActOut {
 }
 
 impl ActOut {
-    /// H: env steps each decision of this batch asks for.
+    /// H: env steps each decision of this batch asks for (≥ 1, checked by [`Host::act`]).
     pub fn chunk(&self) -> usize {
-        self.executed.shape.get(1).copied().unwrap_or(1).max(1) as usize
+        self.executed.shape[1] as usize
     }
 }
 
@@ -103,8 +103,8 @@ impl Host {
             let r = self.obj.bind(py).call_method1("act", (slots.to_vec(), list, greedy, seed)).map_err(err)?;
             let (tokens, logp, actions): (Bound<PyAny>, Bound<PyAny>, Bound<PyAny>) = r.extract().map_err(err)?;
             let executed = array_to_tensor(&actions)?;
-            if executed.shape.len() != 3 || executed.shape[0] as usize != slots.len() {
-                return Err(anyhow!("the policy's actions have shape {:?}: expected [{}, H, D] (a chunk of H actions per decision)", executed.shape, slots.len()));
+            if executed.shape.len() != 3 || executed.shape[0] as usize != slots.len() || executed.shape[1] == 0 {
+                return Err(anyhow!("the policy's actions have shape {:?}: expected [{}, H, D] (a chunk of H ≥ 1 actions per decision)", executed.shape, slots.len()));
             }
             Ok(ActOut { tokens: array_to_tensor(&tokens)?, logp: array_to_tensor(&logp)?, executed, actions: actions.unbind() })
         })

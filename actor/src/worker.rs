@@ -418,7 +418,7 @@ fn publish_episode(
                 seed: ep.spec.seed,
                 policy_version,
                 actor: id.to_string(),
-                obs: ep.decision_obs(),
+                obs: crate::episodes::decision_obs(ep.obs, &ep.decision_steps),
                 tokens: ep.tokens,
                 logp: ep.logp,
                 decision_steps: ep.decision_steps,
