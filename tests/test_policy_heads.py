@@ -56,3 +56,27 @@ def test_a_run_with_a_chunk_head_trains_on_its_decisions_and_writes_the_matrix(t
                     per_decision[(rec.name, step["episode_id"], step["decision"])] += 1
     sizes = Counter(per_decision.values())
     assert sizes and max(sizes) == 3 and sizes[3] >= sum(sizes.values()) / 2, sizes
+
+
+def test_transformers_pi0_runs_through_the_real_learner_and_actors(tmp_path):
+    """policy.entry = crl.policies.pi0 (transformers' PI0ForConditionalGeneration, a tiny random
+    configuration, LoRA on every linear layer): actors sample chunks with Flow-SDE and send the
+    denoising chains, the learner recomputes their log-probs exactly and publishes adapters."""
+    run = tmp_path / "run"
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--set", 'policy.entry="crl.policies.pi0:make"',
+                      "--set", 'policy.head="flow"', "--set", "policy.chunk=3", "--set", "policy.options={}",
+                      "--set", "policy.flow.noise_level=1.0")
+    assert h.wait(p, 420, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    assert "nothing to pretrain" in h.logs(run)
+    m = h.matrix(run)
+    assert len(m["S"]) == STAGES and len(m["S0"]) == 2
+    ids = h.accepted_episodes(run)
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
+    s = h.learner_summary(run)
+    assert s["bad_frames"] == 0 and s.get("refused", 0) == 0 and s["version"] >= 1, s
+    updates = [json.loads(line) for line in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
+    trained = [u["stats"] for u in updates if u["event"] == "update" and not u["stats"].get("skipped")]
+    assert trained, updates
+    for st in trained:
+        assert abs(st["ratio"] - 1.0) < 1e-4 and st["approx_kl"] < 1e-6, st
+    assert (run / "adapters" / "stage-2" / "adapter_model.safetensors").exists()

@@ -870,6 +870,25 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// Every run config the repository ships loads: no unknown key, no value `check` refuses
+    /// (study files, `[study]`, are the coordinator's to read).
+    #[test]
+    fn the_shipped_run_configs_load() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut loaded = 0;
+        for dir in [root.clone(), root.join("paper"), root.join("study")] {
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                let text = std::fs::read_to_string(&path).unwrap_or_default();
+                if path.extension().is_some_and(|e| e == "toml") && !text.contains("[study]") {
+                    RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                    loaded += 1;
+                }
+            }
+        }
+        assert!(loaded >= 6, "{loaded} configs");
+    }
+
     proptest! {
         /// The loader meets text from anywhere (a file, `--set`, the coordinator's config
         /// over the wire): arbitrary text and arbitrary keys and values in real sections

@@ -140,6 +140,12 @@ class VLAPolicy:
         self.model.to(self.device)
         self.model.eval()  # no dropout/batch-norm anywhere: train and eval forward are identical
 
+    def _features(self, obs: dict):
+        """The network's state of an observation batch, with gradients: what the ar decoder and
+        the flow head's velocity field are conditioned on (a policy over another network, as
+        :mod:`crl.policies.pi0`, gives its own)."""
+        return self.net.features(*encode_obs(obs, self.device))
+
     # -- token heads
     def _raw_logits(self, obs: dict, sample=None) -> torch.Tensor:
         """The token heads' logits [B, L, n_bins] with gradients (ar: teacher-forced on ``sample``)."""
@@ -161,7 +167,7 @@ class VLAPolicy:
     def _sample_ar(self, obs: dict, greedy: bool, gen) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens [B, 7], log-probs [B, 7]) decoded one token after another: one trunk pass,
         then 7 passes of the small causal decoder."""
-        h = self.net.features(*encode_obs(obs, self.device))
+        h = self._features(obs)
         tokens = torch.zeros(h.shape[0], ACTION_DIM, dtype=torch.long, device=h.device)
         logp = torch.zeros(h.shape[0], ACTION_DIM, device=h.device)
         for d in range(ACTION_DIM):
@@ -175,14 +181,14 @@ class VLAPolicy:
     def _flow_chain(self, obs: dict, greedy: bool, gen) -> tuple[torch.Tensor, torch.Tensor]:
         """(the chain x_0..x_S [B, S+1, H, 7], its transitions' log-densities [B, S]): the
         Euler ODE from x_0 = 0 (greedy, log-probs 0) or Flow-SDE from x_0 ~ N(0, I)."""
-        h = self.net.features(*encode_obs(obs, self.device))
-        shape = (h.shape[0], self.chunk, ACTION_DIM)
+        h = self._features(obs)
+        shape = (np.atleast_2d(np.asarray(obs["proprio"])).shape[0], self.chunk, ACTION_DIM)
         taus, sigmas, stds = flow_sde_schedule(self.flow_steps, 0.0 if greedy else self.noise_level)
-        x = torch.zeros(shape, device=h.device) if greedy else torch.randn(shape, generator=gen, device=h.device)
+        x = torch.zeros(shape, device=self.device) if greedy else torch.randn(shape, generator=gen, device=self.device)
         chain, logp = [x], []
         for k in range(self.flow_steps):
             mean = flow_sde_mean(x, self.net.velocity(h, x, taus[k]), taus, sigmas[k], k)
-            x = mean if stds[k] == 0.0 else mean + stds[k] * torch.randn(shape, generator=gen, device=h.device)
+            x = mean if stds[k] == 0.0 else mean + stds[k] * torch.randn(shape, generator=gen, device=self.device)
             chain.append(x)
             logp.append(gaussian_log_prob(x, mean, stds[k]))
         return torch.stack(chain, 1), torch.stack(logp, 1)
@@ -193,7 +199,7 @@ class VLAPolicy:
         if chain.dim() != 4 or chain.shape[1] != self.flow_steps + 1:
             raise ValueError(f"policy.head = flow: the sample is the denoising chain [B, {self.flow_steps + 1}, "
                              f"{self.chunk}, {ACTION_DIM}], got {tuple(chain.shape)}")
-        h = self.net.features(*encode_obs(obs, self.device))
+        h = self._features(obs)
         taus, sigmas, stds = flow_sde_schedule(self.flow_steps, self.noise_level)
         logp = []
         for k in range(self.flow_steps):
@@ -282,7 +288,7 @@ class VLAPolicy:
             u = torch.rand(a.shape[0], generator=gen, device=self.device)
             tau = 0.001 + 0.999 * u ** (1.0 / 1.5)       # inverse CDF of Beta(1.5, 1): u^(1/1.5)
             t = tau[:, None, None]
-            v = self.net.velocity(self.net.features(*encode_obs(obs, self.device)), t * eps + (1 - t) * a, tau)
+            v = self.net.velocity(self._features(obs), t * eps + (1 - t) * a, tau)
             return F.mse_loss(v, eps - a)
         tokens = _tensor(targets, torch.long, self.device)
         logits = self._raw_logits(obs, tokens)
