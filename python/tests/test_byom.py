@@ -1,6 +1,7 @@
 """Bring your own model: a tiny Hugging Face transformers model (random weights from a config,
 nothing downloaded) wrapped by PEFT, through a GRPO update and an adapter publish."""
 import numpy as np
+import pytest
 import torch
 
 from crl.config import default_config
@@ -51,3 +52,31 @@ def test_a_transformers_model_trains_with_grpo_and_its_adapter_travels(tmp_path)
     m = PeftModel.from_pretrained(base, str(tmp_path / "stage-1"))
     with torch.no_grad():
         assert torch.allclose(m(*encode(o)), t.policy.logits(o), atol=1e-5)
+
+
+def test_a_transformers_model_decodes_a_chunk_in_parallel_as_openvla_oft(tmp_path):
+    """policy.head = "chunked" on the transformers backbone: H·7 action queries after the
+    observation's tokens, one pass, a chunk of H actions; the learner recomputes the actor's
+    log-probs and GRPO moves them."""
+    c = cfg()
+    c["policy"].update(head="chunked", chunk=3)
+    t = Trainer(c, str(tmp_path))
+    o = obs()
+    tokens, logp, actions = t.policy.act(o, greedy=False, seed=0)
+    assert tokens.shape == (6, 3, 7) and logp.shape == (6, 21) and actions.shape == (6, 3, 7)
+    np.testing.assert_allclose(t.policy.log_probs(o, tokens).detach().numpy(), logp, atol=1e-5, rtol=0)
+    # a row's chunk does not depend on the other rows of the batch
+    one = {"rgb": o["rgb"][4:5], "proprio": o["proprio"][4:5], "instruction": o["instruction"][4:5]}
+    np.testing.assert_allclose(t.policy.log_probs(one, tokens[4:5]).detach().numpy(), logp[4:5], atol=1e-5, rtol=0)
+    batch = {**o, "tokens": tokens, "logp": logp, "advantages": np.array([1, 1, 1, -1, -1, -1], np.float32),
+             "episode": np.array([0, 0, 0, 1, 1, 1]), "task": ["reach-left"] * 6}
+    before = t.policy.log_probs(o, tokens).detach()
+    assert not t.update(batch)["skipped"]
+    after = t.policy.log_probs(o, tokens).detach()
+    assert float((after - before)[:3].sum()) > 0 > float((after - before)[3:].sum())
+    actor = load_policy(c)
+    actor.load_adapter_state(*t.adapter_state())
+    torch.testing.assert_close(actor.log_probs(o, tokens), after, atol=1e-5, rtol=0)
+    c["policy"].update(head="ar", chunk=0)
+    with pytest.raises(ValueError, match="decodes tokens in parallel"):
+        load_policy(c)

@@ -8,6 +8,12 @@ weights seeded by ``run.seed``, nothing downloaded) so that the path is tested o
     tokens = instruction bytes (≤ 24) ‖ 16 image tokens (4×4 grey levels) ‖ proprio tokens
     LlamaModel → last hidden state → Linear(hidden, 7 × 256) action-token logits
 
+With ``policy.head = "chunked"`` it is OpenVLA-OFT's parallel decoding: H·7 learned action
+query embeddings follow the observation's tokens, one LlamaModel pass gives every query's
+hidden state, and the same head maps each to its token's logits, a chunk of H actions
+(``policy.chunk``) decoded at once (OFT lets the queries attend to each other both ways; here
+they are causal, as LlamaModel's mask is).
+
 LoRA (PEFT) wraps the attention projections and the action head. Everything else — sampling,
 log-probs, adapters on the wire, ``save_adapter`` for ``PeftModel.from_pretrained`` — is the
 default VLA policy's (:class:`~crl.policies.vla.VLAPolicy`), which this class extends.
@@ -20,6 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .base import ACTION_DIM, N_BINS
+from .checkpoint import head_options
 from .vla import VLAPolicy
 
 OPTIONS = {"hidden": 32, "layers": 1, "heads": 2}
@@ -30,26 +37,39 @@ VOCAB = 256 + IMG_LEVELS + PROPRIO_LEVELS
 
 
 class HFNet(nn.Module):
-    """A transformers backbone with an action-token head."""
+    """A transformers backbone with an action-token head: one action from the last position's
+    state (``parallel``), or a chunk of H from H·7 action queries (``chunked``, OFT)."""
 
-    def __init__(self, hidden: int, layers: int, heads: int):
+    def __init__(self, hidden: int, layers: int, heads: int, head: str = "parallel", chunk: int = 1):
         super().__init__()
         from transformers import LlamaConfig, LlamaModel
 
+        if head not in ("parallel", "chunked"):
+            raise ValueError(f"policy.head = {head!r}: crl.policies.hf decodes tokens in parallel, one action "
+                             "(\"parallel\") or a chunk (\"chunked\", OpenVLA-OFT)")
+        n_queries = chunk * ACTION_DIM if head == "chunked" else 0
         cfg = LlamaConfig(vocab_size=VOCAB, hidden_size=hidden, intermediate_size=2 * hidden,
                           num_hidden_layers=layers, num_attention_heads=heads, num_key_value_heads=heads,
-                          max_position_embeddings=128, bos_token_id=None, eos_token_id=None, pad_token_id=0)
+                          max_position_embeddings=128 + n_queries, bos_token_id=None, eos_token_id=None,
+                          pad_token_id=0)
         self.backbone = LlamaModel(cfg)
-        self.head = nn.Linear(hidden, ACTION_DIM * N_BINS)
-        self.n_bins = N_BINS
-        self.arch = {"hidden": hidden, "layers": layers, "heads": heads}
+        self.head = nn.Linear(hidden, (1 if n_queries else ACTION_DIM) * N_BINS)
+        self.queries = nn.Parameter(0.02 * torch.randn(n_queries, hidden)) if n_queries else None
+        self.head_kind, self.chunk, self.n_bins = head, chunk, N_BINS
+        self.arch = {"hidden": hidden, "layers": layers, "heads": heads, "head": head, "chunk": chunk}
 
     def forward(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Action-token logits [B, 7, n_bins] from the last real position's hidden state."""
-        h = self.backbone(input_ids=ids, attention_mask=mask).last_hidden_state     # [B, L, H]
-        last = (mask.sum(1) - 1).clamp(min=0)
-        pooled = h[torch.arange(h.shape[0]), last]
-        return self.head(pooled).view(-1, ACTION_DIM, N_BINS)
+        """Action-token logits [B, L, n_bins] (L = 7, or H·7 for a chunk)."""
+        if self.queries is None:
+            h = self.backbone(input_ids=ids, attention_mask=mask).last_hidden_state     # [B, L, H]
+            last = (mask.sum(1) - 1).clamp(min=0)
+            pooled = h[torch.arange(h.shape[0]), last]
+            return self.head(pooled).view(-1, ACTION_DIM, N_BINS)
+        b, q = ids.shape[0], self.queries.shape[0]
+        embeds = torch.cat([self.backbone.embed_tokens(ids), self.queries.expand(b, -1, -1)], 1)
+        mask = torch.cat([mask, mask.new_ones(b, q)], 1)
+        h = self.backbone(inputs_embeds=embeds, attention_mask=mask).last_hidden_state[:, -q:]
+        return self.head(h)                                                            # [B, H·7, n_bins]
 
 
 def encode(obs: dict, device="cpu") -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,7 +100,8 @@ class HFPolicy(VLAPolicy):
         opts.update(config["policy"].get("options") or {})
         # Same seed → same random base in the learner and in every actor.
         torch.manual_seed(int(config["run"].get("seed", 0)))
-        net = HFNet(**opts)
+        heads = head_options(config)
+        net = HFNet(**opts, head=heads["head"], chunk=heads["chunk"])
         pol = dict(config["policy"])
         pol["options"] = {}
         pol.setdefault("lora_targets", [])
@@ -89,8 +110,8 @@ class HFPolicy(VLAPolicy):
         super().__init__({**config, "policy": pol}, net=net)
 
     def _raw_logits(self, obs: dict, sample=None) -> torch.Tensor:
-        """The HF backbone's logits [B, 7, n_bins] with gradients: what sampling, log-probs,
-        behaviour cloning and inspection are computed from (the inherited parallel head)."""
+        """The HF backbone's logits [B, L, n_bins] with gradients: what sampling, log-probs,
+        behaviour cloning and inspection are computed from (the inherited token heads)."""
         return self.model(*encode(obs, self.device))
 
 
