@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
 
 include mk/sims.mk
 
@@ -46,7 +46,14 @@ test-heads: setup
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml
 
-bench: bench-actor bench-cores bench-adapter bench-learner bench-leases
+# Every benchmark on release binaries, one after another: benches/RESULTS.md (one row each,
+# with its command, build, core count and commit). The bench-* targets run one on debug ones.
+bench: setup
+	cargo build --release --bins
+	CRL_BIN_DIR=target/release $(PY) benches/results.py
+
+bench-broadcast: setup
+	target/debug/learner bench-broadcast
 
 bench-leases: setup
 	target/debug/coordinator bench-leases

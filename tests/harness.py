@@ -3,9 +3,9 @@ user would (`coordinator start CONFIG`), and readers for what it writes."""
 from __future__ import annotations
 
 import json
-import re
 import os
 import random
+import re
 import signal
 import socket
 import struct
@@ -15,7 +15,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BIN = ROOT / "target" / "debug"
+# The binaries under test: target/debug, or $CRL_BIN_DIR (`make bench` measures release builds).
+BIN = ROOT / os.environ.get("CRL_BIN_DIR", "target/debug")
 CONFIGS = Path(__file__).resolve().parent / "configs"
 PY = ROOT / ".venv" / "bin" / "python"
 

@@ -19,6 +19,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
+use tokio::sync::Notify;
 use zenoh::Wait;
 
 /// How an actor was started.
@@ -120,14 +121,29 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
 
     // The newest adapters seen on the topic; swapped in between episodes.
     let latest: Arc<Mutex<Adapters>> = Arc::default();
+    // Wakes an idle actor: work entered the coordinator's queue, or a new adapter arrived.
+    let wake = Arc::new(Notify::new());
     let sub = session.declare_subscriber(keys.adapter()).await.map_err(|e| anyhow!("{e}"))?;
     let mut tasks = Tasks::new();
-    let l = latest.clone();
+    let (l, w) = (latest.clone(), wake.clone());
     tasks.spawn("adapter", async move {
         while let Ok(sample) = sub.recv_async().await {
             match decode::<AdapterVersion>(&sample.payload().to_bytes()) {
-                Ok(a) => l.lock().unwrap().offer(a),
+                Ok(a) => {
+                    l.lock().unwrap().offer(a);
+                    w.notify_one();
+                }
                 Err(e) => tracing::warn!(error = %e, "dropped an undecodable adapter frame"),
+            }
+        }
+    });
+    let ready = session.declare_subscriber(keys.work_ready()).await.map_err(|e| anyhow!("{e}"))?;
+    let w = wake.clone();
+    tasks.spawn("work ready", async move {
+        while let Ok(sample) = ready.recv_async().await {
+            match decode::<WorkReady>(&sample.payload().to_bytes()) {
+                Ok(_) => w.notify_one(),
+                Err(e) => tracing::warn!(error = %e, "dropped an undecodable work-ready frame"),
             }
         }
     });
@@ -143,7 +159,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
         _ => None,
     };
 
-    let result = serve(session, &keys, cfg, &id, &host, slots, &latest, &mut recorder, shutdown).await;
+    let result = serve(session, &keys, cfg, &id, &host, slots, &latest, &wake, &mut recorder, shutdown).await;
     tasks.shutdown().await; // this run's adapters only
     tokio::task::block_in_place(|| host.close());
     if let Some(r) = recorder {
@@ -162,6 +178,7 @@ async fn serve(
     host: &Host,
     slots: usize,
     latest: &Arc<Mutex<Adapters>>,
+    wake: &Notify,
     recorder: &mut Option<Recorder>,
     shutdown: &Shutdown,
 ) -> Result<()> {
@@ -182,7 +199,12 @@ async fn serve(
                 if latest.lock().unwrap().newer() {
                     swap_in(session, keys, id, host, latest).await?;
                 }
-                tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))).await;
+                // Until work is announced (or an adapter arrives); the retry bounds a lost notice.
+                tokio::select! {
+                    _ = wake.notified() => {}
+                    _ = tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))) => {}
+                    _ = shutdown.wait() => {}
+                }
                 continue;
             }
             WorkReply::Finished => {

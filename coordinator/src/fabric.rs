@@ -119,6 +119,9 @@ pub struct Turn {
     pub checkpoint: Vec<FileHash>,
 }
 
+/// The wait an idle actor is told before it asks again without a work-ready notice.
+pub const IDLE_RETRY_MS: u64 = 500;
+
 /// How long an assigned learner may take to declare itself alive before it counts as dead.
 pub const LEARNER_JOIN_GRACE: Duration = Duration::from_secs(60);
 
@@ -329,6 +332,24 @@ impl Fabric {
             }
         });
 
+        // Work-ready notices: told at once, an idle actor does not poll for its next lease.
+        let ready = shared.lock().unwrap().queue.ready();
+        let (sh, s, key) = (shared.clone(), session.clone(), keys.work_ready());
+        tasks.spawn("work ready", async move {
+            loop {
+                ready.notified().await;
+                let notice = {
+                    let sh = sh.lock().unwrap();
+                    WorkReady { epoch: sh.epoch, pending: sh.queue.pending() as u64 }
+                };
+                if notice.pending > 0 {
+                    if let Err(e) = s.put(&key, encode(&notice)).await {
+                        tracing::warn!(error = %e, "could not announce waiting work (actors find it at their next retry)");
+                    }
+                }
+            }
+        });
+
         // Evaluation results.
         let eval_sub = session.declare_subscriber(keys.eval_all()).await.map_err(err)?;
         let sh = shared.clone();
@@ -479,7 +500,8 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
                 WorkReply::Lease(l)
             }
-            None => WorkReply::Idle { retry_ms: 50 },
+            // Actors wait for a work-ready notice; the retry only bounds a lost one.
+            None => WorkReply::Idle { retry_ms: IDLE_RETRY_MS },
         },
         WorkRequest::Complete { actor, lease_id, .. } => {
             if let Some(item) = sh.queue.complete(&actor, lease_id) {

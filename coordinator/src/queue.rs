@@ -7,7 +7,9 @@
 
 use proto::msg::{Lease, WorkItem};
 use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
+use tokio::sync::Notify;
 
 /// A lease out with an actor.
 #[derive(Debug, Clone)]
@@ -25,17 +27,26 @@ pub struct WorkQueue {
     next_lease: u64,
     timeout: Duration,
     finished: bool,
+    /// Notified whenever work enters the queue (pushed, released, taken back), so that idle
+    /// actors are told at once instead of polling.
+    ready: Arc<Notify>,
 }
 
 impl WorkQueue {
     /// A queue whose leases last `timeout`.
     pub fn new(timeout: Duration) -> Self {
-        WorkQueue { pending: VecDeque::new(), out: BTreeMap::new(), next_lease: 1, timeout, finished: false }
+        WorkQueue { pending: VecDeque::new(), out: BTreeMap::new(), next_lease: 1, timeout, finished: false, ready: Arc::new(Notify::new()) }
     }
 
     /// Adds work at the back.
     pub fn push(&mut self, item: WorkItem) {
         self.pending.push_back(item);
+        self.ready.notify_one();
+    }
+
+    /// What is notified when work enters the queue (one stored permit when nobody waits).
+    pub fn ready(&self) -> Arc<Notify> {
+        self.ready.clone()
     }
 
     /// Leases the next item to `actor`.
@@ -62,6 +73,7 @@ impl WorkQueue {
             Some(o) if o.actor == actor => {
                 let o = self.out.remove(&lease_id).unwrap();
                 self.pending.push_front(o.item);
+                self.ready.notify_one();
                 true
             }
             _ => false,
@@ -98,6 +110,9 @@ impl WorkQueue {
             let o = self.out.remove(&id).unwrap();
             back.push((id, o.item.work_id, o.actor.clone()));
             self.pending.push_front(o.item);
+        }
+        if !back.is_empty() {
+            self.ready.notify_one();
         }
         back
     }
@@ -168,6 +183,29 @@ mod tests {
         assert!(q.expire(t0 + Duration::from_secs(12)).is_empty(), "renewed at 8 s: due at 18 s");
         assert_eq!(q.expire(t0 + Duration::from_secs(18)).len(), 1);
         assert!(!q.renew("a", l.lease_id, t0 + Duration::from_secs(19)), "an expired lease is gone");
+    }
+
+    #[tokio::test]
+    async fn work_entering_the_queue_is_notified() {
+        let mut q = WorkQueue::new(Duration::from_secs(10));
+        let ready = q.ready();
+        let notified = |r: &Arc<Notify>| {
+            let r = r.clone();
+            async move { tokio::time::timeout(Duration::from_millis(50), r.notified()).await.is_ok() }
+        };
+        assert!(!notified(&ready).await, "nothing pushed yet");
+        q.push(item(1));
+        assert!(notified(&ready).await, "pushed");
+        let t0 = Instant::now();
+        let l = q.lease("a", t0).unwrap();
+        assert!(!notified(&ready).await, "a lease takes work out: nothing to tell");
+        assert!(q.release("a", l.lease_id) && notified(&ready).await, "released");
+        let l = q.lease("a", t0).unwrap();
+        assert_eq!(q.expire(t0 + Duration::from_secs(11)).len(), 1);
+        assert!(notified(&ready).await, "expired: back in the queue");
+        let _ = (q.lease("a", t0).unwrap(), l);
+        assert_eq!(q.actor_left("a").len(), 1);
+        assert!(notified(&ready).await, "its actor left: back in the queue");
     }
 
     #[test]

@@ -4,9 +4,11 @@
 //! [`groups`] is the pure bookkeeping (dedup by episode id, staleness, group completion,
 //! GRPO advantages); [`trainer`] the typed face of `crl.trainer.Trainer`; [`service`] the
 //! process on the fabric; [`join`] how a learner of its own host is assigned its turn;
-//! [`inbox`] the trainer thread's bounded queue.
+//! [`inbox`] the trainer thread's bounded queue; [`bench`] and [`broadcast`] the learner's
+//! benchmarks.
 
 pub mod bench;
+pub mod broadcast;
 pub mod groups;
 pub mod inbox;
 pub mod join;

@@ -105,6 +105,7 @@ messages! {
     BlobReply = 9,
     LearnerJoin = 10,
     LearnerAssignment = 11,
+    WorkReady = 12,
 }
 
 fn bincode_config() -> impl bincode::config::Config {

@@ -27,6 +27,11 @@ impl Keys {
     pub fn work(&self, actor: &str) -> String {
         format!("{}/work/{actor}", self.root)
     }
+    /// The coordinator's notice that work is waiting ([`crate::msg::WorkReady`]): idle
+    /// actors lease at once instead of polling.
+    pub fn work_ready(&self) -> String {
+        format!("{}/work-ready", self.root)
+    }
     /// The coordinator's work queryable, for every actor.
     pub fn work_all(&self) -> String {
         format!("{}/work/*", self.root)

@@ -282,6 +282,16 @@ pub enum WorkReply {
     },
 }
 
+/// The coordinator's notice on `work-ready` that work entered its queue: an idle actor asks
+/// for a lease on hearing it, rather than when its retry is due.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkReady {
+    /// The run's incarnation.
+    pub epoch: Epoch,
+    /// Items waiting when the notice was sent.
+    pub pending: u64,
+}
+
 /// The paper's action: 7 dimensions (end-effector delta pose and gripper). A decision's
 /// sample is built of rows of this width: 7 tokens, a chunk of 7-token actions, or a chain of
 /// continuous chunks.

@@ -29,6 +29,7 @@ ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "8"))
 HEAD = os.environ.get("CRL_LEARNING_HEAD", "parallel")
 TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.3"))
 STATES = list(range(int(os.environ.get("CRL_LEARNING_STATES", "16"))))
+MINIBATCH = int(os.environ.get("CRL_LEARNING_MINIBATCH", "256"))
 QUICKSTART_TASKS = dict(train=["push-red-left", "place-green-plate", "push-green-right"],
                         held_out=["place-red-plate", "place-green-bowl"])
 
@@ -55,7 +56,7 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
                      policy__options={"width": 96, "depth": 2, "heads": 4})
     cfg = default_config(run__seed=0, suite__name=name, suite__image_size=32 if name == "tabletop" else 16,
                          grpo__lr=LR, grpo__group_size=8, grpo__groups_per_update=8, grpo__epochs=2,
-                         grpo__minibatch=256, grpo__temperature=TEMPERATURE, policy__head=HEAD, **extra)
+                         grpo__minibatch=MINIBATCH, grpo__temperature=TEMPERATURE, policy__head=HEAD, **extra)
     if name == "tabletop" and HEAD == "parallel":
         from crl.policies.checkpoint import base_path, shipped_base
         assert shipped_base(base_path(cfg)), ("the quickstart's base ships with the checkout: build it with "

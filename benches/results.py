@@ -1,0 +1,120 @@
+"""Every benchmark, one after another, and `benches/RESULTS.md`: a row per benchmark with its
+command, its figure against the baseline it runs in the same command, the build it used,
+the machine's core count and the commit.
+
+    make bench                                  # release build, then every benchmark
+    .venv/bin/python benches/results.py --only adapter_broadcast cores
+
+Each benchmark prints its result as a JSON line last; that line is kept in
+`benches/results.json` (one entry per benchmark, so `--only` re-measures some and keeps the
+others' last figures, each with its own commit and date), and RESULTS.md is written from it.
+Binaries come from `$CRL_BIN_DIR` (`make bench`: target/release), else target/debug.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = str(ROOT / ".venv" / "bin" / "python")
+BIN = os.environ.get("CRL_BIN_DIR") or str(ROOT / "target" / "debug")
+STORE = ROOT / "benches" / "results.json"
+OUT = ROOT / "benches" / "RESULTS.md"
+
+
+def _pct(x: float) -> str:
+    return f"{x:.2f}×"
+
+
+# name → (what is measured, the command, how its JSON reads in a sentence)
+BENCHES = {
+    "actor_steps": (
+        "actor env steps/s vs a bare Python loop (tabletop 64², 8 envs, scripted expert)",
+        [PY, "benches/actor_steps.py"],
+        lambda r: f"actor {r['actor_steps_per_s']} vs bare loop {r['bare_steps_per_s']} steps/s: {_pct(r['ratio'])}"),
+    "cores": (
+        "env steps/s of C actors on one host, pinned one core each and with default threads, vs one actor with every core (tabletop 32², the quickstart's base sampling)",
+        [PY, "benches/cores.py"],
+        lambda r: "; ".join(f"{k}: {v} steps/s ({_pct(r['ratio_to_one_actor'][k])})" for k, v in r["steps_per_s"].items())),
+    "learner_update": (
+        "GRPO update samples/s of the learner (Rust batch assembly + embedded trainer) vs a plain PyTorch loop on the same model and batch",
+        [f"{BIN}/learner", "bench-update", "--config", "configs/quickstart.toml"],
+        lambda r: f"learner {r['learner_samples_per_s']:.0f} vs plain torch {r['plain_samples_per_s']:.0f} samples/s ({r['batch_steps']}-step batches): median {_pct(r['ratio'])}"),
+    "leases": (
+        "the coordinator's lease path with 1,000 simulated actors on 10 Zenoh client sessions vs a bare queryable answering the same queries",
+        [f"{BIN}/coordinator", "bench-leases"],
+        lambda r: (f"{r['coordinator']['leases_per_s']:.0f} vs {r['bare_zenoh']['leases_per_s']:.0f} leases/s ({_pct(r['ratio'])}); "
+                   f"CPU-s per 1,000 leases {r['coordinator']['cpu_s_per_1000']:.2f} vs {r['bare_zenoh']['cpu_s_per_1000']:.2f}")),
+    "adapter_latency": (
+        "adapter publish → applied by both local actors in a fixture run vs a bare Zenoh transfer of the same bytes",
+        [PY, "benches/adapter_latency.py"],
+        lambda r: f"{r['adapter_bytes']} B: p50 {r['crl_p50_ms']:.1f} ms (max {r['crl_max_ms']:.1f}) vs bare {r['zenoh_p50_ms']:.2f} ms, {r['versions']} versions"),
+    "adapter_broadcast": (
+        "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode/decode, vs a bare Zenoh put of the same bytes",
+        [f"{BIN}/learner", "bench-broadcast"],
+        lambda r: "; ".join(f"{s['mb']} MB: p50 {s['crl_p50_ms']:.1f} / p99 {s['crl_p99_ms']:.1f} ms (bare {s['bare_p50_ms']:.1f} / {s['bare_p99_ms']:.1f})" for s in r["sizes"])),
+}
+
+
+def run(name: str) -> dict:
+    """Runs one benchmark (its progress on stderr/stdout as it goes) and returns its JSON line."""
+    what, cmd, _ = BENCHES[name]
+    print(f"== {name}: {' '.join(cmd)}", flush=True)
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "CRL_BIN_DIR": BIN})
+    last = None
+    for line in p.stdout:
+        print(line, end="", flush=True)
+        if line.startswith("{"):
+            last = line
+    if p.wait() != 0 or last is None:
+        raise SystemExit(f"benchmark {name} failed (exit {p.returncode}): `{' '.join(cmd)}`")
+    return json.loads(last)
+
+
+def commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True)
+    return out.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+
+
+def render(store: dict) -> str:
+    lines = ["# Benchmark results", "",
+             "Written by `benches/results.py` (`make bench`): each row's command measures crl against its baseline",
+             "in the same run (ratios: these machines are noisy). Re-measure one with",
+             "`.venv/bin/python benches/results.py --only NAME`.", "",
+             "| benchmark | what | command | result | build | cores | commit, date |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, (what, cmd, fmt) in BENCHES.items():
+        e = store.get(name)
+        shown = " ".join(Path(c).name if i == 0 and c == PY else os.path.relpath(c, ROOT) if c.startswith(str(ROOT)) else c
+                         for i, c in enumerate(cmd)).replace("python benches", ".venv/bin/python benches")
+        if e is None:
+            lines.append(f"| {name} | {what} | `{shown}` | not measured yet | | | |")
+            continue
+        lines.append(f"| {name} | {what} | `{shown}` | {fmt(e['result'])} | {e['build']} | {e['cores']} | {e['commit']}, {e['date']} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="*", choices=sorted(BENCHES), help="benchmarks to run (default: all)")
+    ap.add_argument("--render", action="store_true", help="only write RESULTS.md from results.json")
+    a = ap.parse_args()
+    store = json.loads(STORE.read_text()) if STORE.exists() else {}
+    names = [] if a.render else (a.only or list(BENCHES))
+    for name in names:
+        result = run(name)
+        store[name] = {"result": result, "build": Path(BIN).name, "cores": len(os.sched_getaffinity(0)),
+                       "commit": commit(), "date": datetime.date.today().isoformat()}
+        STORE.write_text(json.dumps(store, indent=1, sort_keys=True) + "\n")
+    OUT.write_text(render(store))
+    print(f"wrote {OUT.relative_to(ROOT)}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
