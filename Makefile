@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
 
 include mk/sims.mk
 
@@ -54,6 +54,9 @@ bench: setup
 
 bench-broadcast: setup
 	target/debug/learner bench-broadcast
+
+bench-policy-server: setup
+	$(PY) benches/policy_server.py
 
 bench-leases: setup
 	target/debug/coordinator bench-leases

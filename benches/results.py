@@ -41,6 +41,11 @@ BENCHES = {
         "env steps/s of C actors on one host, pinned one core each and with default threads, vs one actor with every core (tabletop 32², the quickstart's base sampling)",
         [PY, "benches/cores.py"],
         lambda r: "; ".join(f"{k}: {v} steps/s ({_pct(r['ratio_to_one_actor'][k])})" for k, v in r["steps_per_s"].items())),
+    "policy_server": (
+        "env steps/s and memory per env on one host: one batched policy process serving C simulator processes without torch, vs a policy in each of C actors (tabletop 32², the quickstart's base sampling)",
+        [PY, "benches/policy_server.py"],
+        lambda r: "; ".join(f"{k}: {v} steps/s, {r['mb_per_env'][k]} MB/env" for k, v in r["steps_per_s"].items())
+        + f" (server/per-actor: {_pct(r['server_over_per_actor']['steps_per_s'])} steps/s, {_pct(r['server_over_per_actor']['mb_per_env'])} memory)"),
     "learner_update": (
         "GRPO update samples/s of the learner (Rust batch assembly + embedded trainer) vs a plain PyTorch loop on the same model and batch",
         [f"{BIN}/learner", "bench-update", "--config", "configs/quickstart.toml"],
@@ -82,6 +87,12 @@ def commit() -> str:
     return out.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
 
 
+def shown(cmd: list[str]) -> str:
+    """The command as a user types it from the repository root."""
+    parts = [".venv/bin/python" if c == PY else os.path.relpath(c, ROOT) if c.startswith(str(ROOT)) else c for c in cmd]
+    return " ".join(parts)
+
+
 def render(store: dict) -> str:
     lines = ["# Benchmark results", "",
              "Written by `benches/results.py` (`make bench`): each row's command measures crl against its baseline",
@@ -91,12 +102,10 @@ def render(store: dict) -> str:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, (what, cmd, fmt) in BENCHES.items():
         e = store.get(name)
-        shown = " ".join(Path(c).name if i == 0 and c == PY else os.path.relpath(c, ROOT) if c.startswith(str(ROOT)) else c
-                         for i, c in enumerate(cmd)).replace("python benches", ".venv/bin/python benches")
         if e is None:
-            lines.append(f"| {name} | {what} | `{shown}` | not measured yet | | | |")
+            lines.append(f"| {name} | {what} | `{shown(cmd)}` | not measured yet | | | |")
             continue
-        lines.append(f"| {name} | {what} | `{shown}` | {fmt(e['result'])} | {e['build']} | {e['cores']} | {e['commit']}, {e['date']} |")
+        lines.append(f"| {name} | {what} | `{e['command']}` | {fmt(e['result'])} | {e['build']} | {e['cores']} | {e['commit']}, {e['date']} |")
     return "\n".join(lines) + "\n"
 
 
@@ -109,7 +118,7 @@ def main() -> None:
     names = [] if a.render else (a.only or list(BENCHES))
     for name in names:
         result = run(name)
-        store[name] = {"result": result, "build": Path(BIN).name, "cores": len(os.sched_getaffinity(0)),
+        store[name] = {"result": result, "command": shown(BENCHES[name][1]), "build": Path(BIN).name, "cores": len(os.sched_getaffinity(0)),
                        "commit": commit(), "date": datetime.date.today().isoformat()}
         STORE.write_text(json.dumps(store, indent=1, sort_keys=True) + "\n")
     OUT.write_text(render(store))
