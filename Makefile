@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
 
 include mk/sims.mk
 
@@ -50,6 +50,7 @@ quickstart: setup
 # with its command, build, core count and commit). The bench-* targets run one on debug ones.
 bench: setup
 	cargo build --release --bins
+	$(PY) -c "import ray" 2>/dev/null || $(PY) -m pip install -q "ray==2.60.1"
 	CRL_BIN_DIR=target/release $(PY) benches/results.py
 
 bench-broadcast: setup
@@ -57,6 +58,11 @@ bench-broadcast: setup
 
 bench-policy-server: setup
 	$(PY) benches/policy_server.py
+
+# Ray only for this comparison: installed into the project's venv on first use.
+bench-ray: setup
+	$(PY) -c "import ray" 2>/dev/null || $(PY) -m pip install -q "ray==2.60.1"
+	$(PY) benches/ray_rollout.py
 
 bench-leases: setup
 	target/debug/coordinator bench-leases

@@ -28,49 +28,8 @@ import time
 from multiprocessing.connection import wait
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "python"))
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-
-QUICKSTART = dict(suite__name="tabletop", suite__image_size=32,
-                  suite__train=["push-red-left", "place-green-plate", "push-green-right"],
-                  suite__held_out=["place-red-plate", "place-green-bowl"],
-                  policy__options={"width": 96, "depth": 2, "heads": 4}, grpo__temperature=1.0)
-
-
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return 0.0
-
-
-def make_envs(task: str, k: int):
-    from crl import envs
-
-    pool = [envs.make("tabletop", task, image_size=32) for _ in range(k)]
-    return pool, [e.reset(0, i) for i, e in enumerate(pool)]
-
-
-def step_envs(pool, obs, actions, episode: list[int]):
-    for i, e in enumerate(pool):
-        o, _, done, _ = e.step(actions[i])
-        if done:
-            episode[i] += len(pool)
-            o = e.reset(0, episode[i] % 50)
-        obs[i] = o
-
-
-def policy(threads: int):
-    import torch
-
-    from crl.config import default_config
-    from crl.policies import load_policy
-
-    torch.set_num_threads(threads)
-    return load_policy(default_config(**QUICKSTART), acting_only=True)
-
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from quickstart_work import make_envs, policy, rss_mb, step_envs  # noqa: E402
 
 def per_actor(core: int, task: str, k: int, warm: int, steps: int, out) -> None:
     """One actor: K envs and its own policy on one core."""

@@ -53,10 +53,14 @@ pub struct RolloutReport {
     pub steps_per_s: f64,
     /// Episodes that ended in a simulator error.
     pub errors: u32,
+    /// Seconds from the command's start (Python, simulators and policy built) to the first
+    /// env step.
+    pub first_step_s: f64,
 }
 
 /// Runs the episodes and reports.
 pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
+    let began = Instant::now();
     if !matches!(o.policy.as_str(), "expert" | "random" | "model") {
         bail!("--policy {:?}: use expert, random or model", o.policy);
     }
@@ -85,6 +89,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         host.reset(slot, &o.task, o.seed, 0)?;
     }
     let start = Instant::now();
+    let first_step_s = start.duration_since(began).as_secs_f64();
     episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
         successes += ep.success as u32;
         steps += ep.steps as u64;
@@ -107,5 +112,6 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         success_rate: successes as f64 / o.episodes.max(1) as f64,
         steps_per_s: steps as f64 / secs.max(1e-9),
         errors,
+        first_step_s,
     })
 }

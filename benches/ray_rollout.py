@@ -1,0 +1,194 @@
+"""Benchmark: env steps/s of crl's actors against the same envs and policy on Ray actors
+that ship their trajectories to a learner actor, and against the bare loop's limit, side by
+side in one command; memory and the time to the first step of each.
+
+    make bench-ray        # installs ray 2.60.1 into .venv first; or:
+    .venv/bin/python benches/ray_rollout.py
+
+The work is the quickstart's (tabletop at 32², its base VLA sampling), C·K envs on a host of
+C cores:
+
+- **limit**: the bare loop, one process pinned to one core with one torch thread, K envs
+  and one batched policy call per step, times C (a host cannot do more than C of them);
+- **crl**: C `actor rollout --policy model` processes, each pinned to its own core with
+  `--threads 1` (what the coordinator does with its local actors), K envs each;
+- **Ray**: C Ray actors (`num_cpus=1`: Ray sizes their OpenMP threads to 1), K envs each,
+  sending every finished episode (frames, proprio, actions, log-probs, rewards) to a learner
+  actor through Ray's object store.
+
+crl's `actor rollout` does not publish its episodes (publishing one on Zenoh is what
+`make bench-adapter`/`bench-leases` time), Ray's actors do. Memory is the summed resident
+set of every process of the layout at its peak (for Ray: its workers, raylet, GCS and other
+daemons);
+"first step" is the time from starting the layout (`ray.init`; the `actor` command) to the
+last of its processes taking its first env step.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from quickstart_work import ROOT, make_envs, policy, rss_mb, step_envs  # noqa: E402
+
+
+def actor_bin() -> str:
+    d = os.environ.get("CRL_BIN_DIR")
+    return str(ROOT / d / "actor") if d else str(ROOT / "target/debug/actor")
+
+
+def bare(task: str, k: int, steps: int, warm: int) -> float:
+    """The bare loop on one core (run in a child pinned to it): K envs, one policy call per step."""
+    code = ("import sys, time, os; sys.path.insert(0, %r); os.sched_setaffinity(0, {0});"
+            "from quickstart_work import make_envs, policy, step_envs; from crl.policies.base import stack_obs;"
+            "pol = policy(1); pool, obs = make_envs(%r, %d); ep = list(range(%d))\n"
+            "for n in range(%d):\n"
+            "    t0 = time.perf_counter() if n == %d else locals().get('t0')\n"
+            "    _, _, a = pol.act(stack_obs(obs), greedy=False, seed=n); step_envs(pool, obs, a[:, 0], ep)\n"
+            "print(%d * %d / (time.perf_counter() - t0))") % (str(Path(__file__).parent), task, k, k, warm + steps, warm, k, steps)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def crl(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float]:
+    """C pinned `actor rollout` processes at once: (steps/s summed, MB, seconds to first step)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    procs = [subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), actor_bin(), "--threads", "1",
+                               "--config", str(ROOT / "configs/quickstart.toml"), "rollout", "--suite", "tabletop",
+                               "--task", task, "--policy", "model", "--sample", "--episodes", str(episodes),
+                               "--envs", str(k), "--image-size", "32", "--seed", str(i), "--json"],
+                              stdout=subprocess.PIPE, text=True, env={**os.environ, "RUST_LOG": "warn"})
+             for i in range(c)]
+    peak = 0.0
+    while any(p.poll() is None for p in procs):
+        peak = max(peak, sum(rss_mb(p.pid) for p in procs if p.poll() is None))
+        time.sleep(0.5)
+    rows = []
+    for p in procs:
+        out, _ = p.communicate()
+        if p.returncode != 0:
+            sys.exit(f"actor rollout exited with {p.returncode}")
+        rows.append(json.loads(out))
+    return sum(r["steps_per_s"] for r in rows), peak, max(r["first_step_s"] for r in rows)
+
+
+def ray_layout(c: int, task: str, k: int, steps: int, warm: int) -> tuple[float, float, float]:
+    """C Ray rollout actors shipping episodes to a learner actor: (steps/s, MB, s to first step)."""
+    import ray
+
+    t_start = time.time()
+    ray.init(num_cpus=c, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+
+    @ray.remote(num_cpus=0)
+    class Learner:
+        """Receives episodes, as a learner would before an update."""
+
+        def __init__(self):
+            self.episodes, self.steps = 0, 0
+
+        def add(self, ep: dict) -> None:
+            self.episodes += 1
+            self.steps += len(ep["rewards"])
+
+        def count(self) -> tuple[int, int]:
+            return self.episodes, self.steps
+
+    @ray.remote(num_cpus=1)
+    class Rollout:
+        """K envs and the policy; every finished episode goes to the learner."""
+
+        def __init__(self, learner):
+            import numpy as np  # noqa: F401
+
+            from crl.policies.base import stack_obs
+
+            self.stack = stack_obs
+            self.learner = learner
+            self.pol = policy(int(os.environ.get("OMP_NUM_THREADS", "1")))
+            self.pool, self.obs = make_envs(task, k)
+
+        def run(self, warm: int, steps: int) -> tuple[float, float]:
+            import numpy as np
+
+            first = time.time()
+            ep = list(range(k))
+            buf = [dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[]) for _ in range(k)]
+            for n in range(warm + steps):
+                if n == warm:
+                    t0 = time.perf_counter()
+                o = self.stack(self.obs)
+                tokens, logp, a = self.pol.act(o, greedy=False, seed=n)
+                for i in range(k):
+                    for key, v in (("rgb", o["rgb"][i]), ("proprio", o["proprio"][i]), ("tokens", tokens[i]), ("logp", logp[i])):
+                        buf[i][key].append(v)
+                for i, (r, done) in enumerate(step_envs(self.pool, self.obs, a[:, 0], ep)):
+                    buf[i]["rewards"].append(r)
+                    if done:
+                        self.learner.add.remote({key: np.asarray(v) for key, v in buf[i].items()})
+                        buf[i] = dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[])
+            return k * steps / (time.perf_counter() - t0), first
+
+    learner = Learner.remote()
+    actors = [Rollout.remote(learner) for _ in range(c)]
+    futures = [a.run.remote(warm, steps) for a in actors]
+    mem = 0.0
+    while len(ray.wait(futures, num_returns=len(futures), timeout=0.5)[0]) < len(futures):
+        mem = max(mem, _ray_rss())   # the peak while it runs, as for crl's actors
+    results = ray.get(futures)
+    eps, _ = ray.get(learner.count.remote())
+    ray.shutdown()
+    if eps == 0:
+        sys.exit("the Ray learner received no episode: raise --steps")
+    return sum(r[0] for r in results), mem, max(r[1] for r in results) - t_start
+
+
+def _ray_rss() -> float:
+    """The resident set of every process of this session's Ray cluster (children of this
+    process and Ray's daemons), in MB."""
+    total = 0.0
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if "ray" in cmd and ("raylet" in cmd or "gcs_server" in cmd or "default_worker" in cmd or "ray::" in cmd
+                             or "dashboard" in cmd or "log_monitor" in cmd or "runtime_env" in cmd):
+            total += rss_mb(int(pid))
+    return total
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="push-red-left")
+    ap.add_argument("--envs", type=int, default=8, help="envs per process (K)")
+    ap.add_argument("--steps", type=int, default=150, help="measured steps per env (bare loop and Ray)")
+    ap.add_argument("--episodes", type=int, default=32, help="episodes per crl actor")
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args()
+    c = len(os.sched_getaffinity(0))
+    rows: dict[str, list[tuple[float, float, float]]] = {"limit": [], "crl": [], "ray": []}
+    for r in range(a.repeats):  # interleaved, so that machine noise hits every layout alike
+        rows["limit"].append((c * bare(a.task, a.envs, a.steps, a.warmup), float("nan"), float("nan")))
+        rows["crl"].append(crl(c, a.task, a.envs, a.episodes))
+        rows["ray"].append(ray_layout(c, a.task, a.envs, a.steps, a.warmup))
+        print(f"repeat {r + 1}: " + "   ".join(f"{k} {v[-1][0]:.1f} steps/s" + ("" if k == "limit" else f" {v[-1][1]:.0f} MB, first step {v[-1][2]:.1f} s")
+                                              for k, v in rows.items()), flush=True)
+    med = {k: tuple(sorted(x[i] for x in v)[len(v) // 2] for i in range(3)) for k, v in rows.items()}
+    lim, ours, ray = med["limit"][0], med["crl"], med["ray"]
+    print(json.dumps({"bench": "ray_rollout", "cores": c, "envs": c * a.envs, "task": a.task,
+                      "limit_steps_per_s": round(lim, 1), "crl_steps_per_s": round(ours[0], 1), "ray_steps_per_s": round(ray[0], 1),
+                      "crl_of_limit": round(ours[0] / lim, 3), "crl_over_ray": round(ours[0] / ray[0], 3),
+                      "crl_mb": round(ours[1]), "ray_mb": round(ray[1]), "crl_mem_over_ray": round(ours[1] / ray[1], 3),
+                      "crl_first_step_s": round(ours[2], 2), "ray_first_step_s": round(ray[2], 2)}))
+
+
+if __name__ == "__main__":
+    main()
