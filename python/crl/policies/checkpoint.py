@@ -129,20 +129,25 @@ def check_options(options: dict | None) -> dict:
     return options
 
 
-def head_options(config: dict) -> dict:
-    """``policy.head``, ``policy.chunk`` and ``policy.flow`` resolved with their defaults and
-    validated: {"head", "chunk" (H, never 0), "steps" (S), "noise_level"}."""
-    pol = config.get("policy", {})
-    head = pol.get("head") or "parallel"
+def resolve_head(head: str, chunk: int) -> tuple[str, int]:
+    """(``policy.head``, H) checked, ``chunk`` 0 resolved to the head's default: the rule a
+    config (:func:`head_options`) and a network built directly (``VLANet``) both follow."""
     if head not in HEADS:
         raise ValueError(f"policy.head = {head!r}: expected one of {', '.join(HEADS)}")
-    chunk = pol.get("chunk") or 0
     if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 0:
         raise ValueError(f"policy.chunk = {chunk!r}: expected a non-negative integer (0: the head's default)")
     chunk = chunk or DEFAULT_CHUNK[head]
     if head in ("parallel", "ar") and chunk != 1:
         raise ValueError(f"policy.chunk = {chunk}: the {head} head decodes one action per decision "
                          "(chunk 0 or 1; policy.head = \"chunked\" or \"flow\" predict chunks)")
+    return head, chunk
+
+
+def head_options(config: dict) -> dict:
+    """``policy.head``, ``policy.chunk`` and ``policy.flow`` resolved with their defaults and
+    validated: {"head", "chunk" (H, never 0), "steps" (S), "noise_level"}."""
+    pol = config.get("policy", {})
+    head, chunk = resolve_head(pol.get("head") or "parallel", pol.get("chunk") or 0)
     flow = dict(pol.get("flow") or {})
     unknown = sorted(set(flow) - set(DEFAULT_FLOW))
     if unknown:

@@ -51,7 +51,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .base import ACTION_DIM, N_BINS
-from .checkpoint import DEFAULT_CHUNK, HEADS, TRUNKS
+from .checkpoint import TRUNKS, resolve_head
 
 MAX_WORDS = 12
 BUCKETS = 4096
@@ -140,11 +140,7 @@ class VLANet(nn.Module):
             raise ValueError(f"policy.options.trunk = {trunk!r}: expected one of {', '.join(TRUNKS)}")
         if trunk == "transformer" and width % heads:
             raise ValueError(f"policy.options: width {width} is not divisible by heads {heads}")
-        if head not in HEADS:
-            raise ValueError(f"policy.head = {head!r}: expected one of {', '.join(HEADS)}")
-        chunk = int(chunk or DEFAULT_CHUNK[head])
-        if head in ("parallel", "ar") and chunk != 1:
-            raise ValueError(f"policy.chunk = {chunk}: the {head} head decodes one action per decision")
+        head, chunk = resolve_head(head, int(chunk or 0))
         if head == "ar" and width % heads:
             raise ValueError(f"policy.options: width {width} is not divisible by heads {heads} (the ar decoder)")
         self.arch = dict(image_size=image_size, proprio_dim=proprio_dim, width=width, depth=depth,
