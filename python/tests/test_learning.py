@@ -20,16 +20,25 @@ import torch
 from crl.config import default_config
 from crl.envs import get_suite
 
-SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
-TASK = os.environ.get("CRL_LEARNING_TASK", "")
-LR = float(os.environ.get("CRL_LEARNING_LR", "2e-3"))
-ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "8"))
 # policy.head: `make test` learns with the parallel head, `make test-heads` with each other
 # one (their tabletop bases are built on first use, 15–20 minutes each here).
 HEAD = os.environ.get("CRL_LEARNING_HEAD", "parallel")
-TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", "0.3"))
+# What a head changes in the setup. The flow base already succeeds on 15 of
+# place-green-plate's 16 states: nothing to raise there, so it learns on place-red-bowl. The
+# chunked head decides once per 8 env steps: a minibatch of 64 decisions holds about as many
+# env steps as the parallel head's 256, and at temperature 0.3 most of its groups sample the
+# same chunks (equal returns, no gradient), so it samples at 0.6 and steps at 6e-3
+# (place-green-plate at 0.3 / 2e-3 / 256: 0.688 -> 0.812; place-blue-bowl at 0.6 / 2e-3 / 64:
+# 0.562 -> 0.562; place-blue-bowl at 0.6 / 6e-3 / 64: 0.562 -> 0.750).
+HEAD_SETUP = {"flow": {"task": "place-red-bowl"},
+              "chunked": {"task": "place-blue-bowl", "temperature": "0.6", "minibatch": "64", "lr": "6e-3"}}.get(HEAD, {})
+SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
+TASK = os.environ.get("CRL_LEARNING_TASK", "")
+LR = float(os.environ.get("CRL_LEARNING_LR", HEAD_SETUP.get("lr", "2e-3")))
+ITERS = int(os.environ.get("CRL_LEARNING_ITERS", "8"))
+TEMPERATURE = float(os.environ.get("CRL_LEARNING_TEMPERATURE", HEAD_SETUP.get("temperature", "0.3")))
 STATES = list(range(int(os.environ.get("CRL_LEARNING_STATES", "16"))))
-MINIBATCH = int(os.environ.get("CRL_LEARNING_MINIBATCH", "256"))
+MINIBATCH = int(os.environ.get("CRL_LEARNING_MINIBATCH", HEAD_SETUP.get("minibatch", "256")))
 QUICKSTART_TASKS = dict(train=["push-red-left", "place-green-plate", "push-green-right"],
                         held_out=["place-red-plate", "place-green-bowl"])
 
@@ -47,9 +56,7 @@ def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
 
     torch.set_num_threads(2)
     suite, name = _suite()
-    # The flow head's base already succeeds on 15 of place-green-plate's 16 states: nothing to
-    # raise there, so it learns on place-red-bowl (a training task of the suite as well).
-    task = TASK or {"tabletop": "place-red-bowl" if HEAD == "flow" else "place-green-plate", "fixture": "reach-left"}[name]
+    task = TASK or {"tabletop": HEAD_SETUP.get("task", "place-green-plate"), "fixture": "reach-left"}[name]
     extra = {}
     if name == "tabletop":
         extra = dict(suite__train=QUICKSTART_TASKS["train"], suite__held_out=QUICKSTART_TASKS["held_out"],
