@@ -151,6 +151,7 @@ mod tests {
         assert!(!may(&acl, "actor-a", "query", &k.work("b")));
         assert!(!may(&acl, "actor-a", "liveliness_token", &k.alive(ROLE_LEARNER, "x")), "nor hold a learner's token");
         assert!(!may(&acl, "actor-a", "put", &k.adapter()), "nor publish adapters");
+        assert!(!may(&acl, "actor-a", "put", &k.work_ready()) && !may(&acl, "learner", "put", &k.work_ready()), "only the coordinator announces work");
         assert!(!grants(&acl, "actor-a").iter().any(|(f, m, _)| f == "ingress" && (m == "declare_queryable" || m == "reply")), "nor answer anything");
         assert!(may(&acl, "learner", "put", &k.adapter()) && may(&acl, "learner", "declare_queryable", &k.learner_control_any()));
         assert!(!may(&acl, "learner", "put", &k.traj("a")), "the learner sends no trajectories");
