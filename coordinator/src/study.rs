@@ -50,8 +50,17 @@ pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: 
     }
     let table = report::table(&report::aggregate(&dirs)?);
     std::fs::create_dir_all(root.join("plots"))?;
+    // What each row changes in the run config, so that a reader knows which is which.
+    let what: String = rows
+        .iter()
+        .map(|(label, sets)| {
+            let own: Vec<&str> = sets.iter().map(String::as_str).filter(|o| !o.starts_with("run.variant=")).collect();
+            format!("- `{label}`: {}\n", own.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", "))
+        })
+        .collect();
+    let common = if s.set.is_empty() { String::new() } else { format!(" (every row on top of {})", s.set.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")) };
     let md = format!(
-        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %); best per metric in bold.\n\n{table}\n",
+        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}",
         s.name, base.display(), rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), s.seeds
     );
     std::fs::write(root.join("report.md"), &md)?;
