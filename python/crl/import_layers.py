@@ -17,7 +17,7 @@ IMPORT_LAYERS: list[tuple[str, list[str]]] = [
     ("policy protocol", ["crl.policies.base"]),
     # the base's identity depends on the suite's task lists: the one edge from policies to envs
     ("base checkpoint", ["crl.policies.checkpoint"]),
-    ("policies", ["crl.policies", "crl.policies.vla_net", "crl.policies.lora", "crl.policies.vla", "crl.policies.hf"]),
+    ("policies", ["crl.policies", "crl.policies.vla_net", "crl.policies.lora", "crl.policies.vla", "crl.policies.hf", "crl.policies.pi0"]),
     # demonstrations from files (LeRobotDataset, LIBERO HDF5), what the rollouts' demos take
     # instead of a scripted expert; the base's identity names their fingerprint
     ("demonstrations", ["crl.lerobot", "crl.demos"]),
