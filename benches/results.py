@@ -66,9 +66,10 @@ BENCHES = {
         [PY, "benches/adapter_latency.py"],
         lambda r: f"{r['adapter_bytes']} B: p50 {r['crl_p50_ms']:.1f} ms (max {r['crl_max_ms']:.1f}) vs bare {r['zenoh_p50_ms']:.2f} ms, {r['versions']} versions"),
     "adapter_broadcast": (
-        "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode/decode, vs a bare Zenoh put of the same bytes",
+        "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode, shared-memory put and decode, vs bare puts of the same bytes over TCP and from one filled shared-memory buffer",
         [f"{BIN}/learner", "bench-broadcast"],
-        lambda r: "; ".join(f"{s['mb']} MB: p50 {s['crl_p50_ms']:.1f} / p99 {s['crl_p99_ms']:.1f} ms (bare {s['bare_p50_ms']:.1f} / {s['bare_p99_ms']:.1f})" for s in r["sizes"])),
+        lambda r: "; ".join(f"{s['mb']} MB: p50 {s['crl_p50_ms']:.1f} / p99 {s['crl_p99_ms']:.1f} ms (bare TCP {s['bare_p50_ms']:.1f} / {s['bare_p99_ms']:.1f}, "
+                            f"bare SHM {s['bare_shm_p50_ms']:.1f} / {s['bare_shm_p99_ms']:.1f})" for s in r["sizes"])),
 }
 
 

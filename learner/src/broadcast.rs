@@ -4,51 +4,63 @@
 //! The fabric is the one a run builds: a router (the coordinator's), the learner and N actors
 //! as peers of it on loopback (they meet through the router's gossip and connect directly).
 //! crl's path is what the learner and an actor do with an adapter: encode an
-//! [`AdapterVersion`] frame, put it with blocking congestion control, and on each actor take
-//! the payload's bytes and decode the frame (header, lengths, the safetensors copied out). The
-//! baseline puts raw bytes of the same size and counts arrivals (the version in the
-//! attachment, the payload untouched). A repeat ends when all N have it; p50 and p99 over the
+//! [`AdapterVersion`] frame, put it through [`ShmPut`] (shared memory from 1 MB up, blocking
+//! congestion control), and on each actor take the payload's bytes and decode the frame
+//! (header, lengths, the safetensors copied out). Two baselines put raw bytes of the same size
+//! and count arrivals (the version in the attachment, the payload untouched): over TCP
+//! (`bare`, what a put of a `Vec` does) and from a shared-memory buffer filled once
+//! (`bare_shm`, the transport's floor). A repeat ends when all N have it; p50 and p99 over the
 //! repeats (with fewer than 100 repeats, p99 is the slowest).
 
 use anyhow::{anyhow, Result};
 use proto::msg::AdapterVersion;
 use proto::{decode, encode};
 use runtime::net::{self, NetOptions};
+use runtime::shm::ShmPut;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 
-/// What one receiver reports: which version arrived, and whether it decoded.
-type Arrival = (u64, bool);
+/// What one receiver reports: on which path (`PATHS`' index) which version arrived, and
+/// whether it decoded.
+type Arrival = (usize, u64, bool);
 
-/// Declares the crl and the bare subscriber of one actor session, reporting arrivals.
-async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<(bool, Arrival)>) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
+/// The paths measured, in the order of each repeat.
+const PATHS: [&str; 3] = ["crl", "bare", "bare_shm"];
+
+/// Declares the crl and the bare subscribers of one actor session, reporting arrivals.
+async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<Arrival>) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
     let t = tx.clone();
-    let crl = session
+    let mut subs = vec![session
         .declare_subscriber("bench/adapter")
         .callback(move |s| {
             let got = decode::<AdapterVersion>(&s.payload().to_bytes()).map(|a| a.version);
-            let _ = t.send((true, (got.as_ref().copied().unwrap_or(u64::MAX), got.is_ok())));
+            let _ = t.send((0, got.as_ref().copied().unwrap_or(u64::MAX), got.is_ok()));
         })
         .await
-        .map_err(|e| anyhow!("{e}"))?;
-    let bare = session
-        .declare_subscriber("bench/bare")
-        .callback(move |s| {
-            let v = s.attachment().and_then(|a| <[u8; 8]>::try_from(&*a.to_bytes()).ok()).map(u64::from_le_bytes);
-            let _ = tx.send((false, (v.unwrap_or(u64::MAX), v.is_some())));
-        })
-        .await
-        .map_err(|e| anyhow!("{e}"))?;
-    Ok(vec![crl, bare])
+        .map_err(|e| anyhow!("{e}"))?];
+    for path in 1..PATHS.len() {
+        let t = tx.clone();
+        subs.push(
+            session
+                .declare_subscriber(format!("bench/{}", PATHS[path]))
+                .callback(move |s| {
+                    let v = s.attachment().and_then(|a| <[u8; 8]>::try_from(&*a.to_bytes()).ok()).map(u64::from_le_bytes);
+                    let _ = t.send((path, v.unwrap_or(u64::MAX), v.is_some()));
+                })
+                .await
+                .map_err(|e| anyhow!("{e}"))?,
+        );
+    }
+    Ok(subs)
 }
 
-/// Waits until `n` receivers have reported `version` on the crl (`crl`) or the bare path.
-async fn all_arrived(rx: &mut mpsc::UnboundedReceiver<(bool, Arrival)>, crl: bool, version: u64, n: usize, within: Duration) -> Result<()> {
+/// Waits until `n` receivers have reported `version` on `path`.
+async fn all_arrived(rx: &mut mpsc::UnboundedReceiver<Arrival>, path: usize, version: u64, n: usize, within: Duration) -> Result<()> {
     let mut got = 0;
     let deadline = tokio::time::Instant::now() + within;
     while got < n {
         match tokio::time::timeout_at(deadline, rx.recv()).await {
-            Ok(Some((path, (v, ok)))) if path == crl && v == version => {
+            Ok(Some((p, v, ok))) if p == path && v == version => {
                 if !ok {
                     return Err(anyhow!("a receiver could not decode adapter version {version}"));
                 }
@@ -92,7 +104,7 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         version += 1;
         let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: vec![0; 1000], config_json: "{}".into(), base_delta: vec![] };
         net::put(&learner, "bench/adapter", encode(&a)).await?;
-        warm = if all_arrived(&mut rx, true, version, receivers, Duration::from_millis(500)).await.is_ok() { warm + 1 } else { 0 };
+        warm = if all_arrived(&mut rx, 0, version, receivers, Duration::from_millis(500)).await.is_ok() { warm + 1 } else { 0 };
         if warm == 5 {
             break;
         }
@@ -101,39 +113,47 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         return Err(anyhow!("the {receivers} actor sessions never all heard the learner's session"));
     }
     const WAIT: Duration = Duration::from_secs(60);
+    let shm = ShmPut::default();
     let mut rows = vec![];
     for &mb in sizes_mb {
         let bytes = (mb * 1e6) as usize;
         let n = if mb >= 100.0 { repeats.div_ceil(3).max(5) } else { repeats };
-        let (mut ours, mut bare) = (vec![], vec![]);
+        let mut ms: [Vec<f64>; 3] = Default::default();
+        let mut route = None;
         let weights: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
+        // The floor: one shared-memory buffer, filled once, put again each repeat.
+        let floor = ShmPut::default();
+        let filled = floor.buffer(&weights);
         for r in 0..n {
             version += 1;
             let t0 = Instant::now();
             let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: weights.clone(), config_json: "{}".into(), base_delta: vec![] };
-            net::put(&learner, "bench/adapter", encode(&a)).await?;
-            all_arrived(&mut rx, true, version, receivers, WAIT).await?;
-            ours.push(t0.elapsed().as_secs_f64() * 1000.0);
-            version += 1;
-            let payload = weights.clone();
-            let t0 = Instant::now();
-            learner
-                .put("bench/bare", payload)
-                .attachment(version.to_le_bytes().to_vec())
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .await
-                .map_err(|e| anyhow!("{e}"))?;
-            all_arrived(&mut rx, false, version, receivers, WAIT).await?;
-            bare.push(t0.elapsed().as_secs_f64() * 1000.0);
-            eprintln!("{mb} MB repeat {}/{n}: crl {:8.1} ms   bare {:8.1} ms", r + 1, ours[r], bare[r]);
+            route = Some(shm.put(&learner, "bench/adapter", encode(&a))?);
+            all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
+            ms[0].push(t0.elapsed().as_secs_f64() * 1000.0);
+            for path in 1..PATHS.len() {
+                version += 1;
+                let payload: zenoh::bytes::ZBytes = if path == 2 { filled.clone().map(Into::into).unwrap_or_else(|| weights.clone().into()) } else { weights.clone().into() };
+                let t0 = Instant::now();
+                learner
+                    .put(format!("bench/{}", PATHS[path]), payload)
+                    .attachment(version.to_le_bytes().to_vec())
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .await
+                    .map_err(|e| anyhow!("{e}"))?;
+                all_arrived(&mut rx, path, version, receivers, WAIT).await?;
+                ms[path].push(t0.elapsed().as_secs_f64() * 1000.0);
+            }
+            eprintln!("{mb} MB repeat {}/{n}: crl {:8.1} ms   bare {:8.1} ms   bare shm {:8.1} ms", r + 1, ms[0][r], ms[1][r], ms[2][r]);
         }
-        rows.push(serde_json::json!({
-            "mb": mb, "repeats": n,
-            "crl_p50_ms": quantile(&mut ours.clone(), 0.5), "crl_p99_ms": quantile(&mut ours, 0.99),
-            "bare_p50_ms": quantile(&mut bare.clone(), 0.5), "bare_p99_ms": quantile(&mut bare, 0.99),
-        }));
+        let mut row = serde_json::json!({"mb": mb, "repeats": n, "crl_route": format!("{:?}", route.expect("at least one repeat"))});
+        for (path, v) in PATHS.iter().zip(ms.iter_mut()) {
+            row[format!("{path}_p50_ms")] = quantile(&mut v.clone(), 0.5).into();
+            row[format!("{path}_p99_ms")] = quantile(v, 0.99).into();
+        }
+        rows.push(row);
     }
-    Ok(serde_json::json!({"bench": "adapter_broadcast", "receivers": receivers, "transport": "tcp loopback, peer to peer", "sizes": rows}))
+    Ok(serde_json::json!({"bench": "adapter_broadcast", "receivers": receivers, "transport": "peers on loopback; crl and bare_shm from shared memory, bare over tcp", "sizes": rows}))
 }
 
 #[cfg(test)]

@@ -201,6 +201,8 @@ struct Worker {
     groups: Groups,
     state: State,
     latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>,
+    /// Adapter frames go to this host's actors through shared memory (one copy for all).
+    shm: runtime::shm::ShmPut,
     epoch: Epoch,
     blobs: artefact::Blobs,
     episodes_log: std::fs::File,
@@ -234,6 +236,7 @@ impl Worker {
         if o.lease_key.is_none() {
             tracing::warn!("no lease key ({}): trajectories are not checked against the coordinator's leases", LeaseKey::ENV);
         }
+        let shm = runtime::shm::ShmPut::new((cfg.zenoh.shm_min_kb as usize) << 10);
         let mut w = Worker {
             lease_key: o.lease_key.clone(),
             epoch: o.epoch,
@@ -248,6 +251,7 @@ impl Worker {
             groups,
             state,
             latest,
+            shm,
             bad_frames: 0,
             stage_tasks: vec![],
         };
@@ -403,11 +407,9 @@ impl Worker {
         let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
         let bytes = encode(&a);
         self.latest.lock().unwrap().insert(slot, bytes.clone());
-        self.session
-            .put(self.keys.adapter(), bytes)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .wait()
-            .map_err(|e| anyhow!("publishing adapter: {e}"))
+        let route = self.shm.put(&self.session, &self.keys.adapter(), bytes).context("publishing adapter")?;
+        tracing::debug!(version = self.state.version, ?route, "adapter published");
+        Ok(())
     }
 
     /// Carries out `cmd`; the files it wrote (relative to the run directory), now served.

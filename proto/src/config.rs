@@ -417,6 +417,9 @@ pub struct ZenohSection {
     /// (`coordinator gen-certs DIR`); the coordinator makes what is missing there for itself,
     /// the learner and its local actors.
     pub certs: String,
+    /// Adapter frames of at least this many KiB are put from shared memory: one copy for
+    /// every actor on the learner's host (0: every adapter frame).
+    pub shm_min_kb: u32,
 }
 
 impl Default for ZenohSection {
@@ -428,6 +431,7 @@ impl Default for ZenohSection {
             max_frame_mb: (crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20) as u32,
             security: Security::None,
             certs: "certs".into(),
+            shm_min_kb: 1024,
         }
     }
 }

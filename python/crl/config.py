@@ -25,7 +25,7 @@ _DEFAULTS: dict = {
               "train_init_states": 0, "eval_chunk": 8},
     "actors": {"count": None, "envs_per_actor": 8, "python": "", "lease_timeout_s": 300,
                "record": False, "videos_per_eval": 0, "wait_timeout_s": 0, "threads": 0, "cpus": []},
-    "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False, "max_frame_mb": 256,
+    "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False, "max_frame_mb": 256, "shm_min_kb": 1024,
               "security": "none", "certs": "certs"},
     "learner": {"remote": False, "threads": 0, "cpus": ""},
     "logging": {"backends": [], "wandb_project": "crl"},

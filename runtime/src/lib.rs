@@ -1,7 +1,7 @@
 //! What every crl process stands on: a Zenoh session built from the run config ([`net`]),
 //! the certificates of a secured run ([`certs`]),
 //! liveliness ([`alive`]), signals, shutdown and owned background tasks ([`shutdown`]),
-//! tracing ([`logging`]), the shared command-line flags ([`cli`]), thread and CPU shares
+//! tracing ([`logging`]), large frames through shared memory ([`shm`]), the shared command-line flags ([`cli`]), thread and CPU shares
 //! ([`cores`]), durable files
 //! ([`files`]), where the checkout and its venvs are ([`venv`]) and, for actors and the
 //! learner, the embedded Python ([`python`]).
@@ -16,6 +16,7 @@ pub mod logging;
 pub mod net;
 #[cfg(feature = "python")]
 pub mod python;
+pub mod shm;
 pub mod shutdown;
 pub mod venv;
 

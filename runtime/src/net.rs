@@ -107,6 +107,10 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
     // Zenoh itself stops reassembling a message above the frame limit (plus room for its own
     // headers), so that an oversized one is never held in memory whole.
     set(&mut c, "transport/link/rx/max_message_size", (proto::frame::max_frame_bytes() + (1 << 20)).to_string())?;
+    // Shared memory between sessions on one host carries only what crl puts there itself
+    // (adapter frames, [`ShmPut`]); Zenoh's implicit copy of every message above 3 kB into a
+    // 16 MB pool stays off, so trajectories and queries travel as they do between hosts.
+    set(&mut c, "transport/shared_memory/transport_optimization/enabled", "false".into())?;
     if let Some(t) = &opts.tls {
         let file = |p: &std::path::Path| serde_json::to_string(&p.to_string_lossy()).expect("a path serialises");
         set(&mut c, "transport/link/protocols", r#"["tls"]"#.into())?;
