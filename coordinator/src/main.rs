@@ -77,6 +77,10 @@ enum Cmd {
         /// Directory of the study's runs and report (default runs/{study.name}).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Run only these rows (methods or variant names, comma-separated); the report has
+        /// every row whose runs are complete.
+        #[arg(long, value_delimiter = ',')]
+        rows: Vec<String>,
     },
     /// The paper's analysis of a finished run: Fisher energy, effective rank and nuclear norm
     /// of ΔW (written to analysis.json and the run's report.md).
@@ -175,8 +179,8 @@ async fn main() -> Result<()> {
             let o = coordinator::options::StartOptions { config, overrides, actors, envs_per_actor, listen, connect, run_dir, seed, resume, continue_run };
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
-        Cmd::Study { study, actors, listen, out } => {
-            coordinator::study::run(&study, actors, listen, out, Shutdown::on_signals()).await?;
+        Cmd::Study { study, actors, listen, out, rows } => {
+            coordinator::study::run(&study, &rows, actors, listen, out, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,
         Cmd::Videos { run, per_task } => coordinator::report::videos(&run, per_task)?,

@@ -2,6 +2,7 @@
 //! after another on this machine (remote actors may join each run: `actor --follow`), then
 //! the seeds-aggregated table shaped like the paper's Table 1 in `runs/{study}/report.md`. A
 //! run already complete is not run again, so an interrupted study continues where it stopped.
+//! `--rows` runs only the rows named; the report then has every row whose runs are complete.
 
 use crate::report;
 use crate::options::StartOptions;
@@ -14,7 +15,7 @@ use std::path::{Path, PathBuf};
 
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
 /// run in progress (it can be resumed by running the study again).
-pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: Option<PathBuf>, shutdown: Shutdown) -> Result<PathBuf> {
+pub async fn run(path: &Path, only: &[String], actors: Option<u32>, listen: Option<String>, out: Option<PathBuf>, shutdown: Shutdown) -> Result<PathBuf> {
     let s = StudyConfig::load(path)?.study;
     let base = path.parent().unwrap_or(Path::new(".")).join(&s.config);
     let root = out.unwrap_or_else(|| PathBuf::from("runs").join(&s.name));
@@ -26,13 +27,24 @@ pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: 
         o.push(format!("run.variant=\"{name}\""));
         rows.push((name.clone(), o));
     }
-    let total = rows.len() * s.seeds.len();
+    let chosen = chosen_rows(&rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), only, path)?;
+    let total = chosen.iter().filter(|c| **c).count() * s.seeds.len();
     let mut dirs = vec![];
+    let mut skipped = vec![];
     let mut k = 0;
-    for (label, row_sets) in &rows {
-        for &seed in &s.seeds {
+    for ((label, row_sets), chosen) in rows.iter().zip(chosen) {
+        let row_dirs: Vec<PathBuf> = s.seeds.iter().map(|seed| root.join(format!("{label}-s{seed}"))).collect();
+        if !chosen {
+            // Not asked for: in the report when its runs are complete, else named as not run.
+            if row_dirs.iter().all(|d| RunState::is_finished(d)) {
+                dirs.extend(row_dirs);
+            } else {
+                skipped.push(label.clone());
+            }
+            continue;
+        }
+        for (&seed, dir) in s.seeds.iter().zip(row_dirs) {
             k += 1;
-            let dir = root.join(format!("{label}-s{seed}"));
             dirs.push(dir.clone());
             if RunState::is_finished(&dir) {
                 tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}) already complete", s.name);
@@ -59,11 +71,36 @@ pub async fn run(path: &Path, actors: Option<u32>, listen: Option<String>, out: 
         })
         .collect();
     let common = if s.set.is_empty() { String::new() } else { format!(" (every row on top of {})", s.set.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")) };
+    let not_run = if skipped.is_empty() { String::new() } else { format!("\nNot run yet (not in `--rows`, runs incomplete): {}.\n", skipped.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")) };
     let md = format!(
-        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}",
+        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}",
         s.name, base.display(), rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), s.seeds
     );
     std::fs::write(root.join("report.md"), &md)?;
     println!("{table}\nreport: {}", root.join("report.md").display());
     Ok(root.join("report.md"))
+}
+
+/// Which of `labels` to run: all of them, or those `only` names (each must be a row).
+fn chosen_rows(labels: &[&str], only: &[String], path: &Path) -> Result<Vec<bool>> {
+    if let Some(bad) = only.iter().find(|o| !labels.contains(&o.as_str())) {
+        anyhow::bail!("--rows {bad}: {} has no such row (its rows: {})", path.display(), labels.join(", "));
+    }
+    Ok(labels.iter().map(|l| only.is_empty() || only.iter().any(|o| o == l)).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::chosen_rows;
+    use std::path::Path;
+
+    #[test]
+    fn rows_are_all_or_the_named_ones() {
+        let labels = ["seqft", "ar", "flow"];
+        let p = Path::new("heads.toml");
+        assert_eq!(chosen_rows(&labels, &[], p).unwrap(), vec![true, true, true]);
+        assert_eq!(chosen_rows(&labels, &["ar".into()], p).unwrap(), vec![false, true, false]);
+        let e = chosen_rows(&labels, &["oft".into()], p).unwrap_err().to_string();
+        assert!(e.contains("--rows oft") && e.contains("seqft, ar, flow"), "{e}");
+    }
 }

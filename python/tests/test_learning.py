@@ -29,8 +29,12 @@ HEAD = os.environ.get("CRL_LEARNING_HEAD", "parallel")
 # env steps as the parallel head's 256, and at temperature 0.3 most of its groups sample the
 # same chunks (equal returns, no gradient), so it samples at 0.6 and steps at 6e-3
 # (place-green-plate at 0.3 / 2e-3 / 256: 0.688 -> 0.812; place-blue-bowl at 0.6 / 2e-3 / 64:
-# 0.562 -> 0.562; place-blue-bowl at 0.6 / 6e-3 / 64: 0.562 -> 0.750).
+# 0.562 -> 0.562; place-blue-bowl at 0.6 / 6e-3 / 64: 0.562 -> 0.750). The ar base also
+# starts high on place-green-plate (0.812 -> 0.688 at 2e-3); on place-yellow-bowl 2e-3 put
+# every sampled episode at 0 after two updates (one token off sends the rest of the chain
+# elsewhere), 1e-3 learns (0.438 -> 0.688).
 HEAD_SETUP = {"flow": {"task": "place-red-bowl"},
+              "ar": {"task": "place-yellow-bowl", "lr": "1e-3"},
               "chunked": {"task": "place-blue-bowl", "temperature": "0.6", "minibatch": "64", "lr": "6e-3"}}.get(HEAD, {})
 SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
 TASK = os.environ.get("CRL_LEARNING_TASK", "")
