@@ -118,6 +118,9 @@ const QUIET: Duration = Duration::from_secs(10);
 
 /// How often in a row the learner may exit during one stage before the run fails.
 const LEARNER_RESTARTS_PER_STAGE: u32 = 3;
+/// How long a command nobody answered waits for the learner's liveliness token to vanish
+/// (Zenoh's lease is 10 s) before it is an error.
+const UNANSWERED_GRACE: Duration = Duration::from_secs(15);
 
 /// One label per stage: its task, or "all tasks" for a stage that trains several (multitask).
 fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
@@ -411,6 +414,7 @@ impl Run {
         let key = self.keys.learner_control(self.state.epoch);
         let session = self.session.clone();
         let request = net::request(&session, &key, encode(&cmd), timeout);
+        let asked = Instant::now();
         tokio::pin!(request);
         let bytes = loop {
             tokio::select! {
@@ -418,7 +422,22 @@ impl Run {
                 _ = tokio::time::sleep(Duration::from_millis(500)) => self.check_processes()?,
             }
         };
-        let bytes = bytes.ok_or_else(|| anyhow!("the learner did not answer {cmd:?}"))?;
+        let bytes = match bytes {
+            Some(b) => b,
+            None if asked.elapsed() >= timeout => bail!("the learner did not answer {cmd:?} within {timeout:?}"),
+            None => {
+                // Nobody answered before the deadline: the learner's queryable is gone, and
+                // its liveliness token follows within Zenoh's lease (a SIGKILLed or cut-off
+                // remote learner). Then it is a learner that exited, and the stage runs
+                // again with the next one.
+                let until = Instant::now() + UNANSWERED_GRACE;
+                while Instant::now() < until {
+                    self.check_processes()?;
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+                bail!("the learner did not answer {cmd:?}, and its liveliness token stayed for {UNANSWERED_GRACE:?}")
+            }
+        };
         Ok(decode::<LearnerReply>(&bytes)?)
     }
 
