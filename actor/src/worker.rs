@@ -128,7 +128,8 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     let (l, w) = (latest.clone(), wake.clone());
     tasks.spawn("adapter", async move {
         while let Ok(sample) = sub.recv_async().await {
-            match decode::<AdapterVersion>(&sample.payload().to_bytes()) {
+            // a view of the frame (on this host, of the learner's shared memory), not a copy
+            match proto::decode_adapter(net::shared_bytes(sample.payload())) {
                 Ok(a) => {
                     l.lock().unwrap().offer(a);
                     w.notify_one();
@@ -480,7 +481,7 @@ mod tests {
     use super::*;
 
     fn adapter(epoch: Epoch, version: u64, slot: &str) -> AdapterVersion {
-        AdapterVersion { epoch, version, stage: 1, slot: slot.into(), safetensors: vec![], config_json: String::new(), base_delta: vec![] }
+        AdapterVersion { epoch, version, stage: 1, slot: slot.into(), safetensors: Default::default(), config_json: String::new(), base_delta: Default::default() }
     }
 
     #[test]

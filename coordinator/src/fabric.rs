@@ -376,7 +376,7 @@ impl Fabric {
         let sh = shared.clone();
         tasks.spawn("adapter", async move {
             while let Ok(s) = adapter_sub.recv_async().await {
-                if let Ok(a) = decode::<AdapterVersion>(&s.payload().to_bytes()) {
+                if let Ok(a) = proto::decode_adapter(runtime::net::shared_bytes(s.payload())) {
                     sh.lock().unwrap().offer_adapter(&a);
                 }
             }
@@ -619,7 +619,7 @@ mod tests {
     #[test]
     fn adapter_versions_on_the_topic_advance_one_at_a_time() {
         let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
-        let a = |epoch, version| AdapterVersion { epoch, version, stage: 1, slot: "default".into(), safetensors: vec![], config_json: String::new(), base_delta: vec![] };
+        let a = |epoch, version| AdapterVersion { epoch, version, stage: 1, slot: "default".into(), safetensors: Default::default(), config_json: String::new(), base_delta: Default::default() };
         sh.offer_adapter(&a(2, 40));
         assert_eq!((sh.version, sh.refused_adapters), (0, 0), "not taken before the learner tells its version");
         sh.learner_says(2, 0);

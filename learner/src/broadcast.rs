@@ -3,10 +3,13 @@
 //!
 //! The fabric is the one a run builds: a router (the coordinator's), the learner and N actors
 //! as peers of it on loopback (they meet through the router's gossip and connect directly).
-//! crl's path is what the learner and an actor do with an adapter: encode an
-//! [`AdapterVersion`] frame, put it through [`ShmPut`] (shared memory from 1 MB up, blocking
-//! congestion control), and on each actor take the payload's bytes and decode the frame
-//! (header, lengths, the safetensors copied out). Two baselines put raw bytes of the same size
+//! crl's path is what the learner and an actor do with an adapter: take the weights from the
+//! trainer (a copy, as the learner copies them out of Python), encode the [`AdapterVersion`]
+//! frame straight into a shared-memory buffer and put it ([`ShmPut::put_frame`]: from 1 MB
+//! up, blocking congestion control), and on each actor decode the frame in place
+//! ([`proto::decode_adapter`]: header and lengths checked, the weights a view of the mapped
+//! pages). Applying the weights to a policy is not in this figure (`make bench-adapter`
+//! times publish → applied). Two baselines put raw bytes of the same size
 //! and count arrivals (the version in the attachment, the payload untouched): over TCP
 //! (`bare`, what a put of a `Vec` does) and from a shared-memory buffer filled once
 //! (`bare_shm`, the transport's floor). A repeat ends when all N have it; p50 and p99 over the
@@ -14,7 +17,7 @@
 
 use anyhow::{anyhow, Result};
 use proto::msg::AdapterVersion;
-use proto::{decode, encode};
+use proto::{decode_adapter, encode};
 use runtime::net::{self, NetOptions};
 use runtime::shm::ShmPut;
 use std::time::{Duration, Instant};
@@ -33,7 +36,7 @@ async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<Arrival>) 
     let mut subs = vec![session
         .declare_subscriber("bench/adapter")
         .callback(move |s| {
-            let got = decode::<AdapterVersion>(&s.payload().to_bytes()).map(|a| a.version);
+            let got = decode_adapter(net::shared_bytes(s.payload())).map(|a| a.version);
             let _ = t.send((0, got.as_ref().copied().unwrap_or(u64::MAX), got.is_ok()));
         })
         .await
@@ -102,7 +105,7 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
     let mut warm = 0;
     for _ in 0..100 {
         version += 1;
-        let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: vec![0; 1000], config_json: "{}".into(), base_delta: vec![] };
+        let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: vec![0; 1000].into(), config_json: "{}".into(), base_delta: Default::default() };
         net::put(&learner, "bench/adapter", encode(&a)).await?;
         warm = if all_arrived(&mut rx, 0, version, receivers, Duration::from_millis(500)).await.is_ok() { warm + 1 } else { 0 };
         if warm == 5 {
@@ -127,8 +130,8 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         for r in 0..n {
             version += 1;
             let t0 = Instant::now();
-            let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: weights.clone(), config_json: "{}".into(), base_delta: vec![] };
-            route = Some(shm.put(&learner, "bench/adapter", encode(&a))?);
+            let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: weights.clone().into(), config_json: "{}".into(), base_delta: Default::default() };
+            route = Some(shm.put_frame(&learner, "bench/adapter", &a)?.0);
             all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
             ms[0].push(t0.elapsed().as_secs_f64() * 1000.0);
             for path in 1..PATHS.len() {

@@ -23,6 +23,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
+use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 /// How the learner was started.
@@ -140,13 +141,13 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
         }
     });
-    let latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>> = Arc::default();
+    let latest: Arc<Mutex<BTreeMap<String, ZBytes>>> = Arc::default();
     let latest_q = session.declare_queryable(keys.adapter_latest()).await.map_err(|e| anyhow!("{e}"))?;
     let l = latest.clone();
     tasks.spawn("adapter/latest", async move {
         while let Ok(q) = latest_q.recv_async().await {
             // One reply per adapter slot (DWE has one per task), the current slot last.
-            let all: Vec<Vec<u8>> = l.lock().unwrap().values().cloned().collect();
+            let all: Vec<ZBytes> = l.lock().unwrap().values().cloned().collect();
             for b in all {
                 let _ = q.reply(q.key_expr().clone(), b).await;
             }
@@ -200,7 +201,7 @@ struct Worker {
     trainer: Trainer,
     groups: Groups,
     state: State,
-    latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>,
+    latest: Arc<Mutex<BTreeMap<String, ZBytes>>>,
     /// Adapter frames go to this host's actors through shared memory (one copy for all).
     shm: runtime::shm::ShmPut,
     epoch: Epoch,
@@ -216,7 +217,7 @@ struct Worker {
 }
 
 impl Worker {
-    fn start(cfg: RunConfig, o: LearnerOptions, run_dir: PathBuf, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, Vec<u8>>>>, blobs: artefact::Blobs) -> Result<Self> {
+    fn start(cfg: RunConfig, o: LearnerOptions, run_dir: PathBuf, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, ZBytes>>>, blobs: artefact::Blobs) -> Result<Self> {
         let dir = run_dir.join("learner");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let venv = runtime::venv::resolve(Some(cfg.actors.python.as_str()));
@@ -404,10 +405,10 @@ impl Worker {
     fn publish_adapter(&mut self) -> Result<()> {
         let (safetensors, config_json) = self.trainer.adapter_state()?;
         let (slot, base_delta) = self.trainer.adapter_meta()?;
-        let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
-        let bytes = encode(&a);
-        self.latest.lock().unwrap().insert(slot, bytes.clone());
-        let route = self.shm.put(&self.session, &self.keys.adapter(), bytes).context("publishing adapter")?;
+        let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors: safetensors.into(), config_json, base_delta: base_delta.into() };
+        // Late joiners get the same payload on adapter/latest: kept, not copied.
+        let (route, payload) = self.shm.put_frame(&self.session, &self.keys.adapter(), &a).context("publishing adapter")?;
+        self.latest.lock().unwrap().insert(slot, payload);
         tracing::debug!(version = self.state.version, ?route, "adapter published");
         Ok(())
     }

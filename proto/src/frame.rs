@@ -145,6 +145,73 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     out
 }
 
+/// The length of `msg`'s frame, for a caller that writes it into a buffer of its own
+/// ([`encode_into`]: a shared-memory buffer, so that a large frame is written once).
+pub fn encoded_len<M: Message>(msg: &M) -> usize {
+    let mut size = bincode::enc::write::SizeWriter::default();
+    bincode::serde::encode_into_writer(msg, &mut size, bincode_config()).expect("crl messages always encode");
+    HEADER_LEN + size.bytes_written
+}
+
+/// Writes `msg`'s frame into `out`, which must be [`encoded_len`] bytes long.
+pub fn encode_into<M: Message>(msg: &M, out: &mut [u8]) {
+    assert!(out.len() >= HEADER_LEN, "encode_into: a buffer of {} bytes cannot hold a frame", out.len());
+    out[..4].copy_from_slice(&MAGIC);
+    out[4..6].copy_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+    out[6] = M::KIND;
+    let used = bincode::serde::encode_into_slice(msg, &mut out[HEADER_LEN..], bincode_config()).expect("encode_into: the buffer is encoded_len bytes long");
+    assert_eq!(HEADER_LEN + used, out.len(), "encode_into: the buffer is not encoded_len bytes long");
+}
+
+/// An [`AdapterVersion`] whose byte fields borrow from the frame (same fields, same order:
+/// `decode_adapter` is tested to agree with [`decode`]).
+#[derive(serde::Deserialize)]
+struct AdapterVersionRef<'a> {
+    epoch: Epoch,
+    version: u64,
+    stage: u32,
+    slot: String,
+    #[serde(borrow)]
+    safetensors: &'a [u8],
+    config_json: String,
+    #[serde(borrow)]
+    base_delta: &'a [u8],
+}
+
+/// Decodes an adapter frame without copying its weights: `safetensors` and `base_delta`
+/// are slices of `frame` (a 200 MB adapter reaches each local actor as a view of the
+/// learner's shared-memory buffer, not as eight copies of it).
+pub fn decode_adapter(frame: bytes::Bytes) -> Result<AdapterVersion, FrameError> {
+    const NAME: &str = <AdapterVersion as Message>::NAME;
+    if frame.len() > max_frame_bytes() {
+        return Err(FrameError::TooLarge { size: frame.len(), limit: max_frame_bytes() });
+    }
+    let kind = peek_kind(&frame)?;
+    if kind != AdapterVersion::KIND {
+        return Err(match kind_name(kind) {
+            Some(got) => FrameError::WrongKind { expected: NAME, got },
+            None => FrameError::UnknownKind(kind),
+        });
+    }
+    let body = &frame[HEADER_LEN..];
+    // Borrowed byte fields claim no allocation, so bincode's own cap suffices here.
+    let (r, used): (AdapterVersionRef, usize) = bincode::serde::borrow_decode_from_slice(body, bincode_config())
+        .map_err(|e| FrameError::Body { kind: NAME, reason: e.to_string() })?;
+    if used != body.len() {
+        return Err(FrameError::Body { kind: NAME, reason: format!("{} trailing bytes", body.len() - used) });
+    }
+    let view = |part: &[u8]| frame.slice_ref(part);
+    Ok(AdapterVersion {
+        epoch: r.epoch,
+        version: r.version,
+        stage: r.stage,
+        slot: r.slot,
+        safetensors: view(r.safetensors),
+        config_json: r.config_json,
+        base_delta: view(r.base_delta),
+    })
+}
+
 /// Reads a frame's header: its kind byte, after checking magic and version.
 pub fn peek_kind(bytes: &[u8]) -> Result<u8, FrameError> {
     if bytes.len() < HEADER_LEN {
@@ -192,6 +259,7 @@ pub fn decode_within<M: Message>(bytes: &[u8], limit: usize) -> Result<M, FrameE
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bytes::Bytes;
     use proptest::prelude::*;
 
     #[test]
@@ -284,7 +352,21 @@ mod tests {
 
         #[test]
         fn adapters_roundtrip(epoch in any::<u64>(), version in any::<u64>(), stage in any::<u32>(), slot in name(), safetensors in prop::collection::vec(any::<u8>(), 0..64), config_json in name(), base_delta in prop::collection::vec(any::<u8>(), 0..64)) {
-            roundtrip(AdapterVersion { epoch, version, stage, slot, safetensors, config_json, base_delta });
+            let a = AdapterVersion { epoch, version, stage, slot, safetensors: safetensors.into(), config_json, base_delta: base_delta.into() };
+            let bytes = encode(&a);
+            prop_assert_eq!(encoded_len(&a), bytes.len());
+            let mut into = vec![0u8; bytes.len()];
+            encode_into(&a, &mut into);
+            prop_assert_eq!(&into, &bytes);
+            // the zero-copy decoder reads what the copying one reads, and its weights are views
+            let frame = Bytes::from(bytes.clone());
+            let viewed = decode_adapter(frame.clone()).unwrap();
+            prop_assert_eq!(&viewed, &a);
+            if !viewed.safetensors.is_empty() {
+                let at = viewed.safetensors.as_ptr() as usize - frame.as_ptr() as usize;
+                prop_assert!(at + viewed.safetensors.len() <= frame.len(), "the weights should lie inside the frame");
+            }
+            roundtrip(a);
         }
 
         #[test]
@@ -314,6 +396,7 @@ mod tests {
             let _ = decode::<WorkRequest>(&bytes);
             let _ = decode::<WorkReply>(&bytes);
             let _ = decode::<AdapterVersion>(&bytes);
+            let _ = decode_adapter(Bytes::from(bytes));
         }
 
         #[test]
@@ -326,6 +409,7 @@ mod tests {
             let _ = decode::<EvalResult>(&bytes);
             let _ = decode::<LearnerCommand>(&bytes);
             let _ = decode::<LearnerAssignment>(&bytes);
+            let _ = decode_adapter(Bytes::from(bytes));
         }
     }
 
@@ -386,7 +470,7 @@ mod tests {
 
     #[test]
     fn a_frame_above_the_limit_is_refused_before_decoding() {
-        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "s".into(), safetensors: vec![0; 4096], config_json: String::new(), base_delta: vec![] });
+        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "s".into(), safetensors: vec![0; 4096].into(), config_json: String::new(), base_delta: Bytes::new() });
         assert!(decode_within::<AdapterVersion>(&bytes, bytes.len()).is_ok());
         let err = decode_within::<AdapterVersion>(&bytes, 1024).unwrap_err();
         assert_eq!(err, FrameError::TooLarge { size: bytes.len(), limit: 1024 });
@@ -449,7 +533,7 @@ mod tests {
     fn large_tensors_travel_as_bytes() {
         // serde_bytes keeps a frame's size equal to the payload plus a small header.
         let t = Tensor { dtype: DType::U8, shape: vec![40, 64, 64, 3], data: vec![7; 40 * 64 * 64 * 3] };
-        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone(), config_json: String::new(), base_delta: vec![] });
+        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone().into(), config_json: String::new(), base_delta: Bytes::new() });
         assert!(bytes.len() < t.data.len() + 64);
     }
 }

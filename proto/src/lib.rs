@@ -11,4 +11,5 @@ pub mod frame;
 pub mod keys;
 pub mod msg;
 
-pub use frame::{decode, encode, FrameError, Message, PROTOCOL_VERSION};
+pub use bytes::Bytes;
+pub use frame::{decode, decode_adapter, encode, FrameError, Message, PROTOCOL_VERSION};

@@ -1,5 +1,6 @@
 //! The message types: one type per fact that crosses the wire.
 
+use bytes::Bytes;
 use serde::{Deserialize, Serialize};
 
 /// Element type of a [`Tensor`].
@@ -478,15 +479,15 @@ pub struct AdapterVersion {
     pub stage: u32,
     /// Adapter slot: DWE trains one per task (the task's name); otherwise "default".
     pub slot: String,
-    /// `adapter_model.safetensors` bytes.
-    #[serde(with = "serde_bytes")]
-    pub safetensors: Vec<u8>,
+    /// `adapter_model.safetensors` bytes. Shared, not owned: decoded with
+    /// [`crate::frame::decode_adapter`], they stay in the received buffer (on one host, the
+    /// learner's shared-memory pages), and a clone is a reference count.
+    pub safetensors: Bytes,
     /// `adapter_config.json` text.
     pub config_json: String,
     /// Deltas merged into the base weights so far (RETAIN), as safetensors keyed by parameter
-    /// name; empty when the base is unchanged.
-    #[serde(with = "serde_bytes")]
-    pub base_delta: Vec<u8>,
+    /// name; empty when the base is unchanged. Shared like `safetensors`.
+    pub base_delta: Bytes,
 }
 
 /// Asks an artefact's owner for up to `len` bytes from `offset` of the blob named by its

@@ -79,6 +79,7 @@ fn decode_all(bytes: &[u8]) {
     let _ = decode::<Trajectory>(bytes);
     let _ = decode::<EvalResult>(bytes);
     let _ = decode::<AdapterVersion>(bytes);
+    let _ = proto::decode_adapter(proto::Bytes::copy_from_slice(bytes));
     let _ = decode::<LearnerCommand>(bytes);
     let _ = decode::<LearnerReply>(bytes);
     let _ = decode::<BlobRequest>(bytes);
@@ -103,7 +104,7 @@ fn seeds() -> Vec<Vec<u8>> {
             tokens: Tensor { dtype: DType::I64, shape: vec![2, 7], data: vec![0; 112] }, logp: t.clone(), decision_steps: vec![1, 1], rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
             success: true, error: None, lease_tag: vec![0; 32],
         }),
-        seed(&AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: vec![1; 40], config_json: "{}".into(), base_delta: vec![] }),
+        seed(&AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: vec![1; 40].into(), config_json: "{}".into(), base_delta: Default::default() }),
         seed(&LearnerReply::Ok { epoch: 1, version: 2, episodes: 3, files: vec![FileHash { path: "p".into(), sha256: "s".into(), size: 1 }], closed: vec![4, 5] }),
         seed(&LearnerAssignment::Assigned { epoch: 1, id: "learner-1".into(), resume_stage: 0, checkpoint: vec![], lease_key: vec![7; 32] }),
     ]

@@ -171,13 +171,33 @@ pub async fn open(opts: &NetOptions) -> Result<zenoh::Session> {
         .with_context(|| format!("cannot open a Zenoh session (listen {:?}, connect {:?}); is the port free / the address right?", opts.listen, opts.connect))
 }
 
-/// Publishes bytes reliably, blocking (not dropping) when the network is congested.
+/// A put that blocks, rather than drops, when the network is congested: every frame crl
+/// publishes must arrive. Await it in async code, `.wait()` it on a plain thread.
+pub fn reliable_put<'a>(session: &'a zenoh::Session, key: &'a str, payload: impl Into<zenoh::bytes::ZBytes>) -> zenoh::session::SessionPutBuilder<'a, 'a> {
+    session.put(key, payload).congestion_control(zenoh::qos::CongestionControl::Block)
+}
+
+/// Publishes bytes reliably ([`reliable_put`]).
 pub async fn put(session: &zenoh::Session, key: &str, bytes: Vec<u8>) -> Result<()> {
-    session
-        .put(key, bytes)
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .await
-        .map_err(|e| anyhow::anyhow!("put {key}: {e}"))
+    reliable_put(session, key, bytes).await.map_err(|e| anyhow::anyhow!("put {key}: {e}"))
+}
+
+/// A received payload's bytes without copying them when they are one contiguous buffer (a
+/// shared-memory frame from this host, or a frame that came in one piece): the returned
+/// [`proto::Bytes`] keeps the payload alive, so [`proto::decode_adapter`] can hand out views.
+pub fn shared_bytes(payload: &zenoh::bytes::ZBytes) -> proto::Bytes {
+    /// A payload known to be one slice.
+    struct OneSlice(zenoh::bytes::ZBytes);
+    impl AsRef<[u8]> for OneSlice {
+        fn as_ref(&self) -> &[u8] {
+            self.0.slices().next().unwrap_or(&[])
+        }
+    }
+    if payload.slices().count() <= 1 {
+        proto::Bytes::from_owner(OneSlice(payload.clone()))
+    } else {
+        proto::Bytes::from(payload.to_bytes().into_owned())
+    }
 }
 
 /// The replies to a query with `payload` from the queryables `target` picks, until `timeout`.

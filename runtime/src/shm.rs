@@ -10,6 +10,8 @@
 
 use anyhow::{anyhow, Result};
 use std::sync::Mutex;
+use crate::net;
+use zenoh::bytes::ZBytes;
 use zenoh::shm::{GarbageCollect, PosixShmProviderBackend, ShmProvider, ShmProviderBuilder, ZShm};
 use zenoh::Wait;
 
@@ -50,18 +52,18 @@ impl ShmPut {
         ShmPut { min_bytes, pool: Mutex::new(None), failed: Default::default(), announced: Default::default() }
     }
 
-    /// `bytes` in a shared-memory buffer, or `None` when it is small or none can be had.
-    pub fn buffer(&self, bytes: &[u8]) -> Option<ZShm> {
-        if bytes.len() < self.min_bytes.max(1) {
+    /// A shared-memory buffer of `len` bytes, or `None` when `len` is small or none can be had.
+    fn alloc(&self, len: usize) -> Option<zenoh::shm::ZShmMut> {
+        if len < self.min_bytes.max(1) {
             return None;
         }
         let mut pool = self.pool.lock().unwrap();
-        if pool.as_ref().is_none_or(|(size, _)| *size < 3 * bytes.len()) {
+        if pool.as_ref().is_none_or(|(size, _)| *size < 3 * len) {
             if pool.is_none() {
                 // Segments of a process that was killed (a SIGKILLed learner's) go first.
                 zenoh::shm::cleanup_orphaned_shm_segments();
             }
-            let size = (3 * bytes.len()).max(64 << 20).next_power_of_two();
+            let size = (3 * len).max(64 << 20).next_power_of_two();
             // A segment is sized with ftruncate and its pages taken as they are written: past
             // what /dev/shm has free, a write would kill the process (SIGBUS), not fail.
             let free = shm_free_bytes();
@@ -78,16 +80,20 @@ impl ShmPut {
             }
         }
         let (_, provider) = pool.as_ref().expect("the pool was just made");
-        match provider.alloc(bytes.len()).with_policy::<GarbageCollect>().wait() {
-            Ok(mut buf) => {
-                buf.copy_from_slice(bytes);
-                Some(buf.into())
-            }
+        match provider.alloc(len).with_policy::<GarbageCollect>().wait() {
+            Ok(buf) => Some(buf),
             Err(e) => {
-                self.fallback(&format!("no {} MB shared-memory buffer free: {e:?}", bytes.len() >> 20));
+                self.fallback(&format!("no {} MB shared-memory buffer free: {e:?}", len >> 20));
                 None
             }
         }
+    }
+
+    /// `bytes` copied into a shared-memory buffer, or `None` when it is small or none can be had.
+    pub fn buffer(&self, bytes: &[u8]) -> Option<ZShm> {
+        let mut buf = self.alloc(bytes.len())?;
+        buf.copy_from_slice(bytes);
+        Some(buf.into())
     }
 
     fn fallback(&self, why: &str) {
@@ -96,23 +102,24 @@ impl ShmPut {
         }
     }
 
-    /// Publishes `bytes` on `key` reliably (blocking, not dropping, under congestion), from
-    /// shared memory when it is large and a buffer is free.
-    pub fn put(&self, session: &zenoh::Session, key: &str, bytes: Vec<u8>) -> Result<Route> {
-        let bytes_len = bytes.len();
-        let (payload, route): (zenoh::bytes::ZBytes, Route) = match self.buffer(&bytes) {
-            Some(shm) => (shm.into(), Route::Shm),
-            None => (bytes.into(), Route::Bytes),
+    /// Publishes `msg`'s frame on `key` reliably ([`net::reliable_put`]). A large frame is
+    /// encoded straight into a shared-memory buffer when one is free (written once, however
+    /// many local readers map it). Returns the route and the payload, which the caller may
+    /// keep and send again (a reply on `adapter/latest`) without another copy.
+    pub fn put_frame<M: proto::Message>(&self, session: &zenoh::Session, key: &str, msg: &M) -> Result<(Route, ZBytes)> {
+        let len = proto::frame::encoded_len(msg);
+        let (payload, route): (ZBytes, Route) = match self.alloc(len) {
+            Some(mut buf) => {
+                proto::frame::encode_into(msg, &mut buf);
+                (ZShm::from(buf).into(), Route::Shm)
+            }
+            None => (proto::encode(msg).into(), Route::Bytes),
         };
-        session
-            .put(key, payload)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .wait()
-            .map_err(|e| anyhow!("put {key}: {e}"))?;
+        net::reliable_put(session, key, payload.clone()).wait().map_err(|e| anyhow!("put {key}: {e}"))?;
         if route == Route::Shm && !self.announced.swap(true, std::sync::atomic::Ordering::Relaxed) {
-            tracing::info!(key, bytes = bytes_len, "frames of {} KiB and more go through shared memory to sessions on this host", self.min_bytes >> 10);
+            tracing::info!(key, bytes = len, "frames of {} KiB and more go through shared memory to sessions on this host", self.min_bytes >> 10);
         }
-        Ok(route)
+        Ok((route, payload))
     }
 }
 
@@ -131,10 +138,12 @@ fn shm_free_bytes() -> u64 {
 mod tests {
     use super::*;
 
-    /// A frame put from shared memory arrives whole at another session of this host, and
-    /// a small one goes as bytes.
+    /// A large frame is encoded into shared memory and arrives at another session of this
+    /// host as a reference to the same pages, which the adapter decoder reads in place; a
+    /// small one goes as bytes.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_large_frame_arrives_whole_through_shared_memory() {
+        use proto::msg::AdapterVersion;
         let port = 27000 + (std::process::id() % 2000) as u16;
         let ep = format!("tcp/127.0.0.1:{port}");
         let a = crate::net::open(&crate::net::NetOptions::router(vec![ep.clone()], false)).await.unwrap();
@@ -142,15 +151,22 @@ mod tests {
         let sub = b.declare_subscriber("shm/test").await.unwrap();
         tokio::time::sleep(std::time::Duration::from_millis(500)).await;
         let shm = ShmPut::default();
-        let big: Vec<u8> = (0..3 * MIN_SHM_BYTES).map(|i| (i % 251) as u8).collect();
-        let small = vec![7u8; 100];
-        let routes = (shm.put(&a, "shm/test", big.clone()).unwrap(), shm.put(&a, "shm/test", small.clone()).unwrap());
-        assert_eq!(routes, (Route::Shm, Route::Bytes));
+        let adapter = |weights: Vec<u8>| AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: weights.into(), config_json: "{}".into(), base_delta: Default::default() };
+        let (big, small) = (adapter((0..3 * MIN_SHM_BYTES).map(|i| (i % 251) as u8).collect()), adapter(vec![7u8; 100]));
+        let (big_route, kept) = shm.put_frame(&a, "shm/test", &big).unwrap();
+        let (small_route, _) = shm.put_frame(&a, "shm/test", &small).unwrap();
+        assert_eq!((big_route, small_route), (Route::Shm, Route::Bytes));
+        assert_eq!(proto::decode_adapter(crate::net::shared_bytes(&kept)).unwrap(), big, "the payload kept for adapter/latest");
         let first = tokio::time::timeout(std::time::Duration::from_secs(10), sub.recv_async()).await.unwrap().unwrap();
-        assert!(first.payload().as_shm().is_some(), "the large frame should arrive as a shared-memory reference");
-        assert_eq!(&*first.payload().to_bytes(), &big[..]);
+        let pages = first.payload().as_shm().expect("the large frame should arrive as a shared-memory reference");
+        let frame = crate::net::shared_bytes(first.payload());
+        assert_eq!(frame.as_ptr(), pages.as_ptr(), "shared_bytes should view the mapped pages, not copy them");
+        let got = proto::decode_adapter(frame.clone()).unwrap();
+        assert_eq!(got, big);
+        let at = got.safetensors.as_ptr() as usize - pages.as_ptr() as usize;
+        assert!(at + got.safetensors.len() <= pages.len(), "the decoded weights should be a view of the shared pages");
         let second = tokio::time::timeout(std::time::Duration::from_secs(10), sub.recv_async()).await.unwrap().unwrap();
-        assert_eq!(&*second.payload().to_bytes(), &small[..]);
+        assert_eq!(proto::decode_adapter(crate::net::shared_bytes(second.payload())).unwrap(), small);
     }
 
     #[test]
