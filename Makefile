@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases fuzz release clean
+.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -75,6 +75,9 @@ bench-adapter: setup
 
 bench-actor: setup
 	$(PY) benches/actor_steps.py
+
+bench-quickstart: setup
+	$(PY) benches/quickstart.py
 
 bench-cores: setup
 	$(PY) benches/cores.py

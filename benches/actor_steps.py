@@ -1,13 +1,17 @@
-"""Benchmark: env steps per second of an actor (tabletop, rendering on, scripted policy)
-against a bare Python loop over the same environments, side by side in one command.
+"""Benchmark: env steps per second of an actor against a bare Python loop over the same
+environments and policy, per suite, side by side in one command.
 
-    make bench-actor      # or: .venv/bin/python benches/actor_steps.py --episodes 16
+    make bench-actor      # or: .venv/bin/python benches/actor_steps.py --suites tabletop,robosuite
 
-Both run K environments of one task with the scripted expert, episode after episode, from
-the same initial states; the actor goes through the Rust episode loop (a pyo3 call per env
-step, one batched policy call per step, observations handed back as numpy arrays), the
-baseline is the loop a researcher would write in Python. Simulators are built before either
-clock starts. Prints both rates and their ratio (the issue asks for ≥ 0.95).
+Both run K environments of one task, episode after episode, from the same initial states,
+acting with the suite's scripted expert (tabletop place-red-bowl, robosuite Lift;
+random actions where a suite has no expert, LIBERO); rendering on, at the image size given.
+The actor goes through the Rust episode loop (a pyo3 call per env step, one batched policy
+call per step, observations handed back as numpy arrays) in the suite's venv (`--python`);
+the baseline is the loop a researcher would write in Python, run in the same venv.
+Simulators are built before either clock starts. By default every suite whose venv exists
+is measured (`make setup-robosuite`, `make setup-libero`). Prints both rates and their ratio
+per suite (the issue asks for >= 0.95).
 """
 from __future__ import annotations
 
@@ -23,10 +27,23 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "python"))
 
 
-def bare_loop(task: str, episodes: int, k: int, image_size: int) -> float:
+# suite -> (its venv, its default task, the policy both sides act with: the scripted expert
+# where the suite has one, and the episodes per repeat: robosuite renders ~10 frames/s here)
+SUITES = {
+    "tabletop": (".venv", "place-red-bowl", "expert", 16),
+    "robosuite": (".venv-robosuite", "Lift", "expert", 8),
+    "libero_spatial": (".venv-libero", None, "random", 8),
+}
+
+
+def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
+    """K envs of ``task`` stepped by the loop a researcher would write, episode after episode
+    from initial states 0, 1, ...: env steps per second (envs built before the clock starts)."""
+    import numpy as np
     from crl import envs
 
-    pool = [envs.make("tabletop", task, image_size=image_size) for _ in range(k)]
+    pool = [envs.make(suite, task, image_size=image_size) for _ in range(k)]
+    rng = np.random.default_rng(0)
     steps = 0
     t0 = time.perf_counter()
     for start in range(0, episodes, k):
@@ -43,7 +60,8 @@ def bare_loop(task: str, episodes: int, k: int, image_size: int) -> float:
             still = []
             for i in active:
                 env = live[i][0]
-                obs, r, done, info = env.step(env.expert_action())
+                a = env.expert_action() if policy == "expert" else rng.uniform(-1, 1, 7).astype(np.float32)
+                obs, r, done, info = env.step(a)
                 live[i] = (env, obs)
                 steps += 1
                 if not (done or info["success"]):
@@ -55,9 +73,18 @@ def bare_loop(task: str, episodes: int, k: int, image_size: int) -> float:
     return steps / dt
 
 
-def actor(task: str, episodes: int, k: int, image_size: int) -> float:
-    out = subprocess.run([str(ROOT / "target/release/actor" if (ROOT / "target/release/actor").exists() else ROOT / "target/debug/actor"),
-                          "rollout", "--suite", "tabletop", "--task", task, "--policy", "expert",
+def bare(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
+    """The bare loop in a child of the suite's own venv."""
+    out = subprocess.run([str(venv / "bin" / "python"), __file__, "--bare", "--suite", suite, "--task", task,
+                          "--policy", policy, "--episodes", str(episodes), "--envs", str(k),
+                          "--image-size", str(image_size)], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def actor(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
+    release = ROOT / "target/release/actor"
+    out = subprocess.run([str(release if release.exists() else ROOT / "target/debug/actor"), "--python", str(venv),
+                          "rollout", "--suite", suite, "--task", task, "--policy", policy,
                           "--episodes", str(episodes), "--envs", str(k), "--image-size", str(image_size), "--json"],
                          capture_output=True, text=True, check=True, env={**os.environ, "RUST_LOG": "warn"})
     return json.loads(out.stdout)["steps_per_s"]
@@ -65,22 +92,40 @@ def actor(task: str, episodes: int, k: int, image_size: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--task", default="place-red-bowl")
-    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--suites", default=None,
+                    help="comma-separated (default: tabletop and every other suite whose venv exists)")
+    ap.add_argument("--suite", default="tabletop", help="with --bare: the suite")
+    ap.add_argument("--task", default=None, help="default: the suite's (tabletop place-red-bowl, robosuite Lift)")
+    ap.add_argument("--policy", default=None, help="with --bare: expert or random")
+    ap.add_argument("--episodes", type=int, default=None, help="default: the suite's (tabletop 16, robosuite 8)")
     ap.add_argument("--envs", type=int, default=8)
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--bare", action="store_true", help="run only the bare loop here and print its steps/s")
     a = ap.parse_args()
-    rows = []
-    for r in range(a.repeats):  # interleaved, so that machine noise hits both alike
-        b = bare_loop(a.task, a.episodes, a.envs, a.image_size)
-        s = actor(a.task, a.episodes, a.envs, a.image_size)
-        rows.append((b, s))
-        print(f"repeat {r + 1}: bare python loop {b:8.1f} steps/s   actor {s:8.1f} steps/s   ratio {s / b:.3f}", flush=True)
-    bb = sorted(x[0] for x in rows)[len(rows) // 2]
-    ss = sorted(x[1] for x in rows)[len(rows) // 2]
-    print(json.dumps({"bench": "actor_steps", "task": a.task, "envs": a.envs, "image_size": a.image_size,
-                      "bare_steps_per_s": round(bb, 1), "actor_steps_per_s": round(ss, 1), "ratio": round(ss / bb, 3)}))
+    if a.bare:
+        print(bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs, a.image_size))
+        return
+    names = a.suites.split(",") if a.suites else [s for s, (v, *_) in SUITES.items() if (ROOT / v / "bin" / "python").exists()]
+    out = {"bench": "actor_steps", "envs": a.envs, "image_size": a.image_size, "suites": {}}
+    for suite in names:
+        venv_name, default_task, policy, episodes = SUITES[suite]
+        venv, task, episodes = ROOT / venv_name, a.task or default_task, a.episodes or episodes
+        if task is None:
+            task = subprocess.run([str(venv / "bin" / "python"), "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'python')!r}); "
+                                   f"from crl import envs; print(envs.get_suite({suite!r}).train[0])"],
+                                  capture_output=True, text=True, check=True).stdout.strip()
+        rows = []
+        for r in range(a.repeats):  # interleaved, so that machine noise hits both alike
+            b = bare(venv, suite, task, policy, episodes, a.envs, a.image_size)
+            s = actor(venv, suite, task, policy, episodes, a.envs, a.image_size)
+            rows.append((b, s))
+            print(f"{suite} {task} repeat {r + 1}: bare python loop {b:8.1f} steps/s   actor {s:8.1f} steps/s   ratio {s / b:.3f}", flush=True)
+        bb = sorted(x[0] for x in rows)[len(rows) // 2]
+        ss = sorted(x[1] for x in rows)[len(rows) // 2]
+        out["suites"][suite] = {"task": task, "policy": policy, "episodes": episodes, "bare_steps_per_s": round(bb, 1),
+                                "actor_steps_per_s": round(ss, 1), "ratio": round(ss / bb, 3)}
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

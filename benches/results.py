@@ -34,9 +34,10 @@ def _pct(x: float) -> str:
 # name → (what is measured, the command, how its JSON reads in a sentence)
 BENCHES = {
     "actor_steps": (
-        "actor env steps/s vs a bare Python loop (tabletop 64², 8 envs, scripted expert)",
+        "actor env steps/s vs a bare Python loop with the same envs and policy, per suite whose venv exists (64², 8 envs, the scripted expert)",
         [PY, "benches/actor_steps.py"],
-        lambda r: f"actor {r['actor_steps_per_s']} vs bare loop {r['bare_steps_per_s']} steps/s: {_pct(r['ratio'])}"),
+        lambda r: "; ".join(f"{k} {v['task']}: actor {v['actor_steps_per_s']} vs bare loop {v['bare_steps_per_s']} steps/s ({_pct(v['ratio'])})"
+                            for k, v in r["suites"].items())),
     "cores": (
         "env steps/s of C actors on one host, pinned one core each and with default threads, vs one actor with every core (tabletop 32², the quickstart's base sampling)",
         [PY, "benches/cores.py"],
@@ -65,6 +66,11 @@ BENCHES = {
         "adapter publish → applied by both local actors in a fixture run vs a bare Zenoh transfer of the same bytes",
         [PY, "benches/adapter_latency.py"],
         lambda r: f"{r['adapter_bytes']} B: p50 {r['crl_p50_ms']:.1f} ms (max {r['crl_max_ms']:.1f}) vs bare {r['zenoh_p50_ms']:.2f} ms, {r['versions']} versions"),
+    "quickstart": (
+        "the quickstart end to end (`coordinator start configs/quickstart.toml`) at grpo.max_policy_lag 0 and 1: wall time, CPU utilisation of the cores, the matrix it learned (the issue's starting point: 15 min 38 s at 62 % of 2 cores)",
+        [PY, "benches/quickstart.py"],
+        lambda r: "; ".join(f"lag {x['lag']}: {x['wall_s'] / 60:.1f} min, CPU {100 * x['cpu_utilisation']:.0f} %, AVG {x['AVG']:.3f} ΔAVG {x['dAVG']:.3f} NBT {x['NBT']:.3f}"
+                            for x in r["runs"]) + (f" (lag 1 / lag 0 wall: {_pct(r['wall_ratio_to_first'][1])})" if "wall_ratio_to_first" in r else "")),
     "adapter_broadcast": (
         "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode, shared-memory put and decode, vs bare puts of the same bytes over TCP and from one filled shared-memory buffer",
         [f"{BIN}/learner", "bench-broadcast"],

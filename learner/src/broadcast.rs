@@ -4,12 +4,14 @@
 //! The fabric is the one a run builds: a router (the coordinator's), the learner and N actors
 //! as peers of it on loopback (they meet through the router's gossip and connect directly).
 //! crl's path is what the learner and an actor do with an adapter: take the weights from the
-//! trainer (a copy, as the learner copies them out of Python), encode the [`AdapterVersion`]
-//! frame straight into a shared-memory buffer and put it ([`ShmPut::put_frame`]: from 1 MB
-//! up, blocking congestion control), and on each actor decode the frame in place
-//! ([`proto::decode_adapter`]: header and lengths checked, the weights a view of the mapped
-//! pages). Applying the weights to a policy is not in this figure (`make bench-adapter`
-//! times publish → applied). Two baselines put raw bytes of the same size
+//! trainer (a view, as the learner holds the trainer's Python `bytes`), encode the
+//! [`AdapterVersion`] frame straight into a shared-memory buffer and put it
+//! ([`ShmPut::put_frame`]: from 1 MB up, blocking congestion control), and on each actor
+//! decode the frame in place ([`proto::decode_adapter`]: header and lengths checked, the
+//! weights a view of the mapped pages). Applying the weights to a policy is not in this
+//! figure (`make bench-adapter` times publish → applied). The first frame of a size makes the
+//! pool (the learner does so with version 0, at its start): one put of each size goes before
+//! the measured repeats. Two baselines put raw bytes of the same size
 //! and count arrivals (the version in the attachment, the payload untouched): over TCP
 //! (`bare`, what a put of a `Vec` does) and from a shared-memory buffer filled once
 //! (`bare_shm`, the transport's floor). A repeat ends when all N have it; p50 and p99 over the
@@ -124,13 +126,19 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         let mut ms: [Vec<f64>; 3] = Default::default();
         let mut route = None;
         let weights: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
+        let adapter = |version| AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: proto::Bytes::from(weights.clone()), config_json: "{}".into(), base_delta: Default::default() };
+        // the pool for this size, as the learner's version 0 makes it
+        version += 1;
+        shm.put_frame(&learner, "bench/adapter", &adapter(version))?;
+        all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
+        let view = adapter(0).safetensors;
         // The floor: one shared-memory buffer, filled once, put again each repeat.
         let floor = ShmPut::default();
         let filled = floor.buffer(&weights);
         for r in 0..n {
             version += 1;
             let t0 = Instant::now();
-            let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: weights.clone().into(), config_json: "{}".into(), base_delta: Default::default() };
+            let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: view.clone(), config_json: "{}".into(), base_delta: Default::default() };
             route = Some(shm.put_frame(&learner, "bench/adapter", &a)?.0);
             all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
             ms[0].push(t0.elapsed().as_secs_f64() * 1000.0);

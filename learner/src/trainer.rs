@@ -138,11 +138,12 @@ impl Trainer {
     }
 
     /// (adapter_model.safetensors bytes, adapter_config.json).
-    pub fn adapter_state(&self) -> Result<(Vec<u8>, String)> {
+    /// The bytes are a view of the Python object, not a copy.
+    pub fn adapter_state(&self) -> Result<(proto::Bytes, String)> {
         Python::attach(|py| {
             let r = self.obj.bind(py).call_method0("adapter_state").map_err(err)?;
             let (b, c): (Bound<PyAny>, String) = r.extract().map_err(err)?;
-            let bytes = b.cast::<PyBytes>().map_err(|e| anyhow!("adapter_state must return bytes: {e}"))?.as_bytes().to_vec();
+            let bytes = runtime::python::shared_bytes(b.cast::<PyBytes>().map_err(|e| anyhow!("adapter_state must return bytes: {e}"))?);
             Ok((bytes, c))
         })
     }

@@ -72,6 +72,31 @@ pub fn format_err(err: &PyErr) -> String {
     })
 }
 
+/// A Python `bytes` object as [`proto::Bytes`], without copying: the object is kept alive
+/// with the view, so the learner writes an adapter from the trainer's own buffer straight
+/// into shared memory.
+pub fn shared_bytes(b: &Bound<'_, pyo3::types::PyBytes>) -> proto::Bytes {
+    use pyo3::types::PyBytesMethods;
+    /// The object and where its contents are.
+    struct Owner {
+        _obj: Py<pyo3::types::PyBytes>,
+        ptr: *const u8,
+        len: usize,
+    }
+    // SAFETY: the pointer is into the buffer of a `bytes` object this owner keeps alive; a
+    // `bytes` never changes and never moves its buffer, so reading it needs no GIL, and a
+    // `Py` may be dropped on any thread (pyo3 defers the decref to the next GIL holder).
+    unsafe impl Send for Owner {}
+    impl AsRef<[u8]> for Owner {
+        fn as_ref(&self) -> &[u8] {
+            // SAFETY: see `Send` above: `len` bytes at `ptr` live as long as `_obj`.
+            unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+        }
+    }
+    let s = b.as_bytes();
+    proto::Bytes::from_owner(Owner { _obj: b.clone().unbind(), ptr: s.as_ptr(), len: s.len() })
+}
+
 /// Copies a C-contiguous numpy array (uint8, float32 or int64) into a [`Tensor`]: one memcpy.
 pub fn array_to_tensor(obj: &Bound<'_, PyAny>) -> Result<Tensor> {
     fn take<T: numpy::Element + Copy>(obj: &Bound<'_, PyAny>, dtype: DType) -> Result<Option<Tensor>> {
