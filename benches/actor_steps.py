@@ -28,11 +28,12 @@ sys.path.insert(0, str(ROOT / "python"))
 
 
 # suite -> (its venv, its default task, the policy both sides act with: the scripted expert
-# where the suite has one, and the episodes per repeat: robosuite renders ~10 frames/s here)
+# where the suite has one; episodes and envs per repeat: robosuite renders ~15 frames/s here,
+# LIBERO ~6 and takes 6-13 s to build an env)
 SUITES = {
-    "tabletop": (".venv", "place-red-bowl", "expert", 16),
-    "robosuite": (".venv-robosuite", "Lift", "expert", 8),
-    "libero_spatial": (".venv-libero", None, "random", 8),
+    "tabletop": (".venv", "place-red-bowl", "expert", 16, 8),
+    "robosuite": (".venv-robosuite", "Lift", "expert", 8, 8),
+    "libero_spatial": (".venv-libero", None, "random", 2, 2),
 }
 
 
@@ -98,32 +99,32 @@ def main() -> None:
     ap.add_argument("--task", default=None, help="default: the suite's (tabletop place-red-bowl, robosuite Lift)")
     ap.add_argument("--policy", default=None, help="with --bare: expert or random")
     ap.add_argument("--episodes", type=int, default=None, help="default: the suite's (tabletop 16, robosuite 8)")
-    ap.add_argument("--envs", type=int, default=8)
+    ap.add_argument("--envs", type=int, default=None, help="default: the suite's (8; LIBERO 2)")
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--bare", action="store_true", help="run only the bare loop here and print its steps/s")
     a = ap.parse_args()
     if a.bare:
-        print(bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs, a.image_size))
+        print(bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs or 8, a.image_size))
         return
     names = a.suites.split(",") if a.suites else [s for s, (v, *_) in SUITES.items() if (ROOT / v / "bin" / "python").exists()]
-    out = {"bench": "actor_steps", "envs": a.envs, "image_size": a.image_size, "suites": {}}
+    out = {"bench": "actor_steps", "image_size": a.image_size, "suites": {}}
     for suite in names:
-        venv_name, default_task, policy, episodes = SUITES[suite]
-        venv, task, episodes = ROOT / venv_name, a.task or default_task, a.episodes or episodes
+        venv_name, default_task, policy, episodes, k = SUITES[suite]
+        venv, task, episodes, k = ROOT / venv_name, a.task or default_task, a.episodes or episodes, a.envs or k
         if task is None:
             task = subprocess.run([str(venv / "bin" / "python"), "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'python')!r}); "
                                    f"from crl import envs; print(envs.get_suite({suite!r}).train[0])"],
                                   capture_output=True, text=True, check=True).stdout.strip()
         rows = []
         for r in range(a.repeats):  # interleaved, so that machine noise hits both alike
-            b = bare(venv, suite, task, policy, episodes, a.envs, a.image_size)
-            s = actor(venv, suite, task, policy, episodes, a.envs, a.image_size)
+            b = bare(venv, suite, task, policy, episodes, k, a.image_size)
+            s = actor(venv, suite, task, policy, episodes, k, a.image_size)
             rows.append((b, s))
             print(f"{suite} {task} repeat {r + 1}: bare python loop {b:8.1f} steps/s   actor {s:8.1f} steps/s   ratio {s / b:.3f}", flush=True)
         bb = sorted(x[0] for x in rows)[len(rows) // 2]
         ss = sorted(x[1] for x in rows)[len(rows) // 2]
-        out["suites"][suite] = {"task": task, "policy": policy, "episodes": episodes, "bare_steps_per_s": round(bb, 1),
+        out["suites"][suite] = {"task": task, "policy": policy, "episodes": episodes, "envs": k, "bare_steps_per_s": round(bb, 1),
                                 "actor_steps_per_s": round(ss, 1), "ratio": round(ss / bb, 3)}
     print(json.dumps(out))
 

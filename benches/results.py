@@ -34,9 +34,9 @@ def _pct(x: float) -> str:
 # name → (what is measured, the command, how its JSON reads in a sentence)
 BENCHES = {
     "actor_steps": (
-        "actor env steps/s vs a bare Python loop with the same envs and policy, per suite whose venv exists (64², 8 envs, the scripted expert)",
+        "actor env steps/s vs a bare Python loop with the same envs and policy, per suite whose venv exists (64²; 8 envs, LIBERO 2; the scripted expert, random actions where a suite has none)",
         [PY, "benches/actor_steps.py"],
-        lambda r: "; ".join(f"{k} {v['task']}: actor {v['actor_steps_per_s']} vs bare loop {v['bare_steps_per_s']} steps/s ({_pct(v['ratio'])})"
+        lambda r: "; ".join(f"{k} {v['task']} ({v['policy']}): actor {v['actor_steps_per_s']} vs bare loop {v['bare_steps_per_s']} steps/s ({_pct(v['ratio'])})"
                             for k, v in r["suites"].items())),
     "cores": (
         "env steps/s of C actors on one host, pinned one core each and with default threads, vs one actor with every core (tabletop 32², the quickstart's base sampling)",
