@@ -88,7 +88,8 @@ def actor(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int,
                           "rollout", "--suite", suite, "--task", task, "--policy", policy,
                           "--episodes", str(episodes), "--envs", str(k), "--image-size", str(image_size), "--json"],
                          capture_output=True, text=True, check=True, env={**os.environ, "RUST_LOG": "warn"})
-    return json.loads(out.stdout)["steps_per_s"]
+    # a simulator may print to stdout too (LIBERO does): the report is the last JSON line
+    return json.loads([line for line in out.stdout.splitlines() if line.startswith("{")][-1])["steps_per_s"]
 
 
 def main() -> None:
@@ -115,7 +116,7 @@ def main() -> None:
         if task is None:
             task = subprocess.run([str(venv / "bin" / "python"), "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'python')!r}); "
                                    f"from crl import envs; print(envs.get_suite({suite!r}).train[0])"],
-                                  capture_output=True, text=True, check=True).stdout.strip()
+                                  capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
         rows = []
         for r in range(a.repeats):  # interleaved, so that machine noise hits both alike
             b = bare(venv, suite, task, policy, episodes, k, a.image_size)
