@@ -5,12 +5,12 @@ environments and policy, per suite, side by side in one command.
 
 Both run K environments of one task, episode after episode, from the same initial states,
 acting with the suite's scripted expert (tabletop place-red-bowl, robosuite Lift;
-random actions where a suite has no expert, LIBERO); rendering on, at the image size given.
+random actions where a suite has no expert: LIBERO, ManiSkill PickCube); rendering on, at the image size given.
 The actor goes through the Rust episode loop (a pyo3 call per env step, one batched policy
 call per step, observations handed back as numpy arrays) in the suite's venv (`--python`);
 the baseline is the loop a researcher would write in Python, run in the same venv.
 Simulators are built before either clock starts. By default every suite whose venv exists
-is measured (`make setup-robosuite`, `make setup-libero`). Prints both rates and their ratio
+is measured (`make setup-robosuite`, `make setup-libero`, `make setup-maniskill`). Prints both rates and their ratio
 per suite (the issue asks for >= 0.95).
 """
 from __future__ import annotations
@@ -28,12 +28,13 @@ sys.path.insert(0, str(ROOT / "python"))
 
 
 # suite -> (its venv, its default task, the policy both sides act with: the scripted expert
-# where the suite has one; episodes and envs per repeat: robosuite renders ~15 frames/s here,
-# LIBERO ~6 and takes 6-13 s to build an env)
+# where the suite has one (random actions for LIBERO and ManiSkill); episodes and envs per
+# repeat: robosuite renders ~15 frames/s here, LIBERO ~6 and takes 6-13 s to build an env)
 SUITES = {
     "tabletop": (".venv", "place-red-bowl", "expert", 16, 8),
     "robosuite": (".venv-robosuite", "Lift", "expert", 8, 8),
     "libero_spatial": (".venv-libero", None, "random", 2, 2),
+    "maniskill": (".venv-maniskill", "PickCube-v1", "random", 8, 8),
 }
 
 
