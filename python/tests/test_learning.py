@@ -4,13 +4,16 @@ the quickstart's base this test prints place-green-plate greedy 0.500 → 0.812 
 updates (512 rollouts, the simulators in two worker processes beside the trainer's).
 
 Setup (the quickstart's base: 32² camera, width 96 / depth 2 VLA; see configs/quickstart.toml):
-lr 2e-3 instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with
+lr 1e-3, the quickstart's, instead of the paper's 2e-5 — the paper's rate is for LoRA on a 7B model with
 8192-step batches; for a ~1 M-parameter policy with LoRA rank 32 (B initialised to 0) and
 batches of ~1–2 k steps, 2e-5 moves the policy by far less than the clip range per update.
 Minibatches of 256 steps give several optimizer steps per update. Rollouts sample at
 temperature 0.3: the sampled actions stay near the greedy path that is evaluated, so what
 GRPO reinforces is what greedy does (at higher temperatures sampled success can rise while
-greedy success does not). G = 8 and the clip 0.20/0.28 are the paper's.
+greedy success does not). G = 8 and the clip 0.20/0.28 are the paper's. At 2e-3 the same
+test went 0.500 → 0.812 on one 2-core machine of this project and 0.500 → 0.000 on another
+(an AMD EPYC: torch's CPU kernels differ by processor, and so do the sampled episodes); 1e-3
+gave 0.500 → 0.812 on the latter.
 """
 import os
 
@@ -33,7 +36,8 @@ HEAD = os.environ.get("CRL_LEARNING_HEAD", "parallel")
 # starts high on place-green-plate (0.812 -> 0.688 at 2e-3); on place-yellow-bowl 2e-3 put
 # every sampled episode at 0 after two updates (one token off sends the rest of the chain
 # elsewhere), 1e-3 learns (0.438 -> 0.688).
-HEAD_SETUP = {"flow": {"task": "place-red-bowl"},
+HEAD_SETUP = {"parallel": {"lr": "1e-3"},
+              "flow": {"task": "place-red-bowl"},
               "ar": {"task": "place-yellow-bowl", "lr": "1e-3"},
               "chunked": {"task": "place-blue-bowl", "temperature": "0.6", "minibatch": "64", "lr": "6e-3"}}.get(HEAD, {})
 SUITE = os.environ.get("CRL_LEARNING_SUITE", "tabletop")
