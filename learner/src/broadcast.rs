@@ -126,20 +126,20 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         let mut ms: [Vec<f64>; 3] = Default::default();
         let mut route = None;
         let weights: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
-        let adapter = |version| AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: proto::Bytes::from(weights.clone()), config_json: "{}".into(), base_delta: Default::default() };
+        // the trainer's weights, which the learner holds as a view (not copied per version)
+        let view = proto::Bytes::from(weights.clone());
+        let adapter = |version| AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: view.clone(), config_json: "{}".into(), base_delta: Default::default() };
         // the pool for this size, as the learner's version 0 makes it
         version += 1;
         shm.put_frame(&learner, "bench/adapter", &adapter(version))?;
         all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
-        let view = adapter(0).safetensors;
         // The floor: one shared-memory buffer, filled once, put again each repeat.
         let floor = ShmPut::default();
         let filled = floor.buffer(&weights);
         for r in 0..n {
             version += 1;
             let t0 = Instant::now();
-            let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: view.clone(), config_json: "{}".into(), base_delta: Default::default() };
-            route = Some(shm.put_frame(&learner, "bench/adapter", &a)?.0);
+            route = Some(shm.put_frame(&learner, "bench/adapter", &adapter(version))?.0);
             all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
             ms[0].push(t0.elapsed().as_secs_f64() * 1000.0);
             for path in 1..PATHS.len() {

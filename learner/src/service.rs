@@ -405,7 +405,7 @@ impl Worker {
     fn publish_adapter(&mut self) -> Result<()> {
         let (safetensors, config_json) = self.trainer.adapter_state()?;
         let (slot, base_delta) = self.trainer.adapter_meta()?;
-        let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors: safetensors.into(), config_json, base_delta: base_delta.into() };
+        let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
         // Late joiners get the same payload on adapter/latest: kept, not copied.
         let (route, payload) = self.shm.put_frame(&self.session, &self.keys.adapter(), &a).context("publishing adapter")?;
         self.latest.lock().unwrap().insert(slot, payload);

@@ -150,14 +150,15 @@ impl Trainer {
 
     /// (slot, base_delta) of the current adapter: `Trainer.adapter_meta()` when the trainer has
     /// it (methods with adapter slots or merged bases), else ("default", no delta).
-    pub fn adapter_meta(&self) -> Result<(String, Vec<u8>)> {
+    /// The delta is a view of the Python object, like `adapter_state`'s bytes.
+    pub fn adapter_meta(&self) -> Result<(String, proto::Bytes)> {
         Python::attach(|py| {
             let t = self.obj.bind(py);
             if !t.hasattr("adapter_meta").map_err(err)? {
-                return Ok(("default".to_string(), vec![]));
+                return Ok(("default".to_string(), proto::Bytes::new()));
             }
             let (slot, delta): (String, Bound<PyAny>) = t.call_method0("adapter_meta").and_then(|r| r.extract()).map_err(err)?;
-            let delta = delta.cast::<PyBytes>().map_err(|e| anyhow!("adapter_meta's base_delta must be bytes: {e}"))?.as_bytes().to_vec();
+            let delta = runtime::python::shared_bytes(delta.cast::<PyBytes>().map_err(|e| anyhow!("adapter_meta's base_delta must be bytes: {e}"))?);
             Ok((slot, delta))
         })
     }

@@ -132,12 +132,16 @@ fn decode_body<M: Message>(body: &[u8]) -> Result<(M, usize), bincode::error::De
     bincode::serde::decode_from_slice(body, bincode_config())
 }
 
+/// The header of an `M` frame: magic, protocol version, kind.
+fn header<M: Message>() -> [u8; HEADER_LEN] {
+    let v = PROTOCOL_VERSION.to_le_bytes();
+    [MAGIC[0], MAGIC[1], MAGIC[2], MAGIC[3], v[0], v[1], M::KIND]
+}
+
 /// Encodes a message as a frame.
 pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     let mut out = Vec::with_capacity(64);
-    out.extend_from_slice(&MAGIC);
-    out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
-    out.push(M::KIND);
+    out.extend_from_slice(&header::<M>());
     // Encoding our own types into a Vec cannot fail: every type is plain data.
     let body = bincode::serde::encode_to_vec(msg, bincode_config())
         .expect("crl messages always encode");
@@ -156,9 +160,7 @@ pub fn encoded_len<M: Message>(msg: &M) -> usize {
 /// Writes `msg`'s frame into `out`, which must be [`encoded_len`] bytes long.
 pub fn encode_into<M: Message>(msg: &M, out: &mut [u8]) {
     assert!(out.len() >= HEADER_LEN, "encode_into: a buffer of {} bytes cannot hold a frame", out.len());
-    out[..4].copy_from_slice(&MAGIC);
-    out[4..6].copy_from_slice(&PROTOCOL_VERSION.to_le_bytes());
-    out[6] = M::KIND;
+    out[..HEADER_LEN].copy_from_slice(&header::<M>());
     let used = bincode::serde::encode_into_slice(msg, &mut out[HEADER_LEN..], bincode_config()).expect("encode_into: the buffer is encoded_len bytes long");
     assert_eq!(HEADER_LEN + used, out.len(), "encode_into: the buffer is not encoded_len bytes long");
 }
@@ -182,24 +184,10 @@ struct AdapterVersionRef<'a> {
 /// are slices of `frame` (a 200 MB adapter reaches each local actor as a view of the
 /// learner's shared-memory buffer, not as eight copies of it).
 pub fn decode_adapter(frame: bytes::Bytes) -> Result<AdapterVersion, FrameError> {
-    const NAME: &str = <AdapterVersion as Message>::NAME;
-    if frame.len() > max_frame_bytes() {
-        return Err(FrameError::TooLarge { size: frame.len(), limit: max_frame_bytes() });
-    }
-    let kind = peek_kind(&frame)?;
-    if kind != AdapterVersion::KIND {
-        return Err(match kind_name(kind) {
-            Some(got) => FrameError::WrongKind { expected: NAME, got },
-            None => FrameError::UnknownKind(kind),
-        });
-    }
-    let body = &frame[HEADER_LEN..];
     // Borrowed byte fields claim no allocation, so bincode's own cap suffices here.
-    let (r, used): (AdapterVersionRef, usize) = bincode::serde::borrow_decode_from_slice(body, bincode_config())
-        .map_err(|e| FrameError::Body { kind: NAME, reason: e.to_string() })?;
-    if used != body.len() {
-        return Err(FrameError::Body { kind: NAME, reason: format!("{} trailing bytes", body.len() - used) });
-    }
+    let r: AdapterVersionRef = checked_decode::<AdapterVersion, _>(&frame, max_frame_bytes(), |body| {
+        bincode::serde::borrow_decode_from_slice(body, bincode_config())
+    })?;
     let view = |part: &[u8]| frame.slice_ref(part);
     Ok(AdapterVersion {
         epoch: r.epoch,
@@ -235,6 +223,17 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, FrameError> {
 
 /// Decodes a frame that must hold an `M` and be at most `limit` bytes long.
 pub fn decode_within<M: Message>(bytes: &[u8], limit: usize) -> Result<M, FrameError> {
+    checked_decode::<M, _>(bytes, limit, decode_body::<M>)
+}
+
+/// The checks every frame passes, around `body_decoder` (which reads the body into `T`, an
+/// `M` or a view of one): the size limit, the header, `M`'s kind, a body that decodes
+/// with no trailing bytes.
+fn checked_decode<'a, M: Message, T>(
+    bytes: &'a [u8],
+    limit: usize,
+    body_decoder: impl FnOnce(&'a [u8]) -> Result<(T, usize), bincode::error::DecodeError>,
+) -> Result<T, FrameError> {
     if bytes.len() > limit {
         return Err(FrameError::TooLarge { size: bytes.len(), limit });
     }
@@ -245,13 +244,10 @@ pub fn decode_within<M: Message>(bytes: &[u8], limit: usize) -> Result<M, FrameE
             None => FrameError::UnknownKind(kind),
         });
     }
-    let (msg, used) = decode_body::<M>(&bytes[HEADER_LEN..])
-        .map_err(|e| FrameError::Body { kind: M::NAME, reason: e.to_string() })?;
-    if used != bytes.len() - HEADER_LEN {
-        return Err(FrameError::Body {
-            kind: M::NAME,
-            reason: format!("{} trailing bytes", bytes.len() - HEADER_LEN - used),
-        });
+    let body = &bytes[HEADER_LEN..];
+    let (msg, used) = body_decoder(body).map_err(|e| FrameError::Body { kind: M::NAME, reason: e.to_string() })?;
+    if used != body.len() {
+        return Err(FrameError::Body { kind: M::NAME, reason: format!("{} trailing bytes", body.len() - used) });
     }
     Ok(msg)
 }
