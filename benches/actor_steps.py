@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bins import ROOT, crl_bin  # noqa: E402 (benches/ is the script directory)
 sys.path.insert(0, str(ROOT / "python"))
 
 
@@ -40,35 +40,38 @@ SUITES = {
 
 def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
     """K envs of ``task`` stepped by the loop a researcher would write, episode after episode
-    from initial states 0, 1, ...: env steps per second (envs built before the clock starts)."""
+    from initial states 0, 1, ..., an env starting the next episode as soon as its own ends (as
+    the actor's slots do): env steps per second (envs built before the clock starts)."""
     import numpy as np
     from crl import envs
 
     pool = [envs.make(suite, task, image_size=image_size) for _ in range(k)]
     rng = np.random.default_rng(0)
+    pending = iter(range(episodes))
+
+    def start(env):
+        """The next episode's first observation in ``env`` (None when none is left)."""
+        j = next(pending, None)
+        return None if j is None else env.reset(seed=j, init_state=j % 50)
+
     steps = 0
     t0 = time.perf_counter()
-    for start in range(0, episodes, k):
-        live = []
-        for i, env in enumerate(pool[: min(k, episodes - start)]):
-            obs = env.reset(seed=start + i, init_state=(start + i) % 50)
-            live.append((env, obs))
-        active = list(range(len(live)))
-        for _ in range(live[0][0].horizon):
-            if not active:
-                break
-            frames = [live[i][1]["rgb"] for i in active]  # what a policy would read
-            _ = frames
-            still = []
-            for i in active:
-                env = live[i][0]
-                a = env.expert_action() if policy == "expert" else rng.uniform(-1, 1, 7).astype(np.float32)
-                obs, r, done, info = env.step(a)
-                live[i] = (env, obs)
-                steps += 1
-                if not (done or info["success"]):
-                    still.append(i)
-            active = still
+    obs = [start(env) for env in pool[:min(k, episodes)]]
+    t = [0] * len(obs)
+    while any(o is not None for o in obs):
+        for i, o in enumerate(obs):
+            if o is None:
+                continue
+            env = pool[i]
+            _ = o["rgb"]   # what a policy would read
+            a = env.expert_action() if policy == "expert" else rng.uniform(-1, 1, 7).astype(np.float32)
+            o, r, done, info = env.step(a)
+            steps += 1
+            t[i] += 1
+            if done or info["success"] or t[i] >= env.horizon:
+                obs[i], t[i] = start(env), 0
+            else:
+                obs[i] = o
     dt = time.perf_counter() - t0
     for e in pool:
         e.close()
@@ -84,8 +87,7 @@ def bare(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, 
 
 
 def actor(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
-    release = ROOT / "target/release/actor"
-    out = subprocess.run([str(release if release.exists() else ROOT / "target/debug/actor"), "--python", str(venv),
+    out = subprocess.run([crl_bin("actor"), "--python", str(venv),
                           "rollout", "--suite", suite, "--task", task, "--policy", policy,
                           "--episodes", str(episodes), "--envs", str(k), "--image-size", str(image_size), "--json"],
                          capture_output=True, text=True, check=True, env={**os.environ, "RUST_LOG": "warn"})

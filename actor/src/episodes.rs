@@ -1,8 +1,8 @@
 //! Running episodes K at a time: reset each slot, one batched policy call per decision, each
 //! slot then executes its decision's chunk of actions step by step (stopping inside the chunk
-//! at success, termination or the horizon), and gather each episode's columns. A simulator
-//! that raises ends only its own episode, reported with the error; the slot is reset for the
-//! next one.
+//! at success, termination or the horizon), and gather each episode's columns. A slot whose
+//! episode ended starts the next pending one. A simulator that raises ends only its own
+//! episode, reported with the error; the slot is reset for the next one.
 
 use crate::host::{Host, Obs};
 use anyhow::Result;
@@ -113,9 +113,13 @@ pub struct RunOptions {
     pub slots: usize,
 }
 
-/// Runs `specs` on `task`, at most `opts.slots` at a time. `stop` is polled between steps:
-/// when it returns true the run is abandoned (`Ok(None)`) so that the lease can be released.
-/// `on_episode` receives each episode as it finishes.
+/// Runs `specs` on `task`, at most `opts.slots` at a time: a slot whose episode ended starts
+/// the next pending one at once, so the policy's batch stays full until the specs run out (as
+/// a bare loop that resets each env when it is done). `stop` is polled between steps: when it
+/// returns true the run is abandoned (`Ok(None)`) so that the lease can be released.
+/// `on_episode` receives each episode as it finishes. The sampling seed of decision `n` is
+/// derived from the first spec's seed and `n`, so the same specs on the same slot count give
+/// the same episodes.
 pub fn run(
     host: &Host,
     task: &str,
@@ -125,11 +129,87 @@ pub fn run(
     on_episode: &mut dyn FnMut(Episode) -> Result<()>,
 ) -> Result<Option<()>> {
     let horizon = host.horizon(task)?;
-    for wave in specs.chunks(opts.slots.max(1)) {
-        let mut live: Vec<Option<Live>> = Vec::with_capacity(wave.len());
-        for (slot, spec) in wave.iter().enumerate() {
-            match host.reset(slot, task, spec.seed, spec.init_state) {
-                Ok(obs) => live.push(Some(Live {
+    let mut pending = specs.iter();
+    let mut live: Vec<Option<Live>> = Vec::with_capacity(opts.slots);
+    for slot in 0..opts.slots.max(1).min(specs.len()) {
+        live.push(start(host, task, slot, &mut pending, on_episode)?);
+    }
+    let run_seed = specs.first().map(|s| s.seed).unwrap_or(0);
+    let mut decision = 0u64;
+    loop {
+        if stop() {
+            return Ok(None);
+        }
+        let slots: Vec<usize> = (0..live.len()).filter(|&i| live[i].is_some()).collect();
+        if slots.is_empty() {
+            break;
+        }
+        let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
+        let act = host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(decision))?;
+        decision += 1;
+        let chunk = act.chunk();
+        for (row, &slot) in slots.iter().enumerate() {
+            let ep = live[slot].as_mut().unwrap();
+            ep.tokens.push(&act.tokens, 1, row);
+            ep.logp.push(&act.logp, 1, row);
+            let mut executed = 0u32;
+            let mut ended = None;
+            for h in 0..chunk {
+                if opts.keep_obs {
+                    let arrays = ep.obs.arrays()?;
+                    if ep.cols.is_empty() {
+                        ep.cols = arrays.iter().map(|(k, _)| (k.clone(), Column::default())).collect();
+                    }
+                    for ((_, col), (_, a)) in ep.cols.iter_mut().zip(arrays.iter()) {
+                        col.push(a, 0, 0);
+                    }
+                }
+                ep.actions.push(&act.executed, 2, row * chunk + h);
+                match host.step(slot, &act.actions, row, h) {
+                    Ok(out) => {
+                        ep.rewards.push(out.reward);
+                        ep.steps += 1;
+                        executed += 1;
+                        ep.obs = out.obs;
+                        if out.done || out.success || ep.steps >= horizon {
+                            ended = Some(Ok(out.success));
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        tracing::error!(task, episode = ep.spec.episode_id, step = ep.steps, error = %e, "simulator raised in step; episode reported and slot reset");
+                        ended = Some(Err(format!("step {}: {e}", ep.steps)));
+                        break;
+                    }
+                }
+            }
+            ep.decision_steps.push(executed);
+            if let Some(outcome) = ended {
+                let ep = live[slot].take().unwrap();
+                on_episode(match outcome {
+                    Ok(success) => finish(ep, success, None, opts.keep_obs),
+                    Err(why) => failed(ep.spec, ep.steps, why),
+                })?;
+                live[slot] = start(host, task, slot, &mut pending, on_episode)?;
+            }
+        }
+    }
+    Ok(Some(()))
+}
+
+/// Resets `slot` for the next pending spec. A spec whose reset raises is reported as a failed
+/// episode and the one after it is tried; `None` when no spec is left.
+fn start(
+    host: &Host,
+    task: &str,
+    slot: usize,
+    pending: &mut std::slice::Iter<'_, EpisodeSpec>,
+    on_episode: &mut dyn FnMut(Episode) -> Result<()>,
+) -> Result<Option<Live>> {
+    for spec in pending.by_ref() {
+        match host.reset(slot, task, spec.seed, spec.init_state) {
+            Ok(obs) => {
+                return Ok(Some(Live {
                     spec: spec.clone(),
                     obs,
                     cols: vec![],
@@ -139,79 +219,15 @@ pub fn run(
                     actions: Column::default(),
                     rewards: vec![],
                     steps: 0,
-                })),
-                Err(e) => {
-                    tracing::error!(task, episode = spec.episode_id, init_state = spec.init_state, error = %e, "simulator failed in reset");
-                    on_episode(failed(spec.clone(), 0, format!("reset: {e}")))?;
-                    live.push(None);
-                }
+                }))
             }
-        }
-        let wave_seed = wave.first().map(|s| s.seed).unwrap_or(0);
-        let mut decision = 0u64;
-        loop {
-            if stop() {
-                return Ok(None);
-            }
-            let slots: Vec<usize> = (0..live.len()).filter(|&i| live[i].is_some()).collect();
-            if slots.is_empty() {
-                break;
-            }
-            let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
-            let act = host.act(&slots, &obs, opts.greedy, wave_seed.wrapping_mul(1_000_003).wrapping_add(decision))?;
-            decision += 1;
-            let chunk = act.chunk();
-            for (row, &slot) in slots.iter().enumerate() {
-                let ep = live[slot].as_mut().unwrap();
-                ep.tokens.push(&act.tokens, 1, row);
-                ep.logp.push(&act.logp, 1, row);
-                let mut executed = 0u32;
-                let mut ended = None;
-                for h in 0..chunk {
-                    if opts.keep_obs {
-                        let arrays = ep.obs.arrays()?;
-                        if ep.cols.is_empty() {
-                            ep.cols = arrays.iter().map(|(k, _)| (k.clone(), Column::default())).collect();
-                        }
-                        for ((_, col), (_, a)) in ep.cols.iter_mut().zip(arrays.iter()) {
-                            col.push(a, 0, 0);
-                        }
-                    }
-                    ep.actions.push(&act.executed, 2, row * chunk + h);
-                    match host.step(slot, &act.actions, row, h) {
-                        Ok(out) => {
-                            ep.rewards.push(out.reward);
-                            ep.steps += 1;
-                            executed += 1;
-                            ep.obs = out.obs;
-                            if out.done || out.success || ep.steps >= horizon {
-                                ended = Some(Ok(out.success));
-                                break;
-                            }
-                        }
-                        Err(e) => {
-                            tracing::error!(task, episode = ep.spec.episode_id, step = ep.steps, error = %e, "simulator raised in step; episode reported and slot reset");
-                            ended = Some(Err(format!("step {}: {e}", ep.steps)));
-                            break;
-                        }
-                    }
-                }
-                ep.decision_steps.push(executed);
-                match ended {
-                    Some(Ok(success)) => {
-                        let ep = live[slot].take().unwrap();
-                        on_episode(finish(ep, success, None, opts.keep_obs))?;
-                    }
-                    Some(Err(why)) => {
-                        let ep = live[slot].take().unwrap();
-                        on_episode(failed(ep.spec, ep.steps, why))?;
-                    }
-                    None => {}
-                }
+            Err(e) => {
+                tracing::error!(task, episode = spec.episode_id, init_state = spec.init_state, error = %e, "simulator failed in reset");
+                on_episode(failed(spec.clone(), 0, format!("reset: {e}")))?;
             }
         }
     }
-    Ok(Some(()))
+    Ok(None)
 }
 
 fn finish(ep: Live, success: bool, error: Option<String>, keep_obs: bool) -> Episode {
