@@ -276,10 +276,19 @@ async fn first_wanted(mut replies: tokio::sync::mpsc::UnboundedReceiver<zenoh::q
     Ok(last)
 }
 
-/// A reply's payload, or `None` (logged) when the queryable answered with an error.
+/// What Zenoh answers in a query's place when its deadline passes with no final reply.
+const ZENOH_TIMEOUT: &[u8] = b"Timeout";
+
+/// A reply's payload, or `None` when the queryable answered with an error (a warning) or the
+/// deadline passed first (a debug line: every caller handles a missing answer, and a learner
+/// in a long update answers its Ping late by design).
 fn reply_bytes(key: &str, reply: zenoh::query::Reply) -> Option<Vec<u8>> {
     match reply.result() {
         Ok(sample) => Some(sample.payload().to_bytes().into_owned()),
+        Err(err) if *err.payload().to_bytes() == *ZENOH_TIMEOUT => {
+            tracing::debug!(key, "no answer before the query's deadline");
+            None
+        }
         Err(err) => {
             tracing::warn!(key, error = %String::from_utf8_lossy(&err.payload().to_bytes()), "query answered with an error");
             None
