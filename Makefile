@@ -77,7 +77,7 @@ bench-actor: setup
 	$(PY) benches/actor_steps.py
 
 bench-quickstart: setup
-	$(PY) benches/quickstart.py
+	$(PY) benches/quickstart.py --seeds 0,1,2
 
 bench-cores: setup
 	$(PY) benches/cores.py

@@ -22,14 +22,8 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def actor_bin() -> str:
-    release = ROOT / "target/release/actor"
-    return str(release if release.exists() else ROOT / "target/debug/actor")
+from bins import ROOT, crl_bin  # noqa: E402 (benches/ is the script directory)
 
 
 def rollouts(n: int, envs: int, episodes: int, pinned: bool, task: str) -> float:
@@ -37,7 +31,7 @@ def rollouts(n: int, envs: int, episodes: int, pinned: bool, task: str) -> float
     cpus = sorted(os.sched_getaffinity(0))
     procs = []
     for k in range(n):
-        cmd = [actor_bin()]
+        cmd = [crl_bin("actor")]
         if pinned:
             cmd = ["taskset", "-c", str(cpus[k % len(cpus)]), *cmd, "--threads", "1"]
         cmd += ["--config", str(ROOT / "configs/quickstart.toml"), "rollout", "--suite", "tabletop", "--task", task,

@@ -34,12 +34,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bins import crl_bin  # noqa: E402
 from quickstart_work import ROOT, make_envs, policy, rss_mb, step_envs  # noqa: E402
-
-
-def actor_bin() -> str:
-    d = os.environ.get("CRL_BIN_DIR")
-    return str(ROOT / d / "actor") if d else str(ROOT / "target/debug/actor")
 
 
 def bare(task: str, k: int, steps: int, warm: int) -> float:
@@ -58,7 +54,7 @@ def bare(task: str, k: int, steps: int, warm: int) -> float:
 def crl(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float]:
     """C pinned `actor rollout` processes at once: (steps/s summed, MB, seconds to first step)."""
     cpus = sorted(os.sched_getaffinity(0))
-    procs = [subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), actor_bin(), "--threads", "1",
+    procs = [subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), crl_bin("actor"), "--threads", "1",
                                "--config", str(ROOT / "configs/quickstart.toml"), "rollout", "--suite", "tabletop",
                                "--task", task, "--policy", "model", "--sample", "--episodes", str(episodes),
                                "--envs", str(k), "--image-size", "32", "--seed", str(i), "--json"],

@@ -16,13 +16,14 @@ import argparse
 import datetime
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bins import BIN_DIR, ROOT  # noqa: E402 (benches/ is the script directory)
 PY = str(ROOT / ".venv" / "bin" / "python")
-BIN = os.environ.get("CRL_BIN_DIR") or str(ROOT / "target" / "debug")
+BIN = str(BIN_DIR)
 STORE = ROOT / "benches" / "results.json"
 OUT = ROOT / "benches" / "RESULTS.md"
 
@@ -32,6 +33,16 @@ def _pct(x: float) -> str:
 
 
 # name → (what is measured, the command, how its JSON reads in a sentence)
+
+def _quickstart_row(r: dict) -> str:
+    """The quickstart's result: per lag, the means over seeds and each seed's ΔAVG."""
+    def lag(x: dict) -> str:
+        per_seed = ", ".join(f"{y['dAVG']:.3f}" for y in r["runs"] if y["lag"] == x["lag"])
+        return (f"lag {x['lag']}: {x['wall_s'] / 60:.1f} min, CPU {100 * x['cpu_utilisation']:.0f} %, AVG {x['AVG']:.3f} "
+                f"ΔAVG {x['dAVG']:.3f} NBT {x['NBT']:.3f} (ΔAVG per seed {per_seed})")
+    ratio = f" (lag 1 / lag 0 wall: {_pct(r['wall_ratio_to_first'][1])})" if "wall_ratio_to_first" in r else ""
+    return "; ".join(lag(x) for x in r["mean_over_seeds"]) + ratio
+
 BENCHES = {
     "actor_steps": (
         "actor env steps/s vs a bare Python loop with the same envs and policy, per suite whose venv exists (64²; 8 envs, LIBERO 2; the scripted expert, random actions where a suite has none)",
@@ -67,10 +78,14 @@ BENCHES = {
         [PY, "benches/adapter_latency.py"],
         lambda r: f"{r['adapter_bytes']} B: p50 {r['crl_p50_ms']:.1f} ms (max {r['crl_max_ms']:.1f}) vs bare {r['zenoh_p50_ms']:.2f} ms, {r['versions']} versions"),
     "quickstart": (
-        "the quickstart end to end (`coordinator start configs/quickstart.toml`) at grpo.max_policy_lag 0 and 1: wall time, CPU utilisation of the cores, the matrix it learned (the issue's starting point: 15 min 38 s at 62 % of 2 cores)",
-        [PY, "benches/quickstart.py"],
-        lambda r: "; ".join(f"lag {x['lag']}: {x['wall_s'] / 60:.1f} min, CPU {100 * x['cpu_utilisation']:.0f} %, AVG {x['AVG']:.3f} ΔAVG {x['dAVG']:.3f} NBT {x['NBT']:.3f}"
-                            for x in r["runs"]) + (f" (lag 1 / lag 0 wall: {_pct(r['wall_ratio_to_first'][1])})" if "wall_ratio_to_first" in r else "")),
+        "the quickstart end to end (`coordinator start configs/quickstart.toml`) at grpo.max_policy_lag 0 and 1, three run seeds each: wall time, CPU utilisation of the cores, the matrix it learned (means over the seeds; the issue's starting point: 15 min 38 s at 62 % of 2 cores)",
+        [PY, "benches/quickstart.py", "--seeds", "0,1,2"],
+        lambda r: _quickstart_row(r)),
+    "quickstart_learner_core": (
+        "the quickstart at grpo.max_policy_lag 0 and 1 with the learner on a core of its own: one actor pinned to CPU 0, the learner to CPU 1 (what the overlap can use; on 2 cores the default layout has no idle core)",
+        [PY, "benches/quickstart.py", "--runs", "runs/bench-quickstart-learner-core",
+         "--set", "actors.count=1", "--set", 'actors.cpus=["0"]', "--set", 'learner.cpus="1"'],
+        lambda r: _quickstart_row(r)),
     "adapter_broadcast": (
         "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode, shared-memory put and decode, vs bare puts of the same bytes over TCP and from one filled shared-memory buffer",
         [f"{BIN}/learner", "bench-broadcast"],
@@ -103,7 +118,7 @@ def commit() -> str:
 def shown(cmd: list[str]) -> str:
     """The command as a user types it from the repository root."""
     parts = [".venv/bin/python" if c == PY else os.path.relpath(c, ROOT) if c.startswith(str(ROOT)) else c for c in cmd]
-    return " ".join(parts)
+    return shlex.join(parts)
 
 
 def render(store: dict) -> str:
