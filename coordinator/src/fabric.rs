@@ -421,7 +421,13 @@ impl Fabric {
                     Change::Joined(id) => tracing::info!(actor = %id, alive = sh.actors.0.len(), "actor joined"),
                     Change::Left(id) => {
                         let back = sh.queue.actor_left(id);
-                        tracing::warn!(actor = %id, requeued = back.len(), alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
+                        // Leaving with leases loses their work in progress; leaving idle (every
+                        // actor at the end of a run) loses nothing.
+                        if back.is_empty() {
+                            tracing::info!(actor = %id, requeued = 0, alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
+                        } else {
+                            tracing::warn!(actor = %id, requeued = back.len(), alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
+                        }
                     }
                 }
             }
