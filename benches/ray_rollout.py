@@ -10,6 +10,9 @@ C cores:
 
 - **limit**: the bare loop, one process pinned to one core with one torch thread, K envs
   and one batched policy call per step, times C (a host cannot do more than C of them);
+- **bare loops at once**: C of those bare loops started together, each pinned to its own core:
+  what the host gives C such processes side by side (shared caches, memory bandwidth, and on a
+  VM the time its host takes back), the limit's realistic twin;
 - **crl**: C `actor rollout --policy model` processes, each pinned to its own core with
   `--threads 1` (what the coordinator does with its local actors), K envs each;
 - **Ray**: C Ray actors (`num_cpus=1`: Ray sizes their OpenMP threads to 1), K envs each,
@@ -38,17 +41,22 @@ from bins import crl_bin  # noqa: E402
 from quickstart_work import ROOT, make_envs, policy, rss_mb, step_envs  # noqa: E402
 
 
-def bare(task: str, k: int, steps: int, warm: int) -> float:
-    """The bare loop on one core (run in a child pinned to it): K envs, one policy call per step."""
-    code = ("import sys, time, os; sys.path.insert(0, %r); os.sched_setaffinity(0, {0});"
-            "from quickstart_work import make_envs, policy, step_envs; from crl.policies.base import stack_obs;"
-            "pol = policy(1); pool, obs = make_envs(%r, %d); ep = list(range(%d))\n"
-            "for n in range(%d):\n"
-            "    t0 = time.perf_counter() if n == %d else locals().get('t0')\n"
-            "    _, _, a = pol.act(stack_obs(obs), greedy=False, seed=n); step_envs(pool, obs, a[:, 0], ep)\n"
-            "print(%d * %d / (time.perf_counter() - t0))") % (str(Path(__file__).parent), task, k, k, warm + steps, warm, k, steps)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+def bare(task: str, k: int, steps: int, warm: int, cpus: list[int]) -> float:
+    """The bare loop in one child per CPU of ``cpus``, each pinned to its CPU, all started at
+    once: K envs each, one policy call per step; their summed steps/s."""
+    def code(cpu: int) -> str:
+        return ("import sys, time, os; sys.path.insert(0, %r); os.sched_setaffinity(0, {%d});"
+                "from quickstart_work import make_envs, policy, step_envs; from crl.policies.base import stack_obs;"
+                "pol = policy(1); pool, obs = make_envs(%r, %d); ep = list(range(%d))\n"
+                "for n in range(%d):\n"
+                "    t0 = time.perf_counter() if n == %d else locals().get('t0')\n"
+                "    _, _, a = pol.act(stack_obs(obs), greedy=False, seed=n); step_envs(pool, obs, a[:, 0], ep)\n"
+                "print(%d * %d / (time.perf_counter() - t0))") % (str(Path(__file__).parent), cpu, task, k, k, warm + steps, warm, k, steps)
+    procs = [subprocess.Popen([sys.executable, "-c", code(cpu)], stdout=subprocess.PIPE, text=True) for cpu in cpus]
+    outs = [p.communicate()[0] for p in procs]
+    if any(p.returncode != 0 for p in procs):
+        sys.exit("the bare loop failed")
+    return sum(float(o.strip().splitlines()[-1]) for o in outs)
 
 
 def crl(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float]:
@@ -170,18 +178,22 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     c = len(os.sched_getaffinity(0))
-    rows: dict[str, list[tuple[float, float, float]]] = {"limit": [], "crl": [], "ray": []}
+    cpus = sorted(os.sched_getaffinity(0))
+    rows: dict[str, list[tuple[float, float, float]]] = {"limit": [], "bare_at_once": [], "crl": [], "ray": []}
     for r in range(a.repeats):  # interleaved, so that machine noise hits every layout alike
-        rows["limit"].append((c * bare(a.task, a.envs, a.steps, a.warmup), float("nan"), float("nan")))
+        rows["limit"].append((c * bare(a.task, a.envs, a.steps, a.warmup, cpus[:1]), float("nan"), float("nan")))
+        rows["bare_at_once"].append((bare(a.task, a.envs, a.steps, a.warmup, cpus), float("nan"), float("nan")))
         rows["crl"].append(crl(c, a.task, a.envs, a.episodes))
         rows["ray"].append(ray_layout(c, a.task, a.envs, a.steps, a.warmup))
-        print(f"repeat {r + 1}: " + "   ".join(f"{k} {v[-1][0]:.1f} steps/s" + ("" if k == "limit" else f" {v[-1][1]:.0f} MB, first step {v[-1][2]:.1f} s")
+        print(f"repeat {r + 1}: " + "   ".join(f"{k} {v[-1][0]:.1f} steps/s" + ("" if k in ("limit", "bare_at_once") else f" {v[-1][1]:.0f} MB, first step {v[-1][2]:.1f} s")
                                               for k, v in rows.items()), flush=True)
     med = {k: tuple(sorted(x[i] for x in v)[len(v) // 2] for i in range(3)) for k, v in rows.items()}
-    lim, ours, ray = med["limit"][0], med["crl"], med["ray"]
+    lim, at_once, ours, ray = med["limit"][0], med["bare_at_once"][0], med["crl"], med["ray"]
     print(json.dumps({"bench": "ray_rollout", "cores": c, "envs": c * a.envs, "task": a.task,
                       "limit_steps_per_s": round(lim, 1), "crl_steps_per_s": round(ours[0], 1), "ray_steps_per_s": round(ray[0], 1),
-                      "crl_of_limit": round(ours[0] / lim, 3), "crl_over_ray": round(ours[0] / ray[0], 3),
+                      "bare_at_once_steps_per_s": round(at_once, 1), "crl_of_limit": round(ours[0] / lim, 3),
+                      "crl_of_bare_at_once": round(ours[0] / at_once, 3), "ray_of_bare_at_once": round(ray[0] / at_once, 3),
+                      "crl_over_ray": round(ours[0] / ray[0], 3),
                       "crl_mb": round(ours[1]), "ray_mb": round(ray[1]), "crl_mem_over_ray": round(ours[1] / ray[1], 3),
                       "crl_first_step_s": round(ours[2], 2), "ray_first_step_s": round(ray[2], 2)}))
 
