@@ -19,11 +19,9 @@ import os
 import shlex
 import subprocess
 import sys
-from pathlib import Path
 
-from bins import BIN_DIR, ROOT  # noqa: E402 (benches/ is the script directory)
+from bins import BIN_DIR, ROOT, crl_bin  # noqa: E402 (benches/ is the script directory)
 PY = str(ROOT / ".venv" / "bin" / "python")
-BIN = str(BIN_DIR)
 STORE = ROOT / "benches" / "results.json"
 OUT = ROOT / "benches" / "RESULTS.md"
 
@@ -67,11 +65,11 @@ BENCHES = {
         + f" (server/per-actor: {_pct(r['server_over_per_actor']['steps_per_s'])} steps/s, {_pct(r['server_over_per_actor']['mb_per_env'])} memory)"),
     "learner_update": (
         "GRPO update samples/s of the learner (Rust batch assembly + embedded trainer) vs a plain PyTorch loop on the same model and batch",
-        [f"{BIN}/learner", "bench-update", "--config", "configs/quickstart.toml"],
+        [crl_bin("learner"), "bench-update", "--config", "configs/quickstart.toml"],
         lambda r: f"learner {r['learner_samples_per_s']:.0f} vs plain torch {r['plain_samples_per_s']:.0f} samples/s ({r['batch_steps']}-step batches): median {_pct(r['ratio'])}"),
     "leases": (
         "the coordinator's lease path with 1,000 simulated actors on 10 Zenoh client sessions vs a bare queryable answering the same queries",
-        [f"{BIN}/coordinator", "bench-leases"],
+        [crl_bin("coordinator"), "bench-leases"],
         lambda r: (f"{r['coordinator']['leases_per_s']:.0f} vs {r['bare_zenoh']['leases_per_s']:.0f} leases/s ({_pct(r['ratio'])}); "
                    f"CPU-s per 1,000 leases {r['coordinator']['cpu_s_per_1000']:.2f} vs {r['bare_zenoh']['cpu_s_per_1000']:.2f}")),
     "adapter_latency": (
@@ -81,15 +79,15 @@ BENCHES = {
     "quickstart": (
         "the quickstart end to end (`coordinator start configs/quickstart.toml`) at grpo.max_policy_lag 0 and 1, three run seeds each: wall time, CPU utilisation of the cores, the matrix it learned (means over the seeds; the issue's starting point: 15 min 38 s at 62 % of 2 cores)",
         [PY, "benches/quickstart.py", "--seeds", "0,1,2"],
-        lambda r: _quickstart_row(r)),
+        _quickstart_row),
     "quickstart_learner_core": (
         "the quickstart at grpo.max_policy_lag 0 and 1 with the learner on a core of its own: one actor pinned to CPU 0, the learner to CPU 1 (what the overlap can use; on 2 cores the default layout has no idle core)",
         [PY, "benches/quickstart.py", "--runs", "runs/bench-quickstart-learner-core",
          "--set", "actors.count=1", "--set", 'actors.cpus=["0"]', "--set", 'learner.cpus="1"'],
-        lambda r: _quickstart_row(r)),
+        _quickstart_row),
     "adapter_broadcast": (
         "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode, shared-memory put and decode, vs bare puts of the same bytes over TCP and from one filled shared-memory buffer",
-        [f"{BIN}/learner", "bench-broadcast"],
+        [crl_bin("learner"), "bench-broadcast"],
         lambda r: "; ".join(f"{s['mb']} MB: p50 {s['crl_p50_ms']:.1f} / p99 {s['crl_p99_ms']:.1f} ms (bare TCP {s['bare_p50_ms']:.1f} / {s['bare_p99_ms']:.1f}, "
                             f"bare SHM {s['bare_shm_p50_ms']:.1f} / {s['bare_shm_p99_ms']:.1f})" for s in r["sizes"])),
 }
@@ -99,7 +97,7 @@ def run(name: str) -> dict:
     """Runs one benchmark (its progress on stderr/stdout as it goes) and returns its JSON line."""
     what, cmd, _ = BENCHES[name]
     print(f"== {name}: {' '.join(cmd)}", flush=True)
-    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "CRL_BIN_DIR": BIN})
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True, env={**os.environ, "CRL_BIN_DIR": str(BIN_DIR)})
     last = None
     for line in p.stdout:
         print(line, end="", flush=True)
@@ -147,7 +145,7 @@ def main() -> None:
     names = [] if a.render else (a.only or list(BENCHES))
     for name in names:
         result = run(name)
-        store[name] = {"result": result, "command": shown(BENCHES[name][1]), "build": Path(BIN).name, "cores": len(os.sched_getaffinity(0)),
+        store[name] = {"result": result, "command": shown(BENCHES[name][1]), "build": BIN_DIR.name, "cores": len(os.sched_getaffinity(0)),
                        "commit": commit(), "date": datetime.date.today().isoformat()}
         STORE.write_text(json.dumps(store, indent=1, sort_keys=True) + "\n")
     OUT.write_text(render(store))
