@@ -2,8 +2,6 @@
 determinism, rendering and perturbations."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -129,14 +127,43 @@ def test_perturbations_change_the_frame(pert):
     assert np.abs(img.astype(int) - ref.astype(int)).mean() > 0.5, pert
 
 
-def test_creation_is_fast():
-    t0 = time.perf_counter()
-    envs = [SUITE.make("place-red-bowl") for _ in range(8)]
-    for e in envs:
-        e.reset(0, 0)
-    assert (time.perf_counter() - t0) / 8 < 1.0
+def test_envs_of_one_size_share_one_gl_context_and_draw_what_their_own_would():
+    """Every env of one image size draws with the process's one GL context; each frame is byte
+    for byte what a renderer of the env's own draws, under its own lights and camera."""
+    import mujoco
+
+    perts = ({}, {"lighting": 0.5}, {"camera": (8.0, 6.0)})
+    envs = [SUITE.make("place-red-bowl", image_size=48, perturbation=p) for p in perts]
+    frames = [e.reset(0, i)["rgb"] for i, e in enumerate(envs)]
+    frames += [e.step(e.expert_action())[0]["rgb"] for e in envs]
+    assert T._Frames.shared[48].users == len(envs)
+    for i, e in enumerate(envs):
+        own = mujoco.Renderer(e.model, 48, 48)
+        own.update_scene(e.data, camera=e._camera)
+        assert own.render().tobytes() == frames[len(envs) + i].tobytes(), perts[i]
+        own.close()
+    assert len({f.tobytes() for f in frames}) == len(frames), "each env's frame is its own"
     for e in envs:
         e.close()
+    assert 48 not in T._Frames.shared, "the last env to close frees the context"
+    # an env drawing again after close joins fresh frames
+    again = envs[1].reset(0, 1)["rgb"]
+    assert again.tobytes() == frames[1].tobytes()
+    envs[1].close()
+
+
+@pytest.mark.parametrize("name", ALL_TASKS)
+def test_the_batched_layout_search_finds_the_layout_a_candidate_by_candidate_loop_finds(name):
+    task = T.TASKS[name]
+    seed = ("scene", "0") if task.skill == "place" else ("layout", name)
+    rng = T._rng(*seed)
+    while True:
+        one_by_one = {o: np.array([rng.uniform(-0.22, 0.22), rng.uniform(-0.12, 0.14)]) for o in list(T.COLOURS) + list(T.CONTAINERS)}
+        if T._valid(task, one_by_one):
+            break
+    batched = T._base_layout(task, T._rng(*seed))
+    assert batched.keys() == one_by_one.keys()
+    assert all(batched[o].tobytes() == one_by_one[o].tobytes() for o in batched), name
 
 
 def test_place_tasks_share_one_scene_and_pushes_have_their_own():

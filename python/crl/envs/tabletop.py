@@ -86,6 +86,72 @@ def _close_all() -> None:
     ``eglTerminate`` (atexit runs last-registered first)."""
     for env in list(_LIVE):
         env.close()
+    for frames in list(_Frames.shared.values()):
+        frames.free()
+
+
+class _Frames:
+    """The offscreen GL context, MuJoCo render context and scene with which every tabletop env
+    of one image size in this process draws its frames. Every env compiles the same scene and
+    differs only in its state, lights and camera, which each draw takes from the env's own
+    model, data and camera, so one context serves them all: an env costs no GL context of its
+    own (the first takes ~0.5 s to create here, each further one ~85 ms, most of building an
+    actor's envs). Draws are made one at a time, from the thread that steps the envs."""
+
+    shared: "dict[int, _Frames]" = {}
+
+    @classmethod
+    def acquire(cls, model: "mujoco.MjModel", size: int) -> "_Frames":
+        """The process's frames for ``size``, created from ``model`` on first use."""
+        global _ATEXIT
+        frames = cls.shared.get(size)
+        if frames is None:
+            frames = cls.shared[size] = cls(model, size)
+            if not _ATEXIT:
+                atexit.register(_close_all)
+                _ATEXIT = True
+        frames.users += 1
+        return frames
+
+    def __init__(self, model: "mujoco.MjModel", size: int):
+        from mujoco import gl_context
+
+        self.size, self.users = size, 0
+        self.gl = gl_context.GLContext(size, size) if gl_context.GLContext is not None else None
+        if self.gl is not None:
+            self.gl.make_current()
+        self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self.con)
+        self.scene = mujoco.MjvScene(model, maxgeom=10000)
+        self.option = mujoco.MjvOption()
+        self.rect = mujoco.MjrRect(0, 0, size, size)
+
+    def draw(self, model: "mujoco.MjModel", data: "mujoco.MjData", camera: "mujoco.MjvCamera") -> np.ndarray:
+        """The frame of ``data`` under ``model``'s lights seen from ``camera``, uint8 [S, S, 3]."""
+        mujoco.mjv_updateScene(model, data, self.option, None, camera, mujoco.mjtCatBit.mjCAT_ALL.value, self.scene)
+        if self.gl is not None:
+            self.gl.make_current()
+        mujoco.mjr_render(self.rect, self.scene, self.con)
+        out = np.empty((self.size, self.size, 3), np.uint8)
+        mujoco.mjr_readPixels(out, None, self.rect, self.con)
+        return np.ascontiguousarray(out[::-1]) if self.gl is not None else out
+
+    def release(self) -> None:
+        """One env fewer draws with these frames; the last one frees them."""
+        self.users -= 1
+        if self.users <= 0:
+            self.free()
+
+    def free(self) -> None:
+        """Frees the GL and render contexts (the frames are no longer shared)."""
+        if self.gl is not None:
+            self.gl.free()
+            self.gl = None
+        if self.con is not None:
+            self.con.free()
+            self.con = None
+        if _Frames.shared.get(self.size) is self:
+            del _Frames.shared[self.size]
 
 
 @dataclass(frozen=True)
@@ -262,34 +328,58 @@ def _push_goal(task: _Task, plate_xy: np.ndarray) -> np.ndarray:
     return plate_xy + np.array([-PUSH_OFFSET if task.target == "left" else PUSH_OFFSET, 0.0])
 
 
-@lru_cache(maxsize=None)
-def _init_states(name: str) -> tuple:
-    """The task's 50 fixed initial states: a base layout (the place tasks' shared scene, or
-    one drawn from a push task's name), then ±2 cm jitter per object and a small cube yaw
-    (the same for every place task), each state re-checked for validity.
-    Returns a tuple of (dict name -> xy, dict colour -> yaw)."""
-    task = TASKS[name]
+def _base_layout(task: _Task, rng: np.random.Generator, batch: int = 1000) -> dict[str, np.ndarray]:
+    """The first valid layout among ``rng``'s candidates, each drawn as x ~ U(-0.22, 0.22),
+    y ~ U(-0.12, 0.14) per object in turn. A push task needs thousands of candidates, so they
+    are drawn ``batch`` at a time and screened at once by the pairwise clearances of
+    ``_valid`` (a hair looser than its own, so that no candidate it would accept is dropped);
+    ``_valid`` decides on the rest in order. The answer is the one a candidate-by-candidate
+    loop gives (``test_tabletop`` checks it), in a tenth of its time."""
     objs = list(COLOURS) + list(CONTAINERS)
-    place = task.skill == "place"   # a place layout's validity does not depend on the task
-    rng = _rng("scene", "0") if place else _rng("layout", name)
-    for _ in range(100000):
-        base = {o: np.array([rng.uniform(-0.22, 0.22), rng.uniform(-0.12, 0.14)]) for o in objs}
-        if _valid(task, base):
+    low, span = np.array([-0.22, -0.12]), np.array([0.22, 0.14]) - np.array([-0.22, -0.12])
+    box = np.array([o in CONTAINERS for o in objs])
+    need = np.where(box[:, None] & box[None, :], 0.17, np.where(box[:, None] | box[None, :], 0.105, 0.075))
+    apart = ~np.eye(len(objs), dtype=bool)
+    for _ in range(100000 // batch):
+        cands = low + span * rng.random((batch, len(objs), 2))
+        gaps = np.sqrt(((cands[:, :, None, :] - cands[:, None, :, :]) ** 2).sum(-1))
+        for i in np.flatnonzero(((gaps >= need - 1e-9) | ~apart).all(axis=(1, 2))):
+            layout = {o: cands[i, k].copy() for k, o in enumerate(objs)}
+            if _valid(task, layout):
+                return layout
+    raise RuntimeError(f"no valid layout for {task.skill}-{task.colour}-{task.target}")  # pragma: no cover - the constraints are loose enough
+
+
+@lru_cache(maxsize=None)
+def _base(name: str) -> dict[str, np.ndarray]:
+    """The layout every initial state of ``name`` jitters: the place tasks' shared scene, or
+    one drawn from a push task's name."""
+    task = TASKS[name]
+    return _base_layout(task, _rng("scene", "0") if task.skill == "place" else _rng("layout", name))
+
+
+@lru_cache(maxsize=None)
+def _init_state(name: str, i: int) -> tuple[dict, dict]:
+    """Initial state ``i`` of the task: its base layout with ±2 cm jitter per object and a
+    small cube yaw (the same for every place task), re-checked for validity; (dict name ->
+    xy, dict colour -> yaw). Each state has its own generator, so a reset computes only its
+    own."""
+    task, base = TASKS[name], _base(name)
+    objs = list(COLOURS) + list(CONTAINERS)
+    r = _rng("init", "place", i) if task.skill == "place" else _rng("init", name, i)
+    for _ in range(10000):
+        pos = {o: base[o] + r.uniform(-0.02, 0.02, 2) for o in objs}
+        if _valid(task, pos):
             break
-    else:  # pragma: no cover - the constraints are loose enough
-        raise RuntimeError(f"no valid layout for {name}")
-    states = []
-    for i in range(N_INIT):
-        r = _rng("init", "place", i) if place else _rng("init", name, i)
-        for _ in range(10000):
-            pos = {o: base[o] + r.uniform(-0.02, 0.02, 2) for o in objs}
-            if _valid(task, pos):
-                break
-        else:  # pragma: no cover
-            pos = base
-        yaw = {c: float(r.uniform(-0.25, 0.25)) for c in COLOURS}
-        states.append((pos, yaw))
-    return tuple(states)
+    else:  # pragma: no cover
+        pos = base
+    yaw = {c: float(r.uniform(-0.25, 0.25)) for c in COLOURS}
+    return pos, yaw
+
+
+def _init_states(name: str) -> tuple:
+    """The task's 50 fixed initial states (``_init_state`` 0 to 49)."""
+    return tuple(_init_state(name, i) for i in range(N_INIT))
 
 
 # ----------------------------------------------------------------------------- environment
@@ -318,8 +408,8 @@ class TabletopEnv:
 
     def __init__(self, task: str, image_size: int = 64, horizon: int = 0,
                  perturbation: dict | None = None, render: bool = True):
-        """Compiles the scene (~3 ms) and applies the perturbations; the renderer is created
-        on the first frame."""
+        """Compiles the scene (~3 ms) and applies the perturbations; the first frame joins the
+        process's shared frames (``_Frames``)."""
         if task not in TASKS:
             raise KeyError(f"unknown task {task!r} in suite 'tabletop'; it has: {', '.join(sorted(TASKS))}")
         self.task = task
@@ -353,7 +443,7 @@ class TabletopEnv:
         self._camera.elevation = CAMERA["elevation"] + de
         # a framebuffer of the image's size only (the default is 640x480 per env)
         m.vis.global_.offwidth = m.vis.global_.offheight = self.image_size
-        self._renderer = None
+        self._frames: _Frames | None = None
         self._blank = np.zeros((self.image_size, self.image_size, 3), np.uint8)
         self._start = HAND_START + np.asarray(self.perturbation["base"])
         self._t = 0
@@ -387,21 +477,16 @@ class TabletopEnv:
         """The agent-view frame, uint8 [S, S, 3] (zeros when built with ``render=False``)."""
         if not self.render_enabled:
             return self._blank.copy()
-        if self._renderer is None:
-            global _ATEXIT
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-            if not _ATEXIT:
-                atexit.register(_close_all)
-                _ATEXIT = True
-        self._renderer.update_scene(self.data, camera=self._camera)
-        return self._renderer.render().copy()
+        if self._frames is None:
+            self._frames = _Frames.acquire(self.model, self.image_size)
+        return self._frames.draw(self.model, self.data, self._camera)
 
     # -- protocol
     def reset(self, seed: int = 0, init_state: int = 0) -> dict:
         """Puts the scene in initial state ``init_state`` (mod 50). The simulation has no
         noise, so ``seed`` does not change the episode; it is accepted for the protocol."""
         self._seed = int(seed)
-        pos, yaw = _init_states(self.task)[int(init_state) % N_INIT]
+        pos, yaw = _init_state(self.task, int(init_state) % N_INIT)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         for c in COLOURS:
@@ -575,10 +660,10 @@ class TabletopEnv:
         return np.array([*(pre - hand[:2]), push_z - hand[2]]), True
 
     def close(self) -> None:
-        """Frees the renderer's GL context."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Stops drawing with the shared frames (the last env to close frees them)."""
+        if self._frames is not None:
+            self._frames.release()
+            self._frames = None
 
 
 def make(task: str, image_size: int = 64, horizon: int = 0, perturbation: dict | None = None,
