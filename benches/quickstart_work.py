@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,6 +32,55 @@ def make_envs(task: str, k: int):
 
     pool = [envs.make("tabletop", task, image_size=32) for _ in range(k)]
     return pool, [e.reset(0, i) for i, e in enumerate(pool)]
+
+
+def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None) -> tuple[int, float, float]:
+    """``episodes`` episodes of ``task`` on the envs of ``pool``, the work ``actor rollout
+    --sample --seed SEED`` does: episode j from initial state j mod the task's count with seed
+    SEED + j, an env starting the next pending episode as soon as its own ends, one batched
+    policy call per decision over the envs with an episode live (decision n sampled with seed
+    SEED * 1000003 + n), each env then executing its decision's chunk until success, done or
+    the horizon. ``on_episode`` receives each finished episode's columns (frames, proprio,
+    sample, log-probs per decision; rewards per step). Returns (env steps, seconds from the
+    first reset to the last step, slot occupancy: the share of slot-decisions with a live
+    episode)."""
+    import numpy as np
+
+    from crl import envs
+    from crl.policies.base import stack_obs
+
+    spec = envs.get_suite("tabletop").task(task)
+    horizon, n_init = pool[0].horizon or spec.horizon, spec.n_init_states
+    pending = iter(range(episodes))
+    t0 = time.perf_counter()
+
+    def start(i: int):
+        j = next(pending, None)
+        return None if j is None else pool[i].reset(seed + j, j % n_init)
+
+    obs = [start(i) for i in range(min(len(pool), episodes))]
+    t = [0] * len(obs)
+    bufs = [dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[]) for _ in obs]
+    steps = decisions = live_slots = 0
+    while live := [i for i, o in enumerate(obs) if o is not None]:
+        o = stack_obs([obs[i] for i in live])
+        tokens, logp, actions = pol.act(o, greedy=False, seed=seed * 1_000_003 + decisions)
+        decisions, live_slots = decisions + 1, live_slots + len(live)
+        for row, i in enumerate(live):
+            if on_episode is not None:
+                for key, v in (("rgb", o["rgb"][row]), ("proprio", o["proprio"][row]), ("tokens", tokens[row]), ("logp", logp[row])):
+                    bufs[i][key].append(v)
+            for h in range(actions.shape[1]):
+                obs[i], r, done, info = pool[i].step(actions[row, h])
+                steps, t[i] = steps + 1, t[i] + 1
+                bufs[i]["rewards"].append(float(r))
+                if done or info.get("success") or t[i] >= horizon:
+                    if on_episode is not None:
+                        on_episode({key: np.asarray(v) for key, v in bufs[i].items()})
+                    bufs[i] = dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[])
+                    obs[i], t[i] = start(i), 0
+                    break
+    return steps, time.perf_counter() - t0, live_slots / max(1, decisions * len(pool))
 
 
 def step_envs(pool, obs, actions, episode: list[int]) -> list[tuple[float, bool]]:

@@ -6,17 +6,22 @@ side in one command; memory and the time to the first step of each.
     .venv/bin/python benches/ray_rollout.py
 
 The work is the quickstart's (tabletop at 32², its base VLA sampling), C·K envs on a host of
-C cores:
+C cores, and every layout does the same work: E episodes per process on its K envs, an env
+starting the next pending episode as soon as its own ends, timed from the first reset to the
+last step, the tail included (when no episode is pending, envs empty one by one and the policy's
+batch shrinks: each layout reports its slot occupancy, the share of slot-decisions with a live
+episode). Process i runs episode j from initial state j with seed i + j and samples decision n
+with seed i·1000003 + n, as `actor rollout --seed i` does (`quickstart_work.run_episodes`):
 
 - **limit**: the bare loop, one process pinned to one core with one torch thread, K envs
-  and one batched policy call per step, times C (a host cannot do more than C of them);
+  and one batched policy call per decision, times C (a host cannot do more than C of them);
 - **bare loops at once**: C of those bare loops started together, each pinned to its own core:
   what the host gives C such processes side by side (shared caches, memory bandwidth, and on a
   VM the time its host takes back), the limit's realistic twin;
 - **crl**: C `actor rollout --policy model` processes, each pinned to its own core with
   `--threads 1` (what the coordinator does with its local actors), K envs each;
 - **Ray**: C Ray actors (`num_cpus=1`: Ray sizes their OpenMP threads to 1), K envs each,
-  sending every finished episode (frames, proprio, actions, log-probs, rewards) to a learner
+  sending every finished episode (frames, proprio, samples, log-probs, rewards) to a learner
   actor through Ray's object store.
 
 crl's `actor rollout` does not publish its episodes (publishing one on Zenoh is what
@@ -38,29 +43,28 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bins import crl_bin  # noqa: E402
-from quickstart_work import ROOT, make_envs, policy, rss_mb, step_envs  # noqa: E402
+from quickstart_work import ROOT, make_envs, policy, rss_mb, run_episodes  # noqa: E402
 
 
-def bare(task: str, k: int, steps: int, warm: int, cpus: list[int]) -> float:
+def bare(task: str, k: int, episodes: int, cpus: list[int]) -> tuple[float, float]:
     """The bare loop in one child per CPU of ``cpus``, each pinned to its CPU, all started at
-    once: K envs each, one policy call per step; their summed steps/s."""
-    def code(cpu: int) -> str:
-        return ("import sys, time, os; sys.path.insert(0, %r); os.sched_setaffinity(0, {%d});"
-                "from quickstart_work import make_envs, policy, step_envs; from crl.policies.base import stack_obs;"
-                "pol = policy(1); pool, obs = make_envs(%r, %d); ep = list(range(%d))\n"
-                "for n in range(%d):\n"
-                "    t0 = time.perf_counter() if n == %d else locals().get('t0')\n"
-                "    _, _, a = pol.act(stack_obs(obs), greedy=False, seed=n); step_envs(pool, obs, a[:, 0], ep)\n"
-                "print(%d * %d / (time.perf_counter() - t0))") % (str(Path(__file__).parent), cpu, task, k, k, warm + steps, warm, k, steps)
-    procs = [subprocess.Popen([sys.executable, "-c", code(cpu)], stdout=subprocess.PIPE, text=True) for cpu in cpus]
-    outs = [p.communicate()[0] for p in procs]
+    once, child i doing what crl's actor i does (``run_episodes`` with seed i): their summed
+    steps/s and mean slot occupancy."""
+    def code(i: int, cpu: int) -> str:
+        return ("import sys, os; sys.path.insert(0, %r); os.sched_setaffinity(0, {%d});"
+                "from quickstart_work import make_envs, policy, run_episodes;"
+                "pol = policy(1); pool, _ = make_envs(%r, %d); n, secs, occ = run_episodes(pol, pool, %r, %d, %d);"
+                "print(n / secs, occ)") % (str(Path(__file__).parent), cpu, task, k, task, episodes, i)
+    procs = [subprocess.Popen([sys.executable, "-c", code(i, cpu)], stdout=subprocess.PIPE, text=True) for i, cpu in enumerate(cpus)]
+    outs = [p.communicate()[0].strip().splitlines()[-1].split() for p in procs]
     if any(p.returncode != 0 for p in procs):
         sys.exit("the bare loop failed")
-    return sum(float(o.strip().splitlines()[-1]) for o in outs)
+    return sum(float(o[0]) for o in outs), sum(float(o[1]) for o in outs) / len(outs)
 
 
-def crl(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float]:
-    """C pinned `actor rollout` processes at once: (steps/s summed, MB, seconds to first step)."""
+def crl(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float, float]:
+    """C pinned `actor rollout` processes at once: (steps/s summed, MB, seconds to first step,
+    mean slot occupancy)."""
     cpus = sorted(os.sched_getaffinity(0))
     procs = [subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), crl_bin("actor"), "--threads", "1",
                                "--config", str(ROOT / "configs/quickstart.toml"), "rollout", "--suite", "tabletop",
@@ -78,10 +82,11 @@ def crl(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float]:
         if p.returncode != 0:
             sys.exit(f"actor rollout exited with {p.returncode}")
         rows.append(json.loads(out))
-    return sum(r["steps_per_s"] for r in rows), peak, max(r["first_step_s"] for r in rows)
+    return (sum(r["steps_per_s"] for r in rows), peak, max(r["first_step_s"] for r in rows),
+            sum(r["slot_occupancy"] for r in rows) / len(rows))
 
 
-def ray_layout(c: int, task: str, k: int, steps: int, warm: int) -> tuple[float, float, float]:
+def ray_layout(c: int, task: str, k: int, episodes: int) -> tuple[float, float, float]:
     """C Ray rollout actors shipping episodes to a learner actor: (steps/s, MB, s to first step)."""
     import ray
 
@@ -107,39 +112,18 @@ def ray_layout(c: int, task: str, k: int, steps: int, warm: int) -> tuple[float,
         """K envs and the policy; every finished episode goes to the learner."""
 
         def __init__(self, learner):
-            import numpy as np  # noqa: F401
-
-            from crl.policies.base import stack_obs
-
-            self.stack = stack_obs
             self.learner = learner
             self.pol = policy(int(os.environ.get("OMP_NUM_THREADS", "1")))
-            self.pool, self.obs = make_envs(task, k)
+            self.pool, _ = make_envs(task, k)
 
-        def run(self, warm: int, steps: int) -> tuple[float, float]:
-            import numpy as np
-
+        def run(self, i: int, episodes: int) -> tuple[float, float]:
             first = time.time()
-            ep = list(range(k))
-            buf = [dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[]) for _ in range(k)]
-            for n in range(warm + steps):
-                if n == warm:
-                    t0 = time.perf_counter()
-                o = self.stack(self.obs)
-                tokens, logp, a = self.pol.act(o, greedy=False, seed=n)
-                for i in range(k):
-                    for key, v in (("rgb", o["rgb"][i]), ("proprio", o["proprio"][i]), ("tokens", tokens[i]), ("logp", logp[i])):
-                        buf[i][key].append(v)
-                for i, (r, done) in enumerate(step_envs(self.pool, self.obs, a[:, 0], ep)):
-                    buf[i]["rewards"].append(r)
-                    if done:
-                        self.learner.add.remote({key: np.asarray(v) for key, v in buf[i].items()})
-                        buf[i] = dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[])
-            return k * steps / (time.perf_counter() - t0), first
+            n, secs, _ = run_episodes(self.pol, self.pool, task, episodes, i, on_episode=self.learner.add.remote)
+            return n / secs, first
 
     learner = Learner.remote()
     actors = [Rollout.remote(learner) for _ in range(c)]
-    futures = [a.run.remote(warm, steps) for a in actors]
+    futures = [a.run.remote(i, episodes) for i, a in enumerate(actors)]
     mem = 0.0
     while len(ray.wait(futures, num_returns=len(futures), timeout=0.5)[0]) < len(futures):
         mem = max(mem, _ray_rss())   # the peak while it runs, as for crl's actors
@@ -147,7 +131,7 @@ def ray_layout(c: int, task: str, k: int, steps: int, warm: int) -> tuple[float,
     eps, _ = ray.get(learner.count.remote())
     ray.shutdown()
     if eps == 0:
-        sys.exit("the Ray learner received no episode: raise --steps")
+        sys.exit("the Ray learner received no episode")
     return sum(r[0] for r in results), mem, max(r[1] for r in results) - t_start
 
 
@@ -172,28 +156,31 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--task", default="push-red-left")
     ap.add_argument("--envs", type=int, default=8, help="envs per process (K)")
-    ap.add_argument("--steps", type=int, default=150, help="measured steps per env (bare loop and Ray)")
-    ap.add_argument("--episodes", type=int, default=32, help="episodes per crl actor")
-    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--episodes", type=int, default=32, help="episodes per process, in every layout")
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     c = len(os.sched_getaffinity(0))
     cpus = sorted(os.sched_getaffinity(0))
-    rows: dict[str, list[tuple[float, float, float]]] = {"limit": [], "bare_at_once": [], "crl": [], "ray": []}
+    nan = float("nan")
+    # each row: (steps/s, MB, seconds to the first step, slot occupancy)
+    rows: dict[str, list[tuple[float, float, float, float]]] = {"limit": [], "bare_at_once": [], "crl": [], "ray": []}
     for r in range(a.repeats):  # interleaved, so that machine noise hits every layout alike
-        rows["limit"].append((c * bare(a.task, a.envs, a.steps, a.warmup, cpus[:1]), float("nan"), float("nan")))
-        rows["bare_at_once"].append((bare(a.task, a.envs, a.steps, a.warmup, cpus), float("nan"), float("nan")))
+        one, occ = bare(a.task, a.envs, a.episodes, cpus[:1])
+        rows["limit"].append((c * one, nan, nan, occ))
+        at_once, occ = bare(a.task, a.envs, a.episodes, cpus)
+        rows["bare_at_once"].append((at_once, nan, nan, occ))
         rows["crl"].append(crl(c, a.task, a.envs, a.episodes))
-        rows["ray"].append(ray_layout(c, a.task, a.envs, a.steps, a.warmup))
+        rows["ray"].append((*ray_layout(c, a.task, a.envs, a.episodes), nan))
         print(f"repeat {r + 1}: " + "   ".join(f"{k} {v[-1][0]:.1f} steps/s" + ("" if k in ("limit", "bare_at_once") else f" {v[-1][1]:.0f} MB, first step {v[-1][2]:.1f} s")
                                               for k, v in rows.items()), flush=True)
-    med = {k: tuple(sorted(x[i] for x in v)[len(v) // 2] for i in range(3)) for k, v in rows.items()}
+    med = {k: tuple(sorted(x[i] for x in v)[len(v) // 2] for i in range(4)) for k, v in rows.items()}
     lim, at_once, ours, ray = med["limit"][0], med["bare_at_once"][0], med["crl"], med["ray"]
-    print(json.dumps({"bench": "ray_rollout", "cores": c, "envs": c * a.envs, "task": a.task,
+    print(json.dumps({"bench": "ray_rollout", "cores": c, "envs": c * a.envs, "episodes": c * a.episodes, "task": a.task,
                       "limit_steps_per_s": round(lim, 1), "crl_steps_per_s": round(ours[0], 1), "ray_steps_per_s": round(ray[0], 1),
                       "bare_at_once_steps_per_s": round(at_once, 1), "crl_of_limit": round(ours[0] / lim, 3),
                       "crl_of_bare_at_once": round(ours[0] / at_once, 3), "ray_of_bare_at_once": round(ray[0] / at_once, 3),
                       "crl_over_ray": round(ours[0] / ray[0], 3),
+                      "crl_slot_occupancy": round(ours[3], 3), "bare_slot_occupancy": round(med["bare_at_once"][3], 3),
                       "crl_mb": round(ours[1]), "ray_mb": round(ray[1]), "crl_mem_over_ray": round(ours[1] / ray[1], 3),
                       "crl_first_step_s": round(ours[2], 2), "ray_first_step_s": round(ray[2], 2)}))
 

@@ -52,11 +52,11 @@ BENCHES = {
         [PY, "benches/cores.py"],
         lambda r: "; ".join(f"{k}: {v} steps/s ({_pct(r['ratio_to_one_actor'][k])})" for k, v in r["steps_per_s"].items())),
     "ray_rollout": (
-        "env steps/s of C crl actors (pinned, one thread each) vs the bare loop's limit (one core × C), vs C bare loops running at once (one per core), and vs the same envs and policy on C Ray actors shipping episodes to a learner actor; peak memory; time to the first env step (tabletop 32², the quickstart's base sampling)",
+        "env steps/s of C crl actors (pinned, one thread each) vs the bare loop's limit (one core × C), vs C bare loops running at once (one per core), and vs the same envs and policy on C Ray actors shipping episodes to a learner actor, every layout running the same episodes (tail included); slot occupancy; peak memory; time to the first env step (tabletop 32², the quickstart's base sampling)",
         [PY, "benches/ray_rollout.py"],
         lambda r: (f"crl {r['crl_steps_per_s']} steps/s = {_pct(r['crl_of_limit'])} the limit {r['limit_steps_per_s']}, "
                    f"{_pct(r['crl_of_bare_at_once'])} C bare loops at once ({r['bare_at_once_steps_per_s']}; Ray {_pct(r['ray_of_bare_at_once'])}), "
-                   f"{_pct(r['crl_over_ray'])} Ray's {r['ray_steps_per_s']}; memory {r['crl_mb']} vs {r['ray_mb']} MB "
+                   f"{_pct(r['crl_over_ray'])} Ray's {r['ray_steps_per_s']}; slot occupancy {r['crl_slot_occupancy']} (bare {r['bare_slot_occupancy']}); memory {r['crl_mb']} vs {r['ray_mb']} MB "
                    f"({_pct(r['crl_mem_over_ray'])}); first step {r['crl_first_step_s']} vs {r['ray_first_step_s']} s")),
     "policy_server": (
         "env steps/s and memory per env on one host: one batched policy process serving C simulator processes without torch, vs a policy in each of C actors (tabletop 32², the quickstart's base sampling)",

@@ -57,40 +57,45 @@ def test_rollout_records_an_mcap_that_foxglove_can_play(tmp_path):
     assert len(base64.b64decode(img["data"])) == 64 * 64 * 3
 
 
-def _finish_order(steps: list[int], slots: int, refill: bool) -> list[int]:
+def _schedule(steps: list[int], slots: int, refill: bool) -> tuple[list[int], int]:
     """The order in which episodes of these lengths (one env step per decision) finish on
-    ``slots`` slots: refilled (a slot starts the next episode as soon as its own ends) or in
-    waves of ``slots`` episodes started together. Within a decision, slots finish in index order."""
+    ``slots`` slots, and the decisions it takes: refilled (a slot starts the next episode as
+    soon as its own ends) or in waves of ``slots`` episodes started together. Within a
+    decision, slots finish in index order."""
     if not refill:
         waves = [range(w, min(w + slots, len(steps))) for w in range(0, len(steps), slots)]
-        return [e for wave in waves for e in sorted(wave, key=lambda e: (steps[e], e))]
+        return [e for wave in waves for e in sorted(wave, key=lambda e: (steps[e], e))], sum(max(steps[e] for e in w) for w in waves)
     pending = iter(range(len(steps)))
     held = [next(pending, None) for _ in range(slots)]   # slot -> its episode
     began = [0] * slots                                   # slot -> the decision its episode began at
-    order = []
+    order, end = [], 0
     while any(e is not None for e in held):
         end, slot = min((began[s] + steps[held[s]], s) for s in range(slots) if held[s] is not None)
         order.append(held[slot])
         held[slot], began[slot] = next(pending, None), end
-    return order
+    return order, end
 
 
 def test_a_slot_whose_episode_ended_starts_the_next_one_at_once(tmp_path):
     """The policy's batch stays full: with episodes of different lengths on 3 slots, each slot
     takes the next pending episode the moment its own ends, so episodes finish in the order that
-    schedule gives rather than wave by wave."""
+    schedule gives rather than wave by wave, and the slot occupancy the rollout reports is that
+    schedule's (its slots empty only at the tail)."""
     path = tmp_path / "ep.mcap"
     r = h.run_cli("actor", "rollout", "--suite", "crl.envs.fixture:suite", "--task", "reach-right", "--policy", "expert",
-                  "--episodes", "8", "--envs", "3", "--image-size", "16", "--record", str(path), timeout=300)
+                  "--episodes", "8", "--envs", "3", "--image-size", "16", "--record", str(path), "--json", timeout=300)
     assert r.returncode == 0, r.stderr
     with open(path, "rb") as f:
         done = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/episodes"]
     steps = {e["episode_id"]: e["steps"] for e in done}
     assert sorted(steps) == list(range(8)) and all(e["success"] for e in done)
     lengths = [steps[e] for e in range(8)]
-    refilled, waves = _finish_order(lengths, 3, True), _finish_order(lengths, 3, False)
+    (refilled, decisions), (waves, _) = _schedule(lengths, 3, True), _schedule(lengths, 3, False)
     assert refilled != waves, f"episode lengths {lengths} do not tell the two schedules apart"
     assert [e["episode_id"] for e in done] == refilled
+    report = json.loads(r.stdout.strip().splitlines()[-1])
+    assert report["slot_occupancy"] == pytest.approx(sum(lengths) / (decisions * 3)), (lengths, decisions)
+    assert report["slot_occupancy"] < 1.0
 
 
 @pytest.mark.skipif(not (h.ROOT / ".venv-robosuite" / "bin" / "python").exists(),

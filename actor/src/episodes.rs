@@ -113,10 +113,30 @@ pub struct RunOptions {
     pub slots: usize,
 }
 
+/// What a batch run did with its slots.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunStats {
+    /// Batched policy calls.
+    pub decisions: u64,
+    /// Slots with a live episode, summed over the decisions.
+    pub live_slots: u64,
+    /// Slots the run had.
+    pub slots: u64,
+}
+
+impl RunStats {
+    /// The share of slot-decisions that had a live episode: below 1 where slots sat empty
+    /// once no spec was pending (the run's tail) or while the specs were fewer than the slots.
+    pub fn occupancy(&self) -> f64 {
+        self.live_slots as f64 / (self.decisions * self.slots).max(1) as f64
+    }
+}
+
 /// Runs `specs` on `task`, at most `opts.slots` at a time: a slot whose episode ended starts
 /// the next pending one at once, so the policy's batch stays full until the specs run out (as
 /// a bare loop that resets each env when it is done). `stop` is polled between steps: when it
-/// returns true the run is abandoned (`Ok(None)`) so that the lease can be released.
+/// returns true the run is abandoned (`Ok(None)`) so that the lease can be released;
+/// else the run's [`RunStats`].
 /// `on_episode` receives each episode as it finishes. The sampling seed of decision `n` is
 /// derived from the first spec's seed and `n`, so the same specs on the same slot count give
 /// the same episodes.
@@ -127,7 +147,7 @@ pub fn run(
     opts: RunOptions,
     stop: &dyn Fn() -> bool,
     on_episode: &mut dyn FnMut(Episode) -> Result<()>,
-) -> Result<Option<()>> {
+) -> Result<Option<RunStats>> {
     let horizon = host.horizon(task)?;
     let mut pending = specs.iter();
     let mut live: Vec<Option<Live>> = Vec::with_capacity(opts.slots);
@@ -136,6 +156,7 @@ pub fn run(
     }
     let run_seed = specs.first().map(|s| s.seed).unwrap_or(0);
     let mut decision = 0u64;
+    let mut stats = RunStats { slots: opts.slots.max(1) as u64, ..RunStats::default() };
     loop {
         if stop() {
             return Ok(None);
@@ -147,6 +168,8 @@ pub fn run(
         let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
         let act = host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(decision))?;
         decision += 1;
+        stats.decisions += 1;
+        stats.live_slots += slots.len() as u64;
         let chunk = act.chunk();
         for (row, &slot) in slots.iter().enumerate() {
             let ep = live[slot].as_mut().unwrap();
@@ -194,7 +217,7 @@ pub fn run(
             }
         }
     }
-    Ok(Some(()))
+    Ok(Some(stats))
 }
 
 /// Resets `slot` for the next pending spec. A spec whose reset raises is reported as a failed

@@ -77,6 +77,11 @@ impl Host {
         Python::attach(|py| self.obj.bind(py).call_method1("horizon", (task,)).and_then(|v| v.extract()).map_err(err))
     }
 
+    /// How many fixed initial states `task` has.
+    pub fn n_init_states(&self, task: &str) -> Result<u32> {
+        Python::attach(|py| self.obj.bind(py).call_method1("n_init_states", (task,)).and_then(|v| v.extract()).map_err(err))
+    }
+
     /// Resets slot `slot` to initial state `init_state` of `task`. A simulator exception is an
     /// `Err` carrying its message and traceback.
     pub fn reset(&self, slot: usize, task: &str, seed: u64, init_state: u32) -> Result<Obs> {

@@ -53,6 +53,9 @@ pub struct RolloutReport {
     pub steps_per_s: f64,
     /// Episodes that ended in a simulator error.
     pub errors: u32,
+    /// The share of slot-decisions with a live episode (1: the policy's batch was always full;
+    /// below 1 at the run's tail, when slots empty and no episode is pending).
+    pub slot_occupancy: f64,
     /// Seconds from the command's start (Python, simulators and policy built) to the first
     /// env step.
     pub first_step_s: f64,
@@ -77,7 +80,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     runtime::python::init(&runtime::venv::resolve(Some(cfg.actors.python.as_str())))?;
     let host = Host::new(&cfg.to_json(), &o.policy)?;
     let instruction = host.instruction(&o.task)?;
-    let n_init = crate::host::suites_json(std::slice::from_ref(&o.suite))?[&o.suite]["tasks"][&o.task]["n_init_states"].as_u64().unwrap_or(1).max(1) as u32;
+    let n_init = host.n_init_states(&o.task)?.max(1);
     let specs: Vec<EpisodeSpec> = (0..o.episodes)
         .map(|i| EpisodeSpec { episode_id: i as u64, init_state: i % n_init, seed: o.seed.wrapping_add(i as u64) })
         .collect();
@@ -90,7 +93,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     }
     let start = Instant::now();
     let first_step_s = start.duration_since(began).as_secs_f64();
-    episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
+    let stats = episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
         successes += ep.success as u32;
         steps += ep.steps as u64;
         errors += ep.error.is_some() as u32;
@@ -98,7 +101,8 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
             r.episode(&RecordedEpisode::of(&ep, &o.task, &instruction, 0, 0, "rollout"))?;
         }
         Ok(())
-    })?;
+    })?
+    .unwrap_or_default();
     let secs = start.elapsed().as_secs_f64();
     host.close();
     if let Some(r) = recorder {
@@ -112,6 +116,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         success_rate: successes as f64 / o.episodes.max(1) as f64,
         steps_per_s: steps as f64 / secs.max(1e-9),
         errors,
+        slot_occupancy: stats.occupancy(),
         first_step_s,
     })
 }

@@ -242,7 +242,7 @@ async fn serve(
         });
         renewals.shutdown().await;
         match done {
-            Ok(Some(())) => {
+            Ok(Some(_)) => {
                 let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id, epoch: item.epoch });
                 match net::request(session, &keys.work(id), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
                     Some(Ok(WorkReply::Ack)) => {}

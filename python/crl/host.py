@@ -66,6 +66,10 @@ class ActorHost:
         """The episode length limit of ``task`` (``suite.horizon``, else the task's own)."""
         return int(self.env_opts["horizon"] or self.suite.task(task).horizon)
 
+    def n_init_states(self, task: str) -> int:
+        """How many fixed initial states ``task`` has (episodes take them in turn)."""
+        return int(self.suite.task(task).n_init_states)
+
     def reset(self, slot: int, task: str, seed: int, init_state: int) -> dict:
         """Starts an episode of ``task`` in ``slot`` (one env per slot and task, reused)."""
         env = self._env(slot, task)
