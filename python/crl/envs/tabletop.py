@@ -95,8 +95,8 @@ class _Frames:
     of one image size in this process draws its frames. Every env compiles the same scene and
     differs only in its state, lights and camera, which each draw takes from the env's own
     model, data and camera, so one context serves them all: an env costs no GL context of its
-    own (the first takes ~0.5 s to create here, each further one ~85 ms, most of building an
-    actor's envs). Draws are made one at a time, from the thread that steps the envs."""
+    own (a context of its own, with its first draw, took ~85 ms per env here, most of building
+    an actor's envs). Draws are made one at a time, from the thread that steps the envs."""
 
     shared: "dict[int, _Frames]" = {}
 
@@ -271,6 +271,15 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(p - (a + t * ab)))
 
 
+def _clearance(a: str, b: str) -> float:
+    """How far apart the centres of objects ``a`` and ``b`` must be in a layout (m)."""
+    if a in CONTAINERS and b in CONTAINERS:
+        return 0.17
+    if a in CONTAINERS or b in CONTAINERS:
+        return 0.105
+    return 0.075
+
+
 def _valid(task: _Task, pos: dict[str, np.ndarray]) -> bool:
     """Whether a layout is usable: nothing overlaps, everything is on the table and in view,
     and for a push the cube's path to its goal (and the goal itself) is free."""
@@ -280,12 +289,7 @@ def _valid(task: _Task, pos: dict[str, np.ndarray]) -> bool:
         if not (-0.24 <= p[0] <= 0.24 and -0.14 <= p[1] <= 0.16):
             return False
         for b in names[i + 1:]:
-            need = 0.075
-            if a in CONTAINERS or b in CONTAINERS:
-                need = 0.105
-            if a in CONTAINERS and b in CONTAINERS:
-                need = 0.17
-            if np.linalg.norm(p - pos[b]) < need:
+            if np.linalg.norm(p - pos[b]) < _clearance(a, b):
                 return False
     if task.skill == "push":
         goal = _push_goal(task, pos["plate"])
@@ -331,14 +335,14 @@ def _push_goal(task: _Task, plate_xy: np.ndarray) -> np.ndarray:
 def _base_layout(task: _Task, rng: np.random.Generator, batch: int = 1000) -> dict[str, np.ndarray]:
     """The first valid layout among ``rng``'s candidates, each drawn as x ~ U(-0.22, 0.22),
     y ~ U(-0.12, 0.14) per object in turn. A push task needs thousands of candidates, so they
-    are drawn ``batch`` at a time and screened at once by the pairwise clearances of
-    ``_valid`` (a hair looser than its own, so that no candidate it would accept is dropped);
+    are drawn ``batch`` at a time and screened at once by the pairwise ``_clearance`` (a hair
+    looser than ``_valid``'s test of it, so that no candidate it would accept is dropped);
     ``_valid`` decides on the rest in order. The answer is the one a candidate-by-candidate
-    loop gives (``test_tabletop`` checks it), in a tenth of its time."""
+    loop gives (``test_tabletop`` checks it for every task); that loop took 0.32 s for
+    push-red-left's 7,518 candidates, this 0.04 s."""
     objs = list(COLOURS) + list(CONTAINERS)
     low, span = np.array([-0.22, -0.12]), np.array([0.22, 0.14]) - np.array([-0.22, -0.12])
-    box = np.array([o in CONTAINERS for o in objs])
-    need = np.where(box[:, None] & box[None, :], 0.17, np.where(box[:, None] | box[None, :], 0.105, 0.075))
+    need = np.array([[_clearance(a, b) for b in objs] for a in objs])
     apart = ~np.eye(len(objs), dtype=bool)
     for _ in range(100000 // batch):
         cands = low + span * rng.random((batch, len(objs), 2))
