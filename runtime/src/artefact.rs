@@ -20,6 +20,12 @@ pub type Blobs = Arc<Mutex<BTreeMap<String, PathBuf>>>;
 /// Bytes per chunk: large enough to keep a link busy, small enough to resume cheaply.
 pub const CHUNK: u32 = 1 << 20;
 
+/// Rounds of "missing" from every holder that answered before a fetch gives up, a second
+/// apart: a holder's own answer can miss a round (seen on a secured run across namespaces,
+/// where the fetcher's own empty store answered and the learner's chunk never came), and a
+/// holder may be about to offer the blob.
+pub const MISSING_ROUNDS: u32 = 5;
+
 /// SHA-256 of a file, lower-case hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
     let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
@@ -107,6 +113,7 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
     let mut offset = file.metadata()?.len();
     let mut last_progress = Instant::now();
     let mut announced = false;
+    let mut missing = 0u32;
     loop {
         let req = encode(&BlobRequest { sha256: sha256.to_string(), offset, len: CHUNK });
         // Every holder answers; the first chunk wins (one that lacks the blob says Missing).
@@ -118,6 +125,7 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
                     announced = true;
                 }
                 file.write_all(&data)?;
+                missing = 0;
                 offset += data.len() as u64;
                 last_progress = Instant::now();
                 if offset >= total {
@@ -127,7 +135,14 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
                     bail!("the owner of artefact {sha256} sent an empty chunk at {offset} of {total}");
                 }
             }
-            Some(Ok(BlobReply::Missing { reason })) => bail!("artefact {sha256} is not available: {reason}"),
+            Some(Ok(BlobReply::Missing { reason })) => {
+                missing += 1;
+                if missing >= MISSING_ROUNDS {
+                    bail!("artefact {sha256} is not available: {reason} (asked {missing} times, a second apart)");
+                }
+                tracing::debug!(sha256, offset, reason, "no holder sent artefact; asking again");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
             Some(Ok(BlobReply::Chunk { offset: at, .. })) => bail!("artefact {sha256}: asked for offset {offset}, got {at}"),
             Some(Err(e)) => bail!("artefact {sha256}: undecodable reply: {e}"),
             None => {
@@ -300,6 +315,7 @@ mod tests {
         // blob (here the fetcher's own, answering first) does not stop it.
         std::fs::write(cache.join("artefacts").join(format!("{sha}.partial")), &bytes[..CHUNK as usize]).unwrap();
         let mut tasks = crate::shutdown::Tasks::new();
+        let (sha_late, blob_late) = (sha.clone(), blob.clone());
         tasks.spawn("owner", serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), blob)])))).await.unwrap());
         tasks.spawn("empty", serve(&peer, &keys, Blobs::default()).await.unwrap());
         tokio::time::sleep(Duration::from_millis(500)).await;
@@ -308,6 +324,25 @@ mod tests {
         // Cached: a second fetch needs no owner.
         tasks.shutdown().await;
         assert_eq!(fetch(&peer, &keys, &sha, &cache, Duration::from_secs(1)).await.unwrap(), got);
+
+        // Only a holder without the blob answers at first; the owner offers it a moment later:
+        // the fetch asks again rather than give up on the first "missing".
+        std::fs::remove_file(&got).unwrap();
+        let mut tasks = crate::shutdown::Tasks::new();
+        tasks.spawn("empty", serve(&peer, &keys, Blobs::default()).await.unwrap());
+        let blobs = Blobs::default();
+        tasks.spawn("owner", serve(&owner, &keys, blobs.clone()).await.unwrap());
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let late = tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(1500)).await;
+            blobs.lock().unwrap().insert(sha_late, blob_late);
+        });
+        assert_eq!(std::fs::read(fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap()).unwrap(), bytes);
+        late.await.unwrap();
+        // Nobody holds it: the fetch gives up after MISSING_ROUNDS, naming the artefact.
+        let e = fetch(&peer, &keys, &"0".repeat(64), &cache, Duration::from_secs(10)).await.unwrap_err().to_string();
+        assert!(e.contains("is not available") && e.contains(&"0".repeat(64)), "{e}");
+        tasks.shutdown().await;
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
