@@ -155,7 +155,6 @@ pub fn run(
         live.push(start(host, task, slot, &mut pending, on_episode)?);
     }
     let run_seed = specs.first().map(|s| s.seed).unwrap_or(0);
-    let mut decision = 0u64;
     let mut stats = RunStats { slots: opts.slots.max(1) as u64, ..RunStats::default() };
     loop {
         if stop() {
@@ -166,8 +165,7 @@ pub fn run(
             break;
         }
         let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
-        let act = host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(decision))?;
-        decision += 1;
+        let act = host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(stats.decisions))?;
         stats.decisions += 1;
         stats.live_slots += slots.len() as u64;
         let chunk = act.chunk();
