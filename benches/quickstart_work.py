@@ -60,7 +60,10 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
 
     obs = [start(i) for i in range(min(len(pool), episodes))]
     t = [0] * len(obs)
-    bufs = [dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[]) for _ in obs]
+    def columns() -> dict:
+        return dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[])
+
+    bufs = [columns() for _ in obs]
     steps = decisions = live_slots = 0
     while live := [i for i, o in enumerate(obs) if o is not None]:
         o = stack_obs([obs[i] for i in live])
@@ -77,7 +80,7 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
                 if done or info.get("success") or t[i] >= horizon:
                     if on_episode is not None:
                         on_episode({key: np.asarray(v) for key, v in bufs[i].items()})
-                    bufs[i] = dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[])
+                    bufs[i] = columns()
                     obs[i], t[i] = start(i), 0
                     break
     return steps, time.perf_counter() - t0, live_slots / max(1, decisions * len(pool))
