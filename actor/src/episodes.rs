@@ -49,7 +49,7 @@ pub fn decision_obs(obs: Vec<(String, Tensor)>, decision_steps: &[u32]) -> Vec<(
     obs.into_iter()
         .map(|(k, col)| {
             let rows = col.shape.first().copied().unwrap_or(0) as usize;
-            let row_bytes = if rows == 0 { 0 } else { col.data.len() / rows };
+            let row_bytes = col.data.len().checked_div(rows).unwrap_or(0);
             let mut data = Vec::with_capacity(starts.len() * row_bytes);
             for &r in starts.iter().filter(|&&r| r < rows) {
                 data.extend_from_slice(&col.data[r * row_bytes..(r + 1) * row_bytes]);

@@ -26,7 +26,7 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
     let _ = writeln!(s, "| AVG | ΔAVG | NBT | FWT | ZS | ΔZS |\n| --- | --- | --- | --- | --- | --- |");
     let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |\n", opt(mt.avg), opt(mt.d_avg), opt(mt.nbt), opt(mt.fwt), opt(mt.zs), opt(mt.d_zs));
     let _ = writeln!(s, "## Success matrix (%): row = after training stage, column = task\n");
-    let header: Vec<String> = m.tasks.iter().chain(m.held_out.iter().map(|h| h)).map(|t| {
+    let header: Vec<String> = m.tasks.iter().chain(m.held_out.iter()).map(|t| {
         if m.held_out.contains(t) { format!("{t} (held-out)") } else { t.clone() }
     }).collect();
     let _ = writeln!(s, "| stage | {} |", header.join(" | "));

@@ -547,9 +547,7 @@ impl Run {
             }
             let eta = progress::eta(started.elapsed(), done, budget as u64);
             self.status("train", stage, &label, done, budget as u64);
-            let sh = self.fabric.shared.lock().unwrap();
-            self.progress.show(stage, &label, done, budget as u64, &sh, eta);
-            drop(sh);
+            self.progress.show(stage, &label, done, budget as u64, &self.fabric.shared.lock().unwrap(), eta);
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
@@ -600,9 +598,7 @@ impl Run {
             }
             let eta = progress::eta(started.elapsed(), got as u64, total as u64);
             self.status("eval", stage, "all tasks", got as u64, total as u64);
-            let sh = self.fabric.shared.lock().unwrap();
-            self.progress.show_eval(stage, got, total, &sh, eta);
-            drop(sh);
+            self.progress.show_eval(stage, got, total, &self.fabric.shared.lock().unwrap(), eta);
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         let mut sh = self.shared();

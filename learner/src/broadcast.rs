@@ -43,11 +43,11 @@ async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<Arrival>) 
         })
         .await
         .map_err(|e| anyhow!("{e}"))?];
-    for path in 1..PATHS.len() {
+    for (path, name) in PATHS.iter().enumerate().skip(1) {
         let t = tx.clone();
         subs.push(
             session
-                .declare_subscriber(format!("bench/{}", PATHS[path]))
+                .declare_subscriber(format!("bench/{name}"))
                 .callback(move |s| {
                     let v = s.attachment().and_then(|a| <[u8; 8]>::try_from(&*a.to_bytes()).ok()).map(u64::from_le_bytes);
                     let _ = t.send((path, v.unwrap_or(u64::MAX), v.is_some()));
@@ -142,12 +142,12 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
             route = Some(shm.put_frame(&learner, "bench/adapter", &adapter(version))?.0);
             all_arrived(&mut rx, 0, version, receivers, WAIT).await?;
             ms[0].push(t0.elapsed().as_secs_f64() * 1000.0);
-            for path in 1..PATHS.len() {
+            for (path, name) in PATHS.iter().enumerate().skip(1) {
                 version += 1;
                 let payload: zenoh::bytes::ZBytes = if path == 2 { filled.clone().map(Into::into).unwrap_or_else(|| weights.clone().into()) } else { weights.clone().into() };
                 let t0 = Instant::now();
                 learner
-                    .put(format!("bench/{}", PATHS[path]), payload)
+                    .put(format!("bench/{name}"), payload)
                     .attachment(version.to_le_bytes().to_vec())
                     .congestion_control(zenoh::qos::CongestionControl::Block)
                     .await
