@@ -10,8 +10,9 @@ The actor goes through the Rust episode loop (a pyo3 call per env step, one batc
 call per step, observations handed back as numpy arrays) in the suite's venv (`--python`);
 the baseline is the loop a researcher would write in Python, run in the same venv.
 Simulators are built before either clock starts. By default every suite whose venv exists
-is measured (`make setup-robosuite`, `make setup-libero`, `make setup-maniskill`). Prints both rates and their ratio
-per suite (the issue asks for >= 0.95).
+is measured (`make setup-robosuite`, `make setup-libero`, `make setup-maniskill`). Each suite runs
+`--repeats` (5) pairs, interleaved and alternating which side goes first; prints each side's median
+rate and their ratio per suite (the issue asks for >= 0.95).
 """
 from __future__ import annotations
 
@@ -105,7 +106,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None, help="default: the suite's (tabletop 16, robosuite 8)")
     ap.add_argument("--envs", type=int, default=None, help="default: the suite's (8; LIBERO 2)")
     ap.add_argument("--image-size", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--bare", action="store_true", help="run only the bare loop here and print its steps/s")
     a = ap.parse_args()
     if a.bare:
@@ -121,9 +122,15 @@ def main() -> None:
                                    f"from crl import envs; print(envs.get_suite({suite!r}).train[0])"],
                                   capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
         rows = []
-        for r in range(a.repeats):  # interleaved, so that machine noise hits both alike
-            b = bare(venv, suite, task, policy, episodes, k, a.image_size)
-            s = actor(venv, suite, task, policy, episodes, k, a.image_size)
+        for r in range(a.repeats):
+            # interleaved, the side that goes first alternating, so that machine noise and
+            # whatever one run leaves warm for the next hit both sides alike
+            if r % 2 == 0:
+                b = bare(venv, suite, task, policy, episodes, k, a.image_size)
+                s = actor(venv, suite, task, policy, episodes, k, a.image_size)
+            else:
+                s = actor(venv, suite, task, policy, episodes, k, a.image_size)
+                b = bare(venv, suite, task, policy, episodes, k, a.image_size)
             rows.append((b, s))
             print(f"{suite} {task} repeat {r + 1}: bare python loop {b:8.1f} steps/s   actor {s:8.1f} steps/s   ratio {s / b:.3f}", flush=True)
         bb = sorted(x[0] for x in rows)[len(rows) // 2]
