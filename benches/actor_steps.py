@@ -11,14 +11,21 @@ call per step, observations handed back as numpy arrays) in the suite's venv (`-
 the baseline is the loop a researcher would write in Python, run in the same venv.
 Simulators are built before either clock starts. By default every suite whose venv exists
 is measured (`make setup-robosuite`, `make setup-libero`, `make setup-maniskill`). Each suite runs
-`--repeats` (5) pairs, interleaved and alternating which side goes first; prints each side's median
-rate and their ratio per suite (the issue asks for >= 0.95).
+`--repeats` (9) pairs. The two sides of a pair run at once, each pinned to a CPU of its own with
+one thread per pool, the CPUs swapped from one pair to the next: on a shared machine the speed of
+the same work drifts by ±15 % within minutes (a side's CPU time per step drifts with its wall
+time, so it is the machine, not waiting), and side by side both see the same drift. `--apart`
+runs them one after the other instead, each with every CPU, the side that goes first
+alternating. Prints each side's median rate and the median of the pairs' ratios per suite (the issue
+asks for >= 0.95) with a 90 % bootstrap interval for it, and CPU ms per step, all threads of a side's process together
+(``cpu_ratio``: bare over actor).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -39,10 +46,11 @@ SUITES = {
 }
 
 
-def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
+def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> tuple[float, float]:
     """K envs of ``task`` stepped by the loop a researcher would write, episode after episode
     from initial states 0, 1, ..., an env starting the next episode as soon as its own ends (as
-    the actor's slots do): env steps per second (envs built before the clock starts)."""
+    the actor's slots do): env steps per second and CPU ms per step, all threads (envs built
+    before the clocks start)."""
     import numpy as np
     from crl import envs
 
@@ -56,7 +64,7 @@ def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_s
         return None if j is None else env.reset(seed=j, init_state=j % 50)
 
     steps = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     obs = [start(env) for env in pool[:min(k, episodes)]]
     t = [0] * len(obs)
     while any(o is not None for o in obs):
@@ -73,27 +81,61 @@ def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_s
                 obs[i], t[i] = start(env), 0
             else:
                 obs[i] = o
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     for e in pool:
         e.close()
-    return steps / dt
+    return steps / dt, 1e3 * cpu / max(steps, 1)
 
 
-def bare(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
-    """The bare loop in a child of the suite's own venv."""
-    out = subprocess.run([str(venv / "bin" / "python"), __file__, "--bare", "--suite", suite, "--task", task,
-                          "--policy", policy, "--episodes", str(episodes), "--envs", str(k),
-                          "--image-size", str(image_size)], capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+def commands(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> dict[str, list[str]]:
+    """Each side's command line: the bare loop in a child of the suite's own venv, and `actor
+    rollout` embedding that venv, over the same envs, episodes and policy."""
+    args = ["--suite", suite, "--task", task, "--policy", policy, "--episodes", str(episodes), "--envs", str(k),
+            "--image-size", str(image_size)]
+    return {"bare": [str(venv / "bin" / "python"), __file__, "--bare", *args],
+            "actor": [crl_bin("actor"), "--python", str(venv), "rollout", *args, "--json"]}
 
 
-def actor(venv: Path, suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> float:
-    out = subprocess.run([crl_bin("actor"), "--python", str(venv),
-                          "rollout", "--suite", suite, "--task", task, "--policy", policy,
-                          "--episodes", str(episodes), "--envs", str(k), "--image-size", str(image_size), "--json"],
-                         capture_output=True, text=True, check=True, env={**os.environ, "RUST_LOG": "warn"})
-    # a simulator may print to stdout too (LIBERO does): the report is the last JSON line
-    return json.loads([line for line in out.stdout.splitlines() if line.startswith("{")][-1])["steps_per_s"]
+def result(side: str, stdout: str) -> tuple[float, float]:
+    """A side's steps/s and CPU ms per step from what it printed."""
+    if side == "bare":
+        rate, cpu = stdout.strip().splitlines()[-1].split()
+        return float(rate), float(cpu)
+    # a simulator may print to stdout too (LIBERO does): the actor's report is the last JSON line
+    report = json.loads([line for line in stdout.splitlines() if line.startswith("{")][-1])
+    return report["steps_per_s"], report["cpu_ms_per_step"]
+
+
+def pair(cmds: dict[str, list[str]], first: str, cpus: list[int] | None) -> dict[str, tuple[float, float]]:
+    """Runs both sides, ``first`` first: one after the other with the whole machine each, or,
+    with ``cpus``, at once, each pinned to its own CPU (``first`` on ``cpus[0]``) with one
+    thread per pool, so that whatever slows the machine meanwhile slows both."""
+    order = [first, "actor" if first == "bare" else "bare"]
+    env = {**os.environ, "RUST_LOG": "warn"}
+    if cpus is None:
+        return {side: result(side, subprocess.run(cmds[side], capture_output=True, text=True, check=True, env=env).stdout)
+                for side in order}
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    procs = {side: subprocess.Popen(cmds[side], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                    preexec_fn=lambda c=cpu: os.sched_setaffinity(0, {c}))
+             for side, cpu in zip(order, cpus)}
+    out = {}
+    for side, p in procs.items():
+        stdout, stderr = p.communicate()
+        if p.returncode != 0:
+            raise subprocess.CalledProcessError(p.returncode, cmds[side], stdout, stderr)
+        out[side] = result(side, stdout)
+    return out
+
+
+def median_interval(xs: list[float], level: float = 0.9, resamples: int = 10_000) -> tuple[float, float]:
+    """A bootstrap interval for the median of ``xs`` (percentiles of resampled medians): a ratio
+    whose interval lies above a mark is above it beyond this machine's noise."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    meds = np.median(rng.choice(np.asarray(xs), size=(resamples, len(xs))), axis=1)
+    return float(np.quantile(meds, (1 - level) / 2)), float(np.quantile(meds, (1 + level) / 2))
 
 
 def main() -> None:
@@ -106,14 +148,18 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=None, help="default: the suite's (tabletop 16, robosuite 8)")
     ap.add_argument("--envs", type=int, default=None, help="default: the suite's (8; LIBERO 2)")
     ap.add_argument("--image-size", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--bare", action="store_true", help="run only the bare loop here and print its steps/s")
+    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--apart", action="store_true",
+                    help="run the two sides one after the other, each with every CPU (default, given 2 CPUs: at once, one CPU each)")
+    ap.add_argument("--bare", action="store_true", help="run only the bare loop here and print its steps/s and CPU ms per step")
     a = ap.parse_args()
     if a.bare:
-        print(bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs or 8, a.image_size))
+        print(*bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs or 8, a.image_size))
         return
     names = a.suites.split(",") if a.suites else [s for s, (v, *_) in SUITES.items() if (ROOT / v / "bin" / "python").exists()]
-    out = {"bench": "actor_steps", "image_size": a.image_size, "suites": {}}
+    cpus = sorted(os.sched_getaffinity(0))
+    apart = a.apart or len(cpus) < 2
+    out = {"bench": "actor_steps", "image_size": a.image_size, "sides": "apart" if apart else "at once, one CPU each", "suites": {}}
     for suite in names:
         venv_name, default_task, policy, episodes, k = SUITES[suite]
         venv, task, episodes, k = ROOT / venv_name, a.task or default_task, a.episodes or episodes, a.envs or k
@@ -121,22 +167,26 @@ def main() -> None:
             task = subprocess.run([str(venv / "bin" / "python"), "-c", f"import sys; sys.path.insert(0, {str(ROOT / 'python')!r}); "
                                    f"from crl import envs; print(envs.get_suite({suite!r}).train[0])"],
                                   capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
-        rows = []
+        cmds, rows = commands(venv, suite, task, policy, episodes, k, a.image_size), []
         for r in range(a.repeats):
-            # interleaved, the side that goes first alternating, so that machine noise and
-            # whatever one run leaves warm for the next hit both sides alike
-            if r % 2 == 0:
-                b = bare(venv, suite, task, policy, episodes, k, a.image_size)
-                s = actor(venv, suite, task, policy, episodes, k, a.image_size)
-            else:
-                s = actor(venv, suite, task, policy, episodes, k, a.image_size)
-                b = bare(venv, suite, task, policy, episodes, k, a.image_size)
-            rows.append((b, s))
-            print(f"{suite} {task} repeat {r + 1}: bare python loop {b:8.1f} steps/s   actor {s:8.1f} steps/s   ratio {s / b:.3f}", flush=True)
-        bb = sorted(x[0] for x in rows)[len(rows) // 2]
-        ss = sorted(x[1] for x in rows)[len(rows) // 2]
+            # the side that goes first (or gets the first CPU) alternating, so that machine noise,
+            # a CPU slower than the other and whatever one run leaves warm hit both sides alike
+            got = pair(cmds, "bare" if r % 2 == 0 else "actor", None if apart else cpus[:2])
+            b, s = got["bare"], got["actor"]
+            rows.append((*b, *s))
+            print(f"{suite} {task} repeat {r + 1}: bare python loop {b[0]:8.1f} steps/s {b[1]:7.2f} CPU ms/step   "
+                  f"actor {s[0]:8.1f} steps/s {s[1]:7.2f} CPU ms/step   ratio {s[0] / b[0]:.3f}, by CPU {b[1] / s[1]:.3f}", flush=True)
+        bb, bc, ss, sc = (statistics.median(x[i] for x in rows) for i in range(4))
         out["suites"][suite] = {"task": task, "policy": policy, "episodes": episodes, "envs": k, "bare_steps_per_s": round(bb, 1),
-                                "actor_steps_per_s": round(ss, 1), "ratio": round(ss / bb, 3)}
+                                "actor_steps_per_s": round(ss, 1),
+                                # the median of the pairs' ratios: a pair's two sides saw the same machine
+                                "ratio": round(statistics.median(x[2] / x[0] for x in rows), 3),
+                                "ratio_interval_90": [round(v, 3) for v in median_interval([x[2] / x[0] for x in rows])],
+                                "ratios": [round(x[2] / x[0], 3) for x in rows],
+                                # the same comparison by work done, all threads of a side together: the bare
+                                # loop's CPU per step over the actor's (> 1: the actor needs less)
+                                "bare_cpu_ms_per_step": round(bc, 2), "actor_cpu_ms_per_step": round(sc, 2),
+                                "cpu_ratio": round(statistics.median(x[1] / x[3] for x in rows), 3)}
     print(json.dumps(out))
 
 

@@ -56,6 +56,10 @@ pub struct RolloutReport {
     /// The share of slot-decisions with a live episode (1: the policy's batch was always full;
     /// below 1 at the run's tail, when slots empty and no episode is pending).
     pub slot_occupancy: f64,
+    /// CPU milliseconds per env step while stepping, all threads of the process together
+    /// (policy and simulators included): the work a step costs, which other load on the
+    /// machine does not change as it changes `steps_per_s`.
+    pub cpu_ms_per_step: f64,
     /// Seconds from the command's start (Python, simulators and policy built) to the first
     /// env step.
     pub first_step_s: f64,
@@ -92,6 +96,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         host.reset(slot, &o.task, o.seed, 0)?;
     }
     let start = Instant::now();
+    let cpu_start = runtime::cores::process_cpu_s();
     let first_step_s = start.duration_since(began).as_secs_f64();
     let stats = episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
         successes += ep.success as u32;
@@ -104,6 +109,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     })?
     .unwrap_or_default();
     let secs = start.elapsed().as_secs_f64();
+    let cpu_s = runtime::cores::process_cpu_s() - cpu_start;
     host.close();
     if let Some(r) = recorder {
         r.finish()?;
@@ -117,6 +123,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         steps_per_s: steps as f64 / secs.max(1e-9),
         errors,
         slot_occupancy: stats.occupancy(),
+        cpu_ms_per_step: 1e3 * cpu_s / (steps as f64).max(1.0),
         first_step_s,
     })
 }

@@ -30,17 +30,6 @@ pub struct Rate {
     pub cpu_s_per_1000: f64,
 }
 
-/// CPU seconds this process has used (user + system).
-fn cpu_seconds() -> f64 {
-    // SAFETY: getrusage fills the zeroed struct it is given.
-    unsafe {
-        let mut u: libc::rusage = std::mem::zeroed();
-        libc::getrusage(libc::RUSAGE_SELF, &mut u);
-        let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 / 1e6;
-        t(u.ru_utime) + t(u.ru_stime)
-    }
-}
-
 /// A train item of `group` episodes, as the coordinator issues them.
 fn item(work_id: u64, group: u64) -> WorkItem {
     let episodes = (0..group).map(|k| EpisodeSpec { episode_id: work_id * group + k, init_state: 0, seed: k }).collect();
@@ -114,9 +103,9 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
             let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
         }
     });
-    let cpu0 = cpu_seconds();
+    let cpu0 = runtime::cores::process_cpu_s();
     let (n_bare, wall_bare) = drive(&endpoint, |a| format!("crl/bench/bare/{a}"), actors, sessions).await?;
-    let bare_rate = rate(n_bare, wall_bare, cpu_seconds() - cpu0);
+    let bare_rate = rate(n_bare, wall_bare, runtime::cores::process_cpu_s() - cpu0);
     bare.abort();
 
     // The coordinator's fabric with its queue filled.
@@ -129,9 +118,9 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
             sh.queue.push(item(w, group));
         }
     }
-    let cpu0 = cpu_seconds();
+    let cpu0 = runtime::cores::process_cpu_s();
     let (n_fabric, wall_fabric) = drive(&endpoint, |a| keys.work(a), actors, sessions).await?;
-    let fabric_rate = rate(n_fabric, wall_fabric, cpu_seconds() - cpu0);
+    let fabric_rate = rate(n_fabric, wall_fabric, runtime::cores::process_cpu_s() - cpu0);
     std::fs::remove_dir_all(&dir).ok();
     if n_fabric != items || n_bare != items {
         return Err(anyhow!("leased {n_fabric} items through the coordinator and {n_bare} bare, expected {items} each"));

@@ -29,6 +29,18 @@ pub fn available() -> Vec<usize> {
     (0..std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).collect()
 }
 
+/// CPU seconds this process has used so far, all its threads together (user and system;
+/// `CLOCK_PROCESS_CPUTIME_ID`, what Python's `time.process_time()` reads): a throughput
+/// comparison by work done rather than wall time, which other load on the machine skews.
+pub fn process_cpu_s() -> f64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec into `t`.
+    if unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) } != 0 {
+        return f64::NAN;
+    }
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
 /// One local child's share of the host: the CPUs it is pinned to and its pools' threads.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Share {
@@ -118,6 +130,18 @@ mod tests {
         // Pinned by the user: their lists, in turn.
         let pinned = plan(&[0, 1, 2, 3], 3, 0, &[vec![3], vec![0, 1]]);
         assert_eq!(pinned, vec![Share { cpus: vec![3], threads: 1 }, Share { cpus: vec![0, 1], threads: 2 }, Share { cpus: vec![3], threads: 1 }]);
+    }
+
+    #[test]
+    fn cpu_time_counts_this_process_s_work() {
+        let before = process_cpu_s();
+        let mut x = 0u64;
+        for i in 0..20_000_000u64 {
+            x = std::hint::black_box(x.wrapping_mul(31).wrapping_add(i));
+        }
+        std::hint::black_box(x);
+        let used = process_cpu_s() - before;
+        assert!(used > 0.0 && used < 60.0, "{used}");
     }
 
     #[test]
