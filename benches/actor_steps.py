@@ -11,23 +11,26 @@ call per step, observations handed back as numpy arrays) in the suite's venv (`-
 the baseline is the loop a researcher would write in Python, run in the same venv.
 Simulators are built before either clock starts. By default every suite whose venv exists
 is measured (`make setup-robosuite`, `make setup-libero`, `make setup-maniskill`). Each suite runs
-`--repeats` (9) pairs. The two sides of a pair run at once, each pinned to a CPU of its own with
+`--repeats` (10) pairs. The two sides of a pair run at once, each pinned to a CPU of its own with
 one thread per pool, the CPUs swapped from one pair to the next: on a shared machine the speed of
 the same work drifts by ±15 % within minutes (a side's CPU time per step drifts with its wall
 time, so it is the machine, not waiting), and side by side both see the same drift. `--apart`
 runs them one after the other instead, each with every CPU, the side that goes first
-alternating. Prints each side's median rate and the median of the pairs' ratios per suite (the issue
-asks for >= 0.95) with a 90 % bootstrap interval for it, and CPU ms per step, all threads of a side's process together
+alternating. Prints each side's median rate and their ratio per suite (the issue asks for >= 0.95): the
+median, over each two pairs in a row (CPUs or order swapped), of the geometric mean of their
+ratios, with a 90 % bootstrap interval for it, and CPU ms per step, all threads of a side's process together
 (``cpu_ratio``: bare over actor).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,24 +42,30 @@ sys.path.insert(0, str(ROOT / "python"))
 # where the suite has one (random actions for LIBERO and ManiSkill); episodes and envs per
 # repeat: robosuite renders ~15 frames/s here, LIBERO ~6 and takes 6-13 s to build an env)
 SUITES = {
-    "tabletop": (".venv", "place-red-bowl", "expert", 16, 8),
+    "tabletop": (".venv", "place-red-bowl", "expert", 128, 8),
     "robosuite": (".venv-robosuite", "Lift", "expert", 8, 8),
     "libero_spatial": (".venv-libero", None, "random", 2, 2),
     "maniskill": (".venv-maniskill", "PickCube-v1", "random", 8, 8),
 }
 
 
-def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_size: int) -> tuple[float, float]:
+def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_size: int, wait: bool = False) -> tuple[float, float]:
     """K envs of ``task`` stepped by the loop a researcher would write, episode after episode
     from initial states 0, 1, ..., an env starting the next episode as soon as its own ends (as
     the actor's slots do): env steps per second and CPU ms per step, all threads (envs built
-    before the clocks start)."""
+    and reset once before the clocks start, as the actor's slots are; with ``wait``, the clocks start when a line arrives on stdin,
+    after "ready" is printed)."""
     import numpy as np
     from crl import envs
 
     pool = [envs.make(suite, task, image_size=image_size) for _ in range(k)]
+    for env in pool[:episodes]:   # the actor builds its slots by a first reset, before its clock too
+        env.reset(seed=0, init_state=0)
     rng = np.random.default_rng(0)
     pending = iter(range(episodes))
+    if wait:
+        print("ready", flush=True)
+        sys.stdin.readline()
 
     def start(env):
         """The next episode's first observation in ``env`` (None when none is left)."""
@@ -109,22 +118,39 @@ def result(side: str, stdout: str) -> tuple[float, float]:
 def pair(cmds: dict[str, list[str]], first: str, cpus: list[int] | None) -> dict[str, tuple[float, float]]:
     """Runs both sides, ``first`` first: one after the other with the whole machine each, or,
     with ``cpus``, at once, each pinned to its own CPU (``first`` on ``cpus[0]``) with one
-    thread per pool, so that whatever slows the machine meanwhile slows both."""
+    thread per pool, their clocks starting together (the bare loop, its envs built, waits for
+    the actor's "stepping" line), so that whatever slows the machine meanwhile slows both."""
     order = [first, "actor" if first == "bare" else "bare"]
     env = {**os.environ, "RUST_LOG": "warn"}
     if cpus is None:
         return {side: result(side, subprocess.run(cmds[side], capture_output=True, text=True, check=True, env=env).stdout)
                 for side in order}
     env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    procs = {side: subprocess.Popen(cmds[side], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                                    preexec_fn=lambda c=cpu: os.sched_setaffinity(0, {c}))
-             for side, cpu in zip(order, cpus)}
-    out = {}
-    for side, p in procs.items():
-        stdout, stderr = p.communicate()
-        if p.returncode != 0:
-            raise subprocess.CalledProcessError(p.returncode, cmds[side], stdout, stderr)
-        out[side] = result(side, stdout)
+    cpu = dict(zip(order, cpus))
+    with tempfile.TemporaryFile("w+") as log:
+        bare = subprocess.Popen([*cmds["bare"], "--wait"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+                                preexec_fn=lambda: os.sched_setaffinity(0, {cpu["bare"]}))
+        for line in iter(bare.stdout.readline, ""):   # a simulator may print to stdout first (LIBERO does)
+            if line.strip() == "ready":
+                break
+        else:
+            raise RuntimeError(f"the bare loop ended before it was ready: {cmds['bare']}")
+        actor = subprocess.Popen(cmds["actor"], stdout=subprocess.PIPE, stderr=log, text=True, env={**env, "RUST_LOG": "info"},
+                                 preexec_fn=lambda: os.sched_setaffinity(0, {cpu["actor"]}))
+        while actor.poll() is None:
+            log.seek(0)
+            if "stepping" in log.read():
+                break
+            time.sleep(0.01)
+        bare.stdin.write("go\n")
+        bare.stdin.flush()
+        out = {}
+        for side, p in (("bare", bare), ("actor", actor)):
+            stdout, _ = p.communicate()
+            if p.returncode != 0:
+                log.seek(0)
+                raise subprocess.CalledProcessError(p.returncode, cmds[side], stdout, log.read() if side == "actor" else None)
+            out[side] = result(side, stdout)
     return out
 
 
@@ -145,16 +171,17 @@ def main() -> None:
     ap.add_argument("--suite", default="tabletop", help="with --bare: the suite")
     ap.add_argument("--task", default=None, help="default: the suite's (tabletop place-red-bowl, robosuite Lift)")
     ap.add_argument("--policy", default=None, help="with --bare: expert or random")
-    ap.add_argument("--episodes", type=int, default=None, help="default: the suite's (tabletop 16, robosuite 8)")
+    ap.add_argument("--episodes", type=int, default=None, help="default: the suite's (tabletop 128, robosuite 8)")
     ap.add_argument("--envs", type=int, default=None, help="default: the suite's (8; LIBERO 2)")
     ap.add_argument("--image-size", type=int, default=64)
-    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--repeats", type=int, default=10, help="pairs; an even count, so that each CPU (or order) comes as often")
     ap.add_argument("--apart", action="store_true",
                     help="run the two sides one after the other, each with every CPU (default, given 2 CPUs: at once, one CPU each)")
     ap.add_argument("--bare", action="store_true", help="run only the bare loop here and print its steps/s and CPU ms per step")
+    ap.add_argument("--wait", action="store_true", help="with --bare: build the envs, print ready, start on a line from stdin")
     a = ap.parse_args()
     if a.bare:
-        print(*bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs or 8, a.image_size))
+        print(*bare_loop(a.suite, a.task, a.policy, a.episodes or 16, a.envs or 8, a.image_size, a.wait))
         return
     names = a.suites.split(",") if a.suites else [s for s, (v, *_) in SUITES.items() if (ROOT / v / "bin" / "python").exists()]
     cpus = sorted(os.sched_getaffinity(0))
@@ -176,17 +203,21 @@ def main() -> None:
             rows.append((*b, *s))
             print(f"{suite} {task} repeat {r + 1}: bare python loop {b[0]:8.1f} steps/s {b[1]:7.2f} CPU ms/step   "
                   f"actor {s[0]:8.1f} steps/s {s[1]:7.2f} CPU ms/step   ratio {s[0] / b[0]:.3f}, by CPU {b[1] / s[1]:.3f}", flush=True)
+        # a pair's two sides saw the same machine; two pairs in a row swap the CPUs (or the order),
+        # so the geometric mean of their ratios cancels what one CPU (or going first) adds
+        ratios = [x[2] / x[0] for x in rows]
+        cpu_ratios = [x[1] / x[3] for x in rows]
+        swapped = [math.sqrt(ratios[i] * ratios[i + 1]) for i in range(0, len(rows) - 1, 2)] or ratios
         bb, bc, ss, sc = (statistics.median(x[i] for x in rows) for i in range(4))
         out["suites"][suite] = {"task": task, "policy": policy, "episodes": episodes, "envs": k, "bare_steps_per_s": round(bb, 1),
                                 "actor_steps_per_s": round(ss, 1),
-                                # the median of the pairs' ratios: a pair's two sides saw the same machine
-                                "ratio": round(statistics.median(x[2] / x[0] for x in rows), 3),
-                                "ratio_interval_90": [round(v, 3) for v in median_interval([x[2] / x[0] for x in rows])],
-                                "ratios": [round(x[2] / x[0], 3) for x in rows],
+                                "ratio": round(statistics.median(swapped), 3),
+                                "ratio_interval_90": [round(v, 3) for v in median_interval(swapped)],
+                                "ratios": [round(x, 3) for x in ratios],
                                 # the same comparison by work done, all threads of a side together: the bare
                                 # loop's CPU per step over the actor's (> 1: the actor needs less)
                                 "bare_cpu_ms_per_step": round(bc, 2), "actor_cpu_ms_per_step": round(sc, 2),
-                                "cpu_ratio": round(statistics.median(x[1] / x[3] for x in rows), 3)}
+                                "cpu_ratio": round(statistics.median(cpu_ratios), 3)}
     print(json.dumps(out))
 
 
