@@ -127,14 +127,15 @@ def pair(cmds: dict[str, list[str]], first: str, cpus: list[int] | None) -> dict
                 for side in order}
     env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     cpu = dict(zip(order, cpus))
-    with tempfile.TemporaryFile("w+") as log:
-        bare = subprocess.Popen([*cmds["bare"], "--wait"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
-                                preexec_fn=lambda: os.sched_setaffinity(0, {cpu["bare"]}))
+    with tempfile.TemporaryFile("w+") as log, tempfile.TemporaryFile("w+") as bare_log:
+        bare = subprocess.Popen([*cmds["bare"], "--wait"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=bare_log,
+                                text=True, env=env, preexec_fn=lambda: os.sched_setaffinity(0, {cpu["bare"]}))
         for line in iter(bare.stdout.readline, ""):   # a simulator may print to stdout first (LIBERO does)
             if line.strip() == "ready":
                 break
         else:
-            raise RuntimeError(f"the bare loop ended before it was ready: {cmds['bare']}")
+            bare_log.seek(0)
+            raise RuntimeError(f"the bare loop ended before it was ready: {cmds['bare']}\n{bare_log.read()[-3000:]}")
         actor = subprocess.Popen(cmds["actor"], stdout=subprocess.PIPE, stderr=log, text=True, env={**env, "RUST_LOG": "info"},
                                  preexec_fn=lambda: os.sched_setaffinity(0, {cpu["actor"]}))
         while actor.poll() is None:
@@ -148,8 +149,9 @@ def pair(cmds: dict[str, list[str]], first: str, cpus: list[int] | None) -> dict
         for side, p in (("bare", bare), ("actor", actor)):
             stdout, _ = p.communicate()
             if p.returncode != 0:
-                log.seek(0)
-                raise subprocess.CalledProcessError(p.returncode, cmds[side], stdout, log.read() if side == "actor" else None)
+                err = log if side == "actor" else bare_log
+                err.seek(0)
+                raise subprocess.CalledProcessError(p.returncode, cmds[side], stdout, err.read())
             out[side] = result(side, stdout)
     return out
 

@@ -43,7 +43,7 @@ def _quickstart_row(r: dict) -> str:
 
 BENCHES = {
     "actor_steps": (
-        "actor env steps/s vs a bare Python loop with the same envs and policy, per suite whose venv exists (64²; 8 envs, LIBERO 2; the scripted expert, random actions where a suite has none); the two sides of each pair at once, one CPU each, swapped from pair to pair; the median of the pairs' ratios",
+        "actor env steps/s vs a bare Python loop with the same envs and policy, per suite whose venv exists (64²; 8 envs, LIBERO 2; the scripted expert, random actions where a suite has none); the two sides of each pair at once, one CPU each, swapped from pair to pair; the ratio: the median, over two pairs in a row, of their geometric mean",
         [PY, "benches/actor_steps.py"],
         lambda r: "; ".join(f"{k} {v['task']} ({v['policy']}): actor {v['actor_steps_per_s']} vs bare loop {v['bare_steps_per_s']} steps/s ({_pct(v['ratio'])}, 90 % interval {_pct(v['ratio_interval_90'][0])}–{_pct(v['ratio_interval_90'][1])}), "
                             f"CPU per step {v['actor_cpu_ms_per_step']} vs {v['bare_cpu_ms_per_step']} ms ({_pct(v['cpu_ratio'])})"
