@@ -18,12 +18,14 @@ build: setup
 # --durations: the slowest tests' times in the log, to see where make test's time goes
 test:
 	@scripts/setup.sh --tests
+	cargo fmt --all --check
 	cargo test --workspace
 	$(PY) -m pytest -q --durations=8 python/tests
 	$(PY) -m pytest -q --durations=12 tests
 
 test-rust:
 	@scripts/setup.sh --tests
+	cargo fmt --all --check
 	cargo test --workspace
 
 test-python: setup

@@ -165,7 +165,8 @@ pub fn run(
             break;
         }
         let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
-        let act = host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(stats.decisions))?;
+        let act =
+            host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(stats.decisions))?;
         stats.decisions += 1;
         stats.live_slots += slots.len() as u64;
         let chunk = act.chunk();
@@ -252,11 +253,8 @@ fn start(
 }
 
 fn finish(ep: Live, success: bool, error: Option<String>, keep_obs: bool) -> Episode {
-    let obs = if keep_obs {
-        ep.cols.into_iter().map(|(k, c)| (k, c.finish(DType::U8, vec![]))).collect()
-    } else {
-        vec![]
-    };
+    let obs =
+        if keep_obs { ep.cols.into_iter().map(|(k, c)| (k, c.finish(DType::U8, vec![]))).collect() } else { vec![] };
     Episode {
         spec: ep.spec,
         steps: ep.steps,

@@ -69,7 +69,9 @@ impl Host {
 
     /// The instruction of `task`.
     pub fn instruction(&self, task: &str) -> Result<String> {
-        Python::attach(|py| self.obj.bind(py).call_method1("instruction", (task,)).and_then(|v| v.extract()).map_err(err))
+        Python::attach(|py| {
+            self.obj.bind(py).call_method1("instruction", (task,)).and_then(|v| v.extract()).map_err(err)
+        })
     }
 
     /// The horizon of `task`.
@@ -79,7 +81,9 @@ impl Host {
 
     /// How many fixed initial states `task` has.
     pub fn n_init_states(&self, task: &str) -> Result<u32> {
-        Python::attach(|py| self.obj.bind(py).call_method1("n_init_states", (task,)).and_then(|v| v.extract()).map_err(err))
+        Python::attach(|py| {
+            self.obj.bind(py).call_method1("n_init_states", (task,)).and_then(|v| v.extract()).map_err(err)
+        })
     }
 
     /// Resets slot `slot` to initial state `init_state` of `task`. A simulator exception is an
@@ -109,9 +113,18 @@ impl Host {
             let (tokens, logp, actions): (Bound<PyAny>, Bound<PyAny>, Bound<PyAny>) = r.extract().map_err(err)?;
             let executed = array_to_tensor(&actions)?;
             if executed.shape.len() != 3 || executed.shape[0] as usize != slots.len() || executed.shape[1] == 0 {
-                return Err(anyhow!("the policy's actions have shape {:?}: expected [{}, H, D] (a chunk of H ≥ 1 actions per decision)", executed.shape, slots.len()));
+                return Err(anyhow!(
+                    "the policy's actions have shape {:?}: expected [{}, H, D] (a chunk of H ≥ 1 actions per decision)",
+                    executed.shape,
+                    slots.len()
+                ));
             }
-            Ok(ActOut { tokens: array_to_tensor(&tokens)?, logp: array_to_tensor(&logp)?, executed, actions: actions.unbind() })
+            Ok(ActOut {
+                tokens: array_to_tensor(&tokens)?,
+                logp: array_to_tensor(&logp)?,
+                executed,
+                actions: actions.unbind(),
+            })
         })
     }
 

@@ -83,7 +83,19 @@ async fn main() -> Result<()> {
     runtime::cores::set_threads(cli.join.threads);
     match cli.cmd {
         Some(Cmd::Rollout { suite, task, policy, episodes, envs, image_size, seed, sample, record, json }) => {
-            let o = actor::rollout::RolloutOptions { suite, task, policy, episodes, envs, image_size, config: cli.join.config, record, sample, seed, python: cli.python };
+            let o = actor::rollout::RolloutOptions {
+                suite,
+                task,
+                policy,
+                episodes,
+                envs,
+                image_size,
+                config: cli.join.config,
+                record,
+                sample,
+                seed,
+                python: cli.python,
+            };
             let r = tokio::task::block_in_place(|| actor::rollout::rollout(&o))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);

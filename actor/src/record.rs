@@ -55,7 +55,14 @@ pub struct RecordedEpisode<'a> {
 
 impl<'a> RecordedEpisode<'a> {
     /// The recording of an episode the actor ran.
-    pub fn of(ep: &'a crate::episodes::Episode, task: &'a str, instruction: &'a str, policy_version: u64, stage: u32, kind: &'a str) -> Self {
+    pub fn of(
+        ep: &'a crate::episodes::Episode,
+        task: &'a str,
+        instruction: &'a str,
+        policy_version: u64,
+        stage: u32,
+        kind: &'a str,
+    ) -> Self {
         RecordedEpisode {
             episode_id: ep.spec.episode_id,
             task,
@@ -149,10 +156,19 @@ impl Recorder {
             .profile("crl")
             .create(BufWriter::new(file))?;
         let mut schemas = HashMap::new();
-        for (name, data) in [("foxglove.RawImage", RAW_IMAGE_SCHEMA), ("crl.Step", STEP_SCHEMA), ("crl.Episode", EPISODE_SCHEMA)] {
+        for (name, data) in
+            [("foxglove.RawImage", RAW_IMAGE_SCHEMA), ("crl.Step", STEP_SCHEMA), ("crl.Episode", EPISODE_SCHEMA)]
+        {
             schemas.insert(name, writer.add_schema(name, "jsonschema", data.as_bytes())?);
         }
-        Ok(Recorder { scope: RecordScope::All, writer, schemas, channels: HashMap::new(), sequence: 0, clock_ns: runtime::now_ms() * 1_000_000 })
+        Ok(Recorder {
+            scope: RecordScope::All,
+            writer,
+            schemas,
+            channels: HashMap::new(),
+            sequence: 0,
+            clock_ns: runtime::now_ms() * 1_000_000,
+        })
     }
 
     fn channel(&mut self, topic: &str, schema: &'static str) -> Result<u16> {
@@ -166,7 +182,8 @@ impl Recorder {
 
     fn write(&mut self, channel_id: u16, t_ns: u64, msg: &serde_json::Value) -> Result<()> {
         self.sequence += 1;
-        let header = mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: t_ns, publish_time: t_ns };
+        let header =
+            mcap::records::MessageHeader { channel_id, sequence: self.sequence, log_time: t_ns, publish_time: t_ns };
         self.writer.write_to_known_channel(&header, &serde_json::to_vec(msg)?)?;
         Ok(())
     }
@@ -193,7 +210,11 @@ impl Recorder {
         let logp_row = logp.len() / decisions;
         let actions = ep.actions.to_f32().unwrap_or_default();
 
-        let proprio = ep.obs.iter().find(|(k, _)| k == "proprio").and_then(|(_, t)| t.to_f32().map(|v| (v, t.shape.get(1).copied().unwrap_or(0) as usize)));
+        let proprio = ep
+            .obs
+            .iter()
+            .find(|(k, _)| k == "proprio")
+            .and_then(|(_, t)| t.to_f32().map(|v| (v, t.shape.get(1).copied().unwrap_or(0) as usize)));
         for t in 0..steps {
             let t_ns = start + t as u64 * STEP_NS;
             for (name, col) in ep.obs {
@@ -216,7 +237,8 @@ impl Recorder {
             let part = |row: usize| i * row + h * d..i * row + (h + 1) * d;
             let step_tokens: &[i64] = if tok_row >= (h + 1) * d { &tokens[part(tok_row)] } else { &[] };
             // per-token log-probs (token heads) follow their tokens; a chain's are per decision
-            let step_logp: &[f32] = if logp_row == tok_row && tok_row >= (h + 1) * d { &logp[part(logp_row)] } else { &[] };
+            let step_logp: &[f32] =
+                if logp_row == tok_row && tok_row >= (h + 1) * d { &logp[part(logp_row)] } else { &[] };
             let msg = serde_json::json!({
                 "episode_id": ep.episode_id, "t": t, "decision": i,
                 "tokens": step_tokens,

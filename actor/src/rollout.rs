@@ -98,7 +98,12 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     let start = Instant::now();
     let cpu_start = runtime::cores::process_cpu_s();
     let first_step_s = start.duration_since(began).as_secs_f64();
-    tracing::info!(slots = opts.slots, episodes = o.episodes, ready_s = format!("{first_step_s:.2}"), "simulators built; stepping");
+    tracing::info!(
+        slots = opts.slots,
+        episodes = o.episodes,
+        ready_s = format!("{first_step_s:.2}"),
+        "simulators built; stepping"
+    );
     let stats = episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
         successes += ep.success as u32;
         steps += ep.steps as u64;

@@ -105,7 +105,8 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     let built = async {
         let mut cfg = cfg.clone();
         runtime::artefact::localise_base(session, &keys, &mut cfg).await?;
-        tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model")).context("building the simulators and the policy")
+        tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model"))
+            .context("building the simulators and the policy")
     };
     let host = match built.await {
         Ok(h) => h,
@@ -230,7 +231,8 @@ async fn serve(
         tokio::task::block_in_place(|| host.use_slot(&slot))?;
         let instruction = host.instruction(&item.task)?;
         // Evaluation episodes keep their frames only when they are recorded (for videos).
-        let recorded = |e: &proto::msg::EpisodeSpec| recorder.as_ref().is_some_and(|r| r.scope.takes(true, e.init_state));
+        let recorded =
+            |e: &proto::msg::EpisodeSpec| recorder.as_ref().is_some_and(|r| r.scope.takes(true, e.init_state));
         let keep_obs = item.kind == WorkKind::Train || item.episodes.iter().any(recorded);
         let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs, slots };
         let mut publish = |ep: Episode| -> Result<()> {
@@ -243,10 +245,18 @@ async fn serve(
         renewals.shutdown().await;
         match done {
             Ok(Some(_)) => {
-                let msg = encode(&WorkRequest::Complete { actor: id.to_string(), lease_id: lease.lease_id, epoch: item.epoch });
+                let msg = encode(&WorkRequest::Complete {
+                    actor: id.to_string(),
+                    lease_id: lease.lease_id,
+                    epoch: item.epoch,
+                });
                 match net::request(session, &keys.work(id), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
                     Some(Ok(WorkReply::Ack)) => {}
-                    other => tracing::warn!(lease = lease.lease_id, ?other, "completion not acknowledged: the lease expired, or belongs to an older incarnation of the run"),
+                    other => tracing::warn!(
+                        lease = lease.lease_id,
+                        ?other,
+                        "completion not acknowledged: the lease expired, or belongs to an older incarnation of the run"
+                    ),
                 }
             }
             Ok(None) => {
@@ -267,14 +277,17 @@ async fn serve(
 /// that work longer than the lease is not taken back and run again.
 fn renew_while_working(session: &zenoh::Session, keys: &Keys, id: &str, lease: &Lease) -> Tasks {
     let mut tasks = Tasks::new();
-    let (session, key, id, lease_id, epoch) = (session.clone(), keys.work(id), id.to_string(), lease.lease_id, lease.item.epoch);
+    let (session, key, id, lease_id, epoch) =
+        (session.clone(), keys.work(id), id.to_string(), lease.lease_id, lease.item.epoch);
     let every = Duration::from_millis((lease.deadline_ms / 3).max(100));
     tasks.spawn("renew lease", async move {
         loop {
             tokio::time::sleep(every).await;
             let msg = encode(&WorkRequest::Renew { actor: id.clone(), lease_id, epoch });
             match net::request(&session, &key, msg, Duration::from_secs(5)).await {
-                Ok(Some(b)) if matches!(decode::<WorkReply>(&b), Ok(WorkReply::Ack)) => tracing::debug!(lease = lease_id, "lease renewed"),
+                Ok(Some(b)) if matches!(decode::<WorkReply>(&b), Ok(WorkReply::Ack)) => {
+                    tracing::debug!(lease = lease_id, "lease renewed")
+                }
                 other => tracing::warn!(lease = lease_id, ?other, "lease not renewed"),
             }
         }
@@ -300,7 +313,12 @@ impl Adapters {
     fn offer(&mut self, a: AdapterVersion) {
         match self.seen.get(&a.slot) {
             Some(c) if a.epoch < c.epoch => {
-                tracing::info!(epoch = a.epoch, version = a.version, current = c.epoch, "refused an adapter of an older incarnation of the run");
+                tracing::info!(
+                    epoch = a.epoch,
+                    version = a.version,
+                    current = c.epoch,
+                    "refused an adapter of an older incarnation of the run"
+                );
             }
             Some(c) if (a.epoch, a.version) <= (c.epoch, c.version) => {}
             _ => {
@@ -339,7 +357,11 @@ impl Adapters {
     }
     /// The slot of the newest adapter: what acts when a work item names none.
     fn current_slot(&self) -> String {
-        self.seen.values().max_by_key(|a| (a.epoch, a.version)).map(|a| a.slot.clone()).unwrap_or_else(|| "default".into())
+        self.seen
+            .values()
+            .max_by_key(|a| (a.epoch, a.version))
+            .map(|a| a.slot.clone())
+            .unwrap_or_else(|| "default".into())
     }
 }
 
@@ -379,10 +401,18 @@ async fn ensure_version(
 }
 
 /// Loads every adapter newer than its slot holds into the policy (between episodes).
-async fn swap_in(session: &zenoh::Session, keys: &Keys, id: &str, host: &Host, adapters: &Arc<Mutex<Adapters>>) -> Result<()> {
+async fn swap_in(
+    session: &zenoh::Session,
+    keys: &Keys,
+    id: &str,
+    host: &Host,
+    adapters: &Arc<Mutex<Adapters>>,
+) -> Result<()> {
     let pending = adapters.lock().unwrap().pending();
     for a in pending {
-        if let Err(e) = tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta)) {
+        if let Err(e) =
+            tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta))
+        {
             // Not the learner's (a forged or corrupted frame): the policy keeps what it has,
             // and the learner's own adapter is asked for again.
             let refused = adapters.lock().unwrap().refuse(&a);
@@ -424,7 +454,14 @@ fn publish_episode(
     let item = &lease.item;
     let eval = item.kind == WorkKind::Eval;
     if let Some(r) = recorder.as_mut().filter(|r| r.scope.takes(eval, ep.spec.init_state)) {
-        r.episode(&RecordedEpisode::of(&ep, &item.task, instruction, policy_version, item.stage, if eval { "eval" } else { "train" }))?;
+        r.episode(&RecordedEpisode::of(
+            &ep,
+            &item.task,
+            instruction,
+            policy_version,
+            item.stage,
+            if eval { "eval" } else { "train" },
+        ))?;
     }
     let (key, bytes) = match item.kind {
         WorkKind::Train => {
@@ -481,7 +518,15 @@ mod tests {
     use super::*;
 
     fn adapter(epoch: Epoch, version: u64, slot: &str) -> AdapterVersion {
-        AdapterVersion { epoch, version, stage: 1, slot: slot.into(), safetensors: Default::default(), config_json: String::new(), base_delta: Default::default() }
+        AdapterVersion {
+            epoch,
+            version,
+            stage: 1,
+            slot: slot.into(),
+            safetensors: Default::default(),
+            config_json: String::new(),
+            base_delta: Default::default(),
+        }
     }
 
     #[test]
@@ -518,7 +563,11 @@ mod tests {
         assert!(a.newer());
         assert_eq!(a.refuse(&forged), 1);
         assert!(!a.newer(), "nothing left to load");
-        assert_eq!((a.version(2), a.known(2)), (Some(4), None), "the loaded version stands; the learner is asked again");
+        assert_eq!(
+            (a.version(2), a.known(2)),
+            (Some(4), None),
+            "the loaded version stands; the learner is asked again"
+        );
         a.offer(adapter(2, 5, "default"));
         assert!(a.newer(), "the learner's next version loads as usual");
     }

@@ -32,14 +32,29 @@ pub struct Rate {
 
 /// A train item of `group` episodes, as the coordinator issues them.
 fn item(work_id: u64, group: u64) -> WorkItem {
-    let episodes = (0..group).map(|k| EpisodeSpec { episode_id: work_id * group + k, init_state: 0, seed: k }).collect();
-    WorkItem { work_id, epoch: 1, kind: WorkKind::Train, stage: 1, task: "push-red-left".into(), episodes, min_policy_version: 0, adapter_slot: None }
+    let episodes =
+        (0..group).map(|k| EpisodeSpec { episode_id: work_id * group + k, init_state: 0, seed: k }).collect();
+    WorkItem {
+        work_id,
+        epoch: 1,
+        kind: WorkKind::Train,
+        stage: 1,
+        task: "push-red-left".into(),
+        episodes,
+        min_policy_version: 0,
+        adapter_slot: None,
+    }
 }
 
 /// `actors` simulated actors spread over `sessions` client sessions lease and complete
 /// until their key (`key(actor)`) answers anything but a lease; returns the leases done and
 /// the wall time.
-async fn drive(endpoint: &str, key: impl Fn(&str) -> String, actors: usize, sessions: usize) -> Result<(u64, Duration)> {
+async fn drive(
+    endpoint: &str,
+    key: impl Fn(&str) -> String,
+    actors: usize,
+    sessions: usize,
+) -> Result<(u64, Duration)> {
     let mut clients = vec![];
     for _ in 0..sessions.max(1) {
         clients.push(net::open(&NetOptions::peer(vec![endpoint.to_string()], false)).await?);
@@ -54,9 +69,12 @@ async fn drive(endpoint: &str, key: impl Fn(&str) -> String, actors: usize, sess
         tasks.spawn(async move {
             loop {
                 let ask = encode(&WorkRequest::Lease { actor: actor.clone() });
-                let Some(bytes) = net::request(&session, &key, ask, Duration::from_secs(30)).await? else { return Err(anyhow!("no reply to a lease request")) };
+                let Some(bytes) = net::request(&session, &key, ask, Duration::from_secs(30)).await? else {
+                    return Err(anyhow!("no reply to a lease request"));
+                };
                 let WorkReply::Lease(l) = decode::<WorkReply>(&bytes)? else { return Ok(()) };
-                let fin = encode(&WorkRequest::Complete { actor: actor.clone(), lease_id: l.lease_id, epoch: l.item.epoch });
+                let fin =
+                    encode(&WorkRequest::Complete { actor: actor.clone(), lease_id: l.lease_id, epoch: l.item.epoch });
                 net::request(&session, &key, fin, Duration::from_secs(30)).await?;
                 done.fetch_add(1, Ordering::Relaxed);
             }
@@ -75,7 +93,11 @@ fn free_port() -> Result<u16> {
 
 /// The rates of `leases` done in `wall` time with `cpu` CPU-seconds.
 fn rate(leases: u64, wall: Duration, cpu: f64) -> Rate {
-    Rate { leases, leases_per_s: leases as f64 / wall.as_secs_f64().max(1e-9), cpu_s_per_1000: cpu * 1000.0 / leases.max(1) as f64 }
+    Rate {
+        leases,
+        leases_per_s: leases as f64 / wall.as_secs_f64().max(1e-9),
+        cpu_s_per_1000: cpu * 1000.0 / leases.max(1) as f64,
+    }
 }
 
 /// Runs both ways: `items` leases by `actors` simulated actors over `sessions` sessions.
@@ -96,7 +118,16 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
             let reply = match q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes())) {
                 Some(Ok(WorkRequest::Lease { .. })) => {
                     let n = h.fetch_add(1, Ordering::Relaxed);
-                    if n < items { WorkReply::Lease(Lease { lease_id: n + 1, deadline_ms: 300_000, item: item(n, group), tag: vec![0; 32] }) } else { WorkReply::Idle { retry_ms: 50 } }
+                    if n < items {
+                        WorkReply::Lease(Lease {
+                            lease_id: n + 1,
+                            deadline_ms: 300_000,
+                            item: item(n, group),
+                            tag: vec![0; 32],
+                        })
+                    } else {
+                        WorkReply::Idle { retry_ms: 50 }
+                    }
                 }
                 _ => WorkReply::Ack,
             };
@@ -123,7 +154,9 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
     let fabric_rate = rate(n_fabric, wall_fabric, runtime::cores::process_cpu_s() - cpu0);
     std::fs::remove_dir_all(&dir).ok();
     if n_fabric != items || n_bare != items {
-        return Err(anyhow!("leased {n_fabric} items through the coordinator and {n_bare} bare, expected {items} each"));
+        return Err(anyhow!(
+            "leased {n_fabric} items through the coordinator and {n_bare} bare, expected {items} each"
+        ));
     }
     Ok(serde_json::json!({
         "bench": "leases", "actors": actors, "sessions": sessions, "items": items,

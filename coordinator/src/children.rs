@@ -13,7 +13,10 @@ use std::process::Stdio;
 /// The directory of crl's binaries: `$CRL_BIN_DIR`, else the one holding this executable.
 pub fn bin_dir() -> PathBuf {
     std::env::var_os("CRL_BIN_DIR").map(PathBuf::from).unwrap_or_else(|| {
-        std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf)).unwrap_or_else(|| PathBuf::from("."))
+        std::env::current_exe()
+            .ok()
+            .and_then(|p| p.parent().map(Path::to_path_buf))
+            .unwrap_or_else(|| PathBuf::from("."))
     })
 }
 
@@ -49,7 +52,14 @@ fn start(bin: &str, name: &str, args: &[String], pin: Option<&[usize]>, log_dir:
 }
 
 /// [`start`] with environment variables `env` (secrets, which a command line would show).
-fn start_with(bin: &str, name: &str, args: &[String], env: &[(&str, String)], pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
+fn start_with(
+    bin: &str,
+    name: &str,
+    args: &[String],
+    env: &[(&str, String)],
+    pin: Option<&[usize]>,
+    log_dir: &Path,
+) -> Result<Child> {
     let path = bin_dir().join(bin);
     let mut cmd = std::process::Command::new(&path);
     cmd.args(args);
@@ -88,7 +98,16 @@ fn spawn(cmd: std::process::Command, name: &str, pin: Option<&[usize]>, log_dir:
     let proc = cmd.spawn()?;
     let on = cpus.as_deref().map(cores::format_cpus).unwrap_or_else(|| "any".into());
     tracing::info!(name, pid = proc.id(), cpus = %on, log = %log.display(), "started");
-    Ok(Child { name: name.to_string(), proc, log, bin: String::new(), args: vec![], pin: cpus, restarts: 0, restart_at: None })
+    Ok(Child {
+        name: name.to_string(),
+        proc,
+        log,
+        bin: String::new(),
+        args: vec![],
+        pin: cpus,
+        restarts: 0,
+        restart_at: None,
+    })
 }
 
 /// The id of the coordinator's `i`-th local actor.
@@ -128,7 +147,9 @@ async fn reap(children: &mut [Child], secs: u64) {
     let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(secs);
     for c in children.iter_mut() {
         match tokio::time::timeout_at(deadline, c.proc.wait()).await {
-            Ok(Ok(status)) if !status.success() => tracing::warn!(name = %c.name, %status, log = %c.log.display(), "child exited with an error"),
+            Ok(Ok(status)) if !status.success() => {
+                tracing::warn!(name = %c.name, %status, log = %c.log.display(), "child exited with an error")
+            }
             Ok(_) => {}
             Err(_) => {
                 tracing::warn!(name = %c.name, "child did not stop in time; killed");
@@ -171,7 +192,12 @@ impl Launch {
     /// `--connect ROUTER --config FILE` (and `--certs DIR`): how the learner and every local
     /// actor join the run.
     fn join_args(&self) -> Vec<String> {
-        let mut args = vec!["--connect".into(), self.connect.clone(), "--config".into(), self.config.to_string_lossy().to_string()];
+        let mut args = vec![
+            "--connect".into(),
+            self.connect.clone(),
+            "--config".into(),
+            self.config.to_string_lossy().to_string(),
+        ];
         if let Some(dir) = &self.certs {
             args.extend(["--certs".into(), dir.to_string_lossy().to_string()]);
         }
@@ -199,8 +225,9 @@ impl Children {
         let venv = runtime::venv::resolve(None);
         let mut cmd = runtime::venv::python_module(&venv, "crl.loggers");
         cmd.arg(&self.launch.run_dir);
-        let child = spawn(cmd, "loggers", None, &self.launch.logs())
-            .with_context(|| format!("starting python -m crl.loggers in {} (is the venv built? `make setup`)", venv.display()))?;
+        let child = spawn(cmd, "loggers", None, &self.launch.logs()).with_context(|| {
+            format!("starting python -m crl.loggers in {} (is the venv built? `make setup`)", venv.display())
+        })?;
         self.loggers = Some(child);
         Ok(())
     }
@@ -222,7 +249,8 @@ impl Children {
     /// run of the same process with the same key (a study's next method) reuses the answer
     /// while the checkpoint is still there, without starting Python again.
     pub async fn pretrain(&self, key: &str, shutdown: &Shutdown) -> Result<Option<PathBuf>> {
-        static KNOWN: std::sync::Mutex<std::collections::BTreeMap<String, Option<PathBuf>>> = std::sync::Mutex::new(std::collections::BTreeMap::new());
+        static KNOWN: std::sync::Mutex<std::collections::BTreeMap<String, Option<PathBuf>>> =
+            std::sync::Mutex::new(std::collections::BTreeMap::new());
         if let Some(known) = KNOWN.lock().unwrap().get(key).filter(|b| b.as_ref().is_none_or(|p| p.is_file())) {
             tracing::info!(base = ?known, "base policy as built for an earlier run of this process");
             return Ok(known.clone());
@@ -235,7 +263,13 @@ impl Children {
     async fn build_base(&self, shutdown: &Shutdown) -> Result<Option<PathBuf>> {
         let manifest = self.launch.logs().join("base.json");
         let _ = std::fs::remove_file(&manifest);
-        let args = ["pretrain".to_string(), "--config".into(), self.launch.config.to_string_lossy().to_string(), "--manifest".into(), manifest.to_string_lossy().to_string()];
+        let args = [
+            "pretrain".to_string(),
+            "--config".into(),
+            self.launch.config.to_string_lossy().to_string(),
+            "--manifest".into(),
+            manifest.to_string_lossy().to_string(),
+        ];
         let mut child = start("learner", "pretrain", &args, None, &self.launch.logs())?;
         tracing::info!(log = %child.log.display(), "preparing the base policy (built once, then cached in .cache/base)");
         tokio::select! {
@@ -250,19 +284,35 @@ impl Children {
                 bail!("interrupted while building the base policy");
             }
         }
-        let text = std::fs::read_to_string(&manifest).with_context(|| format!("`learner pretrain` wrote no {}", manifest.display()))?;
-        let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{} is not JSON", manifest.display()))?;
+        let text = std::fs::read_to_string(&manifest)
+            .with_context(|| format!("`learner pretrain` wrote no {}", manifest.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{} is not JSON", manifest.display()))?;
         Ok(v["base"].as_str().filter(|p| !p.is_empty()).map(PathBuf::from))
     }
 
     /// Starts the learner of incarnation `epoch` with its share of the CPUs, from the
     /// checkpoint of stage `stages_done` when that is not 0, holding `lease_key` (in its
     /// environment); a learner that exited before is replaced.
-    pub fn start_learner(&mut self, stages_done: u32, epoch: u64, share: &Share, pinned: bool, lease_key: &LeaseKey) -> Result<()> {
+    pub fn start_learner(
+        &mut self,
+        stages_done: u32,
+        epoch: u64,
+        share: &Share,
+        pinned: bool,
+        lease_key: &LeaseKey,
+    ) -> Result<()> {
         let l = &self.launch;
         let mut args = l.join_args();
         args.extend(["--threads".into(), share.threads.to_string()]);
-        args.extend(["--run-dir".into(), l.run_dir.to_string_lossy().to_string(), "--epoch".into(), epoch.to_string(), "--id".into(), format!("learner-{epoch}")]);
+        args.extend([
+            "--run-dir".into(),
+            l.run_dir.to_string_lossy().to_string(),
+            "--epoch".into(),
+            epoch.to_string(),
+            "--id".into(),
+            format!("learner-{epoch}"),
+        ]);
         if let Some(l) = &l.learner_listen {
             args.extend(["--listen".into(), l.clone()]);
         }
@@ -271,7 +321,8 @@ impl Children {
             args.push(l.run_dir.join("learner").join(format!("stage-{stages_done}")).to_string_lossy().to_string());
         }
         let env = [(LeaseKey::ENV, lease_key.to_hex())];
-        let mut child = start_with("learner", "learner", &args, &env, pinned.then_some(share.cpus.as_slice()), &l.logs())?;
+        let mut child =
+            start_with("learner", "learner", &args, &env, pinned.then_some(share.cpus.as_slice()), &l.logs())?;
         match self.list.iter().position(|c| c.name == "learner") {
             Some(i) => {
                 child.restarts = self.list[i].restarts + 1;
@@ -288,7 +339,14 @@ impl Children {
         for (i, share) in shares.iter().enumerate() {
             let l = &self.launch;
             let mut args = l.join_args();
-            args.extend(["--id".into(), local_actor_id(i as u32), "--envs".into(), envs.to_string(), "--threads".into(), share.threads.to_string()]);
+            args.extend([
+                "--id".into(),
+                local_actor_id(i as u32),
+                "--envs".into(),
+                envs.to_string(),
+                "--threads".into(),
+                share.threads.to_string(),
+            ]);
             args.extend(["--record-dir".into(), l.run_dir.join("recordings").to_string_lossy().to_string()]);
             let child = start("actor", &format!("actor-{i}"), &args, Some(&share.cpus), &l.logs())?;
             self.list.push(child);
@@ -313,7 +371,10 @@ impl Children {
             }
             if let Ok(Some(status)) = c.proc.try_wait() {
                 if c.name == "learner" {
-                    return Err(LearnerExited { why: format!("the learner exited ({status}); see {}", c.log.display()) }.into());
+                    return Err(LearnerExited {
+                        why: format!("the learner exited ({status}); see {}", c.log.display()),
+                    }
+                    .into());
                 }
                 let wait = backoff(c.restarts);
                 tracing::warn!(name = %c.name, %status, log = %c.log.display(), "local actor exited; starting it again in {wait:?}");

@@ -195,7 +195,12 @@ impl Shared {
     /// how many.
     pub fn requeue_unheard(&mut self, grace: Duration, heard: &dyn Fn(&Shared, &WorkItem) -> bool) -> usize {
         let now = Instant::now();
-        let lost: Vec<u64> = self.completed.iter().filter(|(_, (item, at))| now.duration_since(*at) >= grace && !heard(self, item)).map(|(id, _)| *id).collect();
+        let lost: Vec<u64> = self
+            .completed
+            .iter()
+            .filter(|(_, (item, at))| now.duration_since(*at) >= grace && !heard(self, item))
+            .map(|(id, _)| *id)
+            .collect();
         for id in &lost {
             let (item, _) = self.completed.remove(id).expect("listed above");
             tracing::warn!(work = id, task = %item.task, kind = ?item.kind, "completed work whose episodes never arrived (its actor completed the lease without publishing them, or they were lost): running it again");
@@ -213,7 +218,12 @@ impl Shared {
     /// the learner, which knows, is asked instead.
     pub fn offer_adapter(&mut self, a: &AdapterVersion) {
         if a.epoch != self.epoch {
-            tracing::debug!(epoch = a.epoch, current = self.epoch, version = a.version, "ignored an adapter of another incarnation");
+            tracing::debug!(
+                epoch = a.epoch,
+                current = self.epoch,
+                version = a.version,
+                "ignored an adapter of another incarnation"
+            );
         } else if !self.version_known {
             tracing::debug!(version = a.version, "an adapter before the learner told its version; it is asked");
         } else if a.version <= self.version.saturating_add(1) {
@@ -221,7 +231,12 @@ impl Shared {
         } else {
             self.refused_adapters += 1;
             self.version_unsure = true;
-            tracing::warn!(version = a.version, current = self.version, refused = self.refused_adapters, "refused an adapter version that jumps ahead of the next one; asking the learner for its version");
+            tracing::warn!(
+                version = a.version,
+                current = self.version,
+                refused = self.refused_adapters,
+                "refused an adapter version that jumps ahead of the next one; asking the learner for its version"
+            );
         }
     }
 
@@ -250,9 +265,13 @@ impl Shared {
             return None;
         }
         if *seen {
-            Some(format!("the learner on {host} is gone (its liveliness token vanished: the process died or its link was cut)"))
+            Some(format!(
+                "the learner on {host} is gone (its liveliness token vanished: the process died or its link was cut)"
+            ))
         } else if at.elapsed() > LEARNER_JOIN_GRACE {
-            Some(format!("the learner on {host} took the turn but did not declare itself alive within {LEARNER_JOIN_GRACE:?}"))
+            Some(format!(
+                "the learner on {host} took the turn but did not declare itself alive within {LEARNER_JOIN_GRACE:?}"
+            ))
         } else {
             None
         }
@@ -271,10 +290,18 @@ impl Fabric {
     /// Declares the queryables and subscribers of run `cfg` and starts their handlers;
     /// `blobs` (hash → file) are the artefacts this coordinator owns (the base checkpoint);
     /// `epoch` is the run's incarnation.
-    pub async fn serve(session: &zenoh::Session, keys: &Keys, cfg: &RunConfig, log: &MetricsLog, blobs: Blobs, epoch: Epoch) -> Result<Fabric> {
+    pub async fn serve(
+        session: &zenoh::Session,
+        keys: &Keys,
+        cfg: &RunConfig,
+        log: &MetricsLog,
+        blobs: Blobs,
+        epoch: Epoch,
+    ) -> Result<Fabric> {
         let err = |e: zenoh::Error| anyhow!("{e}");
         let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
-        let shared = Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)));
+        let shared =
+            Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)));
         let mut tasks = Tasks::new();
 
         // The resolved config, for actors that join with only --connect.
@@ -471,7 +498,13 @@ pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
         return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
     }
     let lease_key = sh.lease_key.bytes().to_vec();
-    let assigned = |turn: &Turn| LearnerAssignment::Assigned { epoch, id: format!("learner-{epoch}"), resume_stage: turn.resume_stage, checkpoint: turn.checkpoint.clone(), lease_key: lease_key.clone() };
+    let assigned = |turn: &Turn| LearnerAssignment::Assigned {
+        epoch,
+        id: format!("learner-{epoch}"),
+        resume_stage: turn.resume_stage,
+        checkpoint: turn.checkpoint.clone(),
+        lease_key: lease_key.clone(),
+    };
     match &sh.learner_slot {
         LearnerSlot::Local => LearnerAssignment::Local,
         LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
@@ -479,7 +512,8 @@ pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
         LearnerSlot::Open(turn) => {
             let a = assigned(turn);
             tracing::info!(host = %req.host, epoch, resume_stage = turn.resume_stage, "a learner took the run's turn");
-            sh.learner_slot = LearnerSlot::Assigned { turn: turn.clone(), host: req.host, at: Instant::now(), seen: false };
+            sh.learner_slot =
+                LearnerSlot::Assigned { turn: turn.clone(), host: req.host, at: Instant::now(), seen: false };
             a
         }
     }
@@ -494,10 +528,18 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
     let stale = |sh: &mut Shared, actor: &str, lease_id: u64, epoch: Epoch| {
         sh.stale += 1;
         tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
-        WorkReply::Rejected { reason: format!("lease {lease_id} was given in incarnation {epoch}; the run is at incarnation {current} now") }
+        WorkReply::Rejected {
+            reason: format!(
+                "lease {lease_id} was given in incarnation {epoch}; the run is at incarnation {current} now"
+            ),
+        }
     };
     match req {
-        WorkRequest::Complete { actor, lease_id, epoch } | WorkRequest::Renew { actor, lease_id, epoch } | WorkRequest::Release { actor, lease_id, epoch } if epoch != current => {
+        WorkRequest::Complete { actor, lease_id, epoch }
+        | WorkRequest::Renew { actor, lease_id, epoch }
+        | WorkRequest::Release { actor, lease_id, epoch }
+            if epoch != current =>
+        {
             stale(sh, &actor, lease_id, epoch)
         }
         WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now()) {
@@ -541,14 +583,25 @@ mod tests {
     use super::*;
 
     fn item(work_id: u64, epoch: Epoch) -> WorkItem {
-        WorkItem { work_id, epoch, kind: WorkKind::Train, stage: 1, task: "t".into(), episodes: vec![], min_policy_version: 0, adapter_slot: None }
+        WorkItem {
+            work_id,
+            epoch,
+            kind: WorkKind::Train,
+            stage: 1,
+            task: "t".into(),
+            episodes: vec![],
+            min_policy_version: 0,
+            adapter_slot: None,
+        }
     }
 
     #[test]
     fn a_lease_of_an_older_incarnation_is_refused_by_name() {
         let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         sh.queue.push(item(1, 2));
-        let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else { panic!("no lease") };
+        let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
+            panic!("no lease")
+        };
         assert_eq!(l.tag, sh.lease_key.tag(2, 1, "a"), "the lease is tagged for its actor, item and incarnation");
         // A resumed coordinator's queue numbers leases from 1 again: the same lease id from
         // the old incarnation must not complete the new one's work.
@@ -558,12 +611,17 @@ mod tests {
             WorkRequest::Release { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
         ] {
             match handle_work(&mut sh, old, 4) {
-                WorkReply::Rejected { reason } => assert!(reason.contains("incarnation 1") && reason.contains("incarnation 2"), "{reason}"),
+                WorkReply::Rejected { reason } => {
+                    assert!(reason.contains("incarnation 1") && reason.contains("incarnation 2"), "{reason}")
+                }
                 other => panic!("accepted an old incarnation's request: {other:?}"),
             }
         }
         assert_eq!((sh.stale, sh.queue.out(), sh.train_episodes_done), (3, 1, 0));
-        assert_eq!(handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4), WorkReply::Ack);
+        assert_eq!(
+            handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4),
+            WorkReply::Ack
+        );
         assert_eq!(sh.train_episodes_done, 4);
     }
 
@@ -572,15 +630,29 @@ mod tests {
         let mut sh = Shared::new(3, Duration::from_secs(60), LeaseKey::random().unwrap());
         let ask = |serving| LearnerJoin { host: "h/1".into(), serving };
         let other = LearnerJoin { host: "g/2".into(), serving: None };
-        assert_eq!(handle_join(&mut sh, ask(None)), LearnerAssignment::Local, "a run with a local learner sends joiners away");
+        assert_eq!(
+            handle_join(&mut sh, ask(None)),
+            LearnerAssignment::Local,
+            "a run with a local learner sends joiners away"
+        );
         let checkpoint = vec![FileHash { path: "learner/stage-1/state.json".into(), sha256: "ab".into(), size: 2 }];
         sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: checkpoint.clone() });
-        let turn = LearnerAssignment::Assigned { epoch: 3, id: "learner-3".into(), resume_stage: 1, checkpoint, lease_key: sh.lease_key.bytes().to_vec() };
+        let turn = LearnerAssignment::Assigned {
+            epoch: 3,
+            id: "learner-3".into(),
+            resume_stage: 1,
+            checkpoint,
+            lease_key: sh.lease_key.bytes().to_vec(),
+        };
         assert_eq!(handle_join(&mut sh, ask(None)), turn);
         assert_eq!(handle_join(&mut sh, ask(None)), turn, "an answer that was lost is given again to the same learner");
         assert_eq!(handle_join(&mut sh, other), LearnerAssignment::Busy { epoch: 3 }, "a second learner stands by");
         assert_eq!(handle_join(&mut sh, ask(Some(3))), LearnerAssignment::Busy { epoch: 3 }, "the serving one goes on");
-        assert_eq!(handle_join(&mut sh, ask(Some(2))), LearnerAssignment::Superseded { epoch: 3 }, "an older one stops");
+        assert_eq!(
+            handle_join(&mut sh, ask(Some(2))),
+            LearnerAssignment::Superseded { epoch: 3 },
+            "an older one stops"
+        );
         // Its token comes and goes: it is gone, and a new incarnation's turn is open.
         assert_eq!(sh.remote_learner_gone(), None, "not yet alive, within the grace");
         sh.learners.apply(&Change::Joined("learner-3".into()));
@@ -589,15 +661,32 @@ mod tests {
         assert!(sh.remote_learner_gone().unwrap().contains("liveliness token vanished"));
         sh.epoch = 4;
         sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: vec![] });
-        assert_eq!(handle_join(&mut sh, ask(Some(3))), LearnerAssignment::Superseded { epoch: 4 }, "the presumed-dead one learns it is over");
+        assert_eq!(
+            handle_join(&mut sh, ask(Some(3))),
+            LearnerAssignment::Superseded { epoch: 4 },
+            "the presumed-dead one learns it is over"
+        );
         assert!(matches!(handle_join(&mut sh, ask(None)), LearnerAssignment::Assigned { epoch: 4, .. }));
     }
 
     #[test]
     fn only_results_that_answer_an_open_evaluation_episode_count() {
         let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
-        sh.eval_open.insert(7, OpenEval { work_id: 3, stage: 1, task: "t".into(), init_state: 4, min_policy_version: 5 });
-        let good = EvalResult { episode_id: 7, epoch: 2, work_id: 3, stage: 1, task: "t".into(), init_state: 4, policy_version: 5, actor: "a".into(), success: true, steps: 9, error: None };
+        sh.eval_open
+            .insert(7, OpenEval { work_id: 3, stage: 1, task: "t".into(), init_state: 4, min_policy_version: 5 });
+        let good = EvalResult {
+            episode_id: 7,
+            epoch: 2,
+            work_id: 3,
+            stage: 1,
+            task: "t".into(),
+            init_state: 4,
+            policy_version: 5,
+            actor: "a".into(),
+            success: true,
+            steps: 9,
+            error: None,
+        };
         let refused = |f: &dyn Fn(&mut EvalResult)| {
             let mut r = good.clone();
             f(&mut r);
@@ -625,7 +714,15 @@ mod tests {
     #[test]
     fn adapter_versions_on_the_topic_advance_one_at_a_time() {
         let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
-        let a = |epoch, version| AdapterVersion { epoch, version, stage: 1, slot: "default".into(), safetensors: Default::default(), config_json: String::new(), base_delta: Default::default() };
+        let a = |epoch, version| AdapterVersion {
+            epoch,
+            version,
+            stage: 1,
+            slot: "default".into(),
+            safetensors: Default::default(),
+            config_json: String::new(),
+            base_delta: Default::default(),
+        };
         sh.offer_adapter(&a(2, 40));
         assert_eq!((sh.version, sh.refused_adapters), (0, 0), "not taken before the learner tells its version");
         sh.learner_says(2, 0);
@@ -647,15 +744,30 @@ mod tests {
         sh.queue.push(train);
         sh.queue.push(WorkItem { kind: WorkKind::Eval, ..item(2, 1) });
         for _ in 0..2 {
-            let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else { panic!("no lease") };
-            assert_eq!(handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 1 }, 4), WorkReply::Ack);
+            let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
+                panic!("no lease")
+            };
+            assert_eq!(
+                handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 1 }, 4),
+                WorkReply::Ack
+            );
         }
         assert_eq!((sh.completed.len(), sh.train_episodes_done), (2, 8));
         assert_eq!(sh.requeue_unheard(Duration::from_secs(60), &|_, _| false), 0, "not before the grace is over");
-        assert_eq!(sh.requeue_unheard(Duration::ZERO, &|_, i| i.kind == WorkKind::Eval), 1, "the train item's group never closed");
+        assert_eq!(
+            sh.requeue_unheard(Duration::ZERO, &|_, i| i.kind == WorkKind::Eval),
+            1,
+            "the train item's group never closed"
+        );
         assert_eq!((sh.queue.pending(), sh.requeued, sh.train_episodes_done), (1, 1, 4));
-        let WorkReply::Lease(again) = handle_work(&mut sh, WorkRequest::Lease { actor: "b".into() }, 4) else { panic!("not requeued") };
-        assert_eq!((again.item.work_id, again.item.episodes.len()), (1, 4), "the same work, so its episodes are the same");
+        let WorkReply::Lease(again) = handle_work(&mut sh, WorkRequest::Lease { actor: "b".into() }, 4) else {
+            panic!("not requeued")
+        };
+        assert_eq!(
+            (again.item.work_id, again.item.episodes.len()),
+            (1, 4),
+            "the same work, so its episodes are the same"
+        );
         assert_eq!(sh.requeue_unheard(Duration::ZERO, &|_, _| true), 0);
     }
 

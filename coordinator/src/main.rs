@@ -172,11 +172,42 @@ async fn main() -> Result<()> {
             who.extend(actors.into_iter().map(Identity::Actor));
             let made = runtime::certs::ensure(&dir, &who, &hosts)?;
             let kept: Vec<String> = who.iter().filter(|w| !made.contains(w)).map(Identity::cn).collect();
-            println!("{}: made {}{}", dir.display(), if made.is_empty() { "nothing".into() } else { made.iter().map(Identity::cn).collect::<Vec<_>>().join(", ") }, if kept.is_empty() { String::new() } else { format!("; kept {}", kept.join(", ")) });
+            println!(
+                "{}: made {}{}",
+                dir.display(),
+                if made.is_empty() {
+                    "nothing".into()
+                } else {
+                    made.iter().map(Identity::cn).collect::<Vec<_>>().join(", ")
+                },
+                if kept.is_empty() { String::new() } else { format!("; kept {}", kept.join(", ")) }
+            );
         }
         Cmd::Router { config, listen } => runtime::net::router(&config, listen, &Shutdown::on_signals()).await?,
-        Cmd::Start { config, actors, envs_per_actor, listen, connect, run_dir, seed, overrides, resume, continue_run } => {
-            let o = coordinator::options::StartOptions { config, overrides, actors, envs_per_actor, listen, connect, run_dir, seed, resume, continue_run };
+        Cmd::Start {
+            config,
+            actors,
+            envs_per_actor,
+            listen,
+            connect,
+            run_dir,
+            seed,
+            overrides,
+            resume,
+            continue_run,
+        } => {
+            let o = coordinator::options::StartOptions {
+                config,
+                overrides,
+                actors,
+                envs_per_actor,
+                listen,
+                connect,
+                run_dir,
+                seed,
+                resume,
+                continue_run,
+            };
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
         Cmd::Study { study, actors, listen, out, rows } => {
@@ -197,7 +228,9 @@ async fn main() -> Result<()> {
             let d = proto::config::RunConfig::default();
             println!("{}", if json { d.to_json() } else { d.to_toml() });
         }
-        Cmd::BenchLeases { actors, items, sessions } => println!("{}", coordinator::bench::run(actors, items, sessions).await?),
+        Cmd::BenchLeases { actors, items, sessions } => {
+            println!("{}", coordinator::bench::run(actors, items, sessions).await?)
+        }
         Cmd::Report { runs, out } => println!("{}", coordinator::report::aggregate_report(&runs, out.as_deref())?),
     }
     Ok(())

@@ -7,7 +7,16 @@ use std::time::{Duration, Instant};
 
 /// The `status` message: phase, stage, episodes, actors, policy version, queue.
 #[allow(clippy::too_many_arguments)]
-pub fn status_json(run: &str, phase: &str, stage: u32, stages: usize, task: &str, done: u64, total: u64, sh: &Shared) -> serde_json::Value {
+pub fn status_json(
+    run: &str,
+    phase: &str,
+    stage: u32,
+    stages: usize,
+    task: &str,
+    done: u64,
+    total: u64,
+    sh: &Shared,
+) -> serde_json::Value {
     serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
         "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success,
@@ -81,7 +90,11 @@ impl Progress {
         if self.due() {
             self.emit(format!(
                 "stage {stage}/{} evaluating: episodes {got}/{total}  policy v{}  actors {}  ETA {:.0}s{}",
-                self.stages, sh.version, sh.actors.0.len(), eta, Self::no_actors(sh)
+                self.stages,
+                sh.version,
+                sh.actors.0.len(),
+                eta,
+                Self::no_actors(sh)
             ));
         }
     }

@@ -35,7 +35,14 @@ pub struct WorkQueue {
 impl WorkQueue {
     /// A queue whose leases last `timeout`.
     pub fn new(timeout: Duration) -> Self {
-        WorkQueue { pending: VecDeque::new(), out: BTreeMap::new(), next_lease: 1, timeout, finished: false, ready: Arc::new(Notify::new()) }
+        WorkQueue {
+            pending: VecDeque::new(),
+            out: BTreeMap::new(),
+            next_lease: 1,
+            timeout,
+            finished: false,
+            ready: Arc::new(Notify::new()),
+        }
     }
 
     /// Adds work at the back.

@@ -20,15 +20,31 @@ fn opt(v: Option<f64>) -> String {
 pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# crl run `{}`\n", cfg.run.name);
-    let _ = writeln!(s, "Suite `{}`, method `{:?}`, seed {}, policy `{}` (LoRA rank {}).\n", cfg.suite.name, cfg.run.method, cfg.run.seed, cfg.policy.entry, cfg.policy.lora_rank);
+    let _ = writeln!(
+        s,
+        "Suite `{}`, method `{:?}`, seed {}, policy `{}` (LoRA rank {}).\n",
+        cfg.suite.name, cfg.run.method, cfg.run.seed, cfg.policy.entry, cfg.policy.lora_rank
+    );
     let _ = writeln!(s, "## Metrics (success, %)\n");
     let mt = &m.metrics;
     let _ = writeln!(s, "| AVG | ΔAVG | NBT | FWT | ZS | ΔZS |\n| --- | --- | --- | --- | --- | --- |");
-    let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} |\n", opt(mt.avg), opt(mt.d_avg), opt(mt.nbt), opt(mt.fwt), opt(mt.zs), opt(mt.d_zs));
+    let _ = writeln!(
+        s,
+        "| {} | {} | {} | {} | {} | {} |\n",
+        opt(mt.avg),
+        opt(mt.d_avg),
+        opt(mt.nbt),
+        opt(mt.fwt),
+        opt(mt.zs),
+        opt(mt.d_zs)
+    );
     let _ = writeln!(s, "## Success matrix (%): row = after training stage, column = task\n");
-    let header: Vec<String> = m.tasks.iter().chain(m.held_out.iter()).map(|t| {
-        if m.held_out.contains(t) { format!("{t} (held-out)") } else { t.clone() }
-    }).collect();
+    let header: Vec<String> = m
+        .tasks
+        .iter()
+        .chain(m.held_out.iter())
+        .map(|t| if m.held_out.contains(t) { format!("{t} (held-out)") } else { t.clone() })
+        .collect();
     let _ = writeln!(s, "| stage | {} |", header.join(" | "));
     let _ = writeln!(s, "| --- |{}", " --- |".repeat(header.len()));
     let row = |label: String, a: &[f64], b: &[f64]| {
@@ -73,7 +89,9 @@ pub fn python_module(module: &str, args: &[PathBuf]) -> Result<()> {
         .stdout(std::process::Stdio::inherit())
         .stderr(std::process::Stdio::inherit())
         .status()
-        .with_context(|| format!("running python -m {module} in {} (is the venv built? `make setup`)", venv.display()))?;
+        .with_context(|| {
+            format!("running python -m {module} in {} (is the venv built? `make setup`)", venv.display())
+        })?;
     if !status.success() {
         bail!("python -m {module} failed ({status})");
     }
@@ -87,8 +105,14 @@ pub fn summary_line(run: &str, m: &Metrics, dir: &Path, took: std::time::Duratio
     let s = took.as_secs();
     format!(
         "run {run} complete in {} min {} s: AVG {} (ΔAVG {}), NBT {}, FWT {}, ZS {} (ΔZS {})\nreport: {}",
-        s / 60, s % 60,
-        fmt(m.avg), fmt(m.d_avg), fmt(m.nbt), fmt(m.fwt), fmt(m.zs), fmt(m.d_zs),
+        s / 60,
+        s % 60,
+        fmt(m.avg),
+        fmt(m.d_avg),
+        fmt(m.nbt),
+        fmt(m.fwt),
+        fmt(m.zs),
+        fmt(m.d_zs),
         dir.join("report.md").display()
     )
 }
@@ -122,7 +146,10 @@ pub struct MethodRow {
 pub fn aggregate(dirs: &[PathBuf]) -> Result<Vec<MethodRow>> {
     let mut by: std::collections::BTreeMap<String, Vec<Metrics>> = Default::default();
     for d in dirs {
-        let m: SuccessMatrix = serde_json::from_str(&std::fs::read_to_string(d.join("success_matrix.json")).with_context(|| format!("{}/success_matrix.json", d.display()))?)?;
+        let m: SuccessMatrix = serde_json::from_str(
+            &std::fs::read_to_string(d.join("success_matrix.json"))
+                .with_context(|| format!("{}/success_matrix.json", d.display()))?,
+        )?;
         let cfg = RunConfig::load(&d.join("config.toml"), &[])?;
         by.entry(cfg.run.label()).or_default().push(m.metrics);
     }
@@ -133,7 +160,14 @@ pub fn aggregate(dirs: &[PathBuf]) -> Result<Vec<MethodRow>> {
             MethodRow {
                 label,
                 seeds: ms.len(),
-                values: [pick(|m| m.avg), pick(|m| m.d_avg), pick(|m| m.nbt), pick(|m| m.fwt), pick(|m| m.zs), pick(|m| m.d_zs)],
+                values: [
+                    pick(|m| m.avg),
+                    pick(|m| m.d_avg),
+                    pick(|m| m.nbt),
+                    pick(|m| m.fwt),
+                    pick(|m| m.zs),
+                    pick(|m| m.d_zs),
+                ],
             }
         })
         .collect())
@@ -162,7 +196,11 @@ pub fn table(rows: &[MethodRow]) -> String {
             .map(|(i, v)| match v {
                 Some((m, se)) => {
                     let c = format!("{} ± {}", pct(*m), pct(*se));
-                    if best[i] == Some(*m) { format!("**{c}**") } else { c }
+                    if best[i] == Some(*m) {
+                        format!("**{c}**")
+                    } else {
+                        c
+                    }
                 }
                 None => "–".into(),
             })
@@ -179,8 +217,30 @@ mod tests {
     #[test]
     fn table_bolds_the_best_and_lowest_nbt() {
         let rows = vec![
-            MethodRow { label: "seqft".into(), seeds: 3, values: [Some((0.8, 0.01)), Some((0.3, 0.0)), Some((0.02, 0.0)), None, Some((0.5, 0.0)), Some((0.1, 0.0))] },
-            MethodRow { label: "ewc".into(), seeds: 3, values: [Some((0.7, 0.02)), Some((0.2, 0.0)), Some((0.01, 0.0)), None, Some((0.6, 0.0)), Some((0.2, 0.0))] },
+            MethodRow {
+                label: "seqft".into(),
+                seeds: 3,
+                values: [
+                    Some((0.8, 0.01)),
+                    Some((0.3, 0.0)),
+                    Some((0.02, 0.0)),
+                    None,
+                    Some((0.5, 0.0)),
+                    Some((0.1, 0.0)),
+                ],
+            },
+            MethodRow {
+                label: "ewc".into(),
+                seeds: 3,
+                values: [
+                    Some((0.7, 0.02)),
+                    Some((0.2, 0.0)),
+                    Some((0.01, 0.0)),
+                    None,
+                    Some((0.6, 0.0)),
+                    Some((0.2, 0.0)),
+                ],
+            },
         ];
         let t = table(&rows);
         assert!(t.contains("**80.0 ± 1.0**"), "{t}");

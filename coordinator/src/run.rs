@@ -6,7 +6,7 @@
 //! stage (the learner saves its adapter), evaluate every training and held-out task on its
 //! fixed initial states, and record the row.
 
-use crate::children::{self, Children, LearnerExited, Launch};
+use crate::children::{self, Children, Launch, LearnerExited};
 use crate::fabric::{Fabric, LearnerSlot, OpenEval, Shared, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
@@ -66,7 +66,12 @@ pub fn check_summary(config: &Path, overrides: &[String]) -> Result<String> {
     let (cfg, plan) = check(config, overrides)?;
     Ok(format!(
         "{}: ok — run {:?}, suite {:?}, method {:?}; train {:?}; held-out {:?}",
-        config.display(), cfg.run.name, cfg.suite.name, cfg.run.method, plan.train, plan.held_out
+        config.display(),
+        cfg.run.name,
+        cfg.suite.name,
+        cfg.run.method,
+        plan.train,
+        plan.held_out
     ))
 }
 
@@ -81,7 +86,13 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     run_dir.save_state(&state)?;
     tracing::info!(epoch, "incarnation of the run");
     let secured = (cfg.zenoh.security == Security::Tls).then(|| PathBuf::from(&cfg.zenoh.certs));
-    let launch = Launch { connect: connect_endpoint(&cfg), learner_listen: learner_listen(&cfg), config: run_dir.config_path(), run_dir: dir.clone(), certs: secured };
+    let launch = Launch {
+        connect: connect_endpoint(&cfg),
+        learner_listen: learner_listen(&cfg),
+        config: run_dir.config_path(),
+        run_dir: dir.clone(),
+        certs: secured,
+    };
     let children = Children::new(launch);
     // The base first: every actor and the learner need it, and remote ones fetch it by hash.
     let blobs = Blobs::default();
@@ -99,7 +110,24 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let session = net::open(&session_options(&cfg)?).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
-    let mut run = Run { progress: Progress::new(plan.train.len()), children, cfg, keys, dir: run_dir, plan, session, fabric, state, shutdown, metrics, no_actor_since: None, blobs, learner_restarts: 0, began, released: false };
+    let mut run = Run {
+        progress: Progress::new(plan.train.len()),
+        children,
+        cfg,
+        keys,
+        dir: run_dir,
+        plan,
+        session,
+        fabric,
+        state,
+        shutdown,
+        metrics,
+        no_actor_since: None,
+        blobs,
+        learner_restarts: 0,
+        began,
+        released: false,
+    };
     let result = match run.start_children() {
         Ok(()) => run.main().await,
         Err(e) => Err(e),
@@ -175,7 +203,8 @@ fn local_actor_count(cfg: &RunConfig) -> u32 {
 /// Where local children connect: the standalone router, else the first listen endpoint with
 /// 0.0.0.0 made loopback.
 fn connect_endpoint(cfg: &RunConfig) -> String {
-    let ep = cfg.zenoh.connect.first().or(cfg.zenoh.listen.first()).cloned().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
+    let ep =
+        cfg.zenoh.connect.first().or(cfg.zenoh.listen.first()).cloned().unwrap_or_else(|| "tcp/127.0.0.1:7447".into());
     ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
 }
 
@@ -249,7 +278,15 @@ impl Run {
                 tracing::error!(error = %format!("{e:#}"), run = %self.dir.path.display(), "rendering the evaluation videos failed; `coordinator videos RUN_DIR` renders them from the recordings");
             }
         }
-        println!("{}", crate::report::summary_line(&self.cfg.run.name, &self.state.matrix.metrics, &self.dir.path, self.began.elapsed()));
+        println!(
+            "{}",
+            crate::report::summary_line(
+                &self.cfg.run.name,
+                &self.state.matrix.metrics,
+                &self.dir.path,
+                self.began.elapsed()
+            )
+        );
         Ok(())
     }
 
@@ -258,7 +295,14 @@ impl Run {
     async fn stage(&mut self, stage: u32, stages: &[Vec<String>]) -> Result<()> {
         if stage == 0 {
             let (s0, h0) = self.evaluate(0).await?;
-            self.state.matrix = SuccessMatrix { tasks: self.plan.train.clone(), held_out: self.plan.held_out.clone(), s0, h0, stage_labels: stage_labels(stages), ..Default::default() };
+            self.state.matrix = SuccessMatrix {
+                tasks: self.plan.train.clone(),
+                held_out: self.plan.held_out.clone(),
+                s0,
+                h0,
+                stage_labels: stage_labels(stages),
+                ..Default::default()
+            };
             self.state.base_done = true;
             return self.record_row(0);
         }
@@ -279,15 +323,26 @@ impl Run {
     /// serves the checkpoint to the learners that may start from it. A learner that dies
     /// before they arrive is a [`LearnerExited`]: the stage runs again.
     async fn keep_stage_files(&mut self, stage: u32, files: &[FileHash]) -> Result<()> {
-        let fetched = match artefact::collect(&self.session, &self.keys, &self.dir.path, files, Duration::from_secs(60)).await {
-            Ok(n) => n,
-            Err(e) if !self.learner_alive() => {
-                return Err(LearnerExited { why: format!("the learner died before stage {stage}'s files arrived: {e:#}") }.into());
-            }
-            Err(e) => return Err(e.context(format!("fetching stage {stage}'s adapter and checkpoint from the learner"))),
-        };
+        let fetched =
+            match artefact::collect(&self.session, &self.keys, &self.dir.path, files, Duration::from_secs(60)).await {
+                Ok(n) => n,
+                Err(e) if !self.learner_alive() => {
+                    return Err(LearnerExited {
+                        why: format!("the learner died before stage {stage}'s files arrived: {e:#}"),
+                    }
+                    .into());
+                }
+                Err(e) => {
+                    return Err(e.context(format!("fetching stage {stage}'s adapter and checkpoint from the learner")))
+                }
+            };
         if fetched > 0 {
-            tracing::info!(stage, fetched, files = files.len(), "stage adapter and checkpoint fetched from the learner");
+            tracing::info!(
+                stage,
+                fetched,
+                files = files.len(),
+                "stage adapter and checkpoint fetched from the learner"
+            );
         }
         let prefix = format!("learner/stage-{stage}/");
         let checkpoint: Vec<FileHash> = files.iter().filter(|f| f.path.starts_with(&prefix)).cloned().collect();
@@ -333,9 +388,24 @@ impl Run {
             let key = self.shared().lease_key.clone();
             return self.children.start_learner(stages_done, epoch, &share, pinned, &key);
         }
-        let checkpoint = if stages_done > 0 { artefact::manifest(&self.dir.path, &format!("learner/stage-{stages_done}"))? } else { vec![] };
+        let checkpoint = if stages_done > 0 {
+            artefact::manifest(&self.dir.path, &format!("learner/stage-{stages_done}"))?
+        } else {
+            vec![]
+        };
         artefact::offer(&self.blobs, &self.dir.path, &checkpoint)?;
-        tracing::info!(epoch, resume_stage = stages_done, "waiting for a learner to join (`learner --connect {}` on its host)", self.cfg.zenoh.connect.first().or(self.cfg.zenoh.listen.first()).map(|e| e.replace("0.0.0.0", "HOST")).unwrap_or_else(|| "tcp/HOST:7447".into()));
+        tracing::info!(
+            epoch,
+            resume_stage = stages_done,
+            "waiting for a learner to join (`learner --connect {}` on its host)",
+            self.cfg
+                .zenoh
+                .connect
+                .first()
+                .or(self.cfg.zenoh.listen.first())
+                .map(|e| e.replace("0.0.0.0", "HOST"))
+                .unwrap_or_else(|| "tcp/HOST:7447".into())
+        );
         self.shared().learner_slot = LearnerSlot::Open(Turn { resume_stage: stages_done, checkpoint });
         Ok(())
     }
@@ -360,7 +430,9 @@ impl Run {
                         self.shared().learner_says(epoch, version);
                         return Ok(());
                     }
-                    Ok(LearnerReply::Ok { epoch, .. }) => tracing::debug!(epoch, current = self.state.epoch, "a learner of another incarnation answered"),
+                    Ok(LearnerReply::Ok { epoch, .. }) => {
+                        tracing::debug!(epoch, current = self.state.epoch, "a learner of another incarnation answered")
+                    }
                     _ => {}
                 }
             }
@@ -466,8 +538,13 @@ impl Run {
                 self.shared().learner_says(epoch, version);
                 Ok(files)
             }
-            LearnerReply::Ok { epoch, .. } => Err(LearnerExited { why: format!("a learner of incarnation {epoch} answered {cmd:?} in incarnation {}", self.state.epoch) }.into()),
-            LearnerReply::Stopping => Err(LearnerExited { why: format!("the learner stopped instead of carrying out {cmd:?}") }.into()),
+            LearnerReply::Ok { epoch, .. } => Err(LearnerExited {
+                why: format!("a learner of incarnation {epoch} answered {cmd:?} in incarnation {}", self.state.epoch),
+            }
+            .into()),
+            LearnerReply::Stopping => {
+                Err(LearnerExited { why: format!("the learner stopped instead of carrying out {cmd:?}") }.into())
+            }
             LearnerReply::Error { reason } => bail!("learner failed {cmd:?}: {reason}"),
         }
     }
@@ -503,14 +580,30 @@ impl Run {
             for i in 0..u {
                 let task = &tasks[((round * u + i) as usize) % tasks.len()];
                 let n_init = self.plan.n_init[task];
-                let pool = match self.cfg.stage.train_init_states { 0 => n_init, k => k.min(n_init) };
+                let pool = match self.cfg.stage.train_init_states {
+                    0 => n_init,
+                    k => k.min(n_init),
+                };
                 let seed = hash_seed(&[self.cfg.run.seed, stage as u64, round as u64, i as u64]);
                 let init_state = (seed % pool as u64) as u32;
                 let (work_id, ids) = self.next_ids(g as usize)?;
-                let episodes = ids.iter().enumerate().map(|(k, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[seed, k as u64]) }).collect();
+                let episodes = ids
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[seed, k as u64]) })
+                    .collect();
                 // DWE trains one adapter per task; every other method trains the current one.
                 let adapter_slot = (self.cfg.run.method == Method::Dwe).then(|| task.clone());
-                let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Train, stage, task: task.clone(), episodes, min_policy_version: due, adapter_slot };
+                let item = WorkItem {
+                    work_id,
+                    epoch: self.state.epoch,
+                    kind: WorkKind::Train,
+                    stage,
+                    task: task.clone(),
+                    episodes,
+                    min_policy_version: due,
+                    adapter_slot,
+                };
                 self.shared().queue.push(item);
             }
         }
@@ -521,7 +614,14 @@ impl Run {
     /// Waits, showing training progress, until the learner has published adapter version
     /// `target`; asks the learner where it is after a version jump on the topic or a quiet
     /// while.
-    async fn wait_for_version(&mut self, target: u64, stage: u32, tasks: &[String], started: Instant, budget: u32) -> Result<()> {
+    async fn wait_for_version(
+        &mut self,
+        target: u64,
+        stage: u32,
+        tasks: &[String],
+        started: Instant,
+        budget: u32,
+    ) -> Result<()> {
         let label = tasks.join("+");
         let mut asked = Instant::now();
         loop {
@@ -540,7 +640,9 @@ impl Run {
                 if let Some(closed) = self.ask_version().await? {
                     // The answer comes after every frame that reached the learner before the
                     // question: a group completed a while ago and not closed will not be.
-                    self.shared().requeue_unheard(QUIET, &|_, item| item.kind != WorkKind::Train || closed.contains(&item.work_id));
+                    self.shared().requeue_unheard(QUIET, &|_, item| {
+                        item.kind != WorkKind::Train || closed.contains(&item.work_id)
+                    });
                 }
                 asked = Instant::now();
                 continue;
@@ -560,20 +662,45 @@ impl Run {
         let mut expected: BTreeMap<String, Vec<u64>> = BTreeMap::new();
         for task in &tasks {
             let n_init = self.plan.n_init[task];
-            let n = match self.cfg.stage.eval_init_states { 0 => n_init, k => k.min(n_init) };
+            let n = match self.cfg.stage.eval_init_states {
+                0 => n_init,
+                k => k.min(n_init),
+            };
             let states: Vec<u32> = (0..n).collect();
             for chunk in states.chunks(self.cfg.stage.eval_chunk as usize) {
                 let (work_id, ids) = self.next_ids(chunk.len())?;
                 let episodes = chunk
                     .iter()
                     .zip(&ids)
-                    .map(|(&init_state, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[self.cfg.run.seed, task_hash(task), init_state as u64]) })
+                    .map(|(&init_state, &episode_id)| EpisodeSpec {
+                        episode_id,
+                        init_state,
+                        seed: hash_seed(&[self.cfg.run.seed, task_hash(task), init_state as u64]),
+                    })
                     .collect();
                 expected.entry(task.clone()).or_default().extend(&ids);
-                let item = WorkItem { work_id, epoch: self.state.epoch, kind: WorkKind::Eval, stage, task: task.clone(), episodes, min_policy_version: version, adapter_slot: self.eval_slot(stage, task) };
+                let item = WorkItem {
+                    work_id,
+                    epoch: self.state.epoch,
+                    kind: WorkKind::Eval,
+                    stage,
+                    task: task.clone(),
+                    episodes,
+                    min_policy_version: version,
+                    adapter_slot: self.eval_slot(stage, task),
+                };
                 let mut sh = self.shared();
                 for e in &item.episodes {
-                    sh.eval_open.insert(e.episode_id, OpenEval { work_id, stage, task: task.clone(), init_state: e.init_state, min_policy_version: version });
+                    sh.eval_open.insert(
+                        e.episode_id,
+                        OpenEval {
+                            work_id,
+                            stage,
+                            task: task.clone(),
+                            init_state: e.init_state,
+                            min_policy_version: version,
+                        },
+                    );
                 }
                 sh.queue.push(item);
             }
@@ -593,7 +720,9 @@ impl Run {
                 break;
             }
             if looked.elapsed() > QUIET {
-                self.shared().requeue_unheard(QUIET, &|sh, item| item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.eval.contains_key(&e.episode_id)));
+                self.shared().requeue_unheard(QUIET, &|sh, item| {
+                    item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.eval.contains_key(&e.episode_id))
+                });
                 looked = Instant::now();
             }
             let eta = progress::eta(started.elapsed(), got as u64, total as u64);
@@ -633,7 +762,8 @@ impl Run {
         self.state.matrix.metrics = self.state.matrix.compute(sequential);
         let m = &self.state.matrix;
         self.dir.save_matrix(m)?;
-        let (row, held) = if stage == 0 { (&m.s0, &m.h0) } else { (&m.s[stage as usize - 1], &m.h[stage as usize - 1]) };
+        let (row, held) =
+            if stage == 0 { (&m.s0, &m.h0) } else { (&m.s[stage as usize - 1], &m.h[stage as usize - 1]) };
         let event = serde_json::json!({
             "event": "row", "stage": stage, "tasks": m.tasks, "held_out": m.held_out,
             "success": row, "held_out_success": held, "metrics": m.metrics, "time_ms": runtime::now_ms(),
@@ -647,7 +777,16 @@ impl Run {
 
     /// Publishes the `status` message.
     fn status(&self, phase: &str, stage: u32, task: &str, done: u64, total: u64) {
-        let mut s = progress::status_json(&self.cfg.run.name, phase, stage, self.progress.stages, task, done, total, &self.shared());
+        let mut s = progress::status_json(
+            &self.cfg.run.name,
+            phase,
+            stage,
+            self.progress.stages,
+            task,
+            done,
+            total,
+            &self.shared(),
+        );
         s["actor_restarts"] = self.children.actor_restarts().into();
         s["learner_restarts"] = self.learner_restarts.into();
         s["epoch"] = self.state.epoch.into();
@@ -725,8 +864,13 @@ mod tests {
         let o = session_options(&cfg).unwrap();
         assert!(o.router && o.tls.is_some());
         let acl = o.acl.unwrap();
-        let subjects: Vec<&str> = acl["subjects"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
-        assert_eq!(subjects, ["learner", "actor-local-0", "actor-local-1"], "the coordinator needs no rule: it is the router");
+        let subjects: Vec<&str> =
+            acl["subjects"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
+        assert_eq!(
+            subjects,
+            ["learner", "actor-local-0", "actor-local-1"],
+            "the coordinator needs no rule: it is the router"
+        );
         assert!(certs::covers(&certs::names(&dir.join("coordinator.pem")).unwrap(), "10.1.2.3"));
         assert_eq!(connect_endpoint(&cfg), "tls/127.0.0.1:7447");
         assert_eq!(learner_listen(&cfg), None);

@@ -3,8 +3,8 @@
 //! written whole, in order, by one writer).
 
 use crate::metrics::SuccessMatrix;
-use proto::msg::EvalResult;
 use anyhow::{Context, Result};
+use proto::msg::EvalResult;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -95,7 +95,8 @@ impl RunDir {
     /// Creates the directory and its `plots/`, `adapters/` and `recordings/`.
     pub fn create(path: &Path) -> Result<RunDir> {
         for sub in ["plots", "adapters", "recordings"] {
-            std::fs::create_dir_all(path.join(sub)).with_context(|| format!("creating {}", path.join(sub).display()))?;
+            std::fs::create_dir_all(path.join(sub))
+                .with_context(|| format!("creating {}", path.join(sub).display()))?;
         }
         Ok(RunDir { path: path.to_path_buf() })
     }
@@ -132,7 +133,11 @@ impl RunDir {
     /// Opens `metrics.jsonl` for appending.
     pub fn metrics_log(&self) -> Result<MetricsLog> {
         let path = self.path.join("metrics.jsonl");
-        let f = std::fs::OpenOptions::new().create(true).append(true).open(&path).with_context(|| format!("opening {}", path.display()))?;
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
         Ok(MetricsLog(Arc::new(Mutex::new(f))))
     }
 }

@@ -4,18 +4,25 @@
 //! run already complete is not run again, so an interrupted study continues where it stopped.
 //! `--rows` runs only the rows named; the report then has every row whose runs are complete.
 
-use crate::report;
 use crate::options::StartOptions;
+use crate::report;
 use crate::run;
 use crate::state::RunState;
-use runtime::shutdown::Shutdown;
 use anyhow::{Context, Result};
 use proto::config::StudyConfig;
+use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
 
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
 /// run in progress (it can be resumed by running the study again).
-pub async fn run(path: &Path, only: &[String], actors: Option<u32>, listen: Option<String>, out: Option<PathBuf>, shutdown: Shutdown) -> Result<PathBuf> {
+pub async fn run(
+    path: &Path,
+    only: &[String],
+    actors: Option<u32>,
+    listen: Option<String>,
+    out: Option<PathBuf>,
+    shutdown: Shutdown,
+) -> Result<PathBuf> {
     let s = StudyConfig::load(path)?.study;
     let base = path.parent().unwrap_or(Path::new(".")).join(&s.config);
     let root = out.unwrap_or_else(|| PathBuf::from("runs").join(&s.name));
@@ -55,9 +62,19 @@ pub async fn run(path: &Path, only: &[String], actors: Option<u32>, listen: Opti
             overrides.extend(row_sets.iter().cloned());
             overrides.push(format!("run.seed={seed}"));
             overrides.push(format!("run.name=\"{}-{label}-s{seed}\"", s.name));
-            run::start(StartOptions { config: Some(base.clone()), overrides, actors, listen: listen.clone(), run_dir: Some(dir), ..Default::default() }, shutdown.clone())
-                .await
-                .with_context(|| format!("study run {label} seed {seed}"))?;
+            run::start(
+                StartOptions {
+                    config: Some(base.clone()),
+                    overrides,
+                    actors,
+                    listen: listen.clone(),
+                    run_dir: Some(dir),
+                    ..Default::default()
+                },
+                shutdown.clone(),
+            )
+            .await
+            .with_context(|| format!("study run {label} seed {seed}"))?;
         }
     }
     let table = report::table(&report::aggregate(&dirs)?);
@@ -70,8 +87,19 @@ pub async fn run(path: &Path, only: &[String], actors: Option<u32>, listen: Opti
             format!("- `{label}`: {}\n", own.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", "))
         })
         .collect();
-    let common = if s.set.is_empty() { String::new() } else { format!(" (every row on top of {})", s.set.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")) };
-    let not_run = if skipped.is_empty() { String::new() } else { format!("\nNot run yet (not in `--rows`, runs incomplete): {}.\n", skipped.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")) };
+    let common = if s.set.is_empty() {
+        String::new()
+    } else {
+        format!(" (every row on top of {})", s.set.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", "))
+    };
+    let not_run = if skipped.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "\nNot run yet (not in `--rows`, runs incomplete): {}.\n",
+            skipped.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
+        )
+    };
     let md = format!(
         "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}",
         s.name, base.display(), rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), s.seeds

@@ -29,17 +29,22 @@ pub fn catalogue(cfg: &RunConfig) -> Result<serde_json::Value> {
     if cfg.suite.name.contains(':') {
         cmd.args(["--include", cfg.suite.name.as_str()]);
     }
-    let run = cmd
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .output()
-        .with_context(|| format!("asking {} for the suite catalogue (is the venv built? `make setup`)", venv.display()))?;
+    let run =
+        cmd.stdin(std::process::Stdio::null()).stdout(std::process::Stdio::null()).output().with_context(|| {
+            format!("asking {} for the suite catalogue (is the venv built? `make setup`)", venv.display())
+        })?;
     let text = std::fs::read_to_string(&out);
     let _ = std::fs::remove_file(&out);
     if !run.status.success() {
-        bail!("listing the suites in {} failed ({}): {}", venv.display(), run.status, String::from_utf8_lossy(&run.stderr).trim());
+        bail!(
+            "listing the suites in {} failed ({}): {}",
+            venv.display(),
+            run.status,
+            String::from_utf8_lossy(&run.stderr).trim()
+        );
     }
-    serde_json::from_str(&text.context("the suite catalogue was not written")?).context("the suite catalogue is not JSON")
+    serde_json::from_str(&text.context("the suite catalogue was not written")?)
+        .context("the suite catalogue is not JSON")
 }
 
 /// Resolves the config's suite and tasks against the catalogue: defaults from the suite,
@@ -47,7 +52,11 @@ pub fn catalogue(cfg: &RunConfig) -> Result<serde_json::Value> {
 pub fn plan(cfg: &RunConfig, catalogue: &serde_json::Value) -> Result<Plan> {
     let names: Vec<&String> = catalogue.as_object().map(|o| o.keys().collect()).unwrap_or_default();
     let suite = catalogue.get(&cfg.suite.name).ok_or_else(|| {
-        anyhow!("unknown suite {:?} (suite.name); suites: {}", cfg.suite.name, names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "))
+        anyhow!(
+            "unknown suite {:?} (suite.name); suites: {}",
+            cfg.suite.name,
+            names.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", ")
+        )
     })?;
     if let Some(e) = suite.get("error").and_then(|e| e.as_str()) {
         bail!("suite {:?} is not usable here: {e}; install it (see README, `make setup-*`)", cfg.suite.name);
@@ -60,7 +69,11 @@ pub fn plan(cfg: &RunConfig, catalogue: &serde_json::Value) -> Result<Plan> {
     let check = |section: &str, names: &[String]| -> Result<()> {
         for n in names {
             if !tasks.contains_key(n) {
-                bail!("unknown task {n:?} in suite.{section} of suite {:?}; its tasks: {}", cfg.suite.name, known.join(", "));
+                bail!(
+                    "unknown task {n:?} in suite.{section} of suite {:?}; its tasks: {}",
+                    cfg.suite.name,
+                    known.join(", ")
+                );
             }
         }
         Ok(())
@@ -80,10 +93,8 @@ pub fn plan(cfg: &RunConfig, catalogue: &serde_json::Value) -> Result<Plan> {
     if let Some(seed) = cfg.suite.order_seed {
         train.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed));
     }
-    let n_init = tasks
-        .iter()
-        .map(|(k, v)| (k.clone(), v["n_init_states"].as_u64().unwrap_or(1).max(1) as u32))
-        .collect();
+    let n_init =
+        tasks.iter().map(|(k, v)| (k.clone(), v["n_init_states"].as_u64().unwrap_or(1).max(1) as u32)).collect();
     Ok(Plan { train, held_out, n_init })
 }
 

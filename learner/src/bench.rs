@@ -77,7 +77,11 @@ pub fn run(cfg: &RunConfig, run_dir: &str, groups: u32, steps: u32, repeats: u32
         t.update(&batch)?;
         let rate = batch.len() as f64 / start.elapsed().as_secs_f64();
         let base = trainer::plain_update_rate(&json, &batch, 1)?;
-        println!("repeat {}: learner {rate:8.1} samples/s   plain torch loop {base:8.1} samples/s   ratio {:.3}", r + 1, rate / base);
+        println!(
+            "repeat {}: learner {rate:8.1} samples/s   plain torch loop {base:8.1} samples/s   ratio {:.3}",
+            r + 1,
+            rate / base
+        );
         ours.push(rate);
         plain.push(base);
     }
@@ -86,7 +90,10 @@ pub fn run(cfg: &RunConfig, run_dir: &str, groups: u32, steps: u32, repeats: u32
         v[v.len() / 2]
     };
     let (o, p) = (med(&mut ours), med(&mut plain));
-    println!("{}", serde_json::json!({"bench": "learner_update", "groups": groups, "steps_per_episode": steps,
-        "batch_steps": groups * cfg.grpo.group_size * steps, "learner_samples_per_s": o, "plain_samples_per_s": p, "ratio": o / p}));
+    println!(
+        "{}",
+        serde_json::json!({"bench": "learner_update", "groups": groups, "steps_per_episode": steps,
+        "batch_steps": groups * cfg.grpo.group_size * steps, "learner_samples_per_s": o, "plain_samples_per_s": p, "ratio": o / p})
+    );
     Ok(())
 }

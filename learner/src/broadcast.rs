@@ -33,7 +33,10 @@ type Arrival = (usize, u64, bool);
 const PATHS: [&str; 3] = ["crl", "bare", "bare_shm"];
 
 /// Declares the crl and the bare subscribers of one actor session, reporting arrivals.
-async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<Arrival>) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
+async fn receiver(
+    session: &zenoh::Session,
+    tx: mpsc::UnboundedSender<Arrival>,
+) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
     let t = tx.clone();
     let mut subs = vec![session
         .declare_subscriber("bench/adapter")
@@ -49,7 +52,8 @@ async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<Arrival>) 
             session
                 .declare_subscriber(format!("bench/{name}"))
                 .callback(move |s| {
-                    let v = s.attachment().and_then(|a| <[u8; 8]>::try_from(&*a.to_bytes()).ok()).map(u64::from_le_bytes);
+                    let v =
+                        s.attachment().and_then(|a| <[u8; 8]>::try_from(&*a.to_bytes()).ok()).map(u64::from_le_bytes);
                     let _ = t.send((path, v.unwrap_or(u64::MAX), v.is_some()));
                 })
                 .await
@@ -60,7 +64,13 @@ async fn receiver(session: &zenoh::Session, tx: mpsc::UnboundedSender<Arrival>) 
 }
 
 /// Waits until `n` receivers have reported `version` on `path`.
-async fn all_arrived(rx: &mut mpsc::UnboundedReceiver<Arrival>, path: usize, version: u64, n: usize, within: Duration) -> Result<()> {
+async fn all_arrived(
+    rx: &mut mpsc::UnboundedReceiver<Arrival>,
+    path: usize,
+    version: u64,
+    n: usize,
+    within: Duration,
+) -> Result<()> {
     let mut got = 0;
     let deadline = tokio::time::Instant::now() + within;
     while got < n {
@@ -107,9 +117,21 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
     let mut warm = 0;
     for _ in 0..100 {
         version += 1;
-        let a = AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: vec![0; 1000].into(), config_json: "{}".into(), base_delta: Default::default() };
+        let a = AdapterVersion {
+            epoch: 1,
+            version,
+            stage: 1,
+            slot: "default".into(),
+            safetensors: vec![0; 1000].into(),
+            config_json: "{}".into(),
+            base_delta: Default::default(),
+        };
         net::put(&learner, "bench/adapter", encode(&a)).await?;
-        warm = if all_arrived(&mut rx, 0, version, receivers, Duration::from_millis(500)).await.is_ok() { warm + 1 } else { 0 };
+        warm = if all_arrived(&mut rx, 0, version, receivers, Duration::from_millis(500)).await.is_ok() {
+            warm + 1
+        } else {
+            0
+        };
         if warm == 5 {
             break;
         }
@@ -128,7 +150,15 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         let weights: Vec<u8> = (0..bytes).map(|i| (i % 251) as u8).collect();
         // the trainer's weights, which the learner holds as a view (not copied per version)
         let view = proto::Bytes::from(weights.clone());
-        let adapter = |version| AdapterVersion { epoch: 1, version, stage: 1, slot: "default".into(), safetensors: view.clone(), config_json: "{}".into(), base_delta: Default::default() };
+        let adapter = |version| AdapterVersion {
+            epoch: 1,
+            version,
+            stage: 1,
+            slot: "default".into(),
+            safetensors: view.clone(),
+            config_json: "{}".into(),
+            base_delta: Default::default(),
+        };
         // the pool for this size, as the learner's version 0 makes it
         version += 1;
         shm.put_frame(&learner, "bench/adapter", &adapter(version))?;
@@ -144,7 +174,11 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
             ms[0].push(t0.elapsed().as_secs_f64() * 1000.0);
             for (path, name) in PATHS.iter().enumerate().skip(1) {
                 version += 1;
-                let payload: zenoh::bytes::ZBytes = if path == 2 { filled.clone().map(Into::into).unwrap_or_else(|| weights.clone().into()) } else { weights.clone().into() };
+                let payload: zenoh::bytes::ZBytes = if path == 2 {
+                    filled.clone().map(Into::into).unwrap_or_else(|| weights.clone().into())
+                } else {
+                    weights.clone().into()
+                };
                 let t0 = Instant::now();
                 learner
                     .put(format!("bench/{name}"), payload)
@@ -155,7 +189,13 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
                 all_arrived(&mut rx, path, version, receivers, WAIT).await?;
                 ms[path].push(t0.elapsed().as_secs_f64() * 1000.0);
             }
-            eprintln!("{mb} MB repeat {}/{n}: crl {:8.1} ms   bare {:8.1} ms   bare shm {:8.1} ms", r + 1, ms[0][r], ms[1][r], ms[2][r]);
+            eprintln!(
+                "{mb} MB repeat {}/{n}: crl {:8.1} ms   bare {:8.1} ms   bare shm {:8.1} ms",
+                r + 1,
+                ms[0][r],
+                ms[1][r],
+                ms[2][r]
+            );
         }
         let mut row = serde_json::json!({"mb": mb, "repeats": n, "crl_route": format!("{:?}", route.expect("at least one repeat"))});
         for (path, v) in PATHS.iter().zip(ms.iter_mut()) {
@@ -164,7 +204,9 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
         }
         rows.push(row);
     }
-    Ok(serde_json::json!({"bench": "adapter_broadcast", "receivers": receivers, "transport": "peers on loopback; crl and bare_shm from shared memory, bare over tcp", "sizes": rows}))
+    Ok(
+        serde_json::json!({"bench": "adapter_broadcast", "receivers": receivers, "transport": "peers on loopback; crl and bare_shm from shared memory, bare over tcp", "sizes": rows}),
+    )
 }
 
 #[cfg(test)]

@@ -339,7 +339,14 @@ mod tests {
         }
         assert!(!ids.insert(150) && !ids.insert(0) && !ids.insert(u64::MAX));
         assert_eq!((ids.len(), ids.ranges()), (153, 4), "{ids:?}");
-        assert!(ids.contains(49) && !ids.contains(50) && ids.contains(60) && !ids.contains(61) && ids.contains(199) && !ids.contains(200));
+        assert!(
+            ids.contains(49)
+                && !ids.contains(50)
+                && ids.contains(60)
+                && !ids.contains(61)
+                && ids.contains(199)
+                && !ids.contains(200)
+        );
         for id in 50..60 {
             ids.insert(id);
         }

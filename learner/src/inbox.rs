@@ -41,7 +41,10 @@ impl<T> Inbox<T> {
             Err(TrySendError::Full(job)) => {
                 let n = self.full.fetch_add(1, Ordering::Relaxed) + 1;
                 if n == 1 || n.is_multiple_of(100) {
-                    tracing::warn!(times = n, "the learner's inbox is full (an update is running): actors' trajectories wait");
+                    tracing::warn!(
+                        times = n,
+                        "the learner's inbox is full (an update is running): actors' trajectories wait"
+                    );
                 }
                 block(|| self.tx.send(job).is_ok())
             }

@@ -39,7 +39,9 @@ fn host_label() -> String {
 async fn ask(session: &zenoh::Session, keys: &Keys, serving: Option<Epoch>) -> Result<Option<LearnerAssignment>> {
     let req = encode(&LearnerJoin { host: host_label(), serving });
     match net::request(session, &keys.learner_join(), req, Duration::from_secs(5)).await? {
-        Some(bytes) => Ok(Some(decode::<LearnerAssignment>(&bytes).context("the coordinator's answer on learner/join")?)),
+        Some(bytes) => {
+            Ok(Some(decode::<LearnerAssignment>(&bytes).context("the coordinator's answer on learner/join")?))
+        }
         None => Ok(None),
     }
 }
@@ -47,7 +49,12 @@ async fn ask(session: &zenoh::Session, keys: &Keys, serving: Option<Epoch>) -> R
 /// Waits for the coordinator to assign this learner an incarnation (standing by while
 /// another learner serves), then fetches the checkpoint it names into `run_dir`. None when
 /// `shutdown` is raised first.
-pub async fn join(session: &zenoh::Session, keys: &Keys, run_dir: &Path, shutdown: &Shutdown) -> Result<Option<Assignment>> {
+pub async fn join(
+    session: &zenoh::Session,
+    keys: &Keys,
+    run_dir: &Path,
+    shutdown: &Shutdown,
+) -> Result<Option<Assignment>> {
     let mut said = String::new();
     let mut say = |what: String| {
         if what != said {
@@ -61,16 +68,23 @@ pub async fn join(session: &zenoh::Session, keys: &Keys, run_dir: &Path, shutdow
         }
         match ask(session, keys, None).await? {
             Some(LearnerAssignment::Assigned { epoch, id, resume_stage, checkpoint, lease_key }) => {
-                let lease_key = LeaseKey::from_bytes(&lease_key).map_err(anyhow::Error::msg).context("the coordinator's assignment")?;
+                let lease_key = LeaseKey::from_bytes(&lease_key)
+                    .map_err(anyhow::Error::msg)
+                    .context("the coordinator's assignment")?;
                 let fetched = artefact::collect(session, keys, run_dir, &checkpoint, Duration::from_secs(600))
                     .await
                     .with_context(|| format!("fetching the checkpoint of stage {resume_stage} from the coordinator"))?;
                 tracing::info!(epoch, id, resume_stage, files = checkpoint.len(), fetched, run_dir = %run_dir.display(), "assigned by the coordinator");
-                let from_checkpoint = (resume_stage > 0).then(|| run_dir.join("learner").join(format!("stage-{resume_stage}")));
+                let from_checkpoint =
+                    (resume_stage > 0).then(|| run_dir.join("learner").join(format!("stage-{resume_stage}")));
                 return Ok(Some(Assignment { epoch, id, from_checkpoint, lease_key }));
             }
-            Some(LearnerAssignment::Busy { epoch }) => say(format!("another learner serves incarnation {epoch} of the run; standing by")),
-            Some(LearnerAssignment::Superseded { epoch }) => say(format!("the coordinator is at incarnation {epoch}; asking again")),
+            Some(LearnerAssignment::Busy { epoch }) => {
+                say(format!("another learner serves incarnation {epoch} of the run; standing by"))
+            }
+            Some(LearnerAssignment::Superseded { epoch }) => {
+                say(format!("the coordinator is at incarnation {epoch}; asking again"))
+            }
             Some(LearnerAssignment::Local) => {
                 bail!("this run's coordinator starts its own learner on its host; to run the learner here, set `learner.remote = true` in the run's config")
             }

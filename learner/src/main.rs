@@ -101,8 +101,23 @@ async fn main() -> Result<()> {
         }
         None => {
             // The coordinator hands its own learner the lease key in the environment.
-            let lease_key = std::env::var(proto::msg::LeaseKey::ENV).ok().map(|k| proto::msg::LeaseKey::from_hex(&k)).transpose().map_err(anyhow::Error::msg)?;
-            let o = learner::service::LearnerOptions { connect: cli.join.connect, listen: cli.join.listen, config: cli.join.config, overrides: cli.join.overrides, run_dir: cli.run_dir, id: cli.id, from_checkpoint: cli.from_checkpoint, epoch: cli.epoch, certs: cli.join.certs, lease_key };
+            let lease_key = std::env::var(proto::msg::LeaseKey::ENV)
+                .ok()
+                .map(|k| proto::msg::LeaseKey::from_hex(&k))
+                .transpose()
+                .map_err(anyhow::Error::msg)?;
+            let o = learner::service::LearnerOptions {
+                connect: cli.join.connect,
+                listen: cli.join.listen,
+                config: cli.join.config,
+                overrides: cli.join.overrides,
+                run_dir: cli.run_dir,
+                id: cli.id,
+                from_checkpoint: cli.from_checkpoint,
+                epoch: cli.epoch,
+                certs: cli.join.certs,
+                lease_key,
+            };
             learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await
         }
     }

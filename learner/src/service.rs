@@ -15,8 +15,8 @@ use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_LEARNER};
 use proto::msg::*;
 use proto::{decode, encode, FrameError};
-use runtime::{alive, artefact};
 use runtime::shutdown::{Shutdown, Tasks};
+use runtime::{alive, artefact};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -79,7 +79,13 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         c.zenoh.apply_frame_limit();
     }
     let scouting = local.as_ref().is_some_and(|c| c.zenoh.multicast_scouting);
-    let net_opts = runtime::net::joining(o.connect.clone(), o.listen.clone(), scouting, o.certs.as_deref(), &proto::acl::Identity::Learner)?;
+    let net_opts = runtime::net::joining(
+        o.connect.clone(),
+        o.listen.clone(),
+        scouting,
+        o.certs.as_deref(),
+        &proto::acl::Identity::Learner,
+    )?;
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
@@ -102,12 +108,20 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         // A config from the coordinator arrives after the session opened: its limit applies now.
         cfg.zenoh.apply_frame_limit();
     }
-    let run_dir = o.run_dir.clone().unwrap_or_else(|| if remote { artefact::cache_dir().join("runs").join(&cfg.run.name) } else { PathBuf::from("runs").join("learner") });
+    let run_dir = o.run_dir.clone().unwrap_or_else(|| {
+        if remote {
+            artefact::cache_dir().join("runs").join(&cfg.run.name)
+        } else {
+            PathBuf::from("runs").join("learner")
+        }
+    });
     // The base first (it may be large): the turn taken next is watched for a sign of life.
     artefact::localise_base(&session, &keys, &mut cfg).await?;
     if remote {
         match crate::join::join(&session, &keys, &run_dir, &shutdown).await? {
-            Some(a) => (o.epoch, o.id, o.from_checkpoint, o.lease_key) = (a.epoch, a.id, a.from_checkpoint, Some(a.lease_key)),
+            Some(a) => {
+                (o.epoch, o.id, o.from_checkpoint, o.lease_key) = (a.epoch, a.id, a.from_checkpoint, Some(a.lease_key))
+            }
             None => return Ok(()),
         }
     }
@@ -118,7 +132,10 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let t = tx.clone();
     tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {
-            if !t.put(Job::Frame { sender: Keys::last_chunk(s.key_expr().as_str()).to_string(), bytes: s.payload().to_bytes().into_owned() }) {
+            if !t.put(Job::Frame {
+                sender: Keys::last_chunk(s.key_expr().as_str()).to_string(),
+                bytes: s.payload().to_bytes().into_owned(),
+            }) {
                 break;
             }
         }
@@ -159,7 +176,10 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     tasks.spawn("blob", artefact::serve(&session, &keys, blobs.clone()).await?);
     let superseded = Arc::new(AtomicU64::new(0));
     if remote {
-        tasks.spawn("learner/join", crate::join::watch(session.clone(), keys.clone(), o.epoch, superseded.clone(), shutdown.clone()));
+        tasks.spawn(
+            "learner/join",
+            crate::join::watch(session.clone(), keys.clone(), o.epoch, superseded.clone(), shutdown.clone()),
+        );
     }
 
     // A raised `shutdown` becomes a Shutdown command on the same queue.
@@ -176,7 +196,9 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let worker_session = session.clone();
     let worker = std::thread::Builder::new()
         .name("trainer".into())
-        .spawn(move || Worker::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx)))
+        .spawn(move || {
+            Worker::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx))
+        })
         .context("starting the trainer thread")?;
     let result = tokio::task::spawn_blocking(move || worker.join()).await?;
     let waited = inbox_full.load(Ordering::Relaxed);
@@ -189,7 +211,9 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     result.map_err(|_| anyhow!("the trainer thread panicked"))??;
     match superseded.load(Ordering::SeqCst) {
         0 => Ok(()),
-        now => bail!("the run moved on to incarnation {now} without this learner; start it again to join that incarnation"),
+        now => {
+            bail!("the run moved on to incarnation {now} without this learner; start it again to join that incarnation")
+        }
     }
 }
 
@@ -217,25 +241,39 @@ struct Worker {
 }
 
 impl Worker {
-    fn start(cfg: RunConfig, o: LearnerOptions, run_dir: PathBuf, session: zenoh::Session, keys: Keys, latest: Arc<Mutex<BTreeMap<String, ZBytes>>>, blobs: artefact::Blobs) -> Result<Self> {
+    fn start(
+        cfg: RunConfig,
+        o: LearnerOptions,
+        run_dir: PathBuf,
+        session: zenoh::Session,
+        keys: Keys,
+        latest: Arc<Mutex<BTreeMap<String, ZBytes>>>,
+        blobs: artefact::Blobs,
+    ) -> Result<Self> {
         let dir = run_dir.join("learner");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let venv = runtime::venv::resolve(Some(cfg.actors.python.as_str()));
         runtime::python::init(&venv)?;
-        let trainer = Trainer::new(&cfg.to_json(), &run_dir.to_string_lossy()).context("starting the Python trainer")?;
+        let trainer =
+            Trainer::new(&cfg.to_json(), &run_dir.to_string_lossy()).context("starting the Python trainer")?;
         let mut state = State::default();
         if let Some(ck) = &o.from_checkpoint {
             if !trainer.load_checkpoint(&ck.join("trainer").to_string_lossy())? {
                 anyhow::bail!("no trainer checkpoint in {}", ck.display());
             }
             let path = ck.join("state.json");
-            state = serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+            state = serde_json::from_str(
+                &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+            )?;
             tracing::info!(version = state.version, stage = state.stage, episodes = state.accepted.len(), checkpoint = %ck.display(), "learner resumed");
         }
         let groups = Groups::with_seen(o.epoch, state.accepted.clone());
         let open = |name: &str| std::fs::OpenOptions::new().create(true).append(true).open(dir.join(name));
         if o.lease_key.is_none() {
-            tracing::warn!("no lease key ({}): trajectories are not checked against the coordinator's leases", LeaseKey::ENV);
+            tracing::warn!(
+                "no lease key ({}): trajectories are not checked against the coordinator's leases",
+                LeaseKey::ENV
+            );
         }
         let shm = runtime::shm::ShmPut::new((cfg.zenoh.shm_min_kb as usize) << 10);
         let mut w = Worker {
@@ -269,7 +307,13 @@ impl Worker {
                 Job::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
-                        Ok(files) => LearnerReply::Ok { epoch: self.epoch, version: self.state.version, episodes: self.groups.counts.accepted, files, closed: self.groups.closed().to_vec() },
+                        Ok(files) => LearnerReply::Ok {
+                            epoch: self.epoch,
+                            version: self.state.version,
+                            episodes: self.groups.counts.accepted,
+                            files,
+                            closed: self.groups.closed().to_vec(),
+                        },
                         Err(e) => {
                             tracing::error!(error = %e, "learner command failed");
                             LearnerReply::Error { reason: format!("{e:#}") }
@@ -284,7 +328,13 @@ impl Worker {
         }
         self.checkpoint("last")?;
         self.write_summary()?;
-        tracing::info!(version = self.state.version, episodes = self.groups.counts.accepted, duplicates = self.groups.counts.duplicates, bad_frames = self.bad_frames, "learner stopped");
+        tracing::info!(
+            version = self.state.version,
+            episodes = self.groups.counts.accepted,
+            duplicates = self.groups.counts.duplicates,
+            bad_frames = self.bad_frames,
+            "learner stopped"
+        );
         Ok(())
     }
 
@@ -339,8 +389,12 @@ impl Worker {
                 tracing::debug!(episode = id, work, actor = %actor, "episode accepted");
             }
             Offer::Duplicate => tracing::info!(episode = id, work, actor = %actor, "duplicate episode dropped"),
-            Offer::Stale => tracing::warn!(episode = id, work, actor = %actor, "stale episode dropped (max_policy_lag)"),
-            Offer::OtherIncarnation => tracing::info!(episode = id, work, actor = %actor, epoch, current = self.epoch, "episode of another incarnation of the run dropped"),
+            Offer::Stale => {
+                tracing::warn!(episode = id, work, actor = %actor, "stale episode dropped (max_policy_lag)")
+            }
+            Offer::OtherIncarnation => {
+                tracing::info!(episode = id, work, actor = %actor, epoch, current = self.epoch, "episode of another incarnation of the run dropped")
+            }
         }
         while let Some(mut groups) = self.groups.take(self.cfg.grpo.groups_per_update as usize) {
             // Arrival order depends on which actor is faster; the batch must not.
@@ -354,8 +408,10 @@ impl Worker {
         let batch = Batch::from_groups(groups);
         let degenerate = groups.iter().filter(|g| g.is_degenerate()).count();
         let n_episodes = groups.iter().map(|g| g.episodes.len()).sum::<usize>().max(1);
-        let mean_return = groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>() / n_episodes as f32;
-        let success_rate = groups.iter().flat_map(|g| g.episodes.iter()).filter(|(t, _)| t.success).count() as f64 / n_episodes as f64;
+        let mean_return =
+            groups.iter().flat_map(|g| g.episodes.iter().map(|(t, _)| t.ret())).sum::<f32>() / n_episodes as f32;
+        let success_rate =
+            groups.iter().flat_map(|g| g.episodes.iter()).filter(|(t, _)| t.success).count() as f64 / n_episodes as f64;
         // Per task (a multitask stage trains several at once): episodes' mean return and success.
         let mut per_task: BTreeMap<&str, (f64, f64, f64)> = BTreeMap::new();
         for (t, _) in groups.iter().flat_map(|g| g.episodes.iter()) {
@@ -364,11 +420,18 @@ impl Worker {
         }
         let tasks: serde_json::Map<String, serde_json::Value> = per_task
             .iter()
-            .map(|(task, (n, ret, ok))| (task.to_string(), serde_json::json!({"mean_return": ret / n, "success_rate": ok / n})))
+            .map(|(task, (n, ret, ok))| {
+                (task.to_string(), serde_json::json!({"mean_return": ret / n, "success_rate": ok / n}))
+            })
             .collect();
         // Versions between the adapter an episode acted with and the one this update trains
         // (at most grpo.max_policy_lag; 0 throughout for on-policy rounds).
-        let policy_lag = groups.iter().flat_map(|g| g.episodes.iter()).map(|(t, _)| self.state.version.saturating_sub(t.policy_version)).max().unwrap_or(0);
+        let policy_lag = groups
+            .iter()
+            .flat_map(|g| g.episodes.iter())
+            .map(|(t, _)| self.state.version.saturating_sub(t.policy_version))
+            .max()
+            .unwrap_or(0);
         let start = std::time::Instant::now();
         // The `sft` ablation learns from demonstrations, not from these rewards: every round updates.
         let stats = if batch.is_empty() && self.cfg.run.method != proto::config::Method::Sft {
@@ -380,7 +443,11 @@ impl Worker {
         if skipped {
             let reason = stats.get("reason").and_then(|v| v.as_str()).unwrap_or("");
             if reason.to_lowercase().contains("nan") || reason.to_lowercase().contains("inf") {
-                tracing::error!(reason, version = self.state.version, "update skipped: non-finite loss; the adapter is unchanged");
+                tracing::error!(
+                    reason,
+                    version = self.state.version,
+                    "update skipped: non-finite loss; the adapter is unchanged"
+                );
             } else {
                 tracing::info!(reason, "update skipped");
             }
@@ -398,16 +465,33 @@ impl Worker {
         });
         writeln!(self.metrics_log, "{line}")?;
         self.session.put(self.keys.metrics("learner"), line.to_string()).wait().map_err(|e| anyhow!("{e}"))?;
-        tracing::info!(version = self.state.version, decisions = batch.len(), steps = batch.env_steps, groups = groups.len(), degenerate, mean_return, "update");
+        tracing::info!(
+            version = self.state.version,
+            decisions = batch.len(),
+            steps = batch.env_steps,
+            groups = groups.len(),
+            degenerate,
+            mean_return,
+            "update"
+        );
         Ok(())
     }
 
     fn publish_adapter(&mut self) -> Result<()> {
         let (safetensors, config_json) = self.trainer.adapter_state()?;
         let (slot, base_delta) = self.trainer.adapter_meta()?;
-        let a = AdapterVersion { epoch: self.epoch, version: self.state.version, stage: self.state.stage, slot: slot.clone(), safetensors, config_json, base_delta };
+        let a = AdapterVersion {
+            epoch: self.epoch,
+            version: self.state.version,
+            stage: self.state.stage,
+            slot: slot.clone(),
+            safetensors,
+            config_json,
+            base_delta,
+        };
         // Late joiners get the same payload on adapter/latest: kept, not copied.
-        let (route, payload) = self.shm.put_frame(&self.session, &self.keys.adapter(), &a).context("publishing adapter")?;
+        let (route, payload) =
+            self.shm.put_frame(&self.session, &self.keys.adapter(), &a).context("publishing adapter")?;
         self.latest.lock().unwrap().insert(slot, payload);
         tracing::debug!(version = self.state.version, ?route, "adapter published");
         Ok(())
@@ -460,6 +544,9 @@ impl Worker {
             "stale": c.stale, "other_incarnation": c.other_incarnation, "episode_errors": c.errors, "refused": c.refused, "groups": c.groups, "degenerate_groups": c.degenerate_groups,
             "bad_frames": self.bad_frames,
         });
-        runtime::files::write_atomic(&self.run_dir.join("learner").join("summary.json"), &serde_json::to_vec_pretty(&s)?)
+        runtime::files::write_atomic(
+            &self.run_dir.join("learner").join("summary.json"),
+            &serde_json::to_vec_pretty(&s)?,
+        )
     }
 }

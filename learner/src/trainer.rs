@@ -103,12 +103,17 @@ impl Trainer {
         Python::attach(|py| {
             let json = py.import("json").map_err(err)?;
             let cfg = json.call_method1("loads", (config_json,)).map_err(err)?;
-            let obj = py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(err)?;
+            let obj =
+                py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(err)?;
             Ok(Trainer { obj: obj.unbind() })
         })
     }
 
-    fn call(&self, name: &str, args: impl for<'py> FnOnce(Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyTuple>>) -> Result<Py<PyAny>> {
+    fn call(
+        &self,
+        name: &str,
+        args: impl for<'py> FnOnce(Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyTuple>>,
+    ) -> Result<Py<PyAny>> {
         Python::attach(|py| {
             let a = args(py).map_err(err)?;
             self.obj.bind(py).call_method1(name, a).map(|v| v.unbind()).map_err(err)
@@ -117,13 +122,17 @@ impl Trainer {
 
     /// Stage `stage` trains on `tasks`.
     pub fn begin_stage(&self, stage: u32, tasks: &[String]) -> Result<()> {
-        self.call("begin_stage", |py| pyo3::types::PyTuple::new(py, [stage.into_pyobject(py)?.into_any(), tasks.to_vec().into_pyobject(py)?]))?;
+        self.call("begin_stage", |py| {
+            pyo3::types::PyTuple::new(py, [stage.into_pyobject(py)?.into_any(), tasks.to_vec().into_pyobject(py)?])
+        })?;
         Ok(())
     }
 
     /// Ends stage `stage`, saving its adapter in `dir`.
     pub fn end_stage(&self, stage: u32, dir: &str) -> Result<()> {
-        self.call("end_stage", |py| pyo3::types::PyTuple::new(py, [stage.into_pyobject(py)?.into_any(), dir.into_pyobject(py)?.into_any()]))?;
+        self.call("end_stage", |py| {
+            pyo3::types::PyTuple::new(py, [stage.into_pyobject(py)?.into_any(), dir.into_pyobject(py)?.into_any()])
+        })?;
         Ok(())
     }
 
@@ -132,7 +141,8 @@ impl Trainer {
         Python::attach(|py| -> Result<serde_json::Value> {
             let d = batch_dict(py, b)?;
             let stats = self.obj.bind(py).call_method1("update", (d,)).map_err(err)?;
-            let text: String = py.import("json").and_then(|j| j.call_method1("dumps", (stats,))?.extract()).map_err(err)?;
+            let text: String =
+                py.import("json").and_then(|j| j.call_method1("dumps", (stats,))?.extract()).map_err(err)?;
             Ok(serde_json::from_str(&text)?)
         })
     }
@@ -143,7 +153,9 @@ impl Trainer {
         Python::attach(|py| {
             let r = self.obj.bind(py).call_method0("adapter_state").map_err(err)?;
             let (b, c): (Bound<PyAny>, String) = r.extract().map_err(err)?;
-            let bytes = runtime::python::shared_bytes(b.cast::<PyBytes>().map_err(|e| anyhow!("adapter_state must return bytes: {e}"))?);
+            let bytes = runtime::python::shared_bytes(
+                b.cast::<PyBytes>().map_err(|e| anyhow!("adapter_state must return bytes: {e}"))?,
+            );
             Ok((bytes, c))
         })
     }
@@ -157,8 +169,11 @@ impl Trainer {
             if !t.hasattr("adapter_meta").map_err(err)? {
                 return Ok(("default".to_string(), proto::Bytes::new()));
             }
-            let (slot, delta): (String, Bound<PyAny>) = t.call_method0("adapter_meta").and_then(|r| r.extract()).map_err(err)?;
-            let delta = runtime::python::shared_bytes(delta.cast::<PyBytes>().map_err(|e| anyhow!("adapter_meta's base_delta must be bytes: {e}"))?);
+            let (slot, delta): (String, Bound<PyAny>) =
+                t.call_method0("adapter_meta").and_then(|r| r.extract()).map_err(err)?;
+            let delta = runtime::python::shared_bytes(
+                delta.cast::<PyBytes>().map_err(|e| anyhow!("adapter_meta's base_delta must be bytes: {e}"))?,
+            );
             Ok((slot, delta))
         })
     }
@@ -202,7 +217,9 @@ pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f
     Python::attach(|py| -> Result<f64> {
         let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
         let d = batch_dict(py, b)?;
-        py.import("crl.bench").and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract()).map_err(err)
+        py.import("crl.bench")
+            .and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract())
+            .map_err(err)
     })
 }
 

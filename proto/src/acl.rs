@@ -49,7 +49,10 @@ impl Identity {
             COORDINATOR => Some(Identity::Coordinator),
             LEARNER => Some(Identity::Learner),
             WATCHER => Some(Identity::Watcher),
-            _ => cn.strip_prefix("actor-").filter(|id| crate::keys::validate_chunk("actor id", id).is_ok()).map(|id| Identity::Actor(id.into())),
+            _ => cn
+                .strip_prefix("actor-")
+                .filter(|id| crate::keys::validate_chunk("actor id", id).is_ok())
+                .map(|id| Identity::Actor(id.into())),
         }
     }
 }
@@ -60,8 +63,17 @@ fn allow(id: &str, messages: &[&str], keys: &[String]) -> Value {
 }
 
 /// Every message kind Zenoh's access control knows.
-const ALL_MESSAGES: [&str; 9] =
-    ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"];
+const ALL_MESSAGES: [&str; 9] = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+];
 
 /// The router's `access_control` section for run `run` with these identities (learner,
 /// watchers and actors; the coordinator needs no rule).
@@ -81,7 +93,11 @@ pub fn access_control(run: &str, identities: &[Identity]) -> Value {
         allow("fetch", &["query"], &[Keys::config_any().into(), k.config(), k.blob("*"), k.adapter_latest()]),
         allow("learner", &["put"], &[k.adapter(), k.metrics("learner")]),
         allow("learner-asks", &["query"], &[k.learner_join()]),
-        allow("learner-answers", &["declare_queryable", "reply"], &[k.learner_control_any(), k.adapter_latest(), k.blob("*")]),
+        allow(
+            "learner-answers",
+            &["declare_queryable", "reply"],
+            &[k.learner_control_any(), k.adapter_latest(), k.blob("*")],
+        ),
         allow("learner-alive", &["liveliness_token"], &[k.alive_role(ROLE_LEARNER)]),
     ];
     let mut subjects = vec![];
@@ -91,7 +107,9 @@ pub fn access_control(run: &str, identities: &[Identity]) -> Value {
         let mut granted: Vec<String> = match who {
             Identity::Coordinator => continue,
             Identity::Watcher => vec![],
-            Identity::Learner => vec!["learner".into(), "learner-asks".into(), "learner-answers".into(), "learner-alive".into()],
+            Identity::Learner => {
+                vec!["learner".into(), "learner-asks".into(), "learner-answers".into(), "learner-alive".into()]
+            }
             Identity::Actor(id) => {
                 let (speak, ask, alive) = (format!("{cn}-speaks"), format!("{cn}-asks"), format!("{cn}-alive"));
                 rules.push(allow(&speak, &["put"], &[k.traj(id), k.eval(id), k.actor_metrics(id)]));
@@ -117,10 +135,19 @@ mod tests {
         let policy = acl["policies"].as_array().unwrap().iter().find(|p| p["id"] == cn).expect("a policy per identity");
         let mut out = vec![];
         for rid in policy["rules"].as_array().unwrap() {
-            let rule = acl["rules"].as_array().unwrap().iter().find(|r| &r["id"] == rid).expect("every rule a policy names exists");
+            let rule = acl["rules"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|r| &r["id"] == rid)
+                .expect("every rule a policy names exists");
             for m in rule["messages"].as_array().unwrap() {
                 for k in rule["key_exprs"].as_array().unwrap() {
-                    out.push((rule["flows"][0].as_str().unwrap().into(), m.as_str().unwrap().into(), k.as_str().unwrap().into()));
+                    out.push((
+                        rule["flows"][0].as_str().unwrap().into(),
+                        m.as_str().unwrap().into(),
+                        k.as_str().unwrap().into(),
+                    ));
                 }
             }
         }
@@ -143,7 +170,10 @@ mod tests {
     #[test]
     fn each_role_speaks_only_on_its_own_keys() {
         let k = Keys::new("r");
-        let acl = access_control("r", &[Identity::Learner, Identity::Watcher, Identity::Actor("a".into()), Identity::Actor("b".into())]);
+        let acl = access_control(
+            "r",
+            &[Identity::Learner, Identity::Watcher, Identity::Actor("a".into()), Identity::Actor("b".into())],
+        );
         assert_eq!(acl["default_permission"], "deny");
         assert!(may(&acl, "actor-a", "put", &k.traj("a")) && may(&acl, "actor-a", "query", &k.work("a")));
         assert!(may(&acl, "actor-a", "liveliness_token", &k.alive(ROLE_ACTOR, "a")));
@@ -151,11 +181,25 @@ mod tests {
         assert!(!may(&acl, "actor-a", "query", &k.work("b")));
         assert!(!may(&acl, "actor-a", "liveliness_token", &k.alive(ROLE_LEARNER, "x")), "nor hold a learner's token");
         assert!(!may(&acl, "actor-a", "put", &k.adapter()), "nor publish adapters");
-        assert!(!may(&acl, "actor-a", "put", &k.work_ready()) && !may(&acl, "learner", "put", &k.work_ready()), "only the coordinator announces work");
-        assert!(!grants(&acl, "actor-a").iter().any(|(f, m, _)| f == "ingress" && (m == "declare_queryable" || m == "reply")), "nor answer anything");
-        assert!(may(&acl, "learner", "put", &k.adapter()) && may(&acl, "learner", "declare_queryable", &k.learner_control_any()));
+        assert!(
+            !may(&acl, "actor-a", "put", &k.work_ready()) && !may(&acl, "learner", "put", &k.work_ready()),
+            "only the coordinator announces work"
+        );
+        assert!(
+            !grants(&acl, "actor-a")
+                .iter()
+                .any(|(f, m, _)| f == "ingress" && (m == "declare_queryable" || m == "reply")),
+            "nor answer anything"
+        );
+        assert!(
+            may(&acl, "learner", "put", &k.adapter())
+                && may(&acl, "learner", "declare_queryable", &k.learner_control_any())
+        );
         assert!(!may(&acl, "learner", "put", &k.traj("a")), "the learner sends no trajectories");
-        assert!(grants(&acl, "watcher").iter().all(|(f, m, _)| f == "egress" || m.starts_with("declare_") || m.starts_with("liveliness_q") || m == "query"));
+        assert!(grants(&acl, "watcher").iter().all(|(f, m, _)| f == "egress"
+            || m.starts_with("declare_")
+            || m.starts_with("liveliness_q")
+            || m == "query"));
         assert!(!may(&acl, "watcher", "put", &k.status()));
         assert_eq!(acl["subjects"].as_array().unwrap().len(), 4, "one subject per identity");
     }

@@ -358,7 +358,17 @@ pub struct ActorsSection {
 
 impl Default for ActorsSection {
     fn default() -> Self {
-        ActorsSection { count: None, envs_per_actor: 8, python: String::new(), lease_timeout_s: 300, record: false, videos_per_eval: 0, wait_timeout_s: 0, threads: 0, cpus: vec![] }
+        ActorsSection {
+            count: None,
+            envs_per_actor: 8,
+            python: String::new(),
+            lease_timeout_s: 300,
+            record: false,
+            videos_per_eval: 0,
+            wait_timeout_s: 0,
+            threads: 0,
+            cpus: vec![],
+        }
     }
 }
 
@@ -460,7 +470,10 @@ impl ZenohSection {
                     return Err("zenoh.security = \"tls\" with zenoh.connect: the access control lives in the coordinator's own router; leave zenoh.connect empty".into());
                 }
                 if self.certs.is_empty() {
-                    return Err("zenoh.security = \"tls\" needs zenoh.certs, the directory of `coordinator gen-certs DIR`".into());
+                    return Err(
+                        "zenoh.security = \"tls\" needs zenoh.certs, the directory of `coordinator gen-certs DIR`"
+                            .into(),
+                    );
                 }
             }
             Security::None => {
@@ -646,17 +659,25 @@ impl StudyConfig {
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let origin = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: origin.clone(), source })?;
-        let s: StudyConfig = toml::from_str(&text).map_err(|e| ConfigError::Invalid { path: origin.clone(), message: e.to_string() })?;
-        crate::keys::validate_chunk("study.name", &s.study.name).map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
+        let s: StudyConfig =
+            toml::from_str(&text).map_err(|e| ConfigError::Invalid { path: origin.clone(), message: e.to_string() })?;
+        crate::keys::validate_chunk("study.name", &s.study.name)
+            .map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
         if (s.study.methods.is_empty() && s.study.variants.is_empty()) || s.study.seeds.is_empty() {
-            return Err(ConfigError::Value { path: origin, message: "a study needs study.seeds and study.methods or study.variants".into() });
+            return Err(ConfigError::Value {
+                path: origin,
+                message: "a study needs study.seeds and study.methods or study.variants".into(),
+            });
         }
         for name in s.study.variants.keys() {
-            crate::keys::validate_chunk("study.variants", name).map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
+            crate::keys::validate_chunk("study.variants", name)
+                .map_err(|message| ConfigError::Value { path: origin.clone(), message })?;
             if s.study.methods.iter().any(|m| m.as_str() == name) {
                 return Err(ConfigError::Value {
                     path: origin,
-                    message: format!("study.variants.{name} has the name of a method in study.methods; rename the variant"),
+                    message: format!(
+                        "study.variants.{name} has the name of a method in study.methods; rename the variant"
+                    ),
                 });
             }
         }
@@ -729,8 +750,7 @@ impl RunConfig {
         for o in overrides {
             apply_override(&mut table, o)?;
         }
-        let cfg: RunConfig = RunConfig::deserialize(toml::Value::Table(table))
-            .map_err(|e| invalid(e.to_string()))?;
+        let cfg: RunConfig = RunConfig::deserialize(toml::Value::Table(table)).map_err(|e| invalid(e.to_string()))?;
         cfg.check().map_err(|message| ConfigError::Value { path: origin.to_string(), message })?;
         Ok(cfg)
     }
@@ -739,7 +759,10 @@ impl RunConfig {
     fn check(&self) -> Result<(), String> {
         crate::keys::validate_chunk("run.name", &self.run.name)?;
         if self.grpo.group_size < 2 {
-            return Err(format!("grpo.group_size = {}: GRPO needs at least 2 rollouts per group (paper: 8)", self.grpo.group_size));
+            return Err(format!(
+                "grpo.group_size = {}: GRPO needs at least 2 rollouts per group (paper: 8)",
+                self.grpo.group_size
+            ));
         }
         if self.grpo.groups_per_update == 0 {
             return Err("grpo.groups_per_update must be at least 1".into());
@@ -748,10 +771,17 @@ impl RunConfig {
             return Err("policy.flow.steps = 0: the flow head needs at least 1 denoising step (π0: 10; RLinf's Flow-SDE rollouts: 4)".into());
         }
         if !(self.policy.flow.noise_level.is_finite() && self.policy.flow.noise_level >= 0.0) {
-            return Err(format!("policy.flow.noise_level = {}: must be a finite number ≥ 0", self.policy.flow.noise_level));
+            return Err(format!(
+                "policy.flow.noise_level = {}: must be a finite number ≥ 0",
+                self.policy.flow.noise_level
+            ));
         }
         if self.policy.chunk > 1 && matches!(self.policy.head, Head::Parallel | Head::Ar) {
-            return Err(format!("policy.chunk = {} with policy.head = \"{}\": only the chunked and flow heads act in chunks", self.policy.chunk, self.policy.head.name()));
+            return Err(format!(
+                "policy.chunk = {} with policy.head = \"{}\": only the chunked and flow heads act in chunks",
+                self.policy.chunk,
+                self.policy.head.name()
+            ));
         }
         if !(self.grpo.clip_low > 0.0 && self.grpo.clip_high > 0.0) {
             return Err("grpo.clip_low and grpo.clip_high must be positive (paper: 0.20 / 0.28)".into());
@@ -765,7 +795,11 @@ impl RunConfig {
             return Err("stage.eval_chunk must be at least 1".into());
         }
         if !(1..=4096).contains(&self.zenoh.max_frame_mb) {
-            return Err(format!("zenoh.max_frame_mb = {}: expected 1 to 4096 (MiB; default {})", self.zenoh.max_frame_mb, crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20));
+            return Err(format!(
+                "zenoh.max_frame_mb = {}: expected 1 to 4096 (MiB; default {})",
+                self.zenoh.max_frame_mb,
+                crate::frame::DEFAULT_MAX_FRAME_BYTES >> 20
+            ));
         }
         for (task, v) in &self.stage.extra_episodes {
             if v.as_integer().filter(|n| *n >= 0).is_none() {
@@ -801,7 +835,9 @@ pub fn parse_cpus(s: &str) -> Result<Vec<usize>, String> {
     let mut out = vec![];
     for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
         let (a, b) = match part.split_once('-') {
-            Some((a, b)) => (a.trim().parse::<usize>().map_err(|_| bad())?, b.trim().parse::<usize>().map_err(|_| bad())?),
+            Some((a, b)) => {
+                (a.trim().parse::<usize>().map_err(|_| bad())?, b.trim().parse::<usize>().map_err(|_| bad())?)
+            }
             None => {
                 let a = part.parse::<usize>().map_err(|_| bad())?;
                 (a, a)
@@ -925,12 +961,17 @@ mod tests {
     #[test]
     fn heads_and_their_samplers_are_checked() {
         let c = RunConfig::parse("[policy]\nhead = \"flow\"\nchunk = 4\n[policy.flow]\nsteps = 8\n[grpo]\nloss_agg = \"token_mean\"\nmicro_batch = 64\n", "h.toml", &[]).unwrap();
-        assert_eq!((c.policy.head, c.policy.chunk, c.policy.flow.steps, c.grpo.loss_agg, c.grpo.micro_batch), (Head::Flow, 4, 8, LossAgg::TokenMean, 64));
+        assert_eq!(
+            (c.policy.head, c.policy.chunk, c.policy.flow.steps, c.grpo.loss_agg, c.grpo.micro_batch),
+            (Head::Flow, 4, 8, LossAgg::TokenMean, 64)
+        );
         let err = RunConfig::parse("[policy]\nhead = \"diffusion\"\n", "h.toml", &[]).unwrap_err().to_string();
         assert!(err.contains("diffusion") && err.contains("chunked"), "names the heads there are: {err}");
         let err = RunConfig::parse("[policy]\nhead = \"ar\"\nchunk = 8\n", "h.toml", &[]).unwrap_err().to_string();
         assert!(err.contains("policy.chunk = 8") && err.contains("\"ar\""), "{err}");
-        let err = RunConfig::parse("[policy]\nhead = \"flow\"\n[policy.flow]\nsteps = 0\n", "h.toml", &[]).unwrap_err().to_string();
+        let err = RunConfig::parse("[policy]\nhead = \"flow\"\n[policy.flow]\nsteps = 0\n", "h.toml", &[])
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("policy.flow.steps"), "{err}");
     }
 
@@ -957,7 +998,12 @@ mod tests {
         let c = RunConfig::parse(
             "[grpo]\nlr = 1e-3\n",
             "x.toml",
-            &["grpo.lr=3e-4".into(), "run.name=abc".into(), "suite.train=[\"a\",\"b\"]".into(), "actors.count=0".into()],
+            &[
+                "grpo.lr=3e-4".into(),
+                "run.name=abc".into(),
+                "suite.train=[\"a\",\"b\"]".into(),
+                "actors.count=0".into(),
+            ],
         )
         .unwrap();
         assert_eq!(c.grpo.lr, 3e-4);
@@ -997,7 +1043,11 @@ mod tests {
         std::fs::write(&f, "[study]\nname = \"a\"\nconfig = \"q.toml\"\nmethods = [\"seqft\"]\n[study.variants]\nsmall = ['policy.options.trunk=\"mlp\"']\n").unwrap();
         let s = StudyConfig::load(&f).unwrap().study;
         assert_eq!(s.variants["small"], vec!["policy.options.trunk=\"mlp\"".to_string()]);
-        std::fs::write(&f, "[study]\nname = \"a\"\nconfig = \"q.toml\"\nmethods = [\"sft\"]\n[study.variants]\nsft = []\n").unwrap();
+        std::fs::write(
+            &f,
+            "[study]\nname = \"a\"\nconfig = \"q.toml\"\nmethods = [\"sft\"]\n[study.variants]\nsft = []\n",
+        )
+        .unwrap();
         let err = StudyConfig::load(&f).unwrap_err().to_string();
         assert!(err.contains("study.variants.sft") && err.contains("rename"), "{err}");
         let c = RunConfig::parse("[run]\nmethod = \"sft\"\nvariant = \"x\"\n", "x", &[]).unwrap();

@@ -143,8 +143,7 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     let mut out = Vec::with_capacity(64);
     out.extend_from_slice(&header::<M>());
     // Encoding our own types into a Vec cannot fail: every type is plain data.
-    let body = bincode::serde::encode_to_vec(msg, bincode_config())
-        .expect("crl messages always encode");
+    let body = bincode::serde::encode_to_vec(msg, bincode_config()).expect("crl messages always encode");
     out.extend_from_slice(&body);
     out
 }
@@ -161,7 +160,8 @@ pub fn encoded_len<M: Message>(msg: &M) -> usize {
 pub fn encode_into<M: Message>(msg: &M, out: &mut [u8]) {
     assert!(out.len() >= HEADER_LEN, "encode_into: a buffer of {} bytes cannot hold a frame", out.len());
     out[..HEADER_LEN].copy_from_slice(&header::<M>());
-    let used = bincode::serde::encode_into_slice(msg, &mut out[HEADER_LEN..], bincode_config()).expect("encode_into: the buffer is encoded_len bytes long");
+    let used = bincode::serde::encode_into_slice(msg, &mut out[HEADER_LEN..], bincode_config())
+        .expect("encode_into: the buffer is encoded_len bytes long");
     assert_eq!(HEADER_LEN + used, out.len(), "encode_into: the buffer is not encoded_len bytes long");
 }
 
@@ -267,11 +267,12 @@ mod tests {
     }
 
     fn tensor() -> impl Strategy<Value = Tensor> {
-        (prop::collection::vec(0u32..5, 0..4), prop::sample::select(vec![DType::U8, DType::F32, DType::I64]))
-            .prop_map(|(shape, dtype)| {
+        (prop::collection::vec(0u32..5, 0..4), prop::sample::select(vec![DType::U8, DType::F32, DType::I64])).prop_map(
+            |(shape, dtype)| {
                 let n: usize = shape.iter().map(|&d| d as usize).product::<usize>() * dtype.size();
                 Tensor { dtype, shape, data: (0..n).map(|i| i as u8).collect() }
-            })
+            },
+        )
     }
 
     fn name() -> impl Strategy<Value = String> {
@@ -280,23 +281,37 @@ mod tests {
 
     fn episodes() -> impl Strategy<Value = Vec<EpisodeSpec>> {
         prop::collection::vec(
-            (any::<u64>(), any::<u32>(), any::<u64>())
-                .prop_map(|(episode_id, init_state, seed)| EpisodeSpec { episode_id, init_state, seed }),
+            (any::<u64>(), any::<u32>(), any::<u64>()).prop_map(|(episode_id, init_state, seed)| EpisodeSpec {
+                episode_id,
+                init_state,
+                seed,
+            }),
             0..5,
         )
     }
 
     fn work_item() -> impl Strategy<Value = WorkItem> {
-        (any::<u64>(), any::<u64>(), any::<bool>(), any::<u32>(), name(), episodes(), any::<u64>(), prop::option::of(name()))
-            .prop_map(|(work_id, epoch, train, stage, task, episodes, min_policy_version, adapter_slot)| WorkItem {
-                work_id,
-                epoch,
-                kind: if train { WorkKind::Train } else { WorkKind::Eval },
-                stage,
-                task,
-                episodes,
-                min_policy_version,
-                adapter_slot,
+        (
+            any::<u64>(),
+            any::<u64>(),
+            any::<bool>(),
+            any::<u32>(),
+            name(),
+            episodes(),
+            any::<u64>(),
+            prop::option::of(name()),
+        )
+            .prop_map(|(work_id, epoch, train, stage, task, episodes, min_policy_version, adapter_slot)| {
+                WorkItem {
+                    work_id,
+                    epoch,
+                    kind: if train { WorkKind::Train } else { WorkKind::Eval },
+                    stage,
+                    task,
+                    episodes,
+                    min_policy_version,
+                    adapter_slot,
+                }
             })
     }
 
@@ -304,11 +319,44 @@ mod tests {
         (
             (any::<u64>(), any::<u64>(), any::<u32>(), any::<u32>(), name(), name(), any::<u32>()),
             (any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
-            (tensor(), tensor(), prop::collection::vec(any::<u32>(), 0..5), tensor(), any::<bool>(), prop::option::of(name()), any::<u64>(), prop::collection::vec(any::<u8>(), 0..33)),
+            (
+                tensor(),
+                tensor(),
+                prop::collection::vec(any::<u32>(), 0..5),
+                tensor(),
+                any::<bool>(),
+                prop::option::of(name()),
+                any::<u64>(),
+                prop::collection::vec(any::<u8>(), 0..33),
+            ),
         )
-            .prop_map(|((episode_id, work_id, group_size, stage, task, instruction, init_state), (seed, policy_version, actor, obs), (tokens, logp, decision_steps, rewards, success, error, epoch, lease_tag))| Trajectory {
-                episode_id, epoch, work_id, group_size, stage, task, instruction, init_state, seed, policy_version, actor, obs, tokens, logp, decision_steps, rewards, success, error, lease_tag,
-            })
+            .prop_map(
+                |(
+                    (episode_id, work_id, group_size, stage, task, instruction, init_state),
+                    (seed, policy_version, actor, obs),
+                    (tokens, logp, decision_steps, rewards, success, error, epoch, lease_tag),
+                )| Trajectory {
+                    episode_id,
+                    epoch,
+                    work_id,
+                    group_size,
+                    stage,
+                    task,
+                    instruction,
+                    init_state,
+                    seed,
+                    policy_version,
+                    actor,
+                    obs,
+                    tokens,
+                    logp,
+                    decision_steps,
+                    rewards,
+                    success,
+                    error,
+                    lease_tag,
+                },
+            )
     }
 
     fn roundtrip<M: Message + PartialEq + std::fmt::Debug>(m: M) {
@@ -412,14 +460,29 @@ mod tests {
     #[test]
     fn a_trajectory_that_cannot_be_trained_on_says_why() {
         let good = Trajectory {
-            episode_id: 1, epoch: 1, work_id: 1, group_size: 4, stage: 1, task: "t".into(), instruction: "i".into(),
-            init_state: 0, seed: 0, policy_version: 0, actor: "a".into(),
+            episode_id: 1,
+            epoch: 1,
+            work_id: 1,
+            group_size: 4,
+            stage: 1,
+            task: "t".into(),
+            instruction: "i".into(),
+            init_state: 0,
+            seed: 0,
+            policy_version: 0,
+            actor: "a".into(),
             obs: vec![("proprio".into(), Tensor::from_f32(vec![2, 3], &[0.0; 6]))],
-            tokens: Tensor { dtype: DType::I64, shape: vec![2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] },
+            tokens: Tensor {
+                dtype: DType::I64,
+                shape: vec![2, ACTION_DIM],
+                data: vec![0; 2 * ACTION_DIM as usize * 8],
+            },
             logp: Tensor::from_f32(vec![2, ACTION_DIM], &[-0.5; 2 * ACTION_DIM as usize]),
             decision_steps: vec![1, 1],
             rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
-            success: true, error: None, lease_tag: vec![],
+            success: true,
+            error: None,
+            lease_tag: vec![],
         };
         assert_eq!(good.check(4), Ok(()));
         let refused = |f: &dyn Fn(&mut Trajectory), why: &str| {
@@ -430,7 +493,10 @@ mod tests {
         };
         refused(&|t| t.group_size = 1 << 30, "group_size");
         refused(&|t| t.rewards = Tensor::from_f32(vec![2], &[0.0, f32::NAN]), "not finite");
-        refused(&|t| t.logp = Tensor::from_f32(vec![2, ACTION_DIM], &[f32::INFINITY; 2 * ACTION_DIM as usize]), "log-probability");
+        refused(
+            &|t| t.logp = Tensor::from_f32(vec![2, ACTION_DIM], &[f32::INFINITY; 2 * ACTION_DIM as usize]),
+            "log-probability",
+        );
         refused(&|t| t.logp = Tensor::from_f32(vec![2, ACTION_DIM], &[0.5; 2 * ACTION_DIM as usize]), "above 0");
         refused(&|t| t.tokens.shape = vec![2, 3], "tokens");
         refused(&|t| t.tokens.data[0..8].copy_from_slice(&(-3i64).to_le_bytes()), "negative");
@@ -444,7 +510,8 @@ mod tests {
         refused(&|t| t.tokens = Tensor { dtype: DType::U8, shape: vec![2, 7], data: vec![0; 14] }, "neither");
         // A chunk: one decision of 3 tokens' rows executed for both steps.
         let mut chunk = good.clone();
-        chunk.tokens = Tensor { dtype: DType::I64, shape: vec![1, 2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] };
+        chunk.tokens =
+            Tensor { dtype: DType::I64, shape: vec![1, 2, ACTION_DIM], data: vec![0; 2 * ACTION_DIM as usize * 8] };
         chunk.logp = Tensor::from_f32(vec![1, 2 * ACTION_DIM], &[-0.5; 2 * ACTION_DIM as usize]);
         chunk.obs = vec![("proprio".into(), Tensor::from_f32(vec![1, 3], &[0.0; 3]))];
         chunk.decision_steps = vec![2];
@@ -466,7 +533,15 @@ mod tests {
 
     #[test]
     fn a_frame_above_the_limit_is_refused_before_decoding() {
-        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "s".into(), safetensors: vec![0; 4096].into(), config_json: String::new(), base_delta: Bytes::new() });
+        let bytes = encode(&AdapterVersion {
+            epoch: 1,
+            version: 1,
+            stage: 1,
+            slot: "s".into(),
+            safetensors: vec![0; 4096].into(),
+            config_json: String::new(),
+            base_delta: Bytes::new(),
+        });
         assert!(decode_within::<AdapterVersion>(&bytes, bytes.len()).is_ok());
         let err = decode_within::<AdapterVersion>(&bytes, 1024).unwrap_err();
         assert_eq!(err, FrameError::TooLarge { size: bytes.len(), limit: 1024 });
@@ -482,20 +557,44 @@ mod tests {
         // tests/harness.py `eval_result(10**12, 1, 5, 2, "reach-left", 0, 3, "intruder", True, 4)`.
         let hex = "43524c57050004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
         let bytes = unhex(hex);
-        let r = EvalResult { episode_id: 1_000_000_000_000, epoch: 1, work_id: 5, stage: 2, task: "reach-left".into(), init_state: 0, policy_version: 3, actor: "intruder".into(), success: true, steps: 4, error: None };
+        let r = EvalResult {
+            episode_id: 1_000_000_000_000,
+            epoch: 1,
+            work_id: 5,
+            stage: 2,
+            task: "reach-left".into(),
+            init_state: 0,
+            policy_version: 3,
+            actor: "intruder".into(),
+            success: true,
+            steps: 4,
+            error: None,
+        };
         assert_eq!(decode::<EvalResult>(&bytes), Ok(r.clone()));
         assert_eq!(encode(&r), bytes);
         // `trajectory(9, 1, 5, 4, 2, "reach-up", 3, "intruder")`: one step, tensors included.
         let hex = "43524c5705000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf0101010101040000803f010000";
         let bytes = unhex(hex);
         let t = Trajectory {
-            episode_id: 9, epoch: 1, work_id: 5, group_size: 4, stage: 2, task: "reach-up".into(), instruction: String::new(),
-            init_state: 0, seed: 0, policy_version: 3, actor: "intruder".into(), obs: vec![],
+            episode_id: 9,
+            epoch: 1,
+            work_id: 5,
+            group_size: 4,
+            stage: 2,
+            task: "reach-up".into(),
+            instruction: String::new(),
+            init_state: 0,
+            seed: 0,
+            policy_version: 3,
+            actor: "intruder".into(),
+            obs: vec![],
             tokens: Tensor { dtype: DType::I64, shape: vec![1, ACTION_DIM], data: vec![0; 8 * ACTION_DIM as usize] },
             logp: Tensor::from_f32(vec![1, ACTION_DIM], &[-1.0; ACTION_DIM as usize]),
             decision_steps: vec![1],
             rewards: Tensor::from_f32(vec![1], &[1.0]),
-            success: true, error: None, lease_tag: vec![],
+            success: true,
+            error: None,
+            lease_tag: vec![],
         };
         assert_eq!(decode::<Trajectory>(&bytes), Ok(t.clone()));
         assert_eq!(t.check(4), Ok(()), "it passes the shape checks: only its stage and task give it away");
@@ -529,7 +628,15 @@ mod tests {
     fn large_tensors_travel_as_bytes() {
         // serde_bytes keeps a frame's size equal to the payload plus a small header.
         let t = Tensor { dtype: DType::U8, shape: vec![40, 64, 64, 3], data: vec![7; 40 * 64 * 64 * 3] };
-        let bytes = encode(&AdapterVersion { epoch: 1, version: 1, stage: 1, slot: "default".into(), safetensors: t.data.clone().into(), config_json: String::new(), base_delta: Bytes::new() });
+        let bytes = encode(&AdapterVersion {
+            epoch: 1,
+            version: 1,
+            stage: 1,
+            slot: "default".into(),
+            safetensors: t.data.clone().into(),
+            config_json: String::new(),
+            base_delta: Bytes::new(),
+        });
         assert!(bytes.len() < t.data.len() + 64);
     }
 }

@@ -130,9 +130,7 @@ pub fn validate_chunk(what: &str, name: &str) -> Result<(), String> {
         return Err(format!("{what} must not be empty"));
     }
     if let Some(c) = name.chars().find(|c| matches!(c, '/' | '*' | '$' | '?' | '#' | ' ')) {
-        return Err(format!(
-            "{what} {name:?} contains {c:?}; use letters, digits, '-', '_' or '.'"
-        ));
+        return Err(format!("{what} {name:?} contains {c:?}; use letters, digits, '-', '_' or '.'"));
     }
     Ok(())
 }

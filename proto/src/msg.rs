@@ -73,12 +73,8 @@ impl Tensor {
     }
     /// The values of a float32 tensor (None for another dtype).
     pub fn to_f32(&self) -> Option<Vec<f32>> {
-        (self.dtype == DType::F32).then(|| {
-            self.data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect()
-        })
+        (self.dtype == DType::F32)
+            .then(|| self.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
     }
 }
 
@@ -190,7 +186,9 @@ impl LeaseKey {
 
     /// From bytes received in a [`LearnerAssignment`].
     pub fn from_bytes(b: &[u8]) -> Result<LeaseKey, String> {
-        (b.len() == 32).then(|| LeaseKey(b.to_vec())).ok_or_else(|| format!("a lease key has 32 bytes, not {}", b.len()))
+        (b.len() == 32)
+            .then(|| LeaseKey(b.to_vec()))
+            .ok_or_else(|| format!("a lease key has 32 bytes, not {}", b.len()))
     }
 
     fn mac(&self, epoch: Epoch, work_id: u64, actor: &str) -> hmac::Hmac<sha2::Sha256> {
@@ -257,7 +255,10 @@ impl WorkRequest {
     /// The actor the request speaks for (it must be the one in its key, [`crate::keys::Keys::work`]).
     pub fn actor(&self) -> &str {
         match self {
-            WorkRequest::Lease { actor } | WorkRequest::Complete { actor, .. } | WorkRequest::Release { actor, .. } | WorkRequest::Renew { actor, .. } => actor,
+            WorkRequest::Lease { actor }
+            | WorkRequest::Complete { actor, .. }
+            | WorkRequest::Release { actor, .. }
+            | WorkRequest::Renew { actor, .. } => actor,
         }
     }
 }
@@ -383,7 +384,12 @@ impl Trajectory {
         let decisions = self.decisions();
         let column = |name: &str, t: &Tensor, dtype: DType, rows: usize| -> Result<(), String> {
             if t.dtype != dtype || !t.is_consistent() {
-                return Err(format!("{name}: {:?} {:?} with {} bytes is not a {dtype:?} array of that shape", t.dtype, t.shape, t.data.len()));
+                return Err(format!(
+                    "{name}: {:?} {:?} with {} bytes is not a {dtype:?} array of that shape",
+                    t.dtype,
+                    t.shape,
+                    t.data.len()
+                ));
             }
             if t.shape.first().map(|&n| n as usize) != Some(rows) {
                 return Err(format!("{name}: shape {:?} does not start with the episode's {rows} rows", t.shape));
@@ -637,9 +643,25 @@ mod tests {
 
     fn traj(actor: &str, work_id: u64, epoch: Epoch, lease_tag: Vec<u8>) -> Trajectory {
         Trajectory {
-            episode_id: 1, epoch, work_id, group_size: 2, stage: 1, task: "t".into(), instruction: String::new(), init_state: 0, seed: 0,
-            policy_version: 0, actor: actor.into(), obs: vec![], tokens: Tensor::from_f32(vec![0], &[]), logp: Tensor::from_f32(vec![0], &[]),
-            decision_steps: vec![], rewards: Tensor::from_f32(vec![0], &[]), success: false, error: None, lease_tag,
+            episode_id: 1,
+            epoch,
+            work_id,
+            group_size: 2,
+            stage: 1,
+            task: "t".into(),
+            instruction: String::new(),
+            init_state: 0,
+            seed: 0,
+            policy_version: 0,
+            actor: actor.into(),
+            obs: vec![],
+            tokens: Tensor::from_f32(vec![0], &[]),
+            logp: Tensor::from_f32(vec![0], &[]),
+            decision_steps: vec![],
+            rewards: Tensor::from_f32(vec![0], &[]),
+            success: false,
+            error: None,
+            lease_tag,
         }
     }
 

@@ -8,12 +8,13 @@ use tokio::sync::mpsc;
 use zenoh::sample::SampleKind;
 
 /// Declares this process's token; it lives as long as the returned value (and the process).
-pub async fn declare(session: &zenoh::Session, keys: &Keys, role: &str, id: &str) -> Result<zenoh::liveliness::LivelinessToken> {
-    session
-        .liveliness()
-        .declare_token(keys.alive(role, id))
-        .await
-        .map_err(|e| anyhow::anyhow!("liveliness token: {e}"))
+pub async fn declare(
+    session: &zenoh::Session,
+    keys: &Keys,
+    role: &str,
+    id: &str,
+) -> Result<zenoh::liveliness::LivelinessToken> {
+    session.liveliness().declare_token(keys.alive(role, id)).await.map_err(|e| anyhow::anyhow!("liveliness token: {e}"))
 }
 
 /// A process appearing or disappearing.

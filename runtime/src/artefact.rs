@@ -68,7 +68,11 @@ pub fn answer(blobs: &BTreeMap<String, PathBuf>, req: &BlobRequest) -> BlobReply
 
 /// Serves `blobs` (hash → file) on `crl/{run}/blob/*`: a future that answers requests until
 /// it is dropped (run it as a task).
-pub async fn serve(session: &zenoh::Session, keys: &Keys, blobs: Blobs) -> Result<impl std::future::Future<Output = ()>> {
+pub async fn serve(
+    session: &zenoh::Session,
+    keys: &Keys,
+    blobs: Blobs,
+) -> Result<impl std::future::Future<Output = ()>> {
     let queryable = session.declare_queryable(keys.blob("*")).await.map_err(|e| anyhow!("{e}"))?;
     for (sha, path) in blobs.lock().unwrap().iter() {
         tracing::info!(sha256 = %sha, path = %path.display(), "serving artefact");
@@ -89,7 +93,13 @@ pub async fn serve(session: &zenoh::Session, keys: &Keys, blobs: Blobs) -> Resul
 }
 
 /// The artefact `sha256` as a file in `cache/artefacts/` (see [`fetch_into`]).
-pub async fn fetch(session: &zenoh::Session, keys: &Keys, sha256: &str, cache: &Path, patience: Duration) -> Result<PathBuf> {
+pub async fn fetch(
+    session: &zenoh::Session,
+    keys: &Keys,
+    sha256: &str,
+    cache: &Path,
+    patience: Duration,
+) -> Result<PathBuf> {
     let dest = cache.join("artefacts").join(sha256);
     fetch_into(session, keys, sha256, &dest, patience).await?;
     Ok(dest)
@@ -98,7 +108,13 @@ pub async fn fetch(session: &zenoh::Session, keys: &Keys, sha256: &str, cache: &
 /// Makes `dest` hold the artefact `sha256`: already there (verified), or fetched from any
 /// holder chunk by chunk into `{dest}.partial` (a cut transfer resumes from what that file
 /// holds), verified, fsynced and renamed. Gives up after `patience` without progress.
-pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, dest: &Path, patience: Duration) -> Result<()> {
+pub async fn fetch_into(
+    session: &zenoh::Session,
+    keys: &Keys,
+    sha256: &str,
+    dest: &Path,
+    patience: Duration,
+) -> Result<()> {
     let dir = dest.parent().with_context(|| format!("{} has no directory", dest.display()))?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     if dest.exists() {
@@ -109,7 +125,11 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
         std::fs::remove_file(dest)?;
     }
     let partial = PathBuf::from(format!("{}.partial", dest.display()));
-    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(&partial).with_context(|| format!("opening {}", partial.display()))?;
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&partial)
+        .with_context(|| format!("opening {}", partial.display()))?;
     let mut offset = file.metadata()?.len();
     let mut last_progress = Instant::now();
     let mut announced = false;
@@ -117,7 +137,10 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
     loop {
         let req = encode(&BlobRequest { sha256: sha256.to_string(), offset, len: CHUNK });
         // Every holder answers; the first chunk wins (one that lacks the blob says Missing).
-        let reply = crate::net::request_first(session, &keys.blob(sha256), req, Duration::from_secs(30), |b| matches!(decode::<BlobReply>(b), Ok(BlobReply::Chunk { .. }))).await?;
+        let reply = crate::net::request_first(session, &keys.blob(sha256), req, Duration::from_secs(30), |b| {
+            matches!(decode::<BlobReply>(b), Ok(BlobReply::Chunk { .. }))
+        })
+        .await?;
         match reply.map(|b| decode::<BlobReply>(&b)) {
             Some(Ok(BlobReply::Chunk { total, offset: at, data })) if at == offset => {
                 if !announced {
@@ -143,11 +166,15 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
                 tracing::debug!(sha256, offset, reason, "no holder sent artefact; asking again");
                 tokio::time::sleep(Duration::from_secs(1)).await;
             }
-            Some(Ok(BlobReply::Chunk { offset: at, .. })) => bail!("artefact {sha256}: asked for offset {offset}, got {at}"),
+            Some(Ok(BlobReply::Chunk { offset: at, .. })) => {
+                bail!("artefact {sha256}: asked for offset {offset}, got {at}")
+            }
             Some(Err(e)) => bail!("artefact {sha256}: undecodable reply: {e}"),
             None => {
                 if last_progress.elapsed() > patience {
-                    bail!("artefact {sha256}: no answer from its owner for {patience:?} (is the coordinator reachable?)");
+                    bail!(
+                        "artefact {sha256}: no answer from its owner for {patience:?} (is the coordinator reachable?)"
+                    );
                 }
                 tracing::warn!(sha256, offset, "no answer for artefact; retrying");
                 tokio::time::sleep(Duration::from_secs(1)).await;
@@ -171,7 +198,9 @@ pub async fn fetch_into(session: &zenoh::Session, keys: &Keys, sha256: &str, des
 /// what a learner answers EndStage with, and what a resumed learner is sent.
 pub fn manifest(root: &Path, rel: &str) -> Result<Vec<FileHash>> {
     fn walk(root: &Path, dir: &Path, out: &mut Vec<FileHash>) -> Result<()> {
-        let mut entries: Vec<_> = std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))?.collect::<std::io::Result<_>>()?;
+        let mut entries: Vec<_> = std::fs::read_dir(dir)
+            .with_context(|| format!("listing {}", dir.display()))?
+            .collect::<std::io::Result<_>>()?;
         entries.sort_by_key(|e| e.file_name());
         for e in entries {
             let p = e.path();
@@ -182,7 +211,12 @@ pub fn manifest(root: &Path, rel: &str) -> Result<Vec<FileHash>> {
             if e.file_type()?.is_dir() {
                 walk(root, &p, out)?;
             } else {
-                let rel = p.strip_prefix(root)?.components().map(|c| c.as_os_str().to_string_lossy().to_string()).collect::<Vec<_>>().join("/");
+                let rel = p
+                    .strip_prefix(root)?
+                    .components()
+                    .map(|c| c.as_os_str().to_string_lossy().to_string())
+                    .collect::<Vec<_>>()
+                    .join("/");
                 out.push(FileHash { path: rel, sha256: sha256_file(&p)?, size: e.metadata()?.len() });
             }
         }
@@ -204,7 +238,13 @@ pub fn place(root: &Path, f: &FileHash) -> Result<PathBuf> {
 
 /// Makes every file of `files` present under `root` with its hash, fetching those missing or
 /// different from whoever holds them; returns how many were fetched.
-pub async fn collect(session: &zenoh::Session, keys: &Keys, root: &Path, files: &[FileHash], patience: Duration) -> Result<usize> {
+pub async fn collect(
+    session: &zenoh::Session,
+    keys: &Keys,
+    root: &Path,
+    files: &[FileHash],
+    patience: Duration,
+) -> Result<usize> {
     let mut fetched = 0;
     for f in files {
         let dest = place(root, f)?;
@@ -276,8 +316,14 @@ mod tests {
             }
         }
         assert_eq!(got, bytes);
-        assert!(matches!(answer(&blobs, &BlobRequest { sha256: "00".into(), offset: 0, len: 8 }), BlobReply::Missing { .. }));
-        assert!(matches!(answer(&blobs, &BlobRequest { sha256: sha, offset: bytes.len() as u64 + 1, len: 8 }), BlobReply::Missing { .. }));
+        assert!(matches!(
+            answer(&blobs, &BlobRequest { sha256: "00".into(), offset: 0, len: 8 }),
+            BlobReply::Missing { .. }
+        ));
+        assert!(matches!(
+            answer(&blobs, &BlobRequest { sha256: sha, offset: bytes.len() as u64 + 1, len: 8 }),
+            BlobReply::Missing { .. }
+        ));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -304,7 +350,10 @@ mod tests {
         let keys = Keys::new("artefact-test");
         let (owner, peer) = pair(17391).await;
         let mut tasks = crate::shutdown::Tasks::new();
-        tasks.spawn("liar", serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), liar)])))).await.unwrap());
+        tasks.spawn(
+            "liar",
+            serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), liar)])))).await.unwrap(),
+        );
         tokio::time::sleep(Duration::from_millis(500)).await;
         let e = fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap_err().to_string();
         assert!(e.contains("refused"), "{e}");
@@ -316,7 +365,10 @@ mod tests {
         std::fs::write(cache.join("artefacts").join(format!("{sha}.partial")), &bytes[..CHUNK as usize]).unwrap();
         let mut tasks = crate::shutdown::Tasks::new();
         let (sha_late, blob_late) = (sha.clone(), blob.clone());
-        tasks.spawn("owner", serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), blob)])))).await.unwrap());
+        tasks.spawn(
+            "owner",
+            serve(&owner, &keys, Arc::new(Mutex::new(BTreeMap::from([(sha.clone(), blob)])))).await.unwrap(),
+        );
         tasks.spawn("empty", serve(&peer, &keys, Blobs::default()).await.unwrap());
         tokio::time::sleep(Duration::from_millis(500)).await;
         let got = fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap();
@@ -337,7 +389,10 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(1500)).await;
             blobs.lock().unwrap().insert(sha_late, blob_late);
         });
-        assert_eq!(std::fs::read(fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap()).unwrap(), bytes);
+        assert_eq!(
+            std::fs::read(fetch(&peer, &keys, &sha, &cache, Duration::from_secs(10)).await.unwrap()).unwrap(),
+            bytes
+        );
         late.await.unwrap();
         // Nobody holds it: the fetch gives up after MISSING_ROUNDS, naming the artefact.
         let e = fetch(&peer, &keys, &"0".repeat(64), &cache, Duration::from_secs(10)).await.unwrap_err().to_string();
@@ -356,7 +411,11 @@ mod tests {
         std::fs::write(theirs.join("learner/stage-1/trainer/.x.tmp1"), b"half").unwrap();
         let files = manifest(&theirs, "learner/stage-1").unwrap();
         let paths: Vec<&str> = files.iter().map(|f| f.path.as_str()).collect();
-        assert_eq!(paths, ["learner/stage-1/state.json", "learner/stage-1/trainer/adapter/w.safetensors"], "sorted, relative, no temporaries");
+        assert_eq!(
+            paths,
+            ["learner/stage-1/state.json", "learner/stage-1/trainer/adapter/w.safetensors"],
+            "sorted, relative, no temporaries"
+        );
         let keys = Keys::new("collect-test");
         let (owner, peer) = pair(17392).await;
         let blobs = Blobs::default();
@@ -366,7 +425,11 @@ mod tests {
         tokio::time::sleep(Duration::from_millis(500)).await;
         assert_eq!(collect(&peer, &keys, &ours, &files, Duration::from_secs(10)).await.unwrap(), 2);
         assert_eq!(manifest(&ours, "learner/stage-1").unwrap(), files);
-        assert_eq!(collect(&peer, &keys, &ours, &files, Duration::from_secs(1)).await.unwrap(), 0, "present files are not fetched again");
+        assert_eq!(
+            collect(&peer, &keys, &ours, &files, Duration::from_secs(1)).await.unwrap(),
+            0,
+            "present files are not fetched again"
+        );
         tasks.shutdown().await;
         for bad in ["../escape", "/etc/passwd", ""] {
             let f = FileHash { path: bad.into(), sha256: files[0].sha256.clone(), size: 2 };

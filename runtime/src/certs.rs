@@ -29,7 +29,11 @@ impl Tls {
     /// The files of `who` in `dir`, which must all exist.
     pub fn of(dir: &Path, who: &Identity) -> Result<Tls> {
         let cn = who.cn();
-        let t = Tls { ca: dir.join(format!("{CA}.pem")), cert: dir.join(format!("{cn}.pem")), key: dir.join(format!("{cn}.key")) };
+        let t = Tls {
+            ca: dir.join(format!("{CA}.pem")),
+            cert: dir.join(format!("{cn}.pem")),
+            key: dir.join(format!("{cn}.key")),
+        };
         for f in [&t.ca, &t.cert, &t.key] {
             if !f.is_file() {
                 bail!(
@@ -66,11 +70,17 @@ pub fn actor_of(dir: &Path, id: Option<&str>) -> Result<String> {
     if let Some(id) = id {
         return Ok(id.to_string());
     }
-    let actors: Vec<String> = identities(dir)?.into_iter().filter_map(|w| if let Identity::Actor(a) = w { Some(a) } else { None }).collect();
+    let actors: Vec<String> =
+        identities(dir)?.into_iter().filter_map(|w| if let Identity::Actor(a) = w { Some(a) } else { None }).collect();
     match actors.as_slice() {
         [one] => Ok(one.clone()),
-        [] => bail!("{} holds no actor certificate (actor-ID.pem): make one with `coordinator gen-certs DIR --actor ID`", dir.display()),
-        many => bail!("{} holds certificates of several actors ({}): pick one with --id", dir.display(), many.join(", ")),
+        [] => bail!(
+            "{} holds no actor certificate (actor-ID.pem): make one with `coordinator gen-certs DIR --actor ID`",
+            dir.display()
+        ),
+        many => {
+            bail!("{} holds certificates of several actors ({}): pick one with --id", dir.display(), many.join(", "))
+        }
     }
 }
 
@@ -83,9 +93,26 @@ pub fn ensure(dir: &Path, who: &[Identity], hosts: &[String]) -> Result<Vec<Iden
     let ca = dir.join(format!("{CA}.pem"));
     if !ca.is_file() {
         openssl(&[
-            "req", "-x509", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-days", "3650",
-            "-subj", "/CN=crl run CA", "-keyout", path(&ca_key), "-out", path(&ca),
-            "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign",
+            "req",
+            "-x509",
+            "-new",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-days",
+            "3650",
+            "-subj",
+            "/CN=crl run CA",
+            "-keyout",
+            path(&ca_key),
+            "-out",
+            path(&ca),
+            "-addext",
+            "basicConstraints=critical,CA:TRUE",
+            "-addext",
+            "keyUsage=critical,keyCertSign,cRLSign",
         ])?;
         private(&ca_key)?;
         tracing::info!(ca = %ca.display(), "made the run's CA");
@@ -103,16 +130,49 @@ pub fn ensure(dir: &Path, who: &[Identity], hosts: &[String]) -> Result<Vec<Iden
         let mut sans = vec![format!("DNS:{cn}")];
         if *w == Identity::Coordinator {
             sans = vec!["DNS:localhost".into(), "IP:127.0.0.1".into(), "IP:::1".into()];
-            sans.extend(hosts.iter().map(|h| if h.parse::<std::net::IpAddr>().is_ok() { format!("IP:{h}") } else { format!("DNS:{h}") }));
+            sans.extend(hosts.iter().map(|h| {
+                if h.parse::<std::net::IpAddr>().is_ok() {
+                    format!("IP:{h}")
+                } else {
+                    format!("DNS:{h}")
+                }
+            }));
         }
         let csr = dir.join(format!("{cn}.csr"));
         let ext = dir.join(format!("{cn}.ext"));
         std::fs::write(&ext, format!("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={}\n", sans.join(",")))?;
-        openssl(&["req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-subj", &format!("/CN={cn}"), "-keyout", path(&key), "-out", path(&csr)])?;
+        openssl(&[
+            "req",
+            "-new",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-subj",
+            &format!("/CN={cn}"),
+            "-keyout",
+            path(&key),
+            "-out",
+            path(&csr),
+        ])?;
         private(&key)?;
         let signed = openssl(&[
             // No serial file: OpenSSL 3 gives each certificate a random serial of its own.
-            "x509", "-req", "-in", path(&csr), "-CA", path(&ca), "-CAkey", path(&ca_key), "-days", DAYS, "-extfile", path(&ext), "-out", path(&cert),
+            "x509",
+            "-req",
+            "-in",
+            path(&csr),
+            "-CA",
+            path(&ca),
+            "-CAkey",
+            path(&ca_key),
+            "-days",
+            DAYS,
+            "-extfile",
+            path(&ext),
+            "-out",
+            path(&cert),
         ]);
         let _ = std::fs::remove_file(&csr);
         let _ = std::fs::remove_file(&ext);
@@ -125,15 +185,28 @@ pub fn ensure(dir: &Path, who: &[Identity], hosts: &[String]) -> Result<Vec<Iden
 
 /// The names a certificate is valid for (`DNS:x`, `IP:y` as openssl prints them, normalised).
 pub fn names(cert: &Path) -> Result<Vec<String>> {
-    let out = Command::new("openssl").args(["x509", "-noout", "-ext", "subjectAltName", "-in", path(cert)]).output().context("running openssl (install it: apt install openssl)")?;
+    let out = Command::new("openssl")
+        .args(["x509", "-noout", "-ext", "subjectAltName", "-in", path(cert)])
+        .output()
+        .context("running openssl (install it: apt install openssl)")?;
     let text = String::from_utf8_lossy(&out.stdout);
-    Ok(text.lines().skip(1).flat_map(|l| l.split(',')).map(|n| n.trim().replace("IP Address:", "IP:")).filter(|n| !n.is_empty()).collect())
+    Ok(text
+        .lines()
+        .skip(1)
+        .flat_map(|l| l.split(','))
+        .map(|n| n.trim().replace("IP Address:", "IP:"))
+        .filter(|n| !n.is_empty())
+        .collect())
 }
 
 /// Whether a certificate of these `names` is valid for `host`.
 pub fn covers(names: &[String], host: &str) -> bool {
     let host = host.trim_start_matches('[').trim_end_matches(']');
-    names.iter().any(|n| n.strip_prefix("DNS:").or_else(|| n.strip_prefix("IP:")).is_some_and(|v| v.eq_ignore_ascii_case(host) || (v == "0:0:0:0:0:0:0:1" && host == "::1")))
+    names.iter().any(|n| {
+        n.strip_prefix("DNS:")
+            .or_else(|| n.strip_prefix("IP:"))
+            .is_some_and(|v| v.eq_ignore_ascii_case(host) || (v == "0:0:0:0:0:0:0:1" && host == "::1"))
+    })
 }
 
 fn path(p: &Path) -> &str {
@@ -143,11 +216,13 @@ fn path(p: &Path) -> &str {
 /// Only the owner may read a private key.
 fn private(key: &Path) -> Result<()> {
     use std::os::unix::fs::PermissionsExt;
-    std::fs::set_permissions(key, std::fs::Permissions::from_mode(0o600)).with_context(|| format!("chmod 600 {}", key.display()))
+    std::fs::set_permissions(key, std::fs::Permissions::from_mode(0o600))
+        .with_context(|| format!("chmod 600 {}", key.display()))
 }
 
 fn openssl(args: &[&str]) -> Result<()> {
-    let out = Command::new("openssl").args(args).output().context("running openssl (install it: apt install openssl)")?;
+    let out =
+        Command::new("openssl").args(args).output().context("running openssl (install it: apt install openssl)")?;
     if !out.status.success() {
         bail!("openssl {} failed: {}", args[0], String::from_utf8_lossy(&out.stderr).trim());
     }
@@ -171,7 +246,13 @@ mod tests {
         want.sort();
         assert_eq!(listed, want);
         let names = names(&dir.join("coordinator.pem")).unwrap();
-        assert!(covers(&names, "127.0.0.1") && covers(&names, "10.0.0.1") && covers(&names, "lab-host") && covers(&names, "localhost"), "{names:?}");
+        assert!(
+            covers(&names, "127.0.0.1")
+                && covers(&names, "10.0.0.1")
+                && covers(&names, "lab-host")
+                && covers(&names, "localhost"),
+            "{names:?}"
+        );
         assert!(!covers(&names, "10.0.0.2"));
         use std::os::unix::fs::PermissionsExt;
         assert_eq!(std::fs::metadata(dir.join("actor-gpu1.key")).unwrap().permissions().mode() & 0o777, 0o600);

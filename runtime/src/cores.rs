@@ -94,7 +94,9 @@ pub fn pin(cpus: &[usize]) -> std::io::Result<()> {
 pub fn set_threads(n: Option<usize>) -> usize {
     *THREADS.get_or_init(|| {
         n.filter(|&n| n > 0)
-            .or_else(|| std::env::var("OMP_NUM_THREADS").ok().and_then(|v| v.trim().parse().ok()).filter(|&n: &usize| n > 0))
+            .or_else(|| {
+                std::env::var("OMP_NUM_THREADS").ok().and_then(|v| v.trim().parse().ok()).filter(|&n: &usize| n > 0)
+            })
             .unwrap_or_else(|| available().len())
     })
 }
@@ -129,7 +131,14 @@ mod tests {
         assert!(plan(&[0, 1], 2, 3, &[]).iter().all(|s| s.threads == 3));
         // Pinned by the user: their lists, in turn.
         let pinned = plan(&[0, 1, 2, 3], 3, 0, &[vec![3], vec![0, 1]]);
-        assert_eq!(pinned, vec![Share { cpus: vec![3], threads: 1 }, Share { cpus: vec![0, 1], threads: 2 }, Share { cpus: vec![3], threads: 1 }]);
+        assert_eq!(
+            pinned,
+            vec![
+                Share { cpus: vec![3], threads: 1 },
+                Share { cpus: vec![0, 1], threads: 2 },
+                Share { cpus: vec![3], threads: 1 }
+            ]
+        );
     }
 
     #[test]

@@ -31,7 +31,8 @@ impl NetOptions {
     /// A peer that connects to `connect` and listens on a free port of the interface that
     /// faces it (loopback for a local router, every interface otherwise).
     pub fn peer(connect: Vec<String>, multicast_scouting: bool) -> Self {
-        let listen = vec![if is_loopback(&connect) { "tcp/127.0.0.1:0".to_string() } else { "tcp/0.0.0.0:0".to_string() }];
+        let listen =
+            vec![if is_loopback(&connect) { "tcp/127.0.0.1:0".to_string() } else { "tcp/0.0.0.0:0".to_string() }];
         NetOptions { router: false, listen, connect, multicast_scouting, tls: None, acl: None }
     }
 
@@ -64,7 +65,13 @@ impl NetOptions {
 /// How an actor or a learner joins the router at `connect`: a peer (listening on `listen`,
 /// else [`NetOptions::peer`]'s choice), or, with `certs` (a secured run), a mutual-TLS client
 /// presenting `who`'s certificate.
-pub fn joining(connect: Vec<String>, listen: Option<String>, scouting: bool, certs: Option<&std::path::Path>, who: &proto::acl::Identity) -> Result<NetOptions> {
+pub fn joining(
+    connect: Vec<String>,
+    listen: Option<String>,
+    scouting: bool,
+    certs: Option<&std::path::Path>,
+    who: &proto::acl::Identity,
+) -> Result<NetOptions> {
     match certs {
         None => {
             if let Some(e) = connect.iter().find(|e| e.starts_with("tls/")) {
@@ -74,7 +81,10 @@ pub fn joining(connect: Vec<String>, listen: Option<String>, scouting: bool, cer
         }
         Some(dir) => {
             if let Some(e) = connect.iter().find(|e| !e.starts_with("tls/")) {
-                anyhow::bail!("--certs needs a TLS endpoint: --connect {} instead of {e}", e.replacen("tcp/", "tls/", 1));
+                anyhow::bail!(
+                    "--certs needs a TLS endpoint: --connect {} instead of {e}",
+                    e.replacen("tcp/", "tls/", 1)
+                );
             }
             if listen.is_some() {
                 anyhow::bail!("--listen does not apply with --certs: a process of a secured run reaches the others only through the router");
@@ -134,7 +144,11 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
 /// Runs a standalone Zenoh router from a `zenohd` configuration file (JSON5, as
 /// `deploy/zenohd.json5`) until `shutdown`: the rendezvous for a coordinator, learner and
 /// actors that all connect to it, for hosts without `zenohd` installed.
-pub async fn router(config_file: &std::path::Path, listen: Option<String>, shutdown: &crate::shutdown::Shutdown) -> Result<()> {
+pub async fn router(
+    config_file: &std::path::Path,
+    listen: Option<String>,
+    shutdown: &crate::shutdown::Shutdown,
+) -> Result<()> {
     let mut c = zenoh::Config::from_file(config_file).map_err(|e| anyhow::anyhow!("{}: {e}", config_file.display()))?;
     if let Some(l) = listen {
         c.insert_json5("listen/endpoints", &serde_json::to_string(&[l])?).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -144,7 +158,10 @@ pub async fn router(config_file: &std::path::Path, listen: Option<String>, shutd
         anyhow::bail!("{} sets mode {mode}: a router config needs mode: \"router\"", config_file.display());
     }
     let listen = c.get_json("listen/endpoints").unwrap_or_default();
-    let session = zenoh::open(c).await.map_err(|e| anyhow::anyhow!("{e}")).with_context(|| format!("starting the router of {}", config_file.display()))?;
+    let session = zenoh::open(c)
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("starting the router of {}", config_file.display()))?;
     tracing::info!(listen, zid = %session.zid(), "router up");
     shutdown.wait().await;
     session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -166,14 +183,21 @@ pub async fn open(opts: &NetOptions) -> Result<zenoh::Session> {
     if let Some(w) = waiting {
         w.abort();
     }
-    r
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("cannot open a Zenoh session (listen {:?}, connect {:?}); is the port free / the address right?", opts.listen, opts.connect))
+    r.map_err(|e| anyhow::anyhow!("{e}")).with_context(|| {
+        format!(
+            "cannot open a Zenoh session (listen {:?}, connect {:?}); is the port free / the address right?",
+            opts.listen, opts.connect
+        )
+    })
 }
 
 /// A put that blocks, rather than drops, when the network is congested: every frame crl
 /// publishes must arrive. Await it in async code, `.wait()` it on a plain thread.
-pub fn reliable_put<'a>(session: &'a zenoh::Session, key: &'a str, payload: impl Into<zenoh::bytes::ZBytes>) -> zenoh::session::SessionPutBuilder<'a, 'a> {
+pub fn reliable_put<'a>(
+    session: &'a zenoh::Session,
+    key: &'a str,
+    payload: impl Into<zenoh::bytes::ZBytes>,
+) -> zenoh::session::SessionPutBuilder<'a, 'a> {
     session.put(key, payload).congestion_control(zenoh::qos::CongestionControl::Block)
 }
 
@@ -248,7 +272,8 @@ pub async fn request(
     payload: Vec<u8>,
     timeout: std::time::Duration,
 ) -> Result<Option<Vec<u8>>> {
-    first_wanted(replies(session, key, payload, timeout, zenoh::query::QueryTarget::BestMatching).await?, key, |_| true).await
+    first_wanted(replies(session, key, payload, timeout, zenoh::query::QueryTarget::BestMatching).await?, key, |_| true)
+        .await
 }
 
 /// The first reply that `wanted` accepts, asking every queryable on `key` (several processes
@@ -263,7 +288,11 @@ pub async fn request_first(
     first_wanted(replies(session, key, payload, timeout, zenoh::query::QueryTarget::All).await?, key, wanted).await
 }
 
-async fn first_wanted(mut replies: tokio::sync::mpsc::UnboundedReceiver<zenoh::query::Reply>, key: &str, wanted: impl Fn(&[u8]) -> bool) -> Result<Option<Vec<u8>>> {
+async fn first_wanted(
+    mut replies: tokio::sync::mpsc::UnboundedReceiver<zenoh::query::Reply>,
+    key: &str,
+    wanted: impl Fn(&[u8]) -> bool,
+) -> Result<Option<Vec<u8>>> {
     let mut last = None;
     while let Some(reply) = replies.recv().await {
         if let Some(bytes) = reply_bytes(key, reply) {
@@ -299,13 +328,19 @@ fn reply_bytes(key: &str, reply: zenoh::query::Reply) -> Option<Vec<u8>> {
 /// Asks `crl/*/config` until a coordinator answers with a run not in `done` (an actor or a
 /// learner of its own host may start before the coordinator, and a study's next run starts
 /// after the last one ends).
-pub async fn fetch_config(session: &zenoh::Session, shutdown: &crate::shutdown::Shutdown, done: &[String]) -> Result<Option<proto::config::RunConfig>> {
+pub async fn fetch_config(
+    session: &zenoh::Session,
+    shutdown: &crate::shutdown::Shutdown,
+    done: &[String],
+) -> Result<Option<proto::config::RunConfig>> {
     let mut warned = false;
     loop {
         if shutdown.requested() {
             return Ok(None);
         }
-        if let Some(bytes) = request(session, proto::keys::Keys::config_any(), vec![], std::time::Duration::from_secs(2)).await? {
+        if let Some(bytes) =
+            request(session, proto::keys::Keys::config_any(), vec![], std::time::Duration::from_secs(2)).await?
+        {
             let text = String::from_utf8(bytes).context("the coordinator's config is not UTF-8")?;
             let cfg = proto::config::RunConfig::parse(&text, "the coordinator's config", &[])?;
             if !done.contains(&cfg.run.name) {

@@ -8,11 +8,14 @@ use pyo3::prelude::*;
 use pyo3::types::PyList;
 use std::path::{Path, PathBuf};
 
-
 fn site_packages(venv: &Path) -> Result<PathBuf> {
     let lib = venv.join("lib");
-    let entries = std::fs::read_dir(&lib)
-        .with_context(|| format!("venv {} has no lib/ directory; run `make setup` (or pass a venv made with python -m venv)", venv.display()))?;
+    let entries = std::fs::read_dir(&lib).with_context(|| {
+        format!(
+            "venv {} has no lib/ directory; run `make setup` (or pass a venv made with python -m venv)",
+            venv.display()
+        )
+    })?;
     for e in entries.flatten() {
         let p = e.path().join("site-packages");
         if e.file_name().to_string_lossy().starts_with("python") && p.is_dir() {
@@ -124,10 +127,19 @@ pub fn array_to_tensor(obj: &Bound<'_, PyAny>) -> Result<Tensor> {
 /// A numpy array holding a copy of `t`'s data, shaped like it.
 pub fn tensor_to_array<'py>(py: Python<'py>, t: &Tensor) -> Result<Bound<'py, PyAny>> {
     if !t.is_consistent() {
-        return Err(anyhow!("tensor of shape {:?} has {} bytes, expected {}", t.shape, t.data.len(), t.numel().saturating_mul(t.dtype.size())));
+        return Err(anyhow!(
+            "tensor of shape {:?} has {} bytes, expected {}",
+            t.shape,
+            t.data.len(),
+            t.numel().saturating_mul(t.dtype.size())
+        ));
     }
     let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
-    fn build<'py, T: numpy::Element + Copy + Default>(py: Python<'py>, data: &[u8], shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
+    fn build<'py, T: numpy::Element + Copy + Default>(
+        py: Python<'py>,
+        data: &[u8],
+        shape: &[usize],
+    ) -> PyResult<Bound<'py, PyAny>> {
         let n = data.len() / std::mem::size_of::<T>();
         let mut v: Vec<T> = vec![T::default(); n];
         // SAFETY: v has exactly data.len() bytes of plain numeric storage.

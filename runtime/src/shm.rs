@@ -8,9 +8,9 @@
 //! shared memory is short (a container's 64 MB `/dev/shm`, buffers still held by slow
 //! readers) the frame goes the ordinary way.
 
+use crate::net;
 use anyhow::{anyhow, Result};
 use std::sync::Mutex;
-use crate::net;
 use zenoh::bytes::ZBytes;
 use zenoh::shm::{GarbageCollect, PosixShmProviderBackend, ShmProvider, ShmProviderBuilder, ZShm};
 use zenoh::Wait;
@@ -98,7 +98,9 @@ impl ShmPut {
 
     fn fallback(&self, why: &str) {
         if !self.failed.swap(true, std::sync::atomic::Ordering::Relaxed) {
-            tracing::warn!("{why}: large frames go over the network instead (a larger /dev/shm lets local readers map them)");
+            tracing::warn!(
+                "{why}: large frames go over the network instead (a larger /dev/shm lets local readers map them)"
+            );
         }
     }
 
@@ -106,7 +108,12 @@ impl ShmPut {
     /// encoded straight into a shared-memory buffer when one is free (written once, however
     /// many local readers map it). Returns the route and the payload, which the caller may
     /// keep and send again (a reply on `adapter/latest`) without another copy.
-    pub fn put_frame<M: proto::Message>(&self, session: &zenoh::Session, key: &str, msg: &M) -> Result<(Route, ZBytes)> {
+    pub fn put_frame<M: proto::Message>(
+        &self,
+        session: &zenoh::Session,
+        key: &str,
+        msg: &M,
+    ) -> Result<(Route, ZBytes)> {
         let len = proto::frame::encoded_len(msg);
         let (payload, route): (ZBytes, Route) = match self.alloc(len) {
             Some(mut buf) => {
@@ -117,7 +124,12 @@ impl ShmPut {
         };
         net::reliable_put(session, key, payload.clone()).wait().map_err(|e| anyhow!("put {key}: {e}"))?;
         if route == Route::Shm && !self.announced.swap(true, std::sync::atomic::Ordering::Relaxed) {
-            tracing::info!(key, bytes = len, "frames of {} KiB and more go through shared memory to sessions on this host", self.min_bytes >> 10);
+            tracing::info!(
+                key,
+                bytes = len,
+                "frames of {} KiB and more go through shared memory to sessions on this host",
+                self.min_bytes >> 10
+            );
         }
         Ok((route, payload))
     }
@@ -151,12 +163,25 @@ mod tests {
         let sub = b.declare_subscriber("shm/test").await.unwrap();
         tokio::time::sleep(std::time::Duration::from_millis(500)).await;
         let shm = ShmPut::default();
-        let adapter = |weights: Vec<u8>| AdapterVersion { epoch: 1, version: 2, stage: 1, slot: "default".into(), safetensors: weights.into(), config_json: "{}".into(), base_delta: Default::default() };
-        let (big, small) = (adapter((0..3 * MIN_SHM_BYTES).map(|i| (i % 251) as u8).collect()), adapter(vec![7u8; 100]));
+        let adapter = |weights: Vec<u8>| AdapterVersion {
+            epoch: 1,
+            version: 2,
+            stage: 1,
+            slot: "default".into(),
+            safetensors: weights.into(),
+            config_json: "{}".into(),
+            base_delta: Default::default(),
+        };
+        let (big, small) =
+            (adapter((0..3 * MIN_SHM_BYTES).map(|i| (i % 251) as u8).collect()), adapter(vec![7u8; 100]));
         let (big_route, kept) = shm.put_frame(&a, "shm/test", &big).unwrap();
         let (small_route, _) = shm.put_frame(&a, "shm/test", &small).unwrap();
         assert_eq!((big_route, small_route), (Route::Shm, Route::Bytes));
-        assert_eq!(proto::decode_adapter(crate::net::shared_bytes(&kept)).unwrap(), big, "the payload kept for adapter/latest");
+        assert_eq!(
+            proto::decode_adapter(crate::net::shared_bytes(&kept)).unwrap(),
+            big,
+            "the payload kept for adapter/latest"
+        );
         let first = tokio::time::timeout(std::time::Duration::from_secs(10), sub.recv_async()).await.unwrap().unwrap();
         let pages = first.payload().as_shm().expect("the large frame should arrive as a shared-memory reference");
         let frame = crate::net::shared_bytes(first.payload());

@@ -13,7 +13,9 @@ pub fn project_root() -> PathBuf {
         return PathBuf::from(p);
     }
     let exe = std::env::current_exe().ok();
-    if let Some(root) = exe.as_deref().and_then(|e| e.ancestors().skip(1).find(|d| d.join("python").join("crl").is_dir())) {
+    if let Some(root) =
+        exe.as_deref().and_then(|e| e.ancestors().skip(1).find(|d| d.join("python").join("crl").is_dir()))
+    {
         return root.to_path_buf();
     }
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default()
