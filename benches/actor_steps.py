@@ -16,10 +16,10 @@ one thread per pool, the CPUs swapped from one pair to the next: on a shared mac
 the same work drifts by ±15 % within minutes (a side's CPU time per step drifts with its wall
 time, so it is the machine, not waiting), and side by side both see the same drift. `--apart`
 runs them one after the other instead, each with every CPU, the side that goes first
-alternating. Prints each side's median rate and their ratio per suite (the issue asks for >= 0.95): the
-median, over each two pairs in a row (CPUs or order swapped), of the geometric mean of their
-ratios, with a 90 % bootstrap interval for it, and CPU ms per step, all threads of a side's process together
-(``cpu_ratio``: bare over actor).
+alternating. Prints each side's median rate and their ratio per suite (the issue asks for
+>= 0.95): the median, over each two pairs in a row (CPUs or order swapped), of the geometric
+mean of their ratios, with a 90 % bootstrap interval for it; and CPU ms per step, all threads
+of a side's process together (``cpu_ratio``: bare over actor).
 """
 from __future__ import annotations
 
@@ -53,8 +53,8 @@ def bare_loop(suite: str, task: str, policy: str, episodes: int, k: int, image_s
     """K envs of ``task`` stepped by the loop a researcher would write, episode after episode
     from initial states 0, 1, ..., an env starting the next episode as soon as its own ends (as
     the actor's slots do): env steps per second and CPU ms per step, all threads (envs built
-    and reset once before the clocks start, as the actor's slots are; with ``wait``, the clocks start when a line arrives on stdin,
-    after "ready" is printed)."""
+    and reset once before the clocks start, as the actor's slots are; with ``wait``, the clocks
+    start when a line arrives on stdin, after "ready" is printed)."""
     import numpy as np
     from crl import envs
 

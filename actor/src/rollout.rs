@@ -57,8 +57,8 @@ pub struct RolloutReport {
     /// below 1 at the run's tail, when slots empty and no episode is pending).
     pub slot_occupancy: f64,
     /// CPU milliseconds per env step while stepping, all threads of the process together
-    /// (policy and simulators included): the work a step costs, which other load on the
-    /// machine does not change as it changes `steps_per_s`.
+    /// (policy and simulators included): beside `steps_per_s`, whether a slow rollout worked
+    /// or waited.
     pub cpu_ms_per_step: f64,
     /// Seconds from the command's start (Python, simulators and policy built) to the first
     /// env step.

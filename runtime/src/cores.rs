@@ -30,8 +30,8 @@ pub fn available() -> Vec<usize> {
 }
 
 /// CPU seconds this process has used so far, all its threads together (user and system;
-/// `CLOCK_PROCESS_CPUTIME_ID`, what Python's `time.process_time()` reads): a throughput
-/// comparison by work done rather than wall time, which other load on the machine skews.
+/// `CLOCK_PROCESS_CPUTIME_ID`, what Python's `time.process_time()` reads): beside wall time it
+/// tells work from waiting (a process that waits uses less CPU than wall).
 pub fn process_cpu_s() -> f64 {
     let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: clock_gettime writes one timespec into `t`.
