@@ -254,11 +254,13 @@ def f32_tensor(shape: list[int], values: list[float]) -> tuple:
 
 
 def trajectory(episode_id: int, epoch: int, work_id: int, group_size: int, stage: int, task: str,
-               policy_version: int, actor: str, lease_tag: bytes = b"") -> bytes:
+               policy_version: int, actor: str, lease_tag: bytes = b"", trains_version: int | None = None) -> bytes:
     """A one-step episode (one decision of one env step) with finite values (it passes the
-    learner's shape checks)."""
+    learner's shape checks), for the update after ``policy_version`` unless ``trains_version``
+    says otherwise."""
     tokens = (2, [1, 7], struct.pack("<7q", *[0] * 7))
-    return frame("Trajectory", episode_id, epoch, work_id, group_size, stage, task, "", 0, 0, policy_version, actor,
+    trains = policy_version + 1 if trains_version is None else trains_version
+    return frame("Trajectory", episode_id, epoch, work_id, group_size, stage, task, "", 0, 0, policy_version, trains, actor,
                  [], tokens, f32_tensor([1, 7], [-1.0] * 7), [1], f32_tensor([1], [1.0]), True, None, lease_tag)
 
 

@@ -71,18 +71,29 @@ def test_two_actors_deliver_every_episode_exactly_once_on_disjoint_cores(tmp_pat
 
 
 def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_updates(tmp_path):
-    """grpo.max_policy_lag = 1: round r + 1 is leased before round r's update, so some update
+    """grpo.max_policy_lag = 1: round r + 1 is leased before round r's update, so an update
     trains on episodes acted with the previous adapter (policy_lag 1, never more); nothing is
-    dropped as stale and every episode is trained on once."""
+    dropped as stale and every episode is trained on once.
+
+    A multitask stage makes that certain rather than a matter of timing: each round has a
+    reach-left group and a reach-right group, and reach-right's steps are slow (a group takes
+    longer than an idle actor's retry), so while one actor rolls out round 0's reach-right
+    group (holding round 0's update back), the other finishes its quick group and leases round
+    1's reach-left group, which it acts with the adapter round 0's update has not yet replaced.
+    Each update still trains its own round's two groups, not the first two to complete."""
     run = tmp_path / "run"
-    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "2", "--set", "grpo.max_policy_lag=1")
+    p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "2", "--set", "grpo.max_policy_lag=1",
+                      "--set", 'run.method="multitask"', "--set", "suite.perturbations={reach-right={delay=0.15}}")
     assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
     ids = h.accepted_episodes(run)
     assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
     updates = [json.loads(line) for line in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
     lags = [u["policy_lag"] for u in updates if u["event"] == "update"]
-    assert len(lags) == STAGES * 2 and max(lags) == 1, lags
+    # One stage of 2 × 16 episodes in rounds of 2 groups of 4: 4 updates; the second trains round 1.
+    assert len(lags) == 4 and lags[1] == 1 and max(lags) == 1, lags
+    assert all(sorted(u["tasks"]) == ["reach-left", "reach-right"] for u in updates), updates
     assert "stale episode dropped" not in h.plain_log(run / "logs" / "learner.log")
+    assert "episodes never arrived" not in (run.parent / "run.coordinator.log").read_text()
 
 
 def test_a_killed_actor_loses_nothing(tmp_path):

@@ -477,6 +477,7 @@ fn publish_episode(
                 init_state: ep.spec.init_state,
                 seed: ep.spec.seed,
                 policy_version,
+                trains_version: item.trains_version,
                 actor: id.to_string(),
                 obs: crate::episodes::decision_obs(ep.obs, &ep.decision_steps),
                 tokens: ep.tokens,

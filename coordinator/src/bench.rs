@@ -43,6 +43,7 @@ fn item(work_id: u64, group: u64) -> WorkItem {
         episodes,
         min_policy_version: 0,
         adapter_slot: None,
+        trains_version: 1,
     }
 }
 

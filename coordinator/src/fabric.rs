@@ -544,7 +544,7 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
         }
         WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now()) {
             Some(mut l) => {
-                l.tag = sh.lease_key.tag(l.item.epoch, l.item.work_id, &actor);
+                l.tag = sh.lease_key.tag(&l.item, &actor);
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
                 WorkReply::Lease(l)
             }
@@ -592,6 +592,7 @@ mod tests {
             episodes: vec![],
             min_policy_version: 0,
             adapter_slot: None,
+            trains_version: 1,
         }
     }
 
@@ -602,7 +603,11 @@ mod tests {
         let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
             panic!("no lease")
         };
-        assert_eq!(l.tag, sh.lease_key.tag(2, 1, "a"), "the lease is tagged for its actor, item and incarnation");
+        assert_eq!(
+            l.tag,
+            sh.lease_key.tag(&item(1, 2), "a"),
+            "the lease is tagged for its actor, item and incarnation"
+        );
         // A resumed coordinator's queue numbers leases from 1 again: the same lease id from
         // the old incarnation must not complete the new one's work.
         for old in [

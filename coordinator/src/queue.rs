@@ -176,6 +176,7 @@ mod tests {
             episodes: vec![EpisodeSpec { episode_id: work_id * 10, init_state: 0, seed: 0 }],
             min_policy_version: 0,
             adapter_slot: None,
+            trains_version: 1,
         }
     }
 

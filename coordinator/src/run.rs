@@ -603,6 +603,7 @@ impl Run {
                     episodes,
                     min_policy_version: due,
                     adapter_slot,
+                    trains_version: first + round as u64 + 1,
                 };
                 self.shared().queue.push(item);
             }
@@ -688,6 +689,7 @@ impl Run {
                     episodes,
                     min_policy_version: version,
                     adapter_slot: self.eval_slot(stage, task),
+                    trains_version: 0,
                 };
                 let mut sh = self.shared();
                 for e in &item.episodes {

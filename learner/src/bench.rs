@@ -41,6 +41,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
                     init_state: 0,
                     seed: e,
                     policy_version: 0,
+                    trains_version: 1,
                     actor: "bench".into(),
                     obs: vec![
                         ("proprio".into(), Tensor::from_f32(vec![steps, proprio as u32], &proprio_v)),
@@ -59,7 +60,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
             );
         }
     }
-    pool.take(groups as usize).unwrap_or_default()
+    pool.take(groups as usize, 0).unwrap_or_default()
 }
 
 /// Runs the comparison and prints one line per repeat and a JSON summary.

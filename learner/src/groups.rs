@@ -3,7 +3,9 @@
 //! A train work item is one group: G episodes from the same initial state. Episodes arrive in
 //! any order, possibly twice (a re-leased item is re-run), possibly late. This module accepts
 //! each episode id once, drops what is too stale for `max_policy_lag`, and releases complete
-//! groups with their advantages (paper, appendix "GRPO Training Formulation"):
+//! groups to the update their work item names (`trains_version`: a round's groups train
+//! together, whichever round's groups complete first), with their advantages (paper, appendix
+//! "GRPO Training Formulation"):
 //!
 //!   Â_i = (R_i − μ_R) / (σ_R + ε),  μ_R, σ_R the mean and standard deviation of the group's returns.
 
@@ -31,8 +33,13 @@ pub enum Offer {
     Accepted,
     /// An episode id seen before: dropped.
     Duplicate,
-    /// Acted with a policy older than `version − max_policy_lag`: dropped.
+    /// For an update already made, or acted with a policy more than `max_policy_lag`
+    /// versions older than the one its update trains: dropped.
     Stale,
+    /// For an update more than `max_policy_lag + 1` versions ahead: the coordinator leases
+    /// round r only once the learner is at most `max_policy_lag` versions behind it, so no
+    /// work item asks for it (counted as refused).
+    Ahead,
     /// Ran for a work item of another incarnation of the run: dropped.
     OtherIncarnation,
 }
@@ -42,6 +49,8 @@ pub enum Offer {
 pub struct Group {
     /// Work item id.
     pub work_id: u64,
+    /// The adapter version the update on it publishes.
+    pub trains_version: u64,
     /// Episodes without simulator errors, with their advantages.
     pub episodes: Vec<(Trajectory, f32)>,
     /// Episodes that ended in a simulator error (not trained on).
@@ -140,7 +149,8 @@ impl FromIterator<u64> for IdRanges {
 #[derive(Debug, Default)]
 pub struct Groups {
     pending: BTreeMap<u64, Vec<Trajectory>>,
-    ready: Vec<Group>,
+    /// Complete groups by the version their update publishes.
+    ready: BTreeMap<u64, Vec<Group>>,
     /// Work ids of the groups closed since the stage began (the coordinator's check that
     /// completed work reached the learner).
     closed: Vec<u64>,
@@ -162,7 +172,9 @@ impl Groups {
         &self.seen
     }
 
-    /// Offers a trajectory; completes its group when the last member arrives.
+    /// Offers a trajectory while the learner is at adapter `version`; completes its group
+    /// when the last member arrives. Its update (from `t.trains_version − 1`) must be still to
+    /// come, and the adapter it acted with at most `max_policy_lag` versions older than that.
     pub fn offer(&mut self, t: Trajectory, version: u64, max_policy_lag: u64) -> Offer {
         if t.epoch != self.epoch {
             self.counts.other_incarnation += 1;
@@ -172,7 +184,12 @@ impl Groups {
             self.counts.duplicates += 1;
             return Offer::Duplicate;
         }
-        if t.policy_version.saturating_add(max_policy_lag) < version {
+        if t.trains_version > version.saturating_add(max_policy_lag).saturating_add(1) {
+            self.counts.refused += 1;
+            return Offer::Ahead;
+        }
+        let trained_at = t.trains_version.saturating_sub(1);
+        if t.trains_version <= version || t.policy_version.saturating_add(max_policy_lag) < trained_at {
             self.counts.stale += 1;
             return Offer::Stale;
         }
@@ -185,31 +202,40 @@ impl Groups {
         members.push(t);
         if members.len() >= size {
             let members = self.pending.remove(&work_id).unwrap();
-            self.ready.push(Self::close(work_id, members));
+            let group = Self::close(work_id, members);
             self.closed.push(work_id);
             self.counts.groups += 1;
-            if self.ready.last().unwrap().is_degenerate() {
-                self.counts.degenerate_groups += 1;
-            }
+            self.counts.degenerate_groups += group.is_degenerate() as u64;
+            self.ready.entry(group.trains_version).or_default().push(group);
         }
         Offer::Accepted
     }
 
     fn close(work_id: u64, members: Vec<Trajectory>) -> Group {
+        let trains_version = members[0].trains_version;
         let (ok, bad): (Vec<_>, Vec<_>) = members.into_iter().partition(|t| t.error.is_none());
         let returns: Vec<f32> = ok.iter().map(|t| t.ret()).collect();
         let adv = group_advantages(&returns);
-        Group { work_id, episodes: ok.into_iter().zip(adv).collect(), errors: bad.len() }
+        Group { work_id, trains_version, episodes: ok.into_iter().zip(adv).collect(), errors: bad.len() }
     }
 
-    /// Complete groups waiting.
+    /// Complete groups waiting, for any update.
     pub fn ready(&self) -> usize {
-        self.ready.len()
+        self.ready.values().map(Vec::len).sum()
     }
 
-    /// Takes `n` complete groups (in arrival order) if that many are ready.
-    pub fn take(&mut self, n: usize) -> Option<Vec<Group>> {
-        (self.ready.len() >= n).then(|| self.ready.drain(..n).collect())
+    /// The groups of the update from adapter `version` (those that train `version + 1`), in
+    /// work-id order, once `n` (a round's `groups_per_update`) are complete: the order in which
+    /// actors finish them changes neither which groups an update trains on nor their order in
+    /// its batch.
+    pub fn take(&mut self, n: usize, version: u64) -> Option<Vec<Group>> {
+        let next = version + 1;
+        if self.ready.get(&next).is_none_or(|g| g.len() < n) {
+            return None;
+        }
+        let mut groups = self.ready.remove(&next).unwrap_or_default();
+        groups.sort_by_key(|g| g.work_id);
+        Some(groups)
     }
 
     /// Work ids of the groups closed since [`Groups::clear_pending`].
@@ -232,6 +258,7 @@ mod tests {
     use super::*;
     use proto::msg::{DType, Tensor};
 
+    /// An episode of work item `work_id` acted with adapter `version`, for the update after it.
     fn traj(episode_id: u64, work_id: u64, version: u64, reward: f32) -> Trajectory {
         Trajectory {
             episode_id,
@@ -244,6 +271,7 @@ mod tests {
             init_state: 0,
             seed: 0,
             policy_version: version,
+            trains_version: version.saturating_add(1),
             actor: "a".into(),
             obs: vec![],
             tokens: Tensor { dtype: DType::I64, shape: vec![1, 7], data: vec![0; 56] },
@@ -278,22 +306,55 @@ mod tests {
         assert_eq!(g.offer(traj(2, 10, 0, 0.0), 0, 0), Offer::Duplicate);
         assert_eq!(g.ready(), 0);
         assert_eq!(g.offer(traj(4, 10, 0, 1.0), 0, 0), Offer::Accepted);
-        let groups = g.take(1).unwrap();
+        let groups = g.take(1, 0).unwrap();
         assert_eq!(groups[0].episodes.len(), 4);
         assert_eq!(g.closed(), [10], "a closed group stays listed after it is taken");
         assert_eq!(g.counts.accepted, 4);
         assert_eq!(g.counts.duplicates, 1);
-        assert!(g.take(1).is_none());
+        assert!(g.take(1, 0).is_none());
+    }
+
+    /// An episode of work item `work_id` acted with adapter `acted` for the update that
+    /// publishes `trains`.
+    fn for_update(episode_id: u64, work_id: u64, acted: u64, trains: u64, reward: f32) -> Trajectory {
+        Trajectory { trains_version: trains, ..traj(episode_id, work_id, acted, reward) }
     }
 
     #[test]
-    fn stale_episodes_are_dropped_by_the_lag_bound() {
+    fn stale_episodes_are_dropped_by_the_lag_bound_at_their_update() {
         let mut g = Groups::default();
-        assert_eq!(g.offer(traj(1, 1, 3, 1.0), 5, 1), Offer::Stale);
-        assert_eq!(g.offer(traj(2, 1, 4, 1.0), 5, 1), Offer::Accepted);
-        assert_eq!(g.counts.stale, 1);
-        // A version at the top of the range does not overflow the bound (it is ahead, not stale).
-        assert_ne!(g.offer(traj(3, 2, u64::MAX, 1.0), 5, 1), Offer::Stale);
+        // The learner at 5, lag 1: the update from 5 publishes 6 and trains on episodes acted with 4 or 5.
+        assert_eq!(g.offer(for_update(1, 1, 4, 6, 1.0), 5, 1), Offer::Accepted);
+        assert_eq!(g.offer(for_update(2, 1, 3, 6, 1.0), 5, 1), Offer::Stale, "two versions behind its update");
+        assert_eq!(g.offer(for_update(3, 2, 5, 5, 1.0), 5, 1), Offer::Stale, "its update was made");
+        assert_eq!(g.offer(for_update(4, 3, 5, 7, 1.0), 5, 1), Offer::Accepted, "the next round: trained from 6");
+        // An update further ahead than any round leased so far; the top of the range overflows nothing.
+        assert_eq!(g.offer(for_update(5, 4, 6, 8, 1.0), 5, 1), Offer::Ahead);
+        assert_eq!(g.offer(for_update(6, 4, u64::MAX, u64::MAX, 1.0), 5, 1), Offer::Ahead);
+        assert_eq!(g.offer(for_update(7, 4, 6, 7, 1.0), u64::MAX, 1), Offer::Stale);
+        assert_eq!((g.counts.stale, g.counts.refused, g.counts.accepted), (3, 2, 2));
+    }
+
+    #[test]
+    fn an_update_trains_its_own_rounds_groups_whichever_complete_first() {
+        let mut g = Groups::default();
+        // Lag 1: round 1 (work 3, 4; trains 2) is acted with version 0 and completes before
+        // round 0 (work 1, 2; trains 1), whose work 2 is slow.
+        for (work, trains) in [(4, 2), (1, 1), (3, 2)] {
+            for e in 0..4 {
+                g.offer(for_update(work * 10 + e, work, 0, trains, (e % 2) as f32), 0, 1);
+            }
+        }
+        assert_eq!(g.ready(), 3);
+        assert!(g.take(2, 0).is_none(), "round 0 waits for its slow group; round 1's do not stand in");
+        for e in 0..4 {
+            g.offer(for_update(20 + e, 2, 0, 1, (e % 2) as f32), 0, 1);
+        }
+        let round0: Vec<u64> = g.take(2, 0).unwrap().iter().map(|x| x.work_id).collect();
+        assert_eq!(round0, [1, 2]);
+        let round1: Vec<u64> = g.take(2, 1).unwrap().iter().map(|x| x.work_id).collect();
+        assert_eq!(round1, [3, 4], "in work-id order, not the order they completed in");
+        assert_eq!(g.ready(), 0);
     }
 
     #[test]
@@ -305,7 +366,7 @@ mod tests {
         let mut bad = traj(3, 7, 0, 0.0);
         bad.error = Some("boom".into());
         g.offer(bad, 0, 0);
-        let groups = g.take(1).unwrap();
+        let groups = g.take(1, 0).unwrap();
         assert!(groups[0].is_degenerate());
         assert_eq!(groups[0].errors, 1);
         assert_eq!(groups[0].episodes.len(), 3);

@@ -392,13 +392,14 @@ impl Worker {
             Offer::Stale => {
                 tracing::warn!(episode = id, work, actor = %actor, "stale episode dropped (max_policy_lag)")
             }
+            Offer::Ahead => {
+                tracing::warn!(episode = id, work, actor = %actor, version = self.state.version, refused = self.groups.counts.refused, "refused an episode for an update no round has been leased for")
+            }
             Offer::OtherIncarnation => {
                 tracing::info!(episode = id, work, actor = %actor, epoch, current = self.epoch, "episode of another incarnation of the run dropped")
             }
         }
-        while let Some(mut groups) = self.groups.take(self.cfg.grpo.groups_per_update as usize) {
-            // Arrival order depends on which actor is faster; the batch must not.
-            groups.sort_by_key(|g| g.work_id);
+        while let Some(groups) = self.groups.take(self.cfg.grpo.groups_per_update as usize, self.state.version) {
             self.update(&groups)?;
         }
         Ok(())

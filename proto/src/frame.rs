@@ -9,7 +9,7 @@ use serde::{de::DeserializeOwned, Serialize};
 /// First bytes of every crl frame.
 pub const MAGIC: [u8; 4] = *b"CRLW";
 /// Bumped whenever a message's encoding changes.
-pub const PROTOCOL_VERSION: u16 = 5;
+pub const PROTOCOL_VERSION: u16 = 6;
 /// Magic + version + kind.
 pub const HEADER_LEN: usize = 7;
 /// The largest frame a process decodes unless the run config says otherwise
@@ -300,25 +300,29 @@ mod tests {
             episodes(),
             any::<u64>(),
             prop::option::of(name()),
+            any::<u64>(),
         )
-            .prop_map(|(work_id, epoch, train, stage, task, episodes, min_policy_version, adapter_slot)| {
-                WorkItem {
-                    work_id,
-                    epoch,
-                    kind: if train { WorkKind::Train } else { WorkKind::Eval },
-                    stage,
-                    task,
-                    episodes,
-                    min_policy_version,
-                    adapter_slot,
-                }
-            })
+            .prop_map(
+                |(work_id, epoch, train, stage, task, episodes, min_policy_version, adapter_slot, trains_version)| {
+                    WorkItem {
+                        work_id,
+                        epoch,
+                        kind: if train { WorkKind::Train } else { WorkKind::Eval },
+                        stage,
+                        task,
+                        episodes,
+                        min_policy_version,
+                        adapter_slot,
+                        trains_version,
+                    }
+                },
+            )
     }
 
     fn trajectory() -> impl Strategy<Value = Trajectory> {
         (
             (any::<u64>(), any::<u64>(), any::<u32>(), any::<u32>(), name(), name(), any::<u32>()),
-            (any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
+            (any::<u64>(), any::<u64>(), any::<u64>(), name(), prop::collection::vec((name(), tensor()), 0..3)),
             (
                 tensor(),
                 tensor(),
@@ -333,7 +337,7 @@ mod tests {
             .prop_map(
                 |(
                     (episode_id, work_id, group_size, stage, task, instruction, init_state),
-                    (seed, policy_version, actor, obs),
+                    (seed, policy_version, trains_version, actor, obs),
                     (tokens, logp, decision_steps, rewards, success, error, epoch, lease_tag),
                 )| Trajectory {
                     episode_id,
@@ -346,6 +350,7 @@ mod tests {
                     init_state,
                     seed,
                     policy_version,
+                    trains_version,
                     actor,
                     obs,
                     tokens,
@@ -470,6 +475,7 @@ mod tests {
             init_state: 0,
             seed: 0,
             policy_version: 0,
+            trains_version: 1,
             actor: "a".into(),
             obs: vec![("proprio".into(), Tensor::from_f32(vec![2, 3], &[0.0; 6]))],
             tokens: Tensor {
@@ -555,7 +561,7 @@ mod tests {
     #[test]
     fn the_wire_format_is_what_tests_harness_py_writes_by_hand() {
         // tests/harness.py `eval_result(10**12, 1, 5, 2, "reach-left", 0, 3, "intruder", True, 4)`.
-        let hex = "43524c57050004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
+        let hex = "43524c57060004fd0010a5d4e80000000105020a72656163682d6c656674000308696e747275646572010400";
         let bytes = unhex(hex);
         let r = EvalResult {
             episode_id: 1_000_000_000_000,
@@ -573,7 +579,7 @@ mod tests {
         assert_eq!(decode::<EvalResult>(&bytes), Ok(r.clone()));
         assert_eq!(encode(&r), bytes);
         // `trajectory(9, 1, 5, 4, 2, "reach-up", 3, "intruder")`: one step, tensors included.
-        let hex = "43524c5705000309010504020872656163682d75700000000308696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf0101010101040000803f010000";
+        let hex = "43524c5706000309010504020872656163682d7570000000030408696e7472756465720002020107380000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000010201071c000080bf000080bf000080bf000080bf000080bf000080bf000080bf0101010101040000803f010000";
         let bytes = unhex(hex);
         let t = Trajectory {
             episode_id: 9,
@@ -586,6 +592,7 @@ mod tests {
             init_state: 0,
             seed: 0,
             policy_version: 3,
+            trains_version: 4,
             actor: "intruder".into(),
             obs: vec![],
             tokens: Tensor { dtype: DType::I64, shape: vec![1, ACTION_DIM], data: vec![0; 8 * ACTION_DIM as usize] },

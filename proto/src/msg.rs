@@ -124,6 +124,10 @@ pub struct WorkItem {
     pub min_policy_version: u64,
     /// For per-task adapters (DWE): which adapter slot acts; None = the current one.
     pub adapter_slot: Option<String>,
+    /// A train item: the adapter version its round's update publishes (round r of a stage
+    /// that began at version f trains version f + r + 1), so that every update trains on
+    /// exactly its round's groups whichever finish first; 0 for evaluation.
+    pub trains_version: u64,
 }
 
 /// A leased work item with its lease id and deadline.
@@ -135,7 +139,7 @@ pub struct Lease {
     pub deadline_ms: u64,
     /// The work.
     pub item: WorkItem,
-    /// [`LeaseKey::tag`] of (incarnation, work item, actor): every trajectory of the item
+    /// [`LeaseKey::tag`] of (incarnation, work item, its update, actor): every trajectory of the item
     /// carries it back, so that the learner takes only work the coordinator leased to its
     /// sender.
     #[serde(with = "serde_bytes")]
@@ -191,26 +195,28 @@ impl LeaseKey {
             .ok_or_else(|| format!("a lease key has 32 bytes, not {}", b.len()))
     }
 
-    fn mac(&self, epoch: Epoch, work_id: u64, actor: &str) -> hmac::Hmac<sha2::Sha256> {
+    fn mac(&self, epoch: Epoch, work_id: u64, trains_version: u64, actor: &str) -> hmac::Hmac<sha2::Sha256> {
         use hmac::Mac;
         let mut m = hmac::Hmac::<sha2::Sha256>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
         m.update(&epoch.to_le_bytes());
         m.update(&work_id.to_le_bytes());
+        m.update(&trains_version.to_le_bytes());
         m.update(actor.as_bytes());
         m
     }
 
-    /// HMAC-SHA256 of (incarnation, work item, actor): what [`Lease::tag`] holds.
-    pub fn tag(&self, epoch: Epoch, work_id: u64, actor: &str) -> Vec<u8> {
+    /// HMAC-SHA256 of (incarnation, work item, the version it trains, actor): what
+    /// [`Lease::tag`] holds.
+    pub fn tag(&self, item: &WorkItem, actor: &str) -> Vec<u8> {
         use hmac::Mac;
-        self.mac(epoch, work_id, actor).finalize().into_bytes().to_vec()
+        self.mac(item.epoch, item.work_id, item.trains_version, actor).finalize().into_bytes().to_vec()
     }
 
     /// Whether `t` carries the tag of a lease of its work item to its actor (compared in
-    /// constant time).
+    /// constant time): neither the item nor the update it is for can be made up.
     pub fn admits(&self, t: &Trajectory) -> bool {
         use hmac::Mac;
-        self.mac(t.epoch, t.work_id, &t.actor).verify_slice(&t.lease_tag).is_ok()
+        self.mac(t.epoch, t.work_id, t.trains_version, &t.actor).verify_slice(&t.lease_tag).is_ok()
     }
 }
 
@@ -325,6 +331,8 @@ pub struct Trajectory {
     pub seed: u64,
     /// Adapter version the actor acted with.
     pub policy_version: u64,
+    /// The work item's [`WorkItem::trains_version`]: the update that trains this episode.
+    pub trains_version: u64,
     /// Actor id.
     pub actor: String,
     /// Observation columns by name, the observation each decision saw (`rgb`: u8 [N,H,W,3];
@@ -641,7 +649,7 @@ pub enum LearnerAssignment {
 mod tests {
     use super::*;
 
-    fn traj(actor: &str, work_id: u64, epoch: Epoch, lease_tag: Vec<u8>) -> Trajectory {
+    fn traj(actor: &str, work_id: u64, epoch: Epoch, trains_version: u64, lease_tag: Vec<u8>) -> Trajectory {
         Trajectory {
             episode_id: 1,
             epoch,
@@ -653,6 +661,7 @@ mod tests {
             init_state: 0,
             seed: 0,
             policy_version: 0,
+            trains_version,
             actor: actor.into(),
             obs: vec![],
             tokens: Tensor::from_f32(vec![0], &[]),
@@ -666,16 +675,28 @@ mod tests {
     }
 
     #[test]
-    fn a_lease_tag_admits_only_its_own_work_item_actor_incarnation_and_key() {
+    fn a_lease_tag_admits_only_its_own_work_item_update_actor_incarnation_and_key() {
         let key = LeaseKey::random().unwrap();
-        let tag = key.tag(3, 17, "gpu1");
+        let item = WorkItem {
+            work_id: 17,
+            epoch: 3,
+            kind: WorkKind::Train,
+            stage: 1,
+            task: "t".into(),
+            episodes: vec![],
+            min_policy_version: 4,
+            adapter_slot: None,
+            trains_version: 5,
+        };
+        let tag = key.tag(&item, "gpu1");
         assert_eq!(tag.len(), 32);
-        assert!(key.admits(&traj("gpu1", 17, 3, tag.clone())));
-        assert!(!key.admits(&traj("gpu2", 17, 3, tag.clone())), "another actor");
-        assert!(!key.admits(&traj("gpu1", 18, 3, tag.clone())), "another work item");
-        assert!(!key.admits(&traj("gpu1", 17, 4, tag.clone())), "another incarnation");
-        assert!(!key.admits(&traj("gpu1", 17, 3, vec![])), "no tag");
-        assert!(!LeaseKey::random().unwrap().admits(&traj("gpu1", 17, 3, tag)), "another key");
+        assert!(key.admits(&traj("gpu1", 17, 3, 5, tag.clone())));
+        assert!(!key.admits(&traj("gpu2", 17, 3, 5, tag.clone())), "another actor");
+        assert!(!key.admits(&traj("gpu1", 18, 3, 5, tag.clone())), "another work item");
+        assert!(!key.admits(&traj("gpu1", 17, 4, 5, tag.clone())), "another incarnation");
+        assert!(!key.admits(&traj("gpu1", 17, 3, 6, tag.clone())), "another update");
+        assert!(!key.admits(&traj("gpu1", 17, 3, 5, vec![])), "no tag");
+        assert!(!LeaseKey::random().unwrap().admits(&traj("gpu1", 17, 3, 5, tag)), "another key");
         assert_eq!(LeaseKey::from_hex(&key.to_hex()).unwrap(), key);
         assert_eq!(LeaseKey::from_bytes(key.bytes()).unwrap(), key);
         assert!(LeaseKey::from_hex("abc").is_err() && LeaseKey::from_bytes(&[1, 2]).is_err());

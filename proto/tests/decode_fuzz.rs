@@ -108,6 +108,7 @@ fn seeds() -> Vec<Vec<u8>> {
             init_state: 0,
             seed: 0,
             policy_version: 0,
+            trains_version: 1,
             actor: "a".into(),
             obs: vec![("rgb".into(), Tensor { dtype: DType::U8, shape: vec![2, 2, 2, 3], data: vec![0; 24] })],
             tokens: Tensor { dtype: DType::I64, shape: vec![2, 7], data: vec![0; 112] },
