@@ -86,7 +86,8 @@ def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_upda
                       "--set", 'run.method="multitask"', "--set", "suite.perturbations={reach-right={delay=0.15}}")
     assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
     ids = h.accepted_episodes(run)
-    assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
+    # The one multitask stage trains both tasks' episodes (what the sequential stages train one by one).
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == 2 * EPISODES_PER_STAGE
     updates = [json.loads(line) for line in (run / "learner" / "metrics.jsonl").read_text().splitlines()]
     lags = [u["policy_lag"] for u in updates if u["event"] == "update"]
     # One stage of 2 × 16 episodes in rounds of 2 groups of 4: 4 updates; the second trains round 1.
