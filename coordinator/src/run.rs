@@ -513,11 +513,10 @@ impl Run {
         Ok(decode::<LearnerReply>(&bytes)?)
     }
 
-    /// The learner's adapter version, from its own answer to a Ping. No answer (a cut link,
-    /// a learner in a long update) is not an error: the topic or the next ask will tell, and
-    /// a learner that died is a [`LearnerExited`].
-    /// Asks the learner for its version; the work ids of the groups it has closed in this
-    /// stage, when this incarnation's learner answered.
+    /// Pings the learner for its adapter version (kept in the shared state) and the work ids
+    /// of the groups it has closed in this stage; `None` when this incarnation's learner did
+    /// not answer. No answer (a cut link, a learner in a long update) is not an error: the
+    /// topic or the next ask will tell, and a learner that died is a [`LearnerExited`].
     async fn ask_version(&mut self) -> Result<Option<Vec<u64>>> {
         match self.learner_within(LearnerCommand::Ping, Duration::from_secs(10)).await {
             Ok(LearnerReply::Ok { epoch, version, closed, .. }) => {

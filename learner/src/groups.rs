@@ -10,6 +10,7 @@
 //!   Â_i = (R_i − μ_R) / (σ_R + ε),  μ_R, σ_R the mean and standard deviation of the group's returns.
 
 use proto::msg::{Epoch, Trajectory};
+use std::collections::btree_map::Entry;
 use std::collections::BTreeMap;
 
 /// ε in the advantage's denominator.
@@ -229,13 +230,14 @@ impl Groups {
     /// actors finish them changes neither which groups an update trains on nor their order in
     /// its batch.
     pub fn take(&mut self, n: usize, version: u64) -> Option<Vec<Group>> {
-        let next = version + 1;
-        if self.ready.get(&next).is_none_or(|g| g.len() < n) {
-            return None;
+        match self.ready.entry(version + 1) {
+            Entry::Occupied(e) if e.get().len() >= n => {
+                let mut groups = e.remove();
+                groups.sort_by_key(|g| g.work_id);
+                Some(groups)
+            }
+            _ => None,
         }
-        let mut groups = self.ready.remove(&next).unwrap_or_default();
-        groups.sort_by_key(|g| g.work_id);
-        Some(groups)
     }
 
     /// Work ids of the groups closed since [`Groups::clear_pending`].
