@@ -20,40 +20,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run a study: base evaluation, then train and evaluate task by task.
-    Start {
-        /// Run config (TOML). Not needed with --resume.
-        config: Option<PathBuf>,
-        /// Local actors to spawn (default: one per core; 0 = only remote actors).
-        #[arg(long)]
-        actors: Option<u32>,
-        /// Simulator instances per local actor.
-        #[arg(long)]
-        envs_per_actor: Option<u32>,
-        /// Router endpoint (tcp/0.0.0.0:7447 serves other machines).
-        #[arg(long)]
-        listen: Option<String>,
-        /// Join a standalone router (zenohd, `coordinator router`) instead of running one
-        /// (zenoh.connect).
-        #[arg(long)]
-        connect: Option<String>,
-        /// Run directory (default runs/{run.name}).
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// Seed (run.seed).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Override a config key: --set section.key=value.
-        #[arg(long = "set")]
-        overrides: Vec<String>,
-        /// Continue the run in this directory from its last completed stage.
-        #[arg(long)]
-        resume: Option<PathBuf>,
-        /// Resume the run directory's run if it is unfinished, else start it (for a service
-        /// manager that restarts the coordinator).
-        #[arg(long = "continue")]
-        continue_run: bool,
-    },
+    /// Start (or resume) a run: base evaluation, then train and evaluate task by task.
+    Start(coordinator::options::StartOptions),
     /// A standalone Zenoh router from a zenohd config file (deploy/zenohd.json5), for hosts
     /// without zenohd: the coordinator, learner and actors all connect to it.
     Router {
@@ -184,30 +152,7 @@ async fn main() -> Result<()> {
             );
         }
         Cmd::Router { config, listen } => runtime::net::router(&config, listen, &Shutdown::on_signals()).await?,
-        Cmd::Start {
-            config,
-            actors,
-            envs_per_actor,
-            listen,
-            connect,
-            run_dir,
-            seed,
-            overrides,
-            resume,
-            continue_run,
-        } => {
-            let o = coordinator::options::StartOptions {
-                config,
-                overrides,
-                actors,
-                envs_per_actor,
-                listen,
-                connect,
-                run_dir,
-                seed,
-                resume,
-                continue_run,
-            };
+        Cmd::Start(o) => {
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
         Cmd::Study { study, actors, listen, out, rows } => {

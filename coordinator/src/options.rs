@@ -6,29 +6,39 @@ use anyhow::{anyhow, bail, Result};
 use proto::config::{RunConfig, Security};
 use std::path::PathBuf;
 
-/// `coordinator start` flags.
-#[derive(Debug, Clone, Default)]
+/// `coordinator start`'s flags, parsed by clap in the binary and built by hand by a study.
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct StartOptions {
-    /// Run config.
+    /// Run config (TOML). Not needed with --resume.
     pub config: Option<PathBuf>,
-    /// `--set` overrides.
-    pub overrides: Vec<String>,
-    /// Local actors (None: the config's, else one per core).
+    /// Local actors to spawn (default: one per core; 0 = only remote actors).
+    #[arg(long)]
     pub actors: Option<u32>,
-    /// Simulators per actor.
+    /// Simulator instances per local actor.
+    #[arg(long)]
     pub envs_per_actor: Option<u32>,
-    /// Router endpoint.
+    /// Router endpoint (tcp/0.0.0.0:7447 serves other machines).
+    #[arg(long)]
     pub listen: Option<String>,
-    /// A standalone router to join instead (`zenoh.connect`).
+    /// Join a standalone router (zenohd, `coordinator router`) instead of running one
+    /// (zenoh.connect).
+    #[arg(long)]
     pub connect: Option<String>,
-    /// Run directory (default `runs/{run}`).
+    /// Run directory (default runs/{run.name}).
+    #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Seed.
+    /// Seed (run.seed).
+    #[arg(long)]
     pub seed: Option<u64>,
-    /// Continue the run in this directory.
+    /// Override a config key: --set section.key=value.
+    #[arg(long = "set")]
+    pub overrides: Vec<String>,
+    /// Continue the run in this directory from its last completed stage.
+    #[arg(long)]
     pub resume: Option<PathBuf>,
-    /// Resume the run in the run directory if it holds an unfinished one, else start it (for
-    /// services that restart the coordinator: systemd, Slurm requeues, Kubernetes).
+    /// Resume the run directory's run if it is unfinished, else start it (for a service
+    /// manager that restarts the coordinator: systemd, Slurm requeues, Kubernetes).
+    #[arg(long = "continue")]
     pub continue_run: bool,
 }
 
