@@ -121,8 +121,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
 
     # A peer on the router that sends garbage, another protocol version, a frame above the
     # limit, and well-formed nonsense: an episode of a task the stage does not train, an
-    # evaluation result for no open episode, and an adapter of the current incarnation that
-    # jumps to version 2⁶⁴−1 with weights that do not load.
+    # evaluation result for no open episode, an adapter of the current incarnation that
+    # jumps to version 2⁶⁴−1, and adapters of every version from 1 to 40 in turn, each the
+    # next one the coordinator expects on the topic (all with weights that do not load): the
+    # stages still end, and the evaluations act, on the versions the learner itself tells.
     forged = tmp_path / "forged"
     port = h.free_port()
     log = tmp_path / "forged.coordinator.log"
@@ -136,6 +138,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
         ("crl/fixture/traj/intruder", h.trajectory(10**12, epoch, 1, 4, 2, "reach-up", 10**6, "intruder")),
         ("crl/fixture/eval/intruder", h.eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "intruder", True, 1)),
         ("crl/fixture/adapter", h.adapter_version(epoch, 2**64 - 1, 2, "default", b"not safetensors", "{}")),
+        *[("crl/fixture/adapter", h.adapter_version(epoch, v, 2, "default", b"not safetensors", "{}")) for v in range(1, 41)],
     ])
     assert h.wait(p, 400, log) == 0, h.logs(forged)
     assert h.learner_summary(forged)["bad_frames"] == 3

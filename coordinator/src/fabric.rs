@@ -39,6 +39,10 @@ pub struct Shared {
     /// Whether the learner of this incarnation has told its version yet: until it has, the
     /// topic's versions are not taken (a restarted learner starts from its checkpoint's).
     pub version_known: bool,
+    /// The newest version the learner itself has told in this incarnation (its answers to
+    /// commands and pings). A stage starts and ends, and an evaluation acts, on this one: any
+    /// peer of an unsecured run can put an adapter of the next version on the topic.
+    pub learner_version: u64,
     /// Evaluation results by episode id (the first result of an episode counts).
     pub eval: HashMap<u64, EvalResult>,
     /// The evaluation episodes issued and not yet pruned, by episode id: a result must match
@@ -141,6 +145,7 @@ impl Shared {
             refused_adapters: 0,
             version_unsure: false,
             version_known: false,
+            learner_version: 0,
             eval: HashMap::new(),
             eval_open: HashMap::new(),
             refused_results: 0,
@@ -244,6 +249,7 @@ impl Shared {
     pub fn learner_says(&mut self, epoch: Epoch, version: u64) {
         if epoch == self.epoch {
             self.version = self.version.max(version);
+            self.learner_version = self.learner_version.max(version);
             self.version_known = true;
         }
     }
@@ -739,6 +745,12 @@ mod tests {
         assert_eq!((sh.version, sh.refused_adapters, sh.version_unsure), (1, 1, true));
         sh.offer_adapter(&a(2, 2));
         assert_eq!(sh.version, 2);
+        // The next version on the topic moves what the queue leases on, not the learner's word.
+        assert_eq!(sh.learner_version, 0, "only the learner's own answers move learner_version");
+        sh.learner_says(1, 7);
+        assert_eq!(sh.learner_version, 0, "an answer of another incarnation is not this one's");
+        sh.learner_says(2, 2);
+        assert_eq!((sh.version, sh.learner_version), (2, 2));
     }
 
     #[test]

@@ -144,6 +144,19 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
 /// new version before it asks the learner where it is.
 const QUIET: Duration = Duration::from_secs(10);
 
+/// How often a version heard on the topic and not yet told by the learner is asked about.
+const CONFIRM_EVERY: Duration = Duration::from_millis(200);
+
+/// Whose word a wait for an adapter version takes.
+#[derive(Clone, Copy)]
+enum Heard {
+    /// The adapter topic's (what the next round is leased on: heard at once, and a forged
+    /// version there only leases a round early, whose actors wait for the adapter it names).
+    OnTheTopic,
+    /// The learner's own answer (what a stage ends on: the next stage's versions count from it).
+    FromTheLearner,
+}
+
 /// How often in a row the learner may exit during one stage before the run fails.
 const LEARNER_RESTARTS_PER_STAGE: u32 = 3;
 /// How long a command nobody answered waits for the learner's liveliness token to vanish
@@ -369,6 +382,7 @@ impl Run {
             sh.epoch = epoch;
             sh.version = 0;
             sh.version_known = false;
+            sh.learner_version = 0;
             sh.train_episodes_done = 0;
             sh.completed.clear();
             sh.queue.abandon()
@@ -572,10 +586,11 @@ impl Run {
         let started = Instant::now();
         self.shared().train_episodes_done = 0;
         self.shared().completed.clear();
-        let first = self.shared().version;
+        // The learner's answer to BeginStage: a version heard on the topic may be any peer's.
+        let first = self.shared().learner_version;
         for round in 0..rounds {
             let due = (first + round as u64).saturating_sub(lag).max(first);
-            self.wait_for_version(due, stage, tasks, started, budget).await?;
+            self.wait_for_version(due, Heard::OnTheTopic, stage, tasks, started, budget).await?;
             for i in 0..u {
                 let task = &tasks[((round * u + i) as usize) % tasks.len()];
                 let n_init = self.plan.n_init[task];
@@ -607,16 +622,17 @@ impl Run {
                 self.shared().queue.push(item);
             }
         }
-        // The stage is trained when the learner has published its last round's version.
-        self.wait_for_version(first + rounds as u64, stage, tasks, started, budget).await
+        // The stage is trained when the learner itself says it is at its last round's version.
+        self.wait_for_version(first + rounds as u64, Heard::FromTheLearner, stage, tasks, started, budget).await
     }
 
-    /// Waits, showing training progress, until the learner has published adapter version
-    /// `target`; asks the learner where it is after a version jump on the topic or a quiet
-    /// while.
+    /// Waits, showing training progress, until adapter version `target` is heard as `heard`
+    /// says; asks the learner where it is after a version jump on the topic, a quiet while,
+    /// or (for [`Heard::FromTheLearner`]) once the topic has the version.
     async fn wait_for_version(
         &mut self,
         target: u64,
+        heard: Heard,
         stage: u32,
         tasks: &[String],
         started: Instant,
@@ -628,15 +644,18 @@ impl Run {
             self.check_processes()?;
             self.check_actors()?;
             self.interrupted()?;
-            let (v, done) = {
+            let (on_topic, told, done) = {
                 let sh = self.shared();
-                (sh.version, sh.train_episodes_done)
+                (sh.version, sh.learner_version, sh.train_episodes_done)
             };
-            if v >= target {
-                return Ok(());
-            }
+            let confirm = match heard {
+                Heard::OnTheTopic if on_topic >= target => return Ok(()),
+                Heard::FromTheLearner if told >= target => return Ok(()),
+                Heard::OnTheTopic => false,
+                Heard::FromTheLearner => on_topic >= target && asked.elapsed() > CONFIRM_EVERY,
+            };
             let unsure = std::mem::take(&mut self.shared().version_unsure);
-            if unsure || asked.elapsed() > QUIET {
+            if unsure || confirm || asked.elapsed() > QUIET {
                 if let Some(closed) = self.ask_version().await? {
                     // The answer comes after every frame that reached the learner before the
                     // question: a group completed a while ago and not closed will not be.
@@ -656,7 +675,8 @@ impl Run {
 
     /// Evaluates every training and held-out task on its fixed initial states.
     async fn evaluate(&mut self, stage: u32) -> Result<(Vec<f64>, Vec<f64>)> {
-        let version = self.shared().version;
+        // The learner's answer to EndStage (0 for the base): the adapter the stage ended on.
+        let version = self.shared().learner_version;
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
         self.shared().completed.clear();
         let mut expected: BTreeMap<String, Vec<u64>> = BTreeMap::new();
