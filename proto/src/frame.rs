@@ -114,22 +114,34 @@ fn bincode_config() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<{ 1 << 30 }>()
 }
 
-/// Decodes a body with an allocation cap proportional to its size: bincode reserves what a
-/// length prefix claims before it reads the bytes, so a 20-byte frame that claims a 1 GiB
-/// string would otherwise reserve 1 GiB. The cap is a type-level constant, so bodies go by
-/// size class (×16 apart), each class capped at 64× its largest body: a legitimate body
-/// claims at most a few times its length (varint integers are claimed at their in-memory
-/// size), a forged one at most 64 × 16 × its length, and never more than 1 GiB.
+/// Decodes `$body` with `$decode` (bincode's `decode_from_slice` or `borrow_decode_from_slice`)
+/// under an allocation cap proportional to the body's size: bincode reserves what a length
+/// prefix claims before it reads the bytes, so a 20-byte frame that claims a 1 GiB string
+/// would otherwise reserve 1 GiB. The cap is a type-level constant, so bodies go by size class
+/// (×16 apart), each class capped at 64× its largest body: a legitimate body claims at most a
+/// few times its length (varint integers are claimed at their in-memory size), a forged one at
+/// most 64 × 16 × its length, and never more than 1 GiB.
+macro_rules! decode_capped {
+    ($decode:path, $body:expr) => {{
+        let body: &[u8] = $body;
+        let config = bincode::config::standard();
+        if body.len() <= 4096 {
+            $decode(body, config.with_limit::<{ 4096 * 64 }>())
+        } else if body.len() <= 65536 {
+            $decode(body, config.with_limit::<{ 65536 * 64 }>())
+        } else if body.len() <= 1048576 {
+            $decode(body, config.with_limit::<{ 1048576 * 64 }>())
+        } else if body.len() <= 16777216 {
+            $decode(body, config.with_limit::<{ 16777216 * 64 }>())
+        } else {
+            $decode(body, bincode_config())
+        }
+    }};
+}
+
+/// Decodes a message body within its size class's allocation cap ([`decode_capped`]).
 fn decode_body<M: Message>(body: &[u8]) -> Result<(M, usize), bincode::error::DecodeError> {
-    macro_rules! capped {
-        ($($max:literal),*) => {
-            $(if body.len() <= $max {
-                return bincode::serde::decode_from_slice(body, bincode::config::standard().with_limit::<{ $max * 64 }>());
-            })*
-        };
-    }
-    capped!(4096, 65536, 1048576, 16777216);
-    bincode::serde::decode_from_slice(body, bincode_config())
+    decode_capped!(bincode::serde::decode_from_slice, body)
 }
 
 /// The header of an `M` frame: magic, protocol version, kind.
@@ -184,9 +196,10 @@ struct AdapterVersionRef<'a> {
 /// are slices of `frame` (a 200 MB adapter reaches each local actor as a view of the
 /// learner's shared-memory buffer, not as eight copies of it).
 pub fn decode_adapter(frame: bytes::Bytes) -> Result<AdapterVersion, FrameError> {
-    // Borrowed byte fields claim no allocation, so bincode's own cap suffices here.
+    // The byte fields are borrowed, but the strings are owned: a forged length on one would
+    // reserve what it claims, so the adapter's body has the same cap as every other body.
     let r: AdapterVersionRef = checked_decode::<AdapterVersion, _>(&frame, max_frame_bytes(), |body| {
-        bincode::serde::borrow_decode_from_slice(body, bincode_config())
+        decode_capped!(bincode::serde::borrow_decode_from_slice, body)
     })?;
     let view = |part: &[u8]| frame.slice_ref(part);
     Ok(AdapterVersion {

@@ -180,3 +180,14 @@ fn a_forged_length_prefix_reserves_no_more_than_the_allowance() {
     assert!(result.unwrap().is_err());
     assert!(largest <= allowance(bytes.len()), "allocated {largest} at once");
 }
+
+#[test]
+fn a_forged_string_length_in_an_adapter_reserves_no_more_than_the_allowance() {
+    // An adapter (epoch 0, version 0, stage 0) whose slot name claims 2²⁴ bytes, in 15; the
+    // zero-copy decoder the actors use borrows the weights but owns the strings.
+    let bytes = with_header(AdapterVersion::KIND, &[0, 0, 0, 252, 0, 0, 0, 1]);
+    let mut result = None;
+    let largest = largest_allocation(|| result = Some(proto::decode_adapter(proto::Bytes::copy_from_slice(&bytes))));
+    assert!(result.unwrap().is_err());
+    assert!(largest <= allowance(bytes.len()), "allocated {largest} at once");
+}
