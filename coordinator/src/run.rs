@@ -648,12 +648,16 @@ impl Run {
                 let sh = self.shared();
                 (sh.version, sh.learner_version, sh.train_episodes_done)
             };
-            let confirm = match heard {
-                Heard::OnTheTopic if on_topic >= target => return Ok(()),
-                Heard::FromTheLearner if told >= target => return Ok(()),
-                Heard::OnTheTopic => false,
-                Heard::FromTheLearner => on_topic >= target && asked.elapsed() > CONFIRM_EVERY,
+            let version = match heard {
+                Heard::OnTheTopic => on_topic,
+                Heard::FromTheLearner => told,
             };
+            if version >= target {
+                return Ok(());
+            }
+            // The topic has a version the learner has not told yet: ask it.
+            let confirm =
+                matches!(heard, Heard::FromTheLearner) && on_topic >= target && asked.elapsed() > CONFIRM_EVERY;
             let unsure = std::mem::take(&mut self.shared().version_unsure);
             if unsure || confirm || asked.elapsed() > QUIET {
                 if let Some(closed) = self.ask_version().await? {
