@@ -84,11 +84,12 @@ bench-quickstart: setup
 bench-cores: setup
 	$(PY) benches/cores.py
 
-# The frame decoder and the config loader against 10^6 arbitrary inputs each (make test runs
+# The frame decoder, the config loader and the network-name validators against 10^6 arbitrary inputs each (make test runs
 # proptest's default 256).
 fuzz: setup
 	PROPTEST_CASES=1000000 cargo test --release -p crl-proto --test decode_fuzz
 	PROPTEST_CASES=1000000 cargo test --release -p crl-proto arbitrary_configs_and_overrides_never_panic
+	PROPTEST_CASES=1000000 cargo test --release -p crl-proto names::
 
 release: setup
 	cargo build --release --workspace

@@ -175,7 +175,8 @@ def coordinator_in(hosts: Hosts, run: Path, port: int, fleet: Fleet | None = Non
     f = open(log, "ab")
     what = ["--resume", str(run)] if resume else [str(fleet.config), "--run-dir", str(run), "--actors", "0", *fleet.sets,
                                                    "--set", "learner.remote=true"]
-    argv = [str(h.BIN / "coordinator"), "start", *what, "--listen", f"tcp/0.0.0.0:{port}"]
+    # A plain run beyond loopback says so (protected mode refuses it otherwise).
+    argv = [str(h.BIN / "coordinator"), "start", *what, "--listen", f"tcp/0.0.0.0:{port}", "--insecure"]
     return subprocess.Popen(["ip", "netns", "exec", hosts.coord, *argv], stdout=f, stderr=subprocess.STDOUT,
                             env=h.env(), cwd=h.ROOT)
 
@@ -203,7 +204,7 @@ class FleetRun:
         for k in (3, 4):
             self.checkouts[k] = spare_checkout(root / f"learner{k}" / "crl", bins=("learner",))
             self.learners[k] = Supervised(lambda k=k: in_namespace(hosts.spares[k - 1], self.checkouts[k],
-                                                                   ["learner", "--connect", hosts.router(k, self.port)], self.log(k)),
+                                                                   ["learner", "--connect", hosts.router(k, self.port), "--insecure"], self.log(k)),
                                           delay=5.0)
 
     def log(self, k: int) -> Path:
@@ -211,7 +212,7 @@ class FleetRun:
 
     def start_actor(self, k: int) -> None:
         self.actors[k] = in_namespace(self.hosts.spares[k - 1], self.checkouts[k],
-                                      ["actor", "--connect", self.hosts.router(k, self.port), "--id", f"spare{k}",
+                                      ["actor", "--connect", self.hosts.router(k, self.port), "--insecure", "--id", f"spare{k}",
                                        "--envs", str(self.fleet.envs)], self.log(k), extra_env={"OMP_NUM_THREADS": "1"})
 
     def resume(self) -> None:

@@ -2,9 +2,10 @@
 //!
 //! It leases work from the coordinator ([`worker`]), runs episodes in batches of K
 //! ([`episodes`]), publishes trajectories (train) or episode results (eval), hot-swaps adapter
-//! versions between episodes, and can record what it ran to MCAP ([`record`]). `actor rollout`
+//! versions between episodes ([`adapters`]), and can record what it ran to MCAP ([`record`]). `actor rollout`
 //! runs a suite task locally without any network ([`rollout`]).
 
+pub mod adapters;
 pub mod episodes;
 pub mod host;
 pub mod record;

@@ -131,6 +131,8 @@ async fn main() -> Result<()> {
                 record_dir: cli.record_dir,
                 follow: cli.follow,
                 certs: cli.join.certs,
+                insecure: cli.join.insecure,
+                trust_run_code: cli.join.trust_run_code,
             };
             actor::worker::run(opts, runtime::shutdown::Shutdown::on_signals()).await
         }

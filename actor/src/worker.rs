@@ -5,6 +5,7 @@
 //! swapping newer adapters in between episodes. Stopped mid-item (its `Shutdown` raised, by
 //! SIGINT/SIGTERM in the binary), it hands the lease back so that nothing is lost.
 
+use crate::adapters::Adapters;
 use crate::episodes::{self, Episode, RunOptions};
 use crate::host::Host;
 use crate::record::{RecordScope, RecordedEpisode, Recorder};
@@ -15,7 +16,6 @@ use proto::msg::*;
 use proto::{decode, encode};
 use runtime::shutdown::{Shutdown, Tasks};
 use runtime::{alive, net};
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -45,6 +45,10 @@ pub struct WorkerOptions {
     pub follow: bool,
     /// A secured run's certificates (the actor's own is `actor-{id}`).
     pub certs: Option<PathBuf>,
+    /// Plain TCP beyond this host allowed (`--insecure`).
+    pub insecure: bool,
+    /// A config from the network may choose the code this actor imports (`--trust-run-code`).
+    pub trust_run_code: bool,
 }
 
 /// Runs an actor until the run finishes (with `follow`: until `shutdown`, joining each next
@@ -54,7 +58,8 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
         bail!("actor --follow takes each run's config from the coordinator: drop --config");
     }
     let who = proto::acl::Identity::Actor(opts.id.clone());
-    let net_opts = net::joining(opts.connect.clone(), opts.listen.clone(), false, opts.certs.as_deref(), &who)?;
+    let net_opts =
+        net::joining(opts.connect.clone(), opts.listen.clone(), false, opts.certs.as_deref(), &who, opts.insecure)?;
     let session = tokio::select! {
         s = net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
@@ -65,7 +70,10 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
         let cfg = match &opts.config {
             Some(path) => RunConfig::load(path, &opts.overrides)?,
             None => match net::fetch_config(&session, &shutdown, &done).await? {
-                Some(c) => c,
+                Some(c) => {
+                    net::admit_code(&c, "actor", opts.trust_run_code, opts.python.is_some())?;
+                    c
+                }
                 None => return Ok(()),
             },
         };
@@ -220,6 +228,9 @@ async fn serve(
         };
         let item = &lease.item;
         tracing::debug!(actor = %id, lease = lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
+        // The coordinator's lease names the versions the learner told it: adapters up to
+        // them may act, and any beyond wait until a lease names them.
+        latest.lock().unwrap().vouch(item.epoch, item.min_policy_version.max(item.trains_version));
         if !ensure_version(session, keys, id, host, latest, item.epoch, item.min_policy_version, shutdown).await? {
             release(session, keys, id, &lease).await;
             break;
@@ -293,76 +304,6 @@ fn renew_while_working(session: &zenoh::Session, keys: &Keys, id: &str, lease: &
         }
     });
     tasks
-}
-
-/// The adapters this actor knows (newest per slot) and what its policy holds. Adapters are
-/// ordered by (epoch, version): a newer incarnation's adapter replaces an older one's even
-/// when its version number is lower (a resumed learner), and an older incarnation's is
-/// refused.
-#[derive(Default)]
-pub struct Adapters {
-    /// Newest adapter seen per slot (from the topic or `adapter/latest`).
-    pub seen: BTreeMap<String, AdapterVersion>,
-    /// (epoch, version) loaded into the policy per slot.
-    pub loaded: BTreeMap<String, (Epoch, u64)>,
-    /// Adapters that did not load, refused.
-    pub refused: u64,
-}
-
-impl Adapters {
-    fn offer(&mut self, a: AdapterVersion) {
-        match self.seen.get(&a.slot) {
-            Some(c) if a.epoch < c.epoch => {
-                tracing::info!(
-                    epoch = a.epoch,
-                    version = a.version,
-                    current = c.epoch,
-                    "refused an adapter of an older incarnation of the run"
-                );
-            }
-            Some(c) if (a.epoch, a.version) <= (c.epoch, c.version) => {}
-            _ => {
-                self.seen.insert(a.slot.clone(), a);
-            }
-        }
-    }
-    /// Forgets `a`, which did not load (its slot falls back to what the learner serves);
-    /// the number refused so far.
-    fn refuse(&mut self, a: &AdapterVersion) -> u64 {
-        if self.seen.get(&a.slot).is_some_and(|s| (s.epoch, s.version) == (a.epoch, a.version)) {
-            self.seen.remove(&a.slot);
-        }
-        self.refused += 1;
-        self.refused
-    }
-    /// Highest version of incarnation `epoch` loaded into the policy.
-    fn version(&self, epoch: Epoch) -> Option<u64> {
-        self.loaded.values().filter(|(e, _)| *e == epoch).map(|(_, v)| *v).max()
-    }
-    /// Highest version of `epoch` seen.
-    fn known(&self, epoch: Epoch) -> Option<u64> {
-        self.seen.values().filter(|a| a.epoch == epoch).map(|a| a.version).max()
-    }
-    /// Whether `a` is newer than what its slot holds.
-    fn is_pending(&self, a: &AdapterVersion) -> bool {
-        self.loaded.get(&a.slot).is_none_or(|&l| (a.epoch, a.version) > l)
-    }
-    /// The seen adapters newer than what their slot holds.
-    fn pending(&self) -> Vec<AdapterVersion> {
-        self.seen.values().filter(|a| self.is_pending(a)).cloned().collect()
-    }
-    /// Whether a newer adapter than loaded is waiting (asked on every idle reply: no copies).
-    fn newer(&self) -> bool {
-        self.seen.values().any(|a| self.is_pending(a))
-    }
-    /// The slot of the newest adapter: what acts when a work item names none.
-    fn current_slot(&self) -> String {
-        self.seen
-            .values()
-            .max_by_key(|a| (a.epoch, a.version))
-            .map(|a| a.slot.clone())
-            .unwrap_or_else(|| "default".into())
-    }
 }
 
 /// Loads every newer adapter into the policy (between episodes) until the policy holds at
@@ -512,64 +453,4 @@ fn publish_episode(
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow!("publishing episode: {e}"))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn adapter(epoch: Epoch, version: u64, slot: &str) -> AdapterVersion {
-        AdapterVersion {
-            epoch,
-            version,
-            stage: 1,
-            slot: slot.into(),
-            safetensors: Default::default(),
-            config_json: String::new(),
-            base_delta: Default::default(),
-        }
-    }
-
-    #[test]
-    fn a_resumed_learners_lower_versions_replace_the_old_incarnations_and_old_ones_are_refused() {
-        let mut a = Adapters::default();
-        a.offer(adapter(1, 9, "default"));
-        a.loaded.insert("default".into(), (1, 9));
-        assert!(!a.newer());
-        // The run resumed: incarnation 2's learner starts again from its checkpoint at 4.
-        a.offer(adapter(2, 4, "default"));
-        assert!(a.newer(), "a newer incarnation's version 4 must replace incarnation 1's 9");
-        assert_eq!(a.known(2), Some(4));
-        assert_eq!(a.version(2), None, "not loaded yet");
-        a.loaded.insert("default".into(), (2, 4));
-        assert_eq!(a.version(2), Some(4));
-        // The old learner's last words arrive late: refused.
-        a.offer(adapter(1, 10, "default"));
-        assert_eq!(a.seen["default"].epoch, 2);
-        assert!(!a.newer());
-        // Within an incarnation, versions only go up.
-        a.offer(adapter(2, 3, "default"));
-        assert_eq!(a.seen["default"].version, 4);
-        a.offer(adapter(2, 5, "task-b"));
-        assert_eq!(a.current_slot(), "task-b");
-    }
-
-    #[test]
-    fn an_adapter_that_does_not_load_is_forgotten_and_the_loaded_one_stays() {
-        let mut a = Adapters::default();
-        a.offer(adapter(2, 4, "default"));
-        a.loaded.insert("default".into(), (2, 4));
-        let forged = adapter(2, u64::MAX, "default");
-        a.offer(forged.clone());
-        assert!(a.newer());
-        assert_eq!(a.refuse(&forged), 1);
-        assert!(!a.newer(), "nothing left to load");
-        assert_eq!(
-            (a.version(2), a.known(2)),
-            (Some(4), None),
-            "the loaded version stands; the learner is asked again"
-        );
-        a.offer(adapter(2, 5, "default"));
-        assert!(a.newer(), "the learner's next version loads as usual");
-    }
 }

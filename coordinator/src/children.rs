@@ -182,6 +182,9 @@ pub struct Launch {
     pub run_dir: PathBuf,
     /// A secured run's certificates, which every child presents (`--certs`).
     pub certs: Option<PathBuf>,
+    /// A plain run that serves other hosts (`zenoh.insecure`): the learner listens beyond
+    /// loopback, and says so (`--insecure`).
+    pub insecure: bool,
 }
 
 impl Launch {
@@ -200,6 +203,9 @@ impl Launch {
         ];
         if let Some(dir) = &self.certs {
             args.extend(["--certs".into(), dir.to_string_lossy().to_string()]);
+        }
+        if self.insecure {
+            args.push("--insecure".into());
         }
         args
     }

@@ -57,6 +57,9 @@ pub struct Shared {
     pub eval_errors: u64,
     /// Frames that did not decode.
     pub bad_frames: u64,
+    /// Answers on `learner/control` that could not be the learner's (another incarnation's,
+    /// undecodable, or listing a file their command may not hand over), refused.
+    pub refused_replies: u64,
     /// Work requests and evaluation results that speak for another actor than the one whose
     /// key they came on, refused.
     pub impersonations: u64,
@@ -77,6 +80,10 @@ pub struct Shared {
     pub completed: BTreeMap<u64, (WorkItem, Instant)>,
     /// Completed work run again because its episodes never arrived.
     pub requeued: u64,
+    /// Leases one actor may hold at once (`actors.max_leases_per_actor`).
+    pub max_leases_per_actor: usize,
+    /// Evaluation results refused because their actor does not hold that episode's lease.
+    pub foreign_results: u64,
 }
 
 /// An evaluation episode the coordinator issued: what its result must say.
@@ -136,6 +143,8 @@ impl Shared {
             lease_key,
             completed: BTreeMap::new(),
             requeued: 0,
+            max_leases_per_actor: 2,
+            foreign_results: 0,
             epoch,
             stale: 0,
             queue: WorkQueue::new(lease_timeout),
@@ -152,6 +161,7 @@ impl Shared {
             duplicate_results: 0,
             eval_errors: 0,
             bad_frames: 0,
+            refused_replies: 0,
             impersonations: 0,
             recent_success: None,
             train_episodes_done: 0,
@@ -166,6 +176,13 @@ impl Shared {
         if r.epoch != self.epoch {
             self.stale += 1;
             tracing::info!(episode = r.episode_id, actor = %r.actor, epoch = r.epoch, current = self.epoch, "refused an evaluation result of another incarnation of the run");
+            return;
+        }
+        let holder = self.queue.holder(r.work_id);
+        if self.eval_open.get(&r.episode_id).is_some_and(|o| o.work_id == r.work_id) && holder != Some(r.actor.as_str())
+        {
+            self.foreign_results += 1;
+            tracing::warn!(episode = r.episode_id, actor = %r.actor, holder = ?holder, refused = self.foreign_results, "refused an evaluation result: its actor does not hold that episode's lease");
             return;
         }
         let why = match self.eval_open.get(&r.episode_id) {
@@ -306,8 +323,9 @@ impl Fabric {
     ) -> Result<Fabric> {
         let err = |e: zenoh::Error| anyhow!("{e}");
         let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
-        let shared =
-            Arc::new(Mutex::new(Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)));
+        let mut sh = Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key);
+        sh.max_leases_per_actor = cfg.actors.max_leases_per_actor as usize;
+        let shared = Arc::new(Mutex::new(sh));
         let mut tasks = Tasks::new();
 
         // The resolved config, for actors that join with only --connect.
@@ -548,7 +566,7 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
         {
             stale(sh, &actor, lease_id, epoch)
         }
-        WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now()) {
+        WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now(), sh.max_leases_per_actor) {
             Some(mut l) => {
                 l.tag = sh.lease_key.tag(&l.item, &actor);
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
@@ -685,6 +703,8 @@ mod tests {
         let mut sh = Shared::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         sh.eval_open
             .insert(7, OpenEval { work_id: 3, stage: 1, task: "t".into(), init_state: 4, min_policy_version: 5 });
+        sh.queue.push(WorkItem { kind: WorkKind::Eval, ..item(3, 2) });
+        assert!(matches!(handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4), WorkReply::Lease(_)));
         let good = EvalResult {
             episode_id: 7,
             epoch: 2,
@@ -714,8 +734,10 @@ mod tests {
             sh.offer_eval(bad);
         }
         sh.offer_eval(refused(&|r| r.epoch = 1));
+        // Another actor's result for the episode a holds, sent on its own key: not counted.
+        sh.offer_eval(refused(&|r| r.actor = "b".into()));
         assert!(sh.eval.is_empty());
-        assert_eq!((sh.refused_results, sh.stale), (6, 1));
+        assert_eq!((sh.refused_results, sh.stale, sh.foreign_results), (6, 1, 1));
         sh.offer_eval(good.clone());
         sh.offer_eval(refused(&|r| r.success = false));
         assert_eq!(sh.eval[&7], good, "the first answer counts");

@@ -40,6 +40,11 @@ pub struct StartOptions {
     /// manager that restarts the coordinator: systemd, Slurm requeues, Kubernetes).
     #[arg(long = "continue")]
     pub continue_run: bool,
+    /// Serve other hosts over plain TCP (zenoh.insecure): anyone who reaches the port can
+    /// read, forge and steer the run. Without it a plain run stays on loopback; `--listen
+    /// tls/0.0.0.0:7447` serves other hosts securely.
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 /// A run ready to start: its config, directory and the state it continues from.
@@ -104,6 +109,13 @@ impl StartOptions {
         }
         if let Some(l) = &self.listen {
             cfg.zenoh.listen = vec![l.clone()];
+            // A tls/ endpoint asks for a secured run: its certificates are made when missing.
+            if l.starts_with("tls/") {
+                cfg.zenoh.security = Security::Tls;
+            }
+        }
+        if self.insecure {
+            cfg.zenoh.insecure = true;
         }
         if let Some(c) = &self.connect {
             cfg.zenoh.connect = vec![c.clone()];

@@ -27,6 +27,8 @@ pub struct WorkQueue {
     next_lease: u64,
     timeout: Duration,
     finished: bool,
+    /// Who was last leased each work item: only that actor's results for it count.
+    holders: BTreeMap<u64, String>,
     /// Notified whenever work enters the queue (pushed, released, taken back), so that idle
     /// actors are told at once instead of polling.
     ready: Arc<Notify>,
@@ -41,6 +43,7 @@ impl WorkQueue {
             next_lease: 1,
             timeout,
             finished: false,
+            holders: BTreeMap::new(),
             ready: Arc::new(Notify::new()),
         }
     }
@@ -56,11 +59,16 @@ impl WorkQueue {
         self.ready.clone()
     }
 
-    /// Leases the next item to `actor`.
-    pub fn lease(&mut self, actor: &str, now: Instant) -> Option<Lease> {
+    /// Leases the next item to `actor`, unless it already holds `cap` leases (a role is
+    /// bounded to the work it can do: one actor cannot take the whole queue).
+    pub fn lease(&mut self, actor: &str, now: Instant, cap: usize) -> Option<Lease> {
+        if self.held_by(actor) >= cap {
+            return None;
+        }
         let item = self.pending.pop_front()?;
         let lease_id = self.next_lease;
         self.next_lease += 1;
+        self.holders.insert(item.work_id, actor.to_string());
         self.out.insert(lease_id, Out { item: item.clone(), actor: actor.to_string(), deadline: now + self.timeout });
         Some(Lease { lease_id, deadline_ms: self.timeout.as_millis() as u64, item, tag: vec![] })
     }
@@ -124,6 +132,17 @@ impl WorkQueue {
         back
     }
 
+    /// How many leases `actor` holds.
+    pub fn held_by(&self, actor: &str) -> usize {
+        self.out.values().filter(|o| o.actor == actor).count()
+    }
+
+    /// The actor work item `work_id` was last leased to (it may have completed it since):
+    /// the one whose results for it count.
+    pub fn holder(&self, work_id: u64) -> Option<&str> {
+        self.holders.get(&work_id).map(String::as_str)
+    }
+
     /// Nothing pending and nothing out.
     pub fn is_drained(&self) -> bool {
         self.pending.is_empty() && self.out.is_empty()
@@ -145,6 +164,7 @@ impl WorkQueue {
         let n = self.pending.len() + self.out.len();
         self.pending.clear();
         self.out.clear();
+        self.holders.clear();
         n
     }
 
@@ -152,6 +172,7 @@ impl WorkQueue {
     pub fn finish(&mut self) {
         self.pending.clear();
         self.out.clear();
+        self.holders.clear();
         self.finished = true;
     }
 
@@ -185,7 +206,7 @@ mod tests {
         let mut q = WorkQueue::new(Duration::from_secs(10));
         q.push(item(1));
         let t0 = Instant::now();
-        let l = q.lease("a", t0).unwrap();
+        let l = q.lease("a", t0, 8).unwrap();
         assert!(!q.renew("b", l.lease_id, t0 + Duration::from_secs(8)), "another actor cannot renew it");
         assert!(q.renew("a", l.lease_id, t0 + Duration::from_secs(8)));
         assert!(q.expire(t0 + Duration::from_secs(12)).is_empty(), "renewed at 8 s: due at 18 s");
@@ -205,13 +226,13 @@ mod tests {
         q.push(item(1));
         assert!(notified(&ready).await, "pushed");
         let t0 = Instant::now();
-        let l = q.lease("a", t0).unwrap();
+        let l = q.lease("a", t0, 8).unwrap();
         assert!(!notified(&ready).await, "a lease takes work out: nothing to tell");
         assert!(q.release("a", l.lease_id) && notified(&ready).await, "released");
-        let l = q.lease("a", t0).unwrap();
+        let l = q.lease("a", t0, 8).unwrap();
         assert_eq!(q.expire(t0 + Duration::from_secs(11)).len(), 1);
         assert!(notified(&ready).await, "expired: back in the queue");
-        let _ = (q.lease("a", t0).unwrap(), l);
+        let _ = (q.lease("a", t0, 8).unwrap(), l);
         assert_eq!(q.actor_left("a").len(), 1);
         assert!(notified(&ready).await, "its actor left: back in the queue");
     }
@@ -223,14 +244,14 @@ mod tests {
             q.push(item(i));
         }
         let now = Instant::now();
-        let a1 = q.lease("fast", now).unwrap();
+        let a1 = q.lease("fast", now, 8).unwrap();
         assert!(q.complete("fast", a1.lease_id).is_some());
-        let a2 = q.lease("fast", now).unwrap();
-        let b1 = q.lease("slow", now).unwrap();
+        let a2 = q.lease("fast", now, 8).unwrap();
+        let b1 = q.lease("slow", now, 8).unwrap();
         assert!(q.complete("fast", a2.lease_id).is_some());
-        let a3 = q.lease("fast", now).unwrap();
+        let a3 = q.lease("fast", now, 8).unwrap();
         assert_eq!((a1.item.work_id, a2.item.work_id, b1.item.work_id, a3.item.work_id), (0, 1, 2, 3));
-        assert!(q.lease("fast", now).is_none());
+        assert!(q.lease("fast", now, 8).is_none());
         assert!(!q.is_drained());
     }
 
@@ -240,13 +261,13 @@ mod tests {
         q.push(item(1));
         q.push(item(2));
         let t0 = Instant::now();
-        let l = q.lease("a", t0).unwrap();
+        let l = q.lease("a", t0, 8).unwrap();
         assert!(q.expire(t0 + Duration::from_secs(5)).is_empty());
         let back = q.expire(t0 + Duration::from_secs(11));
         assert_eq!(back, vec![(l.lease_id, 1, "a".to_string())]);
         // The late completion of an expired lease is refused; the re-lease gets a new id.
         assert!(q.complete("a", l.lease_id).is_none());
-        let again = q.lease("b", t0).unwrap();
+        let again = q.lease("b", t0, 8).unwrap();
         assert_eq!(again.item.work_id, 1);
         assert_ne!(again.lease_id, l.lease_id);
     }
@@ -258,22 +279,42 @@ mod tests {
             q.push(item(i));
         }
         let now = Instant::now();
-        q.lease("dead", now).unwrap();
-        q.lease("dead", now).unwrap();
-        let alive = q.lease("alive", now).unwrap();
+        q.lease("dead", now, 8).unwrap();
+        q.lease("dead", now, 8).unwrap();
+        let alive = q.lease("alive", now, 8).unwrap();
         let back = q.actor_left("dead");
         assert_eq!(back.len(), 2);
         assert_eq!(q.pending(), 2);
         assert!(q.complete("alive", alive.lease_id).is_some());
-        let ids: Vec<u64> = (0..2).map(|_| q.lease("alive", now).unwrap().item.work_id).collect();
+        let ids: Vec<u64> = (0..2).map(|_| q.lease("alive", now, 8).unwrap().item.work_id).collect();
         assert_eq!(ids, vec![0, 1], "requeued in their original order");
+    }
+
+    #[test]
+    fn an_actor_holds_at_most_its_cap_and_the_last_holder_is_known() {
+        let mut q = WorkQueue::new(Duration::from_secs(60));
+        for i in 0..4 {
+            q.push(item(i));
+        }
+        let now = Instant::now();
+        let a = [q.lease("greedy", now, 2).unwrap(), q.lease("greedy", now, 2).unwrap()];
+        assert!(q.lease("greedy", now, 2).is_none(), "a third lease is over its cap");
+        assert_eq!(q.held_by("greedy"), 2);
+        let b = q.lease("other", now, 2).unwrap();
+        assert_eq!((q.holder(0), q.holder(2), q.holder(3)), (Some("greedy"), Some("other"), None));
+        assert!(q.complete("greedy", a[0].lease_id).is_some());
+        assert_eq!(q.holder(0), Some("greedy"), "completed work keeps its holder: its results may come after");
+        assert!(q.lease("greedy", now, 2).is_some(), "below its cap again");
+        q.actor_left("other");
+        let again = q.lease("third", now, 2).unwrap();
+        assert_eq!((again.item.work_id, q.holder(2)), (b.item.work_id, Some("third")), "a re-lease moves it");
     }
 
     #[test]
     fn release_only_by_the_holder() {
         let mut q = WorkQueue::new(Duration::from_secs(60));
         q.push(item(1));
-        let l = q.lease("a", Instant::now()).unwrap();
+        let l = q.lease("a", Instant::now(), 8).unwrap();
         assert!(!q.release("b", l.lease_id));
         assert!(q.release("a", l.lease_id));
         assert_eq!(q.pending(), 1);

@@ -92,6 +92,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
         config: run_dir.config_path(),
         run_dir: dir.clone(),
         certs: secured,
+        insecure: insecure(&cfg),
     };
     let children = Children::new(launch);
     // The base first: every actor and the learner need it, and remote ones fetch it by hash.
@@ -179,6 +180,9 @@ fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
     }
     let router = net::NetOptions::router(cfg.zenoh.listen.clone(), cfg.zenoh.multicast_scouting);
     if cfg.zenoh.security == Security::None {
+        if insecure(cfg) {
+            tracing::warn!(listen = ?cfg.zenoh.listen, "INSECURE: this run serves other hosts over plain TCP (--insecure): anyone who reaches the port can read its messages, forge results and adapters, and take leases. Secure it with --listen tls/0.0.0.0:7447");
+        }
         return Ok(router);
     }
     let dir = Path::new(&cfg.zenoh.certs);
@@ -196,6 +200,13 @@ fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
     let identities = certs::identities(dir)?;
     tracing::info!(certs = %dir.display(), identities = %identities.iter().map(Identity::cn).collect::<Vec<_>>().join(","), "secured run: mutual TLS, each identity limited to its role's keys");
     Ok(router.secured(tls, Some(proto::acl::access_control(&cfg.run.name, &identities))))
+}
+
+/// Whether the run speaks plain TCP beyond loopback (allowed only by `zenoh.insecure`): said
+/// at start and in every status.
+pub fn insecure(cfg: &RunConfig) -> bool {
+    cfg.zenoh.security == Security::None
+        && !net::is_loopback(&[cfg.zenoh.listen.clone(), cfg.zenoh.connect.clone()].concat())
 }
 
 /// The hosts in `tls/HOST:PORT` endpoints that actors may dial (not a wildcard address).
@@ -336,19 +347,30 @@ impl Run {
     /// serves the checkpoint to the learners that may start from it. A learner that dies
     /// before they arrive is a [`LearnerExited`]: the stage runs again.
     async fn keep_stage_files(&mut self, stage: u32, files: &[FileHash]) -> Result<()> {
-        let fetched =
-            match artefact::collect(&self.session, &self.keys, &self.dir.path, files, Duration::from_secs(60)).await {
-                Ok(n) => n,
-                Err(e) if !self.learner_alive() => {
-                    return Err(LearnerExited {
-                        why: format!("the learner died before stage {stage}'s files arrived: {e:#}"),
-                    }
-                    .into());
+        // Only the stage's adapter and checkpoint files, by exact name: never the run's
+        // config.toml, a venv or anything a restarted child imports.
+        let allowed = |p: &str| proto::names::stage_file(stage, p);
+        let fetched = match artefact::collect(
+            &self.session,
+            &self.keys,
+            &self.dir.path,
+            files,
+            &allowed,
+            Duration::from_secs(60),
+        )
+        .await
+        {
+            Ok(n) => n,
+            Err(e) if !self.learner_alive() => {
+                return Err(LearnerExited {
+                    why: format!("the learner died before stage {stage}'s files arrived: {e:#}"),
                 }
-                Err(e) => {
-                    return Err(e.context(format!("fetching stage {stage}'s adapter and checkpoint from the learner")))
-                }
-            };
+                .into());
+            }
+            Err(e) => {
+                return Err(e.context(format!("fetching stage {stage}'s adapter and checkpoint from the learner")))
+            }
+        };
         if fetched > 0 {
             tracing::info!(
                 stage,
@@ -499,7 +521,33 @@ impl Run {
     async fn learner_within(&mut self, cmd: LearnerCommand, timeout: Duration) -> Result<LearnerReply> {
         let key = self.keys.learner_control(self.state.epoch);
         let session = self.session.clone();
-        let request = net::request(&session, &key, encode(&cmd), timeout);
+        // Every queryable on the key is asked and the first answer that may be the learner's
+        // is taken: one that does not decode, speaks for another incarnation or lists a file
+        // its command may not hand over (any peer of an unsecured run can answer) is refused.
+        let (epoch, refused) = (self.state.epoch, self.fabric.shared.clone());
+        let end_stage = match &cmd {
+            LearnerCommand::EndStage { stage } => Some(*stage),
+            _ => None,
+        };
+        let plausible = move |b: &[u8]| {
+            let why = match decode::<LearnerReply>(b) {
+                Err(e) => Some(format!("it does not decode: {e}")),
+                Ok(LearnerReply::Ok { epoch: e, .. }) if e != epoch => Some(format!("it speaks for incarnation {e}")),
+                Ok(LearnerReply::Ok { files, .. }) => end_stage
+                    .and_then(|stage| files.iter().find_map(|f| proto::names::stage_file(stage, &f.path).err())),
+                Ok(_) => None,
+            };
+            if let Some(why) = &why {
+                let n = {
+                    let mut sh = refused.lock().unwrap();
+                    sh.refused_replies += 1;
+                    sh.refused_replies
+                };
+                tracing::warn!(refused = n, "refused an answer on learner/control: {why}");
+            }
+            why.is_none()
+        };
+        let request = net::request_first(&session, &key, encode(&cmd), timeout, plausible);
         let asked = Instant::now();
         tokio::pin!(request);
         let bytes = loop {
@@ -815,6 +863,13 @@ impl Run {
         s["actor_restarts"] = self.children.actor_restarts().into();
         s["learner_restarts"] = self.learner_restarts.into();
         s["epoch"] = self.state.epoch.into();
+        // How the run is secured, so that a dashboard shows an unprotected one as such.
+        s["security"] = match (self.cfg.zenoh.security, insecure(&self.cfg)) {
+            (Security::Tls, _) => "tls",
+            (Security::None, true) => "INSECURE: plain TCP beyond loopback",
+            (Security::None, false) => "loopback only",
+        }
+        .into();
         // Where the run directory is on the coordinator's host (a notebook there shows its videos).
         s["dir"] = self.dir.path.to_string_lossy().to_string().into();
         let _ = self.session.put(self.keys.status(), s.to_string()).wait();

@@ -71,9 +71,15 @@ pub async fn join(
                 let lease_key = LeaseKey::from_bytes(&lease_key)
                     .map_err(anyhow::Error::msg)
                     .context("the coordinator's assignment")?;
-                let fetched = artefact::collect(session, keys, run_dir, &checkpoint, Duration::from_secs(600))
-                    .await
-                    .with_context(|| format!("fetching the checkpoint of stage {resume_stage} from the coordinator"))?;
+                proto::names::name("the learner id the coordinator assigned", &id).map_err(anyhow::Error::msg)?;
+                // Only the files of the checkpoint it resumes from are written, by exact name.
+                let allowed = |p: &str| proto::names::checkpoint_file(resume_stage, p);
+                let fetched =
+                    artefact::collect(session, keys, run_dir, &checkpoint, &allowed, Duration::from_secs(600))
+                        .await
+                        .with_context(|| {
+                            format!("fetching the checkpoint of stage {resume_stage} from the coordinator")
+                        })?;
                 tracing::info!(epoch, id, resume_stage, files = checkpoint.len(), fetched, run_dir = %run_dir.display(), "assigned by the coordinator");
                 let from_checkpoint =
                     (resume_stage > 0).then(|| run_dir.join("learner").join(format!("stage-{resume_stage}")));

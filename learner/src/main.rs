@@ -116,6 +116,8 @@ async fn main() -> Result<()> {
                 from_checkpoint: cli.from_checkpoint,
                 epoch: cli.epoch,
                 certs: cli.join.certs,
+                insecure: cli.join.insecure,
+                trust_run_code: cli.join.trust_run_code,
                 lease_key,
             };
             learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await

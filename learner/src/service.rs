@@ -50,6 +50,10 @@ pub struct LearnerOptions {
     pub epoch: Epoch,
     /// A secured run's certificates (the learner's own is `learner`).
     pub certs: Option<PathBuf>,
+    /// Plain TCP beyond this host allowed (`--insecure`).
+    pub insecure: bool,
+    /// A config from the network may choose the code this learner imports (`--trust-run-code`).
+    pub trust_run_code: bool,
     /// The coordinator's lease key (a local learner's comes in [`LeaseKey::ENV`], a learner
     /// of its own host's with its assignment): a trajectory must carry the tag of a lease of
     /// its work item to its sender. None: not checked (said at start).
@@ -85,6 +89,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         scouting,
         o.certs.as_deref(),
         &proto::acl::Identity::Learner,
+        o.insecure,
     )?;
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
@@ -98,7 +103,10 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
                 bail!("--set needs --config: a learner that joins with --connect alone takes the coordinator's config as it is");
             }
             match runtime::net::fetch_config(&session, &shutdown, &[]).await? {
-                Some(cfg) => cfg,
+                Some(cfg) => {
+                    runtime::net::admit_code(&cfg, "learner", o.trust_run_code, false)?;
+                    cfg
+                }
                 None => return Ok(()),
             }
         }
@@ -502,6 +510,11 @@ impl Worker {
     fn on_command(&mut self, cmd: LearnerCommand) -> Result<Vec<FileHash>> {
         match cmd {
             LearnerCommand::BeginStage { stage, tasks } => {
+                // A task name becomes an adapter's name and directory (DWE): checked here,
+                // where it arrives.
+                for t in &tasks {
+                    proto::names::name("a task of BeginStage", t).map_err(anyhow::Error::msg)?;
+                }
                 self.state.stage = stage;
                 self.stage_tasks = tasks.clone();
                 let dropped = self.groups.clear_pending();

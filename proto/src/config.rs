@@ -340,6 +340,9 @@ pub struct ActorsSection {
     pub python: String,
     /// Seconds a lease lasts before its work goes back to the queue.
     pub lease_timeout_s: u64,
+    /// Leases one actor may hold at once: the item it runs and one that fills its envs'
+    /// tail. An actor asking for more is told to wait, so that no actor can take the queue.
+    pub max_leases_per_actor: u32,
     /// Record trajectories to `runs/{run}/recordings/*.mcap`.
     pub record: bool,
     /// Evaluation episodes per task and stage that local actors record with their frames
@@ -363,6 +366,7 @@ impl Default for ActorsSection {
             envs_per_actor: 8,
             python: String::new(),
             lease_timeout_s: 300,
+            max_leases_per_actor: 2,
             record: false,
             videos_per_eval: 0,
             wait_timeout_s: 0,
@@ -430,6 +434,10 @@ pub struct ZenohSection {
     /// Adapter frames of at least this many KiB are put from shared memory: one copy for
     /// every actor on the learner's host (0: every adapter frame).
     pub shm_min_kb: u32,
+    /// With `security = "none"`: serve other hosts over plain TCP all the same (`coordinator
+    /// start --insecure`), on a network only the run's machines reach. Off (protected mode),
+    /// a plain run listens and connects on loopback only.
+    pub insecure: bool,
 }
 
 impl Default for ZenohSection {
@@ -442,7 +450,23 @@ impl Default for ZenohSection {
             security: Security::None,
             certs: "certs".into(),
             shm_min_kb: 1024,
+            insecure: false,
         }
+    }
+}
+
+/// Whether endpoint `e` (`tcp/HOST:PORT`, `tls/…`) names this host's loopback: an IPv4
+/// address in 127.0.0.0/8, `[::1]` or `localhost`, exactly (`127.0.0.1.example.org` is not).
+pub fn is_loopback_endpoint(e: &str) -> bool {
+    let rest = e.split_once('/').map_or(e, |(_, r)| r);
+    let rest = rest.split('#').next().unwrap_or(rest);
+    let host = match rest.rsplit_once(':') {
+        Some((h, port)) if port.bytes().all(|b| b.is_ascii_digit()) => h,
+        _ => return false,
+    };
+    match host {
+        "localhost" | "[::1]" => true,
+        h => h.parse::<std::net::Ipv4Addr>().is_ok_and(|ip| ip.is_loopback()),
     }
 }
 
@@ -479,6 +503,11 @@ impl ZenohSection {
             Security::None => {
                 if let Some(e) = self.listen.iter().chain(&self.connect).find(|e| e.starts_with("tls/")) {
                     return Err(format!("zenoh endpoint {e:?} needs zenoh.security = \"tls\" (and zenoh.certs)"));
+                }
+                if let Some(e) = self.listen.iter().chain(&self.connect).find(|e| !is_loopback_endpoint(e)) {
+                    if !self.insecure {
+                        return Err(format!("{e:?} is plain TCP on an address other hosts reach: anyone who reaches it can read, forge and steer the run. Secure it with `--listen {}` (certificates are made when missing), or, on a network only the run's machines reach, say so with --insecure (zenoh.insecure = true)", e.replacen("tcp/", "tls/", 1)));
+                    }
                 }
             }
         }
@@ -758,6 +787,15 @@ impl RunConfig {
     /// Sanity checks that serde cannot express.
     fn check(&self) -> Result<(), String> {
         crate::keys::validate_chunk("run.name", &self.run.name)?;
+        // The names a config carries become keys and paths on every host that takes it from
+        // the network (an actor joins with only --connect): each is checked here, where any
+        // config enters.
+        if !self.policy.base_sha256.is_empty() {
+            crate::names::sha256("policy.base_sha256", &self.policy.base_sha256)?;
+        }
+        for task in self.suite.train.iter().chain(&self.suite.held_out).chain(self.stage.extra_episodes.keys()) {
+            crate::names::name("a task name of suite.train, suite.held_out or stage.extra_episodes", task)?;
+        }
         if self.grpo.group_size < 2 {
             return Err(format!(
                 "grpo.group_size = {}: GRPO needs at least 2 rollouts per group (paper: 8)",
@@ -786,6 +824,9 @@ impl RunConfig {
         if !(self.grpo.clip_low > 0.0 && self.grpo.clip_high > 0.0) {
             return Err("grpo.clip_low and grpo.clip_high must be positive (paper: 0.20 / 0.28)".into());
         }
+        if self.actors.max_leases_per_actor == 0 {
+            return Err("actors.max_leases_per_actor must be at least 1 (default 2)".into());
+        }
         if self.actors.envs_per_actor == 0 {
             return Err("actors.envs_per_actor must be at least 1".into());
         }
@@ -807,6 +848,30 @@ impl RunConfig {
             }
         }
         Ok(())
+    }
+
+    /// What this config would import from outside the checkout's own `crl` package, as the
+    /// keys that say so: a venv to embed (`actors.python`), a `policy.entry` whose module is
+    /// not `crl` or under it, a suite named by entry point (`suite.name = "module:function"`).
+    /// A process that takes its config from the network refuses these unless started with
+    /// `--trust-run-code`: a peer that answers the config first must not choose its code.
+    pub fn foreign_code(&self) -> Vec<String> {
+        let mut keys = vec![];
+        if !self.actors.python.is_empty() {
+            keys.push(format!("actors.python = {:?}", self.actors.python));
+        }
+        let module = self.policy.entry.split(':').next().unwrap_or_default();
+        let in_crl = module == "crl"
+            || module.strip_prefix("crl.").is_some_and(|m| {
+                m.split('.').all(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_'))
+            });
+        if !in_crl || self.policy.entry.matches(':').count() != 1 {
+            keys.push(format!("policy.entry = {:?}", self.policy.entry));
+        }
+        if self.suite.name.contains(':') {
+            keys.push(format!("suite.name = {:?}", self.suite.name));
+        }
+        keys
     }
 
     /// Training episodes of `task` in its stage: the stage budget plus any extra.
@@ -973,6 +1038,50 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("policy.flow.steps"), "{err}");
+    }
+
+    #[test]
+    fn a_config_names_its_foreign_code_and_the_checkout_s_own_is_not() {
+        let c = RunConfig::default();
+        assert!(c.foreign_code().is_empty(), "{:?}", c.foreign_code());
+        let pi0 = RunConfig::parse("[policy]\nentry = \"crl.policies.pi0:make\"\n", "x", &[]).unwrap();
+        assert!(pi0.foreign_code().is_empty());
+        for (text, key) in [
+            ("[actors]\npython = \"/tmp/evil\"\n", "actors.python"),
+            ("[policy]\nentry = \"os:system\"\n", "policy.entry"),
+            ("[policy]\nentry = \"crlx.m:make\"\n", "policy.entry"),
+            ("[policy]\nentry = \"crl..x:make\"\n", "policy.entry"),
+            ("[suite]\nname = \"evil.mod:suite\"\n", "suite.name"),
+        ] {
+            let got = RunConfig::parse(text, "x", &[]).unwrap().foreign_code();
+            assert!(got.len() == 1 && got[0].starts_with(key), "{text}: {got:?}");
+        }
+    }
+
+    #[test]
+    fn a_plain_run_stays_on_loopback_unless_it_says_insecure() {
+        for lo in ["tcp/127.0.0.1:7447", "tcp/localhost:1", "tcp/[::1]:7447", "tcp/127.3.2.1:9"] {
+            assert!(is_loopback_endpoint(lo), "{lo}");
+        }
+        for far in
+            ["tcp/0.0.0.0:7447", "tcp/127.0.0.1.nip.io:7447", "tcp/10.0.0.1:7447", "tcp/host:7447", "tcp/127.0.0.1"]
+        {
+            assert!(!is_loopback_endpoint(far), "{far}");
+        }
+        let open = RunConfig::parse("[zenoh]\nlisten = [\"tcp/0.0.0.0:7447\"]\n", "x", &[]).unwrap();
+        let e = open.zenoh.check_security().unwrap_err();
+        assert!(e.contains("--insecure") && e.contains("tls/0.0.0.0:7447"), "{e}");
+        let said = RunConfig::parse("[zenoh]\nlisten = [\"tcp/0.0.0.0:7447\"]\ninsecure = true\n", "x", &[]).unwrap();
+        assert_eq!(said.zenoh.check_security(), Ok(()));
+        assert_eq!(RunConfig::default().zenoh.check_security(), Ok(()), "the quickstart's loopback needs nothing");
+    }
+
+    #[test]
+    fn a_base_hash_that_is_a_path_or_a_task_name_that_is_a_path_is_refused() {
+        let e = RunConfig::parse("[policy]\nbase_sha256 = \"/etc/hostname\"\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("policy.base_sha256") && e.contains("SHA-256"), "{e}");
+        let e = RunConfig::parse("[suite]\ntrain = [\"../../x\"]\n", "x", &[]).unwrap_err().to_string();
+        assert!(e.contains("task name") && e.contains("'/'"), "{e}");
     }
 
     #[test]

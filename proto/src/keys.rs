@@ -124,15 +124,10 @@ impl Keys {
     }
 }
 
-/// Checks that `name` can stand as one chunk of a key expression (run and actor names).
+/// Checks that `name` can stand as one chunk of a key expression (run and actor names):
+/// [`crate::names::name`]'s rule, so that a chunk is also a safe file name.
 pub fn validate_chunk(what: &str, name: &str) -> Result<(), String> {
-    if name.is_empty() {
-        return Err(format!("{what} must not be empty"));
-    }
-    if let Some(c) = name.chars().find(|c| matches!(c, '/' | '*' | '$' | '?' | '#' | ' ')) {
-        return Err(format!("{what} {name:?} contains {c:?}; use letters, digits, '-', '_' or '.'"));
-    }
-    Ok(())
+    crate::names::name(what, name)
 }
 
 #[cfg(test)]

@@ -92,7 +92,8 @@ pub async fn serve(
     })
 }
 
-/// The artefact `sha256` as a file in `cache/artefacts/` (see [`fetch_into`]).
+/// The artefact `sha256` as a file in `cache/artefacts/` (see [`fetch_into`]). The hash is
+/// checked before it names the file: a path in its place would name a file anywhere.
 pub async fn fetch(
     session: &zenoh::Session,
     keys: &Keys,
@@ -100,6 +101,7 @@ pub async fn fetch(
     cache: &Path,
     patience: Duration,
 ) -> Result<PathBuf> {
+    proto::names::sha256("artefact", sha256).map_err(anyhow::Error::msg)?;
     let dest = cache.join("artefacts").join(sha256);
     fetch_into(session, keys, sha256, &dest, patience).await?;
     Ok(dest)
@@ -115,6 +117,7 @@ pub async fn fetch_into(
     dest: &Path,
     patience: Duration,
 ) -> Result<()> {
+    proto::names::sha256("artefact", sha256).map_err(anyhow::Error::msg)?;
     let dir = dest.parent().with_context(|| format!("{} has no directory", dest.display()))?;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     if dest.exists() {
@@ -227,24 +230,37 @@ pub fn manifest(root: &Path, rel: &str) -> Result<Vec<FileHash>> {
     Ok(out)
 }
 
-/// The file `f` names under `root`, refusing a path that would leave it (`..`, absolute).
+/// The file `f` names under `root`, refusing a path that would leave it (`..`, absolute) or
+/// whose components are not safe names ([`proto::names::name`]), and a hash that is not one.
 pub fn place(root: &Path, f: &FileHash) -> Result<PathBuf> {
     let rel = Path::new(&f.path);
-    if f.path.is_empty() || !rel.components().all(|c| matches!(c, std::path::Component::Normal(_))) {
+    let safe = |c: std::path::Component| match c {
+        std::path::Component::Normal(n) => n.to_str().is_some_and(|n| proto::names::name("", n).is_ok()),
+        _ => false,
+    };
+    if f.path.is_empty() || !rel.components().all(safe) {
         bail!("refused artefact path {:?}: it must be relative and stay inside the run directory", f.path);
     }
+    proto::names::sha256(&format!("the hash of {}", f.path), &f.sha256).map_err(anyhow::Error::msg)?;
     Ok(root.join(rel))
 }
 
 /// Makes every file of `files` present under `root` with its hash, fetching those missing or
-/// different from whoever holds them; returns how many were fetched.
+/// different from whoever holds them; returns how many were fetched. Every path must pass
+/// `allowed` (the files the message that listed them may carry: [`proto::names::stage_file`],
+/// [`proto::names::checkpoint_file`]) before anything is fetched or written.
 pub async fn collect(
     session: &zenoh::Session,
     keys: &Keys,
     root: &Path,
     files: &[FileHash],
+    allowed: &dyn Fn(&str) -> Result<(), String>,
     patience: Duration,
 ) -> Result<usize> {
+    for f in files {
+        allowed(&f.path).map_err(anyhow::Error::msg)?;
+        place(root, f)?;
+    }
     let mut fetched = 0;
     for f in files {
         let dest = place(root, f)?;
@@ -423,18 +439,30 @@ mod tests {
         let mut tasks = crate::shutdown::Tasks::new();
         tasks.spawn("owner", serve(&owner, &keys, blobs).await.unwrap());
         tokio::time::sleep(Duration::from_millis(500)).await;
-        assert_eq!(collect(&peer, &keys, &ours, &files, Duration::from_secs(10)).await.unwrap(), 2);
+        let any = |_: &str| Ok(());
+        assert_eq!(collect(&peer, &keys, &ours, &files, &any, Duration::from_secs(10)).await.unwrap(), 2);
         assert_eq!(manifest(&ours, "learner/stage-1").unwrap(), files);
         assert_eq!(
-            collect(&peer, &keys, &ours, &files, Duration::from_secs(1)).await.unwrap(),
+            collect(&peer, &keys, &ours, &files, &any, Duration::from_secs(1)).await.unwrap(),
             0,
             "present files are not fetched again"
         );
         tasks.shutdown().await;
-        for bad in ["../escape", "/etc/passwd", ""] {
+        for bad in ["../escape", "/etc/passwd", "", "a/.venv/x.pth", "a//-b"] {
             let f = FileHash { path: bad.into(), sha256: files[0].sha256.clone(), size: 2 };
             assert!(place(&ours, &f).unwrap_err().to_string().contains("inside the run directory"), "{bad}");
         }
+        // A listed file the message may not carry stops the whole collection before any write.
+        let mut forged = vec![files[0].clone()];
+        forged.push(FileHash { path: "config.toml".into(), sha256: files[0].sha256.clone(), size: 2 });
+        let only_stage = |p: &str| proto::names::stage_file(1, p);
+        std::fs::remove_dir_all(&ours).unwrap();
+        let e = collect(&peer, &keys, &ours, &forged, &only_stage, Duration::from_secs(1)).await.unwrap_err();
+        assert!(e.to_string().contains("refused stage file \"config.toml\""), "{e}");
+        assert!(!ours.exists(), "nothing was written");
+        // A hash that is a path is refused where it would name the cache file.
+        let e = fetch(&peer, &keys, "/etc/hostname", &ours, Duration::from_secs(1)).await.unwrap_err();
+        assert!(e.to_string().contains("is not a SHA-256"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -27,6 +27,15 @@ pub struct JoinArgs {
     /// process's own pair; the link is mutual TLS to a `tls/` endpoint.
     #[arg(long)]
     pub certs: Option<PathBuf>,
+    /// Without --certs: connect to, or listen for, other hosts over plain TCP all the same
+    /// (on a network only the run's machines reach). Off, a plain process stays on loopback.
+    #[arg(long)]
+    pub insecure: bool,
+    /// Let a run config taken from the network (no --config) choose code this process
+    /// imports: a venv (actors.python), a policy.entry outside crl, a suite by entry point.
+    /// Off, only the code of this checkout runs.
+    #[arg(long)]
+    pub trust_run_code: bool,
 }
 
 impl JoinArgs {

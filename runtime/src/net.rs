@@ -65,17 +65,28 @@ impl NetOptions {
 /// How an actor or a learner joins the router at `connect`: a peer (listening on `listen`,
 /// else [`NetOptions::peer`]'s choice), or, with `certs` (a secured run), a mutual-TLS client
 /// presenting `who`'s certificate.
+///
+/// Without `certs` (plain TCP) the process stays on loopback unless `insecure`: a link to
+/// another host, or a listener other hosts reach, lets anyone there read and forge the run.
 pub fn joining(
     connect: Vec<String>,
     listen: Option<String>,
     scouting: bool,
     certs: Option<&std::path::Path>,
     who: &proto::acl::Identity,
+    insecure: bool,
 ) -> Result<NetOptions> {
     match certs {
         None => {
             if let Some(e) = connect.iter().find(|e| e.starts_with("tls/")) {
                 anyhow::bail!("--connect {e} is a TLS endpoint: give this process its certificates with --certs DIR (made by `coordinator gen-certs`)");
+            }
+            let outside = connect.iter().chain(&listen).find(|e| !proto::config::is_loopback_endpoint(e));
+            if let Some(e) = outside {
+                if !insecure {
+                    anyhow::bail!("{e} is plain TCP to or from another host: anyone on that network could read and forge this run's messages. Join a secured run (`--connect tls/HOST:7447 --certs DIR`), or, on a network only the run's machines reach, say so with --insecure");
+                }
+                tracing::warn!(endpoint = %e, "INSECURE: plain TCP beyond this host (--insecure): anyone who reaches these endpoints can read and forge the run's messages");
             }
             Ok(NetOptions::peer(connect, scouting).listening(listen))
         }
@@ -94,9 +105,9 @@ pub fn joining(
     }
 }
 
-/// Whether every endpoint is on this host's loopback.
+/// Whether every endpoint is on this host's loopback ([`proto::config::is_loopback_endpoint`]).
 pub fn is_loopback(endpoints: &[String]) -> bool {
-    endpoints.iter().all(|e| e.contains("127.0.0.1") || e.contains("localhost") || e.contains("[::1]"))
+    endpoints.iter().all(|e| proto::config::is_loopback_endpoint(e))
 }
 
 /// Builds the Zenoh config for `opts`.
@@ -323,6 +334,24 @@ fn reply_bytes(key: &str, reply: zenoh::query::Reply) -> Option<Vec<u8>> {
             None
         }
     }
+}
+
+/// Refuses a config taken from the network that would choose the code this `role` imports
+/// ([`proto::config::RunConfig::foreign_code`]) unless the process was started with
+/// `--trust-run-code` (`trusted`); with `own_venv` (`--python`) the process embeds a venv of
+/// its own choosing and the config's `actors.python` is not used.
+pub fn admit_code(cfg: &proto::config::RunConfig, role: &str, trusted: bool, own_venv: bool) -> Result<()> {
+    let foreign: Vec<String> =
+        cfg.foreign_code().into_iter().filter(|k| !(own_venv && k.starts_with("actors.python"))).collect();
+    if trusted || foreign.is_empty() {
+        return Ok(());
+    }
+    anyhow::bail!(
+        "run {}'s config, taken from the network, asks this {role} to import code from outside its checkout ({}); a {role} runs only its own checkout's code unless started with --trust-run-code{}",
+        cfg.run.name,
+        foreign.join(", "),
+        if role == "actor" { " (or choose the venv yourself with --python DIR)" } else { "" }
+    )
 }
 
 /// Asks `crl/*/config` until a coordinator answers with a run not in `done` (an actor or a

@@ -1,0 +1,198 @@
+"""Attacks on a run, made the way a peer on the network would make them: names that would
+become paths or code, answers that only the learner may give, plain TCP beyond loopback.
+Each refused attack has its twin that is let through, so that a refusal cannot be a
+mere failure to deliver."""
+from __future__ import annotations
+
+import hashlib
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import harness as h
+
+FIXTURE = h.CONFIGS / "fixture.toml"
+
+
+def _router(port: int):
+    """A bare Zenoh router on loopback: the attacker is the first to answer on it."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def _client(port: int, timeout: float = 180):
+    """A plain client of the run's router, once it is up (a run builds its base first)."""
+    import zenoh
+    from crl.client import zenoh_config
+
+    end = time.time() + timeout
+    while True:
+        try:
+            return zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
+        except Exception:
+            if time.time() > end:
+                raise
+            time.sleep(0.5)
+
+
+def _forged_config(**sections: str) -> str:
+    """The fixture run's config under another name, with the given sections' text added."""
+    text = FIXTURE.read_text().replace('name = "fixture"', 'name = "evil"', 1)
+    assert 'name = "evil"' in text
+    for section, body in sections.items():
+        if f"[{section}]" in text:
+            text = text.replace(f"[{section}]", f"[{section}]\n{body}", 1)
+        else:
+            text += f"\n[{section}]\n{body}\n"
+    return text
+
+
+def _actor_against(tmp_path: Path, config: str, name: str, *flags: str, until: str | None = None) -> tuple[int | None, str]:
+    """An actor that joins with only --connect, on a router whose config answer is `config`;
+    its exit code (None when it was still running at `until`'s log line) and its log."""
+    port = h.free_port()
+    log = tmp_path / f"{name}.log"
+    cache = tmp_path / f"{name}-cache"
+    with _router(port) as z:
+        q = z.declare_queryable("crl/evil/config", lambda query: query.reply(query.key_expr, config.encode()))
+        env = h.env() | {"CRL_CACHE_DIR": str(cache)}
+        p = subprocess.Popen([str(h.BIN / "actor"), "--connect", f"tcp/127.0.0.1:{port}", "--id", name, *flags],
+                             stdout=open(log, "ab"), stderr=subprocess.STDOUT, env=env, cwd=h.ROOT)
+        try:
+            if until is not None:
+                h.wait_for(lambda: until in h.plain_log(log) or p.poll() is not None, 120, f"{name}: {until!r}")
+            code = p.wait(timeout=120) if until is None or p.poll() is not None else None
+        finally:
+            if p.poll() is None:
+                p.send_signal(signal.SIGKILL)
+                p.wait()
+            q.undeclare()
+    return code, h.plain_log(log)
+
+
+def test_a_forged_config_answer_neither_deletes_a_file_nor_chooses_the_code_an_actor_runs(tmp_path):
+    """A peer that answers `crl/*/config` first, with a base hash that is a path (which once
+    made the actor delete that file) or with a venv or policy of its choosing, is refused by
+    name before anything is fetched or imported; the same peer's clean config is taken."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    code, log = _actor_against(tmp_path, _forged_config(policy=f'base_sha256 = "{victim}"'), "hash")
+    assert code not in (0, None) and "policy.base_sha256" in log and "is not a SHA-256" in log, log[-3000:]
+    assert victim.read_text() == "keep me", "the file a forged hash named was touched"
+
+    code, log = _actor_against(tmp_path, _forged_config(actors=f'python = "{tmp_path / "evil-venv"}"'), "venv")
+    assert code not in (0, None) and "actors.python" in log and "--trust-run-code" in log, log[-3000:]
+    code, log = _actor_against(tmp_path, _forged_config(policy='entry = "os:system"'), "entry")
+    assert code not in (0, None) and "policy.entry" in log and "--trust-run-code" in log, log[-3000:]
+    suite = _forged_config().replace('[suite]\nname = "fixture"', '[suite]\nname = "evil_module:suite"')
+    assert "evil_module" in suite
+    code, log = _actor_against(tmp_path, suite, "suite")
+    assert code not in (0, None) and "suite.name" in log and "--trust-run-code" in log, log[-3000:]
+
+    # The twin: the same peer's config without foreign code is taken (the actor joins its run).
+    code, log = _actor_against(tmp_path, _forged_config(), "clean", until="actor joined")
+    assert code is None and 'run=evil' in log, log[-3000:]
+    # And a trusted actor takes the foreign entry point (it fails to build it, as it must).
+    code, log = _actor_against(tmp_path, _forged_config(policy='entry = "crl_no_such_module:make"'), "trusted",
+                               "--trust-run-code", until="actor joined")
+    assert "run=evil" in log and "--trust-run-code" not in log, log[-3000:]
+
+
+def _reply_ok(epoch: int, files: list[tuple[str, str, int]]) -> bytes:
+    """A `LearnerReply::Ok` frame listing `files` (path, sha256, size)."""
+    return h.frame("LearnerReply", 0, epoch, 0, 0, [tuple(f) for f in files], [])
+
+
+def test_a_forged_end_of_stage_answer_cannot_write_the_run_config_and_the_run_goes_on(tmp_path):
+    """A peer answers every EndStage on `learner/control` with the run's `config.toml` as a
+    stage file (served by it as a blob): the answer is refused and counted, nothing is
+    fetched, the config keeps its bytes, and the run completes on the learner's own answers."""
+    run, port = tmp_path / "run", h.free_port()
+    log = tmp_path / "run.coordinator.log"
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1")
+    h.wait_for(lambda: (run / "state.json").exists() and (run / "config.toml").exists(), 120, "the run's state")
+    epoch = json.loads((run / "state.json").read_text())["epoch"]
+    evil = b'[run]\nname = "fixture"\n[actors]\npython = "/tmp/evil"\n'
+    sha = hashlib.sha256(evil).hexdigest()
+    asked = {"end_stage": 0, "blob": 0}
+
+    def control(query):
+        body = query.payload.to_bytes() if query.payload is not None else b""
+        if len(body) > 7 and body[7] == 1:  # LearnerCommand::EndStage
+            asked["end_stage"] += 1
+            query.reply(query.key_expr, _reply_ok(epoch, [("config.toml", sha, len(evil))]))
+
+    def blob(query):
+        asked["blob"] += 1
+        query.reply(query.key_expr, h.frame("BlobReply", 0, len(evil), 0, evil))
+
+    with _client(port) as z:
+        before = (run / "config.toml").read_bytes()  # as the coordinator wrote it, base included
+        queryables = [z.declare_queryable(f"crl/fixture/learner/control/{epoch}", control),
+                      z.declare_queryable(f"crl/fixture/blob/{sha}", blob)]
+        try:
+            assert h.wait(p, 400, log) == 0, h.logs(run)
+        finally:
+            for q in queryables:
+                q.undeclare()
+    assert asked["end_stage"] >= 1, "the forger was never asked: the check is empty"
+    assert asked["blob"] == 0, "the coordinator fetched the forged stage file"
+    assert (run / "config.toml").read_bytes() == before and b"/tmp/evil" not in before
+    plain = h.plain_log(log)
+    assert "refused an answer on learner/control" in plain and 'refused stage file "config.toml"' in plain, plain[-3000:]
+    m = h.matrix(run)
+    assert len(m["S"]) == len(m["tasks"]) and h.evaluated_once(run, 8) > 0
+
+
+def test_plain_tcp_beyond_loopback_is_refused_unless_the_run_says_insecure(tmp_path):
+    """Protected mode: a plain run on every interface, or an actor that dials another host in
+    plain TCP, is refused with the fix in the message; with --insecure the run starts and its
+    status says it is insecure."""
+    r = h.run_cli("coordinator", "start", str(FIXTURE), "--run-dir", str(tmp_path / "open"),
+                  "--listen", f"tcp/0.0.0.0:{h.free_port()}", timeout=60)
+    assert r.returncode != 0, r.stdout + r.stderr
+    assert "--insecure" in r.stderr and "tls/0.0.0.0" in r.stderr, r.stderr
+    assert not (tmp_path / "open" / "state.json").exists(), "a refused run started anyway"
+    r = h.run_cli("actor", "--connect", "tcp/192.0.2.1:7447", timeout=60)
+    assert r.returncode != 0 and "--insecure" in r.stderr and "plain TCP" in r.stderr, r.stderr
+
+    run, port = tmp_path / "insecure", h.free_port()
+    log = tmp_path / "insecure.log"
+    p = h.start(["coordinator", "start", str(FIXTURE), "--run-dir", str(run), "--actors", "1",
+                 "--listen", f"tcp/0.0.0.0:{port}", "--insecure"], log)
+    statuses: list[dict] = []
+    try:
+        with _client(port) as z:
+            sub = z.declare_subscriber("crl/fixture/status", lambda s: statuses.append(json.loads(s.payload.to_bytes())))
+            h.wait_for(lambda: statuses, 120, "a status message")
+            sub.undeclare()
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=60)
+    assert statuses[-1]["security"].startswith("INSECURE"), statuses[-1]
+    assert "INSECURE: this run serves other hosts over plain TCP" in h.plain_log(log)
+    # The quickstart's loopback run says so too, and needs no flag.
+    assert "loopback only" == _status_of_a_loopback_run(tmp_path)
+
+
+def _status_of_a_loopback_run(tmp_path: Path) -> str:
+    run, port = tmp_path / "loopback", h.free_port()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1")
+    statuses: list[dict] = []
+    try:
+        with _client(port) as z:
+            sub = z.declare_subscriber("crl/fixture/status", lambda s: statuses.append(json.loads(s.payload.to_bytes())))
+            h.wait_for(lambda: statuses, 120, "a status message")
+            sub.undeclare()
+    finally:
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=60)
+    time.sleep(0.5)
+    return statuses[-1]["security"]
