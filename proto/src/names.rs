@@ -46,8 +46,9 @@ const TRAINER_FILES: [&str; 3] = ["optimizer.pt", "method.pt", "trainer.json"];
 
 /// Checks that `path` is one of the files a learner's checkpoint of `stage` consists of:
 /// `learner/stage-{stage}/state.json`, `…/trainer/{optimizer.pt, method.pt, trainer.json}`
-/// or an adapter file under `…/trainer/adapter/`. A learner resumed from that checkpoint is
-/// sent exactly these, and nothing else a message names is written.
+/// or an adapter file under `…/trainer/adapter/` (directly, or in the subdirectory PEFT
+/// gives a named adapter: DWE's per-task ones, named by a safe task name). A learner resumed
+/// from that checkpoint is sent exactly these, and nothing else a message names is written.
 pub fn checkpoint_file(stage: u32, path: &str) -> Result<(), String> {
     let prefix = format!("learner/stage-{stage}/");
     let rest = path.strip_prefix(&prefix);
@@ -55,7 +56,10 @@ pub fn checkpoint_file(stage: u32, path: &str) -> Result<(), String> {
         Some("state.json") => true,
         Some(r) => match r.strip_prefix("trainer/") {
             Some(f) if TRAINER_FILES.contains(&f) => true,
-            Some(f) => f.strip_prefix("adapter/").is_some_and(|a| ADAPTER_FILES.contains(&a)),
+            Some(f) => f.strip_prefix("adapter/").is_some_and(|a| match a.split_once('/') {
+                None => ADAPTER_FILES.contains(&a),
+                Some((named, file)) => name("", named).is_ok() && ADAPTER_FILES.contains(&file),
+            }),
             None => false,
         },
         None => false,
@@ -65,7 +69,7 @@ pub fn checkpoint_file(stage: u32, path: &str) -> Result<(), String> {
     } else {
         Err(format!(
             "refused stage file {:?}: stage {stage}'s checkpoint holds only {prefix}state.json, \
-             {prefix}trainer/{{{}}} and {prefix}trainer/adapter/{{{}}}",
+             {prefix}trainer/{{{}}} and {prefix}trainer/adapter/[NAME/]{{{}}}",
             clip(path),
             TRAINER_FILES.join(", "),
             ADAPTER_FILES.join(", ")
@@ -133,6 +137,7 @@ mod tests {
             "learner/stage-2/trainer/optimizer.pt",
             "learner/stage-2/trainer/trainer.json",
             "learner/stage-2/trainer/adapter/adapter_model.safetensors",
+            "learner/stage-2/trainer/adapter/reach-left/adapter_config.json",
         ] {
             assert_eq!(stage_file(2, good), Ok(()), "{good}");
         }
@@ -147,6 +152,9 @@ mod tests {
             "learner/stage-2/trainer/adapter/../../../../config.toml",
             "learner/stage-3/state.json",
             "learner/stage-2/trainer/evil.py",
+            "learner/stage-2/trainer/adapter/../adapter_config.json",
+            "learner/stage-2/trainer/adapter/a/b/adapter_config.json",
+            "learner/stage-2/trainer/adapter/x/evil.pth",
             "/etc/passwd",
         ] {
             let e = stage_file(2, bad).unwrap_err();
