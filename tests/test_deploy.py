@@ -54,7 +54,7 @@ def exec_start(path: Path, home: Path, env: dict[str, str], instance: str = "0")
     """The unit's ExecStart as systemd runs it: installed at `home`, ${VAR}s from `env`,
     %i the instance, %H the host name."""
     line = installed(unit(path)["ExecStart"], home, Path("/unused"))
-    line = re.sub(r"\$\{(\w+)\}", lambda m: env[m.group(1)], line)
+    line = re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: env[m.group(1) or m.group(2)], line)
     return shlex.split(line.replace("%i", instance).replace("%H", socket.gethostname()))
 
 
@@ -145,7 +145,7 @@ def command_lines() -> list[tuple[str, list[str]]]:
         out.append(("slurm", [f"/opt/crl/target/debug/{m.group(1)}", *shlex.split(m.group(2).replace("\\", ""))]))
     container = (DEPLOY / "container" / "Containerfile").read_text()
     entry = json.loads(re.search(r"^ENTRYPOINT (\[.*\])$", container, re.M).group(1))
-    out.append(("container entry point", [*entry, "--connect", "tcp/HOST:7447"]))
+    out.append(("container entry point", [*entry, "--connect", "tcp/HOST:7447", "--insecure"]))
     return out
 
 

@@ -114,10 +114,14 @@ async fn main() -> Result<()> {
             Ok(())
         }
         None => {
-            // A secured run's actor is who its certificate says.
-            let id = match &cli.join.certs {
-                Some(dir) => runtime::certs::actor_of(dir, cli.id.as_deref())?,
-                None => cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id())),
+            // A secured run's actor is who its certificate says (a token's: the id it was given).
+            let (certs, id) = match (&cli.join.join, &cli.join.certs) {
+                (Some(token), _) => match runtime::join::join(token, &cli.join.connect).await? {
+                    (dir, proto::acl::Identity::Actor(id)) => (Some(dir), id),
+                    (_, who) => anyhow::bail!("the token gave a certificate for {}, not an actor", who.cn()),
+                },
+                (None, Some(dir)) => (Some(dir.clone()), runtime::certs::actor_of(dir, cli.id.as_deref())?),
+                (None, None) => (None, cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()))),
             };
             proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
             let opts = actor::worker::WorkerOptions {
@@ -130,7 +134,7 @@ async fn main() -> Result<()> {
                 python: cli.python,
                 record_dir: cli.record_dir,
                 follow: cli.follow,
-                certs: cli.join.certs,
+                certs,
                 insecure: cli.join.insecure,
                 trust_run_code: cli.join.trust_run_code,
             };

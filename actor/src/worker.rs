@@ -221,6 +221,13 @@ async fn serve(
                 tracing::info!(actor = %id, "run finished");
                 return Ok(());
             }
+            WorkReply::Rejected { reason } => {
+                // Not this actor's to have (revoked, or the request was malformed): ask again
+                // later rather than hammer the coordinator.
+                tracing::warn!(reason, "the coordinator refused a lease; asking again in 2 s");
+                tokio::time::sleep(Duration::from_secs(2)).await;
+                continue;
+            }
             other => {
                 tracing::warn!(?other, "unexpected answer to a lease request");
                 continue;

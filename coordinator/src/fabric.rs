@@ -14,7 +14,7 @@ use proto::{decode, encode};
 use runtime::alive::{self, AliveSet, Change};
 use runtime::artefact::Blobs;
 use runtime::shutdown::Tasks;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -84,6 +84,11 @@ pub struct Shared {
     pub max_leases_per_actor: usize,
     /// Evaluation results refused because their actor does not hold that episode's lease.
     pub foreign_results: u64,
+    /// Actor events refused ([`crate::events::EventBudget`]).
+    pub refused_events: u64,
+    /// Actors whose access was revoked (`coordinator revoke`): their leases and results are
+    /// refused.
+    pub revoked: BTreeSet<String>,
 }
 
 /// An evaluation episode the coordinator issued: what its result must say.
@@ -145,6 +150,8 @@ impl Shared {
             requeued: 0,
             max_leases_per_actor: 2,
             foreign_results: 0,
+            refused_events: 0,
+            revoked: BTreeSet::new(),
             epoch,
             stale: 0,
             queue: WorkQueue::new(lease_timeout),
@@ -173,6 +180,11 @@ impl Shared {
     /// Keeps an evaluation result if it answers an open evaluation episode of this
     /// incarnation (the first answer counts); counts and logs it otherwise.
     pub fn offer_eval(&mut self, r: EvalResult) {
+        if self.revoked.contains(&r.actor) {
+            self.foreign_results += 1;
+            tracing::warn!(episode = r.episode_id, actor = %r.actor, "refused an evaluation result: its actor's access was revoked");
+            return;
+        }
         if r.epoch != self.epoch {
             self.stale += 1;
             tracing::info!(episode = r.episode_id, actor = %r.actor, epoch = r.epoch, current = self.epoch, "refused an evaluation result of another incarnation of the run");
@@ -337,6 +349,30 @@ impl Fabric {
             }
         });
 
+        // A secured run: machines join with a token on the router's port + 1, and the join
+        // book's revocations end an actor's access while the run goes on.
+        if cfg.zenoh.security == proto::config::Security::Tls && cfg.zenoh.connect.is_empty() {
+            let certs = std::path::PathBuf::from(&cfg.zenoh.certs);
+            if let Some(listen) = cfg.zenoh.listen.first() {
+                let signer = Arc::new(crate::bootstrap::Signer::new(certs.clone(), cfg.zenoh.join_slots));
+                let address = crate::bootstrap::address_of(listen)?;
+                tasks.spawn("bootstrap", crate::bootstrap::serve(&address, signer).await?);
+            }
+            let sh = shared.clone();
+            tasks.spawn("revocations", async move {
+                loop {
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    let Ok(book) = crate::tokens::JoinBook::load(&certs) else { continue };
+                    let mut sh = sh.lock().unwrap();
+                    for id in book.revoked.difference(&sh.revoked.clone()) {
+                        let back = sh.queue.actor_left(id);
+                        tracing::warn!(actor = %id, requeued = back.len(), "actor revoked: its leases go back to the queue and its work is refused");
+                    }
+                    sh.revoked = book.revoked;
+                }
+            });
+        }
+
         // Artefacts, for machines that lack them.
         tasks.spawn("blob", runtime::artefact::serve(session, keys, blobs).await?);
 
@@ -365,19 +401,25 @@ impl Fabric {
         tasks.spawn("work", async move {
             while let Ok(q) = work_q.recv_async().await {
                 let asker = Keys::last_chunk(q.key_expr().as_str()).to_string();
-                let reply = match q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes())) {
-                    Some(Ok(req)) if req.actor() != asker => {
+                let named = proto::names::name("actor id", &asker);
+                let reply = match (named, q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes()))) {
+                    (Err(why), _) => {
+                        sh.lock().unwrap().bad_frames += 1;
+                        tracing::warn!(key = %q.key_expr(), "refused a work request: {why}");
+                        WorkReply::Rejected { reason: why }
+                    }
+                    (_, Some(Ok(req))) if req.actor() != asker => {
                         sh.lock().unwrap().impersonations += 1;
                         tracing::warn!(key = %q.key_expr(), actor = req.actor(), "refused a work request in another actor's name");
                         WorkReply::Rejected { reason: format!("a request on {} speaks for {:?}: an actor asks only as itself", q.key_expr(), req.actor()) }
                     }
-                    Some(Ok(req)) => handle_work(&mut sh.lock().unwrap(), req, group),
-                    Some(Err(e)) => {
+                    (_, Some(Ok(req))) => handle_work(&mut sh.lock().unwrap(), req, group),
+                    (_, Some(Err(e))) => {
                         sh.lock().unwrap().bad_frames += 1;
                         tracing::warn!(error = %e, "dropped a bad frame on work");
                         WorkReply::Rejected { reason: e.to_string() }
                     }
-                    None => WorkReply::Rejected { reason: "empty work request".into() },
+                    (_, None) => WorkReply::Rejected { reason: "empty work request".into() },
                 };
                 let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
             }
@@ -449,14 +491,28 @@ impl Fabric {
         let l = log.clone();
         let sh = shared.clone();
         tasks.spawn("metrics/actor", async move {
+            let mut budget = crate::events::EventBudget::default();
             while let Ok(s) = actor_sub.recv_async().await {
-                if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
-                    if v["event"] == "actor_failed" {
-                        let (actor, error) = (v["actor"].as_str().unwrap_or("?"), v["error"].as_str().unwrap_or("?"));
-                        tracing::error!(actor, error, "an actor could not start");
-                        sh.lock().unwrap().actor_failure = Some(format!("{actor}: {error}"));
+                let sender = Keys::last_chunk(s.key_expr().as_str()).to_string();
+                match budget.admit(&sender, &s.payload().to_bytes(), Instant::now()) {
+                    Ok(v) => {
+                        if v["event"] == "actor_failed" {
+                            let error = v["error"].as_str().unwrap_or("?");
+                            tracing::error!(actor = %sender, error, "an actor could not start");
+                            sh.lock().unwrap().actor_failure = Some(format!("{sender}: {error}"));
+                        }
+                        l.append(&v);
                     }
-                    l.append(&v);
+                    Err(why) => {
+                        let refused = {
+                            let mut sh = sh.lock().unwrap();
+                            sh.refused_events = budget.refused;
+                            budget.refused
+                        };
+                        if refused == 1 || refused.is_multiple_of(100) {
+                            tracing::warn!(key = %s.key_expr(), refused, "refused an actor event: {why}");
+                        }
+                    }
                 }
             }
         });
@@ -547,6 +603,11 @@ pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
 pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
     if sh.queue.is_finished() {
         return WorkReply::Finished;
+    }
+    if sh.revoked.contains(req.actor()) {
+        return WorkReply::Rejected {
+            reason: format!("actor {}'s access to the run was revoked (`coordinator revoke`)", req.actor()),
+        };
     }
     let current = sh.epoch;
     let stale = |sh: &mut Shared, actor: &str, lease_id: u64, epoch: Epoch| {

@@ -6,7 +6,9 @@
 //! [`bench`] measures the lease path with many simulated actors.
 
 pub mod bench;
+pub mod bootstrap;
 pub mod children;
+pub mod events;
 pub mod fabric;
 pub mod metrics;
 pub mod options;
@@ -18,3 +20,4 @@ pub mod seeds;
 pub mod state;
 pub mod study;
 pub mod suites;
+pub mod tokens;

@@ -31,6 +31,10 @@ enum Cmd {
         /// Listen here instead of the file's listen endpoints.
         #[arg(long)]
         listen: Option<String>,
+        /// Listen on plain TCP beyond loopback all the same (a network only the run's
+        /// machines reach); without it such a router refuses to start.
+        #[arg(long)]
+        insecure: bool,
     },
     /// Run a study's methods and variants × seeds one after another and write the Table-1 report.
     Study {
@@ -92,6 +96,32 @@ enum Cmd {
         #[arg(long = "actor")]
         actors: Vec<String>,
     },
+    /// A join token for another machine (`actor --connect tls/HOST:7447 --join TOKEN`),
+    /// valid at once for a run that is going: it obtains a certificate from the run's CA.
+    Token {
+        /// The run's certificate directory (zenoh.certs).
+        certs: PathBuf,
+        /// actor or learner.
+        #[arg(long, default_value = "actor")]
+        kind: String,
+        /// Joins it may make.
+        #[arg(long, default_value_t = 1)]
+        uses: u32,
+        /// Hours it stays valid.
+        #[arg(long, default_value_t = 24)]
+        ttl_hours: u64,
+        /// The endpoint the machine dials, for the printed command.
+        #[arg(long, default_value = "tls/HOST:7447")]
+        connect: String,
+    },
+    /// End an actor's access to a running run (`join-3`: its leases and results are refused
+    /// from now on, its leases go back to the queue), or a token's (its id: no more joins).
+    Revoke {
+        /// The run's certificate directory (zenoh.certs).
+        certs: PathBuf,
+        /// An actor id or a token id.
+        who: String,
+    },
     /// Validate a config (keys, suite, tasks) without running anything.
     Check {
         config: PathBuf,
@@ -151,7 +181,30 @@ async fn main() -> Result<()> {
                 if kept.is_empty() { String::new() } else { format!("; kept {}", kept.join(", ")) }
             );
         }
-        Cmd::Router { config, listen } => runtime::net::router(&config, listen, &Shutdown::on_signals()).await?,
+        Cmd::Token { certs, kind, uses, ttl_hours, connect } => {
+            let kind = match kind.as_str() {
+                "actor" => proto::join::TokenKind::Actor,
+                "learner" => proto::join::TokenKind::Learner,
+                k => anyhow::bail!("--kind {k}: a token is for an actor or a learner"),
+            };
+            let ttl = std::time::Duration::from_secs(ttl_hours * 3600);
+            println!("{}", coordinator::tokens::mint_command(&certs, kind, uses, ttl, &connect)?);
+        }
+        Cmd::Revoke { certs, who } => {
+            let mut book = coordinator::tokens::JoinBook::load(&certs)?;
+            if !book.revoke(&who) {
+                anyhow::bail!(
+                    "{}: no actor or token {who:?} (actors that joined: {:?})",
+                    certs.display(),
+                    book.issued.keys().collect::<Vec<_>>()
+                );
+            }
+            book.save(&certs)?;
+            println!("revoked {who}");
+        }
+        Cmd::Router { config, listen, insecure } => {
+            runtime::net::router(&config, listen, insecure, &Shutdown::on_signals()).await?
+        }
         Cmd::Start(o) => {
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }

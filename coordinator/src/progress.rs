@@ -21,7 +21,7 @@ pub fn status_json(
         "run": run, "phase": phase, "stage": stage, "stages": stages,
         "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success,
         "policy_version": sh.version, "actors_alive": sh.actors.0.len(), "leases_out": sh.queue.out(),
-        "pending": sh.queue.pending(), "bad_frames": sh.bad_frames, "refused_replies": sh.refused_replies, "impersonations": sh.impersonations, "requeued": sh.requeued, "refused_results": sh.refused_results, "foreign_results": sh.foreign_results, "duplicate_results": sh.duplicate_results, "refused_adapters": sh.refused_adapters, "stale": sh.stale, "actor_failure": sh.actor_failure,
+        "pending": sh.queue.pending(), "bad_frames": sh.bad_frames, "refused_replies": sh.refused_replies, "impersonations": sh.impersonations, "requeued": sh.requeued, "refused_results": sh.refused_results, "foreign_results": sh.foreign_results, "refused_events": sh.refused_events, "duplicate_results": sh.duplicate_results, "refused_adapters": sh.refused_adapters, "stale": sh.stale, "actor_failure": sh.actor_failure,
         "time_ms": runtime::now_ms(),
     })
 }

@@ -111,6 +111,9 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let session = net::open(&session_options(&cfg)?).await?;
     let metrics = run_dir.metrics_log()?;
     let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
+    if cfg.zenoh.security == Security::Tls && cfg.zenoh.connect.is_empty() {
+        print_join_commands(&cfg)?;
+    }
     let mut run = Run {
         progress: Progress::new(plan.train.len()),
         children,
@@ -197,7 +200,14 @@ fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
     for h in dialled.iter().filter(|h| !certs::covers(&names, h)) {
         tracing::warn!(host = %h, certs = %dir.display(), "coordinator.pem is not valid for {h}, so actors that dial it fail the TLS check: remove coordinator.pem and coordinator.key and run `coordinator gen-certs DIR --host {h}`");
     }
-    let identities = certs::identities(dir)?;
+    let mut identities = certs::identities(dir)?;
+    // Ids for the machines that join later with a token: the access control is fixed now.
+    for k in 1..=cfg.zenoh.join_slots {
+        let slot = Identity::Actor(crate::tokens::slot_id(k));
+        if !identities.contains(&slot) {
+            identities.push(slot);
+        }
+    }
     tracing::info!(certs = %dir.display(), identities = %identities.iter().map(Identity::cn).collect::<Vec<_>>().join(","), "secured run: mutual TLS, each identity limited to its role's keys");
     Ok(router.secured(tls, Some(proto::acl::access_control(&cfg.run.name, &identities))))
 }
@@ -207,6 +217,24 @@ fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
 pub fn insecure(cfg: &RunConfig) -> bool {
     cfg.zenoh.security == Security::None
         && !net::is_loopback(&[cfg.zenoh.listen.clone(), cfg.zenoh.connect.clone()].concat())
+}
+
+/// Says, once the run is up, how another machine joins it: a token for `zenoh.join_slots`
+/// actors (and one for the learner's host when `learner.remote`), valid for a day.
+fn print_join_commands(cfg: &RunConfig) -> Result<()> {
+    let (certs, day) = (Path::new(&cfg.zenoh.certs), Duration::from_secs(24 * 3600));
+    let Some(listen) = cfg.zenoh.listen.first() else { return Ok(()) };
+    let endpoint = crate::tokens::dialled(listen);
+    let mut kinds = vec![(proto::join::TokenKind::Actor, cfg.zenoh.join_slots)];
+    if cfg.learner.remote {
+        kinds.push((proto::join::TokenKind::Learner, 4));
+    }
+    for (kind, uses) in kinds {
+        let line = crate::tokens::mint_command(certs, kind, uses, day, &endpoint)?;
+        tracing::info!(uses, "another machine joins with: {line}");
+        println!("join: {line}");
+    }
+    Ok(())
 }
 
 /// The hosts in `tls/HOST:PORT` endpoints that actors may dial (not a wildcard address).
@@ -940,6 +968,7 @@ mod tests {
         cfg.zenoh.certs = dir.to_string_lossy().to_string();
         cfg.zenoh.listen = vec!["tls/0.0.0.0:7447".into(), "tls/10.1.2.3:7447".into(), "tls/[::1]:7448".into()];
         cfg.actors.count = Some(2);
+        cfg.zenoh.join_slots = 2;
         assert_eq!(listen_hosts(&cfg.zenoh.listen), ["10.1.2.3", "::1"]);
         let o = session_options(&cfg).unwrap();
         assert!(o.router && o.tls.is_some());
@@ -948,8 +977,8 @@ mod tests {
             acl["subjects"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
         assert_eq!(
             subjects,
-            ["learner", "actor-local-0", "actor-local-1"],
-            "the coordinator needs no rule: it is the router"
+            ["learner", "actor-local-0", "actor-local-1", "actor-join-1", "actor-join-2"],
+            "the coordinator needs no rule: it is the router; two ids wait for machines that join with a token"
         );
         assert!(certs::covers(&certs::names(&dir.join("coordinator.pem")).unwrap(), "10.1.2.3"));
         assert_eq!(connect_endpoint(&cfg), "tls/127.0.0.1:7447");

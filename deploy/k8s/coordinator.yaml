@@ -30,7 +30,7 @@ spec:
         - name: coordinator
           image: crl:latest
           command: ["/opt/crl/target/debug/coordinator"]
-          args: ["start", "configs/quickstart.toml", "--listen", "tcp/0.0.0.0:7447",
+          args: ["start", "configs/quickstart.toml", "--listen", "tcp/0.0.0.0:7447", "--insecure",
                  "--run-dir", "/data/runs/quickstart", "--actors", "0", "--continue"]
           ports:
             - {name: zenoh, containerPort: 7447}

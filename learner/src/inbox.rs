@@ -1,30 +1,60 @@
-//! The trainer thread's inbox: trajectory frames and commands in arrival order, bounded. When
-//! it is full (the trainer is busy with an update), the subscriber waits instead of queueing
-//! more: Zenoh's own subscriber queue fills behind it and actors' puts, sent with
-//! `CongestionControl::Block`, wait too. Back-pressure, not drops: no legitimate episode is
-//! lost and memory stays bounded by `capacity` frames.
+//! The trainer thread's inbox: trajectory frames and commands in arrival order, bounded in
+//! count and in bytes. When it is full (the trainer is busy with an update), the subscriber
+//! waits instead of queueing more: Zenoh's own subscriber queue fills behind it and actors'
+//! puts, sent with `CongestionControl::Block`, wait too. Back-pressure, not drops: no
+//! legitimate episode is lost, and memory stays bounded by `capacity` frames and
+//! [`MAX_BYTES`] (a flood of large frames cannot hold 128 × the frame limit).
 
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
-use std::sync::Arc;
+use std::sync::mpsc::{self, Receiver, RecvError, SyncSender, TrySendError};
+use std::sync::{Arc, Condvar, Mutex};
+
+/// Bytes of frames the inbox holds unread at most (one frame larger than this still passes,
+/// alone): two updates of the quickstart's trajectories are about 40 MiB.
+pub const MAX_BYTES: usize = 512 << 20;
+
+/// The bytes held, and the trainer's signal that some were taken.
+struct Budget {
+    held: Mutex<usize>,
+    freed: Condvar,
+    max: usize,
+}
 
 /// The sending side, one clone per producer (the subscriber, the control queryable, the
 /// shutdown watcher).
 pub struct Inbox<T> {
-    tx: SyncSender<T>,
+    tx: SyncSender<(T, usize)>,
     full: Arc<AtomicU64>,
+    budget: Arc<Budget>,
 }
 
 impl<T> Clone for Inbox<T> {
     fn clone(&self) -> Self {
-        Inbox { tx: self.tx.clone(), full: self.full.clone() }
+        Inbox { tx: self.tx.clone(), full: self.full.clone(), budget: self.budget.clone() }
     }
 }
 
-/// An inbox of `capacity` jobs and the trainer's end of it.
-pub fn bounded<T>(capacity: usize) -> (Inbox<T>, Receiver<T>) {
+/// The trainer's end: jobs in arrival order, each freeing its bytes as it is taken.
+pub struct Outlet<T> {
+    rx: Receiver<(T, usize)>,
+    budget: Arc<Budget>,
+}
+
+impl<T> Outlet<T> {
+    /// The next job, waiting for one; an error once every producer is gone.
+    pub fn recv(&self) -> Result<T, RecvError> {
+        let (job, bytes) = self.rx.recv()?;
+        *self.budget.held.lock().unwrap() -= bytes;
+        self.budget.freed.notify_all();
+        Ok(job)
+    }
+}
+
+/// An inbox of `capacity` jobs and at most `max_bytes` of them, and the trainer's end of it.
+pub fn bounded<T>(capacity: usize, max_bytes: usize) -> (Inbox<T>, Outlet<T>) {
     let (tx, rx) = mpsc::sync_channel(capacity.max(1));
-    (Inbox { tx, full: Arc::default() }, rx)
+    let budget = Arc::new(Budget { held: Mutex::new(0), freed: Condvar::new(), max: max_bytes });
+    (Inbox { tx, full: Arc::default(), budget: budget.clone() }, Outlet { rx, budget })
 }
 
 /// How many trajectory frames the learner holds unread: two updates' worth, at least 64.
@@ -33,22 +63,35 @@ pub fn capacity(group_size: u32, groups_per_update: u32) -> usize {
 }
 
 impl<T> Inbox<T> {
-    /// Queues `job`, waiting while the inbox is full (each wait counted, the first and every
-    /// hundredth logged); false once the trainer is gone.
-    pub fn put(&self, job: T) -> bool {
-        match self.tx.try_send(job) {
+    /// Queues `job` of `bytes`, waiting while the inbox is full in count or bytes (each wait
+    /// counted, the first and every hundredth logged); false once the trainer is gone.
+    pub fn put(&self, job: T, bytes: usize) -> bool {
+        let over = |held: &usize| *held > 0 && *held + bytes > self.budget.max;
+        let mut held = self.budget.held.lock().unwrap();
+        if over(&held) {
+            self.waited();
+            held = block(|| self.budget.freed.wait_while(held, |h| over(h)).unwrap());
+        }
+        *held += bytes;
+        drop(held);
+        let sent = match self.tx.try_send((job, bytes)) {
             Ok(()) => true,
             Err(TrySendError::Full(job)) => {
-                let n = self.full.fetch_add(1, Ordering::Relaxed) + 1;
-                if n == 1 || n.is_multiple_of(100) {
-                    tracing::warn!(
-                        times = n,
-                        "the learner's inbox is full (an update is running): actors' trajectories wait"
-                    );
-                }
+                self.waited();
                 block(|| self.tx.send(job).is_ok())
             }
             Err(TrySendError::Disconnected(_)) => false,
+        };
+        if !sent {
+            *self.budget.held.lock().unwrap() -= bytes;
+        }
+        sent
+    }
+
+    fn waited(&self) {
+        let n = self.full.fetch_add(1, Ordering::Relaxed) + 1;
+        if n == 1 || n.is_multiple_of(100) {
+            tracing::warn!(times = n, "the learner's inbox is full (an update is running): actors' trajectories wait");
         }
     }
 
@@ -72,7 +115,7 @@ mod tests {
 
     #[test]
     fn a_full_inbox_makes_producers_wait_and_loses_nothing() {
-        let (inbox, rx) = bounded::<u32>(2);
+        let (inbox, rx) = bounded::<u32>(2, usize::MAX);
         let consumer = std::thread::spawn(move || {
             let mut got = vec![];
             while let Ok(v) = rx.recv() {
@@ -82,7 +125,7 @@ mod tests {
             got
         });
         for v in 0..20 {
-            assert!(inbox.put(v));
+            assert!(inbox.put(v, 1));
         }
         let full = inbox.full_counter();
         drop(inbox);
@@ -91,10 +134,39 @@ mod tests {
     }
 
     #[test]
+    fn the_bytes_held_never_pass_the_budget_and_a_lone_large_frame_still_passes() {
+        let (inbox, rx) = bounded::<usize>(1000, 100);
+        let budget = inbox.budget.clone();
+        let peak = Arc::new(Mutex::new(0usize));
+        let p = peak.clone();
+        let consumer = std::thread::spawn(move || {
+            let mut got = vec![];
+            while let Ok(v) = rx.recv() {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+                got.push(v);
+            }
+            got
+        });
+        let sizes = [40, 40, 40, 250, 10, 60, 60, 60];
+        for (i, &s) in sizes.iter().enumerate() {
+            assert!(inbox.put(i, s));
+            let held = *budget.held.lock().unwrap();
+            let mut m = p.lock().unwrap();
+            *m = (*m).max(held);
+        }
+        let full = inbox.full_counter();
+        drop(inbox);
+        assert_eq!(consumer.join().unwrap(), (0..sizes.len()).collect::<Vec<_>>(), "nothing lost, in order");
+        assert!(*peak.lock().unwrap() <= 250, "held {} bytes at once", peak.lock().unwrap());
+        assert!(full.load(Ordering::Relaxed) > 0, "three 40-byte frames in a 100-byte inbox: a producer waited");
+        assert_eq!(*budget.held.lock().unwrap(), 0);
+    }
+
+    #[test]
     fn putting_after_the_trainer_is_gone_says_so() {
-        let (inbox, rx) = bounded::<u32>(1);
+        let (inbox, rx) = bounded::<u32>(1, usize::MAX);
         drop(rx);
-        assert!(!inbox.put(1));
+        assert!(!inbox.put(1, 1));
     }
 
     #[test]

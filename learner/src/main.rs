@@ -106,6 +106,13 @@ async fn main() -> Result<()> {
                 .map(|k| proto::msg::LeaseKey::from_hex(&k))
                 .transpose()
                 .map_err(anyhow::Error::msg)?;
+            let certs = match &cli.join.join {
+                Some(token) => match runtime::join::join(token, &cli.join.connect).await? {
+                    (dir, proto::acl::Identity::Learner) => Some(dir),
+                    (_, who) => anyhow::bail!("the token gave a certificate for {}, not the learner", who.cn()),
+                },
+                None => cli.join.certs,
+            };
             let o = learner::service::LearnerOptions {
                 connect: cli.join.connect,
                 listen: cli.join.listen,
@@ -115,7 +122,7 @@ async fn main() -> Result<()> {
                 id: cli.id,
                 from_checkpoint: cli.from_checkpoint,
                 epoch: cli.epoch,
-                certs: cli.join.certs,
+                certs,
                 insecure: cli.join.insecure,
                 trust_run_code: cli.join.trust_run_code,
                 lease_key,

@@ -133,17 +133,17 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             None => return Ok(()),
         }
     }
-    let (tx, rx) = inbox::bounded::<Job>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update));
+    let (tx, rx) =
+        inbox::bounded::<Job>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update), inbox::MAX_BYTES);
     let mut tasks = Tasks::new();
 
     let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;
     let t = tx.clone();
     tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {
-            if !t.put(Job::Frame {
-                sender: Keys::last_chunk(s.key_expr().as_str()).to_string(),
-                bytes: s.payload().to_bytes().into_owned(),
-            }) {
+            let bytes = s.payload().to_bytes().into_owned();
+            let n = bytes.len();
+            if !t.put(Job::Frame { sender: Keys::last_chunk(s.key_expr().as_str()).to_string(), bytes }, n) {
                 break;
             }
         }
@@ -155,7 +155,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             let reply = match q.payload().map(|p| decode::<LearnerCommand>(&p.to_bytes())) {
                 Some(Ok(cmd)) => {
                     let (rtx, rrx) = tokio::sync::oneshot::channel();
-                    if !t.put(Job::Command(cmd, rtx)) {
+                    if !t.put(Job::Command(cmd, rtx), 0) {
                         break;
                     }
                     rrx.await.unwrap_or(LearnerReply::Stopping)
@@ -196,7 +196,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     tasks.spawn("shutdown", async move {
         s.wait().await;
         let (rtx, _rrx) = tokio::sync::oneshot::channel();
-        let _ = t.put(Job::Command(LearnerCommand::Shutdown, rtx));
+        let _ = t.put(Job::Command(LearnerCommand::Shutdown, rtx), 0);
     });
     let inbox_full = tx.full_counter();
     drop(tx);
@@ -308,7 +308,7 @@ impl Worker {
         Ok(w)
     }
 
-    fn serve(&mut self, rx: std::sync::mpsc::Receiver<Job>) -> Result<()> {
+    fn serve(&mut self, rx: inbox::Outlet<Job>) -> Result<()> {
         while let Ok(job) = rx.recv() {
             match job {
                 Job::Frame { sender, bytes } => self.on_frame(&sender, &bytes)?,

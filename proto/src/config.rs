@@ -438,6 +438,9 @@ pub struct ZenohSection {
     /// start --insecure`), on a network only the run's machines reach. Off (protected mode),
     /// a plain run listens and connects on loopback only.
     pub insecure: bool,
+    /// With `security = "tls"`: actor ids (`join-1` …) the router's access control reserves
+    /// for machines that join later with a token (`actor --join TOKEN`), without a restart.
+    pub join_slots: u32,
 }
 
 impl Default for ZenohSection {
@@ -451,6 +454,7 @@ impl Default for ZenohSection {
             certs: "certs".into(),
             shm_min_kb: 1024,
             insecure: false,
+            join_slots: 16,
         }
     }
 }

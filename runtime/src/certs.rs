@@ -88,7 +88,18 @@ pub fn actor_of(dir: &Path, id: Option<&str>) -> Result<String> {
 /// coordinator's also names `hosts` (what actors dial: DNS names or IP addresses, beside
 /// localhost and 127.0.0.1). Returns the identities it made.
 pub fn ensure(dir: &Path, who: &[Identity], hosts: &[String]) -> Result<Vec<Identity>> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // Owner-only from the start: openssl writes each key before it is made 0600, and ca.key
+    // sits beside the files that are copied to other machines.
+    use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
+    std::fs::DirBuilder::new()
+        .recursive(true)
+        .mode(0o700)
+        .create(dir)
+        .with_context(|| format!("creating {}", dir.display()))?;
+    let mode = std::fs::metadata(dir)?.permissions().mode() & 0o777;
+    if mode & 0o077 != 0 {
+        tracing::warn!(dir = %dir.display(), mode = format!("{mode:o}"), "the certificate directory is open to other users; its keys are 0600, but `chmod 700` it");
+    }
     let ca_key = dir.join(format!("{CA}.key"));
     let ca = dir.join(format!("{CA}.pem"));
     if !ca.is_file() {
@@ -139,48 +150,90 @@ pub fn ensure(dir: &Path, who: &[Identity], hosts: &[String]) -> Result<Vec<Iden
             }));
         }
         let csr = dir.join(format!("{cn}.csr"));
-        let ext = dir.join(format!("{cn}.ext"));
-        std::fs::write(&ext, format!("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={}\n", sans.join(",")))?;
-        openssl(&[
-            "req",
-            "-new",
-            "-newkey",
-            "ec",
-            "-pkeyopt",
-            "ec_paramgen_curve:prime256v1",
-            "-nodes",
-            "-subj",
-            &format!("/CN={cn}"),
-            "-keyout",
-            path(&key),
-            "-out",
-            path(&csr),
-        ])?;
-        private(&key)?;
-        let signed = openssl(&[
-            // No serial file: OpenSSL 3 gives each certificate a random serial of its own.
-            "x509",
-            "-req",
-            "-in",
-            path(&csr),
-            "-CA",
-            path(&ca),
-            "-CAkey",
-            path(&ca_key),
-            "-days",
-            DAYS,
-            "-extfile",
-            path(&ext),
-            "-out",
-            path(&cert),
-        ]);
+        key_and_request(&key, &csr, &cn)?;
+        let signed = sign(dir, &csr, &cn, &sans, &cert);
         let _ = std::fs::remove_file(&csr);
-        let _ = std::fs::remove_file(&ext);
         signed?;
         tracing::info!(cert = %cert.display(), names = %sans.join(","), "made a certificate");
         made.push(w.clone());
     }
     Ok(made)
+}
+
+/// Makes a private key at `key` (0600) and a certificate request for it at `csr`, with
+/// common name `cn` (the signer may give it another).
+fn key_and_request(key: &Path, csr: &Path, cn: &str) -> Result<()> {
+    openssl(&[
+        "req",
+        "-new",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-subj",
+        &format!("/CN={cn}"),
+        "-keyout",
+        path(key),
+        "-out",
+        path(csr),
+    ])?;
+    private(key)
+}
+
+/// Signs the request at `csr` with the CA in `dir` as `cn`, valid for `sans`, into `out`: the
+/// subject is the signer's choice (`-subj`), whatever the request asked for.
+fn sign(dir: &Path, csr: &Path, cn: &str, sans: &[String], out: &Path) -> Result<()> {
+    let ext = dir.join(format!("{cn}.ext"));
+    std::fs::write(&ext, format!("basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName={}\n", sans.join(",")))?;
+    let signed = openssl(&[
+        // No serial file: OpenSSL 3 gives each certificate a random serial of its own.
+        "x509",
+        "-req",
+        "-in",
+        path(csr),
+        "-subj",
+        &format!("/CN={cn}"),
+        "-CA",
+        path(&dir.join(format!("{CA}.pem"))),
+        "-CAkey",
+        path(&dir.join(format!("{CA}.key"))),
+        "-days",
+        DAYS,
+        "-extfile",
+        path(&ext),
+        "-out",
+        path(out),
+    ]);
+    let _ = std::fs::remove_file(&ext);
+    signed
+}
+
+/// A new private key `{stem}.key` (0600) in `dir`, made on this machine, and a certificate
+/// request for it (PEM): what a machine that joins with a token sends to be signed.
+pub fn new_key_and_request(dir: &Path, stem: &str) -> Result<String> {
+    let (key, csr) = (dir.join(format!("{stem}.key")), dir.join(format!("{stem}.csr")));
+    key_and_request(&key, &csr, stem)?;
+    let pem = std::fs::read_to_string(&csr).with_context(|| format!("reading {}", csr.display()))?;
+    let _ = std::fs::remove_file(&csr);
+    Ok(pem)
+}
+
+/// Signs `csr_pem` (a joiner's request) with the CA in `dir` as identity `cn`; the
+/// certificate (PEM). The request's own subject and extensions are ignored.
+pub fn sign_request(dir: &Path, csr_pem: &str, cn: &str) -> Result<String> {
+    if !csr_pem.starts_with("-----BEGIN CERTIFICATE REQUEST-----") || csr_pem.len() > proto::join::MAX_LINE {
+        bail!("not a PEM certificate request");
+    }
+    let tmp = dir.join(format!(".{cn}.{}.csr", std::process::id()));
+    let out = dir.join(format!(".{cn}.{}.pem", std::process::id()));
+    std::fs::write(&tmp, csr_pem)?;
+    let signed = sign(dir, &tmp, cn, &[format!("DNS:{cn}")], &out);
+    let _ = std::fs::remove_file(&tmp);
+    signed?;
+    let pem = std::fs::read_to_string(&out)?;
+    let _ = std::fs::remove_file(&out);
+    Ok(pem)
 }
 
 /// The names a certificate is valid for (`DNS:x`, `IP:y` as openssl prints them, normalised).
@@ -256,6 +309,7 @@ mod tests {
         assert!(!covers(&names, "10.0.0.2"));
         use std::os::unix::fs::PermissionsExt;
         assert_eq!(std::fs::metadata(dir.join("actor-gpu1.key")).unwrap().permissions().mode() & 0o777, 0o600);
+        assert_eq!(std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777, 0o700, "made owner-only");
         assert_eq!(actor_of(&dir, None).unwrap(), "gpu1");
         assert!(Tls::of(&dir, &Identity::Actor("gpu2".into())).unwrap_err().to_string().contains("gen-certs"));
         std::fs::remove_dir_all(&dir).unwrap();

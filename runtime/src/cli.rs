@@ -27,6 +27,10 @@ pub struct JoinArgs {
     /// process's own pair; the link is mutual TLS to a `tls/` endpoint.
     #[arg(long)]
     pub certs: Option<PathBuf>,
+    /// A join token (`coordinator start` prints one, `coordinator token` makes more): this
+    /// machine makes its own key, gets its certificate from the run's CA and joins over TLS.
+    #[arg(long, conflicts_with = "certs")]
+    pub join: Option<String>,
     /// Without --certs: connect to, or listen for, other hosts over plain TCP all the same
     /// (on a network only the run's machines reach). Off, a plain process stays on loopback.
     #[arg(long)]

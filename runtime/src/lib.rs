@@ -1,5 +1,5 @@
 //! What every crl process stands on: a Zenoh session built from the run config ([`net`]),
-//! the certificates of a secured run ([`certs`]),
+//! the certificates of a secured run ([`certs`]) and joining one with a token ([`join`]),
 //! liveliness ([`alive`]), signals, shutdown and owned background tasks ([`shutdown`]),
 //! tracing ([`logging`]), large frames through shared memory ([`shm`]), the shared command-line flags ([`cli`]), thread and CPU shares
 //! ([`cores`]), durable files
@@ -12,6 +12,7 @@ pub mod certs;
 pub mod cli;
 pub mod cores;
 pub mod files;
+pub mod join;
 pub mod logging;
 pub mod net;
 #[cfg(feature = "python")]

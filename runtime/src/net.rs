@@ -155,9 +155,13 @@ pub fn config(opts: &NetOptions) -> Result<zenoh::Config> {
 /// Runs a standalone Zenoh router from a `zenohd` configuration file (JSON5, as
 /// `deploy/zenohd.json5`) until `shutdown`: the rendezvous for a coordinator, learner and
 /// actors that all connect to it, for hosts without `zenohd` installed.
+///
+/// Plain `tcp/` endpoints beyond loopback are refused unless `insecure` (protected mode, as
+/// for a run's own router).
 pub async fn router(
     config_file: &std::path::Path,
     listen: Option<String>,
+    insecure: bool,
     shutdown: &crate::shutdown::Shutdown,
 ) -> Result<()> {
     let mut c = zenoh::Config::from_file(config_file).map_err(|e| anyhow::anyhow!("{}: {e}", config_file.display()))?;
@@ -169,6 +173,13 @@ pub async fn router(
         anyhow::bail!("{} sets mode {mode}: a router config needs mode: \"router\"", config_file.display());
     }
     let listen = c.get_json("listen/endpoints").unwrap_or_default();
+    let endpoints: Vec<String> = serde_json::from_str(&listen).unwrap_or_default();
+    if let Some(e) = endpoints.iter().find(|e| e.starts_with("tcp/") && !proto::config::is_loopback_endpoint(e)) {
+        if !insecure {
+            anyhow::bail!("{}: {e} is plain TCP on an address other hosts reach: anyone who reaches it can read and forge every run's messages. Listen on tls/ (with transport/link/tls in the file), or, on a network only the run's machines reach, say so with --insecure", config_file.display());
+        }
+        tracing::warn!(endpoint = %e, "INSECURE: the router listens on plain TCP beyond loopback (--insecure)");
+    }
     let session = zenoh::open(c)
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))

@@ -1,0 +1,117 @@
+//! What an actor may append to the run's `metrics.jsonl` through `metrics/actor/{id}`, pure
+//! logic: events of its own id only, each small, at a bounded rate and volume per actor, so
+//! that no peer fills the coordinator's disk or speaks for another actor.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+/// The largest event an actor may send (its `actor_failed` error text included).
+pub const MAX_EVENT_BYTES: usize = 16 << 10;
+/// Events one actor may send per [`WINDOW`]: an adapter swap per update and the odd failure
+/// are a few a minute.
+pub const MAX_EVENTS: u32 = 600;
+/// Bytes one actor may send per [`WINDOW`].
+pub const MAX_BYTES: usize = 1 << 20;
+/// The window the limits count over.
+pub const WINDOW: Duration = Duration::from_secs(60);
+/// Actors whose windows are kept; beyond it the oldest window is forgotten, so that forged
+/// ids cannot grow the table.
+pub const MAX_ACTORS: usize = 4096;
+
+/// One actor's count in the current window.
+struct Window {
+    start: Instant,
+    events: u32,
+    bytes: usize,
+}
+
+/// The per-actor budgets, and what was refused.
+#[derive(Default)]
+pub struct EventBudget {
+    windows: HashMap<String, Window>,
+    /// Events refused (too large, another actor's id, over the budget, not JSON).
+    pub refused: u64,
+}
+
+impl EventBudget {
+    /// Whether `payload`, heard on `metrics/actor/{sender}` at `now`, may be appended; why
+    /// not, otherwise (counted in `refused`).
+    pub fn admit(&mut self, sender: &str, payload: &[u8], now: Instant) -> Result<serde_json::Value, String> {
+        let r = self.check(sender, payload, now);
+        if r.is_err() {
+            self.refused += 1;
+        }
+        r
+    }
+
+    fn check(&mut self, sender: &str, payload: &[u8], now: Instant) -> Result<serde_json::Value, String> {
+        if payload.len() > MAX_EVENT_BYTES {
+            return Err(format!("an event of {} bytes (at most {MAX_EVENT_BYTES})", payload.len()));
+        }
+        let v: serde_json::Value = serde_json::from_slice(payload).map_err(|e| format!("not JSON: {e}"))?;
+        if v["actor"].as_str() != Some(sender) {
+            return Err(format!("it speaks for actor {} on {sender}'s key", v["actor"]));
+        }
+        if !self.windows.contains_key(sender) && self.windows.len() >= MAX_ACTORS {
+            let oldest = self.windows.iter().min_by_key(|(_, w)| w.start).map(|(k, _)| k.clone());
+            if let Some(k) = oldest {
+                self.windows.remove(&k);
+            }
+        }
+        let w = self.windows.entry(sender.to_string()).or_insert(Window { start: now, events: 0, bytes: 0 });
+        if now.duration_since(w.start) >= WINDOW {
+            *w = Window { start: now, events: 0, bytes: 0 };
+        }
+        if w.events >= MAX_EVENTS || w.bytes + payload.len() > MAX_BYTES {
+            return Err(format!("over its budget of {MAX_EVENTS} events or {MAX_BYTES} bytes a minute"));
+        }
+        w.events += 1;
+        w.bytes += payload.len();
+        Ok(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn event(actor: &str, pad: usize) -> Vec<u8> {
+        serde_json::json!({"event": "adapter_applied", "actor": actor, "pad": "x".repeat(pad)}).to_string().into_bytes()
+    }
+
+    #[test]
+    fn an_actor_speaks_only_for_itself_in_small_events() {
+        let mut b = EventBudget::default();
+        let t = Instant::now();
+        assert!(b.admit("a", &event("a", 10), t).is_ok());
+        assert!(b.admit("a", &event("b", 10), t).unwrap_err().contains("speaks for"));
+        assert!(b.admit("a", &event("a", MAX_EVENT_BYTES), t).unwrap_err().contains("bytes"));
+        assert!(b.admit("a", b"not json", t).unwrap_err().contains("JSON"));
+        assert_eq!(b.refused, 3);
+    }
+
+    #[test]
+    fn a_flood_is_cut_at_the_budget_and_the_next_window_opens_again() {
+        let mut b = EventBudget::default();
+        let t = Instant::now();
+        let admitted = (0..MAX_EVENTS + 50).filter(|_| b.admit("a", &event("a", 10), t).is_ok()).count();
+        assert_eq!(admitted, MAX_EVENTS as usize);
+        assert!(b.admit("other", &event("other", 10), t).is_ok(), "another actor has its own budget");
+        let big = event("a", MAX_EVENT_BYTES - 100);
+        let mut fresh = EventBudget::default();
+        let fit = (0..200).filter(|_| fresh.admit("a", &big, t).is_ok()).count();
+        assert_eq!(fit, MAX_BYTES / big.len(), "bytes bound the volume too");
+        assert!(b.admit("a", &event("a", 10), t + WINDOW).is_ok(), "a new window");
+    }
+
+    #[test]
+    fn forged_ids_do_not_grow_the_table() {
+        let mut b = EventBudget::default();
+        let t = Instant::now();
+        for i in 0..MAX_ACTORS + 100 {
+            let id = format!("a{i}");
+            assert!(b.admit(&id, &event(&id, 1), t + Duration::from_millis(i as u64)).is_ok());
+        }
+        assert_eq!(b.windows.len(), MAX_ACTORS);
+    }
+}
