@@ -196,3 +196,63 @@ def _status_of_a_loopback_run(tmp_path: Path) -> str:
         p.wait(timeout=60)
     time.sleep(0.5)
     return statuses[-1]["security"]
+
+
+def _fixture_run_by_one_actor(tmp_path: Path, name: str, sets: list[str], during=None) -> Path:
+    """The fixture run with no local actor and one actor joined by hand; `during(port, run)`
+    acts on it before that actor starts."""
+    run, port = tmp_path / name, h.free_port()
+    log = tmp_path / f"{name}.coordinator.log"
+    p = h.coordinator(FIXTURE, run, port, "--actors", "0", *sets)
+    procs = [p]
+    try:
+        if during is not None:
+            during(port, run)
+        procs.append(h.actor(port, "worker", tmp_path / f"{name}.actor.log"))
+        assert h.wait(p, 400, log) == 0, h.logs(run)
+    finally:
+        h.stop_all(procs)
+    return run
+
+
+def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_unchanged(tmp_path):
+    """A peer asks the base evaluation's queue for five leases at once (it gets
+    `actors.max_leases_per_actor`, then is told to wait; the leases it never completes expire
+    and run again), and floods `metrics/actor/` with events of its own and of another
+    actor's name (its own are cut at the per-minute budget, the others refused): the run's
+    matrix is the undisturbed run's."""
+    sets = ["--set", "actors.lease_timeout_s=5"]
+    whole = _fixture_run_by_one_actor(tmp_path, "whole", sets)
+    got: dict = {}
+
+    def attack(port: int, run: Path) -> None:
+        with _client(port) as z:
+            h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
+            ask = h.frame("WorkRequest", 0, "greedy")
+            leases, end = [], time.time() + 60
+            while not leases and time.time() < end:  # until the base evaluation is queued
+                leases = [l for r in z.get("crl/fixture/work/greedy", payload=ask, timeout=3) if r.ok
+                          for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
+                time.sleep(0.05)
+            for _ in range(4):
+                leases += [l for r in z.get("crl/fixture/work/greedy", payload=ask, timeout=3) if r.ok
+                           for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
+            got["leases"] = leases
+            for i in range(700):
+                z.put("crl/fixture/metrics/actor/flood", json.dumps({"event": "noise", "actor": "flood", "i": i}))
+            for i in range(5):
+                z.put("crl/fixture/metrics/actor/flood", json.dumps({"event": "actor_failed", "actor": "worker", "error": "forged"}))
+            z.put("crl/fixture/metrics/actor/flood", json.dumps({"event": "big", "actor": "flood", "pad": "x" * 20000}))
+            time.sleep(1.0)
+
+    run = _fixture_run_by_one_actor(tmp_path, "attacked", sets, attack)
+    assert len(got["leases"]) == 2 and all(l["kind"] == "eval" for l in got["leases"]), got["leases"]
+    plain = h.plain_log(tmp_path / "attacked.coordinator.log")
+    assert "lease expired; work goes back to the queue" in plain, plain[-3000:]
+    assert "refused an actor event" in plain, plain[-3000:]
+    events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert sum(e.get("actor") == "flood" for e in events) == 600, "the budget of one actor a minute"
+    assert not any(e.get("error") == "forged" for e in events), "an event in another actor's name was kept"
+    a, b = h.matrix(whole), h.matrix(run)
+    assert (a["S0"], a["S"], a["H0"], a["H"]) == (b["S0"], b["S"], b["H0"], b["H"])
+    h.evaluated_once(run, 8)

@@ -43,12 +43,20 @@ impl Adapters {
             tracing::warn!(epoch = a.epoch, version = a.version, refused = self.refused, "refused an adapter: {why}");
             return;
         }
-        if !self.seen.contains_key(&a.slot) && !self.ahead.contains_key(&a.slot) && self.slots() >= MAX_SLOTS {
+        let beyond = self.vouched.is_some_and(|v| (a.epoch, a.version) > v);
+        // Slots aside and slots that act are bounded apart: forged slots beyond the leases
+        // cannot take the places of the learner's.
+        let (known, count) = if beyond {
+            (self.ahead.contains_key(&a.slot), self.ahead.len())
+        } else {
+            (self.seen.contains_key(&a.slot), self.seen.len())
+        };
+        if !known && count >= MAX_SLOTS {
             self.refused += 1;
             tracing::warn!(slot = %a.slot, refused = self.refused, "refused an adapter of a new slot: this actor keeps {MAX_SLOTS} slots at most");
             return;
         }
-        if self.vouched.is_some_and(|v| (a.epoch, a.version) > v) {
+        if beyond {
             self.set_aside(a);
             return;
         }
@@ -94,11 +102,6 @@ impl Adapters {
         list.push(a);
         list.sort_by_key(|b| (b.epoch, b.version));
         list.truncate(AHEAD_PER_SLOT);
-    }
-
-    /// Slots known, seen or aside.
-    fn slots(&self) -> usize {
-        self.seen.len() + self.ahead.keys().filter(|s| !self.seen.contains_key(*s)).count()
     }
 
     /// Forgets `a`, which did not load (its slot falls back to what the learner serves);
@@ -239,5 +242,13 @@ mod tests {
         assert_eq!(a.refused, 11);
         a.offer(adapter(1, 2, "slot-0"));
         assert_eq!(a.seen["slot-0"].version, 2, "a known slot still takes new versions");
+        // Forged slots beyond what leases name fill only the places aside.
+        let mut b = Adapters::default();
+        b.vouch(1, 1);
+        for i in 0..MAX_SLOTS + 10 {
+            b.offer(adapter(9, 1, &format!("forged-{i}")));
+        }
+        b.offer(adapter(1, 1, "task-a"));
+        assert_eq!(b.known(1), Some(1), "the learner's new slot still acts");
     }
 }

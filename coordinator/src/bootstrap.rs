@@ -54,10 +54,11 @@ impl Signer {
 
     fn sign(&self, line: &str) -> Result<JoinReply> {
         let req: JoinRequest = serde_json::from_str(line.trim()).context("not a join request")?;
-        let mut book = JoinBook::load(&self.certs)?;
-        let (token, cn) = book.redeem(&req, self.slots, runtime::now_ms()).map_err(anyhow::Error::msg)?;
-        let cert_pem = runtime::certs::sign_request(&self.certs, &req.csr_pem, &cn)?;
-        book.save(&self.certs)?;
+        let (token, cn, cert_pem) = JoinBook::update(&self.certs, |book| {
+            let (token, cn) = book.redeem(&req, self.slots, runtime::now_ms()).map_err(anyhow::Error::msg)?;
+            let cert_pem = runtime::certs::sign_request(&self.certs, &req.csr_pem, &cn)?;
+            Ok((token, cn, cert_pem))
+        })?;
         let ca_pem = std::fs::read_to_string(self.certs.join(format!("{}.pem", proto::acl::CA)))?;
         let proof = proto::join::proof(&token.secret, &[&token.id, &cn, &cert_pem, &ca_pem]);
         tracing::info!(token = %token.id, identity = %cn, uses_left = token.uses_left, "a machine joined with a token");
@@ -65,16 +66,32 @@ impl Signer {
     }
 }
 
+/// Connections the endpoint serves at once; more wait in the kernel's backlog, so idle
+/// sockets cannot take the coordinator's file descriptors.
+pub const MAX_CONNECTIONS: usize = 32;
+
 /// Listens on `address` and answers join requests until dropped (run it as a task).
 pub async fn serve(address: &str, signer: Arc<Signer>) -> Result<impl std::future::Future<Output = ()>> {
     let listener = tokio::net::TcpListener::bind(address)
         .await
         .with_context(|| format!("listening for joins on {address} (the router's port + 1)"))?;
     tracing::info!(%address, "bootstrap endpoint up: machines join with `--join TOKEN`");
+    let slots = Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS));
     Ok(async move {
-        while let Ok((stream, peer)) = listener.accept().await {
+        loop {
+            let Ok(slot) = slots.clone().acquire_owned().await else { return };
+            let (stream, peer) = match listener.accept().await {
+                Ok(c) => c,
+                Err(e) => {
+                    // Out of descriptors, a connection reset before it was accepted: not fatal.
+                    tracing::warn!(error = %e, "the bootstrap endpoint could not accept a connection");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    continue;
+                }
+            };
             let signer = signer.clone();
             tokio::spawn(async move {
+                let _slot = slot;
                 let (read, mut write) = stream.into_split();
                 let mut line = String::new();
                 let mut reader = BufReader::new(read).take(MAX_LINE as u64);

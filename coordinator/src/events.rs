@@ -14,6 +14,11 @@ pub const MAX_EVENTS: u32 = 600;
 pub const MAX_BYTES: usize = 1 << 20;
 /// The window the limits count over.
 pub const WINDOW: Duration = Duration::from_secs(60);
+/// Events and bytes of all actors together per [`WINDOW`]: ids that change with every
+/// message share this budget.
+pub const MAX_TOTAL_EVENTS: u32 = 20_000;
+/// See [`MAX_TOTAL_EVENTS`].
+pub const MAX_TOTAL_BYTES: usize = 32 << 20;
 /// Actors whose windows are kept; beyond it the oldest window is forgotten, so that forged
 /// ids cannot grow the table.
 pub const MAX_ACTORS: usize = 4096;
@@ -29,6 +34,7 @@ struct Window {
 #[derive(Default)]
 pub struct EventBudget {
     windows: HashMap<String, Window>,
+    total: Option<Window>,
     /// Events refused (too large, another actor's id, over the budget, not JSON).
     pub refused: u64,
 }
@@ -65,6 +71,17 @@ impl EventBudget {
         if w.events >= MAX_EVENTS || w.bytes + payload.len() > MAX_BYTES {
             return Err(format!("over its budget of {MAX_EVENTS} events or {MAX_BYTES} bytes a minute"));
         }
+        let t = self.total.get_or_insert(Window { start: now, events: 0, bytes: 0 });
+        if now.duration_since(t.start) >= WINDOW {
+            *t = Window { start: now, events: 0, bytes: 0 };
+        }
+        if t.events >= MAX_TOTAL_EVENTS || t.bytes + payload.len() > MAX_TOTAL_BYTES {
+            return Err(format!(
+                "over the actors' joint budget of {MAX_TOTAL_EVENTS} events or {MAX_TOTAL_BYTES} bytes a minute"
+            ));
+        }
+        t.events += 1;
+        t.bytes += payload.len();
         w.events += 1;
         w.bytes += payload.len();
         Ok(v)
@@ -113,5 +130,18 @@ mod tests {
             assert!(b.admit(&id, &event(&id, 1), t + Duration::from_millis(i as u64)).is_ok());
         }
         assert_eq!(b.windows.len(), MAX_ACTORS);
+    }
+
+    #[test]
+    fn ids_that_change_with_every_message_share_one_budget() {
+        let mut b = EventBudget::default();
+        let t = Instant::now();
+        let admitted = (0..MAX_TOTAL_EVENTS + 100)
+            .filter(|i| {
+                let id = format!("x{i}");
+                b.admit(&id, &event(&id, 1), t).is_ok()
+            })
+            .count();
+        assert_eq!(admitted, MAX_TOTAL_EVENTS as usize);
     }
 }

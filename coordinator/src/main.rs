@@ -191,15 +191,16 @@ async fn main() -> Result<()> {
             println!("{}", coordinator::tokens::mint_command(&certs, kind, uses, ttl, &connect)?);
         }
         Cmd::Revoke { certs, who } => {
-            let mut book = coordinator::tokens::JoinBook::load(&certs)?;
-            if !book.revoke(&who) {
-                anyhow::bail!(
-                    "{}: no actor or token {who:?} (actors that joined: {:?})",
-                    certs.display(),
-                    book.issued.keys().collect::<Vec<_>>()
-                );
-            }
-            book.save(&certs)?;
+            coordinator::tokens::JoinBook::update(&certs, |book| {
+                if !book.revoke(&who) {
+                    anyhow::bail!(
+                        "{}: no actor or token {who:?} (actors that joined: {:?})",
+                        certs.display(),
+                        book.issued.keys().collect::<Vec<_>>()
+                    );
+                }
+                Ok(())
+            })?;
             println!("revoked {who}");
         }
         Cmd::Router { config, listen, insecure } => {

@@ -231,7 +231,9 @@ fn print_join_commands(cfg: &RunConfig) -> Result<()> {
     }
     for (kind, uses) in kinds {
         let line = crate::tokens::mint_command(certs, kind, uses, day, &endpoint)?;
-        tracing::info!(uses, "another machine joins with: {line}");
+        // The secret goes to the terminal only; the log names the token by its id.
+        let id = line.split("--join ").nth(1).and_then(|t| t.split('.').nth(1)).unwrap_or("?");
+        tracing::info!(uses, token = id, "a join token is printed on stdout (`coordinator token` makes more)");
         println!("join: {line}");
     }
     Ok(())

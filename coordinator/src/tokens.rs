@@ -39,6 +39,9 @@ pub struct JoinBook {
     pub issued: BTreeMap<String, String>,
     /// Actor ids whose access was ended.
     pub revoked: BTreeSet<String>,
+    /// SHA-256 of every certificate request signed: a request heard on the way and sent
+    /// again is refused, so it cannot spend the token's uses.
+    pub signed: BTreeSet<String>,
 }
 
 /// The id of the `k`-th reserved actor slot.
@@ -60,6 +63,28 @@ impl JoinBook {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(JoinBook::default()),
             Err(e) => Err(e).with_context(|| format!("reading {}", p.display())),
         }
+    }
+
+    /// Loads the book, lets `change` act on it and saves it if `change` succeeds, holding an
+    /// exclusive lock (`flock` on `{certs}/join.lock`) throughout, so that the running
+    /// coordinator's joins, `coordinator token` and `coordinator revoke` never lose each
+    /// other's changes.
+    pub fn update<R>(certs: &Path, change: impl FnOnce(&mut JoinBook) -> Result<R>) -> Result<R> {
+        use std::os::unix::io::AsRawFd;
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(certs.join("join.lock"))
+            .with_context(|| format!("opening {}", certs.join("join.lock").display()))?;
+        // SAFETY: flock on a descriptor this function owns; the lock ends when `lock` closes.
+        if unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX) } != 0 {
+            return Err(std::io::Error::last_os_error()).context("locking the join book");
+        }
+        let mut book = JoinBook::load(certs)?;
+        let r = change(&mut book)?;
+        book.save(certs)?;
+        Ok(r)
     }
 
     /// Writes the book atomically, owner-only.
@@ -101,6 +126,10 @@ impl JoinBook {
         }
         if t.uses_left == 0 {
             return Err(format!("token {} is used up", t.id));
+        }
+        let request = format!("{:x}", <sha2::Sha256 as sha2::Digest>::digest(req.csr_pem.as_bytes()));
+        if !self.signed.insert(request) {
+            return Err("this certificate request was answered before: a joiner makes a new key for each join".into());
         }
         let cn = match t.kind {
             TokenKind::Learner => proto::acl::LEARNER.to_string(),
@@ -144,9 +173,8 @@ pub fn mint_command(
     let pin = runtime::artefact::sha256_file(&ca).with_context(|| {
         format!("{} is the run's CA: make it with `coordinator gen-certs {}`", ca.display(), certs.display())
     })?;
-    let mut book = JoinBook::load(certs)?;
-    let token = book.mint(kind, uses, ttl.as_millis() as u64, &pin, runtime::now_ms());
-    book.save(certs)?;
+    let token =
+        JoinBook::update(certs, |book| Ok(book.mint(kind, uses, ttl.as_millis() as u64, &pin, runtime::now_ms())))?;
     Ok(format!("{} --connect {endpoint} --join {}", kind.word(), token.text()))
 }
 
@@ -176,8 +204,10 @@ mod tests {
         let t = b.mint(TokenKind::Actor, 2, 1000, &"a".repeat(64), 0);
         assert_eq!(JoinToken::parse(&t.text()).unwrap(), t);
         assert_eq!(b.redeem(&request(&t, "csr1"), 8, 10).unwrap().1, "actor-join-1");
+        assert!(b.redeem(&request(&t, "csr1"), 8, 10).unwrap_err().contains("answered before"), "a replayed request");
         assert_eq!(b.redeem(&request(&t, "csr2"), 8, 10).unwrap().1, "actor-join-2");
         assert!(b.redeem(&request(&t, "csr3"), 8, 10).unwrap_err().contains("used up"));
+        assert_eq!(b.tokens[0].uses_left, 0, "the replay spent no use");
         let late = b.mint(TokenKind::Actor, 5, 1000, &"a".repeat(64), 0);
         assert!(b.redeem(&request(&late, "x"), 8, 1000).unwrap_err().contains("expired"));
         let one = b.mint(TokenKind::Actor, 5, 1000, &"a".repeat(64), 0);

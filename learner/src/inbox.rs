@@ -13,11 +13,19 @@ use std::sync::{Arc, Condvar, Mutex};
 /// alone): two updates of the quickstart's trajectories are about 40 MiB.
 pub const MAX_BYTES: usize = 512 << 20;
 
-/// The bytes held, and the trainer's signal that some were taken.
+/// The bytes held (and whether the trainer is gone), and the trainer's signal that some were
+/// taken.
 struct Budget {
-    held: Mutex<usize>,
+    held: Mutex<Held>,
     freed: Condvar,
     max: usize,
+}
+
+/// What [`Budget`] guards.
+#[derive(Default)]
+struct Held {
+    bytes: usize,
+    closed: bool,
 }
 
 /// The sending side, one clone per producer (the subscriber, the control queryable, the
@@ -44,16 +52,24 @@ impl<T> Outlet<T> {
     /// The next job, waiting for one; an error once every producer is gone.
     pub fn recv(&self) -> Result<T, RecvError> {
         let (job, bytes) = self.rx.recv()?;
-        *self.budget.held.lock().unwrap() -= bytes;
+        self.budget.held.lock().unwrap().bytes -= bytes;
         self.budget.freed.notify_all();
         Ok(job)
+    }
+}
+
+impl<T> Drop for Outlet<T> {
+    /// The trainer is gone: a producer waiting for bytes to be freed is told so at once.
+    fn drop(&mut self) {
+        self.budget.held.lock().unwrap().closed = true;
+        self.budget.freed.notify_all();
     }
 }
 
 /// An inbox of `capacity` jobs and at most `max_bytes` of them, and the trainer's end of it.
 pub fn bounded<T>(capacity: usize, max_bytes: usize) -> (Inbox<T>, Outlet<T>) {
     let (tx, rx) = mpsc::sync_channel(capacity.max(1));
-    let budget = Arc::new(Budget { held: Mutex::new(0), freed: Condvar::new(), max: max_bytes });
+    let budget = Arc::new(Budget { held: Mutex::new(Held::default()), freed: Condvar::new(), max: max_bytes });
     (Inbox { tx, full: Arc::default(), budget: budget.clone() }, Outlet { rx, budget })
 }
 
@@ -66,13 +82,16 @@ impl<T> Inbox<T> {
     /// Queues `job` of `bytes`, waiting while the inbox is full in count or bytes (each wait
     /// counted, the first and every hundredth logged); false once the trainer is gone.
     pub fn put(&self, job: T, bytes: usize) -> bool {
-        let over = |held: &usize| *held > 0 && *held + bytes > self.budget.max;
+        let over = |h: &Held| !h.closed && h.bytes > 0 && h.bytes + bytes > self.budget.max;
         let mut held = self.budget.held.lock().unwrap();
         if over(&held) {
             self.waited();
             held = block(|| self.budget.freed.wait_while(held, |h| over(h)).unwrap());
         }
-        *held += bytes;
+        if held.closed {
+            return false;
+        }
+        held.bytes += bytes;
         drop(held);
         let sent = match self.tx.try_send((job, bytes)) {
             Ok(()) => true,
@@ -83,7 +102,7 @@ impl<T> Inbox<T> {
             Err(TrySendError::Disconnected(_)) => false,
         };
         if !sent {
-            *self.budget.held.lock().unwrap() -= bytes;
+            self.budget.held.lock().unwrap().bytes -= bytes;
         }
         sent
     }
@@ -150,7 +169,7 @@ mod tests {
         let sizes = [40, 40, 40, 250, 10, 60, 60, 60];
         for (i, &s) in sizes.iter().enumerate() {
             assert!(inbox.put(i, s));
-            let held = *budget.held.lock().unwrap();
+            let held = budget.held.lock().unwrap().bytes;
             let mut m = p.lock().unwrap();
             *m = (*m).max(held);
         }
@@ -159,7 +178,20 @@ mod tests {
         assert_eq!(consumer.join().unwrap(), (0..sizes.len()).collect::<Vec<_>>(), "nothing lost, in order");
         assert!(*peak.lock().unwrap() <= 250, "held {} bytes at once", peak.lock().unwrap());
         assert!(full.load(Ordering::Relaxed) > 0, "three 40-byte frames in a 100-byte inbox: a producer waited");
-        assert_eq!(*budget.held.lock().unwrap(), 0);
+        assert_eq!(budget.held.lock().unwrap().bytes, 0);
+    }
+
+    #[test]
+    fn a_producer_waiting_for_bytes_is_let_go_when_the_trainer_is_gone() {
+        let (inbox, rx) = bounded::<u32>(10, 100);
+        assert!(inbox.put(1, 90));
+        let waiting = {
+            let inbox = inbox.clone();
+            std::thread::spawn(move || inbox.put(2, 50))
+        };
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        drop(rx);
+        assert!(!waiting.join().unwrap(), "told the trainer is gone, not left waiting");
     }
 
     #[test]

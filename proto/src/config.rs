@@ -508,6 +508,9 @@ impl ZenohSection {
                 if let Some(e) = self.listen.iter().chain(&self.connect).find(|e| e.starts_with("tls/")) {
                     return Err(format!("zenoh endpoint {e:?} needs zenoh.security = \"tls\" (and zenoh.certs)"));
                 }
+                if self.multicast_scouting && !self.insecure {
+                    return Err("zenoh.multicast_scouting = true with zenoh.security = \"none\": the run's peers would connect in plain TCP to any Zenoh peer on the network. Secure the run (zenoh.security = \"tls\") or say the network is the run's own with --insecure".into());
+                }
                 if let Some(e) = self.listen.iter().chain(&self.connect).find(|e| !is_loopback_endpoint(e)) {
                     if !self.insecure {
                         return Err(format!("{e:?} is plain TCP on an address other hosts reach: anyone who reaches it can read, forge and steer the run. Secure it with `--listen {}` (certificates are made when missing), or, on a network only the run's machines reach, say so with --insecure (zenoh.insecure = true)", e.replacen("tcp/", "tls/", 1)));
@@ -854,23 +857,27 @@ impl RunConfig {
         Ok(())
     }
 
-    /// What this config would import from outside the checkout's own `crl` package, as the
-    /// keys that say so: a venv to embed (`actors.python`), a `policy.entry` whose module is
-    /// not `crl` or under it, a suite named by entry point (`suite.name = "module:function"`).
-    /// A process that takes its config from the network refuses these unless started with
-    /// `--trust-run-code`: a peer that answers the config first must not choose its code.
+    /// What this config would have a process run or read beyond the checkout's own policies
+    /// and suites, as the keys that say so: a venv to embed (`actors.python`), a
+    /// `policy.entry` other than a `make` factory of a `crl.policies` module, a suite named by
+    /// entry point (`suite.name = "module:function"`), or a base checkpoint named by path
+    /// alone (`policy.base` without `policy.base_sha256`). A process that takes its config from
+    /// the network refuses these unless started with `--trust-run-code`: a peer that answers
+    /// the config first must not choose its code or its files.
     pub fn foreign_code(&self) -> Vec<String> {
         let mut keys = vec![];
         if !self.actors.python.is_empty() {
             keys.push(format!("actors.python = {:?}", self.actors.python));
         }
-        let module = self.policy.entry.split(':').next().unwrap_or_default();
-        let in_crl = module == "crl"
-            || module.strip_prefix("crl.").is_some_and(|m| {
-                m.split('.').all(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_'))
-            });
-        if !in_crl || self.policy.entry.matches(':').count() != 1 {
+        let factory =
+            self.policy.entry.strip_prefix("crl.policies.").and_then(|rest| rest.strip_suffix(":make")).is_some_and(
+                |m| !m.is_empty() && m.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_'),
+            );
+        if !factory {
             keys.push(format!("policy.entry = {:?}", self.policy.entry));
+        }
+        if !self.policy.base.is_empty() && self.policy.base_sha256.is_empty() {
+            keys.push(format!("policy.base = {:?} without policy.base_sha256", self.policy.base));
         }
         if self.suite.name.contains(':') {
             keys.push(format!("suite.name = {:?}", self.suite.name));
@@ -1055,6 +1062,9 @@ mod tests {
             ("[policy]\nentry = \"os:system\"\n", "policy.entry"),
             ("[policy]\nentry = \"crlx.m:make\"\n", "policy.entry"),
             ("[policy]\nentry = \"crl..x:make\"\n", "policy.entry"),
+            ("[policy]\nentry = \"crl.pretrain:ensure_base\"\n", "policy.entry"),
+            ("[policy]\nentry = \"crl.policies.vla:load\"\n", "policy.entry"),
+            ("[policy]\nbase = \"/etc/shadow\"\n", "policy.base"),
             ("[suite]\nname = \"evil.mod:suite\"\n", "suite.name"),
         ] {
             let got = RunConfig::parse(text, "x", &[]).unwrap().foreign_code();

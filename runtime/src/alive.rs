@@ -26,7 +26,13 @@ pub enum Change {
     Left(String),
 }
 
+/// How long after a token's delete its absence is confirmed before it counts as gone.
+pub const CONFIRM_LEFT: std::time::Duration = std::time::Duration::from_millis(500);
+
 /// Watches the tokens of one role and reports changes, starting with those already alive.
+/// A delete is reported only once a liveliness query, [`CONFIRM_LEFT`] later, no longer finds
+/// the token: under load a router has been seen to report a token gone while its process,
+/// link and token stayed up, and a learner taken for dead starts a new incarnation.
 pub async fn watch(session: &zenoh::Session, keys: &Keys, role: &str) -> Result<mpsc::UnboundedReceiver<Change>> {
     let (tx, rx) = mpsc::unbounded_channel();
     let sub = session
@@ -35,19 +41,44 @@ pub async fn watch(session: &zenoh::Session, keys: &Keys, role: &str) -> Result<
         .history(true)
         .await
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
+    let session = session.clone();
     tokio::spawn(async move {
         while let Ok(sample) = sub.recv_async().await {
             let id = Keys::last_chunk(sample.key_expr().as_str()).to_string();
-            let change = match sample.kind() {
-                SampleKind::Put => Change::Joined(id),
-                SampleKind::Delete => Change::Left(id),
-            };
-            if tx.send(change).is_err() {
-                break;
+            match sample.kind() {
+                SampleKind::Put => {
+                    if tx.send(Change::Joined(id)).is_err() {
+                        break;
+                    }
+                }
+                SampleKind::Delete => {
+                    let (session, tx, key) = (session.clone(), tx.clone(), sample.key_expr().to_string());
+                    tokio::spawn(async move {
+                        tokio::time::sleep(CONFIRM_LEFT).await;
+                        if still_alive(&session, &key).await {
+                            tracing::warn!(token = %key, "a liveliness token was reported gone but is still alive; kept");
+                        } else {
+                            let _ = tx.send(Change::Left(id));
+                        }
+                    });
+                }
             }
         }
     });
     Ok(rx)
+}
+
+/// Whether the token `key` answers a liveliness query within a second.
+async fn still_alive(session: &zenoh::Session, key: &str) -> bool {
+    let Ok(replies) = session.liveliness().get(key).timeout(std::time::Duration::from_secs(1)).await else {
+        return false;
+    };
+    while let Ok(reply) = replies.recv_async().await {
+        if reply.result().is_ok() {
+            return true;
+        }
+    }
+    false
 }
 
 /// The set of ids alive in a role, kept current from a [`watch`] stream.

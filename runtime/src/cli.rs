@@ -29,7 +29,8 @@ pub struct JoinArgs {
     pub certs: Option<PathBuf>,
     /// A join token (`coordinator start` prints one, `coordinator token` makes more): this
     /// machine makes its own key, gets its certificate from the run's CA and joins over TLS.
-    #[arg(long, conflicts_with = "certs")]
+    /// $CRL_JOIN_TOKEN keeps it out of the process list.
+    #[arg(long, env = "CRL_JOIN_TOKEN", hide_env_values = true, conflicts_with = "certs")]
     pub join: Option<String>,
     /// Without --certs: connect to, or listen for, other hosts over plain TCP all the same
     /// (on a network only the run's machines reach). Off, a plain process stays on loopback.

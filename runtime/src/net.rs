@@ -173,10 +173,20 @@ pub async fn router(
         anyhow::bail!("{} sets mode {mode}: a router config needs mode: \"router\"", config_file.display());
     }
     let listen = c.get_json("listen/endpoints").unwrap_or_default();
-    let endpoints: Vec<String> = serde_json::from_str(&listen).unwrap_or_default();
-    if let Some(e) = endpoints.iter().find(|e| e.starts_with("tcp/") && !proto::config::is_loopback_endpoint(e)) {
+    // A list, or Zenoh's per-mode form ({router: [...], ...}); none given: Zenoh's default.
+    let endpoints: Vec<String> = match serde_json::from_str::<serde_json::Value>(&listen).unwrap_or_default() {
+        serde_json::Value::Array(a) => a.iter().filter_map(|e| e.as_str().map(String::from)).collect(),
+        serde_json::Value::Object(m) => m
+            .get("router")
+            .and_then(|r| r.as_array())
+            .map(|a| a.iter().filter_map(|e| e.as_str().map(String::from)).collect())
+            .unwrap_or_default(),
+        _ => vec![],
+    };
+    let endpoints = if endpoints.is_empty() { vec!["tcp/[::]:7447".to_string()] } else { endpoints };
+    if let Some(e) = endpoints.iter().find(|e| !e.starts_with("tls/") && !proto::config::is_loopback_endpoint(e)) {
         if !insecure {
-            anyhow::bail!("{}: {e} is plain TCP on an address other hosts reach: anyone who reaches it can read and forge every run's messages. Listen on tls/ (with transport/link/tls in the file), or, on a network only the run's machines reach, say so with --insecure", config_file.display());
+            anyhow::bail!("{}: {e} is an unencrypted endpoint other hosts reach: anyone who reaches it can read and forge every run's messages. Listen on tls/ (with transport/link/tls in the file), or, on a network only the run's machines reach, say so with --insecure", config_file.display());
         }
         tracing::warn!(endpoint = %e, "INSECURE: the router listens on plain TCP beyond loopback (--insecure)");
     }
