@@ -167,24 +167,16 @@ def test_plain_tcp_beyond_loopback_is_refused_unless_the_run_says_insecure(tmp_p
     log = tmp_path / "insecure.log"
     p = h.start(["coordinator", "start", str(FIXTURE), "--run-dir", str(run), "--actors", "1",
                  "--listen", f"tcp/0.0.0.0:{port}", "--insecure"], log)
-    statuses: list[dict] = []
-    try:
-        with _client(port) as z:
-            sub = z.declare_subscriber("crl/fixture/status", lambda s: statuses.append(json.loads(s.payload.to_bytes())))
-            h.wait_for(lambda: statuses, 120, "a status message")
-            sub.undeclare()
-    finally:
-        p.send_signal(signal.SIGTERM)
-        p.wait(timeout=60)
-    assert statuses[-1]["security"].startswith("INSECURE"), statuses[-1]
+    assert _first_status(p, port)["security"].startswith("INSECURE")
     assert "INSECURE: this run serves other hosts over plain TCP" in h.plain_log(log)
     # The quickstart's loopback run says so too, and needs no flag.
-    assert "loopback only" == _status_of_a_loopback_run(tmp_path)
+    port = h.free_port()
+    p = h.coordinator(FIXTURE, tmp_path / "loopback", port, "--actors", "1")
+    assert _first_status(p, port)["security"] == "loopback only"
 
 
-def _status_of_a_loopback_run(tmp_path: Path) -> str:
-    run, port = tmp_path / "loopback", h.free_port()
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1")
+def _first_status(p: subprocess.Popen, port: int) -> dict:
+    """The first `status` the run at `port` publishes; the run is then stopped."""
     statuses: list[dict] = []
     try:
         with _client(port) as z:
@@ -194,8 +186,7 @@ def _status_of_a_loopback_run(tmp_path: Path) -> str:
     finally:
         p.send_signal(signal.SIGTERM)
         p.wait(timeout=60)
-    time.sleep(0.5)
-    return statuses[-1]["security"]
+    return statuses[0]
 
 
 def _fixture_run_by_one_actor(tmp_path: Path, name: str, sets: list[str], during=None) -> Path:
