@@ -225,7 +225,7 @@ def test_a_study_runs_every_method_and_ablation_and_writes_a_table_row_for_each(
     report = (tmp_path / "study" / "report.md").read_text()
     for m in ["seqft", "multitask", "ewc", "er", "der", "dwe", "slca", "retain", "sft",
               "full-finetune", "small-policy"]:
-        row = next((l for l in report.splitlines() if l.startswith(f"| {m} |")), None)
+        row = next((l for l in report.splitlines() if l.startswith(f"| {m} |") or l.startswith(f"| {m} (oracle) |")), None)
         assert row is not None, report
         assert "±" in row, row  # numbers, not dashes
 

@@ -173,11 +173,16 @@ pub fn aggregate(dirs: &[PathBuf]) -> Result<Vec<MethodRow>> {
         .collect())
 }
 
-/// The aggregated table in markdown, best per column in bold (lowest NBT, highest others).
+/// The row of the multitask oracle (every task at once, no stream): the paper's upper bound,
+/// which its tables leave out of "best".
+pub const ORACLE: &str = "multitask";
+
+/// The aggregated table in markdown, best per column in bold (lowest NBT, highest others)
+/// among the continual methods: the multitask oracle is shown, marked, but never bolded.
 pub fn table(rows: &[MethodRow]) -> String {
     let names = ["AVG ↑", "ΔAVG ↑", "NBT ↓", "FWT ↑", "ZS ↑", "ΔZS ↑"];
     let mut best: [Option<f64>; 6] = [None; 6];
-    for r in rows {
+    for r in rows.iter().filter(|r| r.label != ORACLE) {
         for (i, v) in r.values.iter().enumerate() {
             if let Some((m, _)) = v {
                 let better = |b: f64| if i == 2 { *m < b } else { *m > b };
@@ -196,7 +201,7 @@ pub fn table(rows: &[MethodRow]) -> String {
             .map(|(i, v)| match v {
                 Some((m, se)) => {
                     let c = format!("{} ± {}", pct(*m), pct(*se));
-                    if best[i] == Some(*m) {
+                    if r.label != ORACLE && best[i] == Some(*m) {
                         format!("**{c}**")
                     } else {
                         c
@@ -205,7 +210,8 @@ pub fn table(rows: &[MethodRow]) -> String {
                 None => "–".into(),
             })
             .collect();
-        let _ = writeln!(s, "| {} | {} | {} |", r.label, r.seeds, cells.join(" | "));
+        let label = if r.label == ORACLE { format!("{ORACLE} (oracle)") } else { r.label.clone() };
+        let _ = writeln!(s, "| {} | {} | {} |", label, r.seeds, cells.join(" | "));
     }
     s
 }
@@ -247,5 +253,17 @@ mod tests {
         assert!(t.contains("**1.0 ± 0.0**"), "NBT: lower is better\n{t}");
         assert!(t.contains("**60.0 ± 0.0**"), "{t}");
         assert!(t.lines().count() == 4, "{t}");
+    }
+
+    #[test]
+    fn the_multitask_oracle_is_shown_but_never_the_best() {
+        let row = |label: &str, avg: f64, nbt: f64| MethodRow {
+            label: label.into(),
+            seeds: 3,
+            values: [Some((avg, 0.0)), None, Some((nbt, 0.0)), None, None, None],
+        };
+        let t = table(&[row("seqft", 0.7, 0.05), row(ORACLE, 0.9, 0.0)]);
+        assert!(t.contains("| multitask (oracle) | 3 | 90.0 ± 0.0 |"), "shown, not bold\n{t}");
+        assert!(t.contains("**70.0 ± 0.0**") && t.contains("**5.0 ± 0.0**"), "the best continual method is\n{t}");
     }
 }
