@@ -932,6 +932,11 @@ impl Run {
         self.children.stop_loggers(60).await;
         let _ = self.dir.save_state(&self.state);
         self.fabric.shutdown().await;
+        // Closed here, not when the last clone goes: a study's next run binds the same port
+        // at once, and a liveliness watch still holds a clone until it sees its consumer gone.
+        if let Err(e) = self.session.close().await {
+            tracing::warn!(error = %e, "closing the run's Zenoh session");
+        }
     }
 }
 

@@ -43,7 +43,12 @@ pub async fn watch(session: &zenoh::Session, keys: &Keys, role: &str) -> Result<
         .map_err(|e| anyhow::anyhow!("liveliness subscriber: {e}"))?;
     let session = session.clone();
     tokio::spawn(async move {
-        while let Ok(sample) = sub.recv_async().await {
+        loop {
+            // Ends with the session, or once the consumer is gone (it holds a session clone).
+            let sample = tokio::select! {
+                s = sub.recv_async() => match s { Ok(s) => s, Err(_) => break },
+                _ = tx.closed() => break,
+            };
             let id = Keys::last_chunk(sample.key_expr().as_str()).to_string();
             match sample.kind() {
                 SampleKind::Put => {
