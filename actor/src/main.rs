@@ -73,7 +73,7 @@ enum Cmd {
 }
 
 fn hostname() -> String {
-    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_else(|_| "host".into())
+    runtime::net::hostname().unwrap_or_else(|| "host".into())
 }
 
 #[tokio::main]

@@ -23,11 +23,37 @@ pub const MAX_TOTAL_BYTES: usize = 32 << 20;
 /// ids cannot grow the table.
 pub const MAX_ACTORS: usize = 4096;
 
-/// One actor's count in the current window.
+/// One budget's count in the current window.
 struct Window {
     start: Instant,
     events: u32,
     bytes: usize,
+}
+
+impl Window {
+    /// An empty window starting at `now`.
+    fn new(now: Instant) -> Self {
+        Window { start: now, events: 0, bytes: 0 }
+    }
+
+    /// The window current at `now`: this one, or a fresh one once [`WINDOW`] has passed.
+    fn at(&mut self, now: Instant) -> &mut Self {
+        if now.duration_since(self.start) >= WINDOW {
+            *self = Window::new(now);
+        }
+        self
+    }
+
+    /// Whether `bytes` more fit under `max_events` and `max_bytes`.
+    fn fits(&self, bytes: usize, max_events: u32, max_bytes: usize) -> bool {
+        self.events < max_events && self.bytes + bytes <= max_bytes
+    }
+
+    /// Counts one event of `bytes`.
+    fn take(&mut self, bytes: usize) {
+        self.events += 1;
+        self.bytes += bytes;
+    }
 }
 
 /// The per-actor budgets, and what was refused.
@@ -64,26 +90,19 @@ impl EventBudget {
                 self.windows.remove(&k);
             }
         }
-        let w = self.windows.entry(sender.to_string()).or_insert(Window { start: now, events: 0, bytes: 0 });
-        if now.duration_since(w.start) >= WINDOW {
-            *w = Window { start: now, events: 0, bytes: 0 };
-        }
-        if w.events >= MAX_EVENTS || w.bytes + payload.len() > MAX_BYTES {
+        let n = payload.len();
+        let w = self.windows.entry(sender.to_string()).or_insert_with(|| Window::new(now)).at(now);
+        if !w.fits(n, MAX_EVENTS, MAX_BYTES) {
             return Err(format!("over its budget of {MAX_EVENTS} events or {MAX_BYTES} bytes a minute"));
         }
-        let t = self.total.get_or_insert(Window { start: now, events: 0, bytes: 0 });
-        if now.duration_since(t.start) >= WINDOW {
-            *t = Window { start: now, events: 0, bytes: 0 };
-        }
-        if t.events >= MAX_TOTAL_EVENTS || t.bytes + payload.len() > MAX_TOTAL_BYTES {
+        let t = self.total.get_or_insert_with(|| Window::new(now)).at(now);
+        if !t.fits(n, MAX_TOTAL_EVENTS, MAX_TOTAL_BYTES) {
             return Err(format!(
                 "over the actors' joint budget of {MAX_TOTAL_EVENTS} events or {MAX_TOTAL_BYTES} bytes a minute"
             ));
         }
-        t.events += 1;
-        t.bytes += payload.len();
-        w.events += 1;
-        w.bytes += payload.len();
+        t.take(n);
+        w.take(n);
         Ok(v)
     }
 }

@@ -193,7 +193,7 @@ fn session_options(cfg: &RunConfig) -> Result<net::NetOptions> {
     who.extend((0..local_actor_count(cfg)).map(|i| Identity::Actor(children::local_actor_id(i))));
     let dialled = listen_hosts(&cfg.zenoh.listen);
     let mut hosts = dialled.clone();
-    hosts.extend(std::fs::read_to_string("/etc/hostname").ok().map(|h| h.trim().to_string()).filter(|h| !h.is_empty()));
+    hosts.extend(net::hostname());
     certs::ensure(dir, &who, &hosts)?;
     let tls = certs::Tls::of(dir, &Identity::Coordinator)?;
     let names = certs::names(&tls.cert)?;

@@ -116,7 +116,10 @@ impl JoinBook {
     /// the next free of `slots` reserved actor ids, or the learner's. Why not, otherwise.
     pub fn redeem(&mut self, req: &JoinRequest, slots: u32, now_ms: u64) -> Result<(TokenEntry, String), String> {
         let Some(t) = self.tokens.iter_mut().find(|t| t.id == req.token) else {
-            return Err(format!("no token {:?} (mint one with `coordinator token CERTS`)", clip(&req.token)));
+            return Err(format!(
+                "no token {:?} (mint one with `coordinator token CERTS`)",
+                proto::names::clip(&req.token)
+            ));
         };
         if !proven(&t.secret, &[&req.token, &req.csr_pem], &req.proof) {
             return Err(format!("the request is not proven with token {}'s secret", t.id));
@@ -181,13 +184,8 @@ pub fn mint_command(
 /// The endpoint a machine on another host dials for a router listening on `listen`: the
 /// listen address, or this host's name in place of a wildcard.
 pub fn dialled(listen: &str) -> String {
-    let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_default();
-    let host = if host.is_empty() { "HOST".to_string() } else { host };
+    let host = runtime::net::hostname().unwrap_or_else(|| "HOST".to_string());
     listen.replace("0.0.0.0", &host).replace("[::]", &host)
-}
-
-fn clip(s: &str) -> String {
-    s.chars().take(40).collect()
 }
 
 #[cfg(test)]

@@ -93,7 +93,7 @@ pub fn stage_file(stage: u32, path: &str) -> Result<(), String> {
 }
 
 /// At most 80 characters of `s`, for an error message about a name that may be huge.
-fn clip(s: &str) -> String {
+pub fn clip(s: &str) -> String {
     if s.chars().count() <= 80 {
         s.to_string()
     } else {

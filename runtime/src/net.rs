@@ -105,6 +105,11 @@ pub fn joining(
     }
 }
 
+/// This host's name (`/etc/hostname`), if it has one: what other hosts dial it by.
+pub fn hostname() -> Option<String> {
+    std::fs::read_to_string("/etc/hostname").ok().map(|h| h.trim().to_string()).filter(|h| !h.is_empty())
+}
+
 /// Whether every endpoint is on this host's loopback ([`proto::config::is_loopback_endpoint`]).
 pub fn is_loopback(endpoints: &[String]) -> bool {
     endpoints.iter().all(|e| proto::config::is_loopback_endpoint(e))
