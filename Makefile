@@ -20,7 +20,7 @@ test:
 	@scripts/setup.sh --tests
 	cargo fmt --all --check
 	cargo test --workspace
-	$(PY) -m pytest -q --durations=8 python/tests
+	$(PY) -m pytest -q --durations=8 python/tests --ignore=python/tests/test_learning.py
 	$(PY) -m pytest -q --durations=12 tests
 
 test-rust:
@@ -40,10 +40,11 @@ test-integration: setup
 test-fleet: setup
 	CRL_FLEET=quickstart $(PY) -m pytest -q tests/test_spare_machines.py -k survives
 
-# The learning test with each head other than parallel (make test's): GRPO from that head's
-# tabletop base (built on first use) raises greedy success on one task.
+# The tabletop learning test (crl.rl_loop, no processes) with each head: GRPO from that
+# head's tabletop base (built on first use) raises greedy success on one task. make test's
+# learning test runs through the real processes instead (tests/test_grpo_learns.py).
 test-heads: setup
-	for head in ar chunked flow; do CRL_LEARNING_HEAD=$$head $(PY) -m pytest -q -s python/tests/test_learning.py || exit 1; done
+	for head in parallel ar chunked flow; do CRL_LEARNING_HEAD=$$head $(PY) -m pytest -q -s python/tests/test_learning.py || exit 1; done
 
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml

@@ -50,19 +50,21 @@ def env() -> dict:
     return e
 
 
-def start(args: list[str], log: Path, **kw) -> subprocess.Popen:
-    """Starts a crl binary (``[name, *args]``) with its output in ``log``."""
+def start(args: list[str], log: Path, environ: dict | None = None, **kw) -> subprocess.Popen:
+    """Starts a crl binary (``[name, *args]``) with its output in ``log``; ``environ`` adds
+    to (or replaces) variables of the test's environment."""
     log.parent.mkdir(parents=True, exist_ok=True)
     f = open(log, "ab")
     return subprocess.Popen([str(BIN / args[0]), *args[1:]], stdout=f, stderr=subprocess.STDOUT,
-                            env=env(), cwd=ROOT, **kw)
+                            env={**env(), **(environ or {})}, cwd=ROOT, **kw)
 
 
 def coordinator(config: str | Path, run_dir: Path, port: int, *extra: str, log: Path | None = None,
-                scheme: str = "tcp") -> subprocess.Popen:
+                scheme: str = "tcp", environ: dict | None = None) -> subprocess.Popen:
     cfg = [str(config)] if str(config) else []
     return start(["coordinator", "start", *cfg, "--run-dir", str(run_dir),
-                  "--listen", f"{scheme}/127.0.0.1:{port}", *extra], log or run_dir.parent / f"{run_dir.name}.coordinator.log")
+                  "--listen", f"{scheme}/127.0.0.1:{port}", *extra],
+                 log or run_dir.parent / f"{run_dir.name}.coordinator.log", environ=environ)
 
 
 def actor(port: int, actor_id: str, log: Path, *extra: str) -> subprocess.Popen:

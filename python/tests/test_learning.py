@@ -51,19 +51,13 @@ QUICKSTART_TASKS = dict(train=["push-red-left", "place-green-plate", "push-green
                         held_out=["place-red-plate", "place-green-bowl"])
 
 
-def _suite():
-    try:
-        return get_suite(SUITE), SUITE
-    except Exception:  # tabletop not importable (no MuJoCo/GL): the numpy fixture suite
-        return get_suite("fixture"), "fixture"
-
-
 def test_grpo_raises_greedy_success_on_fixed_states(tmp_path):
     from crl.pretrain import ensure_base
     from crl.rl_loop import train_task
 
     torch.set_num_threads(2)
-    suite, name = _suite()
+    name = SUITE
+    get_suite(name)  # a suite that cannot load fails the test, never falls back to another
     task = TASK or {"tabletop": HEAD_SETUP.get("task", "place-green-plate"), "fixture": "reach-left"}[name]
     extra = {}
     if name == "tabletop":

@@ -36,9 +36,9 @@ class FixtureEnv:
         self.horizon = horizon or HORIZON
         self.image_size = image_size
         perturbation = dict(perturbation or {})
-        unknown = set(perturbation) - {"camera", "delay", "gain", "nan_every"}
+        unknown = set(perturbation) - {"camera", "delay", "gain", "nan_every", "rotate"}
         if unknown:
-            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay, gain, nan_every")
+            raise ValueError(f"unknown fixture perturbation {sorted(unknown)}; valid: camera, delay, gain, nan_every, rotate")
         self.offset = float(perturbation.get("camera", 0.0))
         # Seconds each step sleeps: lets tests catch an actor in the middle of its work.
         self.delay = float(perturbation.get("delay", 0.0))
@@ -48,6 +48,12 @@ class FixtureEnv:
         # Episodes whose seed is a multiple of this get a NaN reward on their first step: a
         # simulator gone numerically bad, whose episode the learner must refuse (0: never).
         self.nan_every = int(perturbation.get("nan_every", 0))
+        # Degrees the actuator turns each action by (counter-clockwise): the base, which never
+        # saw it, reaches the goal from some states within the horizon and not from others, and
+        # a policy can learn to turn its actions back, so RL has something to learn here that
+        # the base does not already do.
+        turn = np.deg2rad(float(perturbation.get("rotate", 0.0)))
+        self.turn = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]], np.float32)
         self._t = 0
         self._seed = 0
         self.pos = np.zeros(2, np.float32)
@@ -82,7 +88,8 @@ class FixtureEnv:
             time.sleep(self.delay)
         if self.task == "flaky" and self._seed % 3 == 0 and self._t == 2:
             raise RuntimeError(f"fixture simulator fault (task flaky, seed {self._seed}, step 2)")
-        self.pos = np.clip(self.pos + 0.25 * self.gain * np.clip(action[:2], -1, 1), -1, 1).astype(np.float32)
+        move = self.turn @ np.clip(action[:2], -1, 1)
+        self.pos = np.clip(self.pos + 0.25 * self.gain * move, -1, 1).astype(np.float32)
         success = bool(np.linalg.norm(self.pos - self.goal) < 0.2)
         done = success or self._t >= self.horizon
         reward = float(success)
