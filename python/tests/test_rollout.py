@@ -82,3 +82,22 @@ def test_a_chunk_is_executed_step_by_step_and_stops_at_success_inside_it():
         assert sum(e["decision_steps"]) == e["length"]
         assert all(s == 4 for s in e["decision_steps"][:-1]) and 1 <= e["decision_steps"][-1] <= 4
     assert any(e["decision_steps"][-1] < 4 for e in eps), [e["decision_steps"] for e in eps]
+
+
+def test_the_fixture_rotate_perturbation_turns_each_action_and_an_unknown_one_is_named():
+    from crl.envs.fixture import FixtureEnv
+
+    plain, turned = FixtureEnv("reach-right"), FixtureEnv("reach-right", perturbation={"rotate": 90})
+    for env in (plain, turned):
+        env.reset(0, 0)
+    start = turned.pos.copy()
+    right = np.zeros(7, np.float32)
+    right[0] = 1.0
+    turned.step(right)
+    # A rightward action moves the dot up by the same 0.25 when the actuator turns it by 90°.
+    np.testing.assert_allclose(turned.pos - start, [0.0, 0.25], atol=1e-6)
+    p0 = plain.pos.copy()
+    plain.step(right)
+    np.testing.assert_allclose(plain.pos - p0, [0.25, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="rotate"):
+        FixtureEnv("reach-right", perturbation={"spin": 1})
