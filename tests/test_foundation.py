@@ -19,16 +19,44 @@ STAGES = 2
 
 def slow_run_with_an_extra_actor(tmp_path, actor_id):
     """A run whose steps are slow (so an actor is caught mid-lease), one local actor, and one
-    more started by the test; returns once training has begun."""
+    more started by the test, every actor logging the leases it takes; returns once training
+    has begun and the extra actor holds a training lease."""
     run = tmp_path / "run"
     port = h.free_port()
-    slow = ["--set", "suite.perturbations={reach-left={delay=0.05}, reach-right={delay=0.05}}"]
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow)
+    # One stage of reach-left at 0.2 s a step: a lease (4 episodes stepped together) takes
+    # ~1 s, long enough to be caught holding it.
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.2}}", "--set", 'suite.train=["reach-left"]']
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow, environ=LEASES_LOGGED)
     log = tmp_path / f"{actor_id}.log"
-    extra = h.actor(port, actor_id, log, "--envs", "4")
+    extra = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--envs", "4"], log,
+                    environ=LEASES_LOGGED)
     h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
                180, "training to start")
+    h.wait_for(lambda: leased_work(log) and leased_work(log)[-1][2] == "Train", 60, f"{actor_id} to hold a training lease")
     return run, p, extra, log
+
+
+def leases_completed(log, line):
+    """The count of acknowledged leases an actor's ``line`` ("run finished", "stopped
+    serving") reports."""
+    import re
+
+    m = re.search(rf"{line} actor=\S+ leases_completed=(\d+)", h.plain_log(log))
+    assert m, f"no {line!r} line with leases_completed in {log}"
+    return int(m.group(1))
+
+
+def leased_work(log):
+    """(lease id, work id, kind) of each lease an actor's debug log says it took."""
+    import re
+
+    found = re.findall(r"leased actor=\S+ lease=(\d+) work=(\d+) task=\S+ kind=(\w+)", h.plain_log(log))
+    return [(int(a), int(b), k) for a, b, k in found]
+
+
+# Actors log each lease they take at debug level: the tests that need to know what an actor
+# held read it from there.
+LEASES_LOGGED = {"RUST_LOG": "info,actor=debug"}
 
 
 def cpu_list(text):
@@ -65,9 +93,13 @@ def test_two_actors_deliver_every_episode_exactly_once_on_disjoint_cores(tmp_pat
     assert s["episodes_accepted"] == len(ids) and s["duplicates"] == 0 and s["bad_frames"] == 0
     m = h.matrix(run)
     assert len(m["S"]) == STAGES and len(m["S0"]) == 2
-    # Both actors did work: each one's log shows it leased items until the run finished.
-    for i in range(2):
-        assert "run finished" in (run / "logs" / f"actor-{i}.log").read_text()
+    # Both actors did work: each completed leases the coordinator acknowledged, and the
+    # acknowledged leases add up to the run's work (2 rounds of 2 groups a stage, and the
+    # evaluations' chunks).
+    done = [leases_completed(run / "logs" / f"actor-{i}.log", "run finished") for i in range(2)]
+    assert all(n > 0 for n in done), done
+    evals = (STAGES + 1) * sum(-(-8 // 4) for _ in range(3))  # (stages + base) × 3 tasks × ceil(8 / 4) chunks
+    assert sum(done) == STAGES * 4 + evals, done
 
 
 def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_updates(tmp_path):
@@ -100,16 +132,21 @@ def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_upda
 def test_a_killed_actor_loses_nothing(tmp_path):
     """SIGKILL an actor while it holds a lease: the lease goes back to the queue, the other
     actor reruns it, the learner drops the duplicates and still gets every episode once."""
-    run, p, victim, _ = slow_run_with_an_extra_actor(tmp_path, "victim")
+    import re
+
+    run, p, victim, log = slow_run_with_an_extra_actor(tmp_path, "victim")
     coord_log = run.parent / "run.coordinator.log"
-    time.sleep(0.3)
     victim.send_signal(signal.SIGKILL)
     victim.wait()
+    held = leased_work(log)[-1]
     assert h.wait(p, 300, coord_log) == 0, h.logs(run)
     ids = h.accepted_episodes(run)
-    assert sorted(ids) == sorted(set(ids)) and len(ids) == STAGES * EPISODES_PER_STAGE
-    text = coord_log.read_text()
-    assert "actor left; its leases go back to the queue" in text and "victim" in text
+    assert sorted(ids) == sorted(set(ids)) and len(ids) == EPISODES_PER_STAGE
+    # The coordinator put the victim's lease back in the queue, and the other actor ran it.
+    back = re.search(r"actor left; its leases go back to the queue actor=victim requeued=(\d+)", h.plain_log(coord_log))
+    assert back and int(back.group(1)) >= 1, h.plain_log(coord_log)[-3000:]
+    rerun = [w for _, w, _ in leased_work(run / "logs" / "actor-0.log")]
+    assert held[1] in rerun, f"work {held[1]}, which the victim held, never ran again: {rerun}"
 
 
 def test_an_episode_with_a_nan_reward_is_refused_and_its_group_still_trains(tmp_path):
@@ -177,13 +214,18 @@ def test_an_unknown_task_or_suite_fails_before_anything_starts(tmp_path, overrid
 
 def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path):
     run, p, polite, log = slow_run_with_an_extra_actor(tmp_path, "polite")
+    coord_log = run.parent / "run.coordinator.log"
     polite.send_signal(signal.SIGTERM)
     assert h.wait(polite, 30) == 0, log.read_text()
-    text = log.read_text()
-    assert "actor stopped" in text
-    assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    held = leased_work(log)[-1]
+    assert "actor stopped" in log.read_text()
+    # The lease it held is back in the queue as it stops (a Release), not once its 60 s
+    # timeout runs out: the coordinator says so before the actor has even left.
+    assert f"lease handed back actor=polite lease={held[0]}" in h.plain_log(coord_log), h.plain_log(coord_log)[-3000:]
+    assert h.wait(p, 300, coord_log) == 0, h.logs(run)
+    assert "lease expired" not in h.plain_log(coord_log)
     ids = h.accepted_episodes(run)
-    assert len(ids) == len(set(ids)) == STAGES * EPISODES_PER_STAGE
+    assert len(ids) == len(set(ids)) == EPISODES_PER_STAGE
 
 
 def test_the_only_local_actor_killed_comes_back_and_the_run_completes(tmp_path):

@@ -193,6 +193,9 @@ async fn serve(
     shutdown: &Shutdown,
 ) -> Result<()> {
     let timeout = Duration::from_secs(5);
+    // Leases this actor completed and the coordinator acknowledged: its share of the run's
+    // work, in the log line that ends it.
+    let mut completed = 0u64;
     while !shutdown.requested() {
         let ask = encode(&WorkRequest::Lease { actor: id.to_string() });
         let reply = match net::request(session, &keys.work(id), ask, timeout).await? {
@@ -218,7 +221,7 @@ async fn serve(
                 continue;
             }
             WorkReply::Finished => {
-                tracing::info!(actor = %id, "run finished");
+                tracing::info!(actor = %id, leases_completed = completed, "run finished");
                 return Ok(());
             }
             WorkReply::Rejected { reason } => {
@@ -269,7 +272,7 @@ async fn serve(
                     epoch: item.epoch,
                 });
                 match net::request(session, &keys.work(id), msg, timeout).await?.map(|b| decode::<WorkReply>(&b)) {
-                    Some(Ok(WorkReply::Ack)) => {}
+                    Some(Ok(WorkReply::Ack)) => completed += 1,
                     other => tracing::warn!(
                         lease = lease.lease_id,
                         ?other,
@@ -288,6 +291,7 @@ async fn serve(
             }
         }
     }
+    tracing::info!(actor = %id, leases_completed = completed, "stopped serving");
     Ok(())
 }
 
