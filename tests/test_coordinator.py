@@ -6,6 +6,7 @@ import struct
 import os
 import signal
 import time
+from pathlib import Path
 
 import harness as h
 
@@ -203,6 +204,13 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert segments == ["local-0.1.mcap", "local-0.mcap"], segments
 
 
+def table_row(report: str, label: str) -> list[str]:
+    """The cells after the label of the report table's row ``label`` (bold marks removed)."""
+    row = next((ln for ln in report.splitlines() if ln.startswith(f"| {label} |")), None)
+    assert row is not None, f"no row {label!r} in\n{report}"
+    return [c.strip().strip("*") for c in row.strip().strip("|").split("|")][1:]
+
+
 def test_report_aggregates_seeds_into_a_table(tmp_path):
     runs = []
     for seed in (1, 2):
@@ -212,7 +220,10 @@ def test_report_aggregates_seeds_into_a_table(tmp_path):
         runs.append(str(run))
     r = h.run_cli("coordinator", "report", *runs, "--out", str(tmp_path / "agg"))
     assert r.returncode == 0, r.stderr
-    assert "| seqft | 2 |" in r.stdout and "±" in r.stdout
+    # The row's AVG is the two runs' mean ± standard error (n − 1 in the variance).
+    avgs = [h.matrix(Path(d))["metrics"]["AVG"] for d in runs]
+    mean, se = sum(avgs) / 2, abs(avgs[0] - avgs[1]) / 2
+    assert table_row(r.stdout, "seqft")[:2] == ["2", f"{100 * mean:.1f} ± {100 * se:.1f}"], (r.stdout, avgs)
     assert (tmp_path / "agg" / "plots" / "success_matrix.png").exists()
 
 
@@ -225,9 +236,14 @@ def test_a_study_runs_every_method_and_ablation_and_writes_a_table_row_for_each(
     report = (tmp_path / "study" / "report.md").read_text()
     for m in ["seqft", "multitask", "ewc", "er", "der", "dwe", "slca", "retain", "sft",
               "full-finetune", "small-policy"]:
-        row = next((l for l in report.splitlines() if l.startswith(f"| {m} |") or l.startswith(f"| {m} (oracle) |")), None)
-        assert row is not None, report
-        assert "±" in row, row  # numbers, not dashes
+        run = tmp_path / "study" / f"{m}-s0"
+        config = (run / "config.toml").read_text()
+        assert f'method = "{m}"' in config or f'variant = "{m}"' in config, (m, config)
+        # The row's numbers are its own run's metrics (one seed: the mean alone).
+        metrics = h.matrix(run)["metrics"]
+        cells = table_row(report, f"{m} (oracle)" if m == "multitask" else m)
+        expect = [f"{100 * metrics[k]:.1f}" if metrics[k] is not None else "–" for k in ("AVG", "dAVG", "NBT", "FWT", "ZS", "dZS")]
+        assert cells == ["1", *expect], (m, cells, metrics)
 
 
 def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):

@@ -125,7 +125,7 @@ pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> 
     std::fs::create_dir_all(out.join("plots"))?;
     std::fs::write(
         out.join("report.md"),
-        format!("# crl study\n\nMean ± standard error over seeds (success, %).\n\n{table}\n![success matrices](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n"),
+        format!("# crl study\n\nMean ± standard error over seeds (success, %; a row of one seed shows its mean alone).\n\n{table}\n![success matrices](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n"),
     )?;
     plots(runs, Some(out))?;
     Ok(format!("{table}\nreport: {}", out.join("report.md").display()))
@@ -200,7 +200,8 @@ pub fn table(rows: &[MethodRow]) -> String {
             .enumerate()
             .map(|(i, v)| match v {
                 Some((m, se)) => {
-                    let c = format!("{} ± {}", pct(*m), pct(*se));
+                    // One seed has no standard error: the mean alone, never "± 0.0".
+                    let c = if r.seeds > 1 { format!("{} ± {}", pct(*m), pct(*se)) } else { pct(*m) };
                     if r.label != ORACLE && best[i] == Some(*m) {
                         format!("**{c}**")
                     } else {
@@ -265,5 +266,13 @@ mod tests {
         let t = table(&[row("seqft", 0.7, 0.05), row(ORACLE, 0.9, 0.0)]);
         assert!(t.contains("| multitask (oracle) | 3 | 90.0 ± 0.0 |"), "shown, not bold\n{t}");
         assert!(t.contains("**70.0 ± 0.0**") && t.contains("**5.0 ± 0.0**"), "the best continual method is\n{t}");
+    }
+
+    #[test]
+    fn one_seed_shows_its_mean_without_a_standard_error() {
+        let one = MethodRow { label: "seqft".into(), seeds: 1, values: [Some((0.7, 0.0)), None, None, None, None, None] };
+        let t = table(&[one]);
+        assert!(t.contains("| seqft | 1 | **70.0** | – |"), "{t}");
+        assert!(!t.contains('±'), "{t}");
     }
 }

@@ -101,7 +101,7 @@ pub async fn run(
         )
     };
     let md = format!(
-        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}",
+        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %; a row of one seed shows its mean alone); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}",
         s.name, base.display(), rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), s.seeds
     );
     std::fs::write(root.join("report.md"), &md)?;
