@@ -260,8 +260,13 @@ def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):
         assert "## Analysis" in (run / "report.md").read_text()
     lora, full = out["lora"]["geometry"], out["full"]["geometry"]
     assert lora["layers"] > 0 and full["layers"] >= lora["layers"]
-    # A rank-4 LoRA update has effective rank at most 4 in every layer; full fine-tuning is not so bound.
+    # Every layer the analysis names moved (ΔW = 0 has no rank and no norm).
+    for g in (lora, full):
+        assert all(v["effective_rank"] > 0.5 and v["nuclear_norm"] > 0 for v in g["per_layer"].values()), g
+    # A rank-4 LoRA update has effective rank at most 4 in every layer; full fine-tuning is not
+    # so bound, and goes beyond it in some layer.
     assert all(v["effective_rank"] <= 4 + 1e-6 for v in lora["per_layer"].values())
+    assert max(v["effective_rank"] for v in full["per_layer"].values()) > 4, full["per_layer"]
     for a in (out["lora"], out["full"]):
         assert 0.0 <= a["fisher_energy"]["mean"] <= 1.0
 

@@ -27,3 +27,22 @@ def test_fisher_energy_is_the_rayleigh_quotient_of_the_normalised_diagonal():
     g = {"a": torch.tensor([1.0, 1.0]), "b": torch.tensor([2.0])}
     assert fisher_energy(f, g) == pytest.approx(0.5)
     assert fisher_energy(f, {"a": torch.tensor([0.0, 3.0]), "b": torch.tensor([0.0])}) == pytest.approx(0.0)
+
+
+def test_geometry_moves_with_the_update_and_names_no_layer_that_did_not_change():
+    from crl.analysis import geometry
+
+    rng = np.random.default_rng(1)
+    w0 = {"a": torch.eye(6), "b": torch.eye(6)}
+    low = torch.as_tensor(rng.normal(size=(6, 2)) @ rng.normal(size=(2, 6)), dtype=torch.float32)
+    one, twice = geometry({"a": low}, w0), geometry({"a": 2 * low}, w0)
+    # A rank-2 ΔW: effective rank in (1, 2], the same at any scale; the norms double with ΔW.
+    assert 1.0 < one["effective_rank_mean"] <= 2.0 + 1e-6
+    assert twice["effective_rank_mean"] == pytest.approx(one["effective_rank_mean"], rel=1e-5)
+    assert twice["nuclear_norm_mean"] == pytest.approx(2 * one["nuclear_norm_mean"], rel=1e-5)
+    assert twice["nuclear_norm_rel_mean"] == pytest.approx(one["nuclear_norm_mean"] / 3.0, rel=1e-5)  # ‖I₆‖* = 6
+    full = geometry({"a": torch.as_tensor(rng.normal(size=(6, 6)), dtype=torch.float32)}, w0)
+    assert full["effective_rank_mean"] > 3.0
+    # No ΔW at all: no layer, and no figure to report.
+    none = geometry({}, w0)
+    assert none["layers"] == 0 and none["effective_rank_mean"] is None and none["nuclear_norm_mean"] is None
