@@ -3,7 +3,7 @@ command lines, with the standalone router's config, run a fleet in network names
 router on one host, the coordinator with its learner on another, an actor on a third, each
 from its own copy of the checkout with an empty cache); the coordinator SIGKILLed and started
 again by its unit's command resumes the run. The Slurm, container and Kubernetes files'
-command lines are accepted by the binaries they call."""
+command lines run: each coordinator line starts a run its actor lines join."""
 from __future__ import annotations
 
 import json
@@ -149,12 +149,47 @@ def command_lines() -> list[tuple[str, list[str]]]:
     return out
 
 
-def test_the_slurm_container_and_kubernetes_command_lines_are_accepted_by_the_binaries():
+def runnable(argv: list[str], port: int, run_dir: Path) -> list[str]:
+    """A deploy file's command line as it runs on a host of the cluster, as ``[binary name,
+    *args]``: its variables and names filled in (the router's host, the port, the run
+    directory, a pod's or a host's name); the coordinator runs the fixture config."""
+    fill = {"$CONFIG": str(h.CONFIGS / "fixture.toml"), "configs/quickstart.toml": str(h.CONFIGS / "fixture.toml"),
+            "$RUN_DIR": str(run_dir), "/data/runs/quickstart": str(run_dir), "$(POD_NAME)": "pod-0",
+            "$(hostname)-$i": "node-0", "$CRL_HEAD": "127.0.0.1", "crl-router": "127.0.0.1", "HOST": "127.0.0.1",
+            "$CRL_PORT": str(port), "$PORT": str(port), "7447": str(port)}
+    out = [Path(argv[0]).name]
+    for arg in argv[1:]:
+        for k, v in fill.items():
+            arg = arg.replace(k, v)
+        out.append(arg)
+    leftover = [arg for arg in out if "$" in arg]
+    assert not leftover, f"a variable this test does not fill in: {leftover}"
+    return out
+
+
+def test_the_slurm_container_and_kubernetes_command_lines_run_a_coordinator_that_their_actors_join(tmp_path):
+    """Each file's coordinator line starts a run; each actor line (the file's own, and the
+    container's entry point beside the first) joins it under the id the file gives it (the
+    entry point: this host's name and its pid)."""
     lines = command_lines()
     assert {what.split()[0] for what, _ in lines} == {"k8s", "slurm", "container"}
-    assert len(lines) >= 5, lines
-    for what, argv in lines:
-        program = h.BIN / Path(argv[0]).name
-        # clap reads every flag before it honours --help: an unknown or misspelt flag fails.
-        r = subprocess.run([str(program), *argv[1:], "--help"], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 0, f"{what}: {' '.join(argv)}\n{r.stderr}"
+    coordinators = [(w, a) for w, a in lines if Path(a[0]).name == "coordinator"]
+    actors = [(w, a) for w, a in lines if Path(a[0]).name == "actor"]
+    assert len(coordinators) == 2 and len(actors) == 3, lines
+    for k, (what, argv) in enumerate(coordinators):
+        port, run = h.free_port(), tmp_path / f"run{k}"
+        log = tmp_path / f"coordinator{k}.log"
+        procs = [h.start(runnable(argv, port, run), log)]
+        try:
+            h.wait_for(lambda: 'started name="learner"' in h.plain_log(log) or procs[0].poll() is not None, 120,
+                       f"{what} to start its run")
+            assert procs[0].poll() is None, f"{what}: {' '.join(argv)}\n{h.plain_log(log)[-3000:]}"
+            mine = [(w, a) for w, a in actors if w.split()[0] == what.split()[0] or (k == 0 and w.startswith("container"))]
+            for j, (who, a) in enumerate(mine):
+                cmd = runnable(a, port, run)
+                procs.append(h.start(cmd, tmp_path / f"actor{k}-{j}.log"))
+                name = cmd[cmd.index("--id") + 1] if "--id" in cmd else f"{socket.gethostname()}-{procs[-1].pid}"
+                h.wait_for(lambda: f"actor joined actor={name} " in h.plain_log(log), 120,
+                           f"{who}'s actor ({name}) to join the run of {what}")
+        finally:
+            h.stop_all(reversed(procs))
