@@ -315,6 +315,27 @@ def test_every_shipped_base_was_built_by_its_recipe(tmp_path, monkeypatch):
         assert ckpt["meta"]["args"] == summary["args"]
         r = checkpoint.recipe(summary["suite"])
         assert {k: r[k] for k in summary["args"]} == summary["args"], p.name
+        # The weights are the ones the sidecar measured: greedy success on its states, task
+        # by task, and the parameter count (a checkpoint with other weights fails here).
+        if summary["suite"] == "tabletop" and "head" not in summary:
+            from crl.config import default_config
+            from crl.policies import vla
+            from crl.rollout import evaluate_tasks
+
+            cfg = default_config(suite__name="tabletop", suite__image_size=32, policy__base=str(p),
+                                 policy__options={"width": 96, "depth": 2, "heads": 4})
+            policy = vla.make(cfg)
+            base = vla.load_base_net(str(p), cfg["policy"]["options"])
+            assert sum(t.numel() for t in base.parameters()) == summary["params"]
+            tasks = ["place-red-plate", "place-green-bowl", "push-red-left"]
+            cache: dict = {}
+            try:
+                got = evaluate_tasks(policy, cfg, tasks, list(range(summary["eval_states"])), cache)
+            finally:
+                for envs in cache.values():
+                    envs.close()
+            recorded = {**summary["train_success"], **summary["held_out_success"]}
+            assert got == {t: recorded[t] for t in tasks}, (p.name, got)
     fake = tmp_path / "cache" / shipped[0].name
     monkeypatch.setattr("crl.pretrain.base_path", lambda cfg: fake)
     monkeypatch.delenv("CRL_BUILD_BASE", raising=False)
