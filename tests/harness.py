@@ -307,8 +307,11 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
     tls = f"tls/127.0.0.1:{port}"
     seen: list[tuple[str, bytes]] = []
     watcher = zenoh.open(zenoh_config(tls, str(certs)))
+    # history: the tokens already declared (the run's learner and actors) arrive too, so the
+    # watcher shows that it sees a legitimate token as well as an intruder's.
     subs = [watcher.declare_subscriber(f"crl/{run}/**", lambda s: seen.append((str(s.key_expr), s.payload.to_bytes()))),
-            watcher.liveliness().declare_subscriber(f"crl/{run}/alive/**", lambda s: seen.append((f"alive {s.kind} {s.key_expr}", b"")))]
+            watcher.liveliness().declare_subscriber(f"crl/{run}/alive/**", lambda s: seen.append((f"alive {s.kind} {s.key_expr}", b"")),
+                                                    history=True)]
 
     def bare(endpoint: str, files: dict[str, Path]):
         """A client with exactly these TLS files (``zenoh_config`` takes a whole identity)."""
@@ -348,18 +351,25 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
                  for key in ("work/*", f"learner/control/{epoch}", "adapter/latest")]
     token = rogue.liveliness().declare_token(f"{k}/alive/learner/rogue")
 
-    connected = []
+    connected, refused = [], {}
+    # The last is the positive control: built the same way, with the run's CA and a
+    # certificate it signed, it must get in (or the refusals above it prove nothing).
     for name, conf in [("plain TCP", bare(f"tcp/127.0.0.1:{port}", {})),
                        ("TLS without a certificate", bare(tls, {"root_ca_certificate": certs / "ca.pem"})),
                        ("another CA's learner", bare(tls, {"root_ca_certificate": certs / "ca.pem",
                                                            "connect_certificate": other_ca / "learner.pem",
-                                                           "connect_private_key": other_ca / "learner.key"}))]:
+                                                           "connect_private_key": other_ca / "learner.key"})),
+                       ("the run's watcher", bare(tls, {"root_ca_certificate": certs / "ca.pem",
+                                                        "connect_certificate": certs / "watcher.pem",
+                                                        "connect_private_key": certs / "watcher.key"}))]:
         try:
             s = zenoh.open(conf)
-        except Exception:  # zenoh.ZError: the router refused the link
+        except zenoh.ZError as e:  # the router refused the link (nothing else counts as refused)
+            refused[name] = str(e)
             continue
         connected.append(name)
-        s.put(f"crl/{run}/adapter", MARK)
+        if name != "the run's watcher":
+            s.put(f"crl/{run}/adapter", MARK)
         s.close()
 
     time.sleep(3.0)  # the queryables stay declared while the run's actor asks for work
@@ -371,4 +381,5 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
     for sub in subs:
         sub.undeclare()
     watcher.close()
-    return {"connected": connected, "control_replies": len(control), "work": work, "hollow": hollow, "seen": seen}
+    return {"connected": connected, "refused": refused, "control_replies": len(control), "work": work, "hollow": hollow,
+            "seen": seen}

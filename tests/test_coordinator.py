@@ -167,11 +167,15 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     epoch = json.loads((secured / "state.json").read_text())["epoch"]
     got = h.intrude_on_a_secured_run(port, certs, other_ca, epoch, ["reach-left", "reach-right", "reach-up"])
     assert h.wait(p, 400, log) == 0, h.logs(secured)
-    assert got["connected"] == [], f"the router let these in: {got['connected']}"
+    assert got["connected"] == ["the run's watcher"], f"the router let these in: {got['connected']} (refused: {got['refused']})"
     assert got["control_replies"] == 0, "an actor's certificate reached the learner's control"
     leaked = sorted({key for key, payload in got["seen"] if h.MARK in payload or "alive/learner/rogue" in key})
     assert leaked == [], f"an intruder's messages reached the run: {leaked}"
     assert any(key.endswith("/traj/rogue") for key, _ in got["seen"]), "the watcher saw nothing: the check is empty"
+    assert any(key.endswith("/status") for key, payload in got["seen"] if h.MARK not in payload), "no status sample seen"
+    alive = [key for key, _ in got["seen"] if key.startswith("alive ")]
+    assert any("alive/actor/local-0" in key for key in alive) and any("alive/learner/" in key for key in alive), \
+        f"the liveliness watch saw no legitimate token: {alive}"
     assert any(b"speaks for" in w for w in got["work"]), got["work"]
     assert got["hollow"] is not None and got["hollow"]["ack"], f"the rogue never leased work of its own: {got['hollow']}"
     plain = h.plain_log(log)
