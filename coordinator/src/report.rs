@@ -270,7 +270,8 @@ mod tests {
 
     #[test]
     fn one_seed_shows_its_mean_without_a_standard_error() {
-        let one = MethodRow { label: "seqft".into(), seeds: 1, values: [Some((0.7, 0.0)), None, None, None, None, None] };
+        let one =
+            MethodRow { label: "seqft".into(), seeds: 1, values: [Some((0.7, 0.0)), None, None, None, None, None] };
         let t = table(&[one]);
         assert!(t.contains("| seqft | 1 | **70.0** | – |"), "{t}");
         assert!(!t.contains('±'), "{t}");

@@ -191,3 +191,85 @@ fn a_forged_string_length_in_an_adapter_reserves_no_more_than_the_allowance() {
     assert!(result.unwrap().is_err());
     assert!(largest <= allowance(bytes.len()), "allocated {largest} at once");
 }
+
+/// Body lengths inside each size class of the decoder's cap (≤ 4 KiB, 64 KiB, 1 MiB,
+/// 16 MiB, and beyond: the 1 GiB class), so that every class's cap is exercised.
+const CLASS_LENGTHS: [usize; 5] = [3_000, 60_000, 1_000_000, 16_000_000, 17_000_000];
+
+/// A real trajectory frame whose camera image holds `len` bytes, and where in it the image's
+/// length prefix sits (bincode's varint: a marker byte, then the length little-endian).
+fn trajectory_of(len: usize) -> (Vec<u8>, usize, usize) {
+    let t = Tensor::from_f32(vec![1, 7], &[0.0; 7]);
+    let frame = encode(&Trajectory {
+        episode_id: 1,
+        epoch: 1,
+        work_id: 1,
+        group_size: 4,
+        stage: 1,
+        task: "t".into(),
+        instruction: "i".into(),
+        init_state: 0,
+        seed: 0,
+        policy_version: 0,
+        trains_version: 1,
+        actor: "a".into(),
+        obs: vec![("rgb".into(), Tensor { dtype: DType::U8, shape: vec![len as u32], data: vec![7; len] })],
+        tokens: Tensor { dtype: DType::I64, shape: vec![1, 7], data: vec![0; 56] },
+        logp: t.clone(),
+        decision_steps: vec![1],
+        rewards: Tensor::from_f32(vec![1], &[1.0]),
+        success: true,
+        error: None,
+        lease_tag: vec![0; 32],
+    });
+    let prefix: Vec<u8> = if len < 65536 {
+        [vec![251], (len as u16).to_le_bytes().to_vec()].concat()
+    } else {
+        [vec![252], (len as u32).to_le_bytes().to_vec()].concat()
+    };
+    // The image's prefix is followed by its bytes (all 7s): the first match with that tail.
+    let at = (0..frame.len() - prefix.len())
+        .find(|&i| frame[i..].starts_with(&prefix) && frame.get(i + prefix.len()) == Some(&7))
+        .expect("the image's length prefix is in the frame");
+    (frame, at, prefix.len())
+}
+
+#[test]
+fn every_size_class_decodes_a_real_frame_and_caps_a_forged_length() {
+    for len in CLASS_LENGTHS {
+        let (frame, at, width) = trajectory_of(len);
+        let mut decoded = None;
+        let largest = largest_allocation(|| decoded = Some(decode::<Trajectory>(&frame)));
+        let t = decoded.unwrap().unwrap_or_else(|e| panic!("a real {len}-byte image does not decode: {e}"));
+        assert_eq!(t.obs[0].1.data.len(), len);
+        assert!(largest <= allowance(frame.len()), "{len}: a real frame allocated {largest} at once");
+        // The same frame claiming more than its class allows, and the most a prefix can
+        // claim (4 GiB, beyond every class): refused, having reserved no more than the class
+        // allows. A class capped too high would reserve the first claim here.
+        for claim in [allowance(frame.len() + 2) + 1, u32::MAX as usize] {
+            let forged = [&frame[..at], &[252], &(claim as u32).to_le_bytes(), &frame[at + width..]].concat();
+            let mut result = None;
+            let largest = largest_allocation(|| result = Some(decode::<Trajectory>(&forged)));
+            assert!(result.unwrap().is_err(), "{len}: a claim of {claim} bytes decoded");
+            assert!(largest <= allowance(forged.len()), "{len}: a claim of {claim} bytes allocated {largest} at once");
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+    #[test]
+    fn mutated_frames_of_every_size_class_decode_within_their_allowance(class in 0usize..5, edits in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8), cut in any::<prop::sample::Index>()) {
+        let (mut bytes, at, width) = trajectory_of(CLASS_LENGTHS[class]);
+        // One edit always lands on the image's length prefix, the rest anywhere.
+        bytes[at + 1 + edits[0].0.index(width - 1)] = edits[0].1;
+        for (i, b) in &edits[1..] {
+            let i = i.index(bytes.len());
+            bytes[i] = *b;
+        }
+        let n = cut.index(bytes.len() + 1).max(bytes.len() / 2);
+        bytes.truncate(n.max(proto::frame::HEADER_LEN));
+        let largest = largest_allocation(|| decode_all(&bytes));
+        prop_assert!(largest <= allowance(bytes.len()), "{} bytes allocated {largest} at once", bytes.len());
+    }
+}
