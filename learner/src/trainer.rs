@@ -244,3 +244,69 @@ fn batch_dict<'py>(py: Python<'py>, b: &Batch) -> Result<Bound<'py, PyDict>> {
     d.set_item("task", b.task.clone()).map_err(err)?;
     Ok(d)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::msg::{DType, Trajectory};
+
+    /// An episode of `steps` single-step decisions, each row of tokens holding `mark`.
+    fn episode(id: u64, task: &str, steps: usize, mark: i64) -> Trajectory {
+        let tokens: Vec<u8> = std::iter::repeat_n(mark, steps * 7).flat_map(|v| v.to_le_bytes()).collect();
+        Trajectory {
+            episode_id: id,
+            epoch: 0,
+            work_id: 1,
+            group_size: 2,
+            stage: 1,
+            task: task.into(),
+            instruction: format!("do {task}"),
+            init_state: 0,
+            seed: 0,
+            policy_version: 0,
+            trains_version: 1,
+            actor: "a".into(),
+            obs: vec![("proprio".into(), Tensor::from_f32(vec![steps as u32, 2], &vec![mark as f32; steps * 2]))],
+            tokens: Tensor { dtype: DType::I64, shape: vec![steps as u32, 7], data: tokens },
+            logp: Tensor::from_f32(vec![steps as u32, 7], &vec![-0.5; steps * 7]),
+            decision_steps: vec![1; steps],
+            rewards: Tensor::from_f32(vec![steps as u32], &vec![0.0; steps]),
+            success: false,
+            error: None,
+            lease_tag: vec![],
+        }
+    }
+
+    fn group(episodes: Vec<(Trajectory, f32)>) -> Group {
+        Group { work_id: 1, trains_version: 1, episodes, errors: 0 }
+    }
+
+    #[test]
+    fn a_batch_has_one_row_per_decision_with_its_episodes_advantage_index_and_task() {
+        let g = group(vec![(episode(1, "left", 2, 11), 1.0), (episode(2, "left", 3, 22), -1.0)]);
+        let h = group(vec![(episode(3, "right", 1, 33), 0.5), (episode(4, "right", 1, 44), -0.5)]);
+        let b = Batch::from_groups(&[g, h]);
+        assert_eq!(b.len(), 7);
+        assert_eq!(b.advantages, vec![1.0, 1.0, -1.0, -1.0, -1.0, 0.5, -0.5]);
+        assert_eq!(b.episode, vec![0, 0, 1, 1, 1, 2, 3]);
+        assert_eq!(b.task, ["left", "left", "left", "left", "left", "right", "right"]);
+        assert_eq!(b.instruction[6], "do right");
+        assert_eq!((b.env_steps, b.tokens.shape.clone(), b.logp.shape.clone()), (7, vec![7, 7], vec![7, 7]));
+        // Rows stay in episode order, columns beside them: row 2 is episode 2's first decision.
+        let row = |t: &Tensor, i: usize| i64::from_le_bytes(t.data[i * 56..i * 56 + 8].try_into().unwrap());
+        assert_eq!((row(&b.tokens, 0), row(&b.tokens, 2), row(&b.tokens, 6)), (11, 22, 44));
+        assert_eq!(b.obs["proprio"].shape, vec![7, 2]);
+        assert_eq!(b.obs["proprio"].data[2 * 8..2 * 8 + 4], 22f32.to_le_bytes());
+    }
+
+    #[test]
+    fn degenerate_groups_empty_episodes_and_misshaped_ones_are_left_out() {
+        let flat = group(vec![(episode(1, "t", 2, 1), 0.0), (episode(2, "t", 2, 2), 0.0)]);
+        assert!(Batch::from_groups(std::slice::from_ref(&flat)).is_empty(), "equal returns carry no gradient");
+        let mut chunky = episode(4, "t", 2, 4);
+        chunky.tokens = Tensor { dtype: DType::I64, shape: vec![2, 14], data: vec![0; 2 * 14 * 8] };
+        let mixed = group(vec![(episode(3, "t", 2, 3), 1.0), (chunky, -1.0), (episode(5, "t", 0, 5), -1.0)]);
+        let b = Batch::from_groups(&[flat, mixed]);
+        assert_eq!((b.len(), b.episode.clone(), b.advantages.clone()), (2, vec![0, 0], vec![1.0, 1.0]));
+    }
+}
