@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -45,6 +45,13 @@ test-fleet: setup
 # learning test runs through the real processes instead (tests/test_grpo_learns.py).
 test-heads: setup
 	for head in parallel ar chunked flow; do CRL_LEARNING_HEAD=$$head $(PY) -m pytest -q -s python/tests/test_learning.py || exit 1; done
+
+# Mutation testing of the core (scripts/mutants.py): the share of mutants the tests kill, per
+# module, in docs/testing.md. Hours on 2 cores; MUTANTS_ONLY=queue runs the modules so named.
+mutants: setup
+	command -v cargo-mutants >/dev/null || cargo install --locked cargo-mutants@27.1.0
+	$(PY) -c "import mutmut" 2>/dev/null || .venv/bin/uv pip install -q --python $(PY) "mutmut==3.3.1"
+	$(PY) scripts/mutants.py --only "$(MUTANTS_ONLY)"
 
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml

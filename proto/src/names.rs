@@ -125,6 +125,18 @@ mod tests {
         for bad in ["", "..", ".", ".hidden", "-rf", "a/b", "a b", "a*", "$x", "a\0b", "é", &"a".repeat(129)] {
             assert!(name("task", bad).is_err(), "{bad:?}");
         }
+        // MAX_NAME bytes pass, one more does not.
+        assert!(name("task", &"a".repeat(MAX_NAME)).is_ok());
+        let e = name("task", &"a".repeat(MAX_NAME + 1)).unwrap_err();
+        assert!(e.contains("129 bytes long; at most 128"), "{e}");
+    }
+
+    #[test]
+    fn an_error_quotes_at_most_80_characters_of_a_name() {
+        assert_eq!(clip(&"é".repeat(80)), "é".repeat(80));
+        assert_eq!(clip(&format!("{}xyz", "a".repeat(80))), format!("{}…", "a".repeat(80)));
+        let e = name("task", &format!("{}/", "b".repeat(200))).unwrap_err();
+        assert!(e.contains(&format!("\"{}…\"", "b".repeat(80))), "{e}");
     }
 
     #[test]
