@@ -3,8 +3,8 @@
 Each module of the core is mutated, one small change at a time (an operator flipped, a
 return value replaced, a condition negated), and its tests run against every mutant: a test
 suite that lets a mutant live has not checked what that code does. Rust modules go through
-cargo-mutants (in a git worktree of HEAD under target/mutants/, sharing target/ so that the
-dependencies are not built again), Python modules through mutmut (in a copy of python/). The
+cargo-mutants (in a git worktree of HEAD under target/mutants/, with a target directory of its
+own there, so that no mutant ever replaces target/debug's binaries), Python modules through mutmut (in a copy of python/). The
 per-module table goes into docs/testing.md between its mutants markers, and every survivor
 into target/mutants/survivors.txt.
 
@@ -61,6 +61,9 @@ def worktree() -> Path:
     subprocess.run(["git", "worktree", "prune"], cwd=ROOT, check=True)
     subprocess.run(["git", "worktree", "add", "--detach", str(tree), "HEAD"], cwd=ROOT, check=True,
                    capture_output=True)
+    # The learner embeds the project venv's Python (.cargo/config.toml names it relative to
+    # the checkout).
+    (tree / ".venv").symlink_to(ROOT / ".venv")
     return tree
 
 
@@ -76,7 +79,9 @@ def rust_module(tree: Path, name: str, file: str, regex: str | None) -> dict:
     if regex:
         cmd += ["--re", regex]
     say(f"{name}: {file}")
-    env = {**os.environ, "CARGO_TARGET_DIR": str(ROOT / "target")}
+    # A target directory of its own: mutants build the binaries too, and those must never
+    # replace target/debug's (the first module builds the dependencies once, minutes).
+    env = {**os.environ, "CARGO_TARGET_DIR": str(WORK / "target")}
     subprocess.run(cmd, cwd=tree, env=env, check=False)
     found = out / "mutants.out" / "outcomes.json"
     if not found.exists():
