@@ -19,8 +19,9 @@ SIMS_MANISKILL_PKGS := mani-skill==3.0.1 sapien==3.0.3 numpy $(SIMS_POLICY)
 # Mesa >= 25 lavapipe (SAPIEN's renderer on a CPU); Debian 12's Mesa 22 exposes no usable device
 SIMS_MESA_APT := -t bookworm-backports mesa-vulkan-drivers libvulkan1
 
-# $(call sims_venv,DIR,PACKAGES): create DIR from the base interpreter and install PACKAGES,
-# unless DIR/.crl-sims-stamp already lists exactly PACKAGES. triton is removed afterwards
+# $(call sims_venv,DIR,PACKAGES): create DIR from the base interpreter and install PACKAGES
+# with uv (the wheels the project venv shares come from uv's cache, hard-linked), unless
+# DIR/.crl-sims-stamp already lists exactly PACKAGES. triton is removed afterwards
 # (CPU-only; saves 1 GB, and importing it after a GL context has segfaulted, see
 # docs/measurements.md).
 define sims_venv
@@ -28,11 +29,11 @@ define sims_venv
 	if [ -f $(1)/.crl-sims-stamp ] && [ "$$(cat $(1)/.crl-sims-stamp)" = "$$want" ]; then \
 	  echo "[sims] $(1) is up to date"; exit 0; fi; \
 	[ -n "$(SIMS_PY)" ] || { echo "[sims] no python3.11 found (make setup first)" >&2; exit 1; }; \
-	[ -x $(1)/bin/python ] || { echo "[sims] creating $(1) with $(SIMS_PY)"; "$(SIMS_PY)" -m venv $(1); }; \
+	[ -x .venv/bin/uv ] || { echo "[sims] .venv/bin/uv is missing: run make setup first" >&2; exit 1; }; \
+	[ -x $(1)/bin/python ] || { echo "[sims] creating $(1) with $(SIMS_PY)"; .venv/bin/uv venv -q -p "$(SIMS_PY)" $(1); }; \
 	echo "[sims] installing into $(1): $$want"; \
-	$(1)/bin/pip install -q --upgrade pip; \
-	$(1)/bin/pip install -q $$want; \
-	$(1)/bin/pip uninstall -q -y triton >/dev/null 2>&1 || true; \
+	.venv/bin/uv pip install -q --compile-bytecode --python $(1)/bin/python $$want; \
+	.venv/bin/uv pip uninstall -q --python $(1)/bin/python triton >/dev/null 2>&1 || true; \
 	echo "$$want" > $(1)/.crl-sims-stamp
 endef
 

@@ -20,12 +20,15 @@ esac
 # Headless rendering for MuJoCo (EGL / OSMesa; see docs/measurements.md), and openssl for a
 # secured run's certificates (`coordinator gen-certs`).
 APT_PKGS="libegl1 libgl1-mesa-dri libosmesa6 libglib2.0-0 openssl"
+# With --tests: FFmpeg's libraries, which torchcodec (lerobot's video decoder, in the dataset
+# read-back test) loads.
+[ -z "$targets" ] || APT_PKGS="$APT_PKGS libavcodec59 libavformat59 libavutil57 libswscale6 libavdevice59 libavfilter8 libswresample4"
 missing=""
 for p in $APT_PKGS; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done
 if [ -n "$missing" ]; then
   if [ "$(id -u)" = 0 ]; then
     echo "[setup] apt-get install$missing"
-    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing >/dev/null
   else
     echo "[setup] missing system packages; run: sudo apt-get install -y$missing" >&2
     exit 1

@@ -61,7 +61,7 @@ def test_a_written_dataset_reads_back_the_same_in_crl_and_in_lerobot(tmp_path):
                        capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     seen = json.loads(r.stdout.strip().splitlines()[-1])
-    assert (seen["len"], seen["episodes"], seen["fps"]) == (info["total_frames"], 3, 20)
+    assert (seen["len"], seen["episodes"], seen["fps"], seen["backend"]) == (info["total_frames"], 3, 20, "torchcodec")
     assert seen["tasks"] == ["pick up the cube", "place the cube"]
     flat = [(e, t) for e in eps for t in range(len(e))]
     for item, (e, t) in zip(seen["items"], flat):
