@@ -196,14 +196,22 @@ def _stats(x: np.ndarray) -> dict:
 
 def _encode(path: Path, frames: np.ndarray, fps: int) -> None:
     """Frames uint8 [N, H, W, 3] as H.264 4:4:4 at quantiser 0, frame i at time i / fps."""
+    encode_h264(path, frames, fps, "yuv444p", {"qp": "0", "preset": "veryfast", "g": "2"})
+
+
+def encode_h264(path: Path, frames, fps: int, pix_fmt: str, options: dict | None = None) -> None:
+    """Frames (each H×W×3 uint8, all one size) as an H.264 MP4 in ``pix_fmt``, frame i at time
+    i / fps: the one H.264 writer, for datasets (lossless 4:4:4) and evaluation videos (4:2:0,
+    which browsers play)."""
     import av
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as box:
         s = box.add_stream("libx264", rate=fps)
-        s.width, s.height = int(frames.shape[2]), int(frames.shape[1])
-        s.pix_fmt = "yuv444p"
-        s.options = {"qp": "0", "preset": "veryfast", "g": "2"}
+        s.width, s.height = int(frames[0].shape[1]), int(frames[0].shape[0])
+        s.pix_fmt = pix_fmt
+        if options:
+            s.options = options
         for f in frames:
             for packet in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
                 box.mux(packet)

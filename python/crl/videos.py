@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .lerobot import recorded_episodes
+from .lerobot import encode_h264, recorded_episodes
 
 FPS = 20
 MIN_SIDE = 128
@@ -38,23 +38,13 @@ def eval_episodes(recordings: Path, per_task: int) -> dict[tuple[int, str, int],
 
 
 def write_mp4(path: Path, frames: list[np.ndarray]) -> None:
-    """Frames (H×W×3 uint8) as an H.264 MP4, scaled up by an integer factor to ≥ MIN_SIDE."""
-    import av
-
+    """Frames (H×W×3 uint8) as an H.264 MP4, scaled up by an integer factor to ≥ MIN_SIDE
+    (4:2:0 needs even sides: an odd one gets a black row or column)."""
     h, w, _ = frames[0].shape
     k = max(1, -(-MIN_SIDE // min(h, w)))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as out:
-        stream = out.add_stream("libx264", rate=FPS)
-        stream.width, stream.height = w * k + (w * k) % 2, h * k + (h * k) % 2
-        stream.pix_fmt = "yuv420p"
-        for img in frames:
-            big = img.repeat(k, 0).repeat(k, 1)
-            big = np.pad(big, ((0, stream.height - big.shape[0]), (0, stream.width - big.shape[1]), (0, 0)))
-            for packet in stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(big), format="rgb24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
+    height, width = h * k + (h * k) % 2, w * k + (w * k) % 2
+    big = [np.pad(img.repeat(k, 0).repeat(k, 1), ((0, height - h * k), (0, width - w * k), (0, 0))) for img in frames]
+    encode_h264(path, big, FPS, "yuv420p")
 
 
 def report_section(videos: dict[tuple[int, str, int], Path], run_dir: Path) -> str:

@@ -196,3 +196,17 @@ def test_libero_real_demonstration_files_read_as_the_suite_observes():
         assert e.instruction and e.state.shape[1] == 9 and e.action.shape[1] == 7 and len(e) > 0
         assert np.allclose(np.linalg.norm(e.state[:, 3:7], axis=1), 1.0, atol=1e-4), "unit quaternions"
         assert np.abs(e.action).max() <= 1.0 + 1e-6 and e.cameras["rgb"].dtype == np.uint8
+
+
+def test_an_evaluation_video_is_scaled_to_even_sides_and_keeps_every_frame(tmp_path):
+    import av
+
+    from crl.videos import MIN_SIDE, write_mp4
+
+    frames = [np.full((9, 15, 3), 40 * i, np.uint8) for i in range(5)]
+    write_mp4(tmp_path / "v.mp4", frames)
+    with av.open(str(tmp_path / "v.mp4")) as box:
+        got = [f.to_ndarray(format="rgb24") for f in box.decode(video=0)]
+    k = -(-MIN_SIDE // 9)
+    assert len(got) == 5 and got[0].shape == (9 * k + (9 * k) % 2, 15 * k + (15 * k) % 2, 3)
+    assert all(abs(g[: 9 * k, : 15 * k].mean() - 40 * i) <= 3 for i, g in enumerate(got)), [g.mean() for g in got]
