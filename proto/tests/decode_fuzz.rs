@@ -93,32 +93,37 @@ fn seed<M: Message>(m: &M) -> Vec<u8> {
     encode(m)
 }
 
+/// A trajectory of `steps` single-step decisions whose camera image is `rgb`.
+fn trajectory(rgb: Tensor, steps: u32) -> Trajectory {
+    let n = steps as usize;
+    Trajectory {
+        episode_id: 1,
+        epoch: 1,
+        work_id: 1,
+        group_size: 4,
+        stage: 1,
+        task: "t".into(),
+        instruction: "i".into(),
+        init_state: 0,
+        seed: 0,
+        policy_version: 0,
+        trains_version: 1,
+        actor: "a".into(),
+        obs: vec![("rgb".into(), rgb)],
+        tokens: Tensor { dtype: DType::I64, shape: vec![steps, 7], data: vec![0; n * 56] },
+        logp: Tensor::from_f32(vec![steps, 7], &vec![-0.5; n * 7]),
+        decision_steps: vec![1; n],
+        rewards: Tensor::from_f32(vec![steps], &vec![1.0; n]),
+        success: true,
+        error: None,
+        lease_tag: vec![0; 32],
+    }
+}
+
 fn seeds() -> Vec<Vec<u8>> {
-    let t = Tensor::from_f32(vec![2, 7], &[-0.5; 14]);
     vec![
         seed(&WorkRequest::Complete { actor: "actor-0".into(), lease_id: 3, epoch: 1 }),
-        seed(&Trajectory {
-            episode_id: 1,
-            epoch: 1,
-            work_id: 1,
-            group_size: 4,
-            stage: 1,
-            task: "t".into(),
-            instruction: "i".into(),
-            init_state: 0,
-            seed: 0,
-            policy_version: 0,
-            trains_version: 1,
-            actor: "a".into(),
-            obs: vec![("rgb".into(), Tensor { dtype: DType::U8, shape: vec![2, 2, 2, 3], data: vec![0; 24] })],
-            tokens: Tensor { dtype: DType::I64, shape: vec![2, 7], data: vec![0; 112] },
-            logp: t.clone(),
-            decision_steps: vec![1, 1],
-            rewards: Tensor::from_f32(vec![2], &[0.0, 1.0]),
-            success: true,
-            error: None,
-            lease_tag: vec![0; 32],
-        }),
+        seed(&trajectory(Tensor { dtype: DType::U8, shape: vec![2, 2, 2, 3], data: vec![0; 24] }, 2)),
         seed(&AdapterVersion {
             epoch: 1,
             version: 2,
@@ -199,29 +204,7 @@ const CLASS_LENGTHS: [usize; 5] = [3_000, 60_000, 1_000_000, 16_000_000, 17_000_
 /// A real trajectory frame whose camera image holds `len` bytes, and where in it the image's
 /// length prefix sits (bincode's varint: a marker byte, then the length little-endian).
 fn trajectory_of(len: usize) -> (Vec<u8>, usize, usize) {
-    let t = Tensor::from_f32(vec![1, 7], &[0.0; 7]);
-    let frame = encode(&Trajectory {
-        episode_id: 1,
-        epoch: 1,
-        work_id: 1,
-        group_size: 4,
-        stage: 1,
-        task: "t".into(),
-        instruction: "i".into(),
-        init_state: 0,
-        seed: 0,
-        policy_version: 0,
-        trains_version: 1,
-        actor: "a".into(),
-        obs: vec![("rgb".into(), Tensor { dtype: DType::U8, shape: vec![len as u32], data: vec![7; len] })],
-        tokens: Tensor { dtype: DType::I64, shape: vec![1, 7], data: vec![0; 56] },
-        logp: t.clone(),
-        decision_steps: vec![1],
-        rewards: Tensor::from_f32(vec![1], &[1.0]),
-        success: true,
-        error: None,
-        lease_tag: vec![0; 32],
-    });
+    let frame = encode(&trajectory(Tensor { dtype: DType::U8, shape: vec![len as u32], data: vec![7; len] }, 1));
     let prefix: Vec<u8> = if len < 65536 {
         [vec![251], (len as u16).to_le_bytes().to_vec()].concat()
     } else {
