@@ -476,7 +476,7 @@ impl Fabric {
         });
 
         // The learner's and actors' metrics, every event copied to metrics.jsonl.
-        let learner_sub = session.declare_subscriber(keys.metrics("learner")).await.map_err(err)?;
+        let learner_sub = session.declare_subscriber(keys.metrics(proto::keys::METRICS_LEARNER)).await.map_err(err)?;
         let sh = shared.clone();
         let l = log.clone();
         tasks.spawn("metrics/learner", async move {

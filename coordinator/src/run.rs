@@ -872,8 +872,8 @@ impl Run {
             "success": row, "held_out_success": held, "metrics": m.metrics, "time_ms": runtime::now_ms(),
         });
         self.metrics.append(&event);
-        let _ = self.session.put(self.keys.metrics("row"), event.to_string()).wait();
-        let _ = self.session.put(self.keys.metrics("success_matrix"), serde_json::to_string(m)?).wait();
+        let _ = self.session.put(self.keys.metrics(proto::keys::METRICS_ROW), event.to_string()).wait();
+        let _ = self.session.put(self.keys.metrics(proto::keys::METRICS_MATRIX), serde_json::to_string(m)?).wait();
         self.progress.row(stage, row, held);
         self.dir.save_state(&self.state)
     }

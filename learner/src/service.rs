@@ -473,7 +473,10 @@ impl Worker {
             "episodes": self.groups.counts.accepted, "tasks": tasks, "stats": stats, "time_ms": runtime::now_ms(),
         });
         writeln!(self.metrics_log, "{line}")?;
-        self.session.put(self.keys.metrics("learner"), line.to_string()).wait().map_err(|e| anyhow!("{e}"))?;
+        self.session
+            .put(self.keys.metrics(proto::keys::METRICS_LEARNER), line.to_string())
+            .wait()
+            .map_err(|e| anyhow!("{e}"))?;
         tracing::info!(
             version = self.state.version,
             decisions = batch.len(),

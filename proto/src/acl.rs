@@ -91,7 +91,7 @@ pub fn access_control(run: &str, identities: &[Identity]) -> Value {
         json!({ "id": "receive", "messages": ALL_MESSAGES, "flows": ["egress"], "permission": "allow", "key_exprs": ["crl/**"] }),
         allow("read", &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], &["crl/**".into()]),
         allow("fetch", &["query"], &[Keys::config_any().into(), k.config(), k.blob("*"), k.adapter_latest()]),
-        allow("learner", &["put"], &[k.adapter(), k.metrics("learner")]),
+        allow("learner", &["put"], &[k.adapter(), k.metrics(crate::keys::METRICS_LEARNER)]),
         allow("learner-asks", &["query"], &[k.learner_join()]),
         allow(
             "learner-answers",

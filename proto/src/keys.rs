@@ -15,6 +15,32 @@ pub const ROLE_ACTOR: &str = "actor";
 /// See [`ROLE_COORDINATOR`].
 pub const ROLE_LEARNER: &str = "learner";
 
+/// The metrics streams (`metrics/{name}`, JSON) that watchers read: the success-matrix row
+/// after each evaluation, the whole matrix so far, and one line per learner update.
+pub const METRICS_ROW: &str = "row";
+/// See [`METRICS_ROW`].
+pub const METRICS_MATRIX: &str = "success_matrix";
+/// See [`METRICS_ROW`].
+pub const METRICS_LEARNER: &str = "learner";
+
+/// `python/crl/topics.py`: the topics a watcher reads, relative to `crl/{run}/`, for the
+/// Python client, so that the two sides cannot name them differently (a test in this module
+/// checks the file against it).
+pub fn python_topics() -> String {
+    let k = Keys::new("RUN");
+    let rel = |key: String| key.trim_start_matches("crl/RUN/").to_string();
+    format!(
+        "\"\"\"The topics a watcher reads, relative to ``crl/{{run}}/``: generated from proto/src/keys.rs\n\
+         (``CRL_WRITE_TOPICS=1 cargo test -p crl-proto topics`` writes this file; the same test fails\n\
+         when it is out of date). Do not edit.\"\"\"\n\n\
+         STATUS = {:?}\nROW = {:?}\nMATRIX = {:?}\nLEARNER = {:?}\n",
+        rel(k.status()),
+        rel(k.metrics(METRICS_ROW)),
+        rel(k.metrics(METRICS_MATRIX)),
+        rel(k.metrics(METRICS_LEARNER)),
+    )
+}
+
 impl Keys {
     /// Keys of run `run`. A run name must be a single key chunk (no `/`, `*`, `$`, `?`, `#`).
     pub fn new(run: &str) -> Self {
@@ -133,6 +159,20 @@ pub fn validate_chunk(what: &str, name: &str) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_python_client_names_the_topics_as_this_module_does() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../python/crl/topics.py");
+        if std::env::var_os("CRL_WRITE_TOPICS").is_some() {
+            std::fs::write(path, python_topics()).unwrap();
+        }
+        let on_disk = std::fs::read_to_string(path).unwrap_or_default();
+        assert_eq!(
+            on_disk,
+            python_topics(),
+            "python/crl/topics.py is out of date: CRL_WRITE_TOPICS=1 cargo test -p crl-proto topics"
+        );
+    }
 
     #[test]
     fn keys_live_under_the_run() {

@@ -34,14 +34,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .success_matrix import draw_heatmap, matrix_array, matrix_from_rows, stage_labels  # noqa: F401 (re-exported)
+from .topics import LEARNER, MATRIX, ROW, STATUS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
-#: The topics (relative to ``crl/{run}/``) a :class:`RunState` keeps.
-STATUS = "status"
-ROW = "metrics/row"
-MATRIX = "metrics/success_matrix"
-LEARNER = "metrics/learner"
+#: The topics (relative to ``crl/{run}/``) a :class:`RunState` keeps, as proto/src/keys.rs names them.
 TOPICS = (STATUS, ROW, MATRIX, LEARNER)
 
 #: Phases after which a run publishes nothing more.
