@@ -287,6 +287,23 @@ mod tests {
     }
 
     #[test]
+    fn advantages_match_the_vectors_python_is_tested_against() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../python/tests/data/grpo_advantages.json");
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        assert_eq!(v["eps"].as_f64().unwrap() as f32, ADV_EPS);
+        for case in v["cases"].as_array().unwrap() {
+            let r: Vec<f32> = case["returns"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            let want: Vec<f32> =
+                case["advantages"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            let got = group_advantages(&r);
+            assert!(
+                got.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-5) && got.len() == want.len(),
+                "{r:?}: {got:?} vs {want:?}"
+            );
+        }
+    }
+
+    #[test]
     fn advantages_match_a_hand_computed_group() {
         // R = [1, 0, 0, 1]: μ = 0.5, σ = 0.5 → Â = ±1 (up to ε).
         let a = group_advantages(&[1.0, 0.0, 0.0, 1.0]);

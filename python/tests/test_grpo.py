@@ -8,6 +8,15 @@ import torch
 from crl import grpo
 
 
+def test_group_advantages_match_the_vectors_the_rust_learner_is_tested_against():
+    import json
+    from pathlib import Path
+
+    v = json.loads((Path(__file__).resolve().parent / "data" / "grpo_advantages.json").read_text())
+    for case in v["cases"]:
+        np.testing.assert_allclose(grpo.group_advantages(case["returns"], eps=v["eps"]), case["advantages"], atol=1e-5)
+
+
 def test_group_advantages_hand_computed():
     # R = [1, 0, 0, 1]: mean 0.5, population std 0.5 -> ±1 / (1 + 2e-6)
     adv = grpo.group_advantages([1.0, 0.0, 0.0, 1.0])
