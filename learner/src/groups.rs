@@ -397,6 +397,24 @@ mod tests {
     fn seen_ids_survive_a_restart() {
         let mut g = Groups::with_seen(0, [5].into_iter().collect());
         assert_eq!(g.offer(traj(5, 1, 0, 1.0), 0, 0), Offer::Duplicate);
+        // What a checkpoint saves: the ids from before and every id accepted since.
+        g.offer(traj(6, 1, 0, 1.0), 0, 0);
+        assert!(g.seen().contains(5) && g.seen().contains(6) && !g.seen().is_empty() && g.seen().len() == 2);
+        assert!(IdRanges::default().is_empty());
+    }
+
+    #[test]
+    fn groups_are_counted_as_they_close_and_a_stage_start_drops_the_partial_ones() {
+        let mut g = Groups::default();
+        for e in 0..4 {
+            g.offer(traj(e, 1, 0, (e % 2) as f32), 0, 0);
+        }
+        for (e, work) in [(10, 2), (11, 2), (20, 3)] {
+            g.offer(traj(e, work, 0, 1.0), 0, 0);
+        }
+        assert_eq!((g.counts.groups, g.counts.degenerate_groups, g.closed()), (1, 0, &[1][..]));
+        assert_eq!(g.clear_pending(), 2, "work items 2 and 3 were still partial");
+        assert!(g.closed().is_empty() && g.clear_pending() == 0);
     }
 
     #[test]

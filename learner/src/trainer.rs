@@ -287,6 +287,7 @@ mod tests {
         let h = group(vec![(episode(3, "right", 1, 33), 0.5), (episode(4, "right", 1, 44), -0.5)]);
         let b = Batch::from_groups(&[g, h]);
         assert_eq!(b.len(), 7);
+        assert!(!b.is_empty());
         assert_eq!(b.advantages, vec![1.0, 1.0, -1.0, -1.0, -1.0, 0.5, -0.5]);
         assert_eq!(b.episode, vec![0, 0, 1, 1, 1, 2, 3]);
         assert_eq!(b.task, ["left", "left", "left", "left", "left", "right", "right"]);
