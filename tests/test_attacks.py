@@ -11,9 +11,51 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
+
 import harness as h
 
 FIXTURE = h.CONFIGS / "fixture.toml"
+
+
+def _outside_the_run() -> dict:
+    """What an attack must not change outside a run directory: the checkout (tracked files,
+    and untracked ones git does not ignore) and what the project venv imports at start-up
+    (its ``.pth`` files and ``sitecustomize``)."""
+    status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=h.ROOT,
+                            capture_output=True, text=True, check=True).stdout
+    tracked = subprocess.run(["git", "ls-files", "-s"], cwd=h.ROOT, capture_output=True, text=True, check=True).stdout
+    modified = subprocess.run(["git", "diff", "--no-ext-diff"], cwd=h.ROOT, capture_output=True, text=True).stdout
+    site = sorted((h.ROOT / ".venv" / "lib").glob("python*/site-packages"))
+    startup = {str(f.relative_to(h.ROOT)): hashlib.sha256(f.read_bytes()).hexdigest()
+               for d in site for f in [*d.glob("*.pth"), *d.glob("sitecustomize.py"), *d.glob("usercustomize.py")]}
+    return {"status": status, "index": hashlib.sha256(tracked.encode()).hexdigest(),
+            "diff": hashlib.sha256(modified.encode()).hexdigest(), "startup": startup}
+
+
+@pytest.fixture(autouse=True)
+def nothing_outside_the_run_changes():
+    """Every attack in this file leaves the checkout and the venv's start-up files as they were."""
+    before = _outside_the_run()
+    yield
+    after = _outside_the_run()
+    assert after == before, f"an attack changed files outside its run directory: {before} -> {after}"
+
+
+def test_the_outside_check_sees_a_new_file_in_the_checkout_and_a_new_start_up_file():
+    before = _outside_the_run()
+    probe = h.ROOT / "attack-probe.txt"
+    pth = sorted((h.ROOT / ".venv" / "lib").glob("python*/site-packages"))[0] / "zz-crl-attack-probe.pth"
+    try:
+        probe.write_text("x")
+        assert _outside_the_run()["status"] != before["status"]
+        probe.unlink()
+        pth.write_text("# a probe: no import line\n")
+        assert _outside_the_run()["startup"] != before["startup"]
+    finally:
+        probe.unlink(missing_ok=True)
+        pth.unlink(missing_ok=True)
+    assert _outside_the_run() == before
 
 
 def _router(port: int):
