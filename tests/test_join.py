@@ -87,6 +87,10 @@ def test_a_machine_joins_a_running_secured_run_with_the_printed_token_and_a_revo
         h.wait_for(lambda: f"actor revoked: its leases go back to the queue and its work is refused actor={spare}"
                    in h.plain_log(log), 30, "the revocation to take effect")
         h.wait_for(lambda: "access to the run was revoked" in h.plain_log(alog), 60, "the spare to be refused")
+        # The learner learns it too, and refuses the revoked actor's episodes from then on.
+        learner_log = run / "logs" / "learner.log"
+        h.wait_for(lambda: "actors revoked: their episodes are refused from now on" in h.plain_log(learner_log)
+                   and spare in h.plain_log(learner_log), 30, "the learner to learn of the revocation")
         assert h.wait(p, 400, log) == 0, h.logs(run)
     finally:
         h.stop_all(procs)

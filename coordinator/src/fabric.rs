@@ -359,16 +359,24 @@ impl Fabric {
                 tasks.spawn("bootstrap", crate::bootstrap::serve(&address, signer).await?);
             }
             let sh = shared.clone();
+            let (session, key) = (session.clone(), keys.revoked());
             tasks.spawn("revocations", async move {
                 loop {
                     tokio::time::sleep(Duration::from_secs(1)).await;
                     let Ok(book) = crate::tokens::JoinBook::load(&certs) else { continue };
-                    let mut sh = sh.lock().unwrap();
-                    for id in book.revoked.difference(&sh.revoked.clone()) {
-                        let back = sh.queue.actor_left(id);
-                        tracing::warn!(actor = %id, requeued = back.len(), "actor revoked: its leases go back to the queue and its work is refused");
+                    let revoked = {
+                        let mut sh = sh.lock().unwrap();
+                        for id in book.revoked.difference(&sh.revoked.clone()) {
+                            let back = sh.queue.actor_left(id);
+                            tracing::warn!(actor = %id, requeued = back.len(), "actor revoked: its leases go back to the queue and its work is refused");
+                        }
+                        sh.revoked = book.revoked;
+                        sh.revoked.clone()
+                    };
+                    // Told again every second, so that a learner started later learns it too.
+                    if !revoked.is_empty() {
+                        let _ = session.put(&key, serde_json::to_string(&revoked).unwrap_or_default()).await;
                     }
-                    sh.revoked = book.revoked;
                 }
             });
         }

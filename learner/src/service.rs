@@ -72,7 +72,12 @@ struct State {
 }
 
 enum Job {
-    Frame { sender: String, bytes: Vec<u8> },
+    Frame {
+        sender: String,
+        bytes: Vec<u8>,
+    },
+    /// The actors whose access the coordinator revoked (a secured run's `revoked` key).
+    Revoked(Vec<u8>),
     Command(LearnerCommand, tokio::sync::oneshot::Sender<LearnerReply>),
 }
 
@@ -148,6 +153,20 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             }
         }
     });
+    if cfg.zenoh.security == proto::config::Security::Tls {
+        // Only the coordinator may put here (the router's access control grants no one else).
+        let revoked = session.declare_subscriber(keys.revoked()).await.map_err(|e| anyhow!("{e}"))?;
+        let t = tx.clone();
+        tasks.spawn("revoked", async move {
+            while let Ok(s) = revoked.recv_async().await {
+                let bytes = s.payload().to_bytes().into_owned();
+                let n = bytes.len();
+                if !t.put(Job::Revoked(bytes), n) {
+                    break;
+                }
+            }
+        });
+    }
     let control = session.declare_queryable(keys.learner_control(o.epoch)).await.map_err(|e| anyhow!("{e}"))?;
     let t = tx.clone();
     tasks.spawn("learner/control", async move {
@@ -246,6 +265,8 @@ struct Worker {
     stage_tasks: Vec<String>,
     /// Checks that each trajectory ran under a lease of its work item to its sender.
     lease_key: Option<LeaseKey>,
+    /// Actors whose access was revoked: their episodes are refused.
+    revoked: std::collections::BTreeSet<String>,
 }
 
 impl Worker {
@@ -301,6 +322,7 @@ impl Worker {
             shm,
             bad_frames: 0,
             stage_tasks: vec![],
+            revoked: Default::default(),
         };
         w.groups.counts = w.state.counts.clone();
         w.publish_adapter()?;
@@ -312,6 +334,7 @@ impl Worker {
         while let Ok(job) = rx.recv() {
             match job {
                 Job::Frame { sender, bytes } => self.on_frame(&sender, &bytes)?,
+                Job::Revoked(bytes) => self.on_revoked(&bytes),
                 Job::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
@@ -346,6 +369,20 @@ impl Worker {
         Ok(())
     }
 
+    /// Takes the coordinator's list of revoked actors (each id checked as a name).
+    fn on_revoked(&mut self, bytes: &[u8]) {
+        let Ok(ids) = serde_json::from_slice::<Vec<String>>(bytes) else {
+            tracing::warn!("dropped a revocation list that is not a JSON list of actor ids");
+            return;
+        };
+        let ids: std::collections::BTreeSet<String> =
+            ids.into_iter().filter(|id| proto::names::name("actor id", id).is_ok()).collect();
+        if !ids.is_subset(&self.revoked) {
+            tracing::warn!(actors = ?ids, "actors revoked: their episodes are refused from now on");
+        }
+        self.revoked.extend(ids);
+    }
+
     /// Takes one frame that actor `sender` put on its `traj/{sender}` key.
     fn on_frame(&mut self, sender: &str, bytes: &[u8]) -> Result<()> {
         let t = match decode::<Trajectory>(bytes) {
@@ -366,6 +403,11 @@ impl Worker {
             // `zenoh.security = "tls"`): an episode in another's name is nobody's.
             self.groups.counts.refused += 1;
             tracing::warn!(episode = t.episode_id, key_actor = sender, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode in another actor's name");
+            return Ok(());
+        }
+        if self.revoked.contains(&t.actor) {
+            self.groups.counts.refused += 1;
+            tracing::warn!(episode = t.episode_id, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode from an actor whose access was revoked");
             return Ok(());
         }
         if t.epoch == self.epoch && (t.stage != self.state.stage || !self.stage_tasks.contains(&t.task)) {

@@ -116,6 +116,12 @@ impl Keys {
     pub fn blob(&self, sha256: &str) -> String {
         format!("{}/blob/{sha256}", self.root)
     }
+    /// The actors whose access to a secured run was revoked (`coordinator revoke`): a JSON
+    /// list the coordinator puts every second while there are any, so that the learner
+    /// refuses their episodes as the coordinator refuses their work.
+    pub fn revoked(&self) -> String {
+        format!("{}/revoked", self.root)
+    }
     /// Coordinator status, JSON.
     pub fn status(&self) -> String {
         format!("{}/status", self.root)
