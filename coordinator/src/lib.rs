@@ -1,6 +1,6 @@
 //! The coordinator: owns a run. It embeds the Zenoh router, starts the learner and local
 //! actors ([`children`]), answers and listens on the fabric ([`fabric`]), advances the task
-//! stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the success matrix and
+//! stream and hands out work ([`run`], [`queue`], [`seeds`]) over the links [`topology`] sets up, fills the success matrix and
 //! computes the paper's metrics ([`metrics`]), shows progress ([`progress`]), and writes the
 //! run directory ([`state`], [`report`]). [`study`] runs methods × seeds one after another;
 //! [`bench`] measures the lease path with many simulated actors.
@@ -21,3 +21,4 @@ pub mod state;
 pub mod study;
 pub mod suites;
 pub mod tokens;
+pub mod topology;
