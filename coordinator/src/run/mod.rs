@@ -7,13 +7,13 @@
 //! fixed initial states, and record the row.
 
 mod learner_link;
+mod work_plan;
 
 use crate::children::{self, Children, Launch, LearnerExited};
 use crate::fabric::{Fabric, LearnerSlot, OpenEval, Shared, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
 use crate::progress::{self, Progress};
-use crate::seeds::{hash_seed, task_hash};
 use crate::state::{MetricsLog, RunDir, RunState};
 use crate::suites::{self, Plan};
 use crate::topology::{
@@ -328,48 +328,22 @@ impl Run {
     /// then update); at lag 1 actors roll out round r + 1 with the previous adapter while the
     /// learner updates on round r (the behaviour log-probs keep the ratio exact).
     async fn train(&mut self, stage: u32, tasks: &[String]) -> Result<()> {
-        let g = self.cfg.grpo.group_size;
-        let u = self.cfg.grpo.groups_per_update;
         let lag = self.cfg.grpo.max_policy_lag;
-        let budget: u32 = tasks.iter().map(|t| self.cfg.episodes_for(t)).sum();
-        let rounds = budget.div_ceil(g * u).max(1);
+        let (budget, rounds) = work_plan::rounds(&self.cfg, tasks);
         let started = Instant::now();
         self.shared().train_episodes_done = 0;
         self.shared().completed.clear();
         // The learner's answer to BeginStage: a version heard on the topic may be any peer's.
         let first = self.shared().learner_version;
-        for round in 0..rounds {
-            let due = (first + round as u64).saturating_sub(lag).max(first);
+        for index in 0..rounds {
+            let due = (first + index as u64).saturating_sub(lag).max(first);
             self.wait_for_version(due, Heard::OnTheTopic, stage, tasks, started, budget).await?;
-            for i in 0..u {
-                let task = &tasks[((round * u + i) as usize) % tasks.len()];
-                let n_init = self.plan.n_init[task];
-                let pool = match self.cfg.stage.train_init_states {
-                    0 => n_init,
-                    k => k.min(n_init),
-                };
-                let seed = hash_seed(&[self.cfg.run.seed, stage as u64, round as u64, i as u64]);
-                let init_state = (seed % pool as u64) as u32;
-                let (work_id, ids) = self.next_ids(g as usize)?;
-                let episodes = ids
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &episode_id)| EpisodeSpec { episode_id, init_state, seed: hash_seed(&[seed, k as u64]) })
-                    .collect();
-                // DWE trains one adapter per task; every other method trains the current one.
-                let adapter_slot = (self.cfg.run.method == Method::Dwe).then(|| task.clone());
-                let item = WorkItem {
-                    work_id,
-                    epoch: self.state.epoch,
-                    kind: WorkKind::Train,
-                    stage,
-                    task: task.clone(),
-                    episodes,
-                    min_policy_version: due,
-                    adapter_slot,
-                    trains_version: first + round as u64 + 1,
-                };
-                self.shared().queue.push(item);
+            let round = work_plan::Round { index, first_version: first, due };
+            let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
+            let items = work_plan::training_round(&cfg, &plan, epoch, stage, tasks, &round, &mut |n| self.next_ids(n))?;
+            let mut sh = self.shared();
+            for item in items {
+                sh.queue.push(item);
             }
         }
         // The stage is trained when the learner itself says it is at its last round's version.
@@ -382,53 +356,25 @@ impl Run {
         let version = self.shared().learner_version;
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
         self.shared().completed.clear();
+        let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
+        let items = work_plan::evaluation(&cfg, &plan, epoch, stage, version, &mut |n| self.next_ids(n))?;
         let mut expected: BTreeMap<String, Vec<u64>> = BTreeMap::new();
-        for task in &tasks {
-            let n_init = self.plan.n_init[task];
-            let n = match self.cfg.stage.eval_init_states {
-                0 => n_init,
-                k => k.min(n_init),
-            };
-            let states: Vec<u32> = (0..n).collect();
-            for chunk in states.chunks(self.cfg.stage.eval_chunk as usize) {
-                let (work_id, ids) = self.next_ids(chunk.len())?;
-                let episodes = chunk
-                    .iter()
-                    .zip(&ids)
-                    .map(|(&init_state, &episode_id)| EpisodeSpec {
-                        episode_id,
-                        init_state,
-                        seed: hash_seed(&[self.cfg.run.seed, task_hash(task), init_state as u64]),
-                    })
-                    .collect();
-                expected.entry(task.clone()).or_default().extend(&ids);
-                let item = WorkItem {
-                    work_id,
-                    epoch: self.state.epoch,
-                    kind: WorkKind::Eval,
+        let mut sh = self.shared();
+        for item in items {
+            for e in &item.episodes {
+                expected.entry(item.task.clone()).or_default().push(e.episode_id);
+                let open = OpenEval {
+                    work_id: item.work_id,
                     stage,
-                    task: task.clone(),
-                    episodes,
+                    task: item.task.clone(),
+                    init_state: e.init_state,
                     min_policy_version: version,
-                    adapter_slot: self.eval_slot(stage, task),
-                    trains_version: 0,
                 };
-                let mut sh = self.shared();
-                for e in &item.episodes {
-                    sh.eval_open.insert(
-                        e.episode_id,
-                        OpenEval {
-                            work_id,
-                            stage,
-                            task: task.clone(),
-                            init_state: e.init_state,
-                            min_policy_version: version,
-                        },
-                    );
-                }
-                sh.queue.push(item);
+                sh.eval_open.insert(e.episode_id, open);
             }
+            sh.queue.push(item);
         }
+        drop(sh);
         let total: usize = expected.values().map(Vec::len).sum();
         let started = Instant::now();
         let mut looked = Instant::now();
@@ -467,17 +413,6 @@ impl Run {
         sh.eval.clear();
         sh.eval_open.clear();
         Ok((s, h))
-    }
-
-    /// DWE (paper, "Dynamic Weight Expansion"): training task j is evaluated with its own
-    /// adapter once trained, tasks not trained yet and held-out tasks with the base model.
-    /// Other methods: the current adapter.
-    fn eval_slot(&self, stage: u32, task: &str) -> Option<String> {
-        if self.cfg.run.method != Method::Dwe {
-            return None;
-        }
-        let trained = self.plan.train.iter().take(stage as usize).any(|t| t == task);
-        Some(if trained { task.to_string() } else { "base".to_string() })
     }
 
     /// Records stage `stage`'s row: matrix file, metrics stream, state.
