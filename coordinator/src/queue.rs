@@ -326,9 +326,13 @@ mod tests {
     fn only_the_holder_completes_a_lease() {
         let mut q = WorkQueue::new(Duration::from_secs(60));
         q.push(item(1));
+        q.push(item(2));
+        assert_eq!(q.out(), 0);
         let l = q.lease("a", Instant::now(), 8).unwrap();
+        q.lease("c", Instant::now(), 8).unwrap();
+        assert_eq!(q.out(), 2);
         assert!(q.complete("b", l.lease_id).is_none(), "another actor's completion is refused");
-        assert_eq!(q.out(), 1, "and the lease is still out with its holder");
+        assert_eq!(q.out(), 2, "and the lease is still out with its holder");
         assert_eq!(q.complete("a", l.lease_id).map(|i| i.work_id), Some(1));
         assert!(q.complete("a", l.lease_id).is_none(), "a lease completes once");
     }
