@@ -1,17 +1,16 @@
-//! The coordinator's side of the fabric: it answers `config`, `work` and `learner/join`,
-//! serves its artefacts, listens to
-//! evaluation results, adapter versions, metrics and liveliness, and expires leases. Each
-//! handler is a task owned by [`Fabric`], which stops and awaits them all at shutdown; what
-//! they learn lands in [`Shared`], which the stage loop reads.
+//! The coordinator's side of the fabric: [`Shared`], what its handlers
+//! ([`crate::handlers`], one file each) learn and the stage loop reads, with the admission
+//! rules for results and adapters; and [`Fabric`], which starts every handler, serves the
+//! run's artefacts, and stops and awaits them all at shutdown.
 
+use crate::handlers;
 use crate::queue::WorkQueue;
 use crate::state::MetricsLog;
-use anyhow::{anyhow, Context, Result};
+use anyhow::{Context, Result};
 use proto::config::RunConfig;
-use proto::keys::{Keys, ROLE_ACTOR, ROLE_COORDINATOR, ROLE_LEARNER};
+use proto::keys::{Keys, ROLE_COORDINATOR};
 use proto::msg::*;
-use proto::{decode, encode};
-use runtime::alive::{self, AliveSet, Change};
+use runtime::alive::{self, AliveSet};
 use runtime::artefact::Blobs;
 use runtime::shutdown::Tasks;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -333,239 +332,26 @@ impl Fabric {
         blobs: Blobs,
         epoch: Epoch,
     ) -> Result<Fabric> {
-        let err = |e: zenoh::Error| anyhow!("{e}");
         let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
         let mut sh = Shared::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key);
         sh.max_leases_per_actor = cfg.actors.max_leases_per_actor as usize;
         let shared = Arc::new(Mutex::new(sh));
         let mut tasks = Tasks::new();
+        let ctx = handlers::Ctx { session, keys, cfg, shared: &shared, log };
 
-        // The resolved config, for actors that join with only --connect.
-        let config_q = session.declare_queryable(keys.config()).await.map_err(err)?;
-        let text = cfg.to_toml();
-        tasks.spawn("config", async move {
-            while let Ok(q) = config_q.recv_async().await {
-                let _ = q.reply(q.key_expr().clone(), text.clone()).await;
-            }
-        });
-
-        // A secured run: machines join with a token on the router's port + 1, and the join
-        // book's revocations end an actor's access while the run goes on.
-        if cfg.zenoh.security == proto::config::Security::Tls && cfg.zenoh.connect.is_empty() {
-            let certs = std::path::PathBuf::from(&cfg.zenoh.certs);
-            if let Some(listen) = cfg.zenoh.listen.first() {
-                let signer = Arc::new(crate::bootstrap::Signer::new(certs.clone(), cfg.zenoh.join_slots));
-                let address = crate::bootstrap::address_of(listen)?;
-                tasks.spawn("bootstrap", crate::bootstrap::serve(&address, signer).await?);
-            }
-            let sh = shared.clone();
-            let (session, key) = (session.clone(), keys.revoked());
-            tasks.spawn("revocations", async move {
-                loop {
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    let Ok(book) = crate::tokens::JoinBook::load(&certs) else { continue };
-                    let revoked = {
-                        let mut sh = sh.lock().unwrap();
-                        for id in book.revoked.difference(&sh.revoked.clone()) {
-                            let back = sh.queue.actor_left(id);
-                            tracing::warn!(actor = %id, requeued = back.len(), "actor revoked: its leases go back to the queue and its work is refused");
-                        }
-                        sh.revoked = book.revoked;
-                        sh.revoked.clone()
-                    };
-                    // Told again every second, so that a learner started later learns it too.
-                    if !revoked.is_empty() {
-                        let _ = session.put(&key, serde_json::to_string(&revoked).unwrap_or_default()).await;
-                    }
-                }
-            });
-        }
-
+        handlers::config::spawn(&ctx, &mut tasks).await?;
+        handlers::secured::spawn(&ctx, &mut tasks).await?;
         // Artefacts, for machines that lack them.
         tasks.spawn("blob", runtime::artefact::serve(session, keys, blobs).await?);
 
-        // A learner of its own host asks for its turn here.
-        let join_q = session.declare_queryable(keys.learner_join()).await.map_err(err)?;
-        let sh = shared.clone();
-        tasks.spawn("learner/join", async move {
-            while let Ok(q) = join_q.recv_async().await {
-                let reply = match q.payload().map(|p| decode::<LearnerJoin>(&p.to_bytes())) {
-                    Some(Ok(req)) => handle_join(&mut sh.lock().unwrap(), req),
-                    Some(Err(e)) => {
-                        sh.lock().unwrap().bad_frames += 1;
-                        tracing::warn!(error = %e, "dropped a bad frame on learner/join");
-                        continue;
-                    }
-                    None => continue,
-                };
-                let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
-            }
-        });
-
-        // Work leases.
-        let work_q = session.declare_queryable(keys.work_all()).await.map_err(err)?;
-        let sh = shared.clone();
-        let group = cfg.grpo.group_size as u64;
-        tasks.spawn("work", async move {
-            while let Ok(q) = work_q.recv_async().await {
-                let asker = Keys::last_chunk(q.key_expr().as_str()).to_string();
-                let named = proto::names::name("actor id", &asker);
-                let reply = match (named, q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes()))) {
-                    (Err(why), _) => {
-                        sh.lock().unwrap().bad_frames += 1;
-                        tracing::warn!(key = %q.key_expr(), "refused a work request: {why}");
-                        WorkReply::Rejected { reason: why }
-                    }
-                    (_, Some(Ok(req))) if req.actor() != asker => {
-                        sh.lock().unwrap().impersonations += 1;
-                        tracing::warn!(key = %q.key_expr(), actor = req.actor(), "refused a work request in another actor's name");
-                        WorkReply::Rejected { reason: format!("a request on {} speaks for {:?}: an actor asks only as itself", q.key_expr(), req.actor()) }
-                    }
-                    (_, Some(Ok(req))) => handle_work(&mut sh.lock().unwrap(), req, group),
-                    (_, Some(Err(e))) => {
-                        sh.lock().unwrap().bad_frames += 1;
-                        tracing::warn!(error = %e, "dropped a bad frame on work");
-                        WorkReply::Rejected { reason: e.to_string() }
-                    }
-                    (_, None) => WorkReply::Rejected { reason: "empty work request".into() },
-                };
-                let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
-            }
-        });
-
-        // Work-ready notices: told at once, an idle actor does not poll for its next lease.
-        let ready = shared.lock().unwrap().queue.ready();
-        let (sh, s, key) = (shared.clone(), session.clone(), keys.work_ready());
-        tasks.spawn("work ready", async move {
-            loop {
-                ready.notified().await;
-                let notice = {
-                    let sh = sh.lock().unwrap();
-                    WorkReady { epoch: sh.epoch, pending: sh.queue.pending() as u64 }
-                };
-                if notice.pending > 0 {
-                    if let Err(e) = s.put(&key, encode(&notice)).await {
-                        tracing::warn!(error = %e, "could not announce waiting work (actors find it at their next retry)");
-                    }
-                }
-            }
-        });
-
-        // Evaluation results.
-        let eval_sub = session.declare_subscriber(keys.eval_all()).await.map_err(err)?;
-        let sh = shared.clone();
-        tasks.spawn("eval", async move {
-            while let Ok(s) = eval_sub.recv_async().await {
-                let mut sh = sh.lock().unwrap();
-                let sender = Keys::last_chunk(s.key_expr().as_str());
-                match decode::<EvalResult>(&s.payload().to_bytes()) {
-                    Ok(r) if r.actor != sender => {
-                        sh.impersonations += 1;
-                        tracing::warn!(key = %s.key_expr(), actor = %r.actor, "refused an evaluation result in another actor's name");
-                    }
-                    Ok(r) => sh.offer_eval(r),
-                    Err(e) => {
-                        sh.bad_frames += 1;
-                        tracing::warn!(error = %e, "dropped a bad frame on eval/*");
-                    }
-                }
-            }
-        });
-
-        // Adapter versions: only the header matters here.
-        let adapter_sub = session.declare_subscriber(keys.adapter()).await.map_err(err)?;
-        let sh = shared.clone();
-        tasks.spawn("adapter", async move {
-            while let Ok(s) = adapter_sub.recv_async().await {
-                if let Ok(a) = proto::decode_adapter(runtime::net::shared_bytes(s.payload())) {
-                    sh.lock().unwrap().offer_adapter(&a);
-                }
-            }
-        });
-
-        // The learner's and actors' metrics, every event copied to metrics.jsonl.
-        let learner_sub = session.declare_subscriber(keys.metrics(proto::keys::METRICS_LEARNER)).await.map_err(err)?;
-        let sh = shared.clone();
-        let l = log.clone();
-        tasks.spawn("metrics/learner", async move {
-            while let Ok(s) = learner_sub.recv_async().await {
-                if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
-                    sh.lock().unwrap().recent_success = v["success_rate"].as_f64();
-                    l.append(&v);
-                }
-            }
-        });
-        let actor_sub = session.declare_subscriber(keys.actor_metrics_all()).await.map_err(err)?;
-        let l = log.clone();
-        let sh = shared.clone();
-        tasks.spawn("metrics/actor", async move {
-            let mut budget = crate::events::EventBudget::default();
-            while let Ok(s) = actor_sub.recv_async().await {
-                let sender = Keys::last_chunk(s.key_expr().as_str()).to_string();
-                match budget.admit(&sender, &s.payload().to_bytes(), Instant::now()) {
-                    Ok(v) => {
-                        if v["event"] == "actor_failed" {
-                            let error = v["error"].as_str().unwrap_or("?");
-                            tracing::error!(actor = %sender, error, "an actor could not start");
-                            sh.lock().unwrap().actor_failure = Some(format!("{sender}: {error}"));
-                        }
-                        l.append(&v);
-                    }
-                    Err(why) => {
-                        let refused = {
-                            let mut sh = sh.lock().unwrap();
-                            sh.refused_events = budget.refused;
-                            budget.refused
-                        };
-                        if refused == 1 || refused.is_multiple_of(100) {
-                            tracing::warn!(key = %s.key_expr(), refused, "refused an actor event: {why}");
-                        }
-                    }
-                }
-            }
-        });
-
-        // Liveliness: an actor that leaves hands its leases back.
-        let mut actors = alive::watch(session, keys, ROLE_ACTOR).await?;
-        let sh = shared.clone();
-        tasks.spawn("alive/actor", async move {
-            while let Some(c) = actors.recv().await {
-                let mut sh = sh.lock().unwrap();
-                sh.actors.apply(&c);
-                match &c {
-                    Change::Joined(id) => tracing::info!(actor = %id, alive = sh.actors.0.len(), "actor joined"),
-                    Change::Left(id) => {
-                        let back = sh.queue.actor_left(id);
-                        // Leaving with leases loses their work in progress; leaving idle (every
-                        // actor at the end of a run) loses nothing.
-                        if back.is_empty() {
-                            tracing::info!(actor = %id, requeued = 0, alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
-                        } else {
-                            tracing::warn!(actor = %id, requeued = back.len(), alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
-                        }
-                    }
-                }
-            }
-        });
-        let mut learners = alive::watch(session, keys, ROLE_LEARNER).await?;
-        let sh = shared.clone();
-        tasks.spawn("alive/learner", async move {
-            while let Some(c) = learners.recv().await {
-                sh.lock().unwrap().learners.apply(&c);
-            }
-        });
-
-        // Lease deadlines.
-        let sh = shared.clone();
-        tasks.spawn("lease expiry", async move {
-            loop {
-                tokio::time::sleep(Duration::from_millis(500)).await;
-                for (lease, work, actor) in sh.lock().unwrap().queue.expire(Instant::now()) {
-                    tracing::warn!(lease, work, actor = %actor, "lease expired; work goes back to the queue");
-                }
-            }
-        });
-
+        handlers::learner_join::spawn(&ctx, &mut tasks).await?;
+        handlers::work::spawn(&ctx, &mut tasks).await?;
+        handlers::work_ready::spawn(&ctx, &mut tasks).await?;
+        handlers::eval::spawn(&ctx, &mut tasks).await?;
+        handlers::adapter::spawn(&ctx, &mut tasks).await?;
+        handlers::metrics::spawn(&ctx, &mut tasks).await?;
+        handlers::alive::spawn(&ctx, &mut tasks).await?;
+        handlers::lease_expiry::spawn(&ctx, &mut tasks).await?;
         let token = alive::declare(session, keys, ROLE_COORDINATOR, ROLE_COORDINATOR).await?;
         Ok(Fabric { shared, tasks, token: Some(token) })
     }
@@ -577,103 +363,11 @@ impl Fabric {
     }
 }
 
-/// The coordinator's answer to a learner of its own host that asks for its turn, or that
-/// checks whether the incarnation it serves is still the run's.
-pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
-    let epoch = sh.epoch;
-    if let Some(serving) = req.serving {
-        let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
-        return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
-    }
-    let lease_key = sh.lease_key.bytes().to_vec();
-    let assigned = |turn: &Turn| LearnerAssignment::Assigned {
-        epoch,
-        id: format!("learner-{epoch}"),
-        resume_stage: turn.resume_stage,
-        checkpoint: turn.checkpoint.clone(),
-        lease_key: lease_key.clone(),
-    };
-    match &sh.learner_slot {
-        LearnerSlot::Local => LearnerAssignment::Local,
-        LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
-        LearnerSlot::Assigned { .. } => LearnerAssignment::Busy { epoch },
-        LearnerSlot::Open(turn) => {
-            let a = assigned(turn);
-            tracing::info!(host = %req.host, epoch, resume_stage = turn.resume_stage, "a learner took the run's turn");
-            sh.learner_slot =
-                LearnerSlot::Assigned { turn: turn.clone(), host: req.host, at: Instant::now(), seen: false };
-            a
-        }
-    }
-}
-
-/// The coordinator's answer to one work request.
-pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
-    if sh.queue.is_finished() {
-        return WorkReply::Finished;
-    }
-    if sh.revoked.contains(req.actor()) {
-        return WorkReply::Rejected {
-            reason: format!("actor {}'s access to the run was revoked (`coordinator revoke`)", req.actor()),
-        };
-    }
-    let current = sh.epoch;
-    let stale = |sh: &mut Shared, actor: &str, lease_id: u64, epoch: Epoch| {
-        sh.stale += 1;
-        tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
-        WorkReply::Rejected {
-            reason: format!(
-                "lease {lease_id} was given in incarnation {epoch}; the run is at incarnation {current} now"
-            ),
-        }
-    };
-    match req {
-        WorkRequest::Complete { actor, lease_id, epoch }
-        | WorkRequest::Renew { actor, lease_id, epoch }
-        | WorkRequest::Release { actor, lease_id, epoch }
-            if epoch != current =>
-        {
-            stale(sh, &actor, lease_id, epoch)
-        }
-        WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now(), sh.max_leases_per_actor) {
-            Some(mut l) => {
-                l.tag = sh.lease_key.tag(&l.item, &actor);
-                tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
-                WorkReply::Lease(l)
-            }
-            // Actors wait for a work-ready notice; the retry only bounds a lost one.
-            None => WorkReply::Idle { retry_ms: IDLE_RETRY_MS },
-        },
-        WorkRequest::Complete { actor, lease_id, .. } => {
-            if let Some(item) = sh.queue.complete(&actor, lease_id) {
-                sh.train_episodes_done += group;
-                sh.completed.insert(item.work_id, (item, Instant::now()));
-                WorkReply::Ack
-            } else {
-                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
-            }
-        }
-        WorkRequest::Renew { actor, lease_id, .. } => {
-            if sh.queue.renew(&actor, lease_id, Instant::now()) {
-                WorkReply::Ack
-            } else {
-                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
-            }
-        }
-        WorkRequest::Release { actor, lease_id, .. } => {
-            if sh.queue.release(&actor, lease_id) {
-                tracing::info!(actor = %actor, lease = lease_id, "lease handed back");
-                WorkReply::Ack
-            } else {
-                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor}") }
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::handlers::{learner_join::handle_join, work::handle_work};
+    use runtime::alive::Change;
 
     fn item(work_id: u64, epoch: Epoch) -> WorkItem {
         WorkItem {

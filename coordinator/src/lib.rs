@@ -10,6 +10,7 @@ pub mod bootstrap;
 pub mod children;
 pub mod events;
 pub mod fabric;
+pub mod handlers;
 pub mod metrics;
 pub mod options;
 pub mod progress;

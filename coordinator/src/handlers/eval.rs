@@ -1,0 +1,29 @@
+//! `eval/{actor}`: evaluation results, each counted only from its own actor, for an open episode.
+
+use super::prelude::*;
+
+/// Starts the handler.
+pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
+    let Ctx { session, keys, shared, .. } = *c;
+    let err = |e: zenoh::Error| anyhow!("{e}");
+    let eval_sub = session.declare_subscriber(keys.eval_all()).await.map_err(err)?;
+    let sh = shared.clone();
+    tasks.spawn("eval", async move {
+        while let Ok(s) = eval_sub.recv_async().await {
+            let mut sh = sh.lock().unwrap();
+            let sender = Keys::last_chunk(s.key_expr().as_str());
+            match decode::<EvalResult>(&s.payload().to_bytes()) {
+                Ok(r) if r.actor != sender => {
+                    sh.impersonations += 1;
+                    tracing::warn!(key = %s.key_expr(), actor = %r.actor, "refused an evaluation result in another actor's name");
+                }
+                Ok(r) => sh.offer_eval(r),
+                Err(e) => {
+                    sh.bad_frames += 1;
+                    tracing::warn!(error = %e, "dropped a bad frame on eval/*");
+                }
+            }
+        }
+    });
+    Ok(())
+}

@@ -1,0 +1,56 @@
+//! `learner/join`: a learner of its own host asks for the run's turn, or whether its incarnation is still the run's.
+
+use super::prelude::*;
+
+/// Starts the handler.
+pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
+    let Ctx { session, keys, shared, .. } = *c;
+    let err = |e: zenoh::Error| anyhow!("{e}");
+    let join_q = session.declare_queryable(keys.learner_join()).await.map_err(err)?;
+    let sh = shared.clone();
+    tasks.spawn("learner/join", async move {
+        while let Ok(q) = join_q.recv_async().await {
+            let reply = match q.payload().map(|p| decode::<LearnerJoin>(&p.to_bytes())) {
+                Some(Ok(req)) => handle_join(&mut sh.lock().unwrap(), req),
+                Some(Err(e)) => {
+                    sh.lock().unwrap().bad_frames += 1;
+                    tracing::warn!(error = %e, "dropped a bad frame on learner/join");
+                    continue;
+                }
+                None => continue,
+            };
+            let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
+        }
+    });
+    Ok(())
+}
+
+/// The coordinator's answer to a learner of its own host that asks for its turn, or that
+/// checks whether the incarnation it serves is still the run's.
+pub fn handle_join(sh: &mut Shared, req: LearnerJoin) -> LearnerAssignment {
+    let epoch = sh.epoch;
+    if let Some(serving) = req.serving {
+        let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
+        return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
+    }
+    let lease_key = sh.lease_key.bytes().to_vec();
+    let assigned = |turn: &Turn| LearnerAssignment::Assigned {
+        epoch,
+        id: format!("learner-{epoch}"),
+        resume_stage: turn.resume_stage,
+        checkpoint: turn.checkpoint.clone(),
+        lease_key: lease_key.clone(),
+    };
+    match &sh.learner_slot {
+        LearnerSlot::Local => LearnerAssignment::Local,
+        LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
+        LearnerSlot::Assigned { .. } => LearnerAssignment::Busy { epoch },
+        LearnerSlot::Open(turn) => {
+            let a = assigned(turn);
+            tracing::info!(host = %req.host, epoch, resume_stage = turn.resume_stage, "a learner took the run's turn");
+            sh.learner_slot =
+                LearnerSlot::Assigned { turn: turn.clone(), host: req.host, at: Instant::now(), seen: false };
+            a
+        }
+    }
+}

@@ -1,0 +1,50 @@
+//! `metrics/learner` and `metrics/actor/{id}`: every event copied to metrics.jsonl, actors' events held to their budget ([`crate::events`]).
+
+use super::prelude::*;
+
+/// Starts the handler.
+pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
+    let Ctx { session, keys, shared, log, .. } = *c;
+    let err = |e: zenoh::Error| anyhow!("{e}");
+    let learner_sub = session.declare_subscriber(keys.metrics(proto::keys::METRICS_LEARNER)).await.map_err(err)?;
+    let sh = shared.clone();
+    let l = log.clone();
+    tasks.spawn("metrics/learner", async move {
+        while let Ok(s) = learner_sub.recv_async().await {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
+                sh.lock().unwrap().recent_success = v["success_rate"].as_f64();
+                l.append(&v);
+            }
+        }
+    });
+    let actor_sub = session.declare_subscriber(keys.actor_metrics_all()).await.map_err(err)?;
+    let l = log.clone();
+    let sh = shared.clone();
+    tasks.spawn("metrics/actor", async move {
+        let mut budget = crate::events::EventBudget::default();
+        while let Ok(s) = actor_sub.recv_async().await {
+            let sender = Keys::last_chunk(s.key_expr().as_str()).to_string();
+            match budget.admit(&sender, &s.payload().to_bytes(), Instant::now()) {
+                Ok(v) => {
+                    if v["event"] == "actor_failed" {
+                        let error = v["error"].as_str().unwrap_or("?");
+                        tracing::error!(actor = %sender, error, "an actor could not start");
+                        sh.lock().unwrap().actor_failure = Some(format!("{sender}: {error}"));
+                    }
+                    l.append(&v);
+                }
+                Err(why) => {
+                    let refused = {
+                        let mut sh = sh.lock().unwrap();
+                        sh.refused_events = budget.refused;
+                        budget.refused
+                    };
+                    if refused == 1 || refused.is_multiple_of(100) {
+                        tracing::warn!(key = %s.key_expr(), refused, "refused an actor event: {why}");
+                    }
+                }
+            }
+        }
+    });
+    Ok(())
+}

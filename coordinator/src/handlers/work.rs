@@ -1,0 +1,103 @@
+//! `work/{actor}`: leases, completions, renewals and releases, each asked by an actor in its own name.
+
+use super::prelude::*;
+
+/// Starts the handler.
+pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
+    let Ctx { session, keys, cfg, shared, .. } = *c;
+    let err = |e: zenoh::Error| anyhow!("{e}");
+    let work_q = session.declare_queryable(keys.work_all()).await.map_err(err)?;
+    let sh = shared.clone();
+    let group = cfg.grpo.group_size as u64;
+    tasks.spawn("work", async move {
+        while let Ok(q) = work_q.recv_async().await {
+            let asker = Keys::last_chunk(q.key_expr().as_str()).to_string();
+            let named = proto::names::name("actor id", &asker);
+            let reply = match (named, q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes()))) {
+                (Err(why), _) => {
+                    sh.lock().unwrap().bad_frames += 1;
+                    tracing::warn!(key = %q.key_expr(), "refused a work request: {why}");
+                    WorkReply::Rejected { reason: why }
+                }
+                (_, Some(Ok(req))) if req.actor() != asker => {
+                    sh.lock().unwrap().impersonations += 1;
+                    tracing::warn!(key = %q.key_expr(), actor = req.actor(), "refused a work request in another actor's name");
+                    WorkReply::Rejected { reason: format!("a request on {} speaks for {:?}: an actor asks only as itself", q.key_expr(), req.actor()) }
+                }
+                (_, Some(Ok(req))) => handle_work(&mut sh.lock().unwrap(), req, group),
+                (_, Some(Err(e))) => {
+                    sh.lock().unwrap().bad_frames += 1;
+                    tracing::warn!(error = %e, "dropped a bad frame on work");
+                    WorkReply::Rejected { reason: e.to_string() }
+                }
+                (_, None) => WorkReply::Rejected { reason: "empty work request".into() },
+            };
+            let _ = q.reply(q.key_expr().clone(), encode(&reply)).await;
+        }
+    });
+    Ok(())
+}
+
+/// The coordinator's answer to one work request.
+pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
+    if sh.queue.is_finished() {
+        return WorkReply::Finished;
+    }
+    if sh.revoked.contains(req.actor()) {
+        return WorkReply::Rejected {
+            reason: format!("actor {}'s access to the run was revoked (`coordinator revoke`)", req.actor()),
+        };
+    }
+    let current = sh.epoch;
+    let stale = |sh: &mut Shared, actor: &str, lease_id: u64, epoch: Epoch| {
+        sh.stale += 1;
+        tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
+        WorkReply::Rejected {
+            reason: format!(
+                "lease {lease_id} was given in incarnation {epoch}; the run is at incarnation {current} now"
+            ),
+        }
+    };
+    match req {
+        WorkRequest::Complete { actor, lease_id, epoch }
+        | WorkRequest::Renew { actor, lease_id, epoch }
+        | WorkRequest::Release { actor, lease_id, epoch }
+            if epoch != current =>
+        {
+            stale(sh, &actor, lease_id, epoch)
+        }
+        WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now(), sh.max_leases_per_actor) {
+            Some(mut l) => {
+                l.tag = sh.lease_key.tag(&l.item, &actor);
+                tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
+                WorkReply::Lease(l)
+            }
+            // Actors wait for a work-ready notice; the retry only bounds a lost one.
+            None => WorkReply::Idle { retry_ms: IDLE_RETRY_MS },
+        },
+        WorkRequest::Complete { actor, lease_id, .. } => {
+            if let Some(item) = sh.queue.complete(&actor, lease_id) {
+                sh.train_episodes_done += group;
+                sh.completed.insert(item.work_id, (item, Instant::now()));
+                WorkReply::Ack
+            } else {
+                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
+            }
+        }
+        WorkRequest::Renew { actor, lease_id, .. } => {
+            if sh.queue.renew(&actor, lease_id, Instant::now()) {
+                WorkReply::Ack
+            } else {
+                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
+            }
+        }
+        WorkRequest::Release { actor, lease_id, .. } => {
+            if sh.queue.release(&actor, lease_id) {
+                tracing::info!(actor = %actor, lease = lease_id, "lease handed back");
+                WorkReply::Ack
+            } else {
+                WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor}") }
+            }
+        }
+    }
+}
