@@ -1,13 +1,15 @@
 //! The actor: K simulator instances and a copy of the policy, embedded from Python.
 //!
-//! It leases work from the coordinator ([`worker`]), runs episodes in batches of K
-//! ([`episodes`]), publishes trajectories (train) or episode results (eval), hot-swaps adapter
+//! It leases work from the coordinator ([`worker`], through [`leases`]), runs episodes in batches of K
+//! ([`episodes`]), publishes trajectories (train) or episode results (eval) ([`publish`]), hot-swaps adapter
 //! versions between episodes ([`adapters`]), and can record what it ran to MCAP ([`record`]). `actor rollout`
 //! runs a suite task locally without any network ([`rollout`]).
 
 pub mod adapters;
 pub mod episodes;
 pub mod host;
+pub mod leases;
+pub mod publish;
 pub mod record;
 pub mod rollout;
 pub mod worker;
