@@ -195,5 +195,8 @@ mod tests {
         assert!((se - 0.2 / 3f64.sqrt()).abs() < 1e-12);
         assert_eq!(mean_stderr(&[Some(1.0), None]), None);
         assert_eq!(mean_stderr(&[Some(0.5)]), Some((0.5, 0.0)));
+        // Two seeds already have a standard error: |a − b| / 2.
+        let (m, se) = mean_stderr(&[Some(0.2), Some(0.4)]).unwrap();
+        assert!((m - 0.3).abs() < 1e-12 && (se - 0.1).abs() < 1e-12, "{m} ± {se}");
     }
 }
