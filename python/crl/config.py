@@ -1,6 +1,6 @@
 """The resolved run config as the Python side receives it (JSON of proto's ``RunConfig``).
 
-The Rust side (``proto/src/config.rs``) owns the config and its defaults; this module only
+The Rust side (``proto/src/config/``) owns the config and its defaults; this module only
 mirrors them so that what runs without Rust can build one: the Python tests and the command
 lines of ``crl.rl_loop`` and ``crl.pretrain``. ``default_config(**overrides)`` takes
 ``section__key=value`` or ``section={...}``.

@@ -1,5 +1,5 @@
 """The Python mirror of the run config's defaults (``crl.config``) equals the Rust config's
-(``proto/src/config.rs``, printed by ``coordinator defaults --json``) key by key, so that the
+(``proto/src/config/``, printed by ``coordinator defaults --json``) key by key, so that the
 plain loop and the tests build exactly the config a real run resolves."""
 from __future__ import annotations
 
