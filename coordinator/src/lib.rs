@@ -1,5 +1,5 @@
 //! The coordinator: owns a run. It embeds the Zenoh router, starts the learner and local
-//! actors ([`children`]), answers and listens on the fabric ([`fabric`]), advances the task
+//! actors ([`children`]), answers and listens on the fabric ([`fabric`], one file per handler in [`handlers`], what they learn in [`ledger`]), advances the task
 //! stream and hands out work ([`run`], [`queue`], [`seeds`]) over the links [`topology`] sets up, fills the success matrix and
 //! computes the paper's metrics ([`metrics`]), shows progress ([`progress`]), and writes the
 //! run directory ([`state`], [`report`]). [`study`] runs methods × seeds one after another;
@@ -11,6 +11,7 @@ pub mod children;
 pub mod events;
 pub mod fabric;
 pub mod handlers;
+pub mod ledger;
 pub mod metrics;
 pub mod options;
 pub mod progress;

@@ -1,7 +1,7 @@
 //! What a person watching a run sees: the live progress line (on a terminal; periodic log
 //! lines otherwise) and the JSON `status` that notebooks and dashboards subscribe to.
 
-use crate::fabric::Shared;
+use crate::ledger::Ledger;
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
 
@@ -15,7 +15,7 @@ pub fn status_json(
     task: &str,
     done: u64,
     total: u64,
-    sh: &Shared,
+    sh: &Ledger,
 ) -> serde_json::Value {
     serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
@@ -64,7 +64,7 @@ impl Progress {
     }
 
     /// " (no actor: LAST FAILURE)" while no actor is alive, so the line says why nothing moves.
-    fn no_actors(sh: &Shared) -> String {
+    fn no_actors(sh: &Ledger) -> String {
         if !sh.actors.0.is_empty() {
             return String::new();
         }
@@ -75,7 +75,7 @@ impl Progress {
     }
 
     /// Training progress of stage `stage`.
-    pub fn show(&mut self, stage: u32, task: &str, done: u64, total: u64, sh: &Shared, eta: f64) {
+    pub fn show(&mut self, stage: u32, task: &str, done: u64, total: u64, sh: &Ledger, eta: f64) {
         if self.due() {
             let recent = sh.recent_success.map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
             self.emit(format!(
@@ -86,7 +86,7 @@ impl Progress {
     }
 
     /// Evaluation progress after stage `stage`.
-    pub fn show_eval(&mut self, stage: u32, got: usize, total: usize, sh: &Shared, eta: f64) {
+    pub fn show_eval(&mut self, stage: u32, got: usize, total: usize, sh: &Ledger, eta: f64) {
         if self.due() {
             self.emit(format!(
                 "stage {stage}/{} evaluating: episodes {got}/{total}  policy v{}  actors {}  ETA {:.0}s{}",

@@ -2,7 +2,7 @@
 //! `learner/join`, `work/{actor}`), what it puts (`work-ready`, `revoked`), what it listens to
 //! (evaluation results, adapter versions, metrics, liveliness) and the lease clock. Each
 //! `spawn` declares its queryable or subscriber and starts one task owned by the caller's
-//! [`Tasks`](runtime::shutdown::Tasks); what they learn lands in [`Shared`](crate::fabric::Shared).
+//! [`Tasks`](runtime::shutdown::Tasks); what they learn lands in [`Ledger`](crate::ledger::Ledger).
 
 pub mod adapter;
 pub mod alive;
@@ -15,7 +15,7 @@ pub mod secured;
 pub mod work;
 pub mod work_ready;
 
-use crate::fabric::Shared;
+use crate::ledger::Ledger;
 use crate::state::MetricsLog;
 use proto::config::RunConfig;
 use proto::keys::Keys;
@@ -32,7 +32,7 @@ pub struct Ctx<'a> {
     /// The resolved run config.
     pub cfg: &'a RunConfig,
     /// What the handlers share with the stage loop.
-    pub shared: &'a Arc<Mutex<Shared>>,
+    pub shared: &'a Arc<Mutex<Ledger>>,
     /// `metrics.jsonl`.
     pub log: &'a MetricsLog,
 }
@@ -40,7 +40,7 @@ pub struct Ctx<'a> {
 /// The names the handlers use.
 mod prelude {
     pub use super::Ctx;
-    pub use crate::fabric::{LearnerSlot, Shared, Turn, IDLE_RETRY_MS};
+    pub use crate::ledger::{LearnerSlot, Ledger, Turn, IDLE_RETRY_MS};
     pub use anyhow::{anyhow, Result};
     pub use proto::keys::{Keys, ROLE_ACTOR, ROLE_LEARNER};
     pub use proto::msg::*;

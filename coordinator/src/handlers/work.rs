@@ -39,7 +39,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
 }
 
 /// The coordinator's answer to one work request.
-pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
+pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
     if sh.queue.is_finished() {
         return WorkReply::Finished;
     }
@@ -49,7 +49,7 @@ pub fn handle_work(sh: &mut Shared, req: WorkRequest, group: u64) -> WorkReply {
         };
     }
     let current = sh.epoch;
-    let stale = |sh: &mut Shared, actor: &str, lease_id: u64, epoch: Epoch| {
+    let stale = |sh: &mut Ledger, actor: &str, lease_id: u64, epoch: Epoch| {
         sh.stale += 1;
         tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
         WorkReply::Rejected {

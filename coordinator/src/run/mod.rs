@@ -10,7 +10,8 @@ mod learner_link;
 mod work_plan;
 
 use crate::children::{self, Children, Launch, LearnerExited};
-use crate::fabric::{Fabric, LearnerSlot, OpenEval, Shared, Turn};
+use crate::fabric::Fabric;
+use crate::ledger::{LearnerSlot, Ledger, OpenEval, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
 use crate::progress::{self, Progress};
@@ -177,7 +178,7 @@ fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
 }
 
 impl Run {
-    fn shared(&self) -> MutexGuard<'_, Shared> {
+    fn shared(&self) -> MutexGuard<'_, Ledger> {
         self.fabric.shared.lock().unwrap()
     }
 
