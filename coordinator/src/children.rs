@@ -317,7 +317,7 @@ impl Children {
             "--epoch".into(),
             epoch.to_string(),
             "--id".into(),
-            format!("learner-{epoch}"),
+            crate::ledger::learner_id(epoch),
         ]);
         if let Some(l) = &l.learner_listen {
             args.extend(["--listen".into(), l.clone()]);

@@ -9,6 +9,12 @@ use runtime::alive::AliveSet;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::time::{Duration, Instant};
 
+/// The id of incarnation `epoch`'s learner (its liveliness token): one per incarnation, so a
+/// learner of an older one is never taken for the current one.
+pub fn learner_id(epoch: Epoch) -> String {
+    format!("learner-{epoch}")
+}
+
 /// What the handlers share with the stage loop.
 pub struct Ledger {
     /// Work waiting, leased and done.
@@ -276,7 +282,7 @@ impl Ledger {
 
     /// The learner id of the current incarnation.
     pub fn learner_id(&self) -> String {
-        format!("learner-{}", self.epoch)
+        learner_id(self.epoch)
     }
 
     /// Why the learner of its own host that took this incarnation's turn counts as dead, if

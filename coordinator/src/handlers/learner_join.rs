@@ -36,7 +36,7 @@ pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
     let lease_key = sh.lease_key.bytes().to_vec();
     let assigned = |turn: &Turn| LearnerAssignment::Assigned {
         epoch,
-        id: format!("learner-{epoch}"),
+        id: crate::ledger::learner_id(epoch),
         resume_stage: turn.resume_stage,
         checkpoint: turn.checkpoint.clone(),
         lease_key: lease_key.clone(),
