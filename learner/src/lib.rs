@@ -1,12 +1,13 @@
 //! The learner: consumes trajectories, forms GRPO groups, updates the adapter through the
 //! embedded Python trainer and publishes each new adapter version.
 //!
-//! [`groups`] is the pure bookkeeping (dedup by episode id, staleness, group completion,
+//! [`admission`] decides which episodes are taken, [`groups`] is the pure bookkeeping (dedup by episode id, staleness, group completion,
 //! GRPO advantages); [`trainer`] the typed face of `crl.trainer.Trainer`; [`service`] the
 //! process on the fabric; [`join`] how a learner of its own host is assigned its turn;
 //! [`inbox`] the trainer thread's bounded queue; [`bench`] and [`broadcast`] the learner's
 //! benchmarks.
 
+pub mod admission;
 pub mod bench;
 pub mod broadcast;
 pub mod groups;

@@ -398,39 +398,25 @@ impl Worker {
             }
         };
         let mut t = t;
-        if t.actor != sender {
-            // Only the sender's own key is its to put on (the router's access control, with
-            // `zenoh.security = "tls"`): an episode in another's name is nobody's.
+        let gate = crate::admission::Gate {
+            epoch: self.epoch,
+            stage: self.state.stage,
+            tasks: &self.stage_tasks,
+            lease_key: self.lease_key.as_ref(),
+            revoked: &self.revoked,
+            group_size: self.cfg.grpo.group_size,
+        };
+        if let Err(why) = crate::admission::admit(&t, sender, &gate) {
             self.groups.counts.refused += 1;
-            tracing::warn!(episode = t.episode_id, key_actor = sender, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode in another actor's name");
-            return Ok(());
-        }
-        if self.revoked.contains(&t.actor) {
-            self.groups.counts.refused += 1;
-            tracing::warn!(episode = t.episode_id, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode from an actor whose access was revoked");
-            return Ok(());
-        }
-        if t.epoch == self.epoch && (t.stage != self.state.stage || !self.stage_tasks.contains(&t.task)) {
-            // No work item of this incarnation asks for it: nonsense from a buggy or hostile peer.
-            self.groups.counts.refused += 1;
-            tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, stage = t.stage, task = %t.task, training_stage = self.state.stage, tasks = ?self.stage_tasks, refused = self.groups.counts.refused, "refused an episode of a stage or task not being trained");
-            return Ok(());
-        }
-        if t.epoch == self.epoch && self.lease_key.as_ref().is_some_and(|k| !k.admits(&t)) {
-            // Not work the coordinator leased to this actor (a made-up work item, or another's).
-            self.groups.counts.refused += 1;
-            tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, refused = self.groups.counts.refused, "refused an episode that no lease of its work item to its actor covers");
-            return Ok(());
-        }
-        if let Err(why) = t.check(self.cfg.grpo.group_size) {
-            // The episode is dropped, not its group: it stays a member that is not trained on.
-            self.groups.counts.refused += 1;
-            tracing::warn!(episode = t.episode_id, work = t.work_id, actor = %t.actor, refused = self.groups.counts.refused, "refused a malformed episode: {why}");
-            if t.group_size != self.cfg.grpo.group_size {
-                return Ok(());
+            tracing::warn!(episode = t.episode_id, work = t.work_id, key_actor = sender, actor = %t.actor, stage = t.stage, task = %t.task, training_stage = self.state.stage, refused = self.groups.counts.refused, "{}", why.message());
+            match why {
+                // The episode is dropped, not its group: it stays a member that is not trained on.
+                crate::admission::Refusal::Malformed { why, kept: true } => {
+                    t.error = Some(format!("refused by the learner: {why}"));
+                    t.obs.clear();
+                }
+                _ => return Ok(()),
             }
-            t.error = Some(format!("refused by the learner: {why}"));
-            t.obs.clear();
         }
         let (id, work, actor, epoch) = (t.episode_id, t.work_id, t.actor.clone(), t.epoch);
         match self.groups.offer(t, self.state.version, self.cfg.grpo.max_policy_lag) {
