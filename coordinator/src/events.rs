@@ -124,6 +124,11 @@ mod tests {
         assert!(b.admit("a", &event("a", MAX_EVENT_BYTES), t).unwrap_err().contains("bytes"));
         assert!(b.admit("a", b"not json", t).unwrap_err().contains("JSON"));
         assert_eq!(b.refused, 3);
+        // MAX_EVENT_BYTES exactly is allowed, one more byte is not.
+        let at_limit = |pad| event("a", pad).len();
+        let pad = (0..MAX_EVENT_BYTES).rev().find(|&p| at_limit(p) == MAX_EVENT_BYTES).unwrap();
+        assert!(b.admit("a", &event("a", pad), t).is_ok());
+        assert!(b.admit("a", &event("a", pad + 1), t).is_err());
     }
 
     #[test]
