@@ -1,9 +1,11 @@
-//! The coordinator: owns a run. It embeds the Zenoh router, starts the learner and local
-//! actors ([`children`]), answers and listens on the fabric ([`fabric`], one file per handler in [`handlers`], what they learn in [`ledger`]), advances the task
-//! stream and hands out work ([`run`], [`queue`], [`seeds`]) over the links [`topology`] sets up, fills the success matrix and
-//! computes the paper's metrics ([`metrics`]), shows progress ([`progress`]), and writes the
-//! run directory ([`state`], [`report`]). [`study`] runs methods × seeds one after another;
-//! [`bench`] measures the lease path with many simulated actors.
+//! The coordinator: owns a run. It embeds the Zenoh router over the links [`topology`] sets
+//! up, starts the learner and local actors ([`children`]), answers and listens on the fabric
+//! ([`fabric`]: one file per handler in [`handlers`], what they learn in the [`ledger`]),
+//! advances the task stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the
+//! success matrix and computes the paper's metrics ([`metrics`]), shows progress
+//! ([`progress`]), and writes the run directory ([`state`], [`report`]). [`study`] runs
+//! methods × seeds one after another; [`bench`] measures the lease path with many simulated
+//! actors.
 
 pub mod bench;
 pub mod bootstrap;
