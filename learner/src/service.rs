@@ -62,7 +62,7 @@ pub struct LearnerOptions {
 
 /// What survives a restart, beside the Python checkpoint.
 #[derive(Debug, Default, Serialize, Deserialize)]
-struct State {
+struct LearnerState {
     version: u64,
     stage: u32,
     counts: Counts,
@@ -71,7 +71,10 @@ struct State {
     accepted: crate::groups::IdRanges,
 }
 
-enum Job {
+/// What arrives at the trainer thread, in order: a trajectory frame from an actor's key, a
+/// coordinator's command with its reply channel, or the revoked actors.
+enum Inbound {
+    /// A frame put on `traj/{sender}`.
     Frame {
         sender: String,
         bytes: Vec<u8>,
@@ -139,7 +142,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         }
     }
     let (tx, rx) =
-        inbox::bounded::<Job>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update), inbox::MAX_BYTES);
+        inbox::bounded::<Inbound>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update), inbox::MAX_BYTES);
     let mut tasks = Tasks::new();
 
     let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;
@@ -148,7 +151,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         while let Ok(s) = sub.recv_async().await {
             let bytes = s.payload().to_bytes().into_owned();
             let n = bytes.len();
-            if !t.put(Job::Frame { sender: Keys::last_chunk(s.key_expr().as_str()).to_string(), bytes }, n) {
+            if !t.put(Inbound::Frame { sender: Keys::last_chunk(s.key_expr().as_str()).to_string(), bytes }, n) {
                 break;
             }
         }
@@ -161,7 +164,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             while let Ok(s) = revoked.recv_async().await {
                 let bytes = s.payload().to_bytes().into_owned();
                 let n = bytes.len();
-                if !t.put(Job::Revoked(bytes), n) {
+                if !t.put(Inbound::Revoked(bytes), n) {
                     break;
                 }
             }
@@ -174,7 +177,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             let reply = match q.payload().map(|p| decode::<LearnerCommand>(&p.to_bytes())) {
                 Some(Ok(cmd)) => {
                     let (rtx, rrx) = tokio::sync::oneshot::channel();
-                    if !t.put(Job::Command(cmd, rtx), 0) {
+                    if !t.put(Inbound::Command(cmd, rtx), 0) {
                         break;
                     }
                     rrx.await.unwrap_or(LearnerReply::Stopping)
@@ -215,7 +218,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     tasks.spawn("shutdown", async move {
         s.wait().await;
         let (rtx, _rrx) = tokio::sync::oneshot::channel();
-        let _ = t.put(Job::Command(LearnerCommand::Shutdown, rtx), 0);
+        let _ = t.put(Inbound::Command(LearnerCommand::Shutdown, rtx), 0);
     });
     let inbox_full = tx.full_counter();
     drop(tx);
@@ -224,7 +227,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let worker = std::thread::Builder::new()
         .name("trainer".into())
         .spawn(move || {
-            Worker::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx))
+            Service::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx))
         })
         .context("starting the trainer thread")?;
     let result = tokio::task::spawn_blocking(move || worker.join()).await?;
@@ -244,14 +247,16 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     }
 }
 
-struct Worker {
+/// The learner on its trainer thread: the embedded trainer, the groups forming, what it has
+/// accepted, and the files it writes; it takes [`Inbound`]s one at a time.
+struct Service {
     cfg: RunConfig,
     run_dir: PathBuf,
     session: zenoh::Session,
     keys: Keys,
     trainer: Trainer,
     groups: Groups,
-    state: State,
+    state: LearnerState,
     latest: Arc<Mutex<BTreeMap<String, ZBytes>>>,
     /// Adapter frames go to this host's actors through shared memory (one copy for all).
     shm: runtime::shm::ShmPut,
@@ -269,7 +274,7 @@ struct Worker {
     revoked: std::collections::BTreeSet<String>,
 }
 
-impl Worker {
+impl Service {
     fn start(
         cfg: RunConfig,
         o: LearnerOptions,
@@ -285,7 +290,7 @@ impl Worker {
         runtime::python::init(&venv)?;
         let trainer =
             Trainer::new(&cfg.to_json(), &run_dir.to_string_lossy()).context("starting the Python trainer")?;
-        let mut state = State::default();
+        let mut state = LearnerState::default();
         if let Some(ck) = &o.from_checkpoint {
             if !trainer.load_checkpoint(&ck.join("trainer").to_string_lossy())? {
                 anyhow::bail!("no trainer checkpoint in {}", ck.display());
@@ -305,7 +310,7 @@ impl Worker {
             );
         }
         let shm = runtime::shm::ShmPut::new((cfg.zenoh.shm_min_kb as usize) << 10);
-        let mut w = Worker {
+        let mut w = Service {
             lease_key: o.lease_key.clone(),
             epoch: o.epoch,
             blobs,
@@ -330,12 +335,12 @@ impl Worker {
         Ok(w)
     }
 
-    fn serve(&mut self, rx: inbox::Outlet<Job>) -> Result<()> {
+    fn serve(&mut self, rx: inbox::Outlet<Inbound>) -> Result<()> {
         while let Ok(job) = rx.recv() {
             match job {
-                Job::Frame { sender, bytes } => self.on_frame(&sender, &bytes)?,
-                Job::Revoked(bytes) => self.on_revoked(&bytes),
-                Job::Command(cmd, reply) => {
+                Inbound::Frame { sender, bytes } => self.on_frame(&sender, &bytes)?,
+                Inbound::Revoked(bytes) => self.on_revoked(&bytes),
+                Inbound::Command(cmd, reply) => {
                     let stop = cmd == LearnerCommand::Shutdown;
                     let r = match self.on_command(cmd) {
                         Ok(files) => LearnerReply::Ok {
