@@ -181,6 +181,9 @@ mod tests {
         assert_eq!(a.seen["default"].version, 4);
         a.offer(adapter(2, 5, "task-b"));
         assert_eq!(a.current_slot(), "task-b");
+        // What swaps in next: each slot's adapter newer than the one it holds, and no other.
+        let next: Vec<(String, u64)> = a.pending().into_iter().map(|p| (p.slot, p.version)).collect();
+        assert_eq!(next, [("task-b".to_string(), 5)]);
     }
 
     #[test]
