@@ -133,6 +133,17 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_learners_inbox_holds_two_updates_of_quickstart_trajectories_unread() {
+        // Two updates of the quickstart's trajectories are about 40 MiB: the budget the learner
+        // runs with takes them without making an actor wait, though nobody reads yet.
+        let (inbox, _rx) = bounded::<u32>(capacity(8, 8), MAX_BYTES);
+        for v in 0..40 {
+            assert!(inbox.put(v, 1 << 20));
+        }
+        assert_eq!(inbox.full_counter().load(Ordering::Relaxed), 0, "a producer waited");
+    }
+
+    #[test]
     fn a_full_inbox_makes_producers_wait_and_loses_nothing() {
         let (inbox, rx) = bounded::<u32>(2, usize::MAX);
         let consumer = std::thread::spawn(move || {
