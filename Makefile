@@ -50,7 +50,7 @@ test-heads: setup
 # module, in docs/testing.md. Hours on 2 cores; MUTANTS_ONLY=queue runs the modules so named.
 mutants: setup
 	command -v cargo-mutants >/dev/null || cargo install --locked cargo-mutants@27.1.0
-	$(PY) -c "import mutmut" 2>/dev/null || .venv/bin/uv pip install -q --python $(PY) "mutmut==3.3.1"
+	$(PY) -c "import mutmut" 2>/dev/null || .venv/bin/uv pip install -q --python $(PY) "mutmut==3.10.0"
 	$(PY) scripts/mutants.py --only "$(MUTANTS_ONLY)"
 
 quickstart: setup

@@ -75,7 +75,7 @@ def rust_module(tree: Path, name: str, file: str, regex: str | None) -> dict:
     # In place (one mutant at a time): the worktree is a copy already, and copies of it would
     # each need a target directory of their own.
     cmd = ["cargo", "mutants", "--in-place", "-d", str(tree), "-f", file, "--baseline=skip",
-           "-o", str(out), "--timeout", "300", "--build-timeout", "900", "--no-shuffle"]
+           "-o", str(out), "--timeout", "60", "--build-timeout", "900", "--no-shuffle"]
     if regex:
         cmd += ["--re", regex]
     say(f"{name}: {file}")
@@ -96,7 +96,9 @@ def rust_module(tree: Path, name: str, file: str, regex: str | None) -> dict:
         rows.append({"mutant": f"{m['file']}:{m['span']['start']['line']}: {m.get('name') or describe(m)}",
                      "status": {"CaughtMutant": "killed", "MissedMutant": "survived", "Timeout": "timeout",
                                 "Unviable": "unviable"}.get(o["summary"], o["summary"])})
-    return {"module": name, "where": file, "mutants": rows}
+    tree_commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True,
+                                 text=True).stdout.strip()
+    return {"module": name, "where": file, "mutants": rows, "commit": tree_commit}
 
 
 def describe(m: dict) -> str:
@@ -184,7 +186,7 @@ def main(argv=None) -> None:
     WORK.mkdir(parents=True, exist_ok=True)
 
     def keep(r: dict, t0: float) -> None:
-        r.update(commit=commit(), day=time.strftime("%Y-%m-%d"), minutes=(time.time() - t0) / 60)
+        r.update(commit=r.get("commit") or commit(), day=time.strftime("%Y-%m-%d"), minutes=(time.time() - t0) / 60)
         results[r["module"]] = r
         saved.write_text(json.dumps(list(results.values()), indent=1))
         n, k, s, share = score(r["mutants"])
