@@ -206,6 +206,15 @@ mod tests {
     }
 
     #[test]
+    fn taking_a_frame_frees_exactly_its_bytes() {
+        let (inbox, rx) = bounded::<u32>(10, 100);
+        assert!(inbox.put(1, 30) && inbox.put(2, 20));
+        assert_eq!(inbox.budget.held.lock().unwrap().bytes, 50);
+        assert_eq!(rx.recv(), Ok(1));
+        assert_eq!(inbox.budget.held.lock().unwrap().bytes, 20);
+    }
+
+    #[test]
     fn putting_after_the_trainer_is_gone_says_so() {
         let (inbox, rx) = bounded::<u32>(1, usize::MAX);
         drop(rx);
