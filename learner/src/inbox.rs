@@ -212,6 +212,9 @@ mod tests {
         assert_eq!(inbox.budget.held.lock().unwrap().bytes, 50);
         assert_eq!(rx.recv(), Ok(1));
         assert_eq!(inbox.budget.held.lock().unwrap().bytes, 20);
+        // Filling the budget exactly does not wait (nobody reads here: a wait would never end).
+        assert!(inbox.put(3, 80));
+        assert_eq!(inbox.full_counter().load(Ordering::Relaxed), 0);
     }
 
     #[test]
