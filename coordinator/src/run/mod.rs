@@ -336,11 +336,12 @@ impl Run {
         self.shared().completed.clear();
         // The learner's answer to BeginStage: a version heard on the topic may be any peer's.
         let first = self.shared().learner_version;
+        // Owned copies: the id counter below borrows the run mutably while the plan is read.
+        let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
         for index in 0..rounds {
             let due = (first + index as u64).saturating_sub(lag).max(first);
             self.wait_for_version(due, Heard::OnTheTopic, stage, tasks, started, budget).await?;
             let round = work_plan::Round { index, first_version: first, due };
-            let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
             let items = work_plan::training_round(&cfg, &plan, epoch, stage, tasks, &round, &mut |n| self.next_ids(n))?;
             let mut sh = self.shared();
             for item in items {
