@@ -21,10 +21,10 @@ def test_a_miniature_run_writes_the_run_directory_as_designed(tmp_path):
     run = tmp_path / "run"
     port = h.free_port()
     p = h.coordinator(FIXTURE, run, port, "--actors", "2", "--set", 'suite.train=["reach-left","reach-right","reach-up"]',
-                      "--set", "actors.record=true")
+                      "--set", "actors.record=true", "--set", "stage.train_init_states=3")
     assert h.wait(p, 300, run.parent / "run.coordinator.log") == 0, h.logs(run)
     m = h.matrix(run)
-    assert set(m) == {"tasks", "held_out", "S0", "S", "H0", "H", "metrics", "stage_labels"}
+    assert set(m) == {"tasks", "held_out", "S0", "S", "H0", "H", "metrics", "stage_labels", "states"}
     T, nh = len(m["tasks"]), len(m["held_out"])
     assert m["stage_labels"] == m["tasks"], "one stage per task, named by it"
     assert T == 3 and nh == 1 and len(m["S0"]) == T and len(m["H0"]) == nh
@@ -45,8 +45,23 @@ def test_a_miniature_run_writes_the_run_directory_as_designed(tmp_path):
         from PIL import Image
 
         assert Image.open(run / "plots" / png).size[0] > 100
+    # Training draws from states 0-2 of the 8 evaluated: the split's rows are the episodes of
+    # eval/stage-{i}.json on those states and on the other five.
+    st = m["states"]
+    assert st["trained_states"] == [3] * T and st["unseen_states"] == [5] * T
+    for i in range(T + 1):
+        results = json.loads((run / "eval" / f"stage-{i}.json").read_text())
+        for part, keep in (("trained", lambda k: k < 3), ("unseen", lambda k: k >= 3)):
+            row = st[part]["S0"] if i == 0 else st[part]["S"][i - 1]
+            for j, task in enumerate(m["tasks"]):
+                ok = [r["success"] for r in results if r["task"] == task and keep(r["init_state"])]
+                assert row[j] == sum(ok) / len(ok), (i, part, task, row, ok)
+        whole = [m["S0"], *m["S"]][i]
+        seen, unseen = [st["trained"]["S0"], *st["trained"]["S"]][i], [st["unseen"]["S0"], *st["unseen"]["S"]][i]
+        assert all(abs(w - (3 * a + 5 * b) / 8) < 1e-12 for w, a, b in zip(whole, seen, unseen)), (whole, seen, unseen)
     report = (run / "report.md").read_text()
     assert "AVG" in report and "reach-up" in report
+    assert "| trained on (3) |" in report and "| unseen (5) |" in report, report
     for k in range(1, T + 1):
         d = run / "adapters" / f"stage-{k}"
         assert (d / "adapter_config.json").exists() and (d / "adapter_model.safetensors").exists()
@@ -247,7 +262,9 @@ def test_a_study_runs_every_method_and_ablation_and_writes_a_table_row_for_each(
         metrics = h.matrix(run)["metrics"]
         cells = table_row(report, f"{m} (oracle)" if m == "multitask" else m)
         expect = [f"{100 * metrics[k]:.1f}" if metrics[k] is not None else "–" for k in ("AVG", "dAVG", "NBT", "FWT", "ZS", "dZS")]
-        assert cells == ["1", *expect], (m, cells, metrics)
+        assert cells[:7] == ["1", *expect], (m, cells, metrics)
+        wall = json.loads((run / "state.json").read_text())["wall_s"]
+        assert wall > 0 and cells[7] == f"{wall / 60:.1f}", (m, cells, wall)
 
 
 def test_analyze_reports_delta_geometry_for_lora_and_full_finetuning(tmp_path):

@@ -26,18 +26,18 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
         cfg.suite.name, cfg.run.method, cfg.run.seed, cfg.policy.entry, cfg.policy.lora_rank
     );
     let _ = writeln!(s, "## Metrics (success, %)\n");
-    let mt = &m.metrics;
-    let _ = writeln!(s, "| AVG | ΔAVG | NBT | FWT | ZS | ΔZS |\n| --- | --- | --- | --- | --- | --- |");
-    let _ = writeln!(
-        s,
-        "| {} | {} | {} | {} | {} | {} |\n",
-        opt(mt.avg),
-        opt(mt.d_avg),
-        opt(mt.nbt),
-        opt(mt.fwt),
-        opt(mt.zs),
-        opt(mt.d_zs)
-    );
+    let cells = |mt: &Metrics| {
+        [mt.avg, mt.d_avg, mt.nbt, mt.fwt, mt.zs, mt.d_zs].map(opt).join(" | ")
+    };
+    let _ = writeln!(s, "| states | AVG | ΔAVG | NBT | FWT | ZS | ΔZS |\n| --- | --- | --- | --- | --- | --- | --- |");
+    let evaluated = m.states.as_ref().map(|st| st.trained_states[0] + st.unseen_states[0]);
+    let all = evaluated.map(|n| format!("all {n} per task")).unwrap_or_else(|| "all".into());
+    let _ = writeln!(s, "| {all} | {} |", cells(&m.metrics));
+    if let Some(st) = &m.states {
+        let _ = writeln!(s, "| trained on ({}) | {} |", st.trained_states[0], cells(&st.trained.metrics));
+        let _ = writeln!(s, "| unseen ({}) | {} |", st.unseen_states[0], cells(&st.unseen.metrics));
+    }
+    let _ = writeln!(s);
     let _ = writeln!(s, "## Success matrix (%): row = after training stage, column = task\n");
     let header: Vec<String> = m
         .tasks
@@ -54,6 +54,17 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
     for (i, (a, b)) in m.s.iter().zip(&m.h).enumerate() {
         let label = format!("{} {}", i + 1, m.stage_labels.get(i).map(String::as_str).unwrap_or(""));
         let _ = writeln!(s, "{}", row(label.trim_end().to_string(), a, b));
+    }
+    if let Some(st) = &m.states {
+        for (name, sub) in [("the states trained on", &st.trained), ("unseen states", &st.unseen)] {
+            let _ = writeln!(s, "\n### Training tasks on {name} (%)\n");
+            let _ = writeln!(s, "| stage | {} |\n| --- |{}", m.tasks.join(" | "), " --- |".repeat(m.tasks.len()));
+            let _ = writeln!(s, "{}", row("base".into(), &sub.s0, &[]));
+            for (i, a) in sub.s.iter().enumerate() {
+                let label = format!("{} {}", i + 1, m.stage_labels.get(i).map(String::as_str).unwrap_or(""));
+                let _ = writeln!(s, "{}", row(label.trim_end().to_string(), a, &[]));
+            }
+        }
     }
     let _ = writeln!(s, "\n![success matrix](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n");
     s
@@ -120,7 +131,7 @@ pub fn summary_line(run: &str, m: &Metrics, dir: &Path, took: std::time::Duratio
 /// `coordinator report RUNS... [--out DIR]`: the seeds-aggregated table, printed, and with
 /// `out` also written to `DIR/report.md` with the plots.
 pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> {
-    let table = table(&aggregate(runs)?);
+    let table = tables(runs)?;
     let Some(out) = out else { return Ok(table) };
     std::fs::create_dir_all(out.join("plots"))?;
     std::fs::write(
@@ -129,6 +140,18 @@ pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> 
     )?;
     plots(runs, Some(out))?;
     Ok(format!("{table}\nreport: {}", out.join("report.md").display()))
+}
+
+/// The study tables of `dirs`: every evaluated state, then (where the runs evaluate states
+/// they did not train on) the training states and the unseen states apart.
+pub fn tables(dirs: &[PathBuf]) -> Result<String> {
+    let mut s = table(&aggregate(dirs, States::All)?);
+    let unseen = aggregate(dirs, States::Unseen)?;
+    if unseen.iter().any(|r| r.values[0].is_some()) {
+        s += &format!("\nOn the initial states trained on:\n\n{}", table(&aggregate(dirs, States::Trained)?));
+        s += &format!("\nOn unseen initial states of the same tasks:\n\n{}", table(&unseen));
+    }
+    Ok(s)
 }
 
 /// One row of the aggregated table: a method over its seeds.
@@ -140,26 +163,60 @@ pub struct MethodRow {
     pub seeds: usize,
     /// Per metric: mean ± standard error.
     pub values: [Option<(f64, f64)>; 6],
+    /// Mean wall time of its runs in minutes (None for runs that did not record it).
+    pub wall_min: Option<f64>,
 }
 
-/// Groups runs by method and aggregates their metrics: the paper's Table 1 shape.
-pub fn aggregate(dirs: &[PathBuf]) -> Result<Vec<MethodRow>> {
-    let mut by: std::collections::BTreeMap<String, Vec<Metrics>> = Default::default();
+/// Which of a run's evaluated states a table is about.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum States {
+    /// Every evaluated state.
+    All,
+    /// The states training draws its groups from.
+    Trained,
+    /// The evaluated states training never saw.
+    Unseen,
+}
+
+/// A run's matrix, config and wall time, read from its directory.
+pub fn load_run(d: &Path) -> Result<(SuccessMatrix, RunConfig, Option<f64>)> {
+    let m: SuccessMatrix = serde_json::from_str(
+        &std::fs::read_to_string(d.join("success_matrix.json"))
+            .with_context(|| format!("{}/success_matrix.json", d.display()))?,
+    )?;
+    let cfg = RunConfig::load(&d.join("config.toml"), &[])?;
+    let wall = crate::state::RunState::load(d).ok().map(|s| s.wall_s).filter(|w| *w > 0.0);
+    Ok((m, cfg, wall))
+}
+
+/// The metrics of `m` on `states` (None where the run has no such split).
+pub fn metrics_on(m: &SuccessMatrix, states: States) -> Option<Metrics> {
+    match (states, &m.states) {
+        (States::All, _) => Some(m.metrics.clone()),
+        (States::Trained, Some(st)) => Some(st.trained.metrics.clone()),
+        (States::Unseen, Some(st)) => Some(st.unseen.metrics.clone()),
+        _ => None,
+    }
+}
+
+/// Groups runs by method and aggregates their metrics on `states`: the paper's Table 1 shape.
+pub fn aggregate(dirs: &[PathBuf], states: States) -> Result<Vec<MethodRow>> {
+    let mut by: std::collections::BTreeMap<String, Vec<(Metrics, Option<f64>)>> = Default::default();
     for d in dirs {
-        let m: SuccessMatrix = serde_json::from_str(
-            &std::fs::read_to_string(d.join("success_matrix.json"))
-                .with_context(|| format!("{}/success_matrix.json", d.display()))?,
-        )?;
-        let cfg = RunConfig::load(&d.join("config.toml"), &[])?;
-        by.entry(cfg.run.label()).or_default().push(m.metrics);
+        let (m, cfg, wall) = load_run(d)?;
+        let metrics = metrics_on(&m, states).unwrap_or_default();
+        by.entry(cfg.run.label()).or_default().push((metrics, wall));
     }
     Ok(by
         .into_iter()
-        .map(|(label, ms)| {
-            let pick = |f: fn(&Metrics) -> Option<f64>| mean_stderr(&ms.iter().map(f).collect::<Vec<_>>());
+        .map(|(label, runs)| {
+            let ms: Vec<&Metrics> = runs.iter().map(|(m, _)| m).collect();
+            let walls: Option<Vec<f64>> = runs.iter().map(|(_, w)| *w).collect();
+            let pick = |f: fn(&Metrics) -> Option<f64>| mean_stderr(&ms.iter().map(|m| f(m)).collect::<Vec<_>>());
             MethodRow {
                 label,
-                seeds: ms.len(),
+                seeds: runs.len(),
+                wall_min: walls.map(|w| w.iter().sum::<f64>() / w.len() as f64 / 60.0),
                 values: [
                     pick(|m| m.avg),
                     pick(|m| m.d_avg),
@@ -192,7 +249,8 @@ pub fn table(rows: &[MethodRow]) -> String {
             }
         }
     }
-    let mut s = format!("| method | seeds | {} |\n| --- | --- |{}\n", names.join(" | "), " --- |".repeat(6));
+    let mut s =
+        format!("| method | seeds | {} | wall (min) |\n| --- | --- |{}\n", names.join(" | "), " --- |".repeat(7));
     for r in rows {
         let cells: Vec<String> = r
             .values
@@ -212,7 +270,8 @@ pub fn table(rows: &[MethodRow]) -> String {
             })
             .collect();
         let label = if r.label == ORACLE { format!("{ORACLE} (oracle)") } else { r.label.clone() };
-        let _ = writeln!(s, "| {} | {} | {} |", label, r.seeds, cells.join(" | "));
+        let wall = r.wall_min.map(|w| format!("{w:.1}")).unwrap_or_else(|| "–".into());
+        let _ = writeln!(s, "| {} | {} | {} | {wall} |", label, r.seeds, cells.join(" | "));
     }
     s
 }
@@ -235,6 +294,7 @@ mod tests {
                     Some((0.5, 0.0)),
                     Some((0.1, 0.0)),
                 ],
+                wall_min: None,
             },
             MethodRow {
                 label: "ewc".into(),
@@ -247,6 +307,7 @@ mod tests {
                     Some((0.6, 0.0)),
                     Some((0.2, 0.0)),
                 ],
+                wall_min: Some(2.5),
             },
         ];
         let t = table(&rows);
@@ -254,6 +315,7 @@ mod tests {
         assert!(t.contains("**1.0 ± 0.0**"), "NBT: lower is better\n{t}");
         assert!(t.contains("**60.0 ± 0.0**"), "{t}");
         assert!(t.lines().count() == 4, "{t}");
+        assert!(t.contains("| **20.0 ± 0.0** | 2.5 |"), "the row's mean wall time in minutes\n{t}");
     }
 
     #[test]
@@ -262,6 +324,7 @@ mod tests {
             label: label.into(),
             seeds: 3,
             values: [Some((avg, 0.0)), None, Some((nbt, 0.0)), None, None, None],
+            wall_min: None,
         };
         let t = table(&[row("seqft", 0.7, 0.05), row(ORACLE, 0.9, 0.0)]);
         assert!(t.contains("| multitask (oracle) | 3 | 90.0 ± 0.0 |"), "shown, not bold\n{t}");
@@ -271,9 +334,15 @@ mod tests {
     #[test]
     fn one_seed_shows_its_mean_without_a_standard_error() {
         let one =
-            MethodRow { label: "seqft".into(), seeds: 1, values: [Some((0.7, 0.0)), None, None, None, None, None] };
+            MethodRow {
+            label: "seqft".into(),
+            seeds: 1,
+            values: [Some((0.7, 0.0)), None, None, None, None, None],
+            wall_min: None,
+        };
         let t = table(&[one]);
         assert!(t.contains("| seqft | 1 | **70.0** | – |"), "{t}");
+        assert!(t.trim_end().ends_with("| – | – |"), "no wall time recorded: a dash\n{t}");
         assert!(!t.contains('±'), "{t}");
     }
 }

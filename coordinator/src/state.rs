@@ -35,6 +35,10 @@ pub struct RunState {
     pub epoch: u64,
     /// The run is complete.
     pub finished: bool,
+    /// Seconds the coordinators of this run have spent on it so far, every resume added up
+    /// to its last recorded row (what a study reports as a run's wall time).
+    #[serde(default)]
+    pub wall_s: f64,
 }
 
 /// Ids are handed out from blocks reserved in `state.json` before use: a coordinator killed

@@ -12,7 +12,7 @@ mod work_plan;
 use crate::children::{self, Children, Launch, LearnerExited};
 use crate::fabric::Fabric;
 use crate::ledger::{LearnerSlot, Ledger, OpenEval, Turn};
-use crate::metrics::SuccessMatrix;
+use crate::metrics::{Outcomes, Row, SuccessMatrix};
 use crate::options::{Resolved, StartOptions};
 use crate::progress::{self, Progress};
 use crate::state::{MetricsLog, RunDir, RunState};
@@ -54,6 +54,8 @@ struct Run {
     learner_restarts: u32,
     /// When this coordinator started the run (the summary line says how long it took).
     began: Instant,
+    /// The run's wall time before this coordinator started it (earlier incarnations).
+    wall_before: f64,
     /// Whether actors and the learner have been told that the run is over.
     released: bool,
 }
@@ -128,6 +130,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
         plan,
         session,
         fabric,
+        wall_before: state.wall_s,
         state,
         shutdown,
         metrics,
@@ -252,15 +255,13 @@ impl Run {
     /// `stages[stage - 1]`, saving its adapter and evaluating every task.
     async fn stage(&mut self, stage: u32, stages: &[Vec<String>]) -> Result<()> {
         if stage == 0 {
-            let (s0, h0) = self.evaluate(0).await?;
-            self.state.matrix = SuccessMatrix {
-                tasks: self.plan.train.clone(),
-                held_out: self.plan.held_out.clone(),
-                s0,
-                h0,
-                stage_labels: stage_labels(stages),
-                ..Default::default()
-            };
+            let row = self.evaluate(0).await?;
+            self.state.matrix = SuccessMatrix::from_base(
+                self.plan.train.clone(),
+                self.plan.held_out.clone(),
+                stage_labels(stages),
+                row,
+            );
             self.state.base_done = true;
             return self.record_row(0);
         }
@@ -269,9 +270,8 @@ impl Run {
         self.train(stage, tasks).await?;
         let files = self.command_learner(LearnerCommand::EndStage { stage }).await?;
         self.keep_stage_files(stage, &files).await?;
-        let (s, h) = self.evaluate(stage).await?;
-        self.state.matrix.s.push(s);
-        self.state.matrix.h.push(h);
+        let row = self.evaluate(stage).await?;
+        self.state.matrix.push(row);
         self.state.stages_done = stage;
         self.record_row(stage)
     }
@@ -353,7 +353,7 @@ impl Run {
     }
 
     /// Evaluates every training and held-out task on its fixed initial states.
-    async fn evaluate(&mut self, stage: u32) -> Result<(Vec<f64>, Vec<f64>)> {
+    async fn evaluate(&mut self, stage: u32) -> Result<Row> {
         // The learner's answer to EndStage (0 for the base): the adapter the stage ended on.
         let version = self.shared().learner_version;
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
@@ -403,36 +403,47 @@ impl Run {
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         let mut sh = self.shared();
-        let rate = |task: &String| {
-            let ids = &expected[task];
-            ids.iter().filter(|id| sh.eval[id].success).count() as f64 / ids.len() as f64
-        };
-        let s = self.plan.train.iter().map(rate).collect();
-        let h = self.plan.held_out.iter().map(rate).collect();
+        let outcomes: Outcomes = expected
+            .iter()
+            .map(|(t, ids)| (t.clone(), ids.iter().map(|id| (sh.eval[id].init_state, sh.eval[id].success)).collect()))
+            .collect();
+        let row = Row::new(&self.plan.train, &self.plan.held_out, &outcomes, &|t| {
+            work_plan::training_pool(&cfg, &plan, t)
+        });
         let counted: Vec<&EvalResult> = tasks.iter().flat_map(|t| &expected[t]).map(|id| &sh.eval[id]).collect();
         self.dir.save_evaluation(stage, &counted)?;
         // The stage's results are in its row now: a late duplicate of one is refused.
         sh.eval.clear();
         sh.eval_open.clear();
-        Ok((s, h))
+        Ok(row)
     }
 
     /// Records stage `stage`'s row: matrix file, metrics stream, state.
     fn record_row(&mut self, stage: u32) -> Result<()> {
         let sequential = self.cfg.run.method != Method::Multitask;
-        self.state.matrix.metrics = self.state.matrix.compute(sequential);
+        self.state.matrix.update_metrics(sequential);
         let m = &self.state.matrix;
         self.dir.save_matrix(m)?;
         let (row, held) =
             if stage == 0 { (&m.s0, &m.h0) } else { (&m.s[stage as usize - 1], &m.h[stage as usize - 1]) };
-        let event = serde_json::json!({
+        let mut event = serde_json::json!({
             "event": "row", "stage": stage, "tasks": m.tasks, "held_out": m.held_out,
             "success": row, "held_out_success": held, "metrics": m.metrics, "time_ms": runtime::now_ms(),
         });
+        if let Some(st) = &m.states {
+            let at = |sub: &crate::metrics::SubMatrix| {
+                if stage == 0 { sub.s0.clone() } else { sub.s[stage as usize - 1].clone() }
+            };
+            event["trained_states_success"] = serde_json::json!(at(&st.trained));
+            event["unseen_states_success"] = serde_json::json!(at(&st.unseen));
+            event["trained_states_metrics"] = serde_json::json!(st.trained.metrics);
+            event["unseen_states_metrics"] = serde_json::json!(st.unseen.metrics);
+        }
         self.metrics.append(&event);
         let _ = self.session.put(self.keys.metrics(proto::keys::METRICS_ROW), event.to_string()).wait();
         let _ = self.session.put(self.keys.metrics(proto::keys::METRICS_MATRIX), serde_json::to_string(m)?).wait();
         self.progress.row(stage, row, held);
+        self.state.wall_s = self.wall_before + self.began.elapsed().as_secs_f64();
         self.dir.save_state(&self.state)
     }
 

@@ -46,11 +46,7 @@ pub(super) fn training_round(
     let mut items = Vec::with_capacity(u as usize);
     for i in 0..u {
         let task = &tasks[((round.index * u + i) as usize) % tasks.len()];
-        let n_init = plan.n_init[task];
-        let pool = match cfg.stage.train_init_states {
-            0 => n_init,
-            k => k.min(n_init),
-        };
+        let pool = training_pool(cfg, plan, task);
         let seed = hash_seed(&[cfg.run.seed, stage as u64, round.index as u64, i as u64]);
         let init_state = (seed % pool as u64) as u32;
         let (work_id, ids) = next_ids(g as usize)?;
@@ -73,6 +69,16 @@ pub(super) fn training_round(
         });
     }
     Ok(items)
+}
+
+/// How many of `task`'s initial states training draws from: its first
+/// `stage.train_init_states` (every state when 0). Evaluated states beyond them are unseen.
+pub(super) fn training_pool(cfg: &RunConfig, plan: &Plan, task: &str) -> u32 {
+    let n_init = plan.n_init.get(task).copied().unwrap_or(1);
+    match cfg.stage.train_init_states {
+        0 => n_init,
+        k => k.min(n_init),
+    }
 }
 
 /// The evaluation of `stage` with adapter `version`: every training and held-out task on its
