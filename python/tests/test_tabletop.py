@@ -39,7 +39,7 @@ def test_split():
         words = set(" ".join(train_instr).split())
         assert set(SUITE.tasks[t].instruction.split()) <= words
     for spec in SUITE.tasks.values():
-        assert spec.n_init_states == 50
+        assert spec.n_init_states == T.N_INIT == 128, "enough states to train on 16 and evaluate on 64 unseen"
         assert 40 <= spec.horizon <= 60
 
 
@@ -114,8 +114,12 @@ def test_deterministic_reset_and_episode():
 
 def test_init_states_are_fixed_and_distinct():
     s1, s2 = T._init_states("place-blue-bowl"), T._init_states("place-blue-bowl")
-    assert len(s1) == 50
-    assert all(np.allclose(s1[i][0]["blue"], s2[i][0]["blue"]) for i in range(50))
+    assert len(s1) == T.N_INIT
+    assert all(np.allclose(s1[i][0]["blue"], s2[i][0]["blue"]) for i in range(T.N_INIT))
+    # every state is distinct from every other
+    blue = np.array([s1[i][0]["blue"] for i in range(T.N_INIT)])
+    gaps = np.sqrt(((blue[:, None] - blue[None]) ** 2).sum(-1)) + np.eye(T.N_INIT)
+    assert gaps.min() > 1e-4
     assert not np.allclose(s1[0][0]["blue"], s1[1][0]["blue"])
 
 

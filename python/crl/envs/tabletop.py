@@ -25,9 +25,10 @@ gripper command turns from open to closed with a cube between the fingers, a wel
 (``eq_active``) attaches that cube to the hand; opening releases it. Pushing is physical
 (friction, a closed gripper as pusher).
 
-Each task has 50 fixed initial states (a base layout plus ±2 cm jitter), so
-``reset(seed, init_state)`` is deterministic. Like LIBERO-Goal, **every place task shares one
-scene** (the same 50 states): only the instruction says which cube goes where, so a held-out
+Each task has 128 fixed initial states (a base layout plus ±2 cm jitter), so
+``reset(seed, init_state)`` is deterministic, and a run can train on a few of them and
+evaluate on many more (``stage.train_init_states`` < ``stage.eval_init_states``). Like
+LIBERO-Goal, **every place task shares one scene** (the same 128 states): only the instruction says which cube goes where, so a held-out
 combination is a new instruction in a familiar scene. A push task keeps a layout of its own
 (drawn from its name), since a push needs its cube on the goal's side of the plate. The
 scene has no noise: ``seed`` only names the episode. Perturbations (the paper's Table 2) are per-env options, see :func:`make`.
@@ -50,7 +51,7 @@ from .base import default_gl  # noqa: E402
 default_gl()
 import mujoco  # noqa: E402
 
-N_INIT = 50
+N_INIT = 128
 STEP_M = 0.025          # metres per unit action per control step
 SUBSTEPS = 20
 TIMESTEP = 0.002
@@ -382,7 +383,7 @@ def _init_state(name: str, i: int) -> tuple[dict, dict]:
 
 
 def _init_states(name: str) -> tuple:
-    """The task's 50 fixed initial states (``_init_state`` 0 to 49)."""
+    """The task's N_INIT fixed initial states (``_init_state`` 0 to N_INIT − 1)."""
     return tuple(_init_state(name, i) for i in range(N_INIT))
 
 
