@@ -18,7 +18,7 @@ _DEFAULTS: dict = {
                "options": {}, "head": "parallel", "chunk": 0, "flow": {"steps": 4, "noise_level": 0.5}},
     "grpo": {"group_size": 8, "groups_per_update": 8, "clip_low": 0.20, "clip_high": 0.28,
              "lr": 2e-5, "betas": [0.9, 0.999], "eps": 1e-5, "weight_decay": 0.0,
-             "grad_clip": 1.0, "epochs": 1, "minibatch": 0, "micro_batch": 0, "loss_agg": "episode_mean",
+             "grad_clip": 1.0, "epochs": 1, "minibatch": 0, "minibatches": 0, "micro_batch": 0, "loss_agg": "episode_mean",
              "kl": 0.0, "entropy": 0.0,
              "temperature": 1.0, "max_policy_lag": 0},
     "stage": {"episodes_per_task": 10240, "extra_episodes": {}, "eval_init_states": 0,

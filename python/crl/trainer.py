@@ -161,7 +161,8 @@ class Trainer:
         logp_ref = None
         if kl_coef:
             logp_ref = self.policy.reference_log_probs(obs, tokens)
-        mb = int(g.get("minibatch", 0)) or n
+        steps = min(int(g.get("minibatches", 0)), n)
+        mb = -(-n // steps) if steps else (int(g.get("minibatch", 0)) or n)
         micro = int(g.get("micro_batch", 0)) or mb
         snapshot = self._snapshot()
         totals = {"loss": 0.0, "clip_frac": 0.0, "approx_kl": 0.0, "grad_norm": 0.0}
@@ -170,8 +171,9 @@ class Trainer:
         try:
             for _epoch in range(max(1, int(g.get("epochs", 1)))):
                 order = self.rng.permutation(n) if mb < n else np.arange(n)
-                for start in range(0, n, mb):
-                    idx = order[start:start + mb]
+                # grpo.minibatches: that many near-equal parts; else parts of grpo.minibatch
+                parts = np.array_split(order, steps) if steps else [order[i:i + mb] for i in range(0, n, mb)]
+                for k, idx in enumerate(parts):
                     self.optimizer.zero_grad(set_to_none=True)
                     # Gradient accumulation: micro-batch m's loss is scaled by its share of the
                     # minibatch's weight, so the summed gradients are the minibatch's.
@@ -186,7 +188,7 @@ class Trainer:
                                                        None if logp_ref is None else logp_ref[it])
                         if not torch.isfinite(loss):
                             return self._skip(f"non-finite loss ({loss.item()}) at epoch {_epoch}, "
-                                              f"minibatch {start // mb}", snapshot, stats)
+                                              f"minibatch {k}", snapshot, stats)
                         (loss * share).backward()
                         for k, v in s.items():
                             step_totals[k] = step_totals.get(k, 0.0) + float(v) * float(share)
@@ -194,7 +196,7 @@ class Trainer:
                     gn = torch.nn.utils.clip_grad_norm_(self.params(), clip)
                     if not torch.isfinite(gn):
                         return self._skip(f"non-finite gradient norm ({gn.item()}) at epoch {_epoch}, "
-                                          f"minibatch {start // mb}", snapshot, stats)
+                                          f"minibatch {k}", snapshot, stats)
                     self.optimizer.step()
                     for k, v in step_totals.items():
                         totals[k] = totals.get(k, 0.0) + v

@@ -198,6 +198,25 @@ def trainer_batch(policy, n=12, seed=0):
             "episode": (np.arange(n) // 3).astype(np.int64), "task": ["reach-left"] * n}
 
 
+def test_minibatches_cut_each_pass_into_that_many_optimiser_steps(base_ckpt, tmp_path):
+    """grpo.minibatches = k: k optimiser steps per pass over the batch, however many decisions
+    it holds (the paper's code: 8 per update); grpo.minibatch: steps of that many decisions."""
+    from crl.trainer import Trainer
+
+    for grpo, steps in [({"grpo__minibatches": 5}, 5), ({"grpo__minibatches": 4, "grpo__epochs": 2}, 8),
+                        ({"grpo__minibatch": 5}, 3), ({}, 1)]:
+        tr = Trainer(cfg_for(base_ckpt, **grpo), str(tmp_path))
+        tr.begin_stage(0, ["reach-left"])
+        sizes = []
+        tr.loss_terms.append(lambda trainer, mb: (sizes.append(len(mb["tokens"])), (torch.tensor(0.0), {}))[1])
+        calls = []
+        real_step = tr.optimizer.step
+        tr.optimizer.step = lambda *a, **k: (calls.append(1), real_step(*a, **k))[1]
+        stats = tr.update(trainer_batch(tr.policy))
+        assert not stats["skipped"] and len(calls) == steps, (grpo, len(calls), sizes)
+        assert sum(sizes) == 12 * max(1, grpo.get("grpo__epochs", 1)), (grpo, sizes)
+
+
 def test_update_nan_skip_and_checkpoint(base_ckpt, tmp_path):
     from crl.trainer import Trainer
 

@@ -128,6 +128,12 @@ impl RunConfig {
         if self.grpo.groups_per_update == 0 {
             return Err("grpo.groups_per_update must be at least 1".into());
         }
+        if self.grpo.minibatch > 0 && self.grpo.minibatches > 0 {
+            return Err(format!(
+                "grpo.minibatch = {} and grpo.minibatches = {}: set one (decisions per optimiser step, or steps per pass)",
+                self.grpo.minibatch, self.grpo.minibatches
+            ));
+        }
         if self.policy.head == Head::Flow && self.policy.flow.steps == 0 {
             return Err("policy.flow.steps = 0: the flow head needs at least 1 denoising step (π0: 10; RLinf's Flow-SDE rollouts: 4)".into());
         }
@@ -307,6 +313,8 @@ mod tests {
 
     #[test]
     fn heads_and_their_samplers_are_checked() {
+        let both = RunConfig::parse("[grpo]\nminibatch = 256\nminibatches = 8\n", "m.toml", &[]).unwrap_err().to_string();
+        assert!(both.contains("grpo.minibatch = 256 and grpo.minibatches = 8: set one"), "{both}");
         let c = RunConfig::parse("[policy]\nhead = \"flow\"\nchunk = 4\n[policy.flow]\nsteps = 8\n[grpo]\nloss_agg = \"token_mean\"\nmicro_batch = 64\n", "h.toml", &[]).unwrap();
         assert_eq!(
             (c.policy.head, c.policy.chunk, c.policy.flow.steps, c.grpo.loss_agg, c.grpo.micro_batch),

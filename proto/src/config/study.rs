@@ -33,6 +33,10 @@ pub struct StudySection {
     /// `run.method`). Each runs with every seed, after the `methods` rows.
     #[serde(default)]
     pub variants: std::collections::BTreeMap<String, Vec<String>>,
+    /// Overrides `coordinator study --miniature` adds to its defaults (after every row's
+    /// own), for what a row needs to stay small (a long stream cut short, a bigger base).
+    #[serde(default)]
+    pub miniature: Vec<String>,
 }
 
 fn default_seeds() -> Vec<u64> {

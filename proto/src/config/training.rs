@@ -28,6 +28,10 @@ pub struct GrpoSection {
     pub epochs: u32,
     /// Decisions per minibatch (one optimiser step each); 0 = the whole batch.
     pub minibatch: u32,
+    /// Optimiser steps per pass instead: the batch cut into this many equal minibatches (the
+    /// paper's code takes 8 steps of 8192 decisions from each 1024-episode batch); 0 = by
+    /// `minibatch`. Set one of the two.
+    pub minibatches: u32,
     /// Decisions per forward/backward pass, their gradients accumulated over the minibatch
     /// (memory, not maths: the same update); 0 = the whole minibatch.
     pub micro_batch: u32,
@@ -58,6 +62,7 @@ impl Default for GrpoSection {
             grad_clip: 1.0,
             epochs: 1,
             minibatch: 0,
+            minibatches: 0,
             micro_batch: 0,
             loss_agg: LossAgg::EpisodeMean,
             kl: 0.0,
