@@ -53,6 +53,11 @@ enum Cmd {
         /// every row whose runs are complete.
         #[arg(long, value_delimiter = ',')]
         rows: Vec<String>,
+        /// Every row once, first seed only, at a few episodes and states (the study's
+        /// `miniature` overrides on top of the defaults), into runs/{study.name}-miniature:
+        /// the check that a study file still runs.
+        #[arg(long)]
+        miniature: bool,
     },
     /// The paper's analysis of a finished run: Fisher energy, effective rank and nuclear norm
     /// of ΔW (written to analysis.json and the run's report.md).
@@ -209,8 +214,9 @@ async fn main() -> Result<()> {
         Cmd::Start(o) => {
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
-        Cmd::Study { study, actors, listen, out, rows } => {
-            coordinator::study::run(&study, &rows, actors, listen, out, Shutdown::on_signals()).await?;
+        Cmd::Study { study, actors, listen, out, rows, miniature } => {
+            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature };
+            coordinator::study::run(&study, o, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,
         Cmd::Videos { run, per_task } => coordinator::report::videos(&run, per_task)?,

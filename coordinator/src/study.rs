@@ -13,17 +13,54 @@ use proto::config::StudyConfig;
 use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
 
+/// `coordinator study`'s flags.
+#[derive(Debug, Clone, Default)]
+pub struct StudyOptions {
+    /// Only these rows (all when empty).
+    pub rows: Vec<String>,
+    /// Local actors per run.
+    pub actors: Option<u32>,
+    /// Router endpoint.
+    pub listen: Option<String>,
+    /// Directory of the runs and report.
+    pub out: Option<PathBuf>,
+    /// One seed, few episodes and states ([`MINIATURE`] + the study's `miniature`).
+    pub miniature: bool,
+}
+
+/// What `--miniature` sets on every row before the study's own `miniature` overrides: one
+/// update of two groups per task, 4 evaluated states (2 trained on), the methods' sample
+/// counts cut to match. Enough to run every code path a row runs, in seconds.
+pub const MINIATURE: &[&str] = &[
+    "stage.episodes_per_task=16",
+    "stage.extra_episodes={}",
+    "grpo.groups_per_update=2",
+    "grpo.minibatch=0",
+    "grpo.minibatches=0",
+    "stage.eval_init_states=4",
+    "stage.train_init_states=2",
+    "methods.ewc.fisher_samples=64",
+    "methods.er.batch=64",
+    "methods.der.batch=64",
+    "methods.sft.demos_per_task=2",
+    "methods.sft.steps=4",
+    "methods.sft.batch=32",
+];
+
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
 /// run in progress (it can be resumed by running the study again).
-pub async fn run(
-    path: &Path,
-    only: &[String],
-    actors: Option<u32>,
-    listen: Option<String>,
-    out: Option<PathBuf>,
-    shutdown: Shutdown,
-) -> Result<PathBuf> {
-    let s = StudyConfig::load(path)?.study;
+pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<PathBuf> {
+    let StudyOptions { rows: only, actors, listen, out, miniature } = o;
+    let only = &only;
+    let mut s = StudyConfig::load(path)?.study;
+    // What every run sets after its row's own overrides: the miniature's budgets.
+    let mut last: Vec<String> = vec![];
+    if miniature {
+        s.seeds.truncate(1);
+        last.extend(MINIATURE.iter().map(|o| o.to_string()));
+        last.extend(s.miniature.iter().cloned());
+        s.name = format!("{}-miniature", s.name);
+    }
     let base = path.parent().unwrap_or(Path::new(".")).join(&s.config);
     let root = out.unwrap_or_else(|| PathBuf::from("runs").join(&s.name));
     // One row per method, then one per named variant (its overrides on top of `set`).
@@ -39,6 +76,8 @@ pub async fn run(
     let mut dirs = vec![];
     let mut skipped = vec![];
     let mut k = 0;
+    // Wall times of the runs this invocation ran, for the ETA of the rest.
+    let mut took: Vec<std::time::Duration> = vec![];
     for ((label, row_sets), chosen) in rows.iter().zip(chosen) {
         let row_dirs: Vec<PathBuf> = s.seeds.iter().map(|seed| root.join(format!("{label}-s{seed}"))).collect();
         if !chosen {
@@ -57,9 +96,12 @@ pub async fn run(
                 tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}) already complete", s.name);
                 continue;
             }
-            tracing::info!("study {}: run {k}/{total} ({label}, seed {seed})", s.name);
+            let eta = study_eta(&took, total - k + 1);
+            tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}){eta}", s.name);
+            let began = std::time::Instant::now();
             let mut overrides = s.set.clone();
             overrides.extend(row_sets.iter().cloned());
+            overrides.extend(last.iter().cloned());
             overrides.push(format!("run.seed={seed}"));
             overrides.push(format!("run.name=\"{}-{label}-s{seed}\"", s.name));
             run::start(
@@ -75,9 +117,10 @@ pub async fn run(
             )
             .await
             .with_context(|| format!("study run {label} seed {seed}"))?;
+            took.push(began.elapsed());
         }
     }
-    let table = report::table(&report::aggregate(&dirs)?);
+    let table = report::tables(&dirs)?;
     std::fs::create_dir_all(root.join("plots"))?;
     // What each row changes in the run config, so that a reader knows which is which.
     let what: String = rows
@@ -109,6 +152,16 @@ pub async fn run(
     Ok(root.join("report.md"))
 }
 
+/// ", about M min left" for `left` runs at the mean of the runs in `took` (nothing before
+/// the first run has finished).
+fn study_eta(took: &[std::time::Duration], left: usize) -> String {
+    if took.is_empty() {
+        return String::new();
+    }
+    let mean = took.iter().map(|d| d.as_secs_f64()).sum::<f64>() / took.len() as f64;
+    format!(", {:.0} min a run so far, about {:.0} min left", mean / 60.0, mean * left as f64 / 60.0)
+}
+
 /// Which of `labels` to run: all of them, or those `only` names (each must be a row).
 fn chosen_rows(labels: &[&str], only: &[String], path: &Path) -> Result<Vec<bool>> {
     if let Some(bad) = only.iter().find(|o| !labels.contains(&o.as_str())) {
@@ -119,7 +172,16 @@ fn chosen_rows(labels: &[&str], only: &[String], path: &Path) -> Result<Vec<bool
 
 #[cfg(test)]
 mod tests {
-    use super::chosen_rows;
+    use super::{chosen_rows, study_eta};
+    use std::time::Duration;
+
+    #[test]
+    fn the_eta_is_the_mean_run_times_the_runs_left() {
+        assert_eq!(study_eta(&[], 5), "");
+        let took = [Duration::from_secs(240), Duration::from_secs(360)];
+        assert_eq!(study_eta(&took, 4), ", 5 min a run so far, about 20 min left");
+    }
+
     use std::path::Path;
 
     #[test]
