@@ -14,7 +14,7 @@ _DEFAULTS: dict = {
     "suite": {"name": "tabletop", "train": [], "held_out": [], "order_seed": None,
               "image_size": 64, "horizon": 0, "perturbations": {}, "demos": ""},
     "policy": {"entry": "crl.policies.vla:make", "base": "", "base_sha256": "", "lora_rank": 32,
-               "lora_alpha": 32, "lora_targets": [], "full_finetune": False, "device": "cpu",
+               "lora_alpha": 32, "lora_targets": [], "full_finetune": False, "pretrain_steps": 0, "device": "cpu",
                "options": {}, "head": "parallel", "chunk": 0, "flow": {"steps": 4, "noise_level": 0.5}},
     "grpo": {"group_size": 8, "groups_per_update": 8, "clip_low": 0.20, "clip_high": 0.28,
              "lr": 2e-5, "betas": [0.9, 0.999], "eps": 1e-5, "weight_decay": 0.0,

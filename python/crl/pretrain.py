@@ -141,7 +141,7 @@ def ensure_base(config: dict, progress=print) -> str:
                  "(CRL_BUILD_BASE=1 builds it instead)")
     else:
         progress(f"[pretrain] no base checkpoint at {path}: building it")
-        pretrain(config, path, progress=progress, **recipe(config["suite"]["name"]))
+        pretrain(config, path, progress=progress, **recipe(config["suite"]["name"], config))
     return str(path)
 
 

@@ -318,6 +318,20 @@ def test_film_lets_the_instruction_steer_the_cnn():
         vla.check_options({"film": 1})
 
 
+def test_pretrain_steps_shorten_the_recipe_and_name_another_base():
+    """policy.pretrain_steps = n trains the base n steps and names it apart; 0 keeps the
+    suite's recipe and the base's name (the shipped quickstart base is still found)."""
+    from crl.config import default_config
+    from crl.policies import checkpoint
+
+    cfg = default_config(suite__name="tabletop", suite__image_size=32)
+    short = default_config(suite__name="tabletop", suite__image_size=32, policy__pretrain_steps=50)
+    assert checkpoint.recipe("tabletop", cfg) == checkpoint.recipe("tabletop") and checkpoint.recipe("tabletop")["steps"] == 6000
+    assert checkpoint.recipe("tabletop", short)["steps"] == 50 and checkpoint.recipe("tabletop", short)["eval_every"] == 50
+    assert checkpoint.base_key(cfg) == {**checkpoint.base_key(cfg), "recipe": checkpoint.recipe("tabletop")}
+    assert checkpoint.base_key(short) != checkpoint.base_key(cfg)
+
+
 def test_every_shipped_base_was_built_by_its_recipe(tmp_path, monkeypatch):
     """The bases in assets/base/ carry the recipe their name's hash stands for, load as
     weights only, and ensure_base copies one into the cache instead of building it."""

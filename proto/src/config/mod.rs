@@ -313,7 +313,8 @@ mod tests {
 
     #[test]
     fn heads_and_their_samplers_are_checked() {
-        let both = RunConfig::parse("[grpo]\nminibatch = 256\nminibatches = 8\n", "m.toml", &[]).unwrap_err().to_string();
+        let both =
+            RunConfig::parse("[grpo]\nminibatch = 256\nminibatches = 8\n", "m.toml", &[]).unwrap_err().to_string();
         assert!(both.contains("grpo.minibatch = 256 and grpo.minibatches = 8: set one"), "{both}");
         let c = RunConfig::parse("[policy]\nhead = \"flow\"\nchunk = 4\n[policy.flow]\nsteps = 8\n[grpo]\nloss_agg = \"token_mean\"\nmicro_batch = 64\n", "h.toml", &[]).unwrap();
         assert_eq!(

@@ -22,6 +22,9 @@ pub struct PolicySection {
     pub lora_targets: Vec<String>,
     /// Ablation: train every weight instead of a LoRA adapter.
     pub full_finetune: bool,
+    /// Behaviour-cloning steps of the base `learner pretrain` builds; 0 = the suite's recipe
+    /// (tabletop: 6000). Part of the base's name, so a shorter one never replaces it.
+    pub pretrain_steps: u32,
     /// torch device.
     pub device: String,
     /// Options for the factory (width, depth …); the factory rejects keys it does not know.
@@ -87,6 +90,7 @@ impl Default for PolicySection {
             lora_alpha: 32,
             lora_targets: vec![],
             full_finetune: false,
+            pretrain_steps: 0,
             device: "cpu".into(),
             options: toml::Table::new(),
             head: Head::Parallel,

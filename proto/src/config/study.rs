@@ -37,6 +37,10 @@ pub struct StudySection {
     /// own), for what a row needs to stay small (a long stream cut short, a bigger base).
     #[serde(default)]
     pub miniature: Vec<String>,
+    /// Run `coordinator analyze` on every run (ΔW's effective rank and nuclear norm, the
+    /// Fisher energy: the paper's Table 4) and put its figures in the report.
+    #[serde(default)]
+    pub analyze: bool,
 }
 
 fn default_seeds() -> Vec<u64> {

@@ -50,9 +50,14 @@ DEFAULT_CHUNK = {"parallel": 1, "ar": 1, "chunked": 8, "flow": 1}
 DEFAULT_FLOW = {"steps": 4, "noise_level": 0.5}
 
 
-def recipe(suite: str) -> dict:
-    """The pretraining arguments for ``suite``: DEFAULTS with the suite's changes."""
-    return {**DEFAULTS, **SUITE_RECIPES.get(suite, {})}
+def recipe(suite: str, config: dict | None = None) -> dict:
+    """The pretraining arguments for ``suite``: DEFAULTS with the suite's changes, and the
+    config's ``policy.pretrain_steps`` when set (a study's miniature builds its bases quickly)."""
+    r = {**DEFAULTS, **SUITE_RECIPES.get(suite, {})}
+    steps = int(((config or {}).get("policy") or {}).get("pretrain_steps") or 0)
+    if steps:
+        r.update(steps=steps, eval_every=min(r["eval_every"], steps))
+    return r
 
 
 def pretrain_tasks(config: dict, suite) -> tuple[list[str], list[str]]:
@@ -69,7 +74,7 @@ def base_key(config: dict) -> dict:
     """Everything the base checkpoint depends on (hashed into its default file name)."""
     s = config["suite"]
     train, _ = pretrain_tasks(config, get_suite(s["name"]))
-    key = {"v": RECIPE_VERSION, "recipe": recipe(s["name"]), "suite": s["name"],
+    key = {"v": RECIPE_VERSION, "recipe": recipe(s["name"], config), "suite": s["name"],
            "image_size": int(s.get("image_size") or 64), "horizon": int(s.get("horizon") or 0),
            "train": sorted(train)}
     head = head_identity(head_options(config))
