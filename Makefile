@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -43,6 +43,11 @@ test-fleet: setup
 # The tabletop learning test (crl.rl_loop, no processes) with each head: GRPO from that
 # head's tabletop base (built on first use) raises greedy success on one task. make test's
 # learning test runs through the real processes instead (tests/test_grpo_learns.py).
+# The paper's study files: a miniature of one row of each, end to end (tests/test_study_files.py;
+# every row of every file resolves in make test). About 8 min on 2 cores, in .ci/run.
+test-studies: setup
+	CRL_STUDY_MINIATURES=1 $(PY) -m pytest -q --durations=8 tests/test_study_files.py
+
 test-heads: setup
 	for head in parallel ar chunked flow; do CRL_LEARNING_HEAD=$$head $(PY) -m pytest -q -s python/tests/test_learning.py || exit 1; done
 

@@ -58,6 +58,9 @@ enum Cmd {
         /// the check that a study file still runs.
         #[arg(long)]
         miniature: bool,
+        /// Resolve every run's config (rows × seeds) and its suite's plan; run nothing.
+        #[arg(long)]
+        check: bool,
     },
     /// The paper's analysis of a finished run: Fisher energy, effective rank and nuclear norm
     /// of ΔW (written to analysis.json and the run's report.md).
@@ -214,8 +217,8 @@ async fn main() -> Result<()> {
         Cmd::Start(o) => {
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
-        Cmd::Study { study, actors, listen, out, rows, miniature } => {
-            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature };
+        Cmd::Study { study, actors, listen, out, rows, miniature, check } => {
+            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature, check };
             coordinator::study::run(&study, o, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,

@@ -88,7 +88,11 @@ impl Row {
     /// draws from (states below it are training states).
     pub fn new(train: &[String], held_out: &[String], outcomes: &Outcomes, pool: &dyn Fn(&str) -> u32) -> Row {
         let rate = |v: &[&(u32, bool)]| {
-            if v.is_empty() { 0.0 } else { v.iter().filter(|(_, ok)| *ok).count() as f64 / v.len() as f64 }
+            if v.is_empty() {
+                0.0
+            } else {
+                v.iter().filter(|(_, ok)| *ok).count() as f64 / v.len() as f64
+            }
         };
         let all = |t: &String| rate(&outcomes.get(t).map(|v| v.iter().collect::<Vec<_>>()).unwrap_or_default());
         let split = train
@@ -324,7 +328,8 @@ mod tests {
         let base = outcomes(&["a", "b", "h"], 8, |_, _| false);
         let s1 = outcomes(&["a", "b", "h"], 8, |t, _| t == "a");
         let s2 = outcomes(&["a", "b", "h"], 8, |t, k| (t == "a" && k < 4) || (t == "b" && k < 4));
-        let mut m = SuccessMatrix::from_base(train.clone(), held.clone(), vec![], Row::new(&train, &held, &base, &pool));
+        let mut m =
+            SuccessMatrix::from_base(train.clone(), held.clone(), vec![], Row::new(&train, &held, &base, &pool));
         m.push(Row::new(&train, &held, &s1, &pool));
         m.push(Row::new(&train, &held, &s2, &pool));
         m.update_metrics(true);

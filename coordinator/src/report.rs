@@ -26,9 +26,7 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
         cfg.suite.name, cfg.run.method, cfg.run.seed, cfg.policy.entry, cfg.policy.lora_rank
     );
     let _ = writeln!(s, "## Metrics (success, %)\n");
-    let cells = |mt: &Metrics| {
-        [mt.avg, mt.d_avg, mt.nbt, mt.fwt, mt.zs, mt.d_zs].map(opt).join(" | ")
-    };
+    let cells = |mt: &Metrics| [mt.avg, mt.d_avg, mt.nbt, mt.fwt, mt.zs, mt.d_zs].map(opt).join(" | ");
     let _ = writeln!(s, "| states | AVG | ΔAVG | NBT | FWT | ZS | ΔZS |\n| --- | --- | --- | --- | --- | --- | --- |");
     let evaluated = m.states.as_ref().map(|st| st.trained_states[0] + st.unseen_states[0]);
     let all = evaluated.map(|n| format!("all {n} per task")).unwrap_or_else(|| "all".into());
@@ -150,6 +148,42 @@ pub fn tables(dirs: &[PathBuf]) -> Result<String> {
     if unseen.iter().any(|r| r.values[0].is_some()) {
         s += &format!("\nOn the initial states trained on:\n\n{}", table(&aggregate(dirs, States::Trained)?));
         s += &format!("\nOn unseen initial states of the same tasks:\n\n{}", table(&unseen));
+    }
+    Ok(s)
+}
+
+/// The figures of `coordinator analyze` (each run's analysis.json), per row: the layers'
+/// mean effective rank and nuclear norm of ΔW, the nuclear norm relative to ‖W0‖*, and the
+/// mean Fisher energy, each mean ± s.e. over the row's seeds.
+pub fn analysis_table(dirs: &[PathBuf]) -> Result<String> {
+    let mut by: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
+    for d in dirs {
+        let (_, cfg, _) = load_run(d)?;
+        let a: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("analysis.json")).with_context(|| {
+                format!("{}/analysis.json (run `coordinator analyze {}`)", d.display(), d.display())
+            })?)?;
+        by.entry(cfg.run.label()).or_default().push(a);
+    }
+    let mut s = String::from("| method | seeds | update | effective rank | nuclear norm | nuclear norm / ‖W0‖* | Fisher energy |\n| --- | --- | --- | --- | --- | --- | --- |\n");
+    for (label, runs) in by {
+        let cell = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| match mean_stderr(
+            &runs.iter().map(f).collect::<Vec<_>>(),
+        ) {
+            Some((m, se)) if runs.len() > 1 => format!("{m:.3} ± {se:.3}"),
+            Some((m, _)) => format!("{m:.3}"),
+            None => "–".into(),
+        };
+        let mode = runs[0]["mode"].as_str().unwrap_or("?").to_string();
+        let _ = writeln!(
+            s,
+            "| {label} | {} | {mode} | {} | {} | {} | {} |",
+            runs.len(),
+            cell(&|a| a["geometry"]["effective_rank_mean"].as_f64()),
+            cell(&|a| a["geometry"]["nuclear_norm_mean"].as_f64()),
+            cell(&|a| a["geometry"]["nuclear_norm_rel_mean"].as_f64()),
+            cell(&|a| a["fisher_energy"]["mean"].as_f64()),
+        );
     }
     Ok(s)
 }
@@ -333,8 +367,7 @@ mod tests {
 
     #[test]
     fn one_seed_shows_its_mean_without_a_standard_error() {
-        let one =
-            MethodRow {
+        let one = MethodRow {
             label: "seqft".into(),
             seeds: 1,
             values: [Some((0.7, 0.0)), None, None, None, None, None],

@@ -26,6 +26,8 @@ pub struct StudyOptions {
     pub out: Option<PathBuf>,
     /// One seed, few episodes and states ([`MINIATURE`] + the study's `miniature`).
     pub miniature: bool,
+    /// Resolve every run's config and plan, run nothing.
+    pub check: bool,
 }
 
 /// What `--miniature` sets on every row before the study's own `miniature` overrides: one
@@ -50,7 +52,7 @@ pub const MINIATURE: &[&str] = &[
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
 /// run in progress (it can be resumed by running the study again).
 pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<PathBuf> {
-    let StudyOptions { rows: only, actors, listen, out, miniature } = o;
+    let StudyOptions { rows: only, actors, listen, out, miniature, check } = o;
     let only = &only;
     let mut s = StudyConfig::load(path)?.study;
     // What every run sets after its row's own overrides: the miniature's budgets.
@@ -92,35 +94,62 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
         for (&seed, dir) in s.seeds.iter().zip(row_dirs) {
             k += 1;
             dirs.push(dir.clone());
-            if RunState::is_finished(&dir) {
-                tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}) already complete", s.name);
-                continue;
-            }
-            let eta = study_eta(&took, total - k + 1);
-            tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}){eta}", s.name);
-            let began = std::time::Instant::now();
             let mut overrides = s.set.clone();
             overrides.extend(row_sets.iter().cloned());
             overrides.extend(last.iter().cloned());
             overrides.push(format!("run.seed={seed}"));
             overrides.push(format!("run.name=\"{}-{label}-s{seed}\"", s.name));
+            if check {
+                run::check(&base, &overrides)
+                    .with_context(|| format!("{}: row {label}, seed {seed}", path.display()))?;
+                continue;
+            }
+            if RunState::is_finished(&dir) {
+                tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}) already complete", s.name);
+                if s.analyze && !dir.join("analysis.json").exists() {
+                    report::python_module("crl.analysis", std::slice::from_ref(&dir))?;
+                }
+                continue;
+            }
+            let eta = study_eta(&took, total - k + 1);
+            tracing::info!("study {}: run {k}/{total} ({label}, seed {seed}){eta}", s.name);
+            let began = std::time::Instant::now();
             run::start(
                 StartOptions {
                     config: Some(base.clone()),
                     overrides,
                     actors,
                     listen: listen.clone(),
-                    run_dir: Some(dir),
+                    run_dir: Some(dir.clone()),
                     ..Default::default()
                 },
                 shutdown.clone(),
             )
             .await
             .with_context(|| format!("study run {label} seed {seed}"))?;
+            if s.analyze {
+                report::python_module("crl.analysis", std::slice::from_ref(&dir))?;
+            }
             took.push(began.elapsed());
         }
     }
-    let table = report::tables(&dirs)?;
+    if check {
+        let line = format!(
+            "{}: ok — {total} runs ({} rows × {} seeds) resolve",
+            path.display(),
+            total / s.seeds.len().max(1),
+            s.seeds.len()
+        );
+        println!("{line}");
+        return Ok(path.to_path_buf());
+    }
+    let mut table = report::tables(&dirs)?;
+    if s.analyze {
+        table += &format!(
+            "\nThe final adapter's update, `coordinator analyze` (the paper's Table 4; mean ± s.e. over seeds):\n\n{}",
+            report::analysis_table(&dirs)?
+        );
+    }
     std::fs::create_dir_all(root.join("plots"))?;
     // What each row changes in the run config, so that a reader knows which is which.
     let what: String = rows
@@ -143,8 +172,16 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
             skipped.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
         )
     };
+    let mini = if last.is_empty() {
+        String::new()
+    } else {
+        format!(
+            "\nA miniature (`--miniature`): every run also sets {}.\n",
+            last.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")
+        )
+    };
     let md = format!(
-        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %; a row of one seed shows its mean alone); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}",
+        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %; a row of one seed shows its mean alone); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}{mini}",
         s.name, base.display(), rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), s.seeds
     );
     std::fs::write(root.join("report.md"), &md)?;

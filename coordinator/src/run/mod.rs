@@ -407,9 +407,8 @@ impl Run {
             .iter()
             .map(|(t, ids)| (t.clone(), ids.iter().map(|id| (sh.eval[id].init_state, sh.eval[id].success)).collect()))
             .collect();
-        let row = Row::new(&self.plan.train, &self.plan.held_out, &outcomes, &|t| {
-            work_plan::training_pool(&cfg, &plan, t)
-        });
+        let row =
+            Row::new(&self.plan.train, &self.plan.held_out, &outcomes, &|t| work_plan::training_pool(&cfg, &plan, t));
         let counted: Vec<&EvalResult> = tasks.iter().flat_map(|t| &expected[t]).map(|id| &sh.eval[id]).collect();
         self.dir.save_evaluation(stage, &counted)?;
         // The stage's results are in its row now: a late duplicate of one is refused.
@@ -432,7 +431,11 @@ impl Run {
         });
         if let Some(st) = &m.states {
             let at = |sub: &crate::metrics::SubMatrix| {
-                if stage == 0 { sub.s0.clone() } else { sub.s[stage as usize - 1].clone() }
+                if stage == 0 {
+                    sub.s0.clone()
+                } else {
+                    sub.s[stage as usize - 1].clone()
+                }
             };
             event["trained_states_success"] = serde_json::json!(at(&st.trained));
             event["unseen_states_success"] = serde_json::json!(at(&st.unseen));

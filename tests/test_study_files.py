@@ -1,0 +1,63 @@
+"""The paper's study files (configs/study/paper-*.toml) cannot rot: every run of every row
+resolves (config keys, tasks, the suite's plan), and a miniature of each runs end to end and
+writes the tables the claims are read from. The miniatures take minutes on tabletop: `make
+test-studies` runs them (in .ci/run); `make test` runs the resolution checks."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+import harness as h
+
+STUDIES = sorted((h.ROOT / "configs" / "study").glob("paper-*.toml"))
+# The row of each study whose miniature CI runs: the one with the most code of its own (a
+# base of its own, a perturbation, a stream of its own, the Fisher/ΔW analysis).
+MINIATURE_ROW = {"paper-table1": "dwe", "paper-table3": "small-policy", "paper-order": "reorder-1",
+                 "paper-perturbations": "camera-seqft", "paper-extra": "extra-weakest", "paper-long": "seqft",
+                 "paper-scale": "w192"}
+MINIATURES = os.environ.get("CRL_STUDY_MINIATURES") == "1"
+
+
+def test_every_paper_study_has_a_miniature_row_and_every_run_resolves():
+    assert {p.stem for p in STUDIES} == set(MINIATURE_ROW), "a study file without a CI miniature row"
+    for study in STUDIES:
+        r = h.run_cli("coordinator", "study", str(study), "--check", timeout=300)
+        assert r.returncode == 0 and f"{study}: ok" in r.stdout, (study, r.stdout, r.stderr[-2000:])
+        runs = int(r.stdout.split("ok — ")[1].split(" runs")[0])
+        assert runs % 3 == 0, f"{study.name}: three seeds for every row ({runs} runs)"
+
+
+def test_a_row_that_does_not_resolve_names_the_study_row_and_key(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'[study]\nname = "bad"\nconfig = "{h.ROOT / "configs" / "quickstart.toml"}"\nmethods = []\n'
+                   'seeds = [0]\n[study.variants]\nfine = ["grpo.lr=1e-4"]\ntypo = ["grpo.learning_rate=1e-4"]\n')
+    r = h.run_cli("coordinator", "study", str(bad), "--check", timeout=120)
+    assert r.returncode != 0 and "row typo" in r.stderr and "learning_rate" in r.stderr, r.stderr[-2000:]
+
+
+@pytest.mark.skipif(not MINIATURES, reason="minutes of tabletop runs: `make test-studies` (CI) sets CRL_STUDY_MINIATURES=1")
+@pytest.mark.parametrize("study", STUDIES, ids=lambda p: p.stem)
+def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
+    row = MINIATURE_ROW[study.stem]
+    out = tmp_path / study.stem
+    log = tmp_path / f"{study.stem}.log"
+    p = h.start(["coordinator", "study", str(study), "--miniature", "--rows", row, "--out", str(out),
+                 "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log)
+    assert h.wait(p, 900, log) == 0, log.read_text()[-4000:]
+    run = out / f"{row}-s0"
+    m = h.matrix(run)
+    # The miniature's budgets: 4 evaluated states per task, 2 of them trained on.
+    st = m["states"]
+    assert st["trained_states"] == [2] * len(m["tasks"]) and st["unseen_states"] == [2] * len(m["tasks"]), st
+    assert len(m["S"]) == (1 if '"multitask"' in (run / "config.toml").read_text() else len(m["tasks"]))
+    report = (out / "report.md").read_text()
+    cells = [c.strip().strip("*") for c in next(ln for ln in report.splitlines() if ln.startswith(f"| {row} |")).split("|")[2:-1]]
+    assert cells[0] == "1" and cells[1] == f"{100 * m['metrics']['AVG']:.1f}", (cells, m["metrics"])
+    assert "On unseen initial states of the same tasks" in report, report
+    if study.stem == "paper-table3":
+        a = json.loads((run / "analysis.json").read_text())
+        assert a["geometry"]["layers"] >= 0 and 0 <= a["fisher_energy"]["mean"] <= 1, a
+        assert "`coordinator analyze`" in report and f"| {row} | 1 | LoRA rank 32 |" in report, report
