@@ -10,6 +10,7 @@
 pub mod bench;
 pub mod bootstrap;
 pub mod children;
+pub mod claims;
 pub mod events;
 pub mod fabric;
 pub mod handlers;

@@ -155,6 +155,16 @@ enum Cmd {
         #[arg(long, default_value_t = 10)]
         sessions: usize,
     },
+    /// docs/claims.md: the paper's findings against the runs of configs/study/paper-*.toml
+    /// (claim, the paper's figure, crl's with mean ± s.e., holds or cannot tell).
+    Claims {
+        /// Where the studies' runs are (runs/{study}/...).
+        #[arg(long, default_value = "runs")]
+        runs: PathBuf,
+        /// The markdown file to write.
+        #[arg(long, default_value = "docs/claims.md")]
+        out: PathBuf,
+    },
     /// Aggregate runs (several seeds, several methods) into one table and plots.
     Report {
         /// Run directories.
@@ -238,6 +248,10 @@ async fn main() -> Result<()> {
         }
         Cmd::BenchLeases { actors, items, sessions } => {
             println!("{}", coordinator::bench::run(actors, items, sessions).await?)
+        }
+        Cmd::Claims { runs, out } => {
+            std::fs::write(&out, coordinator::claims::markdown(&runs)?)?;
+            println!("wrote {}", out.display());
         }
         Cmd::Report { runs, out } => println!("{}", coordinator::report::aggregate_report(&runs, out.as_deref())?),
     }

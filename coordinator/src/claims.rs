@@ -1,0 +1,446 @@
+//! `coordinator claims`: `docs/claims.md`, each of the paper's findings against crl's runs of
+//! the paper study files (`configs/study/paper-*.toml`, run into `runs/{study}/`): the paper's
+//! figure, crl's (mean ± s.e. over seeds, the run directories), and whether it holds on
+//! tabletop. Nothing in the table is typed by hand: a claim whose runs are missing says so.
+//!
+//! A verdict compares a 95 % interval over seeds (mean ± t·s.e., Student's t for the seeds
+//! there are) with the claim's bound: inside the bound is "yes", outside "no", straddling it
+//! "cannot tell at this resolution". Fewer than three seeds is always "cannot tell".
+
+use crate::report::{aggregate, load_run, MethodRow, States};
+use crate::state::RunState;
+use anyhow::Result;
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// Metric columns of a [`MethodRow`].
+const AVG: usize = 0;
+const D_AVG: usize = 1;
+const NBT: usize = 2;
+const D_ZS: usize = 5;
+
+/// How many points (of 100) a claim of "about the same" allows: the paper's "< 5 %" gap.
+const CLOSE: f64 = 0.05;
+
+/// The finished runs of one study, by row label, on every state and on unseen states.
+#[derive(Default)]
+struct Study {
+    /// Row label → aggregate on every evaluated state.
+    all: BTreeMap<String, MethodRow>,
+    /// Row label → aggregate on unseen states.
+    unseen: BTreeMap<String, MethodRow>,
+    /// Run directories.
+    dirs: Vec<PathBuf>,
+    /// Their wall time in minutes, summed.
+    wall_min: f64,
+}
+
+/// Every paper study's finished runs under `root`.
+struct Runs {
+    studies: BTreeMap<String, Study>,
+}
+
+impl Runs {
+    /// Reads `root/paper-*/*/` (finished runs only).
+    fn load(root: &Path) -> Result<Runs> {
+        let mut studies = BTreeMap::new();
+        let Ok(entries) = std::fs::read_dir(root) else { return Ok(Runs { studies }) };
+        let mut names: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        names.sort();
+        for dir in
+            names.into_iter().filter(|d| d.file_name().is_some_and(|n| n.to_string_lossy().starts_with("paper-")))
+        {
+            let mut dirs: Vec<PathBuf> = std::fs::read_dir(&dir)?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|d| RunState::is_finished(d))
+                .collect();
+            dirs.sort();
+            if dirs.is_empty() {
+                continue;
+            }
+            let wall_min = dirs.iter().filter_map(|d| load_run(d).ok().and_then(|r| r.2)).sum::<f64>() / 60.0;
+            let by = |s| -> Result<BTreeMap<String, MethodRow>> {
+                Ok(aggregate(&dirs, s)?.into_iter().map(|r| (r.label.clone(), r)).collect())
+            };
+            let study = Study { all: by(States::All)?, unseen: by(States::Unseen)?, wall_min, dirs: dirs.clone() };
+            studies.insert(dir.file_name().unwrap().to_string_lossy().to_string(), study);
+        }
+        Ok(Runs { studies })
+    }
+
+    /// Metric `col` of row `label` of `study` on every state: (mean, s.e., seeds).
+    fn get(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
+        figure(self.studies.get(study)?.all.get(label)?, col)
+    }
+
+    /// The same on unseen states.
+    fn unseen(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
+        figure(self.studies.get(study)?.unseen.get(label)?, col)
+    }
+}
+
+/// A metric over seeds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Figure {
+    mean: f64,
+    se: f64,
+    seeds: usize,
+}
+
+fn figure(r: &MethodRow, col: usize) -> Option<Figure> {
+    r.values[col].map(|(mean, se)| Figure { mean, se, seeds: r.seeds })
+}
+
+impl Figure {
+    /// The difference of two independent figures (s.e. added in quadrature).
+    fn minus(self, o: Figure) -> Figure {
+        Figure { mean: self.mean - o.mean, se: (self.se.powi(2) + o.se.powi(2)).sqrt(), seeds: self.seeds.min(o.seeds) }
+    }
+
+    /// Half the width of its 95 % interval: t(0.975, seeds − 1) · s.e.
+    fn half_width(self) -> f64 {
+        let t = match self.seeds {
+            0 | 1 => f64::INFINITY,
+            2 => 12.706,
+            3 => 4.303,
+            4 => 3.182,
+            5 => 2.776,
+            _ => 2.571,
+        };
+        t * self.se
+    }
+
+    fn text(self) -> String {
+        format!("{:.1} ± {:.1} ({} seeds)", 100.0 * self.mean, 100.0 * self.se, self.seeds)
+    }
+}
+
+/// Whether a claim holds.
+#[derive(Debug, Clone, PartialEq)]
+enum Verdict {
+    Yes,
+    No,
+    CannotTell(String),
+    NotRun(String),
+}
+
+impl Verdict {
+    fn text(&self) -> String {
+        match self {
+            Verdict::Yes => "**yes**".into(),
+            Verdict::No => "**no**".into(),
+            Verdict::CannotTell(why) => format!("cannot tell at this resolution ({why})"),
+            Verdict::NotRun(what) => format!("not run yet ({what})"),
+        }
+    }
+}
+
+/// "yes" when the whole interval of `f` is below `bound`, "no" when it is all above.
+fn below(f: Figure, bound: f64) -> Verdict {
+    if f.seeds < 3 {
+        return Verdict::CannotTell(format!("{} seed(s); three needed", f.seeds));
+    }
+    let h = f.half_width();
+    if f.mean + h < bound {
+        Verdict::Yes
+    } else if f.mean - h > bound {
+        Verdict::No
+    } else {
+        Verdict::CannotTell(format!(
+            "95 % interval {:.1} to {:.1} spans {:.1}",
+            100.0 * (f.mean - h),
+            100.0 * (f.mean + h),
+            100.0 * bound
+        ))
+    }
+}
+
+/// "yes" when the whole interval of `f` is above `bound`.
+fn above(f: Figure, bound: f64) -> Verdict {
+    match below(Figure { mean: -f.mean, ..f }, -bound) {
+        Verdict::CannotTell(_) if f.seeds >= 3 => {
+            let h = f.half_width();
+            Verdict::CannotTell(format!(
+                "95 % interval {:.1} to {:.1} spans {:.1}",
+                100.0 * (f.mean - h),
+                100.0 * (f.mean + h),
+                100.0 * bound
+            ))
+        }
+        v => v,
+    }
+}
+
+/// One line of the claims table.
+struct Claim {
+    /// The finding, in the paper's words where it has them.
+    claim: &'static str,
+    /// The paper's figure and where it is.
+    paper: &'static str,
+    /// crl's figure and the verdict, or what is missing.
+    check: fn(&Runs) -> (String, Verdict),
+}
+
+/// `study`'s `label` row is missing.
+fn missing(study: &str, label: &str) -> (String, Verdict) {
+    ("–".into(), Verdict::NotRun(format!("`coordinator study configs/study/{study}.toml --rows {label}`")))
+}
+
+/// The paper's findings, in the order of its sections.
+const CLAIMS: &[Claim] = &[
+    Claim {
+        claim: "Sequential fine-tuning with GRPO on LoRA barely forgets (NBT below 5 points)",
+        paper: "Seq. FT NBT 0.3 ± 0.5 / 1.0 / −2.4 (LIBERO spatial / object / long, Table 1)",
+        check: |r| match r.get("paper-table1", "seqft", NBT) {
+            Some(f) => (f.text(), below(f, CLOSE)),
+            None => missing("paper-table1", "seqft"),
+        },
+    },
+    Claim {
+        claim: "… and that holds on initial states it never trained on",
+        paper: "not measured in the paper (it evaluates the states it trains on)",
+        check: |r| match r.unseen("paper-table1", "seqft", NBT) {
+            Some(f) => (format!("{} on unseen states", f.text()), below(f, CLOSE)),
+            None => missing("paper-table1", "seqft"),
+        },
+    },
+    Claim {
+        claim: "Sequential fine-tuning comes within 5 points of the multitask oracle's AVG",
+        paper: "81.2 vs 85.8 (LIBERO spatial, Table 1; gap < 5 in every domain of Table 2)",
+        check: |r| match (r.get("paper-table1", "seqft", AVG), r.get("paper-table1", "multitask", AVG)) {
+            (Some(s), Some(m)) => {
+                let d = s.minus(m);
+                (format!("AVG {} vs {}: difference {}", s.text(), m.text(), d.text()), above(d, -CLOSE))
+            }
+            _ => missing("paper-table1", "seqft,multitask"),
+        },
+    },
+    Claim {
+        claim: "Sequential fine-tuning gains over the base (ΔAVG > 0)",
+        paper: "ΔAVG +24.3 (LIBERO spatial, Table 1)",
+        check: |r| match r.get("paper-table1", "seqft", D_AVG) {
+            Some(f) => (f.text(), above(f, 0.0)),
+            None => missing("paper-table1", "seqft"),
+        },
+    },
+    Claim {
+        claim: "Sequential fine-tuning keeps the base's zero-shot success on held-out tasks (ΔZS ≥ −5)",
+        paper: "ΔZS +5.6 (LIBERO spatial, Table 1)",
+        check: |r| match r.get("paper-table1", "seqft", D_ZS) {
+            Some(f) => (f.text(), above(f, -CLOSE)),
+            None => missing("paper-table1", "seqft"),
+        },
+    },
+    Claim {
+        claim: "No continual-learning method beats sequential fine-tuning's AVG by more than 5 points",
+        paper: "Seq. FT's AVG is within the best methods' in Table 1",
+        check: |r| {
+            let Some(s) = r.get("paper-table1", "seqft", AVG) else { return missing("paper-table1", "seqft") };
+            let others = ["ewc", "er", "der", "dwe", "slca", "retain"];
+            let got: Vec<(&str, Figure)> = others.iter().filter_map(|m| Some((*m, r.get("paper-table1", m, AVG)?))).collect();
+            let Some((best, b)) = got.iter().copied().max_by(|a, b| a.1.mean.total_cmp(&b.1.mean)) else {
+                return missing("paper-table1", "ewc,er,der,dwe,slca,retain");
+            };
+            let d = b.minus(s);
+            let ran = if got.len() < others.len() { format!(" (of {} methods run)", got.len()) } else { String::new() };
+            (format!("best other: {best} {}; its lead {}{ran}", b.text(), d.text()), below(d, CLOSE))
+        },
+    },
+    Claim {
+        claim: "Supervised fine-tuning instead of RL forgets (NBT above 5 points)",
+        paper: "SFT NBT 78.7 ± 1.9, AVG 29.9 (Table 3)",
+        check: |r| match r.get("paper-table3", "sft", NBT) {
+            Some(f) => (f.text(), above(f, CLOSE)),
+            None => missing("paper-table3", "sft"),
+        },
+    },
+    Claim {
+        claim: "A small policy trained from scratch forgets (NBT above 5 points)",
+        paper: "Smaller policy NBT 11.4 ± 3.7, AVG 13.1 (Table 3)",
+        check: |r| match r.get("paper-table3", "small-policy", NBT) {
+            Some(f) => (f.text(), above(f, CLOSE)),
+            None => missing("paper-table3", "small-policy"),
+        },
+    },
+    Claim {
+        claim: "Without LoRA (every weight trained, the best of three learning rates) forgets more than with it",
+        paper: "Without LoRA NBT 40.9 ± 11.8, AVG 7.3 (Table 3)",
+        check: |r| {
+            let rates = ["full-ft-lr1e-4", "full-ft-lr3e-5", "full-ft-lr1e-5"];
+            let got: Vec<(&str, Figure)> = rates.iter().filter_map(|l| Some((*l, r.get("paper-table3", l, AVG)?))).collect();
+            let Some((best, _)) = got.iter().copied().max_by(|a, b| a.1.mean.total_cmp(&b.1.mean)) else {
+                return missing("paper-table3", "full-ft-lr1e-4,full-ft-lr3e-5,full-ft-lr1e-5");
+            };
+            match (r.get("paper-table3", best, NBT), r.get("paper-table3", "seqft", NBT)) {
+                (Some(f), Some(l)) => {
+                    let d = f.minus(l);
+                    (format!("{best} (best AVG) NBT {} vs LoRA {}: difference {}", f.text(), l.text(), d.text()), above(d, 0.0))
+                }
+                _ => missing("paper-table3", "seqft"),
+            }
+        },
+    },
+    Claim {
+        claim: "The task order changes sequential fine-tuning's AVG by less than 5 points",
+        paper: "AVG 79.8 / 81.2 / 80.2 over three orders (Table 2)",
+        check: |r| {
+            let orders = [("paper-table1", "seqft"), ("paper-order", "reorder-1"), ("paper-order", "reorder-2")];
+            let got: Vec<Figure> = orders.iter().filter_map(|(s, l)| r.get(s, l, AVG)).collect();
+            if got.len() < 3 {
+                return missing("paper-order", "reorder-1,reorder-2");
+            }
+            let (lo, hi) = got.iter().fold((f64::MAX, f64::MIN), |(a, b), f| (a.min(f.mean), b.max(f.mean)));
+            let text = format!("AVG {} (orders 0, 1, 2); spread {:.1}", got.iter().map(|f| f.text()).collect::<Vec<_>>().join(" / "), 100.0 * (hi - lo));
+            // The spread of the means, give or take the widest of their intervals.
+            let widest = got.iter().map(|f| f.half_width()).fold(0.0, f64::max);
+            let v = if got.iter().any(|f| f.seeds < 3) {
+                Verdict::CannotTell("fewer than three seeds in an order".into())
+            } else if hi - lo + widest < CLOSE {
+                Verdict::Yes
+            } else if hi - lo - widest > CLOSE {
+                Verdict::No
+            } else {
+                Verdict::CannotTell(format!("spread {:.1} ± {:.1} spans 5.0", 100.0 * (hi - lo), 100.0 * widest))
+            };
+            (text, v)
+        },
+    },
+    Claim {
+        claim: "Under camera, lighting and robot-base perturbations sequential fine-tuning stays within 5 points of the multitask oracle",
+        paper: "AVG gaps +0.3 / −4.6 / −4.9 (camera / lighting / robot state, Table 2)",
+        check: |r| {
+            let mut parts = vec![];
+            let mut verdicts = vec![];
+            for p in ["camera", "lighting", "base"] {
+                let (Some(s), Some(m)) = (r.get("paper-perturbations", &format!("{p}-seqft"), AVG), r.get("paper-perturbations", &format!("{p}-multitask"), AVG)) else {
+                    return missing("paper-perturbations", &format!("{p}-seqft,{p}-multitask"));
+                };
+                let d = s.minus(m);
+                parts.push(format!("{p} {}", d.text()));
+                verdicts.push(above(d, -CLOSE));
+            }
+            let v = if verdicts.iter().all(|v| *v == Verdict::Yes) {
+                Verdict::Yes
+            } else if verdicts.contains(&Verdict::No) {
+                Verdict::No
+            } else {
+                verdicts.into_iter().find(|v| *v != Verdict::Yes).unwrap()
+            };
+            (format!("seqft − multitask AVG: {}", parts.join("; ")), v)
+        },
+    },
+    Claim {
+        claim: "More episodes for the weakest task close the gap to the oracle",
+        paper: "the gap \"can be bridged\" (Sec. on the gap)",
+        check: |r| match (r.get("paper-extra", "extra-weakest", AVG), r.get("paper-table1", "seqft", AVG)) {
+            (Some(e), Some(s)) => {
+                let d = e.minus(s);
+                (format!("AVG {} vs seqft {}: gain {}", e.text(), s.text(), d.text()), above(d, 0.0))
+            }
+            _ => missing("paper-extra", "extra-weakest"),
+        },
+    },
+    Claim {
+        claim: "Forgetting stays small over a stream of 8 tasks",
+        paper: "not in the paper (its streams have 5 tasks)",
+        check: |r| match r.get("paper-long", "seqft", NBT) {
+            Some(f) => (f.text(), below(f, CLOSE)),
+            None => missing("paper-long", "seqft"),
+        },
+    },
+    Claim {
+        claim: "Forgetting falls as the pretrained model grows",
+        paper: "the paper's explanation (E_F 0.02 on OpenVLA-OFT vs 0.16 on the small policy, Sec. Analysis)",
+        check: |r| match (r.get("paper-scale", "w96", NBT), r.get("paper-scale", "w288", NBT)) {
+            (Some(s), Some(l)) => {
+                let d = s.minus(l);
+                (format!("NBT 0.86 M {} vs 9.8 M {}: difference {}", s.text(), l.text(), d.text()), above(d, 0.0))
+            }
+            _ => missing("paper-scale", "w96,w288"),
+        },
+    },
+];
+
+/// The claims table and the hyperparameters it was run with, from the runs under `root`.
+pub fn markdown(root: &Path) -> Result<String> {
+    let runs = Runs::load(root)?;
+    let mut s = String::from(
+        "# The paper's findings on tabletop\n\nGenerated by `target/release/coordinator claims` from the runs of \
+         `configs/study/paper-*.toml` (do not edit by hand). Each figure is the mean ± standard error over \
+         seeds of the runs' metrics in points of success (each task evaluated on 64 initial states, 16 of \
+         them trained on); a verdict compares the 95 % interval (Student's t over the seeds) with the \
+         claim's bound.\n\n| claim | the paper | crl on tabletop | holds on tabletop? |\n| --- | --- | --- | --- |\n",
+    );
+    for c in CLAIMS {
+        let (fig, v) = (c.check)(&runs);
+        let _ = writeln!(s, "| {} | {} | {} | {} |", c.claim, c.paper, fig, v.text());
+    }
+    let _ = writeln!(
+        s,
+        "\n## The runs\n\n| study | runs | wall time on 2 cores (min) | directories |\n| --- | --- | --- | --- |"
+    );
+    for (name, st) in &runs.studies {
+        let _ = writeln!(
+            s,
+            "| `configs/study/{name}.toml` | {} | {:.0} | `{}` |",
+            st.dirs.len(),
+            st.wall_min,
+            root.join(name).display()
+        );
+    }
+    if runs.studies.is_empty() {
+        let _ = writeln!(s, "| (none yet) | 0 | 0 | `{}` |", root.display());
+    }
+    s.push_str(HYPERPARAMETERS);
+    Ok(s)
+}
+
+/// What the paper's GRPO settings mean and what crl runs (docs/paper-hyperparameters.md has
+/// the sources line by line).
+const HYPERPARAMETERS: &str = "
+## Hyperparameters
+
+What the paper's Table \"Hyperparameters for RL post-training\" means, read from the paper, from \
+RLinf's LIBERO GRPO configs for OpenVLA-OFT and from the paper's own code (sources and quotes: \
+`docs/paper-hyperparameters.md`), and what crl's configs say:
+
+| the paper says | what it means (RLinf, the paper's code) | `configs/paper/*.toml` | the tabletop studies |
+| --- | --- | --- | --- |
+| rollout epochs 16 | rollout passes per update: 16 × 64 envs = 1024 episodes = 128 groups of 8 per update; not passes over a batch (one pass, no update-epoch loop) | `grpo.groups_per_update = 128`, `grpo.epochs = 1` | 8 groups per update, 2 passes (`configs/quickstart.toml`: a 0.86 M policy and 384 episodes per task) |
+| global batch size 8192 | decisions per optimiser step: each 1024-episode batch is cut into 8 steps | `grpo.minibatches = 8` | minibatches of 256 decisions |
+| (not in the paper) training temperature | rollouts and their log-probabilities at T = 1.6 | `grpo.temperature = 1.6` | T = 0.3: this small policy's token distributions are wide, at T = 1 its rollouts leave the greedy path that is evaluated |
+| (not in the paper) evaluation | sampled at T = 1.6, ≥ 320 episodes per task with replacement | greedy, every state once (`stage.eval_init_states = 50`) | greedy, 64 states per task |
+| learning rate 2e-5 | AdamW, for a 7 B model | `grpo.lr = 2e-5` | 1e-3 (a policy 8,000× smaller; 2e-3 collapsed once) |
+";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn f(mean: f64, se: f64, seeds: usize) -> Figure {
+        Figure { mean, se, seeds }
+    }
+
+    #[test]
+    fn a_verdict_needs_three_seeds_and_an_interval_clear_of_the_bound() {
+        assert_eq!(below(f(0.01, 0.005, 3), 0.05), Verdict::Yes, "0.01 + 4.303 × 0.005 < 0.05");
+        assert_eq!(below(f(0.20, 0.01, 3), 0.05), Verdict::No);
+        assert!(matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains("spans 5.0")));
+        assert!(matches!(below(f(0.0, 0.0, 1), 0.05), Verdict::CannotTell(ref w) if w.contains("three needed")));
+        assert_eq!(above(f(0.20, 0.01, 3), 0.05), Verdict::Yes);
+        assert_eq!(above(f(0.01, 0.005, 3), 0.05), Verdict::No);
+        // A difference of two rows: its s.e. adds in quadrature.
+        let d = f(0.8, 0.03, 3).minus(f(0.7, 0.04, 3));
+        assert!((d.mean - 0.1).abs() < 1e-12 && (d.se - 0.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn without_runs_every_claim_says_which_command_would_answer_it() {
+        let dir = std::env::temp_dir().join(format!("crl-claims-{}", std::process::id()));
+        let md = markdown(&dir).unwrap();
+        assert_eq!(md.matches("not run yet").count(), CLAIMS.len(), "{md}");
+        assert!(md.contains("`coordinator study configs/study/paper-table1.toml --rows seqft`"), "{md}");
+        assert!(!md.contains("**yes**") && !md.contains("**no**"), "{md}");
+    }
+}
