@@ -12,6 +12,8 @@ from __future__ import annotations
 IMPORT_LAYERS: list[tuple[str, list[str]]] = [
     ("leaves", ["crl", "crl.config", "crl.dynamo_first", "crl.import_layers", "crl.success_matrix", "crl.topics"]),
     ("simulators", ["crl.envs", "crl.envs.base", "crl.envs.fixture", "crl.envs.tabletop",
+                    "crl.envs.tabletop.geometry", "crl.envs.tabletop.scene", "crl.envs.tabletop.layouts",
+                    "crl.envs.tabletop.env",
                     "crl.envs.libero_suite", "crl.envs.maniskill_suite", "crl.envs.robocasa_suite",
                     "crl.envs.robosuite_suite"]),
     ("policy protocol", ["crl.policies.base"]),
