@@ -174,6 +174,34 @@ impl Ledger {
         }
     }
 
+    /// Opens an evaluation of `stage` at adapter `version`: its episodes become the ones whose
+    /// results count, and its work items enter the queue. Returns each task's episode ids.
+    pub fn open_evaluation(&mut self, stage: u32, version: u64, items: Vec<WorkItem>) -> BTreeMap<String, Vec<u64>> {
+        let mut expected: BTreeMap<String, Vec<u64>> = BTreeMap::new();
+        for item in items {
+            for e in &item.episodes {
+                expected.entry(item.task.clone()).or_default().push(e.episode_id);
+                let open = OpenEval {
+                    work_id: item.work_id,
+                    stage,
+                    task: item.task.clone(),
+                    init_state: e.init_state,
+                    min_policy_version: version,
+                };
+                self.eval_open.insert(e.episode_id, open);
+            }
+            self.queue.push(item);
+        }
+        expected
+    }
+
+    /// Closes the evaluation: its results are recorded, and a late answer to one of its
+    /// episodes is refused from now on.
+    pub fn close_evaluation(&mut self) {
+        self.eval.clear();
+        self.eval_open.clear();
+    }
+
     /// Keeps an evaluation result if it answers an open evaluation episode of this
     /// incarnation (the first answer counts); counts and logs it otherwise.
     pub fn offer_eval(&mut self, r: EvalResult) {
