@@ -125,18 +125,12 @@ async fn main() -> Result<()> {
             };
             proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
             let opts = actor::worker::WorkerOptions {
-                connect: cli.join.connect,
-                listen: cli.join.listen,
-                config: cli.join.config,
-                overrides: cli.join.overrides,
+                join: cli.join.joining(certs),
                 id,
                 envs: cli.envs,
                 python: cli.python,
                 record_dir: cli.record_dir,
                 follow: cli.follow,
-                certs,
-                insecure: cli.join.insecure,
-                trust_run_code: cli.join.trust_run_code,
             };
             actor::worker::run(opts, runtime::shutdown::Shutdown::on_signals()).await
         }

@@ -27,14 +27,8 @@ use zenoh::Wait;
 /// How an actor was started.
 #[derive(Debug, Clone)]
 pub struct WorkerOptions {
-    /// Router endpoints.
-    pub connect: Vec<String>,
-    /// Endpoint to listen on for peers (None: [`net::NetOptions::peer`]'s choice).
-    pub listen: Option<String>,
-    /// Run config file; None = ask the coordinator for it.
-    pub config: Option<PathBuf>,
-    /// `--set` overrides applied to that file.
-    pub overrides: Vec<String>,
+    /// How it reaches the run and which config it serves.
+    pub join: runtime::cli::Joining,
     /// Actor id (unique among the run's actors).
     pub id: String,
     /// Simulator instances (K); None = the config's.
@@ -45,23 +39,16 @@ pub struct WorkerOptions {
     pub record_dir: Option<PathBuf>,
     /// Serve run after run (a study) until stopped, rather than exit when a run finishes.
     pub follow: bool,
-    /// A secured run's certificates (the actor's own is `actor-{id}`).
-    pub certs: Option<PathBuf>,
-    /// Plain TCP beyond this host allowed (`--insecure`).
-    pub insecure: bool,
-    /// A config from the network may choose the code this actor imports (`--trust-run-code`).
-    pub trust_run_code: bool,
 }
 
 /// Runs an actor until the run finishes (with `follow`: until `shutdown`, joining each next
 /// run the coordinator starts) or `shutdown` is raised.
 pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
-    if opts.follow && opts.config.is_some() {
+    if opts.follow && opts.join.config.is_some() {
         bail!("actor --follow takes each run's config from the coordinator: drop --config");
     }
     let who = proto::acl::Identity::Actor(opts.id.clone());
-    let net_opts =
-        net::joining(opts.connect.clone(), opts.listen.clone(), false, opts.certs.as_deref(), &who, opts.insecure)?;
+    let net_opts = opts.join.net_options(false, &who)?;
     let session = tokio::select! {
         s = net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
@@ -69,11 +56,11 @@ pub async fn run(opts: WorkerOptions, shutdown: Shutdown) -> Result<()> {
     let mut done: Vec<String> = vec![];
     let mut python: Option<PathBuf> = None;
     loop {
-        let cfg = match &opts.config {
-            Some(path) => RunConfig::load(path, &opts.overrides)?,
+        let cfg = match &opts.join.config {
+            Some(path) => RunConfig::load(path, &opts.join.overrides)?,
             None => match net::fetch_config(&session, &shutdown, &done).await? {
                 Some(c) => {
-                    net::admit_code(&c, "actor", opts.trust_run_code, opts.python.is_some())?;
+                    net::admit_code(&c, "actor", opts.join.trust_run_code, opts.python.is_some())?;
                     c
                 }
                 None => return Ok(()),

@@ -111,20 +111,14 @@ async fn main() -> Result<()> {
                     (dir, proto::acl::Identity::Learner) => Some(dir),
                     (_, who) => anyhow::bail!("the token gave a certificate for {}, not the learner", who.cn()),
                 },
-                None => cli.join.certs,
+                None => cli.join.certs.clone(),
             };
             let o = learner::service::LearnerOptions {
-                connect: cli.join.connect,
-                listen: cli.join.listen,
-                config: cli.join.config,
-                overrides: cli.join.overrides,
+                join: cli.join.joining(certs),
                 run_dir: cli.run_dir,
                 id: cli.id,
                 from_checkpoint: cli.from_checkpoint,
                 epoch: cli.epoch,
-                certs,
-                insecure: cli.join.insecure,
-                trust_run_code: cli.join.trust_run_code,
                 lease_key,
             };
             learner::service::run(o, runtime::shutdown::Shutdown::on_signals()).await

@@ -43,7 +43,56 @@ pub struct JoinArgs {
     pub trust_run_code: bool,
 }
 
+/// What a joining service keeps of [`JoinArgs`] once its flags are read (a join token spent
+/// into `certs`, the thread count applied): how it reaches the run and which config it serves.
+/// The actor's and the learner's options both hold one.
+#[derive(Debug, Clone, Default)]
+pub struct Joining {
+    /// Router endpoints.
+    pub connect: Vec<String>,
+    /// Endpoint to listen on for peers (None: [`crate::net::NetOptions::peer`]'s choice).
+    pub listen: Option<String>,
+    /// Run config file; None: take the coordinator's.
+    pub config: Option<PathBuf>,
+    /// `--set` overrides applied to that file.
+    pub overrides: Vec<String>,
+    /// A secured run's certificates.
+    pub certs: Option<PathBuf>,
+    /// Plain TCP beyond this host allowed (`--insecure`).
+    pub insecure: bool,
+    /// A config from the network may choose the code this process imports (`--trust-run-code`).
+    pub trust_run_code: bool,
+}
+
+impl Joining {
+    /// The Zenoh session options of `who` joining this way.
+    pub fn net_options(&self, scouting: bool, who: &proto::acl::Identity) -> anyhow::Result<crate::net::NetOptions> {
+        crate::net::joining(
+            self.connect.clone(),
+            self.listen.clone(),
+            scouting,
+            self.certs.as_deref(),
+            who,
+            self.insecure,
+        )
+    }
+}
+
 impl JoinArgs {
+    /// The [`Joining`] of these flags, with `certs` the certificates they came to (the
+    /// directory given, or the one a join token was spent into).
+    pub fn joining(self, certs: Option<PathBuf>) -> Joining {
+        Joining {
+            connect: self.connect,
+            listen: self.listen,
+            config: self.config,
+            overrides: self.overrides,
+            certs,
+            insecure: self.insecure,
+            trust_run_code: self.trust_run_code,
+        }
+    }
+
     /// The run config of `path` (else `--config`) with the `--set` overrides, or the defaults
     /// when neither names a file (`learner pretrain`, `learner bench-update`).
     pub fn config_or_default(&self, path: Option<PathBuf>) -> anyhow::Result<proto::config::RunConfig> {

@@ -33,15 +33,10 @@ use zenoh::Wait;
 /// How the learner was started.
 #[derive(Debug, Clone)]
 pub struct LearnerOptions {
-    /// Router endpoints.
-    pub connect: Vec<String>,
-    /// Endpoint to listen on for peers (None: loopback for a local router).
-    pub listen: Option<String>,
-    /// Run config; None: a learner of its own host, which takes the coordinator's config and
-    /// is assigned its incarnation and checkpoint ([`crate::join`]).
-    pub config: Option<PathBuf>,
-    /// `--set` overrides.
-    pub overrides: Vec<String>,
+    /// How it reaches the run and which config it serves (None: a learner of its own host,
+    /// which takes the coordinator's config and is assigned its incarnation and checkpoint,
+    /// [`crate::join`]).
+    pub join: runtime::cli::Joining,
     /// The run directory (adapters, checkpoints, logs); None: `runs/learner`, or for a
     /// learner of its own host `{cache}/runs/{run}`.
     pub run_dir: Option<PathBuf>,
@@ -52,12 +47,6 @@ pub struct LearnerOptions {
     /// The run's incarnation, from the coordinator: adapters carry it, and trajectories of
     /// another are refused.
     pub epoch: Epoch,
-    /// A secured run's certificates (the learner's own is `learner`).
-    pub certs: Option<PathBuf>,
-    /// Plain TCP beyond this host allowed (`--insecure`).
-    pub insecure: bool,
-    /// A config from the network may choose the code this learner imports (`--trust-run-code`).
-    pub trust_run_code: bool,
     /// The coordinator's lease key (a local learner's comes in [`LeaseKey::ENV`], a learner
     /// of its own host's with its assignment): a trajectory must carry the tag of a lease of
     /// its work item to its sender. None: not checked (said at start).
@@ -90,19 +79,12 @@ enum Inbound {
 
 /// Runs the learner until the coordinator says Shutdown or `shutdown` is raised.
 pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
-    let local = o.config.as_ref().map(|p| RunConfig::load(p, &o.overrides)).transpose()?;
+    let local = o.join.config.as_ref().map(|p| RunConfig::load(p, &o.join.overrides)).transpose()?;
     if let Some(c) = &local {
         c.zenoh.apply_frame_limit();
     }
     let scouting = local.as_ref().is_some_and(|c| c.zenoh.multicast_scouting);
-    let net_opts = runtime::net::joining(
-        o.connect.clone(),
-        o.listen.clone(),
-        scouting,
-        o.certs.as_deref(),
-        &proto::acl::Identity::Learner,
-        o.insecure,
-    )?;
+    let net_opts = o.join.net_options(scouting, &proto::acl::Identity::Learner)?;
     let session = tokio::select! {
         s = runtime::net::open(&net_opts) => s?,
         _ = shutdown.wait() => return Ok(()),
@@ -111,12 +93,12 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let mut cfg = match local {
         Some(cfg) => cfg,
         None => {
-            if !o.overrides.is_empty() {
+            if !o.join.overrides.is_empty() {
                 bail!("--set needs --config: a learner that joins with --connect alone takes the coordinator's config as it is");
             }
             match runtime::net::fetch_config(&session, &shutdown, &[]).await? {
                 Some(cfg) => {
-                    runtime::net::admit_code(&cfg, "learner", o.trust_run_code, false)?;
+                    runtime::net::admit_code(&cfg, "learner", o.join.trust_run_code, false)?;
                     cfg
                 }
                 None => return Ok(()),
