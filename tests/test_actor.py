@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -115,3 +116,44 @@ def test_a_suite_loads_by_entry_point_from_the_config():
     assert json.loads(r.stdout)["success_rate"] == 1.0
     r = h.run_cli("actor", "rollout", "--suite", "crl.envs.nowhere:suite", "--task", "x", "--episodes", "1")
     assert r.returncode != 0 and "does not load" in r.stderr
+
+
+def _allowed(pid: int) -> str:
+    """The CPUs the kernel lets process ``pid`` run on (``Cpus_allowed_list``)."""
+    return next(ln.split(":", 1)[1].strip() for ln in open(f"/proc/{pid}/status") if ln.startswith("Cpus_allowed_list"))
+
+
+def test_actors_started_apart_on_one_host_take_a_cpu_each(tmp_path):
+    """Actors started by hand with no thread settings (as systemd instances are) divide the
+    host: each claims a CPU no other holds and pins itself to it; one more than there are
+    CPUs runs unpinned on one thread; a SIGKILLed actor's CPU is free for the next."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: nothing to divide")
+    env = {"CRL_CPU_CLAIMS": str(tmp_path / "claims"), "OMP_NUM_THREADS": ""}  # no thread settings
+    port = h.free_port()
+    procs = []
+
+    def start(name):
+        log = tmp_path / f"{name}.log"
+        p = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", name], log, environ=env)
+        procs.append(p)
+        h.wait_for(lambda: "CPU" in log.read_text(), 60, f"{name} to say which CPU it holds")
+        return p, log
+
+    try:
+        held = []
+        for k in range(len(cpus)):
+            p, log = start(f"a{k}")
+            assert "holds CPU" in log.read_text(), log.read_text()
+            held.append(_allowed(p.pid))
+        assert sorted(held) == [str(c) for c in cpus], f"one CPU each, all different: {held}"
+        extra, log = start("extra")
+        assert "every CPU this actor may use is held" in log.read_text(), log.read_text()
+        assert _allowed(extra.pid) == _allowed(os.getpid()), "unpinned"
+        procs[0].kill()
+        procs[0].wait(10)
+        late, log = start("late")
+        assert _allowed(late.pid) == held[0], (held, _allowed(late.pid), log.read_text())
+    finally:
+        h.stop_all(procs)

@@ -80,7 +80,8 @@ fn hostname() -> String {
 async fn main() -> Result<()> {
     runtime::logging::init();
     let cli = Cli::parse();
-    runtime::cores::set_threads(cli.join.threads);
+    // Held until the process exits: the CPU of this host that is this actor's.
+    let _cpu = runtime::cores::share_host(cli.join.threads);
     match cli.cmd {
         Some(Cmd::Rollout { suite, task, policy, episodes, envs, image_size, seed, sample, record, json }) => {
             let o = actor::rollout::RolloutOptions {
