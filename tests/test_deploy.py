@@ -46,7 +46,10 @@ def env_file(path: Path) -> dict[str, str]:
 
 
 def installed(text: str, home: Path, env: Path) -> str:
-    """A deploy file as installed with crl at `home` and its environment file at `env`."""
+    """A deploy file as installed with crl at `home` and its environment file at `env`. The
+    files run the release build; the checkout under test has the debug build of the same
+    code, which runs in its place."""
+    text = text.replace("target/release/", "target/debug/")
     return text.replace("/etc/crl/crl.env", str(env)).replace("/opt/crl", str(home))
 
 
@@ -103,8 +106,9 @@ def test_the_units_run_a_fleet_through_the_standalone_router_and_the_coordinator
         procs.append(coord)
         actor_env = {**env, "CRL_ROUTER": "tcp/10.231.2.1:7447"}
         actor = exec_start(units["crl-actor@.service"], actor_home, actor_env, "0")
+        # The unit's EnvironmentFile, as systemd hands it to the process.
         procs.append(in_namespace(hosts.spares[1], actor_home, actor, tmp_path / "actor.log",
-                                  {"OMP_NUM_THREADS": env["OMP_NUM_THREADS"]}, hide=others("spare")))
+                                  dict(actor_env), hide=others("spare")))
 
         # Training has begun: SIGKILL the coordinator; systemd (Restart=on-failure) runs the
         # same command again, and --continue resumes the run.
@@ -141,8 +145,8 @@ def command_lines() -> list[tuple[str, list[str]]]:
             for c in doc["spec"]["template"]["spec"]["containers"]:
                 out.append((f"k8s {doc['metadata']['name']}", [*c["command"], *c["args"]]))
     slurm = (DEPLOY / "slurm" / "crl.sbatch").read_text()
-    for m in re.finditer(r"target/debug/(coordinator|actor) ([^&\n]+)", slurm):
-        out.append(("slurm", [f"/opt/crl/target/debug/{m.group(1)}", *shlex.split(m.group(2).replace("\\", ""))]))
+    for m in re.finditer(r"target/release/(coordinator|actor) ([^&\n]+)", slurm):
+        out.append(("slurm", [f"/opt/crl/target/release/{m.group(1)}", *shlex.split(m.group(2).replace("\\", ""))]))
     container = (DEPLOY / "container" / "Containerfile").read_text()
     entry = json.loads(re.search(r"^ENTRYPOINT (\[.*\])$", container, re.M).group(1))
     out.append(("container entry point", [*entry, "--connect", "tcp/HOST:7447", "--insecure"]))
@@ -193,3 +197,15 @@ def test_the_slurm_container_and_kubernetes_command_lines_run_a_coordinator_that
                            f"{who}'s actor ({name}) to join the run of {what}")
         finally:
             h.stop_all(reversed(procs))
+
+
+def test_every_deploy_file_runs_the_release_build():
+    """A cluster runs the optimised binaries: every command line of the systemd units, the
+    Kubernetes manifests, the Slurm script and the container names target/release, and no
+    deploy file runs a binary of the debug build."""
+    lines = [argv[0] for _, argv in command_lines()]
+    lines += [unit(u)["ExecStart"].split()[0] for u in sorted((DEPLOY / "systemd").glob("*.service"))]
+    assert lines and all("/target/release/" in b for b in lines), lines
+    for f in DEPLOY.rglob("*"):
+        if f.is_file():
+            assert "target/debug/" not in f.read_text(), f

@@ -17,7 +17,7 @@ spec:
       containers:
         - name: actor
           image: crl:latest
-          command: ["/opt/crl/target/debug/actor"]
+          command: ["/opt/crl/target/release/actor"]
           args: ["--connect", "tcp/crl-router:7447", "--insecure", "--id", "$(POD_NAME)", "--follow"]
           env:
             - name: POD_NAME

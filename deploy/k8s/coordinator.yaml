@@ -29,7 +29,7 @@ spec:
       containers:
         - name: coordinator
           image: crl:latest
-          command: ["/opt/crl/target/debug/coordinator"]
+          command: ["/opt/crl/target/release/coordinator"]
           args: ["start", "configs/quickstart.toml", "--listen", "tcp/0.0.0.0:7447", "--insecure",
                  "--run-dir", "/data/runs/quickstart", "--actors", "0", "--continue"]
           ports:

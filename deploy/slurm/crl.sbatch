@@ -28,12 +28,12 @@ HEAD=${NODES[0]}
 echo "crl: coordinator on $HEAD:$PORT, actors on ${NODES[*]:1} ($ACTORS_PER_NODE each), run $RUN_DIR"
 
 srun --nodes=1 --ntasks=1 --nodelist="$HEAD" \
-  target/debug/coordinator start "$CONFIG" --listen "tcp/0.0.0.0:$PORT" --insecure --run-dir "$RUN_DIR" --actors 0 --continue &
+  target/release/coordinator start "$CONFIG" --listen "tcp/0.0.0.0:$PORT" --insecure --run-dir "$RUN_DIR" --actors 0 --continue &
 COORDINATOR=$!
 
 for node in "${NODES[@]:1}"; do
   srun --nodes=1 --ntasks=1 --nodelist="$node" --export=ALL,CRL_HEAD="$HEAD",CRL_PORT="$PORT",CRL_N="$ACTORS_PER_NODE" \
-    bash -c 'for i in $(seq 0 $((CRL_N - 1))); do OMP_NUM_THREADS=1 target/debug/actor --connect "tcp/$CRL_HEAD:$CRL_PORT" --insecure --id "$(hostname)-$i" & done; wait' &
+    bash -c 'for i in $(seq 0 $((CRL_N - 1))); do target/release/actor --connect "tcp/$CRL_HEAD:$CRL_PORT" --insecure --id "$(hostname)-$i" & done; wait' &
 done
 
 # The run's end: actors hear Finished and exit; the coordinator's status is the job's.
