@@ -68,7 +68,8 @@ def coordinator(config: str | Path, run_dir: Path, port: int, *extra: str, log: 
 
 
 def actor(port: int, actor_id: str, log: Path, *extra: str) -> subprocess.Popen:
-    return start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, *extra], log)
+    """One actor process named `actor_id` (`--processes 1`: a test names each actor it counts)."""
+    return start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--processes", "1", *extra], log)
 
 
 def wait(p: subprocess.Popen, timeout: float, log: Path | None = None) -> int:

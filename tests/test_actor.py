@@ -136,7 +136,7 @@ def test_actors_started_apart_on_one_host_take_a_cpu_each(tmp_path):
 
     def start(name):
         log = tmp_path / f"{name}.log"
-        p = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", name], log, environ=env)
+        p = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", name, "--processes", "1"], log, environ=env)
         procs.append(p)
         h.wait_for(lambda: "CPU" in log.read_text(), 60, f"{name} to say which CPU it holds")
         return p, log
@@ -157,3 +157,49 @@ def test_actors_started_apart_on_one_host_take_a_cpu_each(tmp_path):
         assert _allowed(late.pid) == held[0], (held, _allowed(late.pid), log.read_text())
     finally:
         h.stop_all(procs)
+
+
+def _members(log) -> dict[str, int]:
+    """{member id: pid} of the latest start of each member in a host actor's log."""
+    import re
+
+    return {m.group(1): int(m.group(2)) for m in re.finditer(r"actor process started actor=(\S+) pid=(\d+)", h.plain_log(log))}
+
+
+def test_one_actor_command_fills_the_host_with_a_pinned_supervised_process_per_cpu(tmp_path):
+    """`actor --connect` and nothing else on this host starts an actor process per CPU, each
+    pinned to its own; one SIGKILLed mid-run is started again; together they run the whole run,
+    and the command exits 0 when it ends."""
+    import signal
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: one process is the whole host")
+    run, port = tmp_path / "run", h.free_port()
+    claims = {"CRL_CPU_CLAIMS": str(tmp_path / "claims")}
+    # Slowed episodes: the run lasts long enough to kill a process in it.
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.1}}", "--set", 'suite.train=["reach-left"]']
+    coord = h.coordinator(h.CONFIGS / "fixture.toml", run, port, "--actors", "0", *slow, environ=claims)
+    log = tmp_path / "host.log"
+    host = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", "box"], log,
+                   environ={**claims, "OMP_NUM_THREADS": ""})
+    try:
+        h.wait_for(lambda: len(_members(log)) == len(cpus), 60, "a process per CPU")
+        first = _members(log)
+        assert sorted(first) == [f"box-{k}" for k in range(len(cpus))], first
+        assert sorted(_allowed(pid) for pid in first.values()) == [str(c) for c in cpus], "each pinned to its own CPU"
+        h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
+                   180, "training to start")
+        os.kill(first["box-0"], signal.SIGKILL)
+        h.wait_for(lambda: _members(log).get("box-0") not in (None, first["box-0"]), 60, "box-0 to start again")
+        assert "starting it again" in h.plain_log(log)
+        assert h.wait(coord, 600, run.parent / "run.coordinator.log") == 0, h.logs(run)
+        assert h.wait(host, 90, log) == 0, h.plain_log(log)[-3000:]
+    finally:
+        h.stop_all([host, coord])
+    text = h.plain_log(run.parent / "run.coordinator.log")
+    for k in range(len(cpus)):
+        assert f"actor joined actor=box-{k}" in text, text[-3000:]
+    assert "every actor process of this host finished" in h.plain_log(log)
+    m = h.matrix(run)
+    assert len(m["S"]) == len(m["tasks"]), "the whole run"

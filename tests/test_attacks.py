@@ -105,7 +105,7 @@ def _actor_against(tmp_path: Path, config: str, name: str, *flags: str, until: s
     with _router(port) as z:
         q = z.declare_queryable("crl/evil/config", lambda query: query.reply(query.key_expr, config.encode()))
         env = h.env() | {"CRL_CACHE_DIR": str(cache)}
-        p = subprocess.Popen([str(h.BIN / "actor"), "--connect", f"tcp/127.0.0.1:{port}", "--id", name, *flags],
+        p = subprocess.Popen([str(h.BIN / "actor"), "--connect", f"tcp/127.0.0.1:{port}", "--id", name, "--processes", "1", *flags],
                              stdout=open(log, "ab"), stderr=subprocess.STDOUT, env=env, cwd=h.ROOT)
         try:
             if until is not None:

@@ -159,7 +159,7 @@ def runnable(argv: list[str], port: int, run_dir: Path) -> list[str]:
     directory, a pod's or a host's name); the coordinator runs the fixture config."""
     fill = {"$CONFIG": str(h.CONFIGS / "fixture.toml"), "configs/quickstart.toml": str(h.CONFIGS / "fixture.toml"),
             "$RUN_DIR": str(run_dir), "/data/runs/quickstart": str(run_dir), "$(POD_NAME)": "pod-0",
-            "$(hostname)-$i": "node-0", "$CRL_HEAD": "127.0.0.1", "crl-router": "127.0.0.1", "HOST": "127.0.0.1",
+            "$(hostname)-$i": "node-0", "$node": "node-0", "$CRL_HEAD": "127.0.0.1", "$HEAD": "127.0.0.1", "crl-router": "127.0.0.1", "HOST": "127.0.0.1",
             "$CRL_PORT": str(port), "$PORT": str(port), "7447": str(port)}
     out = [Path(argv[0]).name]
     for arg in argv[1:]:

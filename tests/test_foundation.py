@@ -28,7 +28,7 @@ def slow_run_with_an_extra_actor(tmp_path, actor_id):
     slow = ["--set", "suite.perturbations={reach-left={delay=0.2}}", "--set", 'suite.train=["reach-left"]']
     p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow, environ=LEASES_LOGGED)
     log = tmp_path / f"{actor_id}.log"
-    extra = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--envs", "4"], log,
+    extra = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--processes", "1", "--envs", "4"], log,
                     environ=LEASES_LOGGED)
     h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
                180, "training to start")

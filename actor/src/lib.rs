@@ -7,6 +7,7 @@
 
 pub mod adapters;
 pub mod episodes;
+pub mod fleet;
 pub mod host;
 pub mod leases;
 pub mod publish;

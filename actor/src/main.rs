@@ -26,6 +26,14 @@ struct Cli {
     /// exiting; stop with Ctrl-C. Needs the coordinator's config (no --config).
     #[arg(long)]
     follow: bool,
+    /// Actor processes on this host (default: one per CPU this actor may run on that no
+    /// other actor of the host holds, at most the cgroup's CPU quota; each pinned to its own
+    /// share and supervised). A secured actor is one process: its certificate names one actor.
+    #[arg(long)]
+    processes: Option<usize>,
+    /// The CPUs the actor processes share (default: every CPU this process may run on).
+    #[arg(long, value_parser = parse_cpus)]
+    cpus: Option<Vec<usize>>,
     #[command(subcommand)]
     cmd: Option<Cmd>,
 }
@@ -72,6 +80,49 @@ enum Cmd {
     },
 }
 
+fn parse_cpus(s: &str) -> Result<Vec<usize>, String> {
+    runtime::cores::parse_cpus(s)
+}
+
+/// The shares of this host that `actor --connect` fills with actor processes (empty: this
+/// process is the one actor).
+fn host_layout(cli: &Cli) -> Result<Vec<runtime::cores::Share>> {
+    let secured = cli.join.join.is_some() || cli.join.certs.is_some();
+    if secured {
+        if cli.processes.is_some_and(|n| n > 1) {
+            anyhow::bail!("--processes {} with --join or --certs: a certificate names one actor; start one actor per join token (`coordinator token` makes more) to fill the host", cli.processes.unwrap_or(0));
+        }
+        return Ok(vec![]);
+    }
+    let available = runtime::cores::available();
+    let cpus = match &cli.cpus {
+        Some(c) => {
+            if let Some(bad) = c.iter().find(|c| !available.contains(c)) {
+                anyhow::bail!(
+                    "--cpus: CPU {bad} is not one this process may run on ({})",
+                    runtime::cores::format_cpus(&available)
+                );
+            }
+            c.clone()
+        }
+        None => {
+            let free = actor::fleet::free_cpus(&available, &runtime::cores::claims_dir());
+            if free.is_empty() {
+                available
+            } else {
+                free
+            }
+        }
+    };
+    let quota = std::fs::read_to_string("/sys/fs/cgroup/cpu.max").ok().and_then(|t| runtime::cores::quota_cpus(&t));
+    // --threads or OMP_NUM_THREADS without --processes: the user sized this one process.
+    let told = cli.join.threads.is_some() || std::env::var("OMP_NUM_THREADS").is_ok_and(|v| !v.trim().is_empty());
+    if cli.processes.is_none() && told {
+        return Ok(vec![]);
+    }
+    Ok(actor::fleet::layout(&cpus, cli.processes, quota))
+}
+
 fn hostname() -> String {
     runtime::net::hostname().unwrap_or_else(|| "host".into())
 }
@@ -80,6 +131,28 @@ fn hostname() -> String {
 async fn main() -> Result<()> {
     runtime::logging::init();
     let cli = Cli::parse();
+    if cli.cmd.is_none() {
+        let shares = host_layout(&cli)?;
+        if !shares.is_empty() {
+            runtime::cores::set_threads(Some(1));
+            let id = cli.id.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+            proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
+            // What would stop every member at its start stops here, once, with its reason.
+            let who = proto::acl::Identity::Actor(id.clone());
+            runtime::net::joining(
+                cli.join.connect.clone(),
+                cli.join.listen.clone(),
+                false,
+                None,
+                &who,
+                cli.join.insecure,
+            )?;
+            return actor::fleet::run(&id, shares, runtime::shutdown::Shutdown::on_signals()).await;
+        }
+        if let Some(cpus) = &cli.cpus {
+            runtime::cores::pin(cpus)?;
+        }
+    }
     // Held until the process exits: the CPU of this host that is this actor's.
     let _cpu = runtime::cores::share_host(cli.join.threads);
     match cli.cmd {

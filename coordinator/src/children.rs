@@ -8,7 +8,6 @@ use proto::msg::LeaseKey;
 use runtime::cores::{self, Share};
 use runtime::shutdown::Shutdown;
 use std::path::{Path, PathBuf};
-use std::process::Stdio;
 
 /// The directory of crl's binaries: `$CRL_BIN_DIR`, else the one holding this executable.
 pub fn bin_dir() -> PathBuf {
@@ -39,11 +38,7 @@ pub struct Child {
     restart_at: Option<std::time::Instant>,
 }
 
-/// How long a child that exited waits before it starts again: 1 s, doubling per restart,
-/// at most a minute (a child that cannot start does not spin).
-pub fn backoff(restarts: u32) -> std::time::Duration {
-    std::time::Duration::from_secs(1u64 << restarts.min(6)).min(std::time::Duration::from_secs(60))
-}
+pub use runtime::procs::backoff;
 
 /// Starts `bin` with `args`, output appended to `logs/{name}.log`, pinned to the CPUs `pin`
 /// when given.
@@ -78,24 +73,8 @@ fn start_with(
 fn spawn(cmd: std::process::Command, name: &str, pin: Option<&[usize]>, log_dir: &Path) -> Result<Child> {
     std::fs::create_dir_all(log_dir)?;
     let log = log_dir.join(format!("{name}.log"));
-    let out = std::fs::OpenOptions::new().create(true).append(true).open(&log)?;
-    let mut cmd = tokio::process::Command::from(cmd);
-    cmd.stdin(Stdio::null()).stdout(out.try_clone()?).stderr(out).kill_on_drop(true);
     let cpus = pin.map(<[usize]>::to_vec);
-    let pinned = cpus.clone();
-    // SAFETY: prctl and sched_setaffinity are async-signal-safe; prctl only asks the kernel to
-    // send SIGTERM to the child when this process dies (a killed coordinator leaves no
-    // orphans), and the affinity set here is inherited by every thread the child starts.
-    unsafe {
-        cmd.pre_exec(move || {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            match &pinned {
-                Some(c) => cores::pin(c),
-                None => Ok(()),
-            }
-        });
-    }
-    let proc = cmd.spawn()?;
+    let proc = runtime::procs::spawn_pinned(cmd, pin, Some(&log))?;
     let on = cpus.as_deref().map(cores::format_cpus).unwrap_or_else(|| "any".into());
     tracing::info!(name, pid = proc.id(), cpus = %on, log = %log.display(), "started");
     Ok(Child {
@@ -134,12 +113,7 @@ pub fn learner_share(l: &LearnerSection) -> Result<(Share, bool)> {
 
 /// Sends SIGTERM to a child.
 fn terminate(c: &Child) {
-    if let Some(pid) = c.proc.id() {
-        // SAFETY: plain kill(2) on our own child's pid.
-        unsafe {
-            libc::kill(pid as i32, libc::SIGTERM);
-        }
-    }
+    runtime::procs::terminate(&c.proc);
 }
 
 /// Waits up to `secs` for every child to exit, then kills the rest.
@@ -406,16 +380,5 @@ impl Children {
             terminate(c);
         }
         reap(&mut self.list, secs).await;
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn restarts_back_off_from_one_second_to_a_minute() {
-        let secs: Vec<u64> = (0..9).map(|k| backoff(k).as_secs()).collect();
-        assert_eq!(secs, vec![1, 2, 4, 8, 16, 32, 60, 60, 60]);
     }
 }

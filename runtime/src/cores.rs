@@ -137,14 +137,23 @@ pub fn claims_dir() -> PathBuf {
         return PathBuf::from(d);
     }
     let shm = Path::new("/dev/shm");
-    if shm.is_dir() { shm.join("crl-cpus") } else { std::env::temp_dir().join("crl-cpus") }
+    if shm.is_dir() {
+        shm.join("crl-cpus")
+    } else {
+        std::env::temp_dir().join("crl-cpus")
+    }
 }
 
 /// Claims the first of `cpus` that no other process holds in `dir`; None when all are held.
 pub fn claim(cpus: &[usize], dir: &Path) -> Option<CpuClaim> {
     std::fs::create_dir_all(dir).ok()?;
     cpus.iter().find_map(|&cpu| {
-        let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(dir.join(format!("cpu-{cpu}.lock"))).ok()?;
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(dir.join(format!("cpu-{cpu}.lock")))
+            .ok()?;
         // SAFETY: flock on a file descriptor this function owns; it takes no pointers.
         let held = unsafe { libc::flock(std::os::fd::AsRawFd::as_raw_fd(&f), libc::LOCK_EX | libc::LOCK_NB) } == 0;
         held.then_some(CpuClaim { cpu, _lock: f })
@@ -171,11 +180,17 @@ pub fn share_host(threads: Option<usize>) -> Option<CpuClaim> {
     let held = claim(&cpus, &claims_dir());
     match &held {
         Some(c) if cpus.len() > 1 => match pin(&[c.cpu]) {
-            Ok(()) => tracing::info!(cpu = c.cpu, "this actor holds CPU {} of this host (others started here take others)", c.cpu),
+            Ok(()) => tracing::info!(
+                cpu = c.cpu,
+                "this actor holds CPU {} of this host (others started here take others)",
+                c.cpu
+            ),
             Err(e) => tracing::warn!(cpu = c.cpu, error = %e, "could not pin to the CPU claimed"),
         },
         Some(_) => {}
-        None => tracing::info!(cpus = %format_cpus(&cpus), "every CPU this actor may use is held by another: it runs unpinned, one thread per pool"),
+        None => {
+            tracing::info!(cpus = %format_cpus(&cpus), "every CPU this actor may use is held by another: it runs unpinned, one thread per pool")
+        }
     }
     set_threads(Some(told.unwrap_or(1)));
     held

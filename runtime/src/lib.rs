@@ -15,6 +15,7 @@ pub mod files;
 pub mod join;
 pub mod logging;
 pub mod net;
+pub mod procs;
 #[cfg(feature = "python")]
 pub mod python;
 pub mod shm;
