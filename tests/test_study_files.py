@@ -57,6 +57,8 @@ def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
     cells = [c.strip().strip("*") for c in next(ln for ln in report.splitlines() if ln.startswith(f"| {row} |")).split("|")[2:-1]]
     assert cells[0] == "1" and cells[1] == f"{100 * m['metrics']['AVG']:.1f}", (cells, m["metrics"])
     assert "On unseen initial states of the same tasks" in report, report
+    png = out / "rows" / row / "plots" / "states.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"(rows/{row}/plots/states.png)" in report, report
     if study.stem == "paper-table3":
         a = json.loads((run / "analysis.json").read_text())
         assert a["geometry"]["layers"] >= 0 and 0 <= a["fisher_energy"]["mean"] <= 1, a

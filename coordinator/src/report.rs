@@ -65,6 +65,9 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
         }
     }
     let _ = writeln!(s, "\n![success matrix](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n");
+    if m.states.is_some() {
+        let _ = writeln!(s, "![states trained on and unseen](plots/states.png)\n");
+    }
     s
 }
 
@@ -134,7 +137,7 @@ pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> 
     std::fs::create_dir_all(out.join("plots"))?;
     std::fs::write(
         out.join("report.md"),
-        format!("# crl study\n\nMean ± standard error over seeds (success, %; a row of one seed shows its mean alone).\n\n{table}\n![success matrices](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n"),
+        format!("# crl study\n\nMean ± standard error over seeds (success, %; a row of one seed shows its mean alone).\n\n{table}\n![success matrices](plots/success_matrix.png)\n\n![retention](plots/retention.png)\n{}", states_plot(runs)),
     )?;
     plots(runs, Some(out))?;
     Ok(format!("{table}\nreport: {}", out.join("report.md").display()))
@@ -186,6 +189,16 @@ pub fn analysis_table(dirs: &[PathBuf]) -> Result<String> {
         );
     }
     Ok(s)
+}
+
+/// The link to `plots/states.png` when every run of `runs` has the state split.
+fn states_plot(runs: &[PathBuf]) -> String {
+    let split = runs.iter().all(|d| load_run(d).is_ok_and(|(m, _, _)| m.states.is_some()));
+    if split {
+        "\n![states trained on and unseen](plots/states.png)\n".into()
+    } else {
+        String::new()
+    }
 }
 
 /// One row of the aggregated table: a method over its seeds.

@@ -150,7 +150,7 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
             report::analysis_table(&dirs)?
         );
     }
-    std::fs::create_dir_all(root.join("plots"))?;
+    let plots = row_plots(&root, &rows, &s.seeds)?;
     // What each row changes in the run config, so that a reader knows which is which.
     let what: String = rows
         .iter()
@@ -181,12 +181,32 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
         )
     };
     let md = format!(
-        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %; a row of one seed shows its mean alone); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}{mini}",
+        "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %; a row of one seed shows its mean alone); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}{mini}{plots}",
         s.name, base.display(), rows.iter().map(|(l, _)| l.as_str()).collect::<Vec<_>>(), s.seeds
     );
     std::fs::write(root.join("report.md"), &md)?;
     println!("{table}\nreport: {}", root.join("report.md").display());
     Ok(root.join("report.md"))
+}
+
+/// Each complete row's plots over its seeds (`rows/{label}/plots/`: the mean matrix, and the
+/// states trained on against unseen ones), and the report's section that shows them.
+fn row_plots(root: &Path, rows: &[(String, Vec<String>)], seeds: &[u64]) -> Result<String> {
+    let mut md = String::from("\n## Plots (mean over seeds)\n\n| row | success matrix | states trained on (solid) and unseen (dashed) |\n| --- | --- | --- |\n");
+    let mut any = false;
+    for (label, _) in rows {
+        let dirs: Vec<PathBuf> = seeds.iter().map(|seed| root.join(format!("{label}-s{seed}"))).collect();
+        if !dirs.iter().all(|d| RunState::is_finished(d)) {
+            continue;
+        }
+        let out = root.join("rows").join(label);
+        report::plots(&dirs, Some(&out))?;
+        let states = out.join("plots").join("states.png");
+        let cell = if states.exists() { format!("![{label}](rows/{label}/plots/states.png)") } else { "–".into() };
+        md += &format!("| `{label}` | ![{label}](rows/{label}/plots/success_matrix.png) | {cell} |\n");
+        any = true;
+    }
+    Ok(if any { md } else { String::new() })
 }
 
 /// ", about M min left" for `left` runs at the mean of the runs in `took` (nothing before

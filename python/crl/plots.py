@@ -2,8 +2,9 @@
 per-task retention curves of the paper's Fig. 3.
 
 ``python -m crl.plots RUN_DIR [RUN_DIR ...] [--out DIR]`` reads ``success_matrix.json`` and
-writes ``plots/success_matrix.png`` and ``plots/retention.png`` (into ``RUN_DIR`` for one run,
-into ``--out`` for several, where the matrices are averaged).
+writes ``plots/success_matrix.png`` and ``plots/retention.png``, and for runs that evaluate
+states they did not train on ``plots/states.png`` (into ``RUN_DIR`` for one run, into
+``--out`` for several, where the matrices are averaged).
 """
 from __future__ import annotations
 
@@ -59,11 +60,41 @@ def retention(m: dict, path: str, title: str) -> None:
     plt.close(fig)
 
 
+def states(m: dict, path: str, title: str) -> None:
+    """Each training task's success after each stage on the initial states trained on (solid)
+    and on unseen ones (dashed): whether what a stage learns, and what a later stage takes
+    away, holds beyond the states GRPO saw."""
+    st = m["states"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    stages = list(range(len(st["trained"]["S"]) + 1))
+    for j, task in enumerate(m["tasks"]):
+        seen = [st["trained"]["S0"][j], *(r[j] for r in st["trained"]["S"])]
+        unseen = [st["unseen"]["S0"][j], *(r[j] for r in st["unseen"]["S"])]
+        line, = ax.plot(stages, np.array(seen) * 100, marker="o", label=f"{task}: trained on ({st['trained_states'][j]})")
+        ax.plot(stages, np.array(unseen) * 100, marker="s", ls="--", color=line.get_color(),
+                label=f"{task}: unseen ({st['unseen_states'][j]})")
+    ax.set_xticks(stages, ["base", *(m.get("stage_labels") or [str(k) for k in stages[1:]])], rotation=20, fontsize=7)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-2, 102)
+    ax.set_title(title)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def mean_matrix(ms: list[dict]) -> dict:
     """Element-wise mean of matrices of the same shape (several seeds)."""
     out = dict(ms[0])
     for k in ("S0", "S", "H0", "H"):
         out[k] = np.mean([np.array(m[k], dtype=float) for m in ms], axis=0).tolist()
+    if all("states" in m for m in ms):
+        out["states"] = dict(ms[0]["states"])
+        for part in ("trained", "unseen"):
+            out["states"][part] = {k: np.mean([np.array(m["states"][part][k], dtype=float) for m in ms], axis=0).tolist()
+                                   for k in ("S0", "S")}
+    else:
+        out.pop("states", None)
     return out
 
 
@@ -81,6 +112,8 @@ def main(argv=None) -> None:
     title = os.path.basename(os.path.abspath(out)) + (f" (mean of {len(ms)} runs)" if len(ms) > 1 and len(shapes) == 1 else "")
     heatmap(m, os.path.join(out, "plots", "success_matrix.png"), title)
     retention(m, os.path.join(out, "plots", "retention.png"), title)
+    if "states" in m:
+        states(m, os.path.join(out, "plots", "states.png"), title)
 
 
 if __name__ == "__main__":

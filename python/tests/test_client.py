@@ -340,3 +340,38 @@ def test_latest_videos_are_the_highest_stage_on_this_host(tmp_path):
             (tmp_path / "videos" / f"stage-{stage}" / f"{t}-state0.mp4").write_bytes(b"")
     assert [p.relative_to(tmp_path).as_posix() for p in cc.latest_videos({"dir": str(tmp_path)})] == \
         ["videos/stage-10/a-state0.mp4", "videos/stage-10/b-state0.mp4"]
+
+
+def test_the_states_plot_draws_trained_and_unseen_states_per_task_and_seeds_average(tmp_path, monkeypatch):
+    """plots/states.png: a solid (trained on) and a dashed (unseen) line per training task over
+    base + stages; two seeds average element-wise; a run without the split gets no such plot."""
+    import json
+
+    from crl import plots
+
+    def run(k, trained, unseen):
+        d = tmp_path / f"r{k}"
+        d.mkdir()
+        m = {"tasks": ["a", "b"], "held_out": [], "S0": [0.1, 0.2], "S": [[0.5, 0.2], [0.4, 0.6]], "H0": [], "H": [[], []],
+             "metrics": {}, "stage_labels": ["a", "b"],
+             "states": {"trained_states": [4, 4], "unseen_states": [12, 12],
+                        "trained": {"S0": [0.0, 0.0], "S": trained, "metrics": {}},
+                        "unseen": {"S0": [0.25, 0.5], "S": unseen, "metrics": {}}}}
+        (d / "success_matrix.json").write_text(json.dumps(m))
+        return str(d)
+
+    drawn = {}
+    real = plots.states
+    monkeypatch.setattr(plots, "states", lambda m, path, title: (drawn.update(m=m), real(m, path, title)))
+    a = run(0, [[1.0, 0.0], [0.5, 1.0]], [[0.5, 0.5], [0.5, 0.5]])
+    b = run(1, [[0.0, 0.0], [0.5, 0.0]], [[0.5, 0.5], [0.5, 0.5]])
+    plots.main([a, b, "--out", str(tmp_path / "agg")])
+    assert drawn["m"]["states"]["trained"]["S"] == [[0.5, 0.0], [0.5, 0.5]], "the seeds' mean"
+    png = tmp_path / "agg" / "plots" / "states.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    drawn.clear()
+    m = json.loads((tmp_path / "r0" / "success_matrix.json").read_text())
+    del m["states"]
+    (tmp_path / "r0" / "success_matrix.json").write_text(json.dumps(m))
+    plots.main([a])
+    assert "m" not in drawn and not (tmp_path / "r0" / "plots" / "states.png").exists()
