@@ -11,11 +11,12 @@ use crate::host::Host;
 use crate::leases::LeaseClient;
 use crate::publish::Publisher;
 use crate::record::{RecordScope, Recorder};
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use proto::config::RunConfig;
 use proto::decode;
 use proto::keys::{Keys, ROLE_ACTOR};
 use proto::msg::*;
+use runtime::net::IntoAnyhow;
 use runtime::shutdown::{Shutdown, Tasks};
 use runtime::{alive, net};
 use std::path::PathBuf;
@@ -121,7 +122,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     let latest: Arc<Mutex<Adapters>> = Arc::default();
     // Wakes an idle actor: work entered the coordinator's queue, or a new adapter arrived.
     let wake = Arc::new(Notify::new());
-    let sub = session.declare_subscriber(keys.adapter()).await.map_err(|e| anyhow!("{e}"))?;
+    let sub = session.declare_subscriber(keys.adapter()).await.anyhow()?;
     let mut tasks = Tasks::new();
     let (l, w) = (latest.clone(), wake.clone());
     tasks.spawn("adapter", async move {
@@ -136,7 +137,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
             }
         }
     });
-    let ready = session.declare_subscriber(keys.work_ready()).await.map_err(|e| anyhow!("{e}"))?;
+    let ready = session.declare_subscriber(keys.work_ready()).await.anyhow()?;
     let w = wake.clone();
     tasks.spawn("work ready", async move {
         while let Ok(sample) = ready.recv_async().await {

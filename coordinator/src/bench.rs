@@ -14,6 +14,7 @@ use proto::config::RunConfig;
 use proto::keys::Keys;
 use proto::msg::{EpisodeSpec, Lease, WorkItem, WorkKind, WorkReply, WorkRequest};
 use proto::{decode, encode};
+use runtime::net::IntoAnyhow;
 use runtime::net::{self, NetOptions};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -111,7 +112,7 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
 
     // Baseline: a queryable that answers every query with a lease of the same size, until
     // `items` leases were handed out, then with Idle.
-    let bare_q = router.declare_queryable("crl/bench/bare/*").await.map_err(|e| anyhow!("{e}"))?;
+    let bare_q = router.declare_queryable("crl/bench/bare/*").await.anyhow()?;
     let handed = Arc::new(AtomicU64::new(0));
     let h = handed.clone();
     let bare = tokio::spawn(async move {

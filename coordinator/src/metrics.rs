@@ -327,7 +327,7 @@ mod tests {
         // training states only and forgets a's unseen states.
         let base = outcomes(&["a", "b", "h"], 8, |_, _| false);
         let s1 = outcomes(&["a", "b", "h"], 8, |t, _| t == "a");
-        let s2 = outcomes(&["a", "b", "h"], 8, |t, k| (t == "a" && k < 4) || (t == "b" && k < 4));
+        let s2 = outcomes(&["a", "b", "h"], 8, |t, k| (t == "a" || t == "b") && k < 4);
         let mut m =
             SuccessMatrix::from_base(train.clone(), held.clone(), vec![], Row::new(&train, &held, &base, &pool));
         m.push(Row::new(&train, &held, &s1, &pool));

@@ -120,7 +120,7 @@ impl StartOptions {
         if let Some(c) = &self.connect {
             cfg.zenoh.connect = vec![c.clone()];
         }
-        cfg.zenoh.check_security().map_err(|e| anyhow!("{e}"))?;
+        cfg.zenoh.check_security().map_err(anyhow::Error::msg)?;
         if cfg.zenoh.security == Security::Tls {
             // The resolved config names the directory wherever the run is resumed from.
             cfg.zenoh.certs = std::path::absolute(&cfg.zenoh.certs)?.to_string_lossy().to_string();

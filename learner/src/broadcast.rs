@@ -20,6 +20,7 @@
 use anyhow::{anyhow, Result};
 use proto::msg::AdapterVersion;
 use proto::{decode_adapter, encode};
+use runtime::net::IntoAnyhow;
 use runtime::net::{self, NetOptions};
 use runtime::shm::ShmPut;
 use std::time::{Duration, Instant};
@@ -45,7 +46,7 @@ async fn receiver(
             let _ = t.send((0, got.as_ref().copied().unwrap_or(u64::MAX), got.is_ok()));
         })
         .await
-        .map_err(|e| anyhow!("{e}"))?];
+        .anyhow()?];
     for (path, name) in PATHS.iter().enumerate().skip(1) {
         let t = tx.clone();
         subs.push(
@@ -57,7 +58,7 @@ async fn receiver(
                     let _ = t.send((path, v.unwrap_or(u64::MAX), v.is_some()));
                 })
                 .await
-                .map_err(|e| anyhow!("{e}"))?,
+                .anyhow()?,
         );
     }
     Ok(subs)
@@ -185,7 +186,7 @@ pub async fn run(receivers: usize, sizes_mb: &[f64], repeats: usize, port: u16) 
                     .attachment(version.to_le_bytes().to_vec())
                     .congestion_control(zenoh::qos::CongestionControl::Block)
                     .await
-                    .map_err(|e| anyhow!("{e}"))?;
+                    .anyhow()?;
                 all_arrived(&mut rx, path, version, receivers, WAIT).await?;
                 ms[path].push(t0.elapsed().as_secs_f64() * 1000.0);
             }

@@ -3,7 +3,8 @@
 //! in chunks by every process that holds it, and fetched by whoever lacks it, resuming a
 //! cut transfer where it stopped and refusing bytes whose hash does not match.
 
-use anyhow::{anyhow, bail, Context, Result};
+use crate::net::IntoAnyhow;
+use anyhow::{bail, Context, Result};
 use proto::keys::Keys;
 use proto::msg::{BlobReply, BlobRequest, FileHash};
 use proto::{decode, encode};
@@ -73,7 +74,7 @@ pub async fn serve(
     keys: &Keys,
     blobs: Blobs,
 ) -> Result<impl std::future::Future<Output = ()>> {
-    let queryable = session.declare_queryable(keys.blob("*")).await.map_err(|e| anyhow!("{e}"))?;
+    let queryable = session.declare_queryable(keys.blob("*")).await.anyhow()?;
     for (sha, path) in blobs.lock().unwrap().iter() {
         tracing::info!(sha256 = %sha, path = %path.display(), "serving artefact");
     }

@@ -8,6 +8,19 @@
 
 use anyhow::{Context, Result};
 
+/// Zenoh's errors (boxed, without `std::error::Error` on the box) as `anyhow` errors, their
+/// message and sources kept: `session.declare_subscriber(key).await.anyhow()?`.
+pub trait IntoAnyhow<T> {
+    /// The result with its error as an [`anyhow::Error`].
+    fn anyhow(self) -> anyhow::Result<T>;
+}
+
+impl<T> IntoAnyhow<T> for Result<T, zenoh::Error> {
+    fn anyhow(self) -> anyhow::Result<T> {
+        self.map_err(anyhow::Error::from_boxed)
+    }
+}
+
 /// How a process joins the fabric.
 #[derive(Debug, Clone)]
 pub struct NetOptions {
@@ -171,7 +184,7 @@ pub async fn router(
 ) -> Result<()> {
     let mut c = zenoh::Config::from_file(config_file).map_err(|e| anyhow::anyhow!("{}: {e}", config_file.display()))?;
     if let Some(l) = listen {
-        c.insert_json5("listen/endpoints", &serde_json::to_string(&[l])?).map_err(|e| anyhow::anyhow!("{e}"))?;
+        c.insert_json5("listen/endpoints", &serde_json::to_string(&[l])?).anyhow()?;
     }
     let mode = c.get_json("mode").unwrap_or_default();
     if !mode.contains("router") {
@@ -195,13 +208,11 @@ pub async fn router(
         }
         tracing::warn!(endpoint = %e, "INSECURE: the router listens on plain TCP beyond loopback (--insecure)");
     }
-    let session = zenoh::open(c)
-        .await
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("starting the router of {}", config_file.display()))?;
+    let session =
+        zenoh::open(c).await.anyhow().with_context(|| format!("starting the router of {}", config_file.display()))?;
     tracing::info!(listen, zid = %session.zid(), "router up");
     shutdown.wait().await;
-    session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+    session.close().await.anyhow()?;
     tracing::info!("router stopped");
     Ok(())
 }
@@ -220,7 +231,7 @@ pub async fn open(opts: &NetOptions) -> Result<zenoh::Session> {
     if let Some(w) = waiting {
         w.abort();
     }
-    r.map_err(|e| anyhow::anyhow!("{e}")).with_context(|| {
+    r.anyhow().with_context(|| {
         format!(
             "cannot open a Zenoh session (listen {:?}, connect {:?}); is the port free / the address right?",
             opts.listen, opts.connect

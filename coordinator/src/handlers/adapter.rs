@@ -5,8 +5,7 @@ use super::prelude::*;
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, shared, .. } = *c;
-    let err = |e: zenoh::Error| anyhow!("{e}");
-    let adapter_sub = session.declare_subscriber(keys.adapter()).await.map_err(err)?;
+    let adapter_sub = session.declare_subscriber(keys.adapter()).await.anyhow()?;
     let sh = shared.clone();
     tasks.spawn("adapter", async move {
         while let Ok(s) = adapter_sub.recv_async().await {

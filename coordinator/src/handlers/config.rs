@@ -5,8 +5,7 @@ use super::prelude::*;
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, cfg, .. } = *c;
-    let err = |e: zenoh::Error| anyhow!("{e}");
-    let config_q = session.declare_queryable(keys.config()).await.map_err(err)?;
+    let config_q = session.declare_queryable(keys.config()).await.anyhow()?;
     let text = cfg.to_toml();
     tasks.spawn("config", async move {
         while let Ok(q) = config_q.recv_async().await {

@@ -5,8 +5,7 @@ use super::prelude::*;
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, shared, .. } = *c;
-    let err = |e: zenoh::Error| anyhow!("{e}");
-    let eval_sub = session.declare_subscriber(keys.eval_all()).await.map_err(err)?;
+    let eval_sub = session.declare_subscriber(keys.eval_all()).await.anyhow()?;
     let sh = shared.clone();
     tasks.spawn("eval", async move {
         while let Ok(s) = eval_sub.recv_async().await {

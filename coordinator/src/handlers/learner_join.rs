@@ -5,8 +5,7 @@ use super::prelude::*;
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, shared, .. } = *c;
-    let err = |e: zenoh::Error| anyhow!("{e}");
-    let join_q = session.declare_queryable(keys.learner_join()).await.map_err(err)?;
+    let join_q = session.declare_queryable(keys.learner_join()).await.anyhow()?;
     let sh = shared.clone();
     tasks.spawn("learner/join", async move {
         while let Ok(q) = join_q.recv_async().await {

@@ -5,8 +5,7 @@ use super::prelude::*;
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, shared, log, .. } = *c;
-    let err = |e: zenoh::Error| anyhow!("{e}");
-    let learner_sub = session.declare_subscriber(keys.metrics(proto::keys::METRICS_LEARNER)).await.map_err(err)?;
+    let learner_sub = session.declare_subscriber(keys.metrics(proto::keys::METRICS_LEARNER)).await.anyhow()?;
     let sh = shared.clone();
     let l = log.clone();
     tasks.spawn("metrics/learner", async move {
@@ -17,7 +16,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             }
         }
     });
-    let actor_sub = session.declare_subscriber(keys.actor_metrics_all()).await.map_err(err)?;
+    let actor_sub = session.declare_subscriber(keys.actor_metrics_all()).await.anyhow()?;
     let l = log.clone();
     let sh = shared.clone();
     tasks.spawn("metrics/actor", async move {

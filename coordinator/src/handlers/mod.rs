@@ -41,11 +41,12 @@ pub struct Ctx<'a> {
 mod prelude {
     pub use super::Ctx;
     pub use crate::ledger::{LearnerSlot, Ledger, Turn, IDLE_RETRY_MS};
-    pub use anyhow::{anyhow, Result};
+    pub use anyhow::Result;
     pub use proto::keys::{Keys, ROLE_ACTOR, ROLE_LEARNER};
     pub use proto::msg::*;
     pub use proto::{decode, encode};
     pub use runtime::alive::{self, Change};
+    pub use runtime::net::IntoAnyhow;
     pub use runtime::shutdown::Tasks;
     pub use std::sync::Arc;
     pub use std::time::{Duration, Instant};

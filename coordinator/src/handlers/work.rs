@@ -5,8 +5,7 @@ use super::prelude::*;
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, cfg, shared, .. } = *c;
-    let err = |e: zenoh::Error| anyhow!("{e}");
-    let work_q = session.declare_queryable(keys.work_all()).await.map_err(err)?;
+    let work_q = session.declare_queryable(keys.work_all()).await.anyhow()?;
     let sh = shared.clone();
     let group = cfg.grpo.group_size as u64;
     tasks.spawn("work", async move {

@@ -19,6 +19,7 @@ use proto::config::RunConfig;
 use proto::keys::{Keys, ROLE_LEARNER};
 use proto::msg::*;
 use proto::{decode, encode, FrameError};
+use runtime::net::IntoAnyhow;
 use runtime::shutdown::{Shutdown, Tasks};
 use runtime::{alive, artefact};
 use serde::{Deserialize, Serialize};
@@ -131,7 +132,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         inbox::bounded::<Inbound>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update), inbox::MAX_BYTES);
     let mut tasks = Tasks::new();
 
-    let sub = session.declare_subscriber(keys.traj_all()).await.map_err(|e| anyhow!("{e}"))?;
+    let sub = session.declare_subscriber(keys.traj_all()).await.anyhow()?;
     let t = tx.clone();
     tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {
@@ -144,7 +145,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     });
     if cfg.zenoh.security == proto::config::Security::Tls {
         // Only the coordinator may put here (the router's access control grants no one else).
-        let revoked = session.declare_subscriber(keys.revoked()).await.map_err(|e| anyhow!("{e}"))?;
+        let revoked = session.declare_subscriber(keys.revoked()).await.anyhow()?;
         let t = tx.clone();
         tasks.spawn("revoked", async move {
             while let Ok(s) = revoked.recv_async().await {
@@ -156,7 +157,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             }
         });
     }
-    let control = session.declare_queryable(keys.learner_control(o.epoch)).await.map_err(|e| anyhow!("{e}"))?;
+    let control = session.declare_queryable(keys.learner_control(o.epoch)).await.anyhow()?;
     let t = tx.clone();
     tasks.spawn("learner/control", async move {
         while let Ok(q) = control.recv_async().await {
@@ -175,7 +176,7 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
         }
     });
     let latest: Arc<Mutex<BTreeMap<String, ZBytes>>> = Arc::default();
-    let latest_q = session.declare_queryable(keys.adapter_latest()).await.map_err(|e| anyhow!("{e}"))?;
+    let latest_q = session.declare_queryable(keys.adapter_latest()).await.anyhow()?;
     let l = latest.clone();
     tasks.spawn("adapter/latest", async move {
         while let Ok(q) = latest_q.recv_async().await {

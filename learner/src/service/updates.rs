@@ -2,6 +2,7 @@
 //! version it publishes (through shared memory to this host's actors).
 
 use super::*;
+use runtime::net::IntoAnyhow;
 
 impl Service {
     pub(super) fn update(&mut self, groups: &[crate::groups::Group]) -> Result<()> {
@@ -64,10 +65,7 @@ impl Service {
             "episodes": self.groups.counts.accepted, "tasks": tasks, "stats": stats, "time_ms": runtime::now_ms(),
         });
         writeln!(self.metrics_log, "{line}")?;
-        self.session
-            .put(self.keys.metrics(proto::keys::METRICS_LEARNER), line.to_string())
-            .wait()
-            .map_err(|e| anyhow!("{e}"))?;
+        self.session.put(self.keys.metrics(proto::keys::METRICS_LEARNER), line.to_string()).wait().anyhow()?;
         tracing::info!(
             version = self.state.version,
             decisions = batch.len(),
