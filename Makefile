@@ -69,7 +69,7 @@ bench: setup
 	CRL_BIN_DIR=target/release $(PY) benches/results.py
 
 bench-broadcast: setup
-	target/debug/learner bench-broadcast
+	target/debug/crl-bench broadcast
 
 bench-policy-server: setup
 	$(PY) benches/policy_server.py
@@ -80,10 +80,10 @@ bench-ray: setup
 	$(PY) benches/ray_rollout.py
 
 bench-leases: setup
-	target/debug/coordinator bench-leases
+	target/debug/crl-bench leases
 
 bench-learner: setup
-	target/debug/learner bench-update --config configs/quickstart.toml
+	target/debug/crl-bench update --config configs/quickstart.toml
 
 bench-adapter: setup
 	$(PY) benches/adapter_latency.py

@@ -66,11 +66,11 @@ BENCHES = {
         + f" (server/per-actor: {_pct(r['server_over_per_actor']['steps_per_s'])} steps/s, {_pct(r['server_over_per_actor']['mb_per_env'])} memory)"),
     "learner_update": (
         "GRPO update samples/s of the learner (Rust batch assembly + embedded trainer) vs a plain PyTorch loop on the same model and batch",
-        [crl_bin("learner"), "bench-update", "--config", "configs/quickstart.toml"],
+        [crl_bin("crl-bench"), "update", "--config", "configs/quickstart.toml"],
         lambda r: f"learner {r['learner_samples_per_s']:.0f} vs plain torch {r['plain_samples_per_s']:.0f} samples/s ({r['batch_steps']}-step batches): median {_pct(r['ratio'])}"),
     "leases": (
         "the coordinator's lease path with 1,000 simulated actors on 10 Zenoh client sessions vs a bare queryable answering the same queries",
-        [crl_bin("coordinator"), "bench-leases"],
+        [crl_bin("crl-bench"), "leases"],
         lambda r: (f"{r['coordinator']['leases_per_s']:.0f} vs {r['bare_zenoh']['leases_per_s']:.0f} leases/s ({_pct(r['ratio'])}); "
                    f"CPU-s per 1,000 leases {r['coordinator']['cpu_s_per_1000']:.2f} vs {r['bare_zenoh']['cpu_s_per_1000']:.2f}")),
     "adapter_latency": (
@@ -88,7 +88,7 @@ BENCHES = {
         _quickstart_row),
     "adapter_broadcast": (
         "an adapter frame from the learner's session to 8 actor sessions on one host, through crl's encode, shared-memory put and decode, vs bare puts of the same bytes over TCP and from one filled shared-memory buffer",
-        [crl_bin("learner"), "bench-broadcast"],
+        [crl_bin("crl-bench"), "broadcast"],
         lambda r: "; ".join(f"{s['mb']} MB: p50 {s['crl_p50_ms']:.1f} / p99 {s['crl_p99_ms']:.1f} ms (bare TCP {s['bare_p50_ms']:.1f} / {s['bare_p99_ms']:.1f}, "
                             f"bare SHM {s['bare_shm_p50_ms']:.1f} / {s['bare_shm_p99_ms']:.1f})" for s in r["sizes"])),
 }

@@ -12,7 +12,7 @@ from harness import BIN, CONFIGS, ROOT, env  # noqa: E402
 
 
 def pytest_sessionstart(session):
-    for b in ("coordinator", "actor", "learner"):
+    for b in ("coordinator", "actor", "learner", "crl-bench"):
         if not (BIN / b).exists():
             raise SystemExit(f"{BIN / b} is missing: run `make build` (or `make test`, which builds first)")
     r = subprocess.run([str(BIN / "learner"), "pretrain", "--config", str(CONFIGS / "fixture.toml")],

@@ -21,7 +21,7 @@ def zenoh_segments() -> set[Path]:
 
 
 def broadcast(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([str(BIN / "learner"), "bench-broadcast", "--port", str(free_port()), *args],
+    return subprocess.Popen([str(BIN / "crl-bench"), "broadcast", "--port", str(free_port()), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(), **kw)
 
 

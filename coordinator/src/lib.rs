@@ -7,7 +7,6 @@
 //! methods × seeds one after another; [`bench`] measures the lease path with many simulated
 //! actors.
 
-pub mod bench;
 pub mod bootstrap;
 pub mod children;
 pub mod claims;

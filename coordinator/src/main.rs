@@ -2,8 +2,7 @@
 //! validates a config; `coordinator report RUN_DIR...` aggregates runs of several seeds;
 //! `coordinator defaults` prints every config key with its default; `coordinator gen-certs
 //! DIR` makes a secured run's certificates; `coordinator router`
-//! runs a standalone router from a zenohd config; `coordinator bench-leases` measures the
-//! lease path. Parsing only: the work is the library's.
+//! runs a standalone router from a zenohd config. Parsing only: the work is the library's.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -142,19 +141,6 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Benchmark: leases per second through the coordinator's fabric with many simulated
-    /// actors over Zenoh, against bare Zenoh queries of the same shape (one JSON line).
-    BenchLeases {
-        /// Simulated actors.
-        #[arg(long, default_value_t = 1000)]
-        actors: usize,
-        /// Work items to lease and complete.
-        #[arg(long, default_value_t = 20000)]
-        items: u64,
-        /// Client sessions the actors share.
-        #[arg(long, default_value_t = 10)]
-        sessions: usize,
-    },
     /// docs/claims.md: the paper's findings against the runs of configs/study/paper-*.toml
     /// (claim, the paper's figure, crl's with mean ± s.e., holds or cannot tell).
     Claims {
@@ -245,9 +231,6 @@ async fn main() -> Result<()> {
         Cmd::Defaults { json } => {
             let d = proto::config::RunConfig::default();
             println!("{}", if json { d.to_json() } else { d.to_toml() });
-        }
-        Cmd::BenchLeases { actors, items, sessions } => {
-            println!("{}", coordinator::bench::run(actors, items, sessions).await?)
         }
         Cmd::Claims { runs, out } => {
             std::fs::write(&out, coordinator::claims::markdown(&runs)?)?;

@@ -8,8 +8,6 @@
 //! benchmarks.
 
 pub mod admission;
-pub mod bench;
-pub mod broadcast;
 pub mod groups;
 pub mod inbox;
 pub mod join;

@@ -41,35 +41,6 @@ enum Cmd {
         #[arg(long)]
         manifest: Option<PathBuf>,
     },
-    /// Benchmark: GRPO update throughput against a plain PyTorch loop on the same batch.
-    BenchUpdate {
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Groups per update.
-        #[arg(long, default_value_t = 4)]
-        groups: u32,
-        /// Steps per synthetic episode.
-        #[arg(long, default_value_t = 30)]
-        steps: u32,
-        #[arg(long, default_value_t = 5)]
-        repeats: u32,
-    },
-    /// Benchmark: an adapter version to N actor sessions on one host against a bare Zenoh
-    /// put of the same bytes (p50/p99 per size).
-    BenchBroadcast {
-        /// Actor sessions receiving every version.
-        #[arg(long, default_value_t = 8)]
-        receivers: usize,
-        /// Adapter sizes in MB.
-        #[arg(long, value_delimiter = ',', default_value = "0.1,10,200")]
-        sizes_mb: Vec<f64>,
-        /// Repeats per size and path (a third of them, at least 5, from 100 MB up).
-        #[arg(long, default_value_t = 30)]
-        repeats: usize,
-        /// The router's port on loopback.
-        #[arg(long, default_value_t = 7461)]
-        port: u16,
-    },
 }
 
 #[tokio::main]
@@ -86,17 +57,6 @@ async fn main() -> Result<()> {
                 runtime::files::write_atomic(&m, serde_json::json!({ "base": path }).to_string().as_bytes())?;
             }
             println!("{path}");
-            Ok(())
-        }
-        Some(Cmd::BenchUpdate { config, groups, steps, repeats }) => {
-            let cfg = cli.join.config_or_default(config)?;
-            runtime::python::init(&runtime::venv::resolve(Some(cfg.actors.python.as_str())))?;
-            let dir = std::env::temp_dir().join(format!("crl-bench-{}", std::process::id()));
-            tokio::task::block_in_place(|| learner::bench::run(&cfg, &dir.to_string_lossy(), groups, steps, repeats))
-        }
-        Some(Cmd::BenchBroadcast { receivers, sizes_mb, repeats, port }) => {
-            let r = learner::broadcast::run(receivers, &sizes_mb, repeats, port).await?;
-            println!("{r}");
             Ok(())
         }
         None => {

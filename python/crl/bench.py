@@ -3,7 +3,7 @@
 ``plain_grpo_update(config, batch, repeats)`` runs the same GRPO update as
 :class:`crl.trainer.Trainer` (same policy and base weights, same loss, AdamW, gradient clip,
 epochs and minibatches) written directly in torch, and returns samples (steps) per second.
-The Rust learner's ``learner bench-update`` times its own path on the same batch and reports
+``crl-bench update`` times the Rust learner's own path on the same batch and reports
 the ratio.
 """
 from __future__ import annotations

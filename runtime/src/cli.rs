@@ -94,7 +94,7 @@ impl JoinArgs {
     }
 
     /// The run config of `path` (else `--config`) with the `--set` overrides, or the defaults
-    /// when neither names a file (`learner pretrain`, `learner bench-update`).
+    /// when neither names a file (`learner pretrain`).
     pub fn config_or_default(&self, path: Option<PathBuf>) -> anyhow::Result<proto::config::RunConfig> {
         Ok(match path.or_else(|| self.config.clone()) {
             Some(p) => proto::config::RunConfig::load(&p, &self.overrides)?,

@@ -1,4 +1,4 @@
-//! `learner bench-broadcast`: how long an adapter version takes from the learner's session to
+//! `crl-bench broadcast`: how long an adapter version takes from the learner's session to
 //! N actor sessions on one host, against a bare Zenoh put of the same bytes, interleaved.
 //!
 //! The fabric is the one a run builds: a router (the coordinator's), the learner and N actors

@@ -1,4 +1,4 @@
-//! `coordinator bench-leases`: the coordinator's lease path with many simulated actors, over
+//! `crl-bench leases`: the coordinator's lease path with many simulated actors, over
 //! a real Zenoh router and client sessions in this process, against bare Zenoh queries of the
 //! same shape in the same command.
 //!
@@ -7,9 +7,9 @@
 //! reply with a lease-sized payload, so the ratio is what the coordinator's fabric (decode,
 //! the shared state's lock, the queue, encode) costs over the transport itself.
 
-use crate::fabric::Fabric;
-use crate::state::RunDir;
 use anyhow::{anyhow, Result};
+use coordinator::fabric::Fabric;
+use coordinator::state::RunDir;
 use proto::config::RunConfig;
 use proto::keys::Keys;
 use proto::msg::{EpisodeSpec, Lease, WorkItem, WorkKind, WorkReply, WorkRequest};

@@ -1,16 +1,16 @@
-//! `learner bench-update`: GRPO update throughput of the learner's path (Rust batch
+//! `crl-bench update`: GRPO update throughput of the learner's path (Rust batch
 //! assembly from trajectories + the embedded trainer) against a plain PyTorch loop over the
 //! same model and batch, in one process, interleaved.
 
-use crate::groups::Groups;
-use crate::trainer::{self, Batch, Trainer};
 use anyhow::Result;
+use learner::groups::Groups;
+use learner::trainer::{self, Batch, Trainer};
 use proto::config::RunConfig;
 use proto::msg::{DType, Tensor, Trajectory};
 
 /// Synthetic trajectories shaped like the suite's (random frames, tokens, rewards 0/1 so that
 /// every group has signal), grouped as the learner groups them.
-pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32) -> Vec<crate::groups::Group> {
+pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32) -> Vec<learner::groups::Group> {
     let g = cfg.grpo.group_size;
     let s = cfg.suite.image_size;
     let mut x: u64 = 0x2545F4914F6CDD1D;

@@ -1,0 +1,1 @@
+include!("../runtime/python_rpath.rs");
