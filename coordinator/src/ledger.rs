@@ -4,6 +4,7 @@
 //! refused — with the admission rules for results and adapters.
 
 use crate::queue::WorkQueue;
+use crate::refusals::{Refusals, Refused};
 use proto::msg::*;
 use runtime::alive::AliveSet;
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -28,9 +29,6 @@ pub struct Ledger {
     /// The newest adapter version of this incarnation: from the learner's answers, and from
     /// the adapter topic when a version there is the next one.
     pub version: u64,
-    /// Adapters on the topic whose version jumped ahead of the next one (forged, or the
-    /// versions between were lost): refused, and the learner is asked for its version.
-    pub refused_adapters: u64,
     /// Whether the learner should be asked for its version (a jump was heard).
     pub version_unsure: bool,
     /// Whether the learner of this incarnation has told its version yet: until it has, the
@@ -45,23 +43,6 @@ pub struct Ledger {
     /// The evaluation episodes issued and not yet pruned, by episode id: a result must match
     /// one of them.
     pub eval_open: HashMap<u64, OpenEval>,
-    /// Evaluation results refused because they match no open evaluation episode.
-    pub refused_results: u64,
-    /// Second results for an evaluation episode that already had one (a lease run again
-    /// whose first run was heard after all): not counted.
-    pub duplicate_results: u64,
-    /// Evaluation episodes whose simulator raised (counted as failures).
-    pub eval_errors: u64,
-    /// Frames that did not decode.
-    pub bad_frames: u64,
-    /// Answers on `learner/control` that could not be the learner's (another incarnation's,
-    /// undecodable, or listing a file their command may not hand over), refused.
-    pub refused_replies: u64,
-    /// Work requests and evaluation results that speak for another actor than the one whose
-    /// key they came on, refused.
-    pub impersonations: u64,
-    /// Results, completions and adapters of an older incarnation, refused.
-    pub stale: u64,
     /// The success rate of the learner's latest update (for the progress line and status).
     pub recent_success: Option<f64>,
     /// Training episodes completed in the current stage.
@@ -75,17 +56,13 @@ pub struct Ledger {
     /// Work completed in the current phase (a stage's training, or an evaluation), with
     /// when: its episodes must then be heard of ([`Ledger::requeue_unheard`]).
     pub completed: BTreeMap<u64, (WorkItem, Instant)>,
-    /// Completed work run again because its episodes never arrived.
-    pub requeued: u64,
     /// Leases one actor may hold at once (`actors.max_leases_per_actor`).
     pub max_leases_per_actor: usize,
-    /// Evaluation results refused because their actor does not hold that episode's lease.
-    pub foreign_results: u64,
-    /// Actor events refused ([`crate::events::EventBudget`]).
-    pub refused_events: u64,
     /// Actors whose access was revoked (`coordinator revoke`): their leases and results are
     /// refused.
     pub revoked: BTreeSet<String>,
+    /// What was refused or done again, counted (in the status).
+    refusals: Refusals,
 }
 
 /// An evaluation episode the coordinator issued: what its result must say.
@@ -144,34 +121,39 @@ impl Ledger {
         Ledger {
             lease_key,
             completed: BTreeMap::new(),
-            requeued: 0,
             max_leases_per_actor: 2,
-            foreign_results: 0,
-            refused_events: 0,
             revoked: BTreeSet::new(),
+            refusals: Refusals::default(),
             epoch,
-            stale: 0,
             queue: WorkQueue::new(lease_timeout),
             actors: AliveSet::default(),
             learners: AliveSet::default(),
             version: 0,
-            refused_adapters: 0,
             version_unsure: false,
             version_known: false,
             learner_version: 0,
             eval: HashMap::new(),
             eval_open: HashMap::new(),
-            refused_results: 0,
-            duplicate_results: 0,
-            eval_errors: 0,
-            bad_frames: 0,
-            refused_replies: 0,
-            impersonations: 0,
             recent_success: None,
             train_episodes_done: 0,
             actor_failure: None,
             learner_slot: LearnerSlot::Local,
         }
+    }
+
+    /// What was refused or done again so far.
+    pub fn refusals(&self) -> &Refusals {
+        &self.refusals
+    }
+
+    /// Counts one refusal of `what` (or `n` requeued items); returns the new count.
+    pub fn refuse(&mut self, what: Refused, n: u64) -> u64 {
+        self.refusals.add(what, n)
+    }
+
+    /// Sets the count of actor events refused by their budget.
+    pub fn set_refused_events(&mut self, n: u64) {
+        self.refusals.refused_events = n;
     }
 
     /// Opens an evaluation of `stage` at adapter `version`: its episodes become the ones whose
@@ -206,20 +188,20 @@ impl Ledger {
     /// incarnation (the first answer counts); counts and logs it otherwise.
     pub fn offer_eval(&mut self, r: EvalResult) {
         if self.revoked.contains(&r.actor) {
-            self.foreign_results += 1;
+            self.refusals.add(Refused::ForeignResult, 1);
             tracing::warn!(episode = r.episode_id, actor = %r.actor, "refused an evaluation result: its actor's access was revoked");
             return;
         }
         if r.epoch != self.epoch {
-            self.stale += 1;
+            self.refusals.add(Refused::Stale, 1);
             tracing::info!(episode = r.episode_id, actor = %r.actor, epoch = r.epoch, current = self.epoch, "refused an evaluation result of another incarnation of the run");
             return;
         }
         let holder = self.queue.holder(r.work_id);
         if self.eval_open.get(&r.episode_id).is_some_and(|o| o.work_id == r.work_id) && holder != Some(r.actor.as_str())
         {
-            self.foreign_results += 1;
-            tracing::warn!(episode = r.episode_id, actor = %r.actor, holder = ?holder, refused = self.foreign_results, "refused an evaluation result: its actor does not hold that episode's lease");
+            self.refusals.add(Refused::ForeignResult, 1);
+            tracing::warn!(episode = r.episode_id, actor = %r.actor, holder = ?holder, refused = self.refusals.foreign_results, "refused an evaluation result: its actor does not hold that episode's lease");
             return;
         }
         let why = match self.eval_open.get(&r.episode_id) {
@@ -232,17 +214,17 @@ impl Ledger {
             Some(_) => None,
         };
         if let Some(why) = why {
-            self.refused_results += 1;
-            tracing::warn!(episode = r.episode_id, actor = %r.actor, refused = self.refused_results, "refused an evaluation result: {why}");
+            self.refusals.add(Refused::Result, 1);
+            tracing::warn!(episode = r.episode_id, actor = %r.actor, refused = self.refusals.refused_results, "refused an evaluation result: {why}");
             return;
         }
         if self.eval.contains_key(&r.episode_id) {
-            self.duplicate_results += 1;
-            tracing::info!(episode = r.episode_id, actor = %r.actor, duplicates = self.duplicate_results, "a second result for an evaluation episode: the first counts");
+            self.refusals.add(Refused::DuplicateResult, 1);
+            tracing::info!(episode = r.episode_id, actor = %r.actor, duplicates = self.refusals.duplicate_results, "a second result for an evaluation episode: the first counts");
             return;
         }
         if let Some(e) = &r.error {
-            self.eval_errors += 1;
+            self.refusals.add(Refused::EvalError, 1);
             tracing::warn!(task = %r.task, episode = r.episode_id, actor = %r.actor, error = %e, "evaluation episode failed in the simulator (counted as a failure)");
         }
         self.eval.insert(r.episode_id, r);
@@ -268,7 +250,7 @@ impl Ledger {
             }
             self.queue.push(item);
         }
-        self.requeued += lost.len() as u64;
+        self.refusals.add(Refused::Requeued, lost.len() as u64);
         lost.len()
     }
 
@@ -288,12 +270,12 @@ impl Ledger {
         } else if a.version <= self.version.saturating_add(1) {
             self.version = self.version.max(a.version);
         } else {
-            self.refused_adapters += 1;
+            self.refusals.add(Refused::Adapter, 1);
             self.version_unsure = true;
             tracing::warn!(
                 version = a.version,
                 current = self.version,
-                refused = self.refused_adapters,
+                refused = self.refusals.refused_adapters,
                 "refused an adapter version that jumps ahead of the next one; asking the learner for its version"
             );
         }
@@ -384,7 +366,7 @@ mod tests {
                 other => panic!("accepted an old incarnation's request: {other:?}"),
             }
         }
-        assert_eq!((sh.stale, sh.queue.out(), sh.train_episodes_done), (3, 1, 0));
+        assert_eq!((sh.refusals().stale, sh.queue.out(), sh.train_episodes_done), (3, 1, 0));
         assert_eq!(
             handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4),
             WorkReply::Ack
@@ -475,11 +457,11 @@ mod tests {
         // Another actor's result for the episode a holds, sent on its own key: not counted.
         sh.offer_eval(refused(&|r| r.actor = "b".into()));
         assert!(sh.eval.is_empty());
-        assert_eq!((sh.refused_results, sh.stale, sh.foreign_results), (6, 1, 1));
+        assert_eq!((sh.refusals().refused_results, sh.refusals().stale, sh.refusals().foreign_results), (6, 1, 1));
         sh.offer_eval(good.clone());
         sh.offer_eval(refused(&|r| r.success = false));
         assert_eq!(sh.eval[&7], good, "the first answer counts");
-        assert_eq!(sh.duplicate_results, 1);
+        assert_eq!(sh.refusals().duplicate_results, 1);
     }
 
     #[test]
@@ -495,14 +477,18 @@ mod tests {
             base_delta: Default::default(),
         };
         sh.offer_adapter(&a(2, 40));
-        assert_eq!((sh.version, sh.refused_adapters), (0, 0), "not taken before the learner tells its version");
+        assert_eq!(
+            (sh.version, sh.refusals().refused_adapters),
+            (0, 0),
+            "not taken before the learner tells its version"
+        );
         sh.learner_says(2, 0);
         sh.offer_adapter(&a(2, 1));
         sh.offer_adapter(&a(2, 1));
         sh.offer_adapter(&a(1, 2));
-        assert_eq!((sh.version, sh.refused_adapters, sh.version_unsure), (1, 0, false));
+        assert_eq!((sh.version, sh.refusals().refused_adapters, sh.version_unsure), (1, 0, false));
         sh.offer_adapter(&a(2, u64::MAX));
-        assert_eq!((sh.version, sh.refused_adapters, sh.version_unsure), (1, 1, true));
+        assert_eq!((sh.version, sh.refusals().refused_adapters, sh.version_unsure), (1, 1, true));
         sh.offer_adapter(&a(2, 2));
         assert_eq!(sh.version, 2);
         // The next version on the topic moves what the queue leases on, not the learner's word.
@@ -536,7 +522,7 @@ mod tests {
             1,
             "the train item's group never closed"
         );
-        assert_eq!((sh.queue.pending(), sh.requeued, sh.train_episodes_done), (1, 1, 4));
+        assert_eq!((sh.queue.pending(), sh.refusals().requeued, sh.train_episodes_done), (1, 1, 4));
         let WorkReply::Lease(again) = handle_work(&mut sh, WorkRequest::Lease { actor: "b".into() }, 4) else {
             panic!("not requeued")
         };

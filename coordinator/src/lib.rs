@@ -18,6 +18,7 @@ pub mod metrics;
 pub mod options;
 pub mod progress;
 pub mod queue;
+pub mod refusals;
 pub mod report;
 pub mod run;
 pub mod seeds;

@@ -17,13 +17,19 @@ pub fn status_json(
     total: u64,
     sh: &Ledger,
 ) -> serde_json::Value {
-    serde_json::json!({
+    let mut status = serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
         "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success,
         "policy_version": sh.version, "actors_alive": sh.actors.0.len(), "leases_out": sh.queue.out(),
-        "pending": sh.queue.pending(), "bad_frames": sh.bad_frames, "refused_replies": sh.refused_replies, "impersonations": sh.impersonations, "requeued": sh.requeued, "refused_results": sh.refused_results, "foreign_results": sh.foreign_results, "refused_events": sh.refused_events, "duplicate_results": sh.duplicate_results, "refused_adapters": sh.refused_adapters, "stale": sh.stale, "actor_failure": sh.actor_failure,
+        "pending": sh.queue.pending(), "actor_failure": sh.actor_failure,
         "time_ms": runtime::now_ms(),
-    })
+    });
+    if let (Some(o), Ok(serde_json::Value::Object(counts))) =
+        (status.as_object_mut(), serde_json::to_value(sh.refusals()))
+    {
+        o.extend(counts);
+    }
+    status
 }
 
 /// Seconds left at the pace so far: `elapsed / done × (total − done)`.

@@ -13,12 +13,12 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             let sender = Keys::last_chunk(s.key_expr().as_str());
             match decode::<EvalResult>(&s.payload().to_bytes()) {
                 Ok(r) if r.actor != sender => {
-                    sh.impersonations += 1;
+                    sh.refuse(Refused::Impersonation, 1);
                     tracing::warn!(key = %s.key_expr(), actor = %r.actor, "refused an evaluation result in another actor's name");
                 }
                 Ok(r) => sh.offer_eval(r),
                 Err(e) => {
-                    sh.bad_frames += 1;
+                    sh.refuse(Refused::BadFrame, 1);
                     tracing::warn!(error = %e, "dropped a bad frame on eval/*");
                 }
             }

@@ -12,7 +12,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             let reply = match q.payload().map(|p| decode::<LearnerJoin>(&p.to_bytes())) {
                 Some(Ok(req)) => handle_join(&mut sh.lock().unwrap(), req),
                 Some(Err(e)) => {
-                    sh.lock().unwrap().bad_frames += 1;
+                    sh.lock().unwrap().refuse(Refused::BadFrame, 1);
                     tracing::warn!(error = %e, "dropped a bad frame on learner/join");
                     continue;
                 }

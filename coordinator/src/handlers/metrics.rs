@@ -35,7 +35,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
                 Err(why) => {
                     let refused = {
                         let mut sh = sh.lock().unwrap();
-                        sh.refused_events = budget.refused;
+                        sh.set_refused_events(budget.refused);
                         budget.refused
                     };
                     if refused == 1 || refused.is_multiple_of(100) {

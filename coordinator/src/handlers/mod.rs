@@ -41,6 +41,7 @@ pub struct Ctx<'a> {
 mod prelude {
     pub use super::Ctx;
     pub use crate::ledger::{LearnerSlot, Ledger, Turn, IDLE_RETRY_MS};
+    pub use crate::refusals::Refused;
     pub use anyhow::Result;
     pub use proto::keys::{Keys, ROLE_ACTOR, ROLE_LEARNER};
     pub use proto::msg::*;

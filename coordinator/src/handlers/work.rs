@@ -14,18 +14,18 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             let named = proto::names::name("actor id", &asker);
             let reply = match (named, q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes()))) {
                 (Err(why), _) => {
-                    sh.lock().unwrap().bad_frames += 1;
+                    sh.lock().unwrap().refuse(Refused::BadFrame, 1);
                     tracing::warn!(key = %q.key_expr(), "refused a work request: {why}");
                     WorkReply::Rejected { reason: why }
                 }
                 (_, Some(Ok(req))) if req.actor() != asker => {
-                    sh.lock().unwrap().impersonations += 1;
+                    sh.lock().unwrap().refuse(Refused::Impersonation, 1);
                     tracing::warn!(key = %q.key_expr(), actor = req.actor(), "refused a work request in another actor's name");
                     WorkReply::Rejected { reason: format!("a request on {} speaks for {:?}: an actor asks only as itself", q.key_expr(), req.actor()) }
                 }
                 (_, Some(Ok(req))) => handle_work(&mut sh.lock().unwrap(), req, group),
                 (_, Some(Err(e))) => {
-                    sh.lock().unwrap().bad_frames += 1;
+                    sh.lock().unwrap().refuse(Refused::BadFrame, 1);
                     tracing::warn!(error = %e, "dropped a bad frame on work");
                     WorkReply::Rejected { reason: e.to_string() }
                 }
@@ -49,7 +49,7 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
     }
     let current = sh.epoch;
     let stale = |sh: &mut Ledger, actor: &str, lease_id: u64, epoch: Epoch| {
-        sh.stale += 1;
+        sh.refuse(Refused::Stale, 1);
         tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
         WorkReply::Rejected {
             reason: format!(

@@ -4,6 +4,7 @@
 //! the files a stage hands over.
 
 use super::*;
+use crate::refusals::Refused;
 
 impl Run {
     /// Makes the stage's adapter and checkpoint files (`files`, from the learner's EndStage)
@@ -165,11 +166,7 @@ impl Run {
                 Ok(_) => None,
             };
             if let Some(why) = &why {
-                let n = {
-                    let mut sh = refused.lock().unwrap();
-                    sh.refused_replies += 1;
-                    sh.refused_replies
-                };
+                let n = refused.lock().unwrap().refuse(Refused::Reply, 1);
                 tracing::warn!(refused = n, "refused an answer on learner/control: {why}");
             }
             why.is_none()
