@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fill bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -93,6 +93,9 @@ bench-actor: setup
 
 bench-quickstart: setup
 	$(PY) benches/quickstart.py --seeds 0,1,2
+
+bench-fill: setup
+	$(PY) benches/fill.py
 
 bench-cores: setup
 	$(PY) benches/cores.py

@@ -1,0 +1,86 @@
+"""Benchmark: one `actor --connect` filling this host (an actor process per CPU, each pinned,
+one thread) against one single-process actor (`--processes 1`), through a real run: the
+coordinator (with its learner) and the actor command on this host, no thread settings in
+the environment, the quickstart's work (tabletop 32², its base VLA sampling).
+
+    make bench-fill     # or: .venv/bin/python benches/fill.py
+
+Each layout trains one stage of push-red-left (512 episodes, the learner allowed to run 8
+versions behind so that rollouts do not wait for its updates); the rate is the env steps of
+the stage's updates over the stage's wall time (from the base evaluation's row to the last
+update), the learner's own CPU included in the host's load. Prints each repeat and the
+medians as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from bins import ROOT, crl_bin  # noqa: E402 (benches/ is the script directory)
+
+SETS = ['suite.train=["push-red-left"]', 'suite.held_out=["place-red-plate"]', "stage.episodes_per_task=512",
+        "stage.eval_init_states=4", "grpo.max_policy_lag=8"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def events(path: Path) -> list[dict]:
+    return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+
+
+def stage_rate(run: Path) -> float:
+    """Env steps per second of stage 1: its updates' steps over the time from the base's row
+    to the last update."""
+    start = next(e["time_ms"] for e in events(run / "metrics.jsonl") if e.get("event") == "row" and e["stage"] == 0)
+    ups = [e for e in events(run / "learner" / "metrics.jsonl") if e.get("event") == "update" and e["stage"] == 1]
+    return sum(e["steps"] for e in ups) / ((ups[-1]["time_ms"] - start) / 1000.0)
+
+
+def one(layout: str, root: Path) -> float:
+    """The stage's env steps/s with the actor command `layout` ("fill" or "single")."""
+    run, port = root / layout, free_port()
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    env |= {"RUST_LOG": "warn", "CRL_CPU_CLAIMS": str(root / f"claims-{layout}")}
+    coord = subprocess.Popen([crl_bin("coordinator"), "start", str(ROOT / "configs/quickstart.toml"), "--run-dir", str(run),
+                              "--listen", f"tcp/127.0.0.1:{port}", "--actors", "0", *sum((["--set", s] for s in SETS), [])],
+                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    actor = subprocess.Popen([crl_bin("actor"), "--connect", f"tcp/127.0.0.1:{port}", "--id", layout,
+                              *(["--processes", "1"] if layout == "single" else [])],
+                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if coord.wait(timeout=3600) != 0:
+        sys.exit(f"the {layout} run failed: see {run}/logs")
+    actor.wait(timeout=120)
+    return stage_rate(run)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=1)
+    a = ap.parse_args()
+    c = len(os.sched_getaffinity(0))
+    got: dict[str, list[float]] = {"single": [], "fill": []}
+    with tempfile.TemporaryDirectory(prefix="crl-bench-fill-") as tmp:
+        for k in range(a.repeats):
+            for layout in ("single", "fill"):
+                r = one(layout, Path(tmp) / f"r{k}")
+                got[layout].append(r)
+                print(f"repeat {k + 1}: {layout} {r:.1f} env steps/s", flush=True)
+    med = {k: statistics.median(v) for k, v in got.items()}
+    print(json.dumps({"bench": "fill", "cpus": c, "single_steps_per_s": round(med["single"], 1),
+                      "fill_steps_per_s": round(med["fill"], 1), "ratio": round(med["fill"] / med["single"], 3),
+                      "repeats": got}))
+
+
+if __name__ == "__main__":
+    main()
