@@ -25,8 +25,8 @@ from pathlib import Path
 
 from bins import ROOT, crl_bin  # noqa: E402 (benches/ is the script directory)
 
-SETS = ['suite.train=["push-red-left"]', 'suite.held_out=["place-red-plate"]', "stage.episodes_per_task=512",
-        "stage.eval_init_states=4", "grpo.max_policy_lag=8"]
+SETS = ['suite.train=["push-red-left"]', 'suite.held_out=["place-red-plate"]', "stage.eval_init_states=4",
+        "grpo.max_policy_lag=8"]
 
 
 def free_port() -> int:
@@ -47,13 +47,14 @@ def stage_rate(run: Path) -> float:
     return sum(e["steps"] for e in ups) / ((ups[-1]["time_ms"] - start) / 1000.0)
 
 
-def one(layout: str, root: Path) -> float:
+def one(layout: str, root: Path, episodes: int) -> float:
     """The stage's env steps/s with the actor command `layout` ("fill" or "single")."""
     run, port = root / layout, free_port()
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     env |= {"RUST_LOG": "warn", "CRL_CPU_CLAIMS": str(root / f"claims-{layout}")}
     coord = subprocess.Popen([crl_bin("coordinator"), "start", str(ROOT / "configs/quickstart.toml"), "--run-dir", str(run),
-                              "--listen", f"tcp/127.0.0.1:{port}", "--actors", "0", *sum((["--set", s] for s in SETS), [])],
+                              "--listen", f"tcp/127.0.0.1:{port}", "--actors", "0", *sum((["--set", s] for s in SETS), []),
+                              "--set", f"stage.episodes_per_task={episodes}"],
                              cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     actor = subprocess.Popen([crl_bin("actor"), "--connect", f"tcp/127.0.0.1:{port}", "--id", layout,
                               *(["--processes", "1"] if layout == "single" else [])],
@@ -67,13 +68,14 @@ def one(layout: str, root: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--episodes", type=int, default=512, help="the stage's training episodes")
     a = ap.parse_args()
     c = len(os.sched_getaffinity(0))
     got: dict[str, list[float]] = {"single": [], "fill": []}
     with tempfile.TemporaryDirectory(prefix="crl-bench-fill-") as tmp:
         for k in range(a.repeats):
             for layout in ("single", "fill"):
-                r = one(layout, Path(tmp) / f"r{k}")
+                r = one(layout, Path(tmp) / f"r{k}", a.episodes)
                 got[layout].append(r)
                 print(f"repeat {k + 1}: {layout} {r:.1f} env steps/s", flush=True)
     med = {k: statistics.median(v) for k, v in got.items()}
