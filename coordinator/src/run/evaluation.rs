@@ -2,7 +2,7 @@
 //! row of the success matrix (every state, the states trained on, the unseen ones), which is
 //! saved, streamed on the metrics topics and shown.
 
-use super::{work_plan, Run, QUIET};
+use super::{work_plan, Run, UNHEARD_GRACE};
 use crate::metrics::{Outcomes, Row};
 use crate::progress;
 use anyhow::Result;
@@ -35,8 +35,8 @@ impl Run {
             if got == total {
                 break;
             }
-            if looked.elapsed() > QUIET {
-                self.shared().requeue_unheard(QUIET, &|sh, item| {
+            if looked.elapsed() > UNHEARD_GRACE {
+                self.shared().requeue_unheard(UNHEARD_GRACE, &|sh, item| {
                     item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.eval.contains_key(&e.episode_id))
                 });
                 looked = Instant::now();

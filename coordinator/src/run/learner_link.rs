@@ -268,11 +268,11 @@ impl Run {
             let confirm =
                 matches!(heard, Heard::FromTheLearner) && on_topic >= target && asked.elapsed() > CONFIRM_EVERY;
             let unsure = std::mem::take(&mut self.shared().version_unsure);
-            if unsure || confirm || asked.elapsed() > QUIET {
+            if unsure || confirm || asked.elapsed() > ASK_LEARNER_AFTER {
                 if let Some(closed) = self.ask_version().await? {
                     // The answer comes after every frame that reached the learner before the
                     // question: a group completed a while ago and not closed will not be.
-                    self.shared().requeue_unheard(QUIET, &|_, item| {
+                    self.shared().requeue_unheard(UNHEARD_GRACE, &|_, item| {
                         item.kind != WorkKind::Train || closed.contains(&item.work_id)
                     });
                 }

@@ -152,9 +152,11 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
 }
 
 /// How long completed work may go unheard of (its trajectories not in a group the learner
-/// closed, its results not in) before it runs again; also how long training waits without a
-/// new version before it asks the learner where it is.
-const QUIET: Duration = Duration::from_secs(10);
+/// closed, its results not in) before it runs again.
+const UNHEARD_GRACE: Duration = Duration::from_secs(10);
+
+/// How long training waits without a new version before it asks the learner where it is.
+const ASK_LEARNER_AFTER: Duration = Duration::from_secs(10);
 
 /// How often a version heard on the topic and not yet told by the learner is asked about.
 const CONFIRM_EVERY: Duration = Duration::from_millis(200);
