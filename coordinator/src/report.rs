@@ -4,7 +4,7 @@
 
 use crate::metrics::{mean_stderr, Metrics, SuccessMatrix};
 use anyhow::{bail, Context, Result};
-use proto::config::RunConfig;
+use proto::config::{Method, RunConfig};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -212,6 +212,8 @@ pub struct MethodRow {
     pub values: [Option<(f64, f64)>; 6],
     /// Mean wall time of its runs in minutes (None for runs that did not record it).
     pub wall_min: Option<f64>,
+    /// Its runs are the multitask oracle's (every task at once): shown, never the best.
+    pub oracle: bool,
 }
 
 /// Which of a run's evaluated states a table is about.
@@ -248,22 +250,23 @@ pub fn metrics_on(m: &SuccessMatrix, states: States) -> Option<Metrics> {
 
 /// Groups runs by method and aggregates their metrics on `states`: the paper's Table 1 shape.
 pub fn aggregate(dirs: &[PathBuf], states: States) -> Result<Vec<MethodRow>> {
-    let mut by: std::collections::BTreeMap<String, Vec<(Metrics, Option<f64>)>> = Default::default();
+    let mut by: std::collections::BTreeMap<String, Vec<(Metrics, Option<f64>, bool)>> = Default::default();
     for d in dirs {
         let (m, cfg, wall) = load_run(d)?;
         let metrics = metrics_on(&m, states).unwrap_or_default();
-        by.entry(cfg.run.label()).or_default().push((metrics, wall));
+        by.entry(cfg.run.label()).or_default().push((metrics, wall, cfg.run.method == Method::Multitask));
     }
     Ok(by
         .into_iter()
         .map(|(label, runs)| {
-            let ms: Vec<&Metrics> = runs.iter().map(|(m, _)| m).collect();
-            let walls: Option<Vec<f64>> = runs.iter().map(|(_, w)| *w).collect();
+            let ms: Vec<&Metrics> = runs.iter().map(|(m, _, _)| m).collect();
+            let walls: Option<Vec<f64>> = runs.iter().map(|(_, w, _)| *w).collect();
             let pick = |f: fn(&Metrics) -> Option<f64>| mean_stderr(&ms.iter().map(|m| f(m)).collect::<Vec<_>>());
             MethodRow {
                 label,
                 seeds: runs.len(),
                 wall_min: walls.map(|w| w.iter().sum::<f64>() / w.len() as f64 / 60.0),
+                oracle: runs.iter().all(|(_, _, o)| *o),
                 values: [
                     pick(|m| m.avg),
                     pick(|m| m.d_avg),
@@ -277,16 +280,12 @@ pub fn aggregate(dirs: &[PathBuf], states: States) -> Result<Vec<MethodRow>> {
         .collect())
 }
 
-/// The row of the multitask oracle (every task at once, no stream): the paper's upper bound,
-/// which its tables leave out of "best".
-pub const ORACLE: &str = "multitask";
-
 /// The aggregated table in markdown, best per column in bold (lowest NBT, highest others)
 /// among the continual methods: the multitask oracle is shown, marked, but never bolded.
 pub fn table(rows: &[MethodRow]) -> String {
     let names = ["AVG ↑", "ΔAVG ↑", "NBT ↓", "FWT ↑", "ZS ↑", "ΔZS ↑"];
     let mut best: [Option<f64>; 6] = [None; 6];
-    for r in rows.iter().filter(|r| r.label != ORACLE) {
+    for r in rows.iter().filter(|r| !r.oracle) {
         for (i, v) in r.values.iter().enumerate() {
             if let Some((m, _)) = v {
                 let better = |b: f64| if i == 2 { *m < b } else { *m > b };
@@ -307,7 +306,7 @@ pub fn table(rows: &[MethodRow]) -> String {
                 Some((m, se)) => {
                     // One seed has no standard error: the mean alone, never "± 0.0".
                     let c = if r.seeds > 1 { format!("{} ± {}", pct(*m), pct(*se)) } else { pct(*m) };
-                    if r.label != ORACLE && best[i] == Some(*m) {
+                    if !r.oracle && best[i] == Some(*m) {
                         format!("**{c}**")
                     } else {
                         c
@@ -316,7 +315,7 @@ pub fn table(rows: &[MethodRow]) -> String {
                 None => "–".into(),
             })
             .collect();
-        let label = if r.label == ORACLE { format!("{ORACLE} (oracle)") } else { r.label.clone() };
+        let label = if r.oracle { format!("{} (oracle)", r.label) } else { r.label.clone() };
         let wall = r.wall_min.map(|w| format!("{w:.1}")).unwrap_or_else(|| "–".into());
         let _ = writeln!(s, "| {} | {} | {} | {wall} |", label, r.seeds, cells.join(" | "));
     }
@@ -342,6 +341,7 @@ mod tests {
                     Some((0.1, 0.0)),
                 ],
                 wall_min: None,
+                oracle: false,
             },
             MethodRow {
                 label: "ewc".into(),
@@ -355,6 +355,7 @@ mod tests {
                     Some((0.2, 0.0)),
                 ],
                 wall_min: Some(2.5),
+                oracle: false,
             },
         ];
         let t = table(&rows);
@@ -372,9 +373,11 @@ mod tests {
             seeds: 3,
             values: [Some((avg, 0.0)), None, Some((nbt, 0.0)), None, None, None],
             wall_min: None,
+            oracle: label.contains("multitask"),
         };
-        let t = table(&[row("seqft", 0.7, 0.05), row(ORACLE, 0.9, 0.0)]);
+        let t = table(&[row("seqft", 0.7, 0.05), row("multitask", 0.9, 0.0), row("camera-multitask", 0.95, 0.0)]);
         assert!(t.contains("| multitask (oracle) | 3 | 90.0 ± 0.0 |"), "shown, not bold\n{t}");
+        assert!(t.contains("| camera-multitask (oracle) | 3 | 95.0 ± 0.0 |"), "a variant of the oracle too\n{t}");
         assert!(t.contains("**70.0 ± 0.0**") && t.contains("**5.0 ± 0.0**"), "the best continual method is\n{t}");
     }
 
@@ -385,6 +388,7 @@ mod tests {
             seeds: 1,
             values: [Some((0.7, 0.0)), None, None, None, None, None],
             wall_min: None,
+            oracle: false,
         };
         let t = table(&[one]);
         assert!(t.contains("| seqft | 1 | **70.0** | – |"), "{t}");
