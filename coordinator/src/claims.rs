@@ -100,19 +100,32 @@ impl Figure {
 
     /// Half the width of its 95 % interval: t(0.975, seeds − 1) · s.e.
     fn half_width(self) -> f64 {
-        let t = match self.seeds {
-            0 | 1 => f64::INFINITY,
-            2 => 12.706,
-            3 => 4.303,
-            4 => 3.182,
-            5 => 2.776,
-            _ => 2.571,
-        };
-        t * self.se
+        t975(self.seeds) * self.se
+    }
+
+    /// The fewest seeds (up to 30) whose 95 % interval would clear `bound`, if the seeds'
+    /// spread stayed what it is; None when even 30 would not.
+    fn seeds_to_tell(self, bound: f64) -> Option<usize> {
+        let sd = self.se * (self.seeds as f64).sqrt();
+        let gap = (self.mean - bound).abs();
+        (3..=30).find(|&n| t975(n) * sd / (n as f64).sqrt() < gap)
     }
 
     fn text(self) -> String {
         format!("{:.1} ± {:.1} ({} seeds)", 100.0 * self.mean, 100.0 * self.se, self.seeds)
+    }
+}
+
+/// Student's t at 0.975 for `n` seeds (n − 1 degrees of freedom).
+fn t975(n: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
+    match n {
+        0 | 1 => f64::INFINITY,
+        n if n - 2 < T.len() => T[n - 2],
+        _ => 1.96,
     }
 }
 
@@ -147,27 +160,24 @@ fn below(f: Figure, bound: f64) -> Verdict {
     } else if f.mean - h > bound {
         Verdict::No
     } else {
-        Verdict::CannotTell(format!(
-            "95 % interval {:.1} to {:.1} spans {:.1}",
-            100.0 * (f.mean - h),
-            100.0 * (f.mean + h),
-            100.0 * bound
-        ))
+        Verdict::CannotTell(spans(f, bound))
     }
+}
+
+/// Why an interval cannot tell, and how many seeds would at the spread seen.
+fn spans(f: Figure, bound: f64) -> String {
+    let h = f.half_width();
+    let more = match f.seeds_to_tell(bound) {
+        Some(n) => format!("; about {n} seeds would tell at this spread"),
+        None => "; more than 30 seeds would be needed at this spread".into(),
+    };
+    format!("95 % interval {:.1} to {:.1} spans {:.1}{more}", 100.0 * (f.mean - h), 100.0 * (f.mean + h), 100.0 * bound)
 }
 
 /// "yes" when the whole interval of `f` is above `bound`.
 fn above(f: Figure, bound: f64) -> Verdict {
     match below(Figure { mean: -f.mean, ..f }, -bound) {
-        Verdict::CannotTell(_) if f.seeds >= 3 => {
-            let h = f.half_width();
-            Verdict::CannotTell(format!(
-                "95 % interval {:.1} to {:.1} spans {:.1}",
-                100.0 * (f.mean - h),
-                100.0 * (f.mean + h),
-                100.0 * bound
-            ))
-        }
+        Verdict::CannotTell(_) if f.seeds >= 3 => Verdict::CannotTell(spans(f, bound)),
         v => v,
     }
 }
@@ -427,6 +437,14 @@ mod tests {
         assert_eq!(below(f(0.01, 0.005, 3), 0.05), Verdict::Yes, "0.01 + 4.303 × 0.005 < 0.05");
         assert_eq!(below(f(0.20, 0.01, 3), 0.05), Verdict::No);
         assert!(matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains("spans 5.0")));
+        // At the spread seen (sd = 0.01·√3), the first n whose interval clears the 0.01 gap.
+        let n = f(0.04, 0.01, 3).seeds_to_tell(0.05).unwrap();
+        let sd = 0.01 * 3f64.sqrt();
+        assert!(t975(n) * sd / (n as f64).sqrt() < 0.01 && t975(n - 1) * sd / ((n - 1) as f64).sqrt() >= 0.01, "{n}");
+        assert!(
+            matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains(&format!("about {n} seeds")))
+        );
+        assert_eq!(f(0.0499, 0.05, 3).seeds_to_tell(0.05), None, "a mean on the bound: no count of seeds tells");
         assert!(matches!(below(f(0.0, 0.0, 1), 0.05), Verdict::CannotTell(ref w) if w.contains("three needed")));
         assert_eq!(above(f(0.20, 0.01, 3), 0.05), Verdict::Yes);
         assert_eq!(above(f(0.01, 0.005, 3), 0.05), Verdict::No);
