@@ -39,10 +39,10 @@ pub struct Ledger {
     /// peer of an unsecured run can put an adapter of the next version on the topic.
     pub learner_version: u64,
     /// Evaluation results by episode id (the first result of an episode counts).
-    pub eval: HashMap<u64, EvalResult>,
+    eval: HashMap<u64, EvalResult>,
     /// The evaluation episodes issued and not yet pruned, by episode id: a result must match
     /// one of them.
-    pub eval_open: HashMap<u64, OpenEval>,
+    eval_open: HashMap<u64, OpenEval>,
     /// The success rate of the learner's latest update (for the progress line and status).
     pub recent_success: Option<f64>,
     /// Training episodes completed in the current stage.
@@ -55,7 +55,7 @@ pub struct Ledger {
     pub lease_key: LeaseKey,
     /// Work completed in the current phase (a stage's training, or an evaluation), with
     /// when: its episodes must then be heard of ([`Ledger::requeue_unheard`]).
-    pub completed: BTreeMap<u64, (WorkItem, Instant)>,
+    completed: BTreeMap<u64, (WorkItem, Instant)>,
     /// Leases one actor may hold at once (`actors.max_leases_per_actor`).
     pub max_leases_per_actor: usize,
     /// Actors whose access was revoked (`coordinator revoke`): their leases and results are
@@ -154,6 +154,41 @@ impl Ledger {
     /// Sets the count of actor events refused by their budget.
     pub fn set_refused_events(&mut self, n: u64) {
         self.refusals.refused_events = n;
+    }
+
+    /// A new incarnation of the run (a restarted learner's): nothing of the old one's work,
+    /// versions or counts of this phase stands. Returns how many leases were abandoned.
+    pub fn new_incarnation(&mut self, epoch: Epoch) -> usize {
+        self.epoch = epoch;
+        self.version = 0;
+        self.version_known = false;
+        self.learner_version = 0;
+        self.begin_training();
+        self.queue.abandon()
+    }
+
+    /// A phase (a stage's training, or an evaluation) begins: the work completed so far is
+    /// no longer waited for.
+    pub fn begin_phase(&mut self) {
+        self.completed.clear();
+    }
+
+    /// A stage's training begins: [`Ledger::begin_phase`], its episode count from 0.
+    pub fn begin_training(&mut self) {
+        self.begin_phase();
+        self.train_episodes_done = 0;
+    }
+
+    /// A lease completed by its actor: its episodes (`episodes` training ones) must now be
+    /// heard of ([`Ledger::requeue_unheard`]).
+    pub fn note_completed(&mut self, item: WorkItem, episodes: u64) {
+        self.train_episodes_done += episodes;
+        self.completed.insert(item.work_id, (item, Instant::now()));
+    }
+
+    /// The counted result of evaluation episode `id`, once one arrived.
+    pub fn result(&self, id: u64) -> Option<&EvalResult> {
+        self.eval.get(&id)
     }
 
     /// Opens an evaluation of `stage` at adapter `version`: its episodes become the ones whose

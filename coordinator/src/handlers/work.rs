@@ -76,8 +76,7 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
         },
         WorkRequest::Complete { actor, lease_id, .. } => {
             if let Some(item) = sh.queue.complete(&actor, lease_id) {
-                sh.train_episodes_done += group;
-                sh.completed.insert(item.work_id, (item, Instant::now()));
+                sh.note_completed(item, group);
                 WorkReply::Ack
             } else {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }

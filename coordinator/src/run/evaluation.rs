@@ -17,7 +17,7 @@ impl Run {
         // The learner's answer to EndStage (0 for the base): the adapter the stage ended on.
         let version = self.shared().learner_version;
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
-        self.shared().completed.clear();
+        self.shared().begin_phase();
         let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
         let items = work_plan::evaluation(&cfg, &plan, epoch, stage, version, &mut |n| self.next_ids(n))?;
         let expected = self.shared().open_evaluation(stage, version, items);
@@ -30,14 +30,14 @@ impl Run {
             self.interrupted()?;
             let got = {
                 let sh = self.shared();
-                expected.values().flatten().filter(|id| sh.eval.contains_key(id)).count()
+                expected.values().flatten().filter(|&&id| sh.result(id).is_some()).count()
             };
             if got == total {
                 break;
             }
             if looked.elapsed() > UNHEARD_GRACE {
                 self.shared().requeue_unheard(UNHEARD_GRACE, &|sh, item| {
-                    item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.eval.contains_key(&e.episode_id))
+                    item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.result(e.episode_id).is_some())
                 });
                 looked = Instant::now();
             }
@@ -49,11 +49,15 @@ impl Run {
         let mut sh = self.shared();
         let outcomes: Outcomes = expected
             .iter()
-            .map(|(t, ids)| (t.clone(), ids.iter().map(|id| (sh.eval[id].init_state, sh.eval[id].success)).collect()))
+            .map(|(t, ids)| {
+                let got = ids.iter().filter_map(|&id| sh.result(id));
+                (t.clone(), got.map(|r| (r.init_state, r.success)).collect())
+            })
             .collect();
         let row =
             Row::new(&self.plan.train, &self.plan.held_out, &outcomes, &|t| work_plan::training_pool(&cfg, &plan, t));
-        let counted: Vec<&EvalResult> = tasks.iter().flat_map(|t| &expected[t]).map(|id| &sh.eval[id]).collect();
+        let counted: Vec<&EvalResult> =
+            tasks.iter().flat_map(|t| &expected[t]).filter_map(|&id| sh.result(id)).collect();
         self.dir.save_evaluation(stage, &counted)?;
         // The stage's results are in its row now: a late duplicate of one is refused.
         sh.close_evaluation();

@@ -64,16 +64,7 @@ impl Run {
     pub(super) fn restart_learner(&mut self, why: &anyhow::Error) -> Result<()> {
         let epoch = self.state.new_epoch();
         self.dir.save_state(&self.state)?;
-        let abandoned = {
-            let mut sh = self.shared();
-            sh.epoch = epoch;
-            sh.version = 0;
-            sh.version_known = false;
-            sh.learner_version = 0;
-            sh.train_episodes_done = 0;
-            sh.completed.clear();
-            sh.queue.abandon()
-        };
+        let abandoned = { self.shared().new_incarnation(epoch) };
         tracing::warn!(error = %format!("{why:#}"), epoch, abandoned, from_stage = self.state.stages_done, "the learner exited; starting it again from its last checkpoint, and the stage in flight runs again");
         self.learner_restarts += 1;
         self.start_learner()

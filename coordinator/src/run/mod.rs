@@ -334,8 +334,7 @@ impl Run {
         let lag = self.cfg.grpo.max_policy_lag;
         let (budget, rounds) = work_plan::rounds(&self.cfg, tasks);
         let started = Instant::now();
-        self.shared().train_episodes_done = 0;
-        self.shared().completed.clear();
+        self.shared().begin_training();
         // The learner's answer to BeginStage: a version heard on the topic may be any peer's.
         let first = self.shared().learner_version;
         // Owned copies: the id counter below borrows the run mutably while the plan is read.
