@@ -25,19 +25,19 @@ pub struct Ledger {
     /// Learners whose liveliness token is up (one id per incarnation: `learner-{epoch}`).
     pub learners: AliveSet,
     /// The run's current incarnation: work, results and adapters of another are refused.
-    pub epoch: Epoch,
+    epoch: Epoch,
     /// The newest adapter version of this incarnation: from the learner's answers, and from
     /// the adapter topic when a version there is the next one.
-    pub version: u64,
+    version: u64,
     /// Whether the learner should be asked for its version (a jump was heard).
-    pub version_unsure: bool,
+    version_unsure: bool,
     /// Whether the learner of this incarnation has told its version yet: until it has, the
     /// topic's versions are not taken (a restarted learner starts from its checkpoint's).
-    pub version_known: bool,
+    version_known: bool,
     /// The newest version the learner itself has told in this incarnation (its answers to
     /// commands and pings). A stage starts and ends, and an evaluation acts, on this one: any
     /// peer of an unsecured run can put an adapter of the next version on the topic.
-    pub learner_version: u64,
+    learner_version: u64,
     /// Evaluation results by episode id (the first result of an episode counts).
     eval: HashMap<u64, EvalResult>,
     /// The evaluation episodes issued and not yet pruned, by episode id: a result must match
@@ -154,6 +154,27 @@ impl Ledger {
     /// Sets the count of actor events refused by their budget.
     pub fn set_refused_events(&mut self, n: u64) {
         self.refusals.refused_events = n;
+    }
+
+    /// The run's current incarnation.
+    pub fn epoch(&self) -> Epoch {
+        self.epoch
+    }
+
+    /// The newest adapter version of this incarnation (the learner's, or the topic's next).
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// The newest version the learner itself has told in this incarnation.
+    pub fn learner_version(&self) -> u64 {
+        self.learner_version
+    }
+
+    /// Whether a jump in the topic's versions was heard since the last call: the learner
+    /// should be asked for its version.
+    pub fn take_version_unsure(&mut self) -> bool {
+        std::mem::take(&mut self.version_unsure)
     }
 
     /// A new incarnation of the run (a restarted learner's): nothing of the old one's work,

@@ -20,7 +20,7 @@ pub fn status_json(
     let mut status = serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
         "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success,
-        "policy_version": sh.version, "actors_alive": sh.actors.0.len(), "leases_out": sh.queue.out(),
+        "policy_version": sh.version(), "actors_alive": sh.actors.0.len(), "leases_out": sh.queue.out(),
         "pending": sh.queue.pending(), "actor_failure": sh.actor_failure,
         "time_ms": runtime::now_ms(),
     });
@@ -86,7 +86,7 @@ impl Progress {
             let recent = sh.recent_success.map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
             self.emit(format!(
                 "stage {stage}/{} {task}: episodes {done}/{total}  recent success {recent}  policy v{}  actors {}  ETA {:.0}s{}",
-                self.stages, sh.version, sh.actors.0.len(), eta, Self::no_actors(sh)
+                self.stages, sh.version(), sh.actors.0.len(), eta, Self::no_actors(sh)
             ));
         }
     }
@@ -97,7 +97,7 @@ impl Progress {
             self.emit(format!(
                 "stage {stage}/{} evaluating: episodes {got}/{total}  policy v{}  actors {}  ETA {:.0}s{}",
                 self.stages,
-                sh.version,
+                sh.version(),
                 sh.actors.0.len(),
                 eta,
                 Self::no_actors(sh)

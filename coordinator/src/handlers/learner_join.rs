@@ -27,7 +27,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
 /// The coordinator's answer to a learner of its own host that asks for its turn, or that
 /// checks whether the incarnation it serves is still the run's.
 pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
-    let epoch = sh.epoch;
+    let epoch = sh.epoch();
     if let Some(serving) = req.serving {
         let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
         return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };

@@ -47,7 +47,7 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
             reason: format!("actor {}'s access to the run was revoked (`coordinator revoke`)", req.actor()),
         };
     }
-    let current = sh.epoch;
+    let current = sh.epoch();
     let stale = |sh: &mut Ledger, actor: &str, lease_id: u64, epoch: Epoch| {
         sh.refuse(Refused::Stale, 1);
         tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");

@@ -12,7 +12,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             ready.notified().await;
             let notice = {
                 let sh = sh.lock().unwrap();
-                WorkReady { epoch: sh.epoch, pending: sh.queue.pending() as u64 }
+                WorkReady { epoch: sh.epoch(), pending: sh.queue.pending() as u64 }
             };
             if notice.pending > 0 {
                 if let Err(e) = s.put(&key, encode(&notice)).await {

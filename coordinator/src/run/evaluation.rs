@@ -15,7 +15,7 @@ impl Run {
     /// Evaluates every training and held-out task on its fixed initial states.
     pub(super) async fn evaluate(&mut self, stage: u32) -> Result<Row> {
         // The learner's answer to EndStage (0 for the base): the adapter the stage ended on.
-        let version = self.shared().learner_version;
+        let version = self.shared().learner_version();
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
         self.shared().begin_phase();
         let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);

@@ -246,7 +246,7 @@ impl Run {
             self.interrupted()?;
             let (on_topic, told, done) = {
                 let sh = self.shared();
-                (sh.version, sh.learner_version, sh.train_episodes_done)
+                (sh.version(), sh.learner_version(), sh.train_episodes_done)
             };
             let version = match heard {
                 Heard::OnTheTopic => on_topic,
@@ -258,7 +258,7 @@ impl Run {
             // The topic has a version the learner has not told yet: ask it.
             let confirm =
                 matches!(heard, Heard::FromTheLearner) && on_topic >= target && asked.elapsed() > CONFIRM_EVERY;
-            let unsure = std::mem::take(&mut self.shared().version_unsure);
+            let unsure = self.shared().take_version_unsure();
             if unsure || confirm || asked.elapsed() > ASK_LEARNER_AFTER {
                 if let Some(closed) = self.ask_version().await? {
                     // The answer comes after every frame that reached the learner before the

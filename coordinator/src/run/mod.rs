@@ -336,7 +336,7 @@ impl Run {
         let started = Instant::now();
         self.shared().begin_training();
         // The learner's answer to BeginStage: a version heard on the topic may be any peer's.
-        let first = self.shared().learner_version;
+        let first = self.shared().learner_version();
         // Owned copies: the id counter below borrows the run mutably while the plan is read.
         let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
         for index in 0..rounds {
