@@ -36,8 +36,8 @@ impl Fabric {
         epoch: Epoch,
     ) -> Result<Fabric> {
         let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
-        let mut sh = Ledger::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key);
-        sh.max_leases_per_actor = cfg.actors.max_leases_per_actor as usize;
+        let sh = Ledger::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)
+            .with_max_leases_per_actor(cfg.actors.max_leases_per_actor as usize);
         let shared = Arc::new(Mutex::new(sh));
         let mut tasks = Tasks::new();
         let ctx = handlers::Ctx { session, keys, cfg, shared: &shared, log };

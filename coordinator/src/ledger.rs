@@ -52,15 +52,15 @@ pub struct Ledger {
     /// Where the learner of the current incarnation stands, when it runs on a host of its own.
     pub learner_slot: LearnerSlot,
     /// Tags each lease; the learner holds it too and checks every trajectory's tag.
-    pub lease_key: LeaseKey,
+    lease_key: LeaseKey,
     /// Work completed in the current phase (a stage's training, or an evaluation), with
     /// when: its episodes must then be heard of ([`Ledger::requeue_unheard`]).
     completed: BTreeMap<u64, (WorkItem, Instant)>,
     /// Leases one actor may hold at once (`actors.max_leases_per_actor`).
-    pub max_leases_per_actor: usize,
+    max_leases_per_actor: usize,
     /// Actors whose access was revoked (`coordinator revoke`): their leases and results are
     /// refused.
-    pub revoked: BTreeSet<String>,
+    revoked: BTreeSet<String>,
     /// What was refused or done again, counted (in the status).
     refusals: Refusals,
 }
@@ -154,6 +154,41 @@ impl Ledger {
     /// Sets the count of actor events refused by their budget.
     pub fn set_refused_events(&mut self, n: u64) {
         self.refusals.refused_events = n;
+    }
+
+    /// At most `n` leases out with one actor at once (`actors.max_leases_per_actor`).
+    pub fn with_max_leases_per_actor(mut self, n: usize) -> Self {
+        self.max_leases_per_actor = n;
+        self
+    }
+
+    /// The next lease for `actor` (at most `actors.max_leases_per_actor` out at once), tagged
+    /// with the lease key so that the learner admits its trajectories; None when nothing waits.
+    pub fn lease_for(&mut self, actor: &str, now: Instant) -> Option<Lease> {
+        let mut l = self.queue.lease(actor, now, self.max_leases_per_actor)?;
+        l.tag = self.lease_key.tag(&l.item, actor);
+        Some(l)
+    }
+
+    /// The lease key, for the learner this coordinator starts or assigns.
+    pub fn lease_key(&self) -> &LeaseKey {
+        &self.lease_key
+    }
+
+    /// Whether `actor`'s access to the run was revoked.
+    pub fn is_revoked(&self, actor: &str) -> bool {
+        self.revoked.contains(actor)
+    }
+
+    /// Takes the run's revocations (`coordinator revoke`): the leases of each newly revoked
+    /// actor go back to the queue. Returns every revoked actor.
+    pub fn set_revoked(&mut self, revoked: BTreeSet<String>) -> &BTreeSet<String> {
+        for id in revoked.difference(&self.revoked) {
+            let back = self.queue.actor_left(id);
+            tracing::warn!(actor = %id, requeued = back.len(), "actor revoked: its leases go back to the queue and its work is refused");
+        }
+        self.revoked = revoked;
+        &self.revoked
     }
 
     /// The run's current incarnation.

@@ -32,7 +32,7 @@ pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
         let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
         return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
     }
-    let lease_key = sh.lease_key.bytes().to_vec();
+    let lease_key = sh.lease_key().bytes().to_vec();
     let assigned = |turn: &Turn| LearnerAssignment::Assigned {
         epoch,
         id: crate::ledger::learner_id(epoch),

@@ -20,15 +20,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             loop {
                 tokio::time::sleep(Duration::from_secs(1)).await;
                 let Ok(book) = crate::tokens::JoinBook::load(&certs) else { continue };
-                let revoked = {
-                    let mut sh = sh.lock().unwrap();
-                    for id in book.revoked.difference(&sh.revoked.clone()) {
-                        let back = sh.queue.actor_left(id);
-                        tracing::warn!(actor = %id, requeued = back.len(), "actor revoked: its leases go back to the queue and its work is refused");
-                    }
-                    sh.revoked = book.revoked;
-                    sh.revoked.clone()
-                };
+                let revoked = sh.lock().unwrap().set_revoked(book.revoked).clone();
                 // Told again every second, so that a learner started later learns it too.
                 if !revoked.is_empty() {
                     let _ = session.put(&key, serde_json::to_string(&revoked).unwrap_or_default()).await;

@@ -42,7 +42,7 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
     if sh.queue.is_finished() {
         return WorkReply::Finished;
     }
-    if sh.revoked.contains(req.actor()) {
+    if sh.is_revoked(req.actor()) {
         return WorkReply::Rejected {
             reason: format!("actor {}'s access to the run was revoked (`coordinator revoke`)", req.actor()),
         };
@@ -65,9 +65,8 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
         {
             stale(sh, &actor, lease_id, epoch)
         }
-        WorkRequest::Lease { actor } => match sh.queue.lease(&actor, Instant::now(), sh.max_leases_per_actor) {
-            Some(mut l) => {
-                l.tag = sh.lease_key.tag(&l.item, &actor);
+        WorkRequest::Lease { actor } => match sh.lease_for(&actor, Instant::now()) {
+            Some(l) => {
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
                 WorkReply::Lease(l)
             }

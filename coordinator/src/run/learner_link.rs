@@ -77,7 +77,7 @@ impl Run {
         let (stages_done, epoch) = (self.state.stages_done, self.state.epoch);
         if !self.cfg.learner.remote {
             let (share, pinned) = children::learner_share(&self.cfg.learner)?;
-            let key = self.shared().lease_key.clone();
+            let key = self.shared().lease_key().clone();
             return self.children.start_learner(stages_done, epoch, &share, pinned, &key);
         }
         let checkpoint = if stages_done > 0 {
