@@ -44,13 +44,13 @@ pub struct Ledger {
     /// one of them.
     eval_open: HashMap<u64, OpenEval>,
     /// The success rate of the learner's latest update (for the progress line and status).
-    pub recent_success: Option<f64>,
+    recent_success: Option<f64>,
     /// Training episodes completed in the current stage.
-    pub train_episodes_done: u64,
+    train_episodes_done: u64,
     /// The latest actor that reported it could not start, and why.
-    pub actor_failure: Option<String>,
+    actor_failure: Option<String>,
     /// Where the learner of the current incarnation stands, when it runs on a host of its own.
-    pub learner_slot: LearnerSlot,
+    learner_slot: LearnerSlot,
     /// Tags each lease; the learner holds it too and checks every trajectory's tag.
     lease_key: LeaseKey,
     /// Work completed in the current phase (a stage's training, or an evaluation), with
@@ -154,6 +154,42 @@ impl Ledger {
     /// Sets the count of actor events refused by their budget.
     pub fn set_refused_events(&mut self, n: u64) {
         self.refusals.refused_events = n;
+    }
+
+    /// The success rate of the learner's latest update, as its metrics said.
+    pub fn recent_success(&self) -> Option<f64> {
+        self.recent_success
+    }
+
+    /// The learner's latest update reported success rate `rate`.
+    pub fn note_update(&mut self, rate: Option<f64>) {
+        self.recent_success = rate;
+    }
+
+    /// The latest actor that reported it could not start, and why.
+    pub fn actor_failure(&self) -> Option<&str> {
+        self.actor_failure.as_deref()
+    }
+
+    /// An actor reported that it could not start.
+    pub fn note_actor_failure(&mut self, why: String) {
+        self.actor_failure = Some(why);
+    }
+
+    /// Training episodes completed in the current stage.
+    pub fn train_episodes_done(&self) -> u64 {
+        self.train_episodes_done
+    }
+
+    /// Where the learner of the current incarnation stands.
+    pub fn learner_slot(&self) -> &LearnerSlot {
+        &self.learner_slot
+    }
+
+    /// The learner's turn moves to `slot` (opened for a learner of its own host to take, or
+    /// taken by one).
+    pub fn set_learner_slot(&mut self, slot: LearnerSlot) {
+        self.learner_slot = slot;
     }
 
     /// At most `n` leases out with one actor at once (`actors.max_leases_per_actor`).

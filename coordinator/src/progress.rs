@@ -19,9 +19,9 @@ pub fn status_json(
 ) -> serde_json::Value {
     let mut status = serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
-        "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success,
+        "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success(),
         "policy_version": sh.version(), "actors_alive": sh.actors.0.len(), "leases_out": sh.queue.out(),
-        "pending": sh.queue.pending(), "actor_failure": sh.actor_failure,
+        "pending": sh.queue.pending(), "actor_failure": sh.actor_failure(),
         "time_ms": runtime::now_ms(),
     });
     if let (Some(o), Ok(serde_json::Value::Object(counts))) =
@@ -74,7 +74,7 @@ impl Progress {
         if !sh.actors.0.is_empty() {
             return String::new();
         }
-        match &sh.actor_failure {
+        match sh.actor_failure() {
             Some(f) => format!("  (no actor alive; last failure: {})", f.lines().next().unwrap_or("")),
             None => "  (no actor alive: waiting for one)".into(),
         }
@@ -83,7 +83,7 @@ impl Progress {
     /// Training progress of stage `stage`.
     pub fn show(&mut self, stage: u32, task: &str, done: u64, total: u64, sh: &Ledger, eta: f64) {
         if self.due() {
-            let recent = sh.recent_success.map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
+            let recent = sh.recent_success().map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
             self.emit(format!(
                 "stage {stage}/{} {task}: episodes {done}/{total}  recent success {recent}  policy v{}  actors {}  ETA {:.0}s{}",
                 self.stages, sh.version(), sh.actors.0.len(), eta, Self::no_actors(sh)

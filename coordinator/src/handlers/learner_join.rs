@@ -29,7 +29,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
 pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
     let epoch = sh.epoch();
     if let Some(serving) = req.serving {
-        let current = serving == epoch && matches!(sh.learner_slot, LearnerSlot::Assigned { .. });
+        let current = serving == epoch && matches!(sh.learner_slot(), LearnerSlot::Assigned { .. });
         return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
     }
     let lease_key = sh.lease_key().bytes().to_vec();
@@ -40,15 +40,14 @@ pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
         checkpoint: turn.checkpoint.clone(),
         lease_key: lease_key.clone(),
     };
-    match &sh.learner_slot {
+    match sh.learner_slot() {
         LearnerSlot::Local => LearnerAssignment::Local,
         LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
         LearnerSlot::Assigned { .. } => LearnerAssignment::Busy { epoch },
         LearnerSlot::Open(turn) => {
-            let a = assigned(turn);
+            let (a, turn) = (assigned(turn), turn.clone());
             tracing::info!(host = %req.host, epoch, resume_stage = turn.resume_stage, "a learner took the run's turn");
-            sh.learner_slot =
-                LearnerSlot::Assigned { turn: turn.clone(), host: req.host, at: Instant::now(), seen: false };
+            sh.set_learner_slot(LearnerSlot::Assigned { turn, host: req.host, at: Instant::now(), seen: false });
             a
         }
     }

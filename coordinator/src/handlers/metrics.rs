@@ -11,7 +11,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     tasks.spawn("metrics/learner", async move {
         while let Ok(s) = learner_sub.recv_async().await {
             if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&s.payload().to_bytes()) {
-                sh.lock().unwrap().recent_success = v["success_rate"].as_f64();
+                sh.lock().unwrap().note_update(v["success_rate"].as_f64());
                 l.append(&v);
             }
         }
@@ -28,7 +28,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
                     if v["event"] == "actor_failed" {
                         let error = v["error"].as_str().unwrap_or("?");
                         tracing::error!(actor = %sender, error, "an actor could not start");
-                        sh.lock().unwrap().actor_failure = Some(format!("{sender}: {error}"));
+                        sh.lock().unwrap().note_actor_failure(format!("{sender}: {error}"));
                     }
                     l.append(&v);
                 }

@@ -98,7 +98,7 @@ impl Run {
                 .map(|e| e.replace("0.0.0.0", "HOST"))
                 .unwrap_or_else(|| "tcp/HOST:7447".into())
         );
-        self.shared().learner_slot = LearnerSlot::Open(Turn { resume_stage: stages_done, checkpoint });
+        self.shared().set_learner_slot(LearnerSlot::Open(Turn { resume_stage: stages_done, checkpoint }));
         Ok(())
     }
 
@@ -246,7 +246,7 @@ impl Run {
             self.interrupted()?;
             let (on_topic, told, done) = {
                 let sh = self.shared();
-                (sh.version(), sh.learner_version(), sh.train_episodes_done)
+                (sh.version(), sh.learner_version(), sh.train_episodes_done())
             };
             let version = match heard {
                 Heard::OnTheTopic => on_topic,

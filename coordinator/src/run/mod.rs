@@ -293,7 +293,7 @@ impl Run {
     fn check_actors(&mut self) -> Result<()> {
         let (none, failure) = {
             let sh = self.shared();
-            (sh.actors.0.is_empty(), sh.actor_failure.clone())
+            (sh.actors.0.is_empty(), sh.actor_failure().map(str::to_string))
         };
         if !none {
             self.no_actor_since = None;
