@@ -6,11 +6,11 @@ cores, against one actor, side by side in one command.
 The work is the quickstart's (tabletop at 32², its base VLA sampling, `actor rollout
 --policy model`). Three ways to spend the host's C cores on it:
 
-- one actor with C·K envs (torch takes every core);
-- C actors with K envs each at once, default threads (each actor's torch takes every core:
-  the pools fight);
-- C actors with K envs each at once, each pinned to its own core with `--threads 1` (what
-  the coordinator gives its local actors).
+- one actor with C·K envs, no thread settings;
+- C actors with K envs each at once, started by hand with no thread settings (each claims
+  a core of its own and pins itself: `runtime::cores::share_host`);
+- C actors with K envs each at once, each pinned to its own core with `taskset` and
+  `--threads 1` (what the coordinator gives its local actors).
 
 Rates are each actor's own steps/s (simulators and policy built before its clock starts),
 summed over the actors running at once. Prints each repeat and the medians as JSON.
