@@ -193,7 +193,9 @@ def test_the_slurm_container_and_kubernetes_command_lines_run_a_coordinator_that
                 cmd = runnable(a, port, run)
                 procs.append(h.start(cmd, tmp_path / f"actor{k}-{j}.log"))
                 name = cmd[cmd.index("--id") + 1] if "--id" in cmd else f"{socket.gethostname()}-{procs[-1].pid}"
-                h.wait_for(lambda: f"actor joined actor={name} " in h.plain_log(log), 120,
+                # One actor of that id, or (a line that fills its host) that id's processes.
+                joined = re.compile(rf"actor joined actor={re.escape(name)}(-\d+)? ")
+                h.wait_for(lambda: joined.search(h.plain_log(log)), 120,
                            f"{who}'s actor ({name}) to join the run of {what}")
         finally:
             h.stop_all(reversed(procs))

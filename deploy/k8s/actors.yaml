@@ -18,7 +18,7 @@ spec:
         - name: actor
           image: crl:latest
           command: ["/opt/crl/target/release/actor"]
-          args: ["--connect", "tcp/crl-router:7447", "--insecure", "--id", "$(POD_NAME)", "--follow"]
+          args: ["--connect", "tcp/crl-router:7447", "--insecure", "--id", "$(POD_NAME)", "--processes", "1", "--follow"]
           env:
             - name: POD_NAME
               valueFrom: {fieldRef: {fieldPath: metadata.name}}
