@@ -112,7 +112,8 @@ impl Figure {
     }
 
     fn text(self) -> String {
-        format!("{:.1} ± {:.1} ({} seeds)", 100.0 * self.mean, 100.0 * self.se, self.seeds)
+        let seeds = if self.seeds == 1 { "1 seed".to_string() } else { format!("{} seeds", self.seeds) };
+        format!("{:.1} ± {:.1} ({seeds})", 100.0 * self.mean, 100.0 * self.se)
     }
 }
 
