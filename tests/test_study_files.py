@@ -13,11 +13,12 @@ import pytest
 import harness as h
 
 STUDIES = sorted((h.ROOT / "configs" / "study").glob("paper-*.toml"))
-# The row of each study whose miniature CI runs: the one with the most code of its own (a
-# base of its own, a perturbation, a stream of its own, the Fisher/ΔW analysis).
-MINIATURE_ROW = {"paper-table1": "dwe", "paper-table3": "small-policy", "paper-order": "reorder-1",
+# The row of each study whose miniature CI runs: one with code of its own (a method, an order,
+# a perturbation, a stream, the Fisher/ΔW analysis) that fits CI's time; the rows that build a
+# base of their own (small-policy, w192, w288) take minutes more and run with `--miniature`.
+MINIATURE_ROW = {"paper-table1": "dwe", "paper-table3": "lora-r4", "paper-order": "reorder-1",
                  "paper-perturbations": "camera-seqft", "paper-extra": "extra-weakest", "paper-long": "seqft",
-                 "paper-scale": "w192"}
+                 "paper-scale": "w96"}
 MINIATURES = os.environ.get("CRL_STUDY_MINIATURES") == "1"
 
 
@@ -62,4 +63,4 @@ def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
     if study.stem == "paper-table3":
         a = json.loads((run / "analysis.json").read_text())
         assert a["geometry"]["layers"] >= 0 and 0 <= a["fisher_energy"]["mean"] <= 1, a
-        assert "`coordinator analyze`" in report and f"| {row} | 1 | LoRA rank 32 |" in report, report
+        assert "`coordinator analyze`" in report and f"| {row} | 1 | {a['mode']} |" in report, report
