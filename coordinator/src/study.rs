@@ -159,26 +159,16 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
             format!("- `{label}`: {}\n", own.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", "))
         })
         .collect();
-    let common = if s.set.is_empty() {
-        String::new()
-    } else {
-        format!(" (every row on top of {})", s.set.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", "))
-    };
+    let common = if s.set.is_empty() { String::new() } else { format!(" (every row on top of {})", code_list(&s.set)) };
     let not_run = if skipped.is_empty() {
         String::new()
     } else {
-        format!(
-            "\nNot run yet (not in `--rows`, runs incomplete): {}.\n",
-            skipped.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
-        )
+        format!("\nNot run yet (not in `--rows`, runs incomplete): {}.\n", code_list(&skipped))
     };
     let mini = if last.is_empty() {
         String::new()
     } else {
-        format!(
-            "\nA miniature (`--miniature`): every run also sets {}.\n",
-            last.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")
-        )
+        format!("\nA miniature (`--miniature`): every run also sets {}.\n", code_list(&last))
     };
     let md = format!(
         "# crl study `{}`\n\nRun config `{}`; rows × seeds {:?} × {:?}. Mean ± standard error over seeds (success, %; a row of one seed shows its mean alone); best per metric in bold.\n\n{table}\n\nRows{common}:\n\n{what}{not_run}{mini}{plots}",
@@ -207,6 +197,11 @@ fn row_plots(root: &Path, rows: &[(String, Vec<String>)], seeds: &[u64]) -> Resu
         any = true;
     }
     Ok(if any { md } else { String::new() })
+}
+
+/// `items` as a comma-separated list of `code` spans (the report's lists of overrides and rows).
+fn code_list(items: &[String]) -> String {
+    items.iter().map(|o| format!("`{o}`")).collect::<Vec<_>>().join(", ")
 }
 
 /// ", about M min left" for `left` runs at the mean of the runs in `took` (nothing before
