@@ -132,8 +132,15 @@ impl Run {
 
     /// Sends the learner one command and waits for its answer, watching the children
     /// meanwhile (a learner that dies mid-command is a [`LearnerExited`], not a hang).
+    /// EndStage has no short deadline: a method's end-of-task work (EWC's Fisher over 65,536
+    /// steps, a large VLA's checkpoint) takes as long as it takes, and a learner that dies
+    /// meanwhile is noticed by its process or liveliness token, not by the clock.
     pub(super) async fn ask_learner(&mut self, cmd: LearnerCommand) -> Result<LearnerReply> {
-        self.ask_learner_within(cmd, Duration::from_secs(600)).await
+        let timeout = match cmd {
+            LearnerCommand::EndStage { .. } => LONG_COMMAND,
+            _ => Duration::from_secs(600),
+        };
+        self.ask_learner_within(cmd, timeout).await
     }
 
     /// [`Self::ask_learner`] with an answer due within `timeout`.
@@ -164,11 +171,21 @@ impl Run {
         };
         let request = net::request_first(&session, &key, encode(&cmd), timeout, plausible);
         let asked = Instant::now();
+        let mut told = Instant::now();
         tokio::pin!(request);
         let bytes = loop {
             tokio::select! {
                 r = &mut request => break r?,
                 _ = tokio::time::sleep(Duration::from_millis(500)) => self.check_processes()?,
+            }
+            if told.elapsed() >= STILL_WAITING_EVERY {
+                told = Instant::now();
+                let secs = asked.elapsed().as_secs();
+                let log = match self.cfg.learner.remote {
+                    true => "the learner's log on its host".to_string(),
+                    false => self.children.learner_log().display().to_string(),
+                };
+                tracing::info!("waiting for the learner to carry out {cmd:?}: {secs} s so far (see {log})");
             }
         };
         let bytes = match bytes {

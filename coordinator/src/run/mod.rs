@@ -173,6 +173,10 @@ enum Heard {
 
 /// How often in a row the learner may exit during one stage before the run fails.
 const LEARNER_RESTARTS_PER_STAGE: u32 = 3;
+/// The deadline of a command whose work has no bound the coordinator could know (EndStage).
+const LONG_COMMAND: Duration = Duration::from_secs(24 * 3600);
+/// How often a command that has not been answered yet says so on the progress line.
+const STILL_WAITING_EVERY: Duration = Duration::from_secs(30);
 /// How long a command nobody answered waits for the learner's liveliness token to vanish
 /// (Zenoh's lease is 10 s) before it is an error.
 const UNANSWERED_GRACE: Duration = Duration::from_secs(15);
