@@ -22,6 +22,7 @@ MINIATURE_ROW = {"paper-table1": "dwe", "paper-table3": "lora-r4", "paper-order"
 MINIATURES = os.environ.get("CRL_STUDY_MINIATURES") == "1"
 
 
+@pytest.mark.skipif(MINIATURES, reason="`make test` checks the resolution; `make test-studies` runs the miniatures")
 def test_every_paper_study_has_a_miniature_row_and_every_run_resolves():
     assert {p.stem for p in STUDIES} == set(MINIATURE_ROW), "a study file without a CI miniature row"
     for study in STUDIES:
