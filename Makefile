@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fill bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -96,6 +96,11 @@ bench-quickstart: setup
 
 bench-fill: setup
 	$(PY) benches/fill.py
+
+# Root: the spare hosts are network namespaces (benches/fleet.py).
+bench-fleet: setup
+	cargo build --release --bins
+	CRL_BIN_DIR=target/release $(PY) benches/fleet.py
 
 bench-cores: setup
 	$(PY) benches/cores.py

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 import harness as h
-from test_spare_machines import Hosts, in_namespace, spare_checkout
+from netns import Hosts, in_namespace, spare_checkout
 
 DEPLOY = h.ROOT / "deploy"
 UNITS = sorted((DEPLOY / "systemd").glob("*.service"))

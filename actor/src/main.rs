@@ -33,7 +33,7 @@ struct Cli {
     processes: Option<usize>,
     /// The CPUs the actor processes share (default: every CPU this process may run on).
     #[arg(long, value_parser = parse_cpus)]
-    cpus: Option<Vec<usize>>,
+    cpus: Option<CpuList>,
     #[command(subcommand)]
     cmd: Option<Cmd>,
 }
@@ -80,8 +80,12 @@ enum Cmd {
     },
 }
 
-fn parse_cpus(s: &str) -> Result<Vec<usize>, String> {
-    runtime::cores::parse_cpus(s)
+/// A `--cpus` list ("0-3,6"): one value of its own, so that clap does not read it as many.
+#[derive(Debug, Clone)]
+struct CpuList(Vec<usize>);
+
+fn parse_cpus(s: &str) -> Result<CpuList, String> {
+    runtime::cores::parse_cpus(s).map(CpuList)
 }
 
 /// The shares of this host that `actor --connect` fills with actor processes (empty: this
@@ -95,7 +99,7 @@ fn host_layout(cli: &Cli) -> Result<Vec<runtime::cores::Share>> {
         return Ok(vec![]);
     }
     let available = runtime::cores::available();
-    let cpus = match &cli.cpus {
+    let cpus = match cli.cpus.as_ref().map(|c| &c.0) {
         Some(c) => {
             if let Some(bad) = c.iter().find(|c| !available.contains(c)) {
                 anyhow::bail!(
@@ -149,7 +153,7 @@ async fn main() -> Result<()> {
             )?;
             return actor::fleet::run(&id, shares, runtime::shutdown::Shutdown::on_signals()).await;
         }
-        if let Some(cpus) = &cli.cpus {
+        if let Some(CpuList(cpus)) = &cli.cpus {
             runtime::cores::pin(cpus)?;
         }
     }
@@ -208,5 +212,21 @@ async fn main() -> Result<()> {
             };
             actor::worker::run(opts, runtime::shutdown::Shutdown::on_signals()).await
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_command_line_takes_a_cpu_list_and_a_process_count() {
+        let cli =
+            Cli::try_parse_from(["actor", "--connect", "tcp/127.0.0.1:7447", "--cpus", "0-2,5", "--processes", "2"])
+                .expect("a valid command line");
+        assert_eq!(cli.cpus.map(|c| c.0), Some(vec![0, 1, 2, 5]));
+        assert_eq!(cli.processes, Some(2));
+        let bad = Cli::try_parse_from(["actor", "--cpus", "2-1"]).err().expect("a reversed range is refused");
+        assert!(bad.to_string().contains("--cpus"), "{bad}");
     }
 }
