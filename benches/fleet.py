@@ -6,8 +6,8 @@ work is the quickstart's base evaluation (tabletop 32², its base VLA acting gre
 initial states of each of its 5 tasks (640 episodes), which the spare hosts fetch the config
 and base for over Zenoh; the rate is the evaluation's episodes per second over the window
 between its first and last progress lines (the hosts' start-up skew left out) times the mean
-steps of its episodes. The bare loop is `actor rollout` of the same policy, greedy, with the
-same envs, pinned to the same core, all hosts' loops at once. Needs root (`ip netns`).
+steps of its episodes. The bare loop is `actor rollout` of the same policy on the same five
+tasks in turn, greedy, with the same envs, pinned to the same core, all hosts' loops at once. Needs root (`ip netns`).
 
     make bench-fleet     # or: sudo .venv/bin/python benches/fleet.py   (CRL_BIN_DIR=target/release)
 
@@ -44,21 +44,43 @@ def envs() -> int:
     return int(tomllib.loads(CONFIG.read_text()).get("actors", {}).get("envs_per_actor", 8))
 
 
-def bare(cores: list[int], task: str, episodes: int) -> float:
-    """Total env steps/s of one `actor rollout` per core in `cores`, pinned there, all at once."""
-    procs = [subprocess.Popen(["taskset", "-c", str(c), crl_bin("actor"), "--threads", "1", "--config", str(CONFIG),
-                               "rollout", "--suite", "tabletop", "--task", task, "--policy", "model",
-                               "--episodes", str(episodes), "--envs", str(envs()), "--image-size", "32",
-                               "--seed", str(c), "--json"],
-                              stdout=subprocess.PIPE, text=True, cwd=ROOT, env={**os.environ, "RUST_LOG": "warn"})
-             for c in cores]
-    total = 0.0
-    for p in procs:
-        out, _ = p.communicate()
-        if p.returncode != 0:
-            sys.exit(f"actor rollout exited with {p.returncode}")
-        total += json.loads(out)["steps_per_s"]
-    return total
+def tasks() -> list[str]:
+    """The evaluation's tasks: the quickstart's training and held-out tasks."""
+    suite = tomllib.loads(CONFIG.read_text())["suite"]
+    return [*suite["train"], *suite["held_out"]]
+
+
+def bare(cores: list[int], episodes: int) -> float:
+    """Total env steps/s of one bare loop per core in `cores`, all at once: on each core,
+    `actor rollout` of every evaluated task in turn (`episodes` each), pinned there; a core's
+    rate is its steps over its loops' time."""
+    import threading
+
+    rates: dict[int, float] = {}
+
+    def loop(c: int) -> None:
+        steps = seconds = 0.0
+        for task in tasks():
+            out = subprocess.run(["taskset", "-c", str(c), crl_bin("actor"), "--threads", "1", "--config", str(CONFIG),
+                                  "rollout", "--suite", "tabletop", "--task", task, "--policy", "model",
+                                  "--episodes", str(episodes), "--envs", str(envs()), "--image-size", "32",
+                                  "--seed", str(c), "--json"],
+                                 capture_output=True, text=True, cwd=ROOT, env={**os.environ, "RUST_LOG": "warn"})
+            if out.returncode != 0:
+                sys.exit(f"actor rollout exited with {out.returncode}: {out.stderr[-2000:]}")
+            r = json.loads(out.stdout)
+            steps += r["steps"]
+            seconds += r["steps"] / r["steps_per_s"]
+        rates[c] = steps / seconds
+
+    threads = [threading.Thread(target=loop, args=(c,)) for c in cores]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if len(rates) != len(cores):
+        sys.exit("a bare loop failed")
+    return sum(rates.values())
 
 
 def evaluation_rate(log: Path, run: Path) -> tuple[float, float]:
@@ -116,7 +138,7 @@ def fleet(n: int, root: Path) -> dict:
                 p.kill()
         hosts.close()
     rate, window = evaluation_rate(log, run)
-    base = bare(host_cores, "push-red-left", 64)
+    base = bare(host_cores, 32)
     return {"hosts": n, "cores": host_cores, "fleet_steps_per_s": round(rate, 1), "window_s": round(window, 1),
             "bare_steps_per_s": round(base, 1), "ratio": round(rate / base, 3)}
 

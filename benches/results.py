@@ -32,6 +32,12 @@ def _pct(x: float) -> str:
 
 # name → (what is measured, the command, how its JSON reads in a sentence)
 
+def _leases_row(r: dict) -> str:
+    """A lease benchmark's result: the coordinator against the bare queryable."""
+    return (f"{r['coordinator']['leases_per_s']:.0f} vs {r['bare_zenoh']['leases_per_s']:.0f} leases/s ({_pct(r['ratio'])}); "
+            f"CPU-s per 1,000 leases {r['coordinator']['cpu_s_per_1000']:.2f} vs {r['bare_zenoh']['cpu_s_per_1000']:.2f}")
+
+
 def _quickstart_row(r: dict) -> str:
     """The quickstart's result: per lag, the means over seeds and each seed's ΔAVG."""
     def lag(x: dict) -> str:
@@ -75,8 +81,20 @@ BENCHES = {
     "leases": (
         "the coordinator's lease path with 1,000 simulated actors on 10 Zenoh client sessions vs a bare queryable answering the same queries",
         [crl_bin("crl-bench"), "leases"],
-        lambda r: (f"{r['coordinator']['leases_per_s']:.0f} vs {r['bare_zenoh']['leases_per_s']:.0f} leases/s ({_pct(r['ratio'])}); "
-                   f"CPU-s per 1,000 leases {r['coordinator']['cpu_s_per_1000']:.2f} vs {r['bare_zenoh']['cpu_s_per_1000']:.2f}")),
+        _leases_row),
+    "leases_100": (
+        "the same lease path with 100 simulated actors",
+        [crl_bin("crl-bench"), "leases", "--actors", "100"],
+        _leases_row),
+    "leases_10": (
+        "the same lease path with 10 simulated actors",
+        [crl_bin("crl-bench"), "leases", "--actors", "10"],
+        _leases_row),
+    "fleet": (
+        "env steps/s of a fleet of 1 and 2 spare hosts (network namespaces, each with its own copy of the checkout, an empty cache and one core; `actor --connect … --cpus K`) through the quickstart's base evaluation (640 episodes), vs the sum of the same hosts' bare loops (`actor rollout`, same policy, tasks and envs, pinned to the same cores, at once); the coordinator and learner in a namespace of their own",
+        [PY, "benches/fleet.py"],
+        lambda r: "; ".join(f"{x['hosts']} host{'s' if x['hosts'] > 1 else ''}: fleet {x['fleet_steps_per_s']} vs bare {x['bare_steps_per_s']} env steps/s ({_pct(x['ratio'])})"
+                            for x in r["layouts"]) + (f"; 2 hosts / 1 host: {_pct(r['growth'])}" if r.get("growth") else "")),
     "adapter_latency": (
         "adapter publish → applied by both local actors in a fixture run vs a bare Zenoh transfer of the same bytes",
         [PY, "benches/adapter_latency.py"],

@@ -49,6 +49,8 @@ pub struct RolloutReport {
     pub episodes: u32,
     /// Fraction that succeeded.
     pub success_rate: f64,
+    /// Environment steps taken.
+    pub steps: u64,
     /// Environment steps per second, policy included.
     pub steps_per_s: f64,
     /// Episodes that ended in a simulator error.
@@ -126,6 +128,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         policy: o.policy.clone(),
         episodes: o.episodes,
         success_rate: successes as f64 / o.episodes.max(1) as f64,
+        steps: steps as u64,
         steps_per_s: steps as f64 / secs.max(1e-9),
         errors,
         slot_occupancy: stats.occupancy(),
