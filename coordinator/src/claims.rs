@@ -209,7 +209,7 @@ const CLAIMS: &[Claim] = &[
         },
     },
     Claim {
-        claim: "… and that holds on initial states it never trained on",
+        claim: "… and that holds on initial states GRPO never trained on (the base's demonstrations may have seen them: tabletop's came from states 0–39)",
         paper: "not measured in the paper (it evaluates the states it trains on)",
         check: |r| match r.unseen("paper-table1", "seqft", NBT) {
             Some(f) => (format!("{} on unseen states", f.text()), below(f, CLOSE)),

@@ -34,6 +34,7 @@ pub fn markdown(cfg: &RunConfig, m: &SuccessMatrix) -> String {
     if let Some(st) = &m.states {
         let _ = writeln!(s, "| trained on ({}) | {} |", st.trained_states[0], cells(&st.trained.metrics));
         let _ = writeln!(s, "| unseen ({}) | {} |", st.unseen_states[0], cells(&st.unseen.metrics));
+        let _ = writeln!(s, "\nUnseen: {UNSEEN}.");
     }
     let _ = writeln!(s);
     let _ = writeln!(s, "## Success matrix (%): row = after training stage, column = task\n");
@@ -129,6 +130,12 @@ pub fn summary_line(run: &str, m: &Metrics, dir: &Path, took: std::time::Duratio
     )
 }
 
+/// What "unseen" states are, said beside every table of them: unseen by RL, not
+/// necessarily by the base's pretraining.
+const UNSEEN: &str = "unseen by GRPO, whose groups start from the first `stage.train_init_states`; the base's \
+    behaviour cloning may have seen them: its sidecar `.cache/base/*.pt.json` says from how many states of each \
+    task (`demos_per_task`: 40 on tabletop)";
+
 /// `coordinator report RUNS... [--out DIR]`: the seeds-aggregated table, printed, and with
 /// `out` also written to `DIR/report.md` with the plots.
 pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> {
@@ -150,7 +157,7 @@ pub fn tables(dirs: &[PathBuf]) -> Result<String> {
     let unseen = aggregate(dirs, States::Unseen)?;
     if unseen.iter().any(|r| r.values[0].is_some()) {
         s += &format!("\nOn the initial states trained on:\n\n{}", table(&aggregate(dirs, States::Trained)?));
-        s += &format!("\nOn unseen initial states of the same tasks:\n\n{}", table(&unseen));
+        s += &format!("\nOn unseen initial states of the same tasks ({UNSEEN}):\n\n{}", table(&unseen));
     }
     Ok(s)
 }
