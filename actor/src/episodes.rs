@@ -4,7 +4,7 @@
 //! episode ended starts the next pending one. A simulator that raises ends only its own
 //! episode, reported with the error; the slot is reset for the next one.
 
-use crate::host::{Host, Obs};
+use crate::engine::{Engine, Obs};
 use anyhow::Result;
 use proto::msg::{DType, EpisodeSpec, Tensor, ACTION_DIM};
 
@@ -141,18 +141,18 @@ impl RunStats {
 /// derived from the first spec's seed and `n`, so the same specs on the same slot count give
 /// the same episodes.
 pub fn run(
-    host: &Host,
+    engine: &Engine,
     task: &str,
     specs: &[EpisodeSpec],
     opts: RunOptions,
     stop: &dyn Fn() -> bool,
     on_episode: &mut dyn FnMut(Episode) -> Result<()>,
 ) -> Result<Option<RunStats>> {
-    let horizon = host.horizon(task)?;
+    let horizon = engine.horizon(task)?;
     let mut pending = specs.iter();
     let mut live: Vec<Option<Live>> = Vec::with_capacity(opts.slots);
     for slot in 0..opts.slots.max(1).min(specs.len()) {
-        live.push(start(host, task, slot, &mut pending, on_episode)?);
+        live.push(start(engine, task, slot, &mut pending, on_episode)?);
     }
     let run_seed = specs.first().map(|s| s.seed).unwrap_or(0);
     let mut stats = RunStats { slots: opts.slots.max(1) as u64, ..RunStats::default() };
@@ -166,7 +166,7 @@ pub fn run(
         }
         let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
         let act =
-            host.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(stats.decisions))?;
+            engine.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(stats.decisions))?;
         stats.decisions += 1;
         stats.live_slots += slots.len() as u64;
         let chunk = act.chunk();
@@ -187,7 +187,7 @@ pub fn run(
                     }
                 }
                 ep.actions.push(&act.executed, 2, row * chunk + h);
-                match host.step(slot, &act.actions, row, h) {
+                match engine.step(slot, &act.actions, row, h) {
                     Ok(out) => {
                         ep.rewards.push(out.reward);
                         ep.steps += 1;
@@ -212,7 +212,7 @@ pub fn run(
                     Ok(success) => finish(ep, success, None, opts.keep_obs),
                     Err(why) => failed(ep.spec, ep.steps, why),
                 })?;
-                live[slot] = start(host, task, slot, &mut pending, on_episode)?;
+                live[slot] = start(engine, task, slot, &mut pending, on_episode)?;
             }
         }
     }
@@ -222,14 +222,14 @@ pub fn run(
 /// Resets `slot` for the next pending spec. A spec whose reset raises is reported as a failed
 /// episode and the one after it is tried; `None` when no spec is left.
 fn start(
-    host: &Host,
+    engine: &Engine,
     task: &str,
     slot: usize,
     pending: &mut std::slice::Iter<'_, EpisodeSpec>,
     on_episode: &mut dyn FnMut(Episode) -> Result<()>,
 ) -> Result<Option<Live>> {
     for spec in pending.by_ref() {
-        match host.reset(slot, task, spec.seed, spec.init_state) {
+        match engine.reset(slot, task, spec.seed, spec.init_state) {
             Ok(obs) => {
                 return Ok(Some(Live {
                     spec: spec.clone(),

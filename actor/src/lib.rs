@@ -6,9 +6,9 @@
 //! runs a suite task locally without any network ([`rollout`]).
 
 pub mod adapters;
+pub mod engine;
 pub mod episodes;
 pub mod fleet;
-pub mod host;
 pub mod leases;
 pub mod publish;
 pub mod record;

@@ -187,8 +187,8 @@ async fn main() -> Result<()> {
         }
         Some(Cmd::Suites { json, full, include }) => {
             runtime::python::init(&runtime::venv::resolve(cli.python.as_deref()))?;
-            let catalogue = tokio::task::block_in_place(|| actor::host::suites_json(&include))?;
-            println!("{}", actor::host::describe_suites(&catalogue, json, full));
+            let catalogue = tokio::task::block_in_place(|| actor::engine::suites_json(&include))?;
+            println!("{}", actor::engine::describe_suites(&catalogue, json, full));
             Ok(())
         }
         None => {

@@ -1,7 +1,7 @@
 //! `actor rollout` and `actor suites`: try a suite's task locally, no network.
 
+use crate::engine::Engine;
 use crate::episodes::{self, RunOptions};
-use crate::host::Host;
 use crate::record::{RecordedEpisode, Recorder};
 use anyhow::{bail, Result};
 use proto::config::RunConfig;
@@ -84,9 +84,9 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         cfg.actors.python = p.clone();
     }
     runtime::python::init(&runtime::venv::resolve(Some(cfg.actors.python.as_str())))?;
-    let host = Host::new(&cfg.to_json(), &o.policy)?;
-    let instruction = host.instruction(&o.task)?;
-    let n_init = host.n_init_states(&o.task)?.max(1);
+    let engine = Engine::new(&cfg.to_json(), &o.policy)?;
+    let instruction = engine.instruction(&o.task)?;
+    let n_init = engine.n_init_states(&o.task)?.max(1);
     let specs: Vec<EpisodeSpec> = (0..o.episodes)
         .map(|i| EpisodeSpec { episode_id: i as u64, init_state: i % n_init, seed: o.seed.wrapping_add(i as u64) })
         .collect();
@@ -95,7 +95,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     let opts = RunOptions { greedy: !o.sample, keep_obs: recorder.is_some(), slots: o.envs as usize };
     // Build the simulators before the clock starts: steps per second measures stepping.
     for slot in 0..(o.envs.min(o.episodes.max(1))) as usize {
-        host.reset(slot, &o.task, o.seed, 0)?;
+        engine.reset(slot, &o.task, o.seed, 0)?;
     }
     let start = Instant::now();
     let cpu_start = runtime::cores::process_cpu_s();
@@ -106,7 +106,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         ready_s = format!("{first_step_s:.2}"),
         "simulators built; stepping"
     );
-    let stats = episodes::run(&host, &o.task, &specs, opts, &|| false, &mut |ep| {
+    let stats = episodes::run(&engine, &o.task, &specs, opts, &|| false, &mut |ep| {
         successes += ep.success as u32;
         steps += ep.steps as u64;
         errors += ep.error.is_some() as u32;
@@ -118,7 +118,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
     .unwrap_or_default();
     let secs = start.elapsed().as_secs_f64();
     let cpu_s = runtime::cores::process_cpu_s() - cpu_start;
-    host.close();
+    engine.close();
     if let Some(r) = recorder {
         r.finish()?;
     }

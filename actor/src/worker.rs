@@ -6,8 +6,8 @@
 //! SIGINT/SIGTERM in the binary), it hands the lease back so that nothing is lost.
 
 use crate::adapters::Adapters;
+use crate::engine::Engine;
 use crate::episodes::{self, Episode, RunOptions};
-use crate::host::Host;
 use crate::leases::LeaseClient;
 use crate::publish::Publisher;
 use crate::record::{RecordScope, Recorder};
@@ -103,10 +103,10 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     let built = async {
         let mut cfg = cfg.clone();
         runtime::artefact::localise_base(session, &keys, &mut cfg).await?;
-        tokio::task::block_in_place(|| Host::new(&cfg.to_json(), "model"))
+        tokio::task::block_in_place(|| Engine::new(&cfg.to_json(), "model"))
             .context("building the simulators and the policy")
     };
-    let host = match built.await {
+    let engine = match built.await {
         Ok(h) => h,
         Err(e) => {
             // Tell the coordinator why before exiting, so that its status and log say it.
@@ -116,7 +116,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
         }
     };
     let slots = opts.envs.unwrap_or(cfg.actors.envs_per_actor) as usize;
-    tracing::info!(actor = %id, envs = slots, torch_threads = host.torch_threads()?, cpus = %runtime::cores::format_cpus(&runtime::cores::available()), "simulators and policy ready");
+    tracing::info!(actor = %id, envs = slots, torch_threads = engine.torch_threads()?, cpus = %runtime::cores::format_cpus(&runtime::cores::available()), "simulators and policy ready");
 
     // The newest adapters seen on the topic; swapped in between episodes.
     let latest: Arc<Mutex<Adapters>> = Arc::default();
@@ -164,7 +164,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
         keys: &keys,
         cfg,
         id: &id,
-        host: &host,
+        engine: &engine,
         slots,
         adapters: &latest,
         wake: &wake,
@@ -173,7 +173,7 @@ async fn serve_run(session: &zenoh::Session, opts: &WorkerOptions, cfg: &RunConf
     };
     let result = serving.serve(&mut recorder).await;
     tasks.shutdown().await; // this run's adapters only
-    tokio::task::block_in_place(|| host.close());
+    tokio::task::block_in_place(|| engine.close());
     if let Some(r) = recorder {
         r.finish()?;
     }
@@ -187,7 +187,7 @@ struct Serving<'a> {
     keys: &'a Keys,
     cfg: &'a RunConfig,
     id: &'a str,
-    host: &'a Host,
+    engine: &'a Engine,
     /// Simulator slots (K).
     slots: usize,
     /// The newest adapters seen, and which the policy holds.
@@ -203,7 +203,7 @@ impl Serving<'_> {
     /// policy holds the adapter version it names, its episodes published as they end, its
     /// lease renewed while it runs and completed after (handed back when stopped or failed).
     async fn serve(&self, recorder: &mut Option<Recorder>) -> Result<()> {
-        let (id, host, latest, shutdown) = (self.id, self.host, self.adapters, self.shutdown);
+        let (id, engine, latest, shutdown) = (self.id, self.engine, self.adapters, self.shutdown);
         // Leases this actor completed and the coordinator acknowledged: its share of the run's
         // work, in the log line that ends it.
         let mut completed = 0u64;
@@ -256,8 +256,8 @@ impl Serving<'_> {
                 let a = latest.lock().unwrap();
                 (a.version(item.epoch).unwrap_or(0), item.adapter_slot.clone().unwrap_or_else(|| a.current_slot()))
             };
-            tokio::task::block_in_place(|| host.use_slot(&slot))?;
-            let instruction = host.instruction(&item.task)?;
+            tokio::task::block_in_place(|| engine.use_slot(&slot))?;
+            let instruction = engine.instruction(&item.task)?;
             // Evaluation episodes keep their frames only when they are recorded (for videos).
             let recorded =
                 |e: &proto::msg::EpisodeSpec| recorder.as_ref().is_some_and(|r| r.scope.takes(true, e.init_state));
@@ -269,7 +269,7 @@ impl Serving<'_> {
                 |ep: Episode| -> Result<()> { publisher.episode(&lease, &instruction, acting, ep, recorder) };
             let mut renewals = self.leases.renew_while_working(&lease);
             let done = tokio::task::block_in_place(|| {
-                episodes::run(host, &item.task, &item.episodes, opts, &|| shutdown.requested(), &mut publish)
+                episodes::run(engine, &item.task, &item.episodes, opts, &|| shutdown.requested(), &mut publish)
             });
             renewals.shutdown().await;
             match done {
@@ -319,12 +319,12 @@ impl Serving<'_> {
 
     /// Loads every adapter newer than its slot holds into the policy (between episodes).
     async fn swap_in(&self) -> Result<()> {
-        let (adapters, host, id) = (self.adapters, self.host, self.id);
+        let (adapters, engine, id) = (self.adapters, self.engine, self.id);
         let pending = adapters.lock().unwrap().pending();
         for a in pending {
-            if let Err(e) =
-                tokio::task::block_in_place(|| host.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta))
-            {
+            if let Err(e) = tokio::task::block_in_place(|| {
+                engine.set_adapter(&a.safetensors, &a.config_json, &a.slot, &a.base_delta)
+            }) {
                 // Not the learner's (a forged or corrupted frame): the policy keeps what it has,
                 // and the learner's own adapter is asked for again.
                 let refused = adapters.lock().unwrap().refuse(&a);

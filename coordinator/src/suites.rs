@@ -1,4 +1,4 @@
-//! The task catalogue, asked of the suite's own venv (`python -m crl.host suites --out FILE`),
+//! The task catalogue, asked of the suite's own venv (`python -m crl.engine suites --out FILE`),
 //! so that a config naming an unknown suite or task fails before anything starts.
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -24,7 +24,7 @@ pub struct Plan {
 pub fn catalogue(cfg: &RunConfig) -> Result<serde_json::Value> {
     let venv = runtime::venv::resolve(Some(cfg.actors.python.as_str()));
     let out = std::env::temp_dir().join(format!("crl-catalogue-{}-{}.json", std::process::id(), runtime::now_ms()));
-    let mut cmd = runtime::venv::python_module(&venv, "crl.host");
+    let mut cmd = runtime::venv::python_module(&venv, "crl.engine");
     cmd.arg("suites").arg("--out").arg(&out);
     if cfg.suite.name.contains(':') {
         cmd.args(["--include", cfg.suite.name.as_str()]);

@@ -29,7 +29,7 @@ IMPORT_LAYERS: list[tuple[str, list[str]]] = [
                  "crl.methods.replay", "crl.methods.retain", "crl.methods.sft", "crl.methods.slca"]),
     ("trainer", ["crl.trainer"]),
     ("base builder", ["crl.pretrain"]),
-    ("entry points", ["crl.rl_loop", "crl.analysis", "crl.bench", "crl.host", "crl.plots", "crl.client",
+    ("entry points", ["crl.rl_loop", "crl.analysis", "crl.bench", "crl.engine", "crl.plots", "crl.client",
                       "crl.loggers", "crl.videos"]),
 ]
 

@@ -3,7 +3,7 @@ evaluation and scripted-expert demonstrations (or demonstrations from files: :mo
 
 What the plain GRPO loop (:mod:`crl.rl_loop`), the base's pretraining (:mod:`crl.pretrain`),
 the demonstration-based methods (``er``, ``sft``) and the analysis share; the distributed
-system's actors run their episodes in Rust through :mod:`crl.host` instead.
+system's actors run their episodes in Rust through :mod:`crl.engine` instead.
 """
 from __future__ import annotations
 

@@ -113,11 +113,11 @@ def test_dwe_evaluation_picks_each_tasks_adapter(tmp_path):
     """The actor side: slot k loads adapter k, "base" (held-out tasks) the untrained one."""
     import json as _json
 
-    from crl.host import ActorHost
+    from crl.engine import ActorEngine
 
     cfg = config("dwe")
     t = Trainer(cfg, str(tmp_path))
-    host = ActorHost(_json.dumps(cfg))
+    host = ActorEngine(_json.dumps(cfg))
     for k, task in enumerate(["reach-left", "reach-right"], 1):
         stage(t, k, task, out=tmp_path)
         st, c = t.adapter_state()

@@ -159,7 +159,7 @@ def test_an_actor_host_starts_without_peft_transformers_or_dynamo(base_ckpt):
     import sys
     from pathlib import Path
 
-    code = ("import json, sys; from crl.host import ActorHost; h = ActorHost(sys.argv[1]); "
+    code = ("import json, sys; from crl.engine import ActorEngine; h = ActorEngine(sys.argv[1]); "
             "print(json.dumps([m for m in ('peft', 'transformers', 'torch._dynamo') if m in sys.modules]))")
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     out = subprocess.run([sys.executable, "-c", code, json.dumps(cfg_for(base_ckpt))], capture_output=True,

@@ -15,10 +15,10 @@ from . import envs
 from .policies import load_policy
 from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens, as_chunks, stack_obs
 
-log = logging.getLogger("crl.host")
+log = logging.getLogger("crl.engine")
 
 
-class ActorHost:
+class ActorEngine:
     """K simulator slots and one policy (``kind`` = "model", "expert" or "random")."""
 
     def __init__(self, config_json: str, kind: str = "model"):
@@ -43,7 +43,7 @@ class ActorHost:
         self._rng = np.random.default_rng(self.config["run"]["seed"])
 
     def torch_threads(self) -> int:
-        """Threads of torch's intra-op pool (0 when this host's policy does not use torch): what
+        """Threads of torch's intra-op pool (0 when this engine's policy does not use torch): what
         the actor's share of the cores sized (``OMP_NUM_THREADS``)."""
         import sys
 
@@ -133,7 +133,7 @@ class ActorHost:
                 params[name].copy_(orig + delta.to(orig.dtype))
 
     def close(self) -> None:
-        """Frees every simulator of this host."""
+        """Frees every simulator of this engine."""
         for env in self._envs.values():
             env.close()
         self._envs.clear()
@@ -156,12 +156,12 @@ def suites_json(extra: list[str] | None = None) -> str:
 
 
 def main(argv=None) -> None:
-    """``python -m crl.host suites --out FILE [--include module:function ...]``: the suite
+    """``python -m crl.engine suites --out FILE [--include module:function ...]``: the suite
     catalogue as JSON in FILE (a file of its own, since simulators may print while they
     import), for the coordinator to check a config against before anything starts."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m crl.host", description=main.__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m crl.engine", description=main.__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("suites", help="write the suite catalogue as JSON")
     s.add_argument("--out", required=True, help="file to write the JSON to")

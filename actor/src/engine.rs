@@ -1,4 +1,4 @@
-//! The Rust face of `crl.host.ActorHost`: typed calls across the Python boundary.
+//! The Rust face of `crl.engine.ActorEngine`: typed calls across the Python boundary.
 
 use anyhow::{anyhow, Result};
 use proto::msg::Tensor;
@@ -36,14 +36,14 @@ pub struct ActOut {
 }
 
 impl ActOut {
-    /// H: env steps each decision of this batch asks for (≥ 1, checked by [`Host::act`]).
+    /// H: env steps each decision of this batch asks for (≥ 1, checked by [`Engine::act`]).
     pub fn chunk(&self) -> usize {
         self.executed.shape[1] as usize
     }
 }
 
-/// The embedded `ActorHost`.
-pub struct Host {
+/// The embedded `ActorEngine`.
+pub struct Engine {
     obj: Py<PyAny>,
 }
 
@@ -51,14 +51,14 @@ fn err(e: PyErr) -> anyhow::Error {
     anyhow!(format_err(&e))
 }
 
-impl Host {
+impl Engine {
     /// Builds simulators and the policy from the resolved config (JSON). `kind`: model, expert
     /// or random.
     pub fn new(config_json: &str, kind: &str) -> Result<Self> {
         Python::attach(|py| {
-            let m = py.import("crl.host").map_err(err)?;
-            let obj = m.getattr("ActorHost").map_err(err)?.call1((config_json, kind)).map_err(err)?;
-            Ok(Host { obj: obj.unbind() })
+            let m = py.import("crl.engine").map_err(err)?;
+            let obj = m.getattr("ActorEngine").map_err(err)?.call1((config_json, kind)).map_err(err)?;
+            Ok(Engine { obj: obj.unbind() })
         })
     }
 
@@ -173,11 +173,11 @@ impl Obs {
     }
 }
 
-/// `crl.host.suites_json(extra)` parsed: every registered suite, plus suites named by entry
+/// `crl.engine.suites_json(extra)` parsed: every registered suite, plus suites named by entry
 /// point (`module:function`).
 pub fn suites_json(extra: &[String]) -> Result<serde_json::Value> {
     let text: String = Python::attach(|py| {
-        py.import("crl.host").and_then(|m| m.getattr("suites_json")?.call1((extra.to_vec(),))?.extract()).map_err(err)
+        py.import("crl.engine").and_then(|m| m.getattr("suites_json")?.call1((extra.to_vec(),))?.extract()).map_err(err)
     })?;
     Ok(serde_json::from_str(&text)?)
 }
