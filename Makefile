@@ -44,9 +44,11 @@ test-fleet: setup
 # head's tabletop base (built on first use) raises greedy success on one task. make test's
 # learning test runs through the real processes instead (tests/test_grpo_learns.py).
 # The paper's study files: a miniature of one row of each, end to end (tests/test_study_files.py;
-# every row of every file resolves in make test). About 8 min on 2 cores, in .ci/run.
+# every row of every file resolves in make test), and the study of every method and ablation
+# on the fixture suite. About 8 min on 2 cores, in .ci/run.
 test-studies: setup
-	CRL_STUDY_MINIATURES=1 $(PY) -m pytest -q --durations=8 tests/test_study_files.py
+	CRL_STUDY_MINIATURES=1 $(PY) -m pytest -q --durations=8 tests/test_study_files.py \
+		tests/test_coordinator.py::test_a_study_runs_every_method_and_ablation_and_writes_a_table_row_for_each
 
 test-heads: setup
 	for head in parallel ar chunked flow; do CRL_LEARNING_HEAD=$$head $(PY) -m pytest -q -s python/tests/test_learning.py || exit 1; done

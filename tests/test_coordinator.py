@@ -8,6 +8,8 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
+
 import harness as h
 
 FIXTURE = h.CONFIGS / "fixture.toml"
@@ -177,7 +179,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert h.run_cli("coordinator", "gen-certs", str(other_ca)).returncode == 0
     port = h.free_port()
     log = tmp_path / "secured.coordinator.log"
-    p = h.coordinator(FIXTURE, secured, port, *sets, "--set", 'zenoh.security="tls"', "--set", f'zenoh.certs="{certs}"', scheme="tls")
+    # A lease lasts 20 s here: an actor whose TLS link stalls (seen under CI's load) costs the
+    # run a lease's timeout before its work runs again, and the matrix stays the same.
+    p = h.coordinator(FIXTURE, secured, port, *sets, "--set", 'zenoh.security="tls"', "--set", f'zenoh.certs="{certs}"',
+                      "--set", "actors.lease_timeout_s=20", scheme="tls")
     in_stage_2(secured)
     epoch = json.loads((secured / "state.json").read_text())["epoch"]
     got = h.intrude_on_a_secured_run(port, certs, other_ca, epoch, ["reach-left", "reach-right", "reach-up"])
@@ -246,6 +251,8 @@ def test_report_aggregates_seeds_into_a_table(tmp_path):
     assert (tmp_path / "agg" / "plots" / "success_matrix.png").exists()
 
 
+@pytest.mark.skipif(os.environ.get("CRL_STUDY_MINIATURES") != "1",
+                    reason="two minutes of runs, one per method: `make test-studies` (CI) runs it with the study files' miniatures")
 def test_a_study_runs_every_method_and_ablation_and_writes_a_table_row_for_each(tmp_path):
     study = h.CONFIGS / "study-fixture.toml"
     log = tmp_path / "study.log"
