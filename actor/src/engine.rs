@@ -4,7 +4,7 @@ use anyhow::{anyhow, Result};
 use proto::msg::Tensor;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
-use runtime::python::{array_to_tensor, format_err};
+use runtime::python::{array_to_tensor, format_err, py_err};
 
 /// One observation as it came out of a simulator: a Python dict kept on the Python side,
 /// plus the instruction.
@@ -47,42 +47,40 @@ pub struct Engine {
     obj: Py<PyAny>,
 }
 
-fn err(e: PyErr) -> anyhow::Error {
-    anyhow!(format_err(&e))
-}
-
 impl Engine {
     /// Builds simulators and the policy from the resolved config (JSON). `kind`: model, expert
     /// or random.
     pub fn new(config_json: &str, kind: &str) -> Result<Self> {
         Python::attach(|py| {
-            let m = py.import("crl.engine").map_err(err)?;
-            let obj = m.getattr("ActorEngine").map_err(err)?.call1((config_json, kind)).map_err(err)?;
+            let m = py.import("crl.engine").map_err(py_err)?;
+            let obj = m.getattr("ActorEngine").map_err(py_err)?.call1((config_json, kind)).map_err(py_err)?;
             Ok(Engine { obj: obj.unbind() })
         })
     }
 
     /// Threads of the policy's torch pool (0 without torch).
     pub fn torch_threads(&self) -> Result<u32> {
-        Python::attach(|py| self.obj.bind(py).call_method0("torch_threads").and_then(|v| v.extract()).map_err(err))
+        Python::attach(|py| self.obj.bind(py).call_method0("torch_threads").and_then(|v| v.extract()).map_err(py_err))
     }
 
     /// The instruction of `task`.
     pub fn instruction(&self, task: &str) -> Result<String> {
         Python::attach(|py| {
-            self.obj.bind(py).call_method1("instruction", (task,)).and_then(|v| v.extract()).map_err(err)
+            self.obj.bind(py).call_method1("instruction", (task,)).and_then(|v| v.extract()).map_err(py_err)
         })
     }
 
     /// The horizon of `task`.
     pub fn horizon(&self, task: &str) -> Result<u32> {
-        Python::attach(|py| self.obj.bind(py).call_method1("horizon", (task,)).and_then(|v| v.extract()).map_err(err))
+        Python::attach(|py| {
+            self.obj.bind(py).call_method1("horizon", (task,)).and_then(|v| v.extract()).map_err(py_err)
+        })
     }
 
     /// How many fixed initial states `task` has.
     pub fn n_init_states(&self, task: &str) -> Result<u32> {
         Python::attach(|py| {
-            self.obj.bind(py).call_method1("n_init_states", (task,)).and_then(|v| v.extract()).map_err(err)
+            self.obj.bind(py).call_method1("n_init_states", (task,)).and_then(|v| v.extract()).map_err(py_err)
         })
     }
 
@@ -90,7 +88,7 @@ impl Engine {
     /// `Err` carrying its message and traceback.
     pub fn reset(&self, slot: usize, task: &str, seed: u64, init_state: u32) -> Result<Obs> {
         Python::attach(|py| {
-            let o = self.obj.bind(py).call_method1("reset", (slot, task, seed, init_state)).map_err(err)?;
+            let o = self.obj.bind(py).call_method1("reset", (slot, task, seed, init_state)).map_err(py_err)?;
             Ok(Obs(o.unbind()))
         })
     }
@@ -98,9 +96,9 @@ impl Engine {
     /// Steps slot `slot` with action `h` of the chunk in row `row` of `actions` [B, H, D].
     pub fn step(&self, slot: usize, actions: &Py<PyAny>, row: usize, h: usize) -> Result<StepOut> {
         Python::attach(|py| {
-            let a = actions.bind(py).get_item(row).and_then(|r| r.get_item(h)).map_err(err)?;
-            let r = self.obj.bind(py).call_method1("step", (slot, a)).map_err(err)?;
-            let (obs, reward, done, success): (Bound<PyAny>, f32, bool, bool) = r.extract().map_err(err)?;
+            let a = actions.bind(py).get_item(row).and_then(|r| r.get_item(h)).map_err(py_err)?;
+            let r = self.obj.bind(py).call_method1("step", (slot, a)).map_err(py_err)?;
+            let (obs, reward, done, success): (Bound<PyAny>, f32, bool, bool) = r.extract().map_err(py_err)?;
             Ok(StepOut { obs: Obs(obs.unbind()), reward, done, success })
         })
     }
@@ -108,9 +106,9 @@ impl Engine {
     /// One batched policy call over the observations of `slots`.
     pub fn act(&self, slots: &[usize], obs: &[&Obs], greedy: bool, seed: u64) -> Result<ActOut> {
         Python::attach(|py| {
-            let list = PyList::new(py, obs.iter().map(|o| o.0.bind(py))).map_err(err)?;
-            let r = self.obj.bind(py).call_method1("act", (slots.to_vec(), list, greedy, seed)).map_err(err)?;
-            let (tokens, logp, actions): (Bound<PyAny>, Bound<PyAny>, Bound<PyAny>) = r.extract().map_err(err)?;
+            let list = PyList::new(py, obs.iter().map(|o| o.0.bind(py))).map_err(py_err)?;
+            let r = self.obj.bind(py).call_method1("act", (slots.to_vec(), list, greedy, seed)).map_err(py_err)?;
+            let (tokens, logp, actions): (Bound<PyAny>, Bound<PyAny>, Bound<PyAny>) = r.extract().map_err(py_err)?;
             let executed = array_to_tensor(&actions)?;
             if executed.shape.len() != 3 || executed.shape[0] as usize != slots.len() || executed.shape[1] == 0 {
                 return Err(anyhow!(
@@ -133,14 +131,14 @@ impl Engine {
         Python::attach(|py| {
             let b = PyBytes::new(py, safetensors);
             let d = PyBytes::new(py, base_delta);
-            self.obj.bind(py).call_method1("set_adapter", (b, config_json, slot, d)).map_err(err)?;
+            self.obj.bind(py).call_method1("set_adapter", (b, config_json, slot, d)).map_err(py_err)?;
             Ok(())
         })
     }
 
     /// Acts with adapter slot `slot` ("base": no adapter) from now on.
     pub fn use_slot(&self, slot: &str) -> Result<()> {
-        Python::attach(|py| self.obj.bind(py).call_method1("use_slot", (slot,)).map(|_| ()).map_err(err))
+        Python::attach(|py| self.obj.bind(py).call_method1("use_slot", (slot,)).map(|_| ()).map_err(py_err))
     }
 
     /// Frees the simulators.
@@ -162,7 +160,7 @@ impl Obs {
             let mut out = Vec::new();
             for (k, v) in d.iter() {
                 if v.hasattr("dtype").unwrap_or(false) {
-                    let key: String = k.extract().map_err(err)?;
+                    let key: String = k.extract().map_err(py_err)?;
                     let t = array_to_tensor(&v).map_err(|e| anyhow!("observation[{key:?}]: {e}"))?;
                     out.push((key, t));
                 }
@@ -177,7 +175,9 @@ impl Obs {
 /// point (`module:function`).
 pub fn suites_json(extra: &[String]) -> Result<serde_json::Value> {
     let text: String = Python::attach(|py| {
-        py.import("crl.engine").and_then(|m| m.getattr("suites_json")?.call1((extra.to_vec(),))?.extract()).map_err(err)
+        py.import("crl.engine")
+            .and_then(|m| m.getattr("suites_json")?.call1((extra.to_vec(),))?.extract())
+            .map_err(py_err)
     })?;
     Ok(serde_json::from_str(&text)?)
 }

@@ -128,7 +128,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         policy: o.policy.clone(),
         episodes: o.episodes,
         success_rate: successes as f64 / o.episodes.max(1) as f64,
-        steps: steps as u64,
+        steps,
         steps_per_s: steps as f64 / secs.max(1e-9),
         errors,
         slot_occupancy: stats.occupancy(),

@@ -6,12 +6,8 @@ use anyhow::{anyhow, Result};
 use proto::msg::Tensor;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
-use runtime::python::{format_err, tensor_to_array};
+use runtime::python::{py_err, tensor_to_array};
 use std::collections::BTreeMap;
-
-fn err(e: PyErr) -> anyhow::Error {
-    anyhow!(format_err(&e))
-}
 
 /// The embedded trainer.
 pub struct Trainer {
@@ -101,10 +97,10 @@ impl Trainer {
     /// builds it; the coordinator runs `learner pretrain` before it starts the learner).
     pub fn new(config_json: &str, run_dir: &str) -> Result<Self> {
         Python::attach(|py| {
-            let json = py.import("json").map_err(err)?;
-            let cfg = json.call_method1("loads", (config_json,)).map_err(err)?;
+            let json = py.import("json").map_err(py_err)?;
+            let cfg = json.call_method1("loads", (config_json,)).map_err(py_err)?;
             let obj =
-                py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(err)?;
+                py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(py_err)?;
             Ok(Trainer { obj: obj.unbind() })
         })
     }
@@ -115,8 +111,8 @@ impl Trainer {
         args: impl for<'py> FnOnce(Python<'py>) -> PyResult<Bound<'py, pyo3::types::PyTuple>>,
     ) -> Result<Py<PyAny>> {
         Python::attach(|py| {
-            let a = args(py).map_err(err)?;
-            self.obj.bind(py).call_method1(name, a).map(|v| v.unbind()).map_err(err)
+            let a = args(py).map_err(py_err)?;
+            self.obj.bind(py).call_method1(name, a).map(|v| v.unbind()).map_err(py_err)
         })
     }
 
@@ -140,9 +136,9 @@ impl Trainer {
     pub fn update(&self, b: &Batch) -> Result<serde_json::Value> {
         Python::attach(|py| -> Result<serde_json::Value> {
             let d = batch_dict(py, b)?;
-            let stats = self.obj.bind(py).call_method1("update", (d,)).map_err(err)?;
+            let stats = self.obj.bind(py).call_method1("update", (d,)).map_err(py_err)?;
             let text: String =
-                py.import("json").and_then(|j| j.call_method1("dumps", (stats,))?.extract()).map_err(err)?;
+                py.import("json").and_then(|j| j.call_method1("dumps", (stats,))?.extract()).map_err(py_err)?;
             Ok(serde_json::from_str(&text)?)
         })
     }
@@ -151,8 +147,8 @@ impl Trainer {
     /// The bytes are a view of the Python object, not a copy.
     pub fn adapter_state(&self) -> Result<(proto::Bytes, String)> {
         Python::attach(|py| {
-            let r = self.obj.bind(py).call_method0("adapter_state").map_err(err)?;
-            let (b, c): (Bound<PyAny>, String) = r.extract().map_err(err)?;
+            let r = self.obj.bind(py).call_method0("adapter_state").map_err(py_err)?;
+            let (b, c): (Bound<PyAny>, String) = r.extract().map_err(py_err)?;
             let bytes = runtime::python::shared_bytes(
                 b.cast::<PyBytes>().map_err(|e| anyhow!("adapter_state must return bytes: {e}"))?,
             );
@@ -166,11 +162,11 @@ impl Trainer {
     pub fn adapter_meta(&self) -> Result<(String, proto::Bytes)> {
         Python::attach(|py| {
             let t = self.obj.bind(py);
-            if !t.hasattr("adapter_meta").map_err(err)? {
+            if !t.hasattr("adapter_meta").map_err(py_err)? {
                 return Ok(("default".to_string(), proto::Bytes::new()));
             }
             let (slot, delta): (String, Bound<PyAny>) =
-                t.call_method0("adapter_meta").and_then(|r| r.extract()).map_err(err)?;
+                t.call_method0("adapter_meta").and_then(|r| r.extract()).map_err(py_err)?;
             let delta = runtime::python::shared_bytes(
                 delta.cast::<PyBytes>().map_err(|e| anyhow!("adapter_meta's base_delta must be bytes: {e}"))?,
             );
@@ -187,7 +183,7 @@ impl Trainer {
     /// Loads a checkpoint from `dir`; false when there is none.
     pub fn load_checkpoint(&self, dir: &str) -> Result<bool> {
         let r = self.call("load_checkpoint", |py| pyo3::types::PyTuple::new(py, [dir]))?;
-        Python::attach(|py| r.bind(py).extract::<bool>().map_err(err))
+        Python::attach(|py| r.bind(py).extract::<bool>().map_err(py_err))
     }
 }
 
@@ -207,41 +203,41 @@ pub fn pretrain(config_json: &str) -> Result<String> {
         return Ok(String::new());
     }
     Python::attach(|py| {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
-        py.import("crl.pretrain").and_then(|m| m.getattr("ensure_base")?.call1((cfg,))?.extract()).map_err(err)
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        py.import("crl.pretrain").and_then(|m| m.getattr("ensure_base")?.call1((cfg,))?.extract()).map_err(py_err)
     })
 }
 
 /// `crl.bench.plain_grpo_update`: the plain PyTorch loop over the same batch (samples/s).
 pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f64> {
     Python::attach(|py| -> Result<f64> {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
         let d = batch_dict(py, b)?;
         py.import("crl.bench")
             .and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract())
-            .map_err(err)
+            .map_err(py_err)
     })
 }
 
 /// The suite's proprioception size, from one real reset.
 pub fn proprio_dim(config_json: &str) -> Result<usize> {
     Python::attach(|py| {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(err)?;
-        py.import("crl.bench").and_then(|m| m.getattr("proprio_dim")?.call1((cfg,))?.extract()).map_err(err)
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        py.import("crl.bench").and_then(|m| m.getattr("proprio_dim")?.call1((cfg,))?.extract()).map_err(py_err)
     })
 }
 
 fn batch_dict<'py>(py: Python<'py>, b: &Batch) -> Result<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     for (k, t) in &b.obs {
-        d.set_item(k, tensor_to_array(py, t)?).map_err(err)?;
+        d.set_item(k, tensor_to_array(py, t)?).map_err(py_err)?;
     }
-    d.set_item("tokens", tensor_to_array(py, &b.tokens)?).map_err(err)?;
-    d.set_item("logp", tensor_to_array(py, &b.logp)?).map_err(err)?;
-    d.set_item("advantages", numpy::PyArray1::from_vec(py, b.advantages.clone())).map_err(err)?;
-    d.set_item("episode", numpy::PyArray1::from_vec(py, b.episode.clone())).map_err(err)?;
-    d.set_item("instruction", b.instruction.clone()).map_err(err)?;
-    d.set_item("task", b.task.clone()).map_err(err)?;
+    d.set_item("tokens", tensor_to_array(py, &b.tokens)?).map_err(py_err)?;
+    d.set_item("logp", tensor_to_array(py, &b.logp)?).map_err(py_err)?;
+    d.set_item("advantages", numpy::PyArray1::from_vec(py, b.advantages.clone())).map_err(py_err)?;
+    d.set_item("episode", numpy::PyArray1::from_vec(py, b.episode.clone())).map_err(py_err)?;
+    d.set_item("instruction", b.instruction.clone()).map_err(py_err)?;
+    d.set_item("task", b.task.clone()).map_err(py_err)?;
     Ok(d)
 }
 

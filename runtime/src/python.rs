@@ -59,6 +59,12 @@ pub fn init(venv: &Path) -> Result<()> {
     Ok(())
 }
 
+/// A Python exception as an error of the Rust side, its text [`format_err`]'s: what every
+/// call across the boundary (`.map_err(py_err)`) turns a raised exception into.
+pub fn py_err(e: PyErr) -> anyhow::Error {
+    anyhow!(format_err(&e))
+}
+
 /// A Python exception as one readable string: type, message and the traceback's last frames.
 pub fn format_err(err: &PyErr) -> String {
     Python::attach(|py| {
