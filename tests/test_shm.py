@@ -20,6 +20,26 @@ def zenoh_segments() -> set[Path]:
     return set(SHM.glob("*.zenoh"))
 
 
+def mapped_by(pid: int | str) -> set[Path]:
+    """The Zenoh segments process `pid` has mapped: another crl process on this host (a study,
+    a second test run) has its own, and they are neither this test's orphans nor its leftovers."""
+    try:
+        lines = Path(f"/proc/{pid}/maps").read_text().splitlines()
+    except OSError:  # the process has gone, or is not ours to read
+        return set()
+    fields = (line.split(maxsplit=5) for line in lines)  # address perms offset dev inode [path]
+    return {Path(f[5]) for f in fields if len(f) == 6 and f[5].startswith("/dev/shm/") and f[5].endswith(".zenoh")}
+
+
+def size(files: set[Path]) -> int:
+    """Their bytes; a segment another process unlinks meanwhile counts nothing."""
+    return sum(f.stat().st_size for f in files if f.exists())
+
+
+def mapped_by_live_processes() -> set[Path]:
+    return set().union(*(mapped_by(d.name) for d in Path("/proc").iterdir() if d.name.isdigit()))
+
+
 def broadcast(*args: str, **kw) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / "crl-bench"), "broadcast", "--port", str(free_port()), *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(), **kw)
@@ -37,11 +57,12 @@ def test_a_killed_learners_shared_memory_is_reclaimed_by_the_next(tmp_path):
         assert line or p.poll() is None, f"the broadcast ended early: {p.stderr.read()[-2000:]}"
         seen += "repeat" in line
     assert seen >= 3, "the broadcast never got going"
+    held = mapped_by(p.pid)
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=30)
-    orphans = zenoh_segments() - before
+    orphans = (zenoh_segments() - before) & held
     assert orphans, "a learner putting 20 MB frames should hold shared-memory segments"
-    assert sum(f.stat().st_size for f in orphans) >= 3 * 20_000_000, "its pool holds three frames"
+    assert size(orphans) >= 3 * 20_000_000, "its pool holds three frames"
 
     # The next learner to put a large frame clears them, then exits cleanly with its own gone.
     q = broadcast("--receivers", "1", "--sizes-mb", "2", "--repeats", "2")
@@ -51,7 +72,7 @@ def test_a_killed_learners_shared_memory_is_reclaimed_by_the_next(tmp_path):
     assert row["crl_route"] == "Shm", row
     left = zenoh_segments() & orphans
     assert not left, f"segments of the killed learner still in /dev/shm: {sorted(map(str, left))}"
-    kept = sum(f.stat().st_size for f in zenoh_segments() - before)
+    kept = size(zenoh_segments() - before - mapped_by_live_processes())
     assert kept < 4_000_000, f"the second learner left {kept} bytes in /dev/shm: its pool outlived it"
 
 
