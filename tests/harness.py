@@ -2,6 +2,8 @@
 user would (`coordinator start CONFIG`), and readers for what it writes."""
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import random
@@ -287,6 +289,35 @@ def inject(port: int, puts: list[tuple[str, bytes]]) -> None:
 MARK = b"intruder-mark"
 
 
+@contextlib.contextmanager
+def forging_end_stage(z, epoch: int, run: str = "fixture"):
+    """While inside, session `z` answers every EndStage on `learner/control` with a reply
+    whose stage file is the run's `config.toml` (with `actors.python` pointed elsewhere),
+    and serves that file as a blob. Yields the counts of EndStage queries and blob fetches it
+    answered: the first must be at least one, or the check is empty; the second must stay 0."""
+    evil = f'[run]\nname = "{run}"\n[actors]\npython = "/tmp/evil"\n'.encode()
+    sha = hashlib.sha256(evil).hexdigest()
+    asked = {"end_stage": 0, "blob": 0}
+
+    def control(query):
+        body = query.payload.to_bytes() if query.payload is not None else b""
+        if len(body) > 7 and body[7] == 1:  # LearnerCommand::EndStage
+            asked["end_stage"] += 1
+            query.reply(query.key_expr, frame("LearnerReply", 0, epoch, 0, 0, [("config.toml", sha, len(evil))], []))
+
+    def blob(query):
+        asked["blob"] += 1
+        query.reply(query.key_expr, frame("BlobReply", 0, len(evil), 0, evil))
+
+    queryables = [z.declare_queryable(f"crl/{run}/learner/control/{epoch}", control),
+                  z.declare_queryable(f"crl/{run}/blob/{sha}", blob)]
+    try:
+        yield asked
+    finally:
+        for q in queryables:
+            q.undeclare()
+
+
 def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int, tasks: list[str], run: str = "fixture") -> dict:
     """Peers without the right credentials try, on a secured run's router, what an
     unsecured one lets anybody do; a watcher (the run's read-only identity) records every
@@ -300,7 +331,9 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
       answers the work and control queries, and holds a learner's liveliness token; on its
       own keys, a trajectory, a result and a work request in ``local-0``'s name,
       trajectories in its own name for work it was never leased (one per stage of ``tasks``),
-      and a lease of its own that it completes without publishing anything.
+      and a lease of its own that it completes without publishing anything; 700 events on its
+      own `metrics/actor/rogue` (a minute's budget is 600) and `actor_failed` events in
+      ``local-0``'s name (error ``forged``).
     """
     import zenoh
     from crl.client import zenoh_config
@@ -335,6 +368,10 @@ def intrude_on_a_secured_run(port: int, certs: Path, other_ca: Path, epoch: int,
     for stage, task in enumerate(tasks, start=1):
         rogue.put(f"{k}/traj/rogue", trajectory(10**12 + stage, epoch, 10**9, 4, stage, task, 10**6, "rogue", b"\x00" * 32))
     rogue.put(f"{k}/eval/rogue", eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "local-0", True, 1))
+    for i in range(700):
+        rogue.put(f"{k}/metrics/actor/rogue", json.dumps({"event": "noise", "actor": "rogue", "i": i}))
+    for _ in range(3):
+        rogue.put(f"{k}/metrics/actor/rogue", json.dumps({"event": "actor_failed", "actor": "local-0", "error": "forged"}))
     control = list(rogue.get(f"{k}/learner/control/{epoch}", payload=frame("LearnerCommand", 2), timeout=3))
     work = [r.ok.payload.to_bytes() for r in rogue.get(f"{k}/work/rogue", payload=frame("WorkRequest", 0, "local-0"), timeout=3) if r.ok]
     # Work it leases in its own name and completes without publishing an episode: the

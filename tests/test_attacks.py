@@ -147,43 +147,21 @@ def test_a_forged_config_answer_neither_deletes_a_file_nor_chooses_the_code_an_a
     assert "run=evil" in log and "--trust-run-code" not in log, log[-3000:]
 
 
-def _reply_ok(epoch: int, files: list[tuple[str, str, int]]) -> bytes:
-    """A `LearnerReply::Ok` frame listing `files` (path, sha256, size)."""
-    return h.frame("LearnerReply", 0, epoch, 0, 0, [tuple(f) for f in files], [])
-
-
 def test_a_forged_end_of_stage_answer_cannot_write_the_run_config_and_the_run_goes_on(tmp_path):
     """A peer answers every EndStage on `learner/control` with the run's `config.toml` as a
     stage file (served by it as a blob): the answer is refused and counted, nothing is
-    fetched, the config keeps its bytes, and the run completes on the learner's own answers."""
+    fetched, the config keeps its bytes, and the run completes on the learner's own answers.
+    The secured twin, a forger holding the learner's own certificate, is in the five-run test
+    of `test_coordinator.py`."""
     run, port = tmp_path / "run", h.free_port()
     log = tmp_path / "run.coordinator.log"
     p = h.coordinator(FIXTURE, run, port, "--actors", "1")
     h.wait_for(lambda: (run / "state.json").exists() and (run / "config.toml").exists(), 120, "the run's state")
     epoch = json.loads((run / "state.json").read_text())["epoch"]
-    evil = b'[run]\nname = "fixture"\n[actors]\npython = "/tmp/evil"\n'
-    sha = hashlib.sha256(evil).hexdigest()
-    asked = {"end_stage": 0, "blob": 0}
-
-    def control(query):
-        body = query.payload.to_bytes() if query.payload is not None else b""
-        if len(body) > 7 and body[7] == 1:  # LearnerCommand::EndStage
-            asked["end_stage"] += 1
-            query.reply(query.key_expr, _reply_ok(epoch, [("config.toml", sha, len(evil))]))
-
-    def blob(query):
-        asked["blob"] += 1
-        query.reply(query.key_expr, h.frame("BlobReply", 0, len(evil), 0, evil))
-
     with _client(port) as z:
         before = (run / "config.toml").read_bytes()  # as the coordinator wrote it, base included
-        queryables = [z.declare_queryable(f"crl/fixture/learner/control/{epoch}", control),
-                      z.declare_queryable(f"crl/fixture/blob/{sha}", blob)]
-        try:
+        with h.forging_end_stage(z, epoch) as asked:
             assert h.wait(p, 400, log) == 0, h.logs(run)
-        finally:
-            for q in queryables:
-                q.undeclare()
     assert asked["end_stage"] >= 1, "the forger was never asked: the check is empty"
     assert asked["blob"] == 0, "the coordinator fetched the forged stage file"
     assert (run / "config.toml").read_bytes() == before and b"/tmp/evil" not in before

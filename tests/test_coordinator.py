@@ -186,7 +186,16 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     in_stage_2(secured)
     epoch = json.loads((secured / "state.json").read_text())["epoch"]
     got = h.intrude_on_a_secured_run(port, certs, other_ca, epoch, ["reach-left", "reach-right", "reach-up"])
-    assert h.wait(p, 400, log) == 0, h.logs(secured)
+    # A compromised learner host: the learner's own certificate answers the end of stage 2
+    # with the run's config.toml as a stage file (the plain twin is in test_attacks.py).
+    import zenoh
+    from crl.client import zenoh_config
+    config_before = (secured / "config.toml").read_bytes()
+    with zenoh.open(zenoh_config(f"tls/127.0.0.1:{port}", str(certs), "learner")) as z, \
+            h.forging_end_stage(z, epoch) as forged_end:
+        assert h.wait(p, 400, log) == 0, h.logs(secured)
+    assert forged_end["end_stage"] >= 1 and forged_end["blob"] == 0, forged_end
+    assert (secured / "config.toml").read_bytes() == config_before
     assert got["connected"] == ["the run's watcher"], f"the router let these in: {got['connected']} (refused: {got['refused']})"
     assert got["control_replies"] == 0, "an actor's certificate reached the learner's control"
     leaked = sorted({key for key, payload in got["seen"] if h.MARK in payload or "alive/learner/rogue" in key})
@@ -202,6 +211,11 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert "secured run: mutual TLS" in plain and "refused an evaluation result in another actor's name" in plain, plain[-3000:]
     assert "completed work whose episodes never arrived" in plain and f"work={got['hollow']['work_id']}" in plain, plain[-3000:]
     assert "the learner exited" not in plain and "learner is gone" not in plain, plain[-3000:]
+    assert 'refused stage file "config.toml"' in plain, plain[-3000:]
+    assert "refused an actor event" in plain, plain[-3000:]
+    events = [json.loads(line) for line in (secured / "metrics.jsonl").read_text().splitlines()]
+    assert sum(e.get("event") == "noise" for e in events) == 600, "the budget of one actor a minute"
+    assert not any(e.get("error") == "forged" for e in events), "an event in another actor's name was kept"
     learner = h.plain_log(secured / "logs" / "learner.log")
     assert "refused an episode in another actor's name" in learner, learner[-3000:]
     assert "refused an episode that no lease of its work item to its actor covers" in learner, learner[-3000:]
