@@ -12,7 +12,9 @@ import harness as h
 
 
 def sh(*args: str) -> None:
-    subprocess.run(list(args), check=True, capture_output=True, text=True)
+    r = subprocess.run(list(args), capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)} exited {r.returncode}: {r.stderr[-2000:]}")
 
 
 class Hosts:
@@ -58,10 +60,12 @@ class Hosts:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-def spare_checkout(dest: Path, bins: tuple[str, ...] = ("actor",)) -> Path:
-    """What `git clone` + `make build` give a spare machine, at another path: the checkout's files
-    and the built binaries `bins`. The venv is bind-mounted in when a process starts (it is the
-    same pinned `requirements.txt` install); the cache starts empty."""
+def spare_checkout(dest: Path, bins: tuple[str, ...] = ("actor",), venv: bool = True) -> Path:
+    """What `git clone` + `make build` give a spare machine, at another path: the checkout's files,
+    the built binaries `bins`, and (unless `venv` is false: a host that only routes) a venv of
+    its own from the pinned `requirements.txt`, installed by uv from its package cache as it
+    would be on any host that has fetched those wheels (under a second: uv links the files;
+    bytecode is compiled by the host's first imports). The crl cache starts empty."""
     files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=h.ROOT,
                            check=True, capture_output=True).stdout.split(b"\0")
     for f in filter(None, files):
@@ -72,7 +76,11 @@ def spare_checkout(dest: Path, bins: tuple[str, ...] = ("actor",)) -> Path:
     (dest / "target" / h.BIN.name).mkdir(parents=True)
     for b in bins:
         shutil.copy2(h.BIN / b, dest / "target" / h.BIN.name / b)
-    (dest / ".venv").mkdir()
+    if venv:
+        uv, python = h.ROOT / ".venv" / "bin" / "uv", (h.ROOT / ".venv" / "bin" / "python").resolve()
+        sh(str(uv), "venv", "-q", "-p", str(python), str(dest / ".venv"))
+        sh(str(uv), "pip", "install", "-q", "--offline", "--python", str(dest / ".venv" / "bin" / "python"),
+           "-r", str(dest / "requirements.txt"))
     assert not (dest / ".cache").exists()
     return dest
 
@@ -85,10 +93,10 @@ def in_namespace(ns: str, checkout: Path, argv: list[str], log: Path, extra_env:
     an empty tmpfs."""
     program = argv[0] if argv[0].startswith("/") else f"{checkout / 'target' / h.BIN.name}/{argv[0]}"
     hidden = "".join(f"mount -t tmpfs crl-hidden {d}; " for d in (h.ROOT, *hide))
-    script = (f"set -e; mount --make-rprivate /; mount --bind {h.ROOT / '.venv'} {checkout / '.venv'}; "
-              f"{hidden}cd {checkout}; exec {program} "
+    script = (f"set -e; mount --make-rprivate /; {hidden}cd {checkout}; exec {program} "
               + " ".join(f"'{a}'" for a in argv[1:]))
-    env = {k: v for k, v in h.env().items() if not k.startswith("CRL_") and k != "PYTHONPATH"}
+    env = {k: v for k, v in h.env().items()
+           if not k.startswith("CRL_") and k not in ("PYTHONPATH", "PYTHONDONTWRITEBYTECODE")}
     env.update(extra_env or {})
     f = open(log, "ab")
     return subprocess.Popen(["ip", "netns", "exec", ns, "unshare", "-m", "sh", "-c", script], stdout=f,

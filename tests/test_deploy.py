@@ -91,7 +91,7 @@ def test_the_units_run_a_fleet_through_the_standalone_router_and_the_coordinator
         text = text.replace("eval_init_states = 8", "eval_init_states = 4")
         config.parent.mkdir(parents=True)
         config.write_text(text)
-        router_home = spare_checkout(disks["router"] / "crl", ("coordinator",))
+        router_home = spare_checkout(disks["router"] / "crl", ("coordinator",), venv=False)
         coord_home = spare_checkout(disks["head"] / "crl", ("coordinator", "learner", "actor"))
         actor_home = spare_checkout(disks["spare"] / "crl")
         others = lambda me: tuple(d for k, d in disks.items() if k != me)  # noqa: E731
