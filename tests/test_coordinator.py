@@ -179,8 +179,8 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert h.run_cli("coordinator", "gen-certs", str(other_ca)).returncode == 0
     port = h.free_port()
     log = tmp_path / "secured.coordinator.log"
-    # A lease lasts 20 s here: an actor whose TLS link stalls (seen under CI's load) costs the
-    # run a lease's timeout before its work runs again, and the matrix stays the same.
+    # A lease lasts 20 s here: should a TLS link close (below, it must not), a lease reply lost
+    # with it costs the run 20 s, not a minute, before its work runs again.
     p = h.coordinator(FIXTURE, secured, port, *sets, "--set", 'zenoh.security="tls"', "--set", f'zenoh.certs="{certs}"',
                       "--set", "actors.lease_timeout_s=20", scheme="tls")
     in_stage_2(secured)
@@ -212,6 +212,9 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert "completed work whose episodes never arrived" in plain and f"work={got['hollow']['work_id']}" in plain, plain[-3000:]
     assert "the learner exited" not in plain and "learner is gone" not in plain, plain[-3000:]
     assert 'refused stage file "config.toml"' in plain, plain[-3000:]
+    # No link of the run's own closed and reopened (vendor/zenoh-link-tls: under load the
+    # registry's TLS link did, in three of six such runs, and lost the messages in flight).
+    assert "reported gone but is still alive" not in plain and "lease expired" not in plain, plain[-3000:]
     assert "refused an actor event" in plain, plain[-3000:]
     events = [json.loads(line) for line in (secured / "metrics.jsonl").read_text().splitlines()]
     assert sum(e.get("event") == "noise" for e in events) == 600, "the budget of one actor a minute"
