@@ -58,6 +58,37 @@ class Env(Protocol):
         """Frees the simulator."""
 
 
+class SimulatorEnv:
+    """What the adapters of external simulators (robosuite, LIBERO, ManiSkill) share: the
+    action clipped to the paper's range, the end of a step (its counter, success, the
+    horizon), and closing the wrapped simulator ``self.env`` once."""
+
+    env: Any
+    horizon: int
+    _t: int
+
+    @staticmethod
+    def clipped(action: np.ndarray, dtype=np.float64) -> np.ndarray:
+        """The action as ``ACTION_DIM`` values of ``dtype`` in [-1, 1] (a new array)."""
+        return np.clip(np.asarray(action, dtype).reshape(ACTION_DIM), -1.0, 1.0)
+
+    def _obs(self, raw: Any) -> dict:
+        raise NotImplementedError
+
+    def _stepped(self, raw: Any, success: bool) -> tuple[dict, float, bool, dict]:
+        """Ends a step whose simulator observation is ``raw``: (obs, reward, done, info) as
+        :class:`Env` says, done on success or at the horizon."""
+        self._t += 1
+        done = success or self._t >= self.horizon
+        return self._obs(raw), float(success), done, {"success": success}
+
+    def close(self) -> None:
+        """Frees the simulator (a second call does nothing)."""
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+
 @dataclass(frozen=True)
 class TaskSpec:
     """A task of a suite: its name, instruction and fixed set of initial states."""

@@ -34,7 +34,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .base import ACTION_DIM, NoExpertError, Suite, TaskSpec, default_gl
+from .base import ACTION_DIM, NoExpertError, SimulatorEnv, Suite, TaskSpec, default_gl
 
 N_INIT = 50
 CONTROL_HZ = 20
@@ -121,7 +121,7 @@ def _init_states(name: str, task: str) -> np.ndarray:
     return np.asarray(_benchmark(name).get_task_init_states(i))
 
 
-class LiberoEnv:
+class LiberoEnv(SimulatorEnv):
     """One LIBERO task in an ``OffScreenRenderEnv`` (see the module docstring)."""
 
     def __init__(self, suite: str, task: str, image_size: int = 64, horizon: int = 0,
@@ -190,24 +190,14 @@ class LiberoEnv:
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
         """One action: (obs, reward, done, info) as :class:`crl.envs.base.Env` says."""
-        a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), -1.0, 1.0)
-        o, _, _, _ = self.env.step(a)
-        self._t += 1
-        success = bool(self.env.check_success())
-        done = success or self._t >= self.horizon
-        return self._obs(o), float(success), done, {"success": success}
+        o, _, _, _ = self.env.step(self.clipped(action))
+        return self._stepped(o, bool(self.env.check_success()))
 
     def expert_action(self) -> np.ndarray:
         """Raises NoExpertError: LIBERO's demonstrations are recorded, not scripted."""
         raise NoExpertError(
             "LIBERO has no scripted expert: point suite.demos at its human demonstrations "
             "(the *_demo.hdf5 files, or a LeRobotDataset of them), or use a pretrained policy")
-
-    def close(self) -> None:
-        """Frees the simulator."""
-        if self.env is not None:
-            self.env.close()
-            self.env = None
 
 
 def _make_suite(name: str) -> Suite:

@@ -29,7 +29,7 @@ import zlib
 
 import numpy as np
 
-from .base import ACTION_DIM, NoExpertError, Suite, TaskSpec
+from .base import ACTION_DIM, NoExpertError, SimulatorEnv, Suite, TaskSpec
 
 
 def _vulkan() -> None:
@@ -86,7 +86,7 @@ def _np(x) -> np.ndarray:
     return x[0] if x.ndim and x.shape[0] == 1 else x
 
 
-class ManiSkillEnv:
+class ManiSkillEnv(SimulatorEnv):
     """One ManiSkill3 environment (one parallel copy, CPU physics) running one task."""
 
     def __init__(self, task: str, image_size: int = 64, horizon: int = 0,
@@ -135,25 +135,16 @@ class ManiSkillEnv:
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
         """One action: (obs, reward, done, info) as :class:`crl.envs.base.Env` says."""
-        a = np.clip(np.asarray(action, np.float32).reshape(ACTION_DIM), -1.0, 1.0).copy()
+        a = self.clipped(action, np.float32)
         a[6] = -a[6]  # ManiSkill: +1 opens the gripper
         o, _, _, _, info = self.env.step(a[None])
-        self._t += 1
-        success = bool(_np(info.get("success", False)))
-        done = success or self._t >= self.horizon
-        return self._obs(o), float(success), done, {"success": success}
+        return self._stepped(o, bool(_np(info.get("success", False))))
 
     def expert_action(self) -> np.ndarray:
         """Raises NoExpertError: ManiSkill's demonstrations are not scripted here."""
         raise NoExpertError(
             "no scripted expert for ManiSkill tasks here (ManiSkill's motion-planning "
             "solutions need mplib); use its demonstrations or a pretrained policy")
-
-    def close(self) -> None:
-        """Frees the simulator."""
-        if self.env is not None:
-            self.env.close()
-            self.env = None
 
 
 def make(task: str, image_size: int = 64, horizon: int = 0, perturbation: dict | None = None,

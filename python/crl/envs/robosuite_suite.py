@@ -29,7 +29,7 @@ import zlib
 
 import numpy as np
 
-from .base import ACTION_DIM, NoExpertError, Suite, TaskSpec
+from .base import ACTION_DIM, NoExpertError, SimulatorEnv, Suite, TaskSpec
 
 
 from .base import default_gl  # noqa: E402
@@ -102,7 +102,7 @@ def _seed_everything(env, seed: int) -> None:
             r.rng = np.random.default_rng(seed + 1)
 
 
-class RobosuiteEnv:
+class RobosuiteEnv(SimulatorEnv):
     """One robosuite environment running one task (see the module docstring)."""
 
     def __init__(self, task: str, image_size: int = 64, horizon: int = 0,
@@ -212,14 +212,11 @@ class RobosuiteEnv:
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
         """One action: (obs, reward, done, info) as :class:`crl.envs.base.Env` says."""
-        a = np.clip(np.asarray(action, np.float64).reshape(ACTION_DIM), -1.0, 1.0)
+        a = self.clipped(action)
         o, _, _, _ = self.env.step(a)
         self._obs_raw = o
         self._grip_closed = bool(a[6] > 0)
-        self._t += 1
-        success = bool(self.env._check_success())
-        done = success or self._t >= self.horizon
-        return self._obs(o), float(success), done, {"success": success}
+        return self._stepped(o, bool(self.env._check_success()))
 
     # -- scripted expert (pick-and-place tasks only)
     def _body_pos(self, name: str) -> np.ndarray:
@@ -299,12 +296,6 @@ class RobosuiteEnv:
         a[:3] = np.clip(d / 0.05 * 2.0, -1, 1)
         a[6] = 1.0 if grip else -1.0
         return a
-
-    def close(self) -> None:
-        """Frees the simulator."""
-        if self.env is not None:
-            self.env.close()
-            self.env = None
 
 
 def make(task: str, image_size: int = 64, horizon: int = 0, perturbation: dict | None = None,
