@@ -30,6 +30,8 @@ struct Study {
     all: BTreeMap<String, MethodRow>,
     /// Row label → aggregate on unseen states.
     unseen: BTreeMap<String, MethodRow>,
+    /// Row label → aggregate on states neither GRPO nor the base's demonstrations started from.
+    never_seen: BTreeMap<String, MethodRow>,
     /// Run directories.
     dirs: Vec<PathBuf>,
     /// Their wall time in minutes, summed.
@@ -63,7 +65,13 @@ impl Runs {
             let by = |s| -> Result<BTreeMap<String, MethodRow>> {
                 Ok(aggregate(&dirs, s)?.into_iter().map(|r| (r.label.clone(), r)).collect())
             };
-            let study = Study { all: by(States::All)?, unseen: by(States::Unseen)?, wall_min, dirs: dirs.clone() };
+            let study = Study {
+                all: by(States::All)?,
+                unseen: by(States::Unseen)?,
+                never_seen: by(States::NeverSeen)?,
+                wall_min,
+                dirs: dirs.clone(),
+            };
             studies.insert(dir.file_name().unwrap().to_string_lossy().to_string(), study);
         }
         Ok(Runs { studies })
@@ -77,6 +85,11 @@ impl Runs {
     /// The same on unseen states.
     fn unseen(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
         figure(self.studies.get(study)?.unseen.get(label)?, col)
+    }
+
+    /// The same on states neither GRPO nor the base's demonstrations started from.
+    fn never_seen(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
+        figure(self.studies.get(study)?.never_seen.get(label)?, col)
     }
 }
 
@@ -213,6 +226,14 @@ const CLAIMS: &[Claim] = &[
         paper: "not measured in the paper (it evaluates the states it trains on)",
         check: |r| match r.unseen("paper-table1", "seqft", NBT) {
             Some(f) => (format!("{} on unseen states", f.text()), below(f, CLOSE)),
+            None => missing("paper-table1", "seqft"),
+        },
+    },
+    Claim {
+        claim: "… and on initial states nothing before it started from: neither GRPO nor the base's demonstrations (tabletop: states 40–63)",
+        paper: "not measured in the paper",
+        check: |r| match r.never_seen("paper-table1", "seqft", NBT) {
+            Some(f) => (format!("{} on never-seen states", f.text()), below(f, CLOSE)),
             None => missing("paper-table1", "seqft"),
         },
     },

@@ -15,6 +15,7 @@ pub mod fabric;
 pub mod handlers;
 pub mod ledger;
 pub mod metrics;
+pub mod never_seen;
 pub mod options;
 pub mod progress;
 pub mod queue;

@@ -151,7 +151,8 @@ pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> 
 }
 
 /// The study tables of `dirs`: every evaluated state, then (where the runs evaluate states
-/// they did not train on) the training states and the unseen states apart.
+/// they did not train on) the training states and the unseen states apart, and (where the
+/// base's demonstrations left some out) the states neither started from.
 pub fn tables(dirs: &[PathBuf]) -> Result<String> {
     let mut s = table(&aggregate(dirs, States::All)?);
     let unseen = aggregate(dirs, States::Unseen)?;
@@ -159,8 +160,19 @@ pub fn tables(dirs: &[PathBuf]) -> Result<String> {
         s += &format!("\nOn the initial states trained on:\n\n{}", table(&aggregate(dirs, States::Trained)?));
         s += &format!("\nOn unseen initial states of the same tasks ({UNSEEN}):\n\n{}", table(&unseen));
     }
+    let never = aggregate(dirs, States::NeverSeen)?;
+    if never.iter().any(|r| r.values[0].is_some()) {
+        s += &format!(
+            "\nOn initial states neither GRPO nor the base's demonstrations started from ({NEVER_SEEN}):\n\n{}",
+            table(&never)
+        );
+    }
     Ok(s)
 }
+
+/// What "never seen" states are, said beside their table.
+const NEVER_SEEN: &str = "states from the base's `demos_per_task` on, 40 on tabletop, as its sidecar \
+    records; recomputed from each run's `eval/stage-{k}.json`";
 
 /// The figures of `coordinator analyze` (each run's analysis.json), per row: the layers'
 /// mean effective rank and nuclear norm of ΔW, the nuclear norm relative to ‖W0‖*, and the
@@ -232,6 +244,9 @@ pub enum States {
     Trained,
     /// The evaluated states training never saw.
     Unseen,
+    /// The evaluated states neither training nor the base's demonstrations started from
+    /// ([`crate::never_seen`]).
+    NeverSeen,
 }
 
 /// A run's matrix, config and wall time, read from its directory.
@@ -260,7 +275,12 @@ pub fn aggregate(dirs: &[PathBuf], states: States) -> Result<Vec<MethodRow>> {
     let mut by: std::collections::BTreeMap<String, Vec<(Metrics, Option<f64>, bool)>> = Default::default();
     for d in dirs {
         let (m, cfg, wall) = load_run(d)?;
-        let metrics = metrics_on(&m, states).unwrap_or_default();
+        let metrics = if states == States::NeverSeen {
+            crate::never_seen::metrics(d, &m, &cfg)?.map(|(mt, _)| mt)
+        } else {
+            metrics_on(&m, states)
+        }
+        .unwrap_or_default();
         by.entry(cfg.run.label()).or_default().push((metrics, wall, cfg.run.method == Method::Multitask));
     }
     Ok(by
