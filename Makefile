@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fisher bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -106,6 +106,10 @@ bench-fleet: setup
 
 bench-cores: setup
 	$(PY) benches/cores.py
+
+# EWC's Fisher estimate: one backward pass per chunk of steps vs one per step.
+bench-fisher: setup
+	$(PY) benches/fisher.py
 
 # The frame decoder, the config loader and the network-name validators against 10^6 arbitrary inputs each (make test runs
 # proptest's default 256).

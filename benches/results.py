@@ -54,6 +54,10 @@ BENCHES = {
         lambda r: "; ".join(f"{k} {v['task']} ({v['policy']}): actor {v['actor_steps_per_s']} vs bare loop {v['bare_steps_per_s']} steps/s ({_pct(v['ratio'])}, 90 % interval {_pct(v['ratio_interval_90'][0])}–{_pct(v['ratio_interval_90'][1])}), "
                             f"CPU per step {v['actor_cpu_ms_per_step']} vs {v['bare_cpu_ms_per_step']} ms ({_pct(v['cpu_ratio'])})"
                             for k, v in r["suites"].items())),
+    "fisher": (
+        "EWC's Fisher estimate on the quickstart's policy (2,000 steps, one thread): one backward pass per chunk of 256 steps vs one per step",
+        [PY, "benches/fisher.py"],
+        lambda r: f"{r['chunked_s']} vs {r['per_step_s']} s ({_pct(r['ratio'])} faster), largest relative difference {r['max_relative_difference']:.1e}"),
     "cores": (
         "env steps/s of C actors on one host, pinned one core each and with default threads, vs one actor with every core (tabletop 32², the quickstart's base sampling)",
         [PY, "benches/cores.py"],

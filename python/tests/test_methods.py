@@ -241,3 +241,45 @@ def test_with_loggers_every_update_reports_entropy_and_kl_to_the_base(tmp_path):
     assert s["entropy"] == pytest.approx(float((ent.mean(1) * w).sum()), rel=1e-5)
     assert s["kl_ref"] == pytest.approx(float(((torch.exp(d) - d - 1).mean(1) * w).sum()), rel=1e-4)
     assert s["kl_ref"] > 0, "the update moved the adapter away from the base"
+
+
+def test_ewc_fisher_from_one_pass_per_chunk_equals_one_pass_per_step(tmp_path):
+    """The per-sample squared gradients recovered from each linear layer's inputs and output
+    gradients (crl.methods.fisher) are the per-step loop's, on the VLA's LoRA layers."""
+    t = Trainer(config("ewc", methods={**default_config()["methods"], "ewc": {"lambda": 10.0, "fisher_samples": 30}}), str(tmp_path))
+    t.begin_stage(1, ["reach-left"])
+    t.update(batch("reach-left", n_ep=4, steps=5, seed=1))
+    t.update(batch("reach-left", n_ep=4, steps=5, seed=2))   # 40 steps kept; the last 30 count
+    ewc = t.method
+    params = dict(t.policy.trainable_parameters())
+    steps = [(b, i) for b in ewc._recent for i in range(len(b["tokens"]))][-30:]
+    slow = ewc.estimate_fisher_per_step(t, params, steps)
+    ewc.estimate_fisher_per_step = lambda *a: pytest.fail("the VLA's LoRA layers fell back to one pass per step")
+    fast = ewc.estimate_fisher(t)
+    assert set(fast) == set(slow) and any(float(v.sum()) > 0 for v in slow.values())
+    for k in slow:
+        assert torch.allclose(fast[k], slow[k], rtol=1e-4, atol=1e-9), k
+
+
+def test_the_chunked_fisher_declines_what_it_cannot_do_exactly():
+    """A trainable parameter outside a linear layer, or a layer used without being called (its
+    weight read directly), sends EWC back to one pass per step."""
+    from crl.methods.fisher import squared_grads
+
+    torch.manual_seed(0)
+    emb, lin = torch.nn.Embedding(5, 3), torch.nn.Linear(3, 2)
+    model = torch.nn.ModuleDict({"emb": emb, "lin": lin})
+    ids = torch.tensor([0, 1, 2, 3])
+    params = dict(model.named_parameters())
+    assert squared_grads(model, params, 4, lambda r: lin(emb(ids[r])).sum()) is None, "an embedding's rows"
+    params = {k: p for k, p in params.items() if k.startswith("lin.")}
+    x = torch.randn(4, 3)
+    bypass = lambda r: torch.nn.functional.linear(x[r], lin.weight, lin.bias).pow(2).sum()  # noqa: E731
+    assert squared_grads(model, params, 4, bypass) is None, "a weight read without calling its layer"
+    called = lambda r: lin(x[r]).pow(2).sum()  # noqa: E731
+    got = squared_grads(model, params, 4, called, chunk=3)
+    want = {k: torch.zeros_like(p) for k, p in params.items()}
+    for i in range(4):
+        for k, g in zip(params, torch.autograd.grad(lin(x[i:i + 1]).pow(2).sum(), list(params.values()))):
+            want[k] += g ** 2
+    assert all(torch.allclose(got[k], want[k], rtol=1e-5) for k in want)

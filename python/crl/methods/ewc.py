@@ -21,6 +21,7 @@ import torch
 
 from ..policies.base import batch_obs, obs_rows
 from .base import Method
+from .fisher import squared_grads
 
 
 class EWC(Method):
@@ -46,10 +47,28 @@ class EWC(Method):
             self._kept -= len(self._recent.pop(0)["tokens"])
 
     def estimate_fisher(self, trainer) -> dict[str, torch.Tensor]:
-        """The diagonal empirical Fisher on the kept steps, one gradient per step."""
+        """The diagonal empirical Fisher on the kept steps: every step's gradient from one
+        backward pass per chunk of steps (:mod:`crl.methods.fisher`), or one pass per step
+        where a trainable parameter is not a linear layer's."""
         params = dict(trainer.policy.trainable_parameters())
-        f = {k: torch.zeros_like(p) for k, p in params.items()}
         steps = [(b, i) for b in self._recent for i in range(len(b["tokens"]))][-self.samples:]
+        if not steps:
+            return {k: torch.zeros_like(p) for k, p in params.items()}
+        n = len(steps)  # the kept batches' last n steps, in one batch
+        obs = {"rgb": np.concatenate([b["rgb"] for b in self._recent])[-n:],
+               "proprio": np.concatenate([b["proprio"] for b in self._recent])[-n:],
+               "instruction": [t for b in self._recent for t in b["instruction"]][-n:]}
+        tokens = np.concatenate([b["tokens"] for b in self._recent])[-n:]
+        f = squared_grads(trainer.policy.model, params, n,
+                          lambda rows: trainer.policy.log_probs(obs_rows(obs, rows), tokens[rows]).sum())
+        if f is not None:
+            return {k: v / n for k, v in f.items()}
+        return self.estimate_fisher_per_step(trainer, params, steps)
+
+    @staticmethod
+    def estimate_fisher_per_step(trainer, params: dict, steps: list) -> dict[str, torch.Tensor]:
+        """The same, one backward pass per step."""
+        f = {k: torch.zeros_like(p) for k, p in params.items()}
         for b, i in steps:
             logp = trainer.policy.log_probs(obs_rows(b, slice(i, i + 1)), b["tokens"][i:i + 1]).sum()
             grads = torch.autograd.grad(logp, list(params.values()), allow_unused=True)
