@@ -181,3 +181,63 @@ def test_init_state_same_in_another_process(name):
     finally:
         env.close()
     assert mine == theirs
+
+
+def test_a_libero_rollout_recorded_as_libero_records_its_demos_reads_back_as_crls_env_saw_it(tmp_path):
+    """A rollout of a real LIBERO env, stored as LIBERO's create_dataset.py stores its
+    demonstrations (its observation keys, robosuite's own ``quat2axisangle`` for the
+    end-effector orientation, LIBERO's OpenGL image convention, the attributes LIBERO's own
+    ``get_dataset_info`` reads), comes back through ``crl.demos.read_libero`` as the
+    observations crl's LIBERO env gave at the same steps: frames flipped the same way, the
+    same proprio (the quaternion up to its sign), the same actions and instruction."""
+    s, why = _suite_or_reason("libero_spatial")
+    if s is None:
+        pytest.skip(why)
+    import json
+
+    import h5py
+    from libero.libero.utils.dataset_utils import get_dataset_info
+    from robosuite.utils import transform_utils
+
+    from crl import demos
+
+    task = s.train[0]
+    env = s.make(task, image_size=IMAGE, **OPTS["libero_spatial"])
+    raw: list[dict] = []
+    step = env.env.step
+    env.env.step = lambda a: (lambda out: (raw.append(out[0]), out)[1])(step(a))
+    try:
+        seen, actions = [env.reset(0, 0)], []
+        del raw[:-1]   # the last settle step's observation is the reset's: the demonstration starts there
+        rng = np.random.default_rng(0)
+        for _ in range(N_STEPS):
+            a = rng.uniform(-1, 1, ACTION_DIM)
+            actions.append(a)
+            seen.append(env.step(a)[0])
+    finally:
+        env.close()
+    obs, seen = raw[:-1], seen[:-1]   # each stored step: the observation its action was taken in
+    path = tmp_path / f"{task}_demo.hdf5"
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = json.dumps({"problem_name": "libero_tabletop_manipulation",
+                                                 "domain_name": "libero", "language_instruction": env.instruction})
+        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": task, "env_kwargs": {}})
+        data.attrs["macros_image_convention"] = "opengl"
+        g = data.create_group("demo_0")
+        g.attrs["num_samples"] = len(obs)
+        g.create_dataset("actions", data=np.stack(actions))
+        o = g.create_group("obs")
+        o.create_dataset("agentview_rgb", data=np.stack([x["agentview_image"] for x in obs]))
+        o.create_dataset("ee_pos", data=np.stack([x["robot0_eef_pos"] for x in obs]))
+        o.create_dataset("ee_ori", data=np.stack([transform_utils.quat2axisangle(x["robot0_eef_quat"]) for x in obs]))
+        o.create_dataset("gripper_states", data=np.stack([x["robot0_gripper_qpos"] for x in obs]))
+        o.create_dataset("joint_states", data=np.stack([x["robot0_joint_pos"] for x in obs]))
+    get_dataset_info(str(path), verbose=False)   # LIBERO's own reader takes the file
+    (e,) = demos.read_libero(path)
+    assert e.instruction == env.instruction
+    assert np.array_equal(e.action, np.stack(actions).astype(np.float32))
+    assert np.array_equal(e.cameras["rgb"], np.stack([x["rgb"] for x in seen])), "the frames crl's env showed"
+    proprio = np.stack([x["proprio"] for x in seen])
+    assert np.allclose(e.state[:, :3], proprio[:, :3]) and np.allclose(e.state[:, 7:], proprio[:, 7:])
+    assert np.allclose(np.abs((e.state[:, 3:7] * proprio[:, 3:7]).sum(1)), 1.0, atol=1e-5), "the same orientation"
