@@ -1,7 +1,8 @@
 """A secure join in one line: `coordinator start --listen tls/…` makes the run's CA and prints
-`actor --connect tls/HOST:PORT --join TOKEN`; a machine with nothing but that line makes its
-own key, gets its certificate, and works for the run while it goes; a token used up, a
-forged secret or a wrong CA pin is refused; `coordinator revoke` ends an actor's access."""
+`actor --connect tls/HOST:PORT --join TOKEN`; a machine with nothing but that line fills
+itself with actor processes, each making its own key and getting its own certificate, and
+works for the run while it goes; a token used up, a forged secret or a wrong CA pin is
+refused; `coordinator revoke` ends an actor's access."""
 from __future__ import annotations
 
 import os
@@ -58,24 +59,32 @@ def test_a_machine_joins_a_running_secured_run_with_the_printed_token_and_a_revo
             assert not list(disk.rglob("actor-*.pem")), f"{name}: a certificate was kept"
         assert "refused a join: the request is not proven" in h.plain_log(log)
 
-        # The printed line, on a machine of its own: it joins the running run and works for it.
-        a, disk, alog = _joiner(tmp_path, "spare", command)
+        # The printed line, on a machine of its own with two CPUs (named, as the coordinator's
+        # own actor holds one of this box's): it fills the machine with two actor processes,
+        # each with a certificate of its own from the token, and both work for the running run.
+        a, disk, alog = _joiner(tmp_path, "spare", command + " --cpus 0,1")
         procs.append(a)
-        joined = h.wait_for(lambda: re.search(r"joined: certificate signed by the run's CA, key made here identity=actor-(join-\d+)",
-                                               h.plain_log(alog)), 120, "the spare's join")
-        spare = joined.group(1)
-        keys = list(disk.rglob(f"actor-{spare}.key"))
-        assert len(keys) == 1 and stat.S_IMODE(keys[0].stat().st_mode) == 0o600, keys
-        assert not (certs / f"actor-{spare}.key").exists(), "the spare's key left its machine"
-        h.wait_for(lambda: f'actor joined actor={spare}' in h.plain_log(log), 120, "the coordinator seeing the spare")
+        signed = r"joined: certificate signed by the run's CA, key made here identity=actor-(join-\d+)"
+        both = h.wait_for(lambda: (lambda ids: ids if len(ids) == 2 else None)(sorted(set(re.findall(signed, h.plain_log(alog))))),
+                          180, "both of the spare's processes joining")
+        spare = both[0]
+        for member in both:
+            keys = list(disk.rglob(f"actor-{member}.key"))
+            assert len(keys) == 1 and stat.S_IMODE(keys[0].stat().st_mode) == 0o600, keys
+            assert keys[0].parent.name.startswith("member-"), f"{member}: its certificate is not in a slot of its own"
+            assert not (certs / f"actor-{member}.key").exists(), "the spare's key left its machine"
+            h.wait_for(lambda m=member: f'actor joined actor={m}' in h.plain_log(log), 120, "the coordinator seeing the spare")
 
         # A one-use token: the second machine that tries it is refused.
         r = h.run_cli("coordinator", "token", str(certs), "--uses", "1", "--connect", f"tls/127.0.0.1:{port}")
         assert r.returncode == 0, r.stderr
         once = r.stdout.strip()
-        b, _, blog = _joiner(tmp_path, "once", once)
+        # Two processes on one use: one joins, the other is refused and the host runs without it.
+        b, _, blog = _joiner(tmp_path, "once", once + " --cpus 0,1")
         procs.append(b)
-        h.wait_for(lambda: "joined: certificate signed" in h.plain_log(blog), 120, "the one-use token's join")
+        h.wait_for(lambda: "joined: certificate signed" in h.plain_log(blog)
+                   and "got no certificate from the join token" in h.plain_log(blog), 120, "the one-use token's join")
+        assert b.poll() is None and h.plain_log(blog).count("joined: certificate signed") == 1, h.plain_log(blog)[-3000:]
         c, _, clog = _joiner(tmp_path, "twice", once)
         assert c.wait(timeout=120) != 0 and "is used up" in h.plain_log(clog), h.plain_log(clog)[-2000:]
         b.send_signal(signal.SIGTERM)

@@ -71,7 +71,14 @@ struct Member {
     quick_failures: u32,
     restart_at: Option<Instant>,
     done: bool,
+    /// Ended without a certificate ([`NO_CERTIFICATE`]): done, but it never worked.
+    dropped: bool,
 }
+
+/// A member's exit status when its join token gave it no certificate (used up, expired,
+/// revoked: [`runtime::join::Refused`]): no restart would get one, so the host runs without
+/// it.
+pub const NO_CERTIFICATE: i32 = 78;
 
 /// An exit this soon after a start is a failure to start, not a crash in a run.
 const QUICK: Duration = Duration::from_secs(10);
@@ -112,6 +119,7 @@ pub async fn run(id: &str, shares: Vec<Share>, shutdown: Shutdown) -> Result<()>
             quick_failures: 0,
             restart_at: None,
             done: false,
+            dropped: false,
         })
         .collect();
     tracing::info!(processes = members.len(), "this host's actor processes, one per share of its CPUs");
@@ -137,6 +145,11 @@ pub async fn run(id: &str, shares: Vec<Share>, shutdown: Shutdown) -> Result<()>
                 m.done = true;
                 continue;
             }
+            if status.code() == Some(NO_CERTIFICATE) {
+                tracing::warn!(actor = %m.id, "actor process got no certificate from the join token (its output above says why); this host runs without it: `coordinator token --uses N` makes a token for more");
+                (m.done, m.dropped) = (true, true);
+                continue;
+            }
             // A member that ran a while before it died is not failing to start: its back-off
             // starts over.
             if m.started.elapsed() > Duration::from_secs(60) {
@@ -154,6 +167,9 @@ pub async fn run(id: &str, shares: Vec<Share>, shutdown: Shutdown) -> Result<()>
             m.restart_at = Some(Instant::now() + wait);
         }
         if members.iter().all(|m| m.done) {
+            if members.iter().all(|m| m.dropped) {
+                bail!("no actor process of this host got a certificate from the join token: its output above says why");
+            }
             tracing::info!("every actor process of this host finished");
             return Ok(());
         }

@@ -89,12 +89,12 @@ fn parse_cpus(s: &str) -> Result<CpuList, String> {
 }
 
 /// The shares of this host that `actor --connect` fills with actor processes (empty: this
-/// process is the one actor).
+/// process is the one actor). With `--join`, each process gets a certificate of its own from
+/// the token (one use each); with `--certs`, the directory's certificate names one actor.
 fn host_layout(cli: &Cli) -> Result<Vec<runtime::cores::Share>> {
-    let secured = cli.join.join.is_some() || cli.join.certs.is_some();
-    if secured {
+    if cli.join.certs.is_some() && cli.join.join.is_none() {
         if cli.processes.is_some_and(|n| n > 1) {
-            anyhow::bail!("--processes {} with --join or --certs: a certificate names one actor; start one actor per join token (`coordinator token` makes more) to fill the host", cli.processes.unwrap_or(0));
+            anyhow::bail!("--processes {} with --certs: a certificate names one actor; join with a token (`--join TOKEN`, `coordinator token --uses N` makes one for N processes) to fill the host", cli.processes.unwrap_or(0));
         }
         return Ok(vec![]);
     }
@@ -139,18 +139,27 @@ async fn main() -> Result<()> {
         let shares = host_layout(&cli)?;
         if !shares.is_empty() {
             runtime::cores::set_threads(Some(1));
-            let id = cli.id.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
-            proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
             // What would stop every member at its start stops here, once, with its reason.
-            let who = proto::acl::Identity::Actor(id.clone());
-            runtime::net::joining(
-                cli.join.connect.clone(),
-                cli.join.listen.clone(),
-                false,
-                None,
-                &who,
-                cli.join.insecure,
-            )?;
+            let id = if let Some(token) = &cli.join.join {
+                proto::join::JoinToken::parse(token).map_err(anyhow::Error::msg)?;
+                runtime::join::bootstrap_address(cli.join.connect.first().map_or("", |c| c.as_str()))?;
+                // Each member's certificate slot on this machine (its id is its certificate's),
+                // the same across restarts, so that a restarted member spends no new use.
+                "member".to_string()
+            } else {
+                let id = cli.id.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+                proto::keys::validate_chunk("actor id", &id).map_err(anyhow::Error::msg)?;
+                let who = proto::acl::Identity::Actor(id.clone());
+                runtime::net::joining(
+                    cli.join.connect.clone(),
+                    cli.join.listen.clone(),
+                    false,
+                    None,
+                    &who,
+                    cli.join.insecure,
+                )?;
+                id
+            };
             return actor::fleet::run(&id, shares, runtime::shutdown::Shutdown::on_signals()).await;
         }
         if let Some(CpuList(cpus)) = &cli.cpus {
@@ -194,9 +203,14 @@ async fn main() -> Result<()> {
         None => {
             // A secured run's actor is who its certificate says (a token's: the id it was given).
             let (certs, id) = match (&cli.join.join, &cli.join.certs) {
-                (Some(token), _) => match runtime::join::join(token, &cli.join.connect).await? {
-                    (dir, proto::acl::Identity::Actor(id)) => (Some(dir), id),
-                    (_, who) => anyhow::bail!("the token gave a certificate for {}, not an actor", who.cn()),
+                (Some(token), _) => match runtime::join::join(token, &cli.join.connect, cli.id.as_deref()).await {
+                    Ok((dir, proto::acl::Identity::Actor(id))) => (Some(dir), id),
+                    Ok((_, who)) => anyhow::bail!("the token gave a certificate for {}, not an actor", who.cn()),
+                    Err(e) if e.is::<runtime::join::Refused>() => {
+                        tracing::error!("{e:#}");
+                        std::process::exit(actor::fleet::NO_CERTIFICATE);
+                    }
+                    Err(e) => return Err(e),
                 },
                 (None, Some(dir)) => (Some(dir.clone()), runtime::certs::actor_of(dir, cli.id.as_deref())?),
                 (None, None) => (None, cli.id.unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()))),

@@ -67,7 +67,7 @@ async fn main() -> Result<()> {
                 .transpose()
                 .map_err(anyhow::Error::msg)?;
             let certs = match &cli.join.join {
-                Some(token) => match runtime::join::join(token, &cli.join.connect).await? {
+                Some(token) => match runtime::join::join(token, &cli.join.connect, None).await? {
                     (dir, proto::acl::Identity::Learner) => Some(dir),
                     (_, who) => anyhow::bail!("the token gave a certificate for {}, not the learner", who.cn()),
                 },

@@ -27,10 +27,26 @@ fn sha256_hex(s: &str) -> String {
     format!("{:x}", Sha256::digest(s.as_bytes()))
 }
 
-/// The certificate directory of `token`'s run on this machine (owner-only).
-fn dir_of(token: &JoinToken) -> Result<PathBuf> {
+/// The coordinator's refusal of a token (used up, expired, revoked, unknown): no retry gets a
+/// certificate from it, so a host's actor process that meets it is not started again.
+#[derive(Debug, thiserror::Error)]
+#[error("the coordinator refused token {token}: {reason}")]
+pub struct Refused {
+    /// The token's id.
+    pub token: String,
+    /// The coordinator's reason.
+    pub reason: String,
+}
+
+/// The certificate directory of `token`'s run on this machine (owner-only); `slot` names one
+/// of several (one per actor process of a host), each holding its own certificate.
+fn dir_of(token: &JoinToken, slot: Option<&str>) -> Result<PathBuf> {
     use std::os::unix::fs::DirBuilderExt;
-    let dir = crate::artefact::cache_dir().join("certs").join(&token.ca_sha256[..16]);
+    let mut dir = crate::artefact::cache_dir().join("certs").join(&token.ca_sha256[..16]);
+    if let Some(slot) = slot {
+        proto::keys::validate_chunk("certificate slot", slot).map_err(anyhow::Error::msg)?;
+        dir = dir.join(slot);
+    }
     std::fs::DirBuilder::new()
         .recursive(true)
         .mode(0o700)
@@ -54,12 +70,13 @@ fn held(dir: &Path, kind: TokenKind, pin: &str) -> Option<Identity> {
 }
 
 /// Joins the secured run at `connect` with `token_text`: the directory of the certificates
-/// this machine holds for it (made now, or kept from an earlier join) and who they say it is.
-pub async fn join(token_text: &str, connect: &[String]) -> Result<(PathBuf, Identity)> {
+/// this machine holds for it in `slot` (made now, or kept from an earlier join) and who they
+/// say it is. A refusal of the token is a [`Refused`] error.
+pub async fn join(token_text: &str, connect: &[String], slot: Option<&str>) -> Result<(PathBuf, Identity)> {
     let token = JoinToken::parse(token_text).map_err(anyhow::Error::msg)?;
     let endpoint = connect.first().context("--join needs --connect tls/HOST:PORT")?;
     let address = bootstrap_address(endpoint)?;
-    let dir = dir_of(&token)?;
+    let dir = dir_of(&token, slot)?;
     if let Some(who) = held(&dir, token.kind, &token.ca_sha256) {
         tracing::info!(identity = %who.cn(), certs = %dir.display(), "joining with the certificate this machine was given before");
         return Ok((dir, who));
@@ -69,7 +86,7 @@ pub async fn join(token_text: &str, connect: &[String]) -> Result<(PathBuf, Iden
     let line = serde_json::to_string(&JoinRequest { token: token.id.clone(), csr_pem: csr, proof })? + "\n";
     let reply = ask(&address, &line).await?;
     let (cn, cert_pem, ca_pem) = match reply {
-        JoinReply::Refused { reason } => bail!("the coordinator refused token {}: {reason}", token.id),
+        JoinReply::Refused { reason } => return Err(Refused { token: token.id.clone(), reason }.into()),
         JoinReply::Signed { cn, cert_pem, ca_pem, proof } => {
             if !proven(&token.secret, &[&token.id, &cn, &cert_pem, &ca_pem], &proof) {
                 bail!(
@@ -128,6 +145,21 @@ async fn ask(address: &str, line: &str) -> Result<JoinReply> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_slot_is_a_directory_of_its_own_and_a_slot_that_is_a_path_is_refused() {
+        let token =
+            JoinToken::parse(&format!("actor.{}.{}.{}", "a".repeat(12), "b".repeat(32), "c".repeat(64))).unwrap();
+        let base = dir_of(&token, None).unwrap();
+        let slot = dir_of(&token, Some("member-1")).unwrap();
+        assert_eq!(slot, base.join("member-1"));
+        assert!(slot.is_dir());
+        for bad in ["../evil", "/etc", "a/b", ""] {
+            assert!(dir_of(&token, Some(bad)).is_err(), "{bad:?} was taken as a slot");
+        }
+        let _ = std::fs::remove_dir(&slot);
+        let _ = std::fs::remove_dir(&base);
+    }
 
     #[test]
     fn the_bootstrap_endpoint_is_the_router_port_plus_one() {
