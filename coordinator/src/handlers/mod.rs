@@ -2,7 +2,7 @@
 //! `learner/join`, `work/{actor}`), what it puts (`work-ready`, `revoked`), what it listens to
 //! (evaluation results, adapter versions, metrics, liveliness) and the lease clock. Each
 //! `spawn` declares its queryable or subscriber and starts one task owned by the caller's
-//! [`Tasks`](runtime::shutdown::Tasks); what they learn lands in [`Ledger`](crate::ledger::Ledger).
+//! [`Tasks`](runtime::shutdown::Tasks); what they learn lands in [`crate::ledger::Ledger`].
 
 pub mod adapter;
 pub mod alive;
