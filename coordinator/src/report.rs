@@ -251,10 +251,14 @@ pub enum States {
 
 /// A run's matrix, config and wall time, read from its directory.
 pub fn load_run(d: &Path) -> Result<(SuccessMatrix, RunConfig, Option<f64>)> {
-    let m: SuccessMatrix = serde_json::from_str(
-        &std::fs::read_to_string(d.join("success_matrix.json"))
-            .with_context(|| format!("{}/success_matrix.json", d.display()))?,
-    )?;
+    let m: SuccessMatrix =
+        serde_json::from_str(&std::fs::read_to_string(d.join("success_matrix.json")).with_context(|| {
+            format!(
+                "reading {}/success_matrix.json: not a run directory, or a run that has not recorded its base \
+                     evaluation yet (leave it out, or wait for its first row)",
+                d.display()
+            )
+        })?)?;
     let cfg = RunConfig::load(&d.join("config.toml"), &[])?;
     let wall = crate::state::RunState::load(d).ok().map(|s| s.wall_s).filter(|w| *w > 0.0);
     Ok((m, cfg, wall))
