@@ -139,6 +139,16 @@ const UNSEEN: &str = "unseen by GRPO, whose groups start from the first `stage.t
 /// `coordinator report RUNS... [--out DIR]`: the seeds-aggregated table, printed, and with
 /// `out` also written to `DIR/report.md` with the plots.
 pub fn aggregate_report(runs: &[PathBuf], out: Option<&Path>) -> Result<String> {
+    // A run still going has no metrics yet: its row would read "–" for every seed of it.
+    let (runs, going): (Vec<PathBuf>, Vec<PathBuf>) =
+        runs.iter().cloned().partition(|d| crate::state::RunState::is_finished(d));
+    for d in &going {
+        eprintln!("{}: not finished yet: left out of the table", d.display());
+    }
+    if runs.is_empty() && !going.is_empty() {
+        bail!("none of these runs has finished yet: `coordinator report` aggregates finished runs (a run's own report.md shows its rows so far)");
+    }
+    let runs = &runs[..];
     let table = tables(runs)?;
     let Some(out) = out else { return Ok(table) };
     std::fs::create_dir_all(out.join("plots"))?;
@@ -410,6 +420,15 @@ mod tests {
         assert!(t.contains("| multitask (oracle) | 3 | 90.0 ± 0.0 |"), "shown, not bold\n{t}");
         assert!(t.contains("| camera-multitask (oracle) | 3 | 95.0 ± 0.0 |"), "a variant of the oracle too\n{t}");
         assert!(t.contains("**70.0 ± 0.0**") && t.contains("**5.0 ± 0.0**"), "the best continual method is\n{t}");
+    }
+
+    #[test]
+    fn runs_not_finished_are_left_out_and_none_finished_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("crl-report-going-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let e = aggregate_report(&[dir.clone()], None).unwrap_err().to_string();
+        assert!(e.contains("none of these runs has finished"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
