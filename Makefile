@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fisher bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test paper mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fisher bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -62,6 +62,13 @@ mutants: setup
 
 quickstart: setup
 	target/debug/coordinator start configs/quickstart.toml
+
+# The paper's whole study on tabletop, every study file in turn (Table 1's methods first),
+# each resuming where it stopped (hours on 2 cores), then docs/claims.md from the runs.
+PAPER_STUDIES = paper-table1 paper-table3 paper-order paper-perturbations paper-extra paper-long paper-scale
+paper: release
+	for s in $(PAPER_STUDIES); do target/release/coordinator study configs/study/$$s.toml --out runs/$$s || exit 1; done
+	target/release/coordinator claims
 
 # Every benchmark on release binaries, one after another: benches/RESULTS.md (one row each,
 # with its command, build, core count and commit). The bench-* targets run one on debug ones.
