@@ -66,14 +66,12 @@ class SimulatorEnv:
     env: Any
     horizon: int
     _t: int
+    _obs: Callable[[Any], dict]   # each adapter's: the simulator's observation as crl's
 
     @staticmethod
     def clipped(action: np.ndarray, dtype=np.float64) -> np.ndarray:
         """The action as ``ACTION_DIM`` values of ``dtype`` in [-1, 1] (a new array)."""
         return np.clip(np.asarray(action, dtype).reshape(ACTION_DIM), -1.0, 1.0)
-
-    def _obs(self, raw: Any) -> dict:
-        raise NotImplementedError
 
     def _stepped(self, raw: Any, success: bool) -> tuple[dict, float, bool, dict]:
         """Ends a step whose simulator observation is ``raw``: (obs, reward, done, info) as
