@@ -332,6 +332,25 @@ def test_pretrain_steps_shorten_the_recipe_and_name_another_base():
     assert checkpoint.base_key(short) != checkpoint.base_key(cfg)
 
 
+def test_pretrain_steps_build_a_short_base_only_where_the_checkout_ships_none(monkeypatch):
+    """A miniature's policy.pretrain_steps trains the quickstart's network from the shipped
+    base (its full recipe), and names a short base of its own for any other network."""
+    from crl.config import default_config
+    from crl.policies import checkpoint
+
+    quick = {"width": 96, "depth": 2, "heads": 4}
+    full = checkpoint.base_path(default_config(suite__name="tabletop", suite__image_size=32, policy__options=quick))
+    assert checkpoint.shipped_base(full) is not None, full
+    mini = default_config(suite__name="tabletop", suite__image_size=32, policy__options=quick, policy__pretrain_steps=20)
+    assert checkpoint.base_path(mini) == full
+    wide = default_config(suite__name="tabletop", suite__image_size=32, policy__options={**quick, "width": 192},
+                          policy__pretrain_steps=20)
+    assert checkpoint.base_path(wide) == checkpoint.recipe_base_path(wide)
+    assert checkpoint.shipped_base(checkpoint.base_path(wide)) is None
+    monkeypatch.setenv("CRL_BUILD_BASE", "1")   # building bases: the short recipe is built, under its own name
+    assert checkpoint.base_path(mini) == checkpoint.recipe_base_path(mini) != full
+
+
 def test_every_shipped_base_was_built_by_its_recipe(tmp_path, monkeypatch):
     """The bases in assets/base/ carry the recipe their name's hash stands for, load as
     weights only, and ensure_base copies one into the cache instead of building it."""

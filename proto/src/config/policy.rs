@@ -22,8 +22,9 @@ pub struct PolicySection {
     pub lora_targets: Vec<String>,
     /// Ablation: train every weight instead of a LoRA adapter.
     pub full_finetune: bool,
-    /// Behaviour-cloning steps of the base `learner pretrain` builds; 0 = the suite's recipe
-    /// (tabletop: 6000). Part of the base's name, so a shorter one never replaces it.
+    /// Behaviour-cloning steps of a base `learner pretrain` has to build; 0 = the suite's
+    /// recipe (tabletop: 6000). Part of the base's name, so a shorter one never replaces it;
+    /// a network whose full-recipe base the checkout ships uses that base.
     pub pretrain_steps: u32,
     /// torch device.
     pub device: String,

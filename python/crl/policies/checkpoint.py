@@ -211,11 +211,23 @@ def base_path(config: dict) -> Path:
     """``policy.base``, else ``.cache/base/{suite}-vla[-opts][-head]-{hash}.pt`` where the hash
     covers the pretraining recipe and the config fields the base depends on (image size,
     horizon, task lists, a head other than parallel; see :func:`base_key`), so a changed recipe
-    never reuses a stale base."""
+    never reuses a stale base. ``policy.pretrain_steps`` shortens only a base that must be
+    built: where the checkout ships the full recipe's base, that one is used (a study's
+    miniature of a row on the quickstart's network trains from the real base; under
+    ``CRL_BUILD_BASE=1``, which builds bases rather than copy them, it is not)."""
     base = config["policy"].get("base") or ""
     if base:
         p = Path(base)
         return p if p.is_absolute() else REPO_ROOT / p
+    if int(config["policy"].get("pretrain_steps") or 0) and os.environ.get("CRL_BUILD_BASE") != "1":
+        full = recipe_base_path({**config, "policy": {**config["policy"], "pretrain_steps": 0}})
+        if shipped_base(full):
+            return full
+    return recipe_base_path(config)
+
+
+def recipe_base_path(config: dict) -> Path:
+    """The cache path of the base that ``config``'s recipe builds (see :func:`base_path`)."""
     opts = {**DEFAULT_OPTIONS, **check_options(config["policy"].get("options"))}
     if opts["trunk"] == "transformer":
         del opts["trunk"]   # only a non-default trunk is part of the key (as in the file name's suffix)
