@@ -69,14 +69,17 @@ def _router(port: int):
     return zenoh.open(conf)
 
 
-def _client(port: int, timeout: float = 180):
-    """A plain client of the run's router, once it is up (a run builds its base first)."""
+def _client(port: int, timeout: float = 180, tls: tuple[Path, str] | None = None):
+    """A client of the run's router, once it is up (a run builds its base first): plain, or
+    with `tls` = (certificates, identity) a secured run's."""
     import zenoh
     from crl.client import zenoh_config
 
     end = time.time() + timeout
     while True:
         try:
+            if tls:
+                return zenoh.open(zenoh_config(f"tls/127.0.0.1:{port}", str(tls[0]), tls[1]))
             return zenoh.open(zenoh_config(f"tcp/127.0.0.1:{port}"))
         except Exception:
             if time.time() > end:
@@ -209,17 +212,20 @@ def _first_status(p: subprocess.Popen, port: int) -> dict:
     return statuses[0]
 
 
-def _fixture_run_by_one_actor(tmp_path: Path, name: str, sets: list[str], during=None) -> Path:
-    """The fixture run with no local actor and one actor joined by hand; `during(port, run)`
-    acts on it before that actor starts."""
+def _fixture_run_by_one_actor(tmp_path: Path, name: str, sets: list[str], during=None, certs: Path | None = None) -> Path:
+    """The fixture run with no local actor and one actor, `worker`, joined by hand;
+    `during(port, run)` acts on it before that actor starts. With `certs` (`coordinator
+    gen-certs … --actor worker`) the run is secured and the worker joins with its certificate."""
     run, port = tmp_path / name, h.free_port()
     log = tmp_path / f"{name}.coordinator.log"
-    p = h.coordinator(FIXTURE, run, port, "--actors", "0", *sets)
+    tls = ["--set", 'zenoh.security="tls"', "--set", f'zenoh.certs="{certs}"'] if certs else []
+    p = h.coordinator(FIXTURE, run, port, "--actors", "0", *sets, *tls, scheme="tls" if certs else "tcp")
     procs = [p]
     try:
         if during is not None:
             during(port, run)
-        procs.append(h.actor(port, "worker", tmp_path / f"{name}.actor.log"))
+        worker = ["actor", "--connect", f"tls/127.0.0.1:{port}", "--certs", str(certs), "--id", "worker", "--processes", "1"]
+        procs.append(h.start(worker, tmp_path / f"{name}.actor.log") if certs else h.actor(port, "worker", tmp_path / f"{name}.actor.log"))
         assert h.wait(p, 400, log) == 0, h.logs(run)
     finally:
         h.stop_all(procs)
@@ -231,39 +237,50 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
     `actors.max_leases_per_actor`, then is told to wait; the leases it never completes expire
     and run again), and floods `metrics/actor/` with events of its own and of another
     actor's name (its own are cut at the per-minute budget, the others refused): the run's
-    matrix is the undisturbed run's."""
+    matrix is the undisturbed run's. The same in a secured run, from a peer that holds a
+    valid actor certificate (`actor-rogue`): the bounds are its identity's."""
     sets = ["--set", "actors.lease_timeout_s=5"]
     whole = _fixture_run_by_one_actor(tmp_path, "whole", sets)
-    got: dict = {}
+    certs = tmp_path / "certs"
+    made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "worker")
+    assert made.returncode == 0, made.stdout + made.stderr
+    a = h.matrix(whole)
+    for name, me, connect in [("plain", "greedy", _client),
+                              ("secured", "rogue", lambda port: _client(port, tls=(certs, "actor-rogue")))]:
+        got: dict = {}
 
-    def attack(port: int, run: Path) -> None:
-        with _client(port) as z:
-            h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
-            ask = h.frame("WorkRequest", 0, "greedy")
-            leases, end = [], time.time() + 60
-            while not leases and time.time() < end:  # until the base evaluation is queued
-                leases = [l for r in z.get("crl/fixture/work/greedy", payload=ask, timeout=3) if r.ok
-                          for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
-                time.sleep(0.05)
-            for _ in range(4):
-                leases += [l for r in z.get("crl/fixture/work/greedy", payload=ask, timeout=3) if r.ok
-                           for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
-            got["leases"] = leases
-            for i in range(700):
-                z.put("crl/fixture/metrics/actor/flood", json.dumps({"event": "noise", "actor": "flood", "i": i}))
-            for i in range(5):
-                z.put("crl/fixture/metrics/actor/flood", json.dumps({"event": "actor_failed", "actor": "worker", "error": "forged"}))
-            z.put("crl/fixture/metrics/actor/flood", json.dumps({"event": "big", "actor": "flood", "pad": "x" * 20000}))
-            time.sleep(1.0)
+        def attack(port: int, run: Path) -> None:
+            with connect(port) as z:
+                h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
+                ask = h.frame("WorkRequest", 0, me)
+                leases, end = [], time.time() + 60
+                while not leases and time.time() < end:  # until the base evaluation is queued
+                    leases = [l for r in z.get(f"crl/fixture/work/{me}", payload=ask, timeout=3) if r.ok
+                              for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
+                    time.sleep(0.05)
+                for _ in range(4):
+                    leases += [l for r in z.get(f"crl/fixture/work/{me}", payload=ask, timeout=3) if r.ok
+                               for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
+                got["leases"] = leases
+                for i in range(700):
+                    z.put(f"crl/fixture/metrics/actor/{me}", json.dumps({"event": "noise", "actor": me, "i": i}))
+                for i in range(5):
+                    z.put(f"crl/fixture/metrics/actor/{me}", json.dumps({"event": "actor_failed", "actor": "worker", "error": "forged"}))
+                z.put(f"crl/fixture/metrics/actor/{me}", json.dumps({"event": "big", "actor": me, "pad": "x" * 20000}))
+                time.sleep(1.0)
 
-    run = _fixture_run_by_one_actor(tmp_path, "attacked", sets, attack)
-    assert len(got["leases"]) == 2 and all(l["kind"] == "eval" for l in got["leases"]), got["leases"]
-    plain = h.plain_log(tmp_path / "attacked.coordinator.log")
-    assert "lease expired; work goes back to the queue" in plain, plain[-3000:]
-    assert "refused an actor event" in plain, plain[-3000:]
-    events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
-    assert sum(e.get("actor") == "flood" for e in events) == 600, "the budget of one actor a minute"
-    assert not any(e.get("error") == "forged" for e in events), "an event in another actor's name was kept"
-    a, b = h.matrix(whole), h.matrix(run)
-    assert (a["S0"], a["S"], a["H0"], a["H"]) == (b["S0"], b["S"], b["H0"], b["H"])
-    h.evaluated_once(run, 8)
+        run = _fixture_run_by_one_actor(tmp_path, name, sets, attack, certs if name == "secured" else None)
+        # The base evaluation queues 8 episodes and no other actor has joined yet: a cap of
+        # 2 is what stops the peer, not an empty queue.
+        assert len(got["leases"]) == 2 and all(l["kind"] == "eval" for l in got["leases"]), (name, got["leases"])
+        plain = h.plain_log(tmp_path / f"{name}.coordinator.log")
+        assert "lease expired; work goes back to the queue" in plain, (name, plain[-3000:])
+        assert "refused an actor event" in plain, (name, plain[-3000:])
+        if name == "secured":
+            assert "secured run: mutual TLS" in plain, plain[-3000:]
+        events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+        assert sum(e.get("actor") == me for e in events) == 600, (name, "the budget of one actor a minute")
+        assert not any(e.get("error") == "forged" for e in events), (name, "an event in another actor's name was kept")
+        b = h.matrix(run)
+        assert (a["S0"], a["S"], a["H0"], a["H"]) == (b["S0"], b["S"], b["H0"], b["H"]), name
+        h.evaluated_once(run, 8)
