@@ -209,7 +209,8 @@ def _read_varint(b: bytes, i: int) -> tuple[int, int]:
 
 
 def lease_of(reply: bytes) -> dict | None:
-    """A ``WorkReply::Lease`` frame's lease id, work id, epoch and kind (None for any other reply)."""
+    """A ``WorkReply::Lease`` frame's lease id, work id, epoch, kind, stage, task and episodes
+    (id, initial state, seed) (None for any other reply)."""
     i = 7  # magic, protocol version, message kind
     variant, i = _read_varint(reply, i)
     if variant != 0:
@@ -219,7 +220,18 @@ def lease_of(reply: bytes) -> dict | None:
     work_id, i = _read_varint(reply, i)
     epoch, i = _read_varint(reply, i)
     kind, i = _read_varint(reply, i)
-    return {"lease_id": lease_id, "work_id": work_id, "epoch": epoch, "kind": ["train", "eval"][kind]}
+    stage, i = _read_varint(reply, i)
+    n, i = _read_varint(reply, i)
+    task, i = reply[i:i + n].decode(), i + n
+    count, i = _read_varint(reply, i)
+    episodes = []
+    for _ in range(count):
+        episode_id, i = _read_varint(reply, i)
+        init_state, i = _read_varint(reply, i)
+        seed, i = _read_varint(reply, i)
+        episodes.append({"episode_id": episode_id, "init_state": init_state, "seed": seed})
+    return {"lease_id": lease_id, "work_id": work_id, "epoch": epoch, "kind": ["train", "eval"][kind], "stage": stage,
+            "task": task, "episodes": episodes}
 
 
 def _text(s: str | bytes) -> bytes:

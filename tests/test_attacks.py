@@ -237,20 +237,22 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
     `actors.max_leases_per_actor`, then is told to wait; the leases it never completes expire
     and run again), and floods `metrics/actor/` with events of its own and of another
     actor's name (its own are cut at the per-minute budget, the others refused): the run's
-    matrix is the undisturbed run's. The same in a secured run, from a peer that holds a
-    valid actor certificate (`actor-rogue`): the bounds are its identity's."""
+    matrix is the undisturbed run's. A second peer posts, in its own name, results for the
+    episodes the first one holds: refused, as its actor does not hold their lease. The same
+    in a secured run, from peers that hold valid actor certificates (`actor-rogue`,
+    `actor-thief`): the bounds are their identities'."""
     sets = ["--set", "actors.lease_timeout_s=5"]
     whole = _fixture_run_by_one_actor(tmp_path, "whole", sets)
     certs = tmp_path / "certs"
-    made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "worker")
+    made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "thief", "--actor", "worker")
     assert made.returncode == 0, made.stdout + made.stderr
     a = h.matrix(whole)
-    for name, me, connect in [("plain", "greedy", _client),
-                              ("secured", "rogue", lambda port: _client(port, tls=(certs, "actor-rogue")))]:
+    for name, me, thief, connect in [("plain", "greedy", "thief", lambda port, who: _client(port)),
+                                     ("secured", "rogue", "thief", lambda port, who: _client(port, tls=(certs, f"actor-{who}")))]:
         got: dict = {}
 
         def attack(port: int, run: Path) -> None:
-            with connect(port) as z:
+            with connect(port, me) as z, connect(port, thief) as other:
                 h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
                 ask = h.frame("WorkRequest", 0, me)
                 leases, end = [], time.time() + 60
@@ -262,6 +264,11 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
                     leases += [l for r in z.get(f"crl/fixture/work/{me}", payload=ask, timeout=3) if r.ok
                                for l in [h.lease_of(r.ok.payload.to_bytes())] if l]
                 got["leases"] = leases
+                for l in leases:   # the thief's results, each for an episode the greedy peer holds
+                    e = l["episodes"][0]
+                    other.put(f"crl/fixture/eval/{thief}",
+                              h.eval_result(e["episode_id"], l["epoch"], l["work_id"], l["stage"], l["task"], e["init_state"], 0,
+                                            thief, True, 1))
                 for i in range(700):
                     z.put(f"crl/fixture/metrics/actor/{me}", json.dumps({"event": "noise", "actor": me, "i": i}))
                 for i in range(5):
@@ -276,6 +283,7 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
         plain = h.plain_log(tmp_path / f"{name}.coordinator.log")
         assert "lease expired; work goes back to the queue" in plain, (name, plain[-3000:])
         assert "refused an actor event" in plain, (name, plain[-3000:])
+        assert plain.count("refused an evaluation result: its actor does not hold that episode's lease") == 2, (name, plain[-3000:])
         if name == "secured":
             assert "secured run: mutual TLS" in plain, plain[-3000:]
         events = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
