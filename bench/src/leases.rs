@@ -4,11 +4,11 @@
 //!
 //! Each simulated actor loops: ask `work` for a lease, complete it, until the queue is empty.
 //! The baseline answers the same two queries per item from a queryable that does nothing but
-//! reply with a lease-sized payload, so the ratio is what the coordinator's fabric (decode,
+//! reply with a lease-sized payload, so the ratio is what the coordinator's service (decode,
 //! the shared state's lock, the queue, encode) costs over the transport itself.
 
 use anyhow::{anyhow, Result};
-use coordinator::fabric::Fabric;
+use coordinator::service::Service;
 use coordinator::state::RunDir;
 use proto::config::RunConfig;
 use proto::keys::Keys;
@@ -141,28 +141,28 @@ pub async fn run(actors: usize, items: u64, sessions: usize) -> Result<serde_jso
     let bare_rate = rate(n_bare, wall_bare, runtime::cores::process_cpu_s() - cpu0);
     bare.abort();
 
-    // The coordinator's fabric with its queue filled.
+    // The coordinator's service with its queue filled.
     let dir = std::env::temp_dir().join(format!("crl-bench-leases-{}", std::process::id()));
     let run_dir = RunDir::create(&dir)?;
-    let fabric = Fabric::serve(&router, &keys, &cfg, &run_dir.metrics_log()?, Default::default(), 1).await?;
+    let service = Service::start(&router, &keys, &cfg, &run_dir.metrics_log()?, Default::default(), 1).await?;
     {
-        let mut sh = fabric.shared.lock().unwrap();
+        let mut sh = service.ledger.lock().unwrap();
         for w in 0..items {
-            sh.queue.push(item(w, group));
+            sh.push_work(item(w, group));
         }
     }
     let cpu0 = runtime::cores::process_cpu_s();
-    let (n_fabric, wall_fabric) = drive(&endpoint, |a| keys.work(a), actors, sessions).await?;
-    let fabric_rate = rate(n_fabric, wall_fabric, runtime::cores::process_cpu_s() - cpu0);
+    let (n_service, wall_service) = drive(&endpoint, |a| keys.work(a), actors, sessions).await?;
+    let service_rate = rate(n_service, wall_service, runtime::cores::process_cpu_s() - cpu0);
     std::fs::remove_dir_all(&dir).ok();
-    if n_fabric != items || n_bare != items {
+    if n_service != items || n_bare != items {
         return Err(anyhow!(
-            "leased {n_fabric} items through the coordinator and {n_bare} bare, expected {items} each"
+            "leased {n_service} items through the coordinator and {n_bare} bare, expected {items} each"
         ));
     }
     Ok(serde_json::json!({
         "bench": "leases", "actors": actors, "sessions": sessions, "items": items,
-        "coordinator": fabric_rate, "bare_zenoh": bare_rate,
-        "ratio": fabric_rate.leases_per_s / bare_rate.leases_per_s,
+        "coordinator": service_rate, "bare_zenoh": bare_rate,
+        "ratio": service_rate.leases_per_s / bare_rate.leases_per_s,
     }))
 }

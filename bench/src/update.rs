@@ -4,9 +4,11 @@
 
 use anyhow::Result;
 use learner::groups::Groups;
-use learner::trainer::{self, Batch, Trainer};
+use learner::trainer::{self, batch_dict, Batch, Trainer};
 use proto::config::RunConfig;
 use proto::msg::{DType, Tensor, Trajectory};
+use pyo3::prelude::*;
+use runtime::python::py_err;
 
 /// Synthetic trajectories shaped like the suite's (random frames, tokens, rewards 0/1 so that
 /// every group has signal), grouped as the learner groups them.
@@ -63,11 +65,30 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
     pool.take(groups as usize, 0).unwrap_or_default()
 }
 
+/// `crl.bench.plain_grpo_update`: the plain PyTorch loop over the same batch (samples/s).
+pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f64> {
+    Python::attach(|py| -> Result<f64> {
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        let d = batch_dict(py, b)?;
+        py.import("crl.bench")
+            .and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract())
+            .map_err(py_err)
+    })
+}
+
+/// The suite's proprioception size, from one real reset.
+pub fn proprio_dim(config_json: &str) -> Result<usize> {
+    Python::attach(|py| {
+        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        py.import("crl.bench").and_then(|m| m.getattr("proprio_dim")?.call1((cfg,))?.extract()).map_err(py_err)
+    })
+}
+
 /// Runs the comparison and prints one line per repeat and a JSON summary.
 pub fn run(cfg: &RunConfig, run_dir: &str, groups: u32, steps: u32, repeats: u32) -> Result<()> {
     let json = cfg.to_json();
     trainer::pretrain(&json)?;
-    let proprio = trainer::proprio_dim(&json)?;
+    let proprio = proprio_dim(&json)?;
     let gs = synthetic_groups(cfg, proprio, groups, steps);
     let t = Trainer::new(&json, run_dir)?;
     let mut ours = vec![];
@@ -77,7 +98,7 @@ pub fn run(cfg: &RunConfig, run_dir: &str, groups: u32, steps: u32, repeats: u32
         let batch = Batch::from_groups(&gs);
         t.update(&batch)?;
         let rate = batch.len() as f64 / start.elapsed().as_secs_f64();
-        let base = trainer::plain_update_rate(&json, &batch, 1)?;
+        let base = plain_update_rate(&json, &batch, 1)?;
         println!(
             "repeat {}: learner {rate:8.1} samples/s   plain torch loop {base:8.1} samples/s   ratio {:.3}",
             r + 1,

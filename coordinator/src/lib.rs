@@ -1,17 +1,16 @@
 //! The coordinator: owns a run. It embeds the Zenoh router over the links [`topology`] sets
 //! up, starts the learner and local actors ([`children`]), answers and listens on the fabric
-//! ([`fabric`]: one file per handler in [`handlers`], what they learn in the [`ledger`]),
+//! ([`service`]: one file per handler in [`handlers`], what they learn in the [`ledger`]),
 //! advances the task stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the
 //! success matrix and computes the paper's metrics ([`metrics`]), shows progress
 //! ([`progress`]), and writes the run directory ([`state`], [`report`]). [`study`] runs
-//! methods × seeds one after another; [`bench`] measures the lease path with many simulated
-//! actors.
+//! methods × seeds one after another; the `crl-bench` crate (`bench/`) measures the lease
+//! path with many simulated actors.
 
 pub mod bootstrap;
 pub mod children;
 pub mod claims;
 pub mod events;
-pub mod fabric;
 pub mod handlers;
 pub mod ledger;
 pub mod metrics;
@@ -23,6 +22,7 @@ pub mod refusals;
 pub mod report;
 pub mod run;
 pub mod seeds;
+pub mod service;
 pub mod state;
 pub mod study;
 pub mod suites;

@@ -5,23 +5,32 @@ use crate::ledger::Ledger;
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
 
+/// Where a run stands: what its `status` message says besides the ledger's counts.
+pub struct Standing<'a> {
+    /// The run's name.
+    pub run: &'a str,
+    /// "training", "evaluating", "done" …
+    pub phase: &'a str,
+    /// The stage (0: the base model's evaluation).
+    pub stage: u32,
+    /// Stages in the run.
+    pub stages: usize,
+    /// The stage's task (or "all tasks").
+    pub task: &'a str,
+    /// Episodes of the phase done.
+    pub done: u64,
+    /// Episodes of the phase in all.
+    pub total: u64,
+}
+
 /// The `status` message: phase, stage, episodes, actors, policy version, queue.
-#[allow(clippy::too_many_arguments)]
-pub fn status_json(
-    run: &str,
-    phase: &str,
-    stage: u32,
-    stages: usize,
-    task: &str,
-    done: u64,
-    total: u64,
-    sh: &Ledger,
-) -> serde_json::Value {
+pub fn status_json(at: &Standing, sh: &Ledger) -> serde_json::Value {
+    let Standing { run, phase, stage, stages, task, done, total } = *at;
     let mut status = serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
         "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success(),
-        "policy_version": sh.version(), "actors_alive": sh.actors.0.len(), "leases_out": sh.queue.out(),
-        "pending": sh.queue.pending(), "actor_failure": sh.actor_failure(),
+        "policy_version": sh.version(), "actors_alive": sh.actors_alive(), "leases_out": sh.leases_out(),
+        "pending": sh.pending(), "actor_failure": sh.actor_failure(),
         "time_ms": runtime::now_ms(),
     });
     if let (Some(o), Ok(serde_json::Value::Object(counts))) =
@@ -71,7 +80,7 @@ impl Progress {
 
     /// " (no actor: LAST FAILURE)" while no actor is alive, so the line says why nothing moves.
     fn no_actors(sh: &Ledger) -> String {
-        if !sh.actors.0.is_empty() {
+        if sh.actors_alive() > 0 {
             return String::new();
         }
         match sh.actor_failure() {
@@ -86,7 +95,7 @@ impl Progress {
             let recent = sh.recent_success().map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
             self.emit(format!(
                 "stage {stage}/{} {task}: episodes {done}/{total}  recent success {recent}  policy v{}  actors {}  ETA {:.0}s{}",
-                self.stages, sh.version(), sh.actors.0.len(), eta, Self::no_actors(sh)
+                self.stages, sh.version(), sh.actors_alive(), eta, Self::no_actors(sh)
             ));
         }
     }
@@ -98,7 +107,7 @@ impl Progress {
                 "stage {stage}/{} evaluating: episodes {got}/{total}  policy v{}  actors {}  ETA {:.0}s{}",
                 self.stages,
                 sh.version(),
-                sh.actors.0.len(),
+                sh.actors_alive(),
                 eta,
                 Self::no_actors(sh)
             ));

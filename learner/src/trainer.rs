@@ -208,26 +208,8 @@ pub fn pretrain(config_json: &str) -> Result<String> {
     })
 }
 
-/// `crl.bench.plain_grpo_update`: the plain PyTorch loop over the same batch (samples/s).
-pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f64> {
-    Python::attach(|py| -> Result<f64> {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
-        let d = batch_dict(py, b)?;
-        py.import("crl.bench")
-            .and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract())
-            .map_err(py_err)
-    })
-}
-
-/// The suite's proprioception size, from one real reset.
-pub fn proprio_dim(config_json: &str) -> Result<usize> {
-    Python::attach(|py| {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
-        py.import("crl.bench").and_then(|m| m.getattr("proprio_dim")?.call1((cfg,))?.extract()).map_err(py_err)
-    })
-}
-
-fn batch_dict<'py>(py: Python<'py>, b: &Batch) -> Result<Bound<'py, PyDict>> {
+/// The batch as the dict `crl.trainer.Trainer.update` takes (numpy arrays by field).
+pub fn batch_dict<'py>(py: Python<'py>, b: &Batch) -> Result<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     for (k, t) in &b.obs {
         d.set_item(k, tensor_to_array(py, t)?).map_err(py_err)?;

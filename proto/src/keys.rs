@@ -33,11 +33,13 @@ pub fn python_topics() -> String {
         "\"\"\"The topics a watcher reads, relative to ``crl/{{run}}/``: generated from proto/src/keys.rs\n\
          (``CRL_WRITE_TOPICS=1 cargo test -p crl-proto topics`` writes this file; the same test fails\n\
          when it is out of date). Do not edit.\"\"\"\n\n\
-         STATUS = {:?}\nROW = {:?}\nMATRIX = {:?}\nLEARNER = {:?}\n",
+         ROOT = {:?}\nSTATUS = {:?}\nROW = {:?}\nMATRIX = {:?}\nLEARNER = {:?}\nMETRICS_ALL = {:?}\n",
+        k.root.replace("RUN", "{run}"),
         rel(k.status()),
         rel(k.metrics(METRICS_ROW)),
         rel(k.metrics(METRICS_MATRIX)),
         rel(k.metrics(METRICS_LEARNER)),
+        rel(k.metrics_all()),
     )
 }
 

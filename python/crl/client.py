@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from .success_matrix import draw_heatmap, matrix_array, matrix_from_rows, stage_labels  # noqa: F401 (re-exported)
-from .topics import LEARNER, MATRIX, ROW, STATUS
+from .topics import LEARNER, MATRIX, METRICS_ALL, ROOT, ROW, STATUS
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -50,7 +50,7 @@ FINAL_PHASES = ("done", "stopped")
 def parse_key(key: str) -> tuple[str, str] | None:
     """``"crl/{run}/{topic...}"`` -> ``(run, topic)``; ``None`` for any other key."""
     parts = str(key).split("/", 2)
-    if len(parts) != 3 or parts[0] != "crl" or not parts[1] or not parts[2]:
+    if len(parts) != 3 or parts[0] != ROOT.split("/")[0] or not parts[1] or not parts[2]:
         return None
     return parts[1], parts[2]
 
@@ -282,7 +282,8 @@ class Client:
         with self._lock:
             self._state = RunState(run)
             self._gen += 1
-        for key in (f"crl/{run}/status", f"crl/{run}/metrics/**"):
+        root = ROOT.format(run=run)
+        for key in (f"{root}/{STATUS}", f"{root}/{METRICS_ALL}"):
             self._subs.append(self._z.declare_subscriber(key, self._on_sample))
         return self
 
@@ -306,7 +307,7 @@ class Client:
                 with lock:
                     seen.add(p[0])
 
-        sub = self._z.declare_subscriber("crl/*/status", cb)
+        sub = self._z.declare_subscriber(f"{ROOT.format(run='*')}/{STATUS}", cb)
         try:
             time.sleep(timeout)
         finally:

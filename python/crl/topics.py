@@ -2,7 +2,9 @@
 (``CRL_WRITE_TOPICS=1 cargo test -p crl-proto topics`` writes this file; the same test fails
 when it is out of date). Do not edit."""
 
+ROOT = "crl/{run}"
 STATUS = "status"
 ROW = "metrics/row"
 MATRIX = "metrics/success_matrix"
 LEARNER = "metrics/learner"
+METRICS_ALL = "metrics/**"

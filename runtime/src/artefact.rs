@@ -22,9 +22,8 @@ pub type Blobs = Arc<Mutex<BTreeMap<String, PathBuf>>>;
 pub const CHUNK: u32 = 1 << 20;
 
 /// Rounds of "missing" from every holder that answered before a fetch gives up, a second
-/// apart: a holder's own answer can miss a round (seen on a secured run across namespaces,
-/// where the fetcher's own empty store answered and the learner's chunk never came), and a
-/// holder may be about to offer the blob.
+/// apart: a holder's own answer can miss a round (the fetcher's own empty store may answer
+/// while the holder's chunk does not come), and a holder may be about to offer the blob.
 pub const MISSING_ROUNDS: u32 = 5;
 
 /// SHA-256 of a file, lower-case hex.

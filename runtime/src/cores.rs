@@ -2,12 +2,12 @@
 //!
 //! Torch, OpenMP and BLAS each start one thread per core of the machine. Two such processes
 //! on one host fight over the cores (their OpenMP threads spin while waiting): two actors with
-//! default threads on 2 cores ran 2.7× slower than one (docs/measurements.md). So every actor
-//! and learner sizes its pools from the cores it is given (`--threads`, default: the CPUs it
-//! may run on, no more than its cgroup's CPU quota), and the coordinator gives its local
-//! actors disjoint CPU sets ([`plan`]), pinned when they start ([`pin`]). Actors started
-//! apart on one host (by hand, as systemd instances, in containers) divide it among
-//! themselves: each claims a CPU no other holds ([`share_host`]).
+//! default threads on 2 cores roll out slower together than one alone (docs/measurements.md).
+//! So every actor and learner sizes its pools from the cores it is given (`--threads`,
+//! default: the CPUs it may run on, no more than its cgroup's CPU quota), and the coordinator
+//! gives its local actors disjoint CPU sets ([`plan`]), pinned when they start ([`pin`]).
+//! Actors started apart on one host (by hand, as systemd instances, in containers) divide it
+//! among themselves: each claims a CPU no other holds ([`share_host`]).
 
 use std::fs::File;
 use std::path::{Path, PathBuf};

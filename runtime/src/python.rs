@@ -1,4 +1,4 @@
-//! The embedded Python host: the project venv's interpreter, `python/` on the path, and the
+//! The embedded Python interpreter: the project venv's, `python/` on the path, and the
 //! array conversions that cross the boundary (whole buffers, never element by element).
 
 use anyhow::{anyhow, Context, Result};

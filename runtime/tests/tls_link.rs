@@ -63,7 +63,9 @@ async fn a_tls_link_carrying_large_messages_both_ways_stays_up() {
         let n = received[k].clone();
         let sub = session
             .declare_subscriber(format!("soak/to/{me}"))
-            .callback(move |_| drop(n.fetch_add(1, Ordering::Relaxed)))
+            .callback(move |_| {
+                n.fetch_add(1, Ordering::Relaxed);
+            })
             .await
             .unwrap();
         let publisher = session.declare_publisher(format!("soak/to/{other}")).await.unwrap();

@@ -4,9 +4,9 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, shared, .. } = *c;
+    let Ctx { session, keys, ledger, .. } = *c;
     let adapter_sub = session.declare_subscriber(keys.adapter()).await.anyhow()?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     tasks.spawn("adapter", async move {
         while let Ok(s) = adapter_sub.recv_async().await {
             if let Ok(a) = proto::decode_adapter(runtime::net::shared_bytes(s.payload())) {

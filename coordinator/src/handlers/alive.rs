@@ -4,33 +4,32 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, shared, .. } = *c;
+    let Ctx { session, keys, ledger, .. } = *c;
     let mut actors = alive::watch(session, keys, ROLE_ACTOR).await?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     tasks.spawn("alive/actor", async move {
         while let Some(c) = actors.recv().await {
             let mut sh = sh.lock().unwrap();
-            sh.actors.apply(&c);
+            let back = sh.actor_changed(&c);
             match &c {
-                Change::Joined(id) => tracing::info!(actor = %id, alive = sh.actors.0.len(), "actor joined"),
+                Change::Joined(id) => tracing::info!(actor = %id, alive = sh.actors_alive(), "actor joined"),
                 Change::Left(id) => {
-                    let back = sh.queue.actor_left(id);
                     // Leaving with leases loses their work in progress; leaving idle (every
                     // actor at the end of a run) loses nothing.
                     if back.is_empty() {
-                        tracing::info!(actor = %id, requeued = 0, alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
+                        tracing::info!(actor = %id, requeued = 0, alive = sh.actors_alive(), "actor left; its leases go back to the queue");
                     } else {
-                        tracing::warn!(actor = %id, requeued = back.len(), alive = sh.actors.0.len(), "actor left; its leases go back to the queue");
+                        tracing::warn!(actor = %id, requeued = back.len(), alive = sh.actors_alive(), "actor left; its leases go back to the queue");
                     }
                 }
             }
         }
     });
     let mut learners = alive::watch(session, keys, ROLE_LEARNER).await?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     tasks.spawn("alive/learner", async move {
         while let Some(c) = learners.recv().await {
-            sh.lock().unwrap().learners.apply(&c);
+            sh.lock().unwrap().learner_changed(&c);
         }
     });
     Ok(())

@@ -4,9 +4,9 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, shared, .. } = *c;
+    let Ctx { session, keys, ledger, .. } = *c;
     let eval_sub = session.declare_subscriber(keys.eval_all()).await.anyhow()?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     tasks.spawn("eval", async move {
         while let Ok(s) = eval_sub.recv_async().await {
             let mut sh = sh.lock().unwrap();

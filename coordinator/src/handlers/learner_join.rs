@@ -4,9 +4,9 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, shared, .. } = *c;
+    let Ctx { session, keys, ledger, .. } = *c;
     let join_q = session.declare_queryable(keys.learner_join()).await.anyhow()?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     tasks.spawn("learner/join", async move {
         while let Ok(q) = join_q.recv_async().await {
             let reply = match q.payload().map(|p| decode::<LearnerJoin>(&p.to_bytes())) {

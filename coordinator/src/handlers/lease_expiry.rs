@@ -4,12 +4,12 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { shared, .. } = *c;
-    let sh = shared.clone();
+    let Ctx { ledger, .. } = *c;
+    let sh = ledger.clone();
     tasks.spawn("lease expiry", async move {
         loop {
             tokio::time::sleep(Duration::from_millis(500)).await;
-            for (lease, work, actor) in sh.lock().unwrap().queue.expire(Instant::now()) {
+            for (lease, work, actor) in sh.lock().unwrap().expire_leases(Instant::now()) {
                 tracing::warn!(lease, work, actor = %actor, "lease expired; work goes back to the queue");
             }
         }

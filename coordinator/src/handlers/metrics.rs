@@ -4,9 +4,9 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, shared, log, .. } = *c;
+    let Ctx { session, keys, ledger, log, .. } = *c;
     let learner_sub = session.declare_subscriber(keys.metrics(proto::keys::METRICS_LEARNER)).await.anyhow()?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     let l = log.clone();
     tasks.spawn("metrics/learner", async move {
         while let Ok(s) = learner_sub.recv_async().await {
@@ -18,7 +18,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     });
     let actor_sub = session.declare_subscriber(keys.actor_metrics_all()).await.anyhow()?;
     let l = log.clone();
-    let sh = shared.clone();
+    let sh = ledger.clone();
     tasks.spawn("metrics/actor", async move {
         let mut budget = crate::events::EventBudget::default();
         while let Ok(s) = actor_sub.recv_async().await {

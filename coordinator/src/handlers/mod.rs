@@ -1,11 +1,13 @@
 //! The coordinator's Zenoh handlers, one file each: what it answers (`config`,
-//! `learner/join`, `work/{actor}`), what it puts (`work-ready`, `revoked`), what it listens to
-//! (evaluation results, adapter versions, metrics, liveliness) and the lease clock. Each
-//! `spawn` declares its queryable or subscriber and starts one task owned by the caller's
-//! [`Tasks`](runtime::shutdown::Tasks); what they learn lands in [`crate::ledger::Ledger`].
+//! `learner/join`, `work/{actor}`, `blob/{sha256}`), what it puts (`work-ready`, `revoked`),
+//! what it listens to (evaluation results, adapter versions, metrics, liveliness) and the
+//! lease clock. Each file's one `spawn` declares its queryables or subscribers and starts a
+//! task per key it serves, owned by the caller's [`Tasks`](runtime::shutdown::Tasks); what
+//! they learn lands in [`crate::ledger::Ledger`].
 
 pub mod adapter;
 pub mod alive;
+pub mod blob;
 pub mod config;
 pub mod eval;
 pub mod learner_join;
@@ -21,8 +23,8 @@ use proto::config::RunConfig;
 use proto::keys::Keys;
 use std::sync::{Arc, Mutex};
 
-/// What every handler may need: the session, the run's keys and config, the state shared
-/// with the stage loop, and the metrics log.
+/// What every handler may need: the session, the run's keys and config, the run's ledger
+/// (shared with the stage loop), and the metrics log.
 #[derive(Clone, Copy)]
 pub struct Ctx<'a> {
     /// The coordinator's Zenoh session.
@@ -32,7 +34,7 @@ pub struct Ctx<'a> {
     /// The resolved run config.
     pub cfg: &'a RunConfig,
     /// What the handlers share with the stage loop.
-    pub shared: &'a Arc<Mutex<Ledger>>,
+    pub ledger: &'a Arc<Mutex<Ledger>>,
     /// `metrics.jsonl`.
     pub log: &'a MetricsLog,
 }

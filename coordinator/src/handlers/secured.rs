@@ -4,7 +4,7 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, cfg, shared, .. } = *c;
+    let Ctx { session, keys, cfg, ledger, .. } = *c;
     // A secured run: machines join with a token on the router's port + 1, and the join
     // book's revocations end an actor's access while the run goes on.
     if cfg.zenoh.security == proto::config::Security::Tls && cfg.zenoh.connect.is_empty() {
@@ -14,7 +14,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             let address = crate::bootstrap::address_of(listen)?;
             tasks.spawn("bootstrap", crate::bootstrap::serve(&address, signer).await?);
         }
-        let sh = shared.clone();
+        let sh = ledger.clone();
         let (session, key) = (session.clone(), keys.revoked());
         tasks.spawn("revocations", async move {
             loop {

@@ -4,9 +4,9 @@ use super::prelude::*;
 
 /// Starts the handler.
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
-    let Ctx { session, keys, cfg, shared, .. } = *c;
+    let Ctx { session, keys, cfg, ledger, .. } = *c;
     let work_q = session.declare_queryable(keys.work_all()).await.anyhow()?;
-    let sh = shared.clone();
+    let sh = ledger.clone();
     let group = cfg.grpo.group_size as u64;
     tasks.spawn("work", async move {
         while let Ok(q) = work_q.recv_async().await {
@@ -39,7 +39,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
 
 /// The coordinator's answer to one work request.
 pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
-    if sh.queue.is_finished() {
+    if sh.is_finished() {
         return WorkReply::Finished;
     }
     if sh.is_revoked(req.actor()) {
@@ -74,7 +74,7 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
             None => WorkReply::Idle { retry_ms: IDLE_RETRY_MS },
         },
         WorkRequest::Complete { actor, lease_id, .. } => {
-            if let Some(item) = sh.queue.complete(&actor, lease_id) {
+            if let Some(item) = sh.complete_lease(&actor, lease_id) {
                 sh.note_completed(item, group);
                 WorkReply::Ack
             } else {
@@ -82,14 +82,14 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
             }
         }
         WorkRequest::Renew { actor, lease_id, .. } => {
-            if sh.queue.renew(&actor, lease_id, Instant::now()) {
+            if sh.renew_lease(&actor, lease_id, Instant::now()) {
                 WorkReply::Ack
             } else {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
             }
         }
         WorkRequest::Release { actor, lease_id, .. } => {
-            if sh.queue.release(&actor, lease_id) {
+            if sh.release_lease(&actor, lease_id) {
                 tracing::info!(actor = %actor, lease = lease_id, "lease handed back");
                 WorkReply::Ack
             } else {

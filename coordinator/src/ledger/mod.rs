@@ -15,18 +15,20 @@ pub use learner::{learner_id, LearnerSlot, Turn, LEARNER_JOIN_GRACE};
 use crate::queue::WorkQueue;
 use crate::refusals::{Refusals, Refused};
 use proto::msg::*;
-use runtime::alive::AliveSet;
+use runtime::alive::{AliveSet, Change};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
+use tokio::sync::Notify;
 
 /// What the handlers share with the stage loop.
 pub struct Ledger {
     /// Work waiting, leased and done.
-    pub queue: WorkQueue,
+    queue: WorkQueue,
     /// Actors whose liveliness token is up.
-    pub actors: AliveSet,
+    actors: AliveSet,
     /// Learners whose liveliness token is up (one id per incarnation: `learner-{epoch}`).
-    pub learners: AliveSet,
+    learners: AliveSet,
     /// The run's current incarnation: work, results and adapters of another are refused.
     epoch: Epoch,
     /// The newest adapter version of this incarnation: from the learner's answers, and from
@@ -95,6 +97,86 @@ impl Ledger {
             actor_failure: None,
             learner_slot: LearnerSlot::Local,
         }
+    }
+
+    /// Actors whose liveliness token is up.
+    pub fn actors_alive(&self) -> usize {
+        self.actors.0.len()
+    }
+
+    /// An actor's liveliness token came or went; one that left hands its leases back to the
+    /// queue, returned as (lease, work, actor).
+    pub fn actor_changed(&mut self, c: &Change) -> Vec<(u64, u64, String)> {
+        self.actors.apply(c);
+        match c {
+            Change::Left(id) => self.queue.actor_left(id),
+            Change::Joined(_) => vec![],
+        }
+    }
+
+    /// A learner's liveliness token came or went.
+    pub fn learner_changed(&mut self, c: &Change) {
+        self.learners.apply(c);
+    }
+
+    /// Whether the learner of this incarnation has its liveliness token up.
+    pub fn learner_alive(&self) -> bool {
+        self.learners.0.contains(&self.learner_id())
+    }
+
+    /// Whether any learner, of any incarnation, has its liveliness token up.
+    pub fn any_learner_alive(&self) -> bool {
+        !self.learners.0.is_empty()
+    }
+
+    /// Work waiting for an actor.
+    pub fn pending(&self) -> usize {
+        self.queue.pending()
+    }
+
+    /// Leases out with actors.
+    pub fn leases_out(&self) -> usize {
+        self.queue.out()
+    }
+
+    /// Notified whenever work enters the queue (the work-ready notice).
+    pub fn work_ready(&self) -> Arc<Notify> {
+        self.queue.ready()
+    }
+
+    /// Queues `item` for the next actor that asks.
+    pub fn push_work(&mut self, item: WorkItem) {
+        self.queue.push(item);
+    }
+
+    /// The run hands out no more work: every request is answered `Finished`.
+    pub fn finish(&mut self) {
+        self.queue.finish();
+    }
+
+    /// Whether the run has stopped handing out work.
+    pub fn is_finished(&self) -> bool {
+        self.queue.is_finished()
+    }
+
+    /// `actor` completed lease `lease_id`: its work item, if the lease was out with it.
+    pub fn complete_lease(&mut self, actor: &str, lease_id: u64) -> Option<WorkItem> {
+        self.queue.complete(actor, lease_id)
+    }
+
+    /// `actor` renews lease `lease_id`; false if it is not out with it.
+    pub fn renew_lease(&mut self, actor: &str, lease_id: u64, now: Instant) -> bool {
+        self.queue.renew(actor, lease_id, now)
+    }
+
+    /// `actor` hands lease `lease_id` back unfinished; false if it is not out with it.
+    pub fn release_lease(&mut self, actor: &str, lease_id: u64) -> bool {
+        self.queue.release(actor, lease_id)
+    }
+
+    /// Leases past their deadline go back to the queue, returned as (lease, work, actor).
+    pub fn expire_leases(&mut self, now: Instant) -> Vec<(u64, u64, String)> {
+        self.queue.expire(now)
     }
 
     /// What was refused or done again so far.

@@ -15,12 +15,12 @@ impl Run {
     /// Evaluates every training and held-out task on its fixed initial states.
     pub(super) async fn evaluate(&mut self, stage: u32) -> Result<Row> {
         // The learner's answer to EndStage (0 for the base): the adapter the stage ended on.
-        let version = self.shared().learner_version();
+        let version = self.ledger().learner_version();
         let tasks: Vec<String> = self.plan.train.iter().chain(self.plan.held_out.iter()).cloned().collect();
-        self.shared().begin_phase();
+        self.ledger().begin_phase();
         let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
         let items = work_plan::evaluation(&cfg, &plan, epoch, stage, version, &mut |n| self.next_ids(n))?;
-        let expected = self.shared().open_evaluation(stage, version, items);
+        let expected = self.ledger().open_evaluation(stage, version, items);
         let total: usize = expected.values().map(Vec::len).sum();
         let started = Instant::now();
         let mut looked = Instant::now();
@@ -29,24 +29,24 @@ impl Run {
             self.check_actors()?;
             self.interrupted()?;
             let got = {
-                let sh = self.shared();
+                let sh = self.ledger();
                 expected.values().flatten().filter(|&&id| sh.result(id).is_some()).count()
             };
             if got == total {
                 break;
             }
             if looked.elapsed() > UNHEARD_GRACE {
-                self.shared().requeue_unheard(UNHEARD_GRACE, &|sh, item| {
+                self.ledger().requeue_unheard(UNHEARD_GRACE, &|sh, item| {
                     item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.result(e.episode_id).is_some())
                 });
                 looked = Instant::now();
             }
             let eta = progress::eta(started.elapsed(), got as u64, total as u64);
             self.status("eval", stage, "all tasks", got as u64, total as u64);
-            self.progress.show_eval(stage, got, total, &self.fabric.shared.lock().unwrap(), eta);
+            self.progress.show_eval(stage, got, total, &self.service.ledger.lock().unwrap(), eta);
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        let mut sh = self.shared();
+        let mut sh = self.ledger();
         let outcomes: Outcomes = expected
             .iter()
             .map(|(t, ids)| {

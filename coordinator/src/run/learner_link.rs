@@ -6,6 +6,30 @@
 use super::*;
 use crate::refusals::Refused;
 
+/// How long training waits without a new version before it asks the learner where it is.
+const ASK_LEARNER_AFTER: Duration = Duration::from_secs(10);
+
+/// How often a version heard on the topic and not yet told by the learner is asked about.
+const CONFIRM_EVERY: Duration = Duration::from_millis(200);
+
+/// Whose word a wait for an adapter version takes.
+#[derive(Clone, Copy)]
+pub(super) enum Heard {
+    /// The adapter topic's (what the next round is leased on: heard at once, and a forged
+    /// version there only leases a round early, whose actors wait for the adapter it names).
+    OnTheTopic,
+    /// The learner's own answer (what a stage ends on: the next stage's versions count from it).
+    FromTheLearner,
+}
+
+/// The deadline of a command whose work has no bound the coordinator could know (EndStage).
+const LONG_COMMAND: Duration = Duration::from_secs(24 * 3600);
+/// How often a command that has not been answered yet says so on the progress line.
+const STILL_WAITING_EVERY: Duration = Duration::from_secs(30);
+/// How long a command nobody answered waits for the learner's liveliness token to vanish
+/// (Zenoh's lease is 10 s) before it is an error.
+const UNANSWERED_GRACE: Duration = Duration::from_secs(15);
+
 impl Run {
     /// Makes the stage's adapter and checkpoint files (`files`, from the learner's EndStage)
     /// present in the run directory, fetching those a learner of its own host wrote, and
@@ -54,8 +78,7 @@ impl Run {
 
     /// Whether the current incarnation's learner has its liveliness token up.
     pub(super) fn learner_alive(&self) -> bool {
-        let sh = self.shared();
-        sh.learners.0.contains(&sh.learner_id())
+        self.ledger().learner_alive()
     }
 
     /// The learner exited: a new incarnation starts a learner from the last recorded stage's
@@ -64,7 +87,7 @@ impl Run {
     pub(super) fn restart_learner(&mut self, why: &anyhow::Error) -> Result<()> {
         let epoch = self.state.new_epoch();
         self.dir.save_state(&self.state)?;
-        let abandoned = { self.shared().new_incarnation(epoch) };
+        let abandoned = { self.ledger().new_incarnation(epoch) };
         tracing::warn!(error = %format!("{why:#}"), epoch, abandoned, from_stage = self.state.stages_done, "the learner exited; starting it again from its last checkpoint, and the stage in flight runs again");
         self.learner_restarts += 1;
         self.start_learner()
@@ -77,7 +100,7 @@ impl Run {
         let (stages_done, epoch) = (self.state.stages_done, self.state.epoch);
         if !self.cfg.learner.remote {
             let (share, pinned) = children::learner_share(&self.cfg.learner)?;
-            let key = self.shared().lease_key().clone();
+            let key = self.ledger().lease_key().clone();
             return self.children.start_learner(stages_done, epoch, &share, pinned, &key);
         }
         let checkpoint = if stages_done > 0 {
@@ -98,7 +121,7 @@ impl Run {
                 .map(|e| e.replace("0.0.0.0", "HOST"))
                 .unwrap_or_else(|| "tcp/HOST:7447".into())
         );
-        self.shared().set_learner_slot(LearnerSlot::Open(Turn { resume_stage: stages_done, checkpoint }));
+        self.ledger().set_learner_slot(LearnerSlot::Open(Turn { resume_stage: stages_done, checkpoint }));
         Ok(())
     }
 
@@ -106,10 +129,10 @@ impl Run {
         let start = Instant::now();
         loop {
             self.check_processes()?;
-            if !self.shared().learners.0.is_empty() {
+            if self.ledger().any_learner_alive() {
                 match self.ask_learner(LearnerCommand::Ping).await {
                     Ok(LearnerReply::Ok { epoch, version, .. }) if epoch == self.state.epoch => {
-                        self.shared().learner_says(epoch, version);
+                        self.ledger().learner_says(epoch, version);
                         return Ok(());
                     }
                     Ok(LearnerReply::Ok { epoch, .. }) => {
@@ -150,7 +173,7 @@ impl Run {
         // Every queryable on the key is asked and the first answer that may be the learner's
         // is taken: one that does not decode, speaks for another incarnation or lists a file
         // its command may not hand over (any peer of an unsecured run can answer) is refused.
-        let (epoch, refused) = (self.state.epoch, self.fabric.shared.clone());
+        let (epoch, refused) = (self.state.epoch, self.service.ledger.clone());
         let end_stage = match &cmd {
             LearnerCommand::EndStage { stage } => Some(*stage),
             _ => None,
@@ -214,7 +237,7 @@ impl Run {
     pub(super) async fn ask_version(&mut self) -> Result<Option<Vec<u64>>> {
         match self.ask_learner_within(LearnerCommand::Ping, Duration::from_secs(10)).await {
             Ok(LearnerReply::Ok { epoch, version, closed, .. }) => {
-                self.shared().learner_says(epoch, version);
+                self.ledger().learner_says(epoch, version);
                 return Ok((epoch == self.state.epoch).then_some(closed));
             }
             Ok(_) => {}
@@ -229,7 +252,7 @@ impl Run {
     pub(super) async fn command_learner(&mut self, cmd: LearnerCommand) -> Result<Vec<FileHash>> {
         match self.ask_learner(cmd.clone()).await? {
             LearnerReply::Ok { epoch, files, version, .. } if epoch == self.state.epoch => {
-                self.shared().learner_says(epoch, version);
+                self.ledger().learner_says(epoch, version);
                 Ok(files)
             }
             LearnerReply::Ok { epoch, .. } => Err(LearnerExited {
@@ -262,7 +285,7 @@ impl Run {
             self.check_actors()?;
             self.interrupted()?;
             let (on_topic, told, done) = {
-                let sh = self.shared();
+                let sh = self.ledger();
                 (sh.version(), sh.learner_version(), sh.train_episodes_done())
             };
             let version = match heard {
@@ -275,12 +298,12 @@ impl Run {
             // The topic has a version the learner has not told yet: ask it.
             let confirm =
                 matches!(heard, Heard::FromTheLearner) && on_topic >= target && asked.elapsed() > CONFIRM_EVERY;
-            let unsure = self.shared().take_version_unsure();
+            let unsure = self.ledger().take_version_unsure();
             if unsure || confirm || asked.elapsed() > ASK_LEARNER_AFTER {
                 if let Some(closed) = self.ask_version().await? {
                     // The answer comes after every frame that reached the learner before the
                     // question: a group completed a while ago and not closed will not be.
-                    self.shared().requeue_unheard(UNHEARD_GRACE, &|_, item| {
+                    self.ledger().requeue_unheard(UNHEARD_GRACE, &|_, item| {
                         item.kind != WorkKind::Train || closed.contains(&item.work_id)
                     });
                 }
@@ -289,7 +312,7 @@ impl Run {
             }
             let eta = progress::eta(started.elapsed(), done, budget as u64);
             self.status("train", stage, &label, done, budget as u64);
-            self.progress.show(stage, &label, done, budget as u64, &self.fabric.shared.lock().unwrap(), eta);
+            self.progress.show(stage, &label, done, budget as u64, &self.service.ledger.lock().unwrap(), eta);
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }

@@ -10,12 +10,14 @@ mod evaluation;
 mod learner_link;
 mod work_plan;
 
+use learner_link::Heard;
+
 use crate::children::{self, Children, Launch, LearnerExited};
-use crate::fabric::Fabric;
 use crate::ledger::{LearnerSlot, Ledger, Turn};
 use crate::metrics::SuccessMatrix;
 use crate::options::{Resolved, StartOptions};
 use crate::progress::{self, Progress};
+use crate::service::Service;
 use crate::state::{MetricsLog, RunDir, RunState};
 use crate::suites::{self, Plan};
 use crate::topology::{
@@ -40,7 +42,7 @@ struct Run {
     dir: RunDir,
     plan: Plan,
     session: zenoh::Session,
-    fabric: Fabric,
+    service: Service,
     state: RunState,
     shutdown: Shutdown,
     children: Children,
@@ -117,7 +119,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
     cfg.zenoh.apply_frame_limit();
     let session = net::open(&session_options(&cfg)?).await?;
     let metrics = run_dir.metrics_log()?;
-    let fabric = Fabric::serve(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
+    let service = Service::start(&session, &keys, &cfg, &metrics, blobs.clone(), epoch).await?;
     if cfg.zenoh.security == Security::Tls && cfg.zenoh.connect.is_empty() {
         print_join_commands(&cfg)?;
     }
@@ -129,7 +131,7 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
         dir: run_dir,
         plan,
         session,
-        fabric,
+        service,
         wall_before: state.wall_s,
         state,
         shutdown,
@@ -155,31 +157,8 @@ pub async fn start(o: StartOptions, shutdown: Shutdown) -> Result<PathBuf> {
 /// closed, its results not in) before it runs again.
 const UNHEARD_GRACE: Duration = Duration::from_secs(10);
 
-/// How long training waits without a new version before it asks the learner where it is.
-const ASK_LEARNER_AFTER: Duration = Duration::from_secs(10);
-
-/// How often a version heard on the topic and not yet told by the learner is asked about.
-const CONFIRM_EVERY: Duration = Duration::from_millis(200);
-
-/// Whose word a wait for an adapter version takes.
-#[derive(Clone, Copy)]
-enum Heard {
-    /// The adapter topic's (what the next round is leased on: heard at once, and a forged
-    /// version there only leases a round early, whose actors wait for the adapter it names).
-    OnTheTopic,
-    /// The learner's own answer (what a stage ends on: the next stage's versions count from it).
-    FromTheLearner,
-}
-
 /// How often in a row the learner may exit during one stage before the run fails.
 const LEARNER_RESTARTS_PER_STAGE: u32 = 3;
-/// The deadline of a command whose work has no bound the coordinator could know (EndStage).
-const LONG_COMMAND: Duration = Duration::from_secs(24 * 3600);
-/// How often a command that has not been answered yet says so on the progress line.
-const STILL_WAITING_EVERY: Duration = Duration::from_secs(30);
-/// How long a command nobody answered waits for the learner's liveliness token to vanish
-/// (Zenoh's lease is 10 s) before it is an error.
-const UNANSWERED_GRACE: Duration = Duration::from_secs(15);
 
 /// One label per stage: its task, or "all tasks" for a stage that trains several (multitask).
 fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
@@ -187,8 +166,8 @@ fn stage_labels(stages: &[Vec<String>]) -> Vec<String> {
 }
 
 impl Run {
-    fn shared(&self) -> MutexGuard<'_, Ledger> {
-        self.fabric.shared.lock().unwrap()
+    fn ledger(&self) -> MutexGuard<'_, Ledger> {
+        self.service.ledger.lock().unwrap()
     }
 
     /// The learner, the local actors, and the loggers when `logging.backends` names any.
@@ -286,7 +265,7 @@ impl Run {
     /// own host vanished); local actors that exited are started again.
     fn check_processes(&mut self) -> Result<()> {
         self.children.check()?;
-        match self.shared().remote_learner_gone() {
+        match self.ledger().remote_learner_gone() {
             Some(why) => Err(LearnerExited { why }.into()),
             None => Ok(()),
         }
@@ -296,8 +275,8 @@ impl Run {
     /// progress line and status say meanwhile that the run waits for actors.
     fn check_actors(&mut self) -> Result<()> {
         let (none, failure) = {
-            let sh = self.shared();
-            (sh.actors.0.is_empty(), sh.actor_failure().map(str::to_string))
+            let sh = self.ledger();
+            (sh.actors_alive() == 0, sh.actor_failure().map(str::to_string))
         };
         if !none {
             self.no_actor_since = None;
@@ -338,9 +317,9 @@ impl Run {
         let lag = self.cfg.grpo.max_policy_lag;
         let (budget, rounds) = work_plan::rounds(&self.cfg, tasks);
         let started = Instant::now();
-        self.shared().begin_training();
+        self.ledger().begin_training();
         // The learner's answer to BeginStage: a version heard on the topic may be any peer's.
-        let first = self.shared().learner_version();
+        let first = self.ledger().learner_version();
         // Owned copies: the id counter below borrows the run mutably while the plan is read.
         let (cfg, plan, epoch) = (self.cfg.clone(), self.plan.clone(), self.state.epoch);
         for index in 0..rounds {
@@ -348,9 +327,9 @@ impl Run {
             self.wait_for_version(due, Heard::OnTheTopic, stage, tasks, started, budget).await?;
             let round = work_plan::Round { index, first_version: first, due };
             let items = work_plan::training_round(&cfg, &plan, epoch, stage, tasks, &round, &mut |n| self.next_ids(n))?;
-            let mut sh = self.shared();
+            let mut sh = self.ledger();
             for item in items {
-                sh.queue.push(item);
+                sh.push_work(item);
             }
         }
         // The stage is trained when the learner itself says it is at its last round's version.
@@ -359,16 +338,16 @@ impl Run {
 
     /// Publishes the `status` message.
     fn status(&self, phase: &str, stage: u32, task: &str, done: u64, total: u64) {
-        let mut s = progress::status_json(
-            &self.cfg.run.name,
+        let at = progress::Standing {
+            run: &self.cfg.run.name,
             phase,
             stage,
-            self.progress.stages,
+            stages: self.progress.stages,
             task,
             done,
             total,
-            &self.shared(),
-        );
+        };
+        let mut s = progress::status_json(&at, &self.ledger());
         s["actor_restarts"] = self.children.actor_restarts().into();
         s["learner_restarts"] = self.learner_restarts.into();
         s["epoch"] = self.state.epoch.into();
@@ -390,7 +369,7 @@ impl Run {
         if std::mem::replace(&mut self.released, true) {
             return;
         }
-        self.shared().queue.finish();
+        self.ledger().finish();
         if self.state.finished || self.shutdown.requested() {
             if let Err(e) = self.ask_learner(LearnerCommand::Shutdown).await {
                 tracing::warn!(error = %e, "learner did not acknowledge shutdown");
@@ -404,13 +383,13 @@ impl Run {
         self.release().await;
         self.status(if self.state.finished { "done" } else { "stopped" }, self.state.stages_done, "", 0, 0);
         let leaving = Instant::now();
-        while !self.shared().actors.0.is_empty() && leaving.elapsed() < Duration::from_millis(1500) {
+        while self.ledger().actors_alive() > 0 && leaving.elapsed() < Duration::from_millis(1500) {
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
         self.children.stop(20).await;
         self.children.stop_loggers(60).await;
         let _ = self.dir.save_state(&self.state);
-        self.fabric.shutdown().await;
+        self.service.shutdown().await;
         // Closed here, not when the last clone goes: a study's next run binds the same port
         // at once, and a liveliness watch still holds a clone until it sees its consumer gone.
         if let Err(e) = self.session.close().await {

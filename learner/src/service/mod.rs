@@ -210,14 +210,14 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
     let inbox_full = tx.full_counter();
     drop(tx);
 
-    let worker_session = session.clone();
-    let worker = std::thread::Builder::new()
+    let trainer_session = session.clone();
+    let trainer = std::thread::Builder::new()
         .name("trainer".into())
         .spawn(move || {
-            Service::start(cfg, o, run_dir, worker_session, keys, latest, blobs).and_then(|mut w| w.serve(rx))
+            Service::start(cfg, o, run_dir, trainer_session, keys, latest, blobs).and_then(|mut s| s.serve(rx))
         })
         .context("starting the trainer thread")?;
-    let result = tokio::task::spawn_blocking(move || worker.join()).await?;
+    let result = tokio::task::spawn_blocking(move || trainer.join()).await?;
     let waited = inbox_full.load(Ordering::Relaxed);
     if waited > 0 {
         tracing::info!(times = waited, "trajectories waited for a full inbox (back-pressure on the actors)");

@@ -40,9 +40,8 @@ TRUNKS = ("transformer", "mlp")
 # The action heads (``policy.head``, see :mod:`crl.policies.vla_net`) and what ``policy.chunk =
 # 0`` means for each: H, the env steps one decision covers. "parallel" (the default) and "ar"
 # decode one action of 7 tokens; "chunked" (OpenVLA-OFT) 8 actions of 7 tokens; "flow" (π0)
-# one continuous action: on the fixture suite a flow base of chunk 4 ended its 1000 steps at
-# 8× the flow-matching loss of chunk 1 and reached less (sampled success 0.81-0.92 against
-# 1.0, held-out greedy 0.875 against 1.0).
+# one continuous action (a flow base of chunk 4 learns less than one of chunk 1 on the fixture
+# suite: docs/measurements.md).
 HEADS = ("parallel", "ar", "chunked", "flow")
 DEFAULT_CHUNK = {"parallel": 1, "ar": 1, "chunked": 8, "flow": 1}
 # ``policy.flow``: S Euler steps of the denoising chain and the Flow-SDE noise level (RLinf's

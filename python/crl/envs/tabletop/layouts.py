@@ -87,8 +87,8 @@ def _base_layout(task: _Task, rng: np.random.Generator, batch: int = 1000) -> di
     are drawn ``batch`` at a time and screened at once by the pairwise ``_clearance`` (a hair
     looser than ``_valid``'s test of it, so that no candidate it would accept is dropped);
     ``_valid`` decides on the rest in order. The answer is the one a candidate-by-candidate
-    loop gives (``test_tabletop`` checks it for every task); that loop took 0.32 s for
-    push-red-left's 7,518 candidates, this 0.04 s."""
+    loop gives (``test_tabletop`` checks it for every task), in a fraction of its time
+    (docs/measurements.md, "Setup and process start")."""
     objs = list(COLOURS) + list(CONTAINERS)
     low, span = np.array([-0.22, -0.12]), np.array([0.22, 0.14]) - np.array([-0.22, -0.12])
     need = np.array([[_clearance(a, b) for b in objs] for a in objs])

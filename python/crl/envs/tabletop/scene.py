@@ -28,8 +28,9 @@ class _Frames:
     of one image size in this process draws its frames. Every env compiles the same scene and
     differs only in its state, lights and camera, which each draw takes from the env's own
     model, data and camera, so one context serves them all: an env costs no GL context of its
-    own (a context of its own, with its first draw, took ~85 ms per env here, most of building
-    an actor's envs). Draws are made one at a time, from the thread that steps the envs."""
+    own (a context of its own, with its first draw, is most of the cost of building an actor's
+    envs: docs/measurements.md). Draws are made one at a time, from the thread that steps the
+    envs."""
 
     shared: "dict[int, _Frames]" = {}
 

@@ -1,4 +1,4 @@
-//! The coordinator's side of the fabric: [`Fabric`] starts every handler
+//! The coordinator's service on the fabric: [`Service`] starts every handler
 //! ([`crate::handlers`], one file each) over one [`Ledger`], serves the run's artefacts, and
 //! stops and awaits them all at shutdown.
 
@@ -16,36 +16,35 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// The running handlers, the state they fill and the coordinator's liveliness token.
-pub struct Fabric {
+pub struct Service {
     /// What the handlers learn.
-    pub shared: Arc<Mutex<Ledger>>,
+    pub ledger: Arc<Mutex<Ledger>>,
     tasks: Tasks,
     token: Option<zenoh::liveliness::LivelinessToken>,
 }
 
-impl Fabric {
+impl Service {
     /// Declares the queryables and subscribers of run `cfg` and starts their handlers;
     /// `blobs` (hash → file) are the artefacts this coordinator owns (the base checkpoint);
     /// `epoch` is the run's incarnation.
-    pub async fn serve(
+    pub async fn start(
         session: &zenoh::Session,
         keys: &Keys,
         cfg: &RunConfig,
         log: &MetricsLog,
         blobs: Blobs,
         epoch: Epoch,
-    ) -> Result<Fabric> {
+    ) -> Result<Service> {
         let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
         let sh = Ledger::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)
             .with_max_leases_per_actor(cfg.actors.max_leases_per_actor as usize);
-        let shared = Arc::new(Mutex::new(sh));
+        let ledger = Arc::new(Mutex::new(sh));
         let mut tasks = Tasks::new();
-        let ctx = handlers::Ctx { session, keys, cfg, shared: &shared, log };
+        let ctx = handlers::Ctx { session, keys, cfg, ledger: &ledger, log };
 
         handlers::config::spawn(&ctx, &mut tasks).await?;
         handlers::secured::spawn(&ctx, &mut tasks).await?;
-        // Artefacts, for machines that lack them.
-        tasks.spawn("blob", runtime::artefact::serve(session, keys, blobs).await?);
+        handlers::blob::spawn(&ctx, &mut tasks, blobs).await?;
 
         handlers::learner_join::spawn(&ctx, &mut tasks).await?;
         handlers::work::spawn(&ctx, &mut tasks).await?;
@@ -56,7 +55,7 @@ impl Fabric {
         handlers::alive::spawn(&ctx, &mut tasks).await?;
         handlers::lease_expiry::spawn(&ctx, &mut tasks).await?;
         let token = alive::declare(session, keys, ROLE_COORDINATOR, ROLE_COORDINATOR).await?;
-        Ok(Fabric { shared, tasks, token: Some(token) })
+        Ok(Service { ledger, tasks, token: Some(token) })
     }
 
     /// Stops every handler, waits for them, and drops the liveliness token.
