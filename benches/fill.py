@@ -5,11 +5,14 @@ the environment, the quickstart's work (tabletop 32², its base VLA sampling).
 
     make bench-fill     # or: .venv/bin/python benches/fill.py
 
-Each layout trains one stage of push-red-left (512 episodes, the learner allowed to run 8
-versions behind so that rollouts do not wait for its updates); the rate is the env steps of
-the stage's updates over the stage's wall time (from the base evaluation's row to the last
-update), the learner's own CPU included in the host's load. Prints each repeat and the
-medians as JSON.
+Each layout runs the base model's evaluation (64 initial states of each of the five tasks,
+greedy) and then trains one stage of push-red-left (512 episodes, the learner allowed to run
+8 versions behind so that rollouts do not wait for its updates). Two rates per layout:
+the evaluation's env steps over its wall time (from the first actor process ready to the
+base's row; the learner is idle then, so the actors have the host), and the stage's (the
+env steps of its updates over the time from the base's row to the last update, the
+learner's GRPO updates sharing the host's cores). Prints each repeat and the medians as
+JSON.
 """
 from __future__ import annotations
 
@@ -25,8 +28,7 @@ from pathlib import Path
 
 from bins import ROOT, crl_bin  # noqa: E402 (benches/ is the script directory)
 
-SETS = ['suite.train=["push-red-left"]', 'suite.held_out=["place-red-plate"]', "stage.eval_init_states=4",
-        "grpo.max_policy_lag=8"]
+SETS = ['suite.train=["push-red-left"]', "grpo.max_policy_lag=8"]
 
 
 def free_port() -> int:
@@ -47,8 +49,19 @@ def stage_rate(run: Path) -> float:
     return sum(e["steps"] for e in ups) / ((ups[-1]["time_ms"] - start) / 1000.0)
 
 
-def one(layout: str, root: Path, episodes: int) -> float:
-    """The stage's env steps/s with the actor command `layout` ("fill" or "single")."""
+def eval_rate(run: Path) -> float:
+    """Env steps per second of the base model's evaluation: its episodes' steps over the time
+    from the first actor process ready (its first adapter applied) to the base's row."""
+    evs = events(run / "metrics.jsonl")
+    start = min(e["time_ms"] for e in evs if e.get("event") == "adapter_applied")
+    end = next(e["time_ms"] for e in evs if e.get("event") == "row" and e["stage"] == 0)
+    steps = sum(r["steps"] for r in json.loads((run / "eval" / "stage-0.json").read_text()))
+    return steps / ((end - start) / 1000.0)
+
+
+def one(layout: str, root: Path, episodes: int) -> tuple[float, float]:
+    """(the base evaluation's, the stage's) env steps/s with the actor command `layout`
+    ("fill" or "single")."""
     run, port = root / layout, free_port()
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     env |= {"RUST_LOG": "warn", "CRL_CPU_CLAIMS": str(root / f"claims-{layout}")}
@@ -62,7 +75,7 @@ def one(layout: str, root: Path, episodes: int) -> float:
     if coord.wait(timeout=3600) != 0:
         sys.exit(f"the {layout} run failed: see {run}/logs")
     actor.wait(timeout=120)
-    return stage_rate(run)
+    return eval_rate(run), stage_rate(run)
 
 
 def main() -> None:
@@ -71,18 +84,20 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=512, help="the stage's training episodes")
     a = ap.parse_args()
     c = len(os.sched_getaffinity(0))
-    got: dict[str, list[float]] = {"single": [], "fill": []}
+    got: dict[str, dict[str, list[float]]] = {p: {"single": [], "fill": []} for p in ("evaluation", "training")}
     with tempfile.TemporaryDirectory(prefix="crl-bench-fill-") as tmp:
         for k in range(a.repeats):
             for layout in ("single", "fill"):
-                r = one(layout, Path(tmp) / f"r{k}", a.episodes)
-                got[layout].append(r)
-                print(f"repeat {k + 1}: {layout} {r:.1f} env steps/s", flush=True)
-    med = {k: statistics.median(v) for k, v in got.items()}
-    print(json.dumps({"bench": "fill", "cpus": c, "single_steps_per_s": round(med["single"], 1),
-                      "fill_steps_per_s": round(med["fill"], 1), "ratio": round(med["fill"] / med["single"], 3),
-                      "repeats": got}))
-
+                ev, tr = one(layout, Path(tmp) / f"r{k}", a.episodes)
+                got["evaluation"][layout].append(ev)
+                got["training"][layout].append(tr)
+                print(f"repeat {k + 1}: {layout} evaluation {ev:.1f}, training {tr:.1f} env steps/s", flush=True)
+    out = {"bench": "fill", "cpus": c}
+    for phase, rates in got.items():
+        med = {k: statistics.median(v) for k, v in rates.items()}
+        out[phase] = {"single_steps_per_s": round(med["single"], 1), "fill_steps_per_s": round(med["fill"], 1),
+                      "ratio": round(med["fill"] / med["single"], 3), "repeats": rates}
+    print(json.dumps(out))
 
 if __name__ == "__main__":
     main()

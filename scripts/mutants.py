@@ -39,6 +39,8 @@ RUST = [
     ("name validation", "proto/src/names.rs", None),
     ("actor adapter admission", "actor/src/adapters.rs", None),
     ("learner inbox bounds", "learner/src/inbox.rs", None),
+    ("evaluation result admission", "coordinator/src/ledger/evaluation.rs", None),
+    ("learner episode admission", "learner/src/admission.rs", None),
 ]
 # (module, files under python/, the tests that guard them): the GRPO loss and the methods.
 PYTHON = [
