@@ -155,4 +155,47 @@ mod tests {
         assert_eq!(sh.eval[&7], good, "the first answer counts");
         assert_eq!(sh.refusals().duplicate_results, 1);
     }
+    #[test]
+    fn an_evaluation_opens_its_episodes_counts_their_results_and_refuses_late_ones_once_closed() {
+        let mut sh = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
+        let spec = |episode_id, init_state| EpisodeSpec { episode_id, init_state, seed: 0 };
+        let eval = |work_id, task: &str, episodes| WorkItem {
+            kind: WorkKind::Eval,
+            task: task.into(),
+            episodes,
+            min_policy_version: 5,
+            ..item(work_id, 2)
+        };
+        let expected = sh.open_evaluation(
+            1,
+            5,
+            vec![eval(3, "t", vec![spec(10, 0), spec(11, 1)]), eval(4, "u", vec![spec(12, 0)])],
+        );
+        assert_eq!(expected, BTreeMap::from([("t".to_string(), vec![10, 11]), ("u".to_string(), vec![12])]));
+        assert_eq!(sh.pending(), 2, "the evaluation's items are queued");
+        let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
+            panic!("the evaluation's first item was not leased")
+        };
+        assert_eq!(l.item.work_id, 3);
+        let r = EvalResult {
+            episode_id: 10,
+            epoch: 2,
+            work_id: 3,
+            stage: 1,
+            task: "t".into(),
+            init_state: 0,
+            policy_version: 5,
+            actor: "a".into(),
+            success: true,
+            steps: 9,
+            error: None,
+        };
+        sh.offer_eval(r.clone());
+        assert_eq!(sh.result(10), Some(&r));
+        assert_eq!(sh.result(11), None);
+        sh.close_evaluation();
+        assert_eq!(sh.result(10), None, "a closed evaluation's results are recorded, not kept");
+        sh.offer_eval(EvalResult { episode_id: 11, init_state: 1, ..r });
+        assert_eq!((sh.result(11), sh.refusals().refused_results), (None, 1), "a late answer is refused");
+    }
 }
