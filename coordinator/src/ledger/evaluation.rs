@@ -155,6 +155,7 @@ mod tests {
         assert_eq!(sh.eval[&7], good, "the first answer counts");
         assert_eq!(sh.refusals().duplicate_results, 1);
     }
+
     #[test]
     fn an_evaluation_opens_its_episodes_counts_their_results_and_refuses_late_ones_once_closed() {
         let mut sh = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
