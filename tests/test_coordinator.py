@@ -92,6 +92,13 @@ def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
     assert m["metrics"]["AVG"] is not None
 
 
+def forged_slots(epoch: int) -> list[tuple[str, bytes]]:
+    """Adapters of 300 new slots, each beyond any version a lease names (so each waits aside
+    whatever the actor is doing when it arrives): past 256 slots an actor refuses them."""
+    return [("crl/fixture/adapter", h.adapter_version(epoch, 10**6, 2, f"forged-{i}", b"not safetensors", "{}"))
+            for i in range(300)]
+
+
 def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_changes_nothing_in_the_matrix(tmp_path):
     """The same deterministic run five times: undisturbed; with the coordinator SIGKILLed in
     stage 2 and `--resume`d; with the learner SIGKILLed in stage 2 (the coordinator starts it
@@ -140,9 +147,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     # A peer on the router that sends garbage, another protocol version, a frame above the
     # limit, and well-formed nonsense: an episode of a task the stage does not train, an
     # evaluation result for no open episode, an adapter of the current incarnation that
-    # jumps to version 2⁶⁴−1, and adapters of every version from 1 to 40 in turn, each the
-    # next one the coordinator expects on the topic (all with weights that do not load): the
-    # stages still end, and the evaluations act, on the versions the learner itself tells.
+    # jumps to version 2⁶⁴−1, adapters of every version from 1 to 40 in turn, each the next
+    # one the coordinator expects on the topic, and adapters of 300 new slots (all with
+    # weights that do not load): the stages still end, and the evaluations act, on the
+    # versions the learner itself tells; each actor keeps 256 slots at most.
     forged = tmp_path / "forged"
     port = h.free_port()
     log = tmp_path / "forged.coordinator.log"
@@ -157,6 +165,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
         ("crl/fixture/eval/intruder", h.eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "intruder", True, 1)),
         ("crl/fixture/adapter", h.adapter_version(epoch, 2**64 - 1, 2, "default", b"not safetensors", "{}")),
         *[("crl/fixture/adapter", h.adapter_version(epoch, v, 2, "default", b"not safetensors", "{}")) for v in range(1, 41)],
+        *forged_slots(epoch),
     ])
     assert h.wait(p, 400, log) == 0, h.logs(forged)
     assert h.learner_summary(forged)["bad_frames"] == 3
@@ -169,6 +178,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert "refused an adapter version that jumps ahead" in plain, plain[-3000:]
     actor = "\n".join(h.plain_log(f) for f in (forged / "logs").glob("actor*.log"))
     assert "refused an adapter that does not load" in actor, actor[-3000:]
+    assert "refused an adapter of a new slot: this actor keeps 256 slots at most" in actor, actor[-3000:]
 
     # Secured: mutual TLS and per-identity access control, with the certificates of
     # `coordinator gen-certs` (a rogue actor's among them) and another CA's.
@@ -191,8 +201,11 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     import zenoh
     from crl.client import zenoh_config
     config_before = (secured / "config.toml").read_bytes()
+    # It also publishes adapters of 300 slots of its own (an actor keeps 256 at most).
     with zenoh.open(zenoh_config(f"tls/127.0.0.1:{port}", str(certs), "learner")) as z, \
             h.forging_end_stage(z, epoch) as forged_end:
+        for key, payload in forged_slots(epoch):
+            z.put(key, payload)
         assert h.wait(p, 400, log) == 0, h.logs(secured)
     assert forged_end["end_stage"] >= 1 and forged_end["blob"] == 0, forged_end
     assert (secured / "config.toml").read_bytes() == config_before
@@ -222,6 +235,8 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     learner = h.plain_log(secured / "logs" / "learner.log")
     assert "refused an episode in another actor's name" in learner, learner[-3000:]
     assert "refused an episode that no lease of its work item to its actor covers" in learner, learner[-3000:]
+    actor = "\n".join(h.plain_log(f) for f in (secured / "logs").glob("actor*.log"))
+    assert "refused an adapter of a new slot: this actor keeps 256 slots at most" in actor, actor[-3000:]
     assert h.learner_summary(secured)["refused"] == 4 and h.learner_summary(secured)["bad_frames"] == 0
     assert "tls/127.0.0.1" in (secured / "config.toml").read_text() and "BEGIN" not in (secured / "config.toml").read_text()
 
