@@ -153,9 +153,27 @@ async fn the_router_lets_each_role_say_only_what_its_rules_allow() {
         .callback(|q| drop(q.reply(q.key_expr().clone(), "a").wait()))
         .await
         .unwrap();
+    // The run's config: the coordinator's answer only, never an actor's or the learner's (an
+    // answer of theirs could name a base by a path, or a venv to import from).
+    let _config = router
+        .declare_queryable(k.config())
+        .callback(|q| drop(q.reply(q.key_expr().clone(), "coordinator").wait()))
+        .await
+        .unwrap();
+    let forged: Vec<_> = [&a, &learner]
+        .map(|s| {
+            s.declare_queryable(k.config())
+                .callback(|q| drop(q.reply(q.key_expr().clone(), "forged").wait()))
+                .wait()
+                .unwrap()
+        })
+        .into();
     tokio::time::sleep(SETTLE).await;
     assert_eq!(replies(&router, &control).await, 1, "the learner's control queryable answers");
     assert_eq!(replies(&router, &k.adapter_latest()).await, 0, "an actor's queryable answers the latest adapter");
+    // (A session's own queryable answers its own queries without the router: ask as the watcher.)
+    assert_eq!(replies(&watcher, &k.config()).await, 1, "only the coordinator answers the config");
+    drop(forged);
 
     // A watcher reads: it receives what the coordinator publishes.
     let heard: Arc<Mutex<usize>> = Arc::default();
