@@ -92,11 +92,17 @@ def test_a_multitask_run_has_one_stage_and_null_nbt_fwt(tmp_path):
     assert m["metrics"]["AVG"] is not None
 
 
-def forged_slots(epoch: int) -> list[tuple[str, bytes]]:
-    """Adapters of 300 new slots, each beyond any version a lease names (so each waits aside
-    whatever the actor is doing when it arrives): past 256 slots an actor refuses them."""
-    return [("crl/fixture/adapter", h.adapter_version(epoch, 10**6, 2, f"forged-{i}", b"not safetensors", "{}"))
-            for i in range(300)]
+def forged_adapters(run: Path, epoch: int) -> list[tuple[str, bytes]]:
+    """Stage 1's adapter of `run`, whose weights load, as version 1 of the next incarnation
+    (were it taken, the actors would act with stage 1's weights and refuse the learner's own
+    as older), and adapters of 300 new slots, each beyond any version a lease names (so each
+    waits aside whatever the actor is doing when it arrives): past 256 slots an actor refuses
+    them."""
+    stage_1 = run / "adapters" / "stage-1"
+    weights, config = (stage_1 / "adapter_model.safetensors").read_bytes(), (stage_1 / "adapter_config.json").read_text()
+    return [("crl/fixture/adapter", h.adapter_version(epoch + 1, 1, 2, "default", weights, config)),
+            *[("crl/fixture/adapter", h.adapter_version(epoch, 10**6, 2, f"forged-{i}", b"not safetensors", "{}"))
+              for i in range(300)]]
 
 
 def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_changes_nothing_in_the_matrix(tmp_path):
@@ -148,9 +154,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     # limit, and well-formed nonsense: an episode of a task the stage does not train, an
     # evaluation result for no open episode, an adapter of the current incarnation that
     # jumps to version 2⁶⁴−1, adapters of every version from 1 to 40 in turn, each the next
-    # one the coordinator expects on the topic, and adapters of 300 new slots (all with
-    # weights that do not load): the stages still end, and the evaluations act, on the
-    # versions the learner itself tells; each actor keeps 256 slots at most.
+    # one the coordinator expects on the topic, one of the next incarnation and adapters of
+    # 300 new slots (all with weights that do not load): the stages still end, and the
+    # evaluations act, on the versions the learner itself tells; each actor keeps 256 slots
+    # at most.
     forged = tmp_path / "forged"
     port = h.free_port()
     log = tmp_path / "forged.coordinator.log"
@@ -165,7 +172,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
         ("crl/fixture/eval/intruder", h.eval_result(10**12, epoch, 1, 2, "reach-left", 0, 10**6, "intruder", True, 1)),
         ("crl/fixture/adapter", h.adapter_version(epoch, 2**64 - 1, 2, "default", b"not safetensors", "{}")),
         *[("crl/fixture/adapter", h.adapter_version(epoch, v, 2, "default", b"not safetensors", "{}")) for v in range(1, 41)],
-        *forged_slots(epoch),
+        *forged_adapters(forged, epoch),
     ])
     assert h.wait(p, 400, log) == 0, h.logs(forged)
     assert h.learner_summary(forged)["bad_frames"] == 3
@@ -201,10 +208,11 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     import zenoh
     from crl.client import zenoh_config
     config_before = (secured / "config.toml").read_bytes()
-    # It also publishes adapters of 300 slots of its own (an actor keeps 256 at most).
+    # It also publishes an adapter of the next incarnation and adapters of 300 slots of its
+    # own (an actor keeps 256 at most).
     with zenoh.open(zenoh_config(f"tls/127.0.0.1:{port}", str(certs), "learner")) as z, \
             h.forging_end_stage(z, epoch) as forged_end:
-        for key, payload in forged_slots(epoch):
+        for key, payload in forged_adapters(secured, epoch):
             z.put(key, payload)
         assert h.wait(p, 400, log) == 0, h.logs(secured)
     assert forged_end["end_stage"] >= 1 and forged_end["blob"] == 0, forged_end
