@@ -107,17 +107,25 @@ impl<T> Inbox<T> {
         sent
     }
 
-    fn waited(&self) {
+    /// Counts one wait for room, logging the first and every hundredth; returns the count.
+    fn waited(&self) -> u64 {
         let n = self.full.fetch_add(1, Ordering::Relaxed) + 1;
-        if n == 1 || n.is_multiple_of(100) {
+        if logged_at(n) {
             tracing::warn!(times = n, "the learner's inbox is full (an update is running): actors' trajectories wait");
         }
+        n
     }
 
     /// Times a producer found the inbox full, readable once every sender is gone.
     pub fn full_counter(&self) -> Arc<AtomicU64> {
         self.full.clone()
     }
+}
+
+/// Whether the `n`-th wait for room is logged: the first and every hundredth, so that a long
+/// update says so without a line per frame.
+fn logged_at(n: u64) -> bool {
+    n == 1 || n.is_multiple_of(100)
 }
 
 /// Runs a blocking wait without stalling the async runtime's other tasks.
@@ -222,6 +230,57 @@ mod tests {
         let (inbox, rx) = bounded::<u32>(1, usize::MAX);
         drop(rx);
         assert!(!inbox.put(1, 1));
+    }
+
+    #[test]
+    fn each_wait_is_counted_and_the_first_and_every_hundredth_logged() {
+        let (inbox, _rx) = bounded::<u32>(1, usize::MAX);
+        assert_eq!([inbox.waited(), inbox.waited(), inbox.waited()], [1, 2, 3]);
+        assert_eq!(inbox.full_counter().load(Ordering::Relaxed), 3);
+        assert_eq!((1..=300).filter(|&n| logged_at(n)).collect::<Vec<_>>(), [1, 100, 200, 300]);
+    }
+
+    /// Runs `f` on a thread of its own and gives its answer, or fails after 20 s (a wait that
+    /// never ends).
+    fn within_20_s<R: Send + 'static>(f: impl FnOnce() -> R + Send + 'static) -> R {
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || tx.send(f()));
+        rx.recv_timeout(std::time::Duration::from_secs(20)).expect("the producer's wait never ended")
+    }
+
+    #[test]
+    fn a_producer_waiting_inside_the_async_runtime_lets_the_runtimes_other_tasks_run() {
+        // One worker thread: a wait that held it would starve the task that drains the inbox.
+        let drained = within_20_s(|| {
+            let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+            rt.block_on(async {
+                let (inbox, rx) = bounded::<u32>(1, usize::MAX);
+                let drain = tokio::spawn(async move {
+                    tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                    (rx.recv(), rx.recv())
+                });
+                let put = tokio::spawn(async move { inbox.put(1, 1) && inbox.put(2, 1) });
+                (put.await.unwrap(), drain.await.unwrap())
+            })
+        });
+        assert_eq!(drained, (true, (Ok(1), Ok(2))));
+    }
+
+    #[test]
+    fn a_producer_waiting_on_a_current_thread_runtime_waits_in_place() {
+        // There is no other worker to hand the runtime to: the wait blocks this thread, and the
+        // trainer (another thread) frees the room.
+        let got = within_20_s(|| {
+            let (inbox, rx) = bounded::<u32>(1, usize::MAX);
+            let trainer = std::thread::spawn(move || {
+                std::thread::sleep(std::time::Duration::from_millis(50));
+                (rx.recv(), rx.recv())
+            });
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+            let put = rt.block_on(async move { inbox.put(1, 1) && inbox.put(2, 1) });
+            (put, trainer.join().unwrap())
+        });
+        assert_eq!(got, (true, (Ok(1), Ok(2))));
     }
 
     #[test]
