@@ -41,22 +41,18 @@ def events(path: Path) -> list[dict]:
     return [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
 
 
-def stage_rate(run: Path) -> float:
-    """Env steps per second of stage 1: its updates' steps over the time from the base's row
-    to the last update."""
-    start = next(e["time_ms"] for e in events(run / "metrics.jsonl") if e.get("event") == "row" and e["stage"] == 0)
-    ups = [e for e in events(run / "learner" / "metrics.jsonl") if e.get("event") == "update" and e["stage"] == 1]
-    return sum(e["steps"] for e in ups) / ((ups[-1]["time_ms"] - start) / 1000.0)
-
-
-def eval_rate(run: Path) -> float:
-    """Env steps per second of the base model's evaluation: its episodes' steps over the time
-    from the first actor process ready (its first adapter applied) to the base's row."""
+def rates(run: Path) -> tuple[float, float]:
+    """(the base model's evaluation, stage 1's training) in env steps per second: the
+    evaluation's episodes' steps over the time from the first actor process ready (its first
+    adapter applied) to the base's row; the stage's updates' steps over the time from the
+    base's row to the last update."""
     evs = events(run / "metrics.jsonl")
-    start = min(e["time_ms"] for e in evs if e.get("event") == "adapter_applied")
-    end = next(e["time_ms"] for e in evs if e.get("event") == "row" and e["stage"] == 0)
-    steps = sum(r["steps"] for r in json.loads((run / "eval" / "stage-0.json").read_text()))
-    return steps / ((end - start) / 1000.0)
+    ready = min(e["time_ms"] for e in evs if e.get("event") == "adapter_applied")
+    base_row = next(e["time_ms"] for e in evs if e.get("event") == "row" and e["stage"] == 0)
+    eval_steps = sum(r["steps"] for r in json.loads((run / "eval" / "stage-0.json").read_text()))
+    ups = [e for e in events(run / "learner" / "metrics.jsonl") if e.get("event") == "update" and e["stage"] == 1]
+    return (eval_steps / ((base_row - ready) / 1000.0),
+            sum(e["steps"] for e in ups) / ((ups[-1]["time_ms"] - base_row) / 1000.0))
 
 
 def one(layout: str, root: Path, episodes: int) -> tuple[float, float]:
@@ -75,7 +71,7 @@ def one(layout: str, root: Path, episodes: int) -> tuple[float, float]:
     if coord.wait(timeout=3600) != 0:
         sys.exit(f"the {layout} run failed: see {run}/logs")
     actor.wait(timeout=120)
-    return eval_rate(run), stage_rate(run)
+    return rates(run)
 
 
 def main() -> None:

@@ -69,9 +69,9 @@ def coordinator(config: str | Path, run_dir: Path, port: int, *extra: str, log: 
                  log or run_dir.parent / f"{run_dir.name}.coordinator.log", environ=environ)
 
 
-def actor(port: int, actor_id: str, log: Path, *extra: str) -> subprocess.Popen:
+def actor(port: int, actor_id: str, log: Path, *extra: str, scheme: str = "tcp") -> subprocess.Popen:
     """One actor process named `actor_id` (`--processes 1`: a test names each actor it counts)."""
-    return start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--processes", "1", *extra], log)
+    return start(["actor", "--connect", f"{scheme}/127.0.0.1:{port}", "--id", actor_id, "--processes", "1", *extra], log)
 
 
 def wait(p: subprocess.Popen, timeout: float, log: Path | None = None) -> int:

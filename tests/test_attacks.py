@@ -224,8 +224,8 @@ def _fixture_run_by_one_actor(tmp_path: Path, name: str, sets: list[str], during
     try:
         if during is not None:
             during(port, run)
-        worker = ["actor", "--connect", f"tls/127.0.0.1:{port}", "--certs", str(certs), "--id", "worker", "--processes", "1"]
-        procs.append(h.start(worker, tmp_path / f"{name}.actor.log") if certs else h.actor(port, "worker", tmp_path / f"{name}.actor.log"))
+        secured = ["--certs", str(certs)] if certs else []
+        procs.append(h.actor(port, "worker", tmp_path / f"{name}.actor.log", *secured, scheme="tls" if certs else "tcp"))
         assert h.wait(p, 400, log) == 0, h.logs(run)
     finally:
         h.stop_all(procs)
@@ -247,8 +247,9 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
     made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "thief", "--actor", "worker")
     assert made.returncode == 0, made.stdout + made.stderr
     a = h.matrix(whole)
-    for name, me, thief, connect in [("plain", "greedy", "thief", lambda port, who: _client(port)),
-                                     ("secured", "rogue", "thief", lambda port, who: _client(port, tls=(certs, f"actor-{who}")))]:
+    thief = "thief"
+    for name, me, connect in [("plain", "greedy", lambda port, who: _client(port)),
+                              ("secured", "rogue", lambda port, who: _client(port, tls=(certs, f"actor-{who}")))]:
         got: dict = {}
 
         def attack(port: int, run: Path) -> None:

@@ -5,7 +5,7 @@
 //! Each simulated actor loops: ask `work` for a lease, complete it, until the queue is empty.
 //! The baseline answers the same two queries per item from a queryable that does nothing but
 //! reply with a lease-sized payload, so the ratio is what the coordinator's service (decode,
-//! the shared state's lock, the queue, encode) costs over the transport itself.
+//! the ledger's lock, the queue, encode) costs over the transport itself.
 
 use anyhow::{anyhow, Result};
 use coordinator::service::Service;

@@ -47,14 +47,6 @@ pub fn catalogue(cfg: &RunConfig) -> Result<serde_json::Value> {
         .context("the suite catalogue is not JSON")
 }
 
-/// The `make` target that installs suite `name`'s simulator into a venv of its own.
-fn setup_target(name: &str) -> String {
-    match name.split('_').next().unwrap_or(name) {
-        s @ ("robosuite" | "libero" | "maniskill") => format!("setup-{s}"),
-        _ => "setup".into(),
-    }
-}
-
 /// Resolves the config's suite and tasks against the catalogue: defaults from the suite,
 /// every name checked, the order shuffled by `order_seed` if set.
 pub fn plan(cfg: &RunConfig, catalogue: &serde_json::Value) -> Result<Plan> {
@@ -67,11 +59,7 @@ pub fn plan(cfg: &RunConfig, catalogue: &serde_json::Value) -> Result<Plan> {
         )
     })?;
     if let Some(e) = suite.get("error").and_then(|e| e.as_str()) {
-        bail!(
-            "suite {:?} is not usable here: {e}; run `make {}` and set actors.python to its venv (docs/simulators.md)",
-            cfg.suite.name,
-            setup_target(&cfg.suite.name)
-        );
+        bail!("suite {:?} is not usable here: {e} (docs/simulators.md)", cfg.suite.name);
     }
     let list = |k: &str| -> Vec<String> {
         suite[k].as_array().into_iter().flatten().filter_map(|v| v.as_str().map(String::from)).collect()
@@ -112,14 +100,6 @@ pub fn plan(cfg: &RunConfig, catalogue: &serde_json::Value) -> Result<Plan> {
 
 #[cfg(test)]
 mod tests {
-
-    #[test]
-    fn a_suite_that_is_not_installed_names_the_make_target_that_installs_it() {
-        assert_eq!(setup_target("libero_spatial"), "setup-libero");
-        assert_eq!(setup_target("robosuite"), "setup-robosuite");
-        assert_eq!(setup_target("maniskill"), "setup-maniskill");
-        assert_eq!(setup_target("tabletop"), "setup");
-    }
     use super::*;
 
     fn cat() -> serde_json::Value {

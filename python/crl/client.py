@@ -47,10 +47,14 @@ FINAL_PHASES = ("done", "stopped")
 
 # --------------------------------------------------------------------------- data handling
 
+#: The first chunk of every run's keys (``crl`` of ``crl/{run}``).
+_PREFIX = ROOT.split("/")[0]
+
+
 def parse_key(key: str) -> tuple[str, str] | None:
     """``"crl/{run}/{topic...}"`` -> ``(run, topic)``; ``None`` for any other key."""
     parts = str(key).split("/", 2)
-    if len(parts) != 3 or parts[0] != ROOT.split("/")[0] or not parts[1] or not parts[2]:
+    if len(parts) != 3 or parts[0] != _PREFIX or not parts[1] or not parts[2]:
         return None
     return parts[1], parts[2]
 

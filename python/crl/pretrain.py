@@ -28,9 +28,9 @@ import numpy as np
 from .config import default_config
 from .envs import get_suite
 from .policies.base import obs_rows
-from .policies.checkpoint import (DEFAULT_OPTIONS, HEADS, REPO_ROOT, base_path, check_options, default_base_path,
-                                  demos_fingerprint, demos_source, head_identity, head_options, pretrain_tasks,
-                                  recipe, save_base, shipped_base)
+from .policies.checkpoint import (DEFAULT_OPTIONS, HEADS, REPO_ROOT, base_path, building_bases, check_options,
+                                  default_base_path, demos_fingerprint, demos_source, head_identity, head_options,
+                                  pretrain_tasks, recipe, save_base, shipped_base)
 
 
 def pretrain(config: dict, out_path, demos_per_task: int = 10, steps: int = 1000, seed: int = 0,
@@ -126,7 +126,7 @@ def ensure_base(config: dict, progress=print) -> str:
     checkout ships when one has its name, built if missing (``CRL_BUILD_BASE=1`` builds it
     even when one is shipped)."""
     path = base_path(config)
-    shipped = None if os.environ.get("CRL_BUILD_BASE") == "1" else shipped_base(path)
+    shipped = None if building_bases() else shipped_base(path)
     if path.exists():
         progress(f"[pretrain] base checkpoint {path} exists")
     elif shipped is not None and not config["policy"].get("base"):

@@ -338,6 +338,7 @@ def test_pretrain_steps_build_a_short_base_only_where_the_checkout_ships_none(mo
     from crl.config import default_config
     from crl.policies import checkpoint
 
+    monkeypatch.delenv("CRL_BUILD_BASE", raising=False)
     quick = {"width": 96, "depth": 2, "heads": 4}
     full = checkpoint.base_path(default_config(suite__name="tabletop", suite__image_size=32, policy__options=quick))
     assert checkpoint.shipped_base(full) is not None, full

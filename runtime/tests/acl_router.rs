@@ -172,7 +172,8 @@ async fn the_router_lets_each_role_say_only_what_its_rules_allow() {
     assert_eq!(replies(&router, &control).await, 1, "the learner's control queryable answers");
     assert_eq!(replies(&router, &k.adapter_latest()).await, 0, "an actor's queryable answers the latest adapter");
     // (A session's own queryable answers its own queries without the router: ask as the watcher.)
-    assert_eq!(replies(&watcher, &k.config()).await, 1, "only the coordinator answers the config");
+    let answers: Vec<Vec<u8>> = net::request_all(&watcher, &k.config(), vec![], Duration::from_secs(1)).await.unwrap();
+    assert_eq!(answers, vec![b"coordinator".to_vec()], "only the coordinator answers the config");
     drop(forged);
 
     // A watcher reads: it receives what the coordinator publishes.

@@ -118,8 +118,7 @@ impl Ledger {
     /// it does: its liveliness token came and went (process killed, host down, link cut for
     /// longer than Zenoh's lease), or it never declared one.
     pub fn remote_learner_gone(&mut self) -> Option<String> {
-        let id = self.learner_id();
-        let alive = self.learners.0.contains(&id);
+        let alive = self.learner_alive();
         let LearnerSlot::Assigned { host, at, seen, .. } = &mut self.learner_slot else { return None };
         if alive {
             *seen = true;

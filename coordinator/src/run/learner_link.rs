@@ -50,7 +50,7 @@ impl Run {
         .await
         {
             Ok(n) => n,
-            Err(e) if !self.learner_alive() => {
+            Err(e) if !self.ledger().learner_alive() => {
                 return Err(LearnerExited {
                     why: format!("the learner died before stage {stage}'s files arrived: {e:#}"),
                 }
@@ -74,11 +74,6 @@ impl Run {
             bail!("the learner's files for stage {stage} hold no {prefix}state.json");
         }
         artefact::offer(&self.blobs, &self.dir.path, &checkpoint)
-    }
-
-    /// Whether the current incarnation's learner has its liveliness token up.
-    pub(super) fn learner_alive(&self) -> bool {
-        self.ledger().learner_alive()
     }
 
     /// The learner exited: a new incarnation starts a learner from the last recorded stage's
@@ -230,7 +225,7 @@ impl Run {
         Ok(decode::<LearnerReply>(&bytes)?)
     }
 
-    /// Pings the learner for its adapter version (kept in the shared state) and the work ids
+    /// Pings the learner for its adapter version (kept in the ledger) and the work ids
     /// of the groups it has closed in this stage; `None` when this incarnation's learner did
     /// not answer. No answer (a cut link, a learner in a long update) is not an error: the
     /// topic or the next ask will tell, and a learner that died is a [`LearnerExited`].

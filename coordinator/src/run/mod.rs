@@ -378,7 +378,7 @@ impl Run {
     }
 
     /// Ends the run: [`Run::release`], then the children (given a moment to leave on their
-    /// own after Finished) and the fabric's handlers stop.
+    /// own after Finished) and the service's handlers stop.
     async fn stop(&mut self) {
         self.release().await;
         self.status(if self.state.finished { "done" } else { "stopped" }, self.state.stages_done, "", 0, 0);

@@ -200,6 +200,11 @@ def default_base_path(suite: str, options: dict | None = None, head: dict | None
 SHIPPED_DIR = REPO_ROOT / "assets" / "base"
 
 
+def building_bases() -> bool:
+    """``CRL_BUILD_BASE=1``: bases are built by their recipe, never copied from the checkout."""
+    return os.environ.get("CRL_BUILD_BASE") == "1"
+
+
 def shipped_base(path: Path) -> Path | None:
     """The shipped base with ``path``'s file name, if the checkout has one."""
     p = SHIPPED_DIR / Path(path).name
@@ -218,7 +223,7 @@ def base_path(config: dict) -> Path:
     if base:
         p = Path(base)
         return p if p.is_absolute() else REPO_ROOT / p
-    if int(config["policy"].get("pretrain_steps") or 0) and os.environ.get("CRL_BUILD_BASE") != "1":
+    if int(config["policy"].get("pretrain_steps") or 0) and not building_bases():
         full = recipe_base_path({**config, "policy": {**config["policy"], "pretrain_steps": 0}})
         if shipped_base(full):
             return full
