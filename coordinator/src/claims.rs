@@ -301,8 +301,13 @@ const CLAIMS: &[Claim] = &[
         check: |r| {
             let rates = ["full-ft-lr1e-4", "full-ft-lr3e-5", "full-ft-lr1e-5"];
             let got: Vec<(&str, Figure)> = rates.iter().filter_map(|l| Some((*l, r.get("paper-table3", l, AVG)?))).collect();
+            // The best of the three, so all three first: the best of fewer is not the claim's.
+            let lacking: Vec<&str> = rates.iter().copied().filter(|l| got.iter().all(|(g, _)| g != l)).collect();
+            if !lacking.is_empty() {
+                return missing("paper-table3", &lacking.join(","));
+            }
             let Some((best, _)) = got.iter().copied().max_by(|a, b| a.1.mean.total_cmp(&b.1.mean)) else {
-                return missing("paper-table3", "full-ft-lr1e-4,full-ft-lr3e-5,full-ft-lr1e-5");
+                return missing("paper-table3", &rates.join(","));
             };
             match (r.get("paper-table3", best, NBT), r.get("paper-table3", "seqft", NBT)) {
                 (Some(f), Some(l)) => {
