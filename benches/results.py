@@ -74,8 +74,7 @@ BENCHES = {
         [PY, "benches/fill.py"],
         lambda r: f"on {r['cpus']} CPUs: " + "; ".join(
             f"{phase} fill {x['fill_steps_per_s']} vs single {x['single_steps_per_s']} env steps/s ({_pct(x['ratio'])})"
-            for phase, x in ([("evaluation", r["evaluation"]), ("training", r["training"])] if "training" in r
-                             else [("training", r)]))),
+            for phase, x in (("evaluation", r["evaluation"]), ("training", r["training"])))),
     "policy_server": (
         "env steps/s and memory per env on one host: one batched policy process serving C simulator processes without torch, vs a policy in each of C actors (tabletop 32², the quickstart's base sampling)",
         [PY, "benches/policy_server.py"],
