@@ -89,10 +89,10 @@ def main() -> None:
                 got["training"][layout].append(tr)
                 print(f"repeat {k + 1}: {layout} evaluation {ev:.1f}, training {tr:.1f} env steps/s", flush=True)
     out = {"bench": "fill", "cpus": c}
-    for phase, rates in got.items():
-        med = {k: statistics.median(v) for k, v in rates.items()}
+    for phase, per_layout in got.items():
+        med = {k: statistics.median(v) for k, v in per_layout.items()}
         out[phase] = {"single_steps_per_s": round(med["single"], 1), "fill_steps_per_s": round(med["fill"], 1),
-                      "ratio": round(med["fill"] / med["single"], 3), "repeats": rates}
+                      "ratio": round(med["fill"] / med["single"], 3), "repeats": per_layout}
     print(json.dumps(out))
 
 if __name__ == "__main__":
