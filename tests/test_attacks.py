@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -293,3 +295,119 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
         b = h.matrix(run)
         assert (a["S0"], a["S"], a["H0"], a["H"]) == (b["S0"], b["S"], b["H0"], b["H"]), name
         h.evaluated_once(run, 8)
+
+
+#: The flood test's inbox bound (`learner.inbox_mb`) and the size of each frame it sends.
+INBOX_MB, FLOOD_FRAME = 8, 2 << 20
+
+
+class _Rss:
+    """Samples a process's resident memory (``VmRSS``, MiB) every 20 ms on a thread of its
+    own, with the time of each sample."""
+
+    def __init__(self, pid: int):
+        self.pid, self.samples, self._stop = pid, [], threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.02):
+            try:
+                status = Path(f"/proc/{self.pid}/status").read_text()
+            except OSError:
+                return
+            rss = re.search(r"^VmRSS:\s+(\d+) kB", status, re.M)
+            if rss is None:  # exited, not yet reaped
+                return
+            self.samples.append((time.time(), int(rss.group(1)) / 1024))
+
+    def peaks(self, split: float) -> tuple[float, float]:
+        """The largest sample before `split` (a time) and from it on; stops sampling."""
+        self._stop.set()
+        self._thread.join()
+        return (max((m for t, m in self.samples if t < split), default=0.0),
+                max((m for t, m in self.samples if t >= split), default=0.0))
+
+
+def _logged_at(log: str, line: str) -> float:
+    """The time (seconds since the epoch) of the first log line that contains `line`."""
+    from datetime import datetime
+
+    stamp = next(l.split()[0] for l in log.splitlines() if line in l)
+    return datetime.fromisoformat(stamp.replace("Z", "+00:00")).timestamp()
+
+
+def test_a_peer_flooding_the_learner_with_large_frames_is_held_to_its_inbox_bytes_and_the_matrix_is_unchanged(tmp_path):
+    """A peer puts 2 MiB frames on `traj/` as fast as the run takes them, with
+    `CongestionControl.BLOCK` (its puts wait, rather than drop, when queues are full): bytes that decode to nothing, and
+    well-formed trajectories under a forged lease tag of 2 MiB. The learner's inbox holds
+    `learner.inbox_mb` = 8 MiB of them and Zenoh's queue two more frames; then the peer
+    waits. While the learner starts (its trainer thread loads the policy for seconds and
+    takes nothing) and while it trains, its resident memory stays within a few frames of
+    the undisturbed run's at the same phase, although far more was sent; the frames did
+    arrive (counted as bad frames and refused episodes), the inbox did fill (the learner
+    logs that it waited), and the matrix is the undisturbed run's. The same in a secured
+    run, from a peer with a valid actor certificate (`actor-rogue`)."""
+    sets = ["--set", f"learner.inbox_mb={INBOX_MB}"]
+    certs = tmp_path / "certs"
+    made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "worker")
+    assert made.returncode == 0, made.stdout + made.stderr
+    peaks: dict[str, tuple[float, float]] = {}
+    sent: dict[str, int] = {}
+    for name, connect in [("whole", None), ("plain", lambda port: _client(port)),
+                          ("secured", lambda port: _client(port, tls=(certs, "actor-rogue")))]:
+        me = "greedy" if name == "plain" else "rogue"
+        watch: list[_Rss] = []
+        stop = threading.Event()
+        flooders: list[threading.Thread] = []
+
+        def flood(z, epoch: int) -> None:
+            """Frames for as long as the learner is subscribed, up to 1000 (2 GiB)."""
+            import zenoh
+
+            pub = z.declare_publisher(f"crl/fixture/traj/{me}", congestion_control=zenoh.CongestionControl.BLOCK)
+            junk = bytes(FLOOD_FRAME)
+            forged = h.trajectory(1 << 40, epoch, 1 << 40, 4, 0, "reach-left", 0, me, lease_tag=bytes(FLOOD_FRAME))
+            n = 0
+            while not stop.is_set() and n < 1000:
+                if not pub.matching_status.matching:
+                    time.sleep(0.01)
+                    continue
+                pub.put(junk if n % 2 else forged)
+                n += 1
+            sent[name] = n
+
+        def during(port: int, run: Path, name=name, connect=connect) -> None:
+            log = tmp_path / f"{name}.coordinator.log"
+            h.wait_for(lambda: 'started name="learner"' in h.plain_log(log), 120, "the learner's start")
+            watch.append(_Rss(h.pid_of(log, "learner")))
+            if connect is not None:
+                z = connect(port)
+                h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
+                epoch = json.loads((run / "state.json").read_text())["epoch"]
+                t = threading.Thread(target=lambda: (flood(z, epoch), z.close()), daemon=True)
+                t.start()
+                flooders.append(t)
+
+        try:
+            run = _fixture_run_by_one_actor(tmp_path, name, sets, during, certs if name == "secured" else None)
+        finally:
+            stop.set()
+            for t in flooders:
+                t.join(timeout=60)
+        learner = h.plain_log(run / "logs" / "learner.log")
+        peaks[name] = watch[0].peaks(_logged_at(learner, "learner ready"))
+        if name == "whole":
+            a = h.matrix(run)
+            continue
+        summary = h.learner_summary(run)
+        assert summary["bad_frames"] >= 1 and summary["refused"] >= 1, (name, summary)
+        assert "the learner's inbox is full" in learner, (name, learner[-3000:])
+        assert sent[name] * FLOOD_FRAME > 16 * (INBOX_MB << 20), (name, sent, "the flood outweighs the bound")
+        for phase, grew in zip(["starting", "training"], [f - w for f, w in zip(peaks[name], peaks["whole"])]):
+            # The bound, Zenoh's two frames, and room for the allocator's own slack (frames are
+            # copied on the way in); without the byte bound this grows by ~150 MiB while the
+            # learner starts, and with Zenoh's default queue of 256 samples by ~480 MiB.
+            assert grew < INBOX_MB + 2 * 2 + 64, (name, phase, peaks, sent, "the learner held more than its inbox bound")
+        b = h.matrix(run)
+        assert (a["S0"], a["S"], a["H0"], a["H"]) == (b["S0"], b["S"], b["H0"], b["H"]), name

@@ -1,17 +1,18 @@
 //! The trainer thread's inbox: trajectory frames and commands in arrival order, bounded in
 //! count and in bytes. When it is full (the trainer is busy with an update), the subscriber
-//! waits instead of queueing more: Zenoh's own subscriber queue fills behind it and actors'
-//! puts, sent with `CongestionControl::Block`, wait too. Back-pressure, not drops: no
-//! legitimate episode is lost, and memory stays bounded by `capacity` frames and
-//! [`MAX_BYTES`] (a flood of large frames cannot hold 128 × the frame limit).
+//! waits instead of queueing more: Zenoh's own subscriber queue, [`ZENOH_QUEUE`] frames, fills
+//! behind it, and actors' puts, sent with `CongestionControl::Block`, wait too. Back-pressure,
+//! not drops: no legitimate episode is lost, and memory stays bounded by `capacity` frames
+//! and `learner.inbox_mb` (a flood of large frames cannot hold 128 × the frame limit), plus
+//! the few frames Zenoh holds.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvError, SyncSender, TrySendError};
 use std::sync::{Arc, Condvar, Mutex};
 
-/// Bytes of frames the inbox holds unread at most (one frame larger than this still passes,
-/// alone): two updates of the quickstart's trajectories are about 40 MiB.
-pub const MAX_BYTES: usize = 512 << 20;
+/// Frames Zenoh queues for the subscriber ahead of the inbox. Its default queue, 256
+/// samples, would hold 256 frames of any size behind a full inbox, beyond its byte bound.
+pub const ZENOH_QUEUE: usize = 2;
 
 /// The bytes held (and whether the trainer is gone), and the trainer's signal that some were
 /// taken.
@@ -122,9 +123,9 @@ impl<T> Inbox<T> {
     }
 }
 
-/// Whether the `n`-th wait for room is logged: the first and every hundredth, so that a long
-/// update says so without a line per frame.
-fn logged_at(n: u64) -> bool {
+/// Whether the `n`-th of a repeated event is logged: the first and every hundredth, so that a
+/// long update (or a flood) says so without a line per frame.
+pub(crate) fn logged_at(n: u64) -> bool {
     n == 1 || n.is_multiple_of(100)
 }
 
@@ -144,7 +145,7 @@ mod tests {
     fn the_learners_inbox_holds_two_updates_of_quickstart_trajectories_unread() {
         // Two updates of the quickstart's trajectories are about 40 MiB: the budget the learner
         // runs with takes them without making an actor wait, though nobody reads yet.
-        let (inbox, _rx) = bounded::<u32>(capacity(8, 8), MAX_BYTES);
+        let (inbox, _rx) = bounded::<u32>(capacity(8, 8), 512 << 20);
         for v in 0..40 {
             assert!(inbox.put(v, 1 << 20));
         }

@@ -27,7 +27,7 @@ _DEFAULTS: dict = {
                "record": False, "videos_per_eval": 0, "wait_timeout_s": 0, "threads": 0, "cpus": []},
     "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False, "max_frame_mb": 256, "shm_min_kb": 1024, "insecure": False, "join_slots": 16,
               "security": "none", "certs": "certs"},
-    "learner": {"remote": False, "threads": 0, "cpus": ""},
+    "learner": {"remote": False, "threads": 0, "cpus": "", "inbox_mb": 512},
     "logging": {"backends": [], "wandb_project": "crl"},
     "methods": {"ewc": {"lambda": 1e6, "fisher_samples": 65536},
                 "er": {"weight": 0.03, "trajectories": 10, "batch": 8192},

@@ -29,7 +29,9 @@ impl Service {
                     FrameError::Version { .. } => "another crl version publishes here",
                     _ => "not a trajectory frame",
                 };
-                tracing::warn!(error = %e, bad_frames = self.bad_frames, "dropped a frame on traj/*: {detail}");
+                if crate::inbox::logged_at(self.bad_frames) {
+                    tracing::warn!(error = %e, bad_frames = self.bad_frames, key_actor = sender, "dropped a frame on traj/*: {detail}");
+                }
                 return Ok(());
             }
         };

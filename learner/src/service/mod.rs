@@ -128,11 +128,18 @@ pub async fn run(mut o: LearnerOptions, shutdown: Shutdown) -> Result<()> {
             None => return Ok(()),
         }
     }
-    let (tx, rx) =
-        inbox::bounded::<Inbound>(inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update), inbox::MAX_BYTES);
+    let (tx, rx) = inbox::bounded::<Inbound>(
+        inbox::capacity(cfg.grpo.group_size, cfg.grpo.groups_per_update),
+        (cfg.learner.inbox_mb as usize) << 20,
+    );
     let mut tasks = Tasks::new();
 
-    let sub = session.declare_subscriber(keys.traj_all()).await.anyhow()?;
+    // Zenoh's queue ahead of the inbox is kept short: its bytes are not counted.
+    let sub = session
+        .declare_subscriber(keys.traj_all())
+        .with(zenoh::handlers::FifoChannel::new(inbox::ZENOH_QUEUE))
+        .await
+        .anyhow()?;
     let t = tx.clone();
     tasks.spawn("traj", async move {
         while let Ok(s) = sub.recv_async().await {

@@ -161,6 +161,9 @@ impl RunConfig {
         }
         self.actors.cpu_lists()?;
         self.learner.cpu_list()?;
+        if self.learner.inbox_mb == 0 {
+            return Err("learner.inbox_mb must be at least 1 (MiB; default 512)".into());
+        }
         if self.stage.eval_chunk == 0 {
             return Err("stage.eval_chunk must be at least 1".into());
         }
@@ -436,6 +439,9 @@ mod tests {
         assert!(err.contains("actors.cpus[1]") && err.contains("0-3,6"), "{err}");
         let err = RunConfig::parse("[learner]\ncpus = \"x\"\n", "x", &[]).unwrap_err().to_string();
         assert!(err.contains("learner.cpus"), "{err}");
+        let err = RunConfig::parse("[learner]\ninbox_mb = 0\n", "x", &[]).unwrap_err().to_string();
+        assert!(err.contains("learner.inbox_mb") && err.contains("512"), "{err}");
+        assert_eq!(RunConfig::parse("", "x", &[]).unwrap().learner.inbox_mb, 512);
     }
 
     #[test]

@@ -58,7 +58,7 @@ impl ActorsSection {
 }
 
 /// `[learner]`
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerSection {
     /// The learner runs on a host of its own (`learner --connect tcp/HOST:7447` there, kept
@@ -71,6 +71,15 @@ pub struct LearnerSection {
     pub threads: u32,
     /// A CPU list ("2-3") the local learner is pinned to; empty = not pinned.
     pub cpus: String,
+    /// MiB of trajectory frames the learner holds unread at most (while an update keeps it
+    /// busy); beyond it, senders wait. Two updates of the quickstart's frames are about 40.
+    pub inbox_mb: u32,
+}
+
+impl Default for LearnerSection {
+    fn default() -> Self {
+        LearnerSection { remote: false, threads: 0, cpus: String::new(), inbox_mb: 512 }
+    }
 }
 
 impl LearnerSection {
