@@ -8,7 +8,7 @@ use learner::trainer::{self, batch_dict, Batch, Trainer};
 use proto::config::RunConfig;
 use proto::msg::{DType, Tensor, Trajectory};
 use pyo3::prelude::*;
-use runtime::python::py_err;
+use runtime::python::{json_loads, py_err};
 
 /// Synthetic trajectories shaped like the suite's (random frames, tokens, rewards 0/1 so that
 /// every group has signal), grouped as the learner groups them.
@@ -68,7 +68,7 @@ pub fn synthetic_groups(cfg: &RunConfig, proprio: usize, groups: u32, steps: u32
 /// `crl.bench.plain_grpo_update`: the plain PyTorch loop over the same batch (samples/s).
 pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f64> {
     Python::attach(|py| -> Result<f64> {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        let cfg = json_loads(py, config_json)?;
         let d = batch_dict(py, b)?;
         py.import("crl.bench")
             .and_then(|m| m.getattr("plain_grpo_update")?.call1((cfg, d, repeats))?.extract())
@@ -79,7 +79,7 @@ pub fn plain_update_rate(config_json: &str, b: &Batch, repeats: u32) -> Result<f
 /// The suite's proprioception size, from one real reset.
 pub fn proprio_dim(config_json: &str) -> Result<usize> {
     Python::attach(|py| {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        let cfg = json_loads(py, config_json)?;
         py.import("crl.bench").and_then(|m| m.getattr("proprio_dim")?.call1((cfg,))?.extract()).map_err(py_err)
     })
 }

@@ -24,17 +24,17 @@ pub struct Standing<'a> {
 }
 
 /// The `status` message: phase, stage, episodes, actors, policy version, queue.
-pub fn status_json(at: &Standing, sh: &Ledger) -> serde_json::Value {
+pub fn status_json(at: &Standing, ledger: &Ledger) -> serde_json::Value {
     let Standing { run, phase, stage, stages, task, done, total } = *at;
     let mut status = serde_json::json!({
         "run": run, "phase": phase, "stage": stage, "stages": stages,
-        "task": task, "episodes_done": done, "episodes_total": total, "recent_success": sh.recent_success(),
-        "policy_version": sh.version(), "actors_alive": sh.actors_alive(), "leases_out": sh.leases_out(),
-        "pending": sh.pending(), "actor_failure": sh.actor_failure(),
+        "task": task, "episodes_done": done, "episodes_total": total, "recent_success": ledger.recent_success(),
+        "policy_version": ledger.version(), "actors_alive": ledger.actors_alive(), "leases_out": ledger.leases_out(),
+        "pending": ledger.pending(), "actor_failure": ledger.actor_failure(),
         "time_ms": runtime::now_ms(),
     });
     if let (Some(o), Ok(serde_json::Value::Object(counts))) =
-        (status.as_object_mut(), serde_json::to_value(sh.refusals()))
+        (status.as_object_mut(), serde_json::to_value(ledger.refusals()))
     {
         o.extend(counts);
     }
@@ -79,37 +79,37 @@ impl Progress {
     }
 
     /// " (no actor: LAST FAILURE)" while no actor is alive, so the line says why nothing moves.
-    fn no_actors(sh: &Ledger) -> String {
-        if sh.actors_alive() > 0 {
+    fn no_actors(ledger: &Ledger) -> String {
+        if ledger.actors_alive() > 0 {
             return String::new();
         }
-        match sh.actor_failure() {
+        match ledger.actor_failure() {
             Some(f) => format!("  (no actor alive; last failure: {})", f.lines().next().unwrap_or("")),
             None => "  (no actor alive: waiting for one)".into(),
         }
     }
 
     /// Training progress of stage `stage`.
-    pub fn show(&mut self, stage: u32, task: &str, done: u64, total: u64, sh: &Ledger, eta: f64) {
+    pub fn show(&mut self, stage: u32, task: &str, done: u64, total: u64, ledger: &Ledger, eta: f64) {
         if self.due() {
-            let recent = sh.recent_success().map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
+            let recent = ledger.recent_success().map(|r| format!("{r:.2}")).unwrap_or_else(|| "-".into());
             self.emit(format!(
                 "stage {stage}/{} {task}: episodes {done}/{total}  recent success {recent}  policy v{}  actors {}  ETA {:.0}s{}",
-                self.stages, sh.version(), sh.actors_alive(), eta, Self::no_actors(sh)
+                self.stages, ledger.version(), ledger.actors_alive(), eta, Self::no_actors(ledger)
             ));
         }
     }
 
     /// Evaluation progress after stage `stage`.
-    pub fn show_eval(&mut self, stage: u32, got: usize, total: usize, sh: &Ledger, eta: f64) {
+    pub fn show_eval(&mut self, stage: u32, got: usize, total: usize, ledger: &Ledger, eta: f64) {
         if self.due() {
             self.emit(format!(
                 "stage {stage}/{} evaluating: episodes {got}/{total}  policy v{}  actors {}  ETA {:.0}s{}",
                 self.stages,
-                sh.version(),
-                sh.actors_alive(),
+                ledger.version(),
+                ledger.actors_alive(),
                 eta,
-                Self::no_actors(sh)
+                Self::no_actors(ledger)
             ));
         }
     }

@@ -36,9 +36,9 @@ impl Service {
         epoch: Epoch,
     ) -> Result<Service> {
         let lease_key = LeaseKey::random().context("reading /dev/urandom for the lease key")?;
-        let sh = Ledger::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)
+        let ledger = Ledger::new(epoch, Duration::from_secs(cfg.actors.lease_timeout_s), lease_key)
             .with_max_leases_per_actor(cfg.actors.max_leases_per_actor as usize);
-        let ledger = Arc::new(Mutex::new(sh));
+        let ledger = Arc::new(Mutex::new(ledger));
         let mut tasks = Tasks::new();
         let ctx = handlers::Ctx { session, keys, cfg, ledger: &ledger, log };
 

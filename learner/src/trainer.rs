@@ -6,7 +6,7 @@ use anyhow::{anyhow, Result};
 use proto::msg::Tensor;
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
-use runtime::python::{py_err, tensor_to_array};
+use runtime::python::{json_loads, py_err, tensor_to_array};
 use std::collections::BTreeMap;
 
 /// The embedded trainer.
@@ -97,8 +97,7 @@ impl Trainer {
     /// builds it; the coordinator runs `learner pretrain` before it starts the learner).
     pub fn new(config_json: &str, run_dir: &str) -> Result<Self> {
         Python::attach(|py| {
-            let json = py.import("json").map_err(py_err)?;
-            let cfg = json.call_method1("loads", (config_json,)).map_err(py_err)?;
+            let cfg = json_loads(py, config_json)?;
             let obj =
                 py.import("crl.trainer").and_then(|m| m.getattr("Trainer")?.call1((cfg, run_dir))).map_err(py_err)?;
             Ok(Trainer { obj: obj.unbind() })
@@ -203,7 +202,7 @@ pub fn pretrain(config_json: &str) -> Result<String> {
         return Ok(String::new());
     }
     Python::attach(|py| {
-        let cfg = py.import("json").and_then(|j| j.call_method1("loads", (config_json,))).map_err(py_err)?;
+        let cfg = json_loads(py, config_json)?;
         py.import("crl.pretrain").and_then(|m| m.getattr("ensure_base")?.call1((cfg,))?.extract()).map_err(py_err)
     })
 }

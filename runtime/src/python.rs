@@ -65,6 +65,12 @@ pub fn py_err(e: PyErr) -> anyhow::Error {
     anyhow!(format_err(&e))
 }
 
+/// A JSON text (a run config, as every Python entry point takes it) as Python objects: a
+/// `dict` for an object.
+pub fn json_loads<'py>(py: Python<'py>, text: &str) -> Result<Bound<'py, PyAny>> {
+    py.import("json").and_then(|j| j.call_method1("loads", (text,))).map_err(py_err)
+}
+
 /// A Python exception as one readable string: type, message and the traceback's last frames.
 pub fn format_err(err: &PyErr) -> String {
     Python::attach(|py| {

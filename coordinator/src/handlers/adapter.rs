@@ -6,11 +6,11 @@ use super::prelude::*;
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, ledger, .. } = *c;
     let adapter_sub = session.declare_subscriber(keys.adapter()).await.anyhow()?;
-    let sh = ledger.clone();
+    let ledger = ledger.clone();
     tasks.spawn("adapter", async move {
         while let Ok(s) = adapter_sub.recv_async().await {
             if let Ok(a) = proto::decode_adapter(runtime::net::shared_bytes(s.payload())) {
-                sh.lock().unwrap().offer_adapter(&a);
+                ledger.lock().unwrap().offer_adapter(&a);
             }
         }
     });

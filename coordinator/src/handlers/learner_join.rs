@@ -6,13 +6,13 @@ use super::prelude::*;
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, ledger, .. } = *c;
     let join_q = session.declare_queryable(keys.learner_join()).await.anyhow()?;
-    let sh = ledger.clone();
+    let ledger = ledger.clone();
     tasks.spawn("learner/join", async move {
         while let Ok(q) = join_q.recv_async().await {
             let reply = match q.payload().map(|p| decode::<LearnerJoin>(&p.to_bytes())) {
-                Some(Ok(req)) => handle_join(&mut sh.lock().unwrap(), req),
+                Some(Ok(req)) => handle_join(&mut ledger.lock().unwrap(), req),
                 Some(Err(e)) => {
-                    sh.lock().unwrap().refuse(Refused::BadFrame, 1);
+                    ledger.lock().unwrap().refuse(Refused::BadFrame, 1);
                     tracing::warn!(error = %e, "dropped a bad frame on learner/join");
                     continue;
                 }
@@ -26,13 +26,13 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
 
 /// The coordinator's answer to a learner of its own host that asks for its turn, or that
 /// checks whether the incarnation it serves is still the run's.
-pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
-    let epoch = sh.epoch();
+pub fn handle_join(ledger: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
+    let epoch = ledger.epoch();
     if let Some(serving) = req.serving {
-        let current = serving == epoch && matches!(sh.learner_slot(), LearnerSlot::Assigned { .. });
+        let current = serving == epoch && matches!(ledger.learner_slot(), LearnerSlot::Assigned { .. });
         return if current { LearnerAssignment::Busy { epoch } } else { LearnerAssignment::Superseded { epoch } };
     }
-    let lease_key = sh.lease_key().bytes().to_vec();
+    let lease_key = ledger.lease_key().bytes().to_vec();
     let assigned = |turn: &Turn| LearnerAssignment::Assigned {
         epoch,
         id: crate::ledger::learner_id(epoch),
@@ -40,14 +40,14 @@ pub fn handle_join(sh: &mut Ledger, req: LearnerJoin) -> LearnerAssignment {
         checkpoint: turn.checkpoint.clone(),
         lease_key: lease_key.clone(),
     };
-    match sh.learner_slot() {
+    match ledger.learner_slot() {
         LearnerSlot::Local => LearnerAssignment::Local,
         LearnerSlot::Assigned { turn, host, .. } if *host == req.host => assigned(turn),
         LearnerSlot::Assigned { .. } => LearnerAssignment::Busy { epoch },
         LearnerSlot::Open(turn) => {
             let (a, turn) = (assigned(turn), turn.clone());
             tracing::info!(host = %req.host, epoch, resume_stage = turn.resume_stage, "a learner took the run's turn");
-            sh.set_learner_slot(LearnerSlot::Assigned { turn, host: req.host, at: Instant::now(), seen: false });
+            ledger.set_learner_slot(LearnerSlot::Assigned { turn, host: req.host, at: Instant::now(), seen: false });
             a
         }
     }

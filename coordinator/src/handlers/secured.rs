@@ -14,13 +14,13 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             let address = crate::bootstrap::address_of(listen)?;
             tasks.spawn("bootstrap", crate::bootstrap::serve(&address, signer).await?);
         }
-        let sh = ledger.clone();
+        let ledger = ledger.clone();
         let (session, key) = (session.clone(), keys.revoked());
         tasks.spawn("revocations", async move {
             loop {
                 tokio::time::sleep(Duration::from_secs(1)).await;
                 let Ok(book) = crate::tokens::JoinBook::load(&certs) else { continue };
-                let revoked = sh.lock().unwrap().set_revoked(book.revoked).clone();
+                let revoked = ledger.lock().unwrap().set_revoked(book.revoked).clone();
                 // Told again every second, so that a learner started later learns it too.
                 if !revoked.is_empty() {
                     let _ = session.put(&key, serde_json::to_string(&revoked).unwrap_or_default()).await;

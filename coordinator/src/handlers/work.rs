@@ -6,7 +6,7 @@ use super::prelude::*;
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, cfg, ledger, .. } = *c;
     let work_q = session.declare_queryable(keys.work_all()).await.anyhow()?;
-    let sh = ledger.clone();
+    let ledger = ledger.clone();
     let group = cfg.grpo.group_size as u64;
     tasks.spawn("work", async move {
         while let Ok(q) = work_q.recv_async().await {
@@ -14,18 +14,18 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
             let named = proto::names::name("actor id", &asker);
             let reply = match (named, q.payload().map(|p| decode::<WorkRequest>(&p.to_bytes()))) {
                 (Err(why), _) => {
-                    sh.lock().unwrap().refuse(Refused::BadFrame, 1);
+                    ledger.lock().unwrap().refuse(Refused::BadFrame, 1);
                     tracing::warn!(key = %q.key_expr(), "refused a work request: {why}");
                     WorkReply::Rejected { reason: why }
                 }
                 (_, Some(Ok(req))) if req.actor() != asker => {
-                    sh.lock().unwrap().refuse(Refused::Impersonation, 1);
+                    ledger.lock().unwrap().refuse(Refused::Impersonation, 1);
                     tracing::warn!(key = %q.key_expr(), actor = req.actor(), "refused a work request in another actor's name");
                     WorkReply::Rejected { reason: format!("a request on {} speaks for {:?}: an actor asks only as itself", q.key_expr(), req.actor()) }
                 }
-                (_, Some(Ok(req))) => handle_work(&mut sh.lock().unwrap(), req, group),
+                (_, Some(Ok(req))) => handle_work(&mut ledger.lock().unwrap(), req, group),
                 (_, Some(Err(e))) => {
-                    sh.lock().unwrap().refuse(Refused::BadFrame, 1);
+                    ledger.lock().unwrap().refuse(Refused::BadFrame, 1);
                     tracing::warn!(error = %e, "dropped a bad frame on work");
                     WorkReply::Rejected { reason: e.to_string() }
                 }
@@ -38,18 +38,18 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
 }
 
 /// The coordinator's answer to one work request.
-pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
-    if sh.is_finished() {
+pub fn handle_work(ledger: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
+    if ledger.is_finished() {
         return WorkReply::Finished;
     }
-    if sh.is_revoked(req.actor()) {
+    if ledger.is_revoked(req.actor()) {
         return WorkReply::Rejected {
             reason: format!("actor {}'s access to the run was revoked (`coordinator revoke`)", req.actor()),
         };
     }
-    let current = sh.epoch();
-    let stale = |sh: &mut Ledger, actor: &str, lease_id: u64, epoch: Epoch| {
-        sh.refuse(Refused::Stale, 1);
+    let current = ledger.epoch();
+    let stale = |ledger: &mut Ledger, actor: &str, lease_id: u64, epoch: Epoch| {
+        ledger.refuse(Refused::Stale, 1);
         tracing::info!(actor, lease = lease_id, epoch, current, "refused a lease of another incarnation of the run");
         WorkReply::Rejected {
             reason: format!(
@@ -63,9 +63,9 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
         | WorkRequest::Release { actor, lease_id, epoch }
             if epoch != current =>
         {
-            stale(sh, &actor, lease_id, epoch)
+            stale(ledger, &actor, lease_id, epoch)
         }
-        WorkRequest::Lease { actor } => match sh.lease_for(&actor, Instant::now()) {
+        WorkRequest::Lease { actor } => match ledger.lease_for(&actor, Instant::now()) {
             Some(l) => {
                 tracing::debug!(actor = %actor, lease = l.lease_id, work = l.item.work_id, task = %l.item.task, "lease");
                 WorkReply::Lease(l)
@@ -74,22 +74,22 @@ pub fn handle_work(sh: &mut Ledger, req: WorkRequest, group: u64) -> WorkReply {
             None => WorkReply::Idle { retry_ms: IDLE_RETRY_MS },
         },
         WorkRequest::Complete { actor, lease_id, .. } => {
-            if let Some(item) = sh.complete_lease(&actor, lease_id) {
-                sh.note_completed(item, group);
+            if let Some(item) = ledger.complete_lease(&actor, lease_id) {
+                ledger.note_completed(item, group);
                 WorkReply::Ack
             } else {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
             }
         }
         WorkRequest::Renew { actor, lease_id, .. } => {
-            if sh.renew_lease(&actor, lease_id, Instant::now()) {
+            if ledger.renew_lease(&actor, lease_id, Instant::now()) {
                 WorkReply::Ack
             } else {
                 WorkReply::Rejected { reason: format!("lease {lease_id} is not out with {actor} (expired?)") }
             }
         }
         WorkRequest::Release { actor, lease_id, .. } => {
-            if sh.release_lease(&actor, lease_id) {
+            if ledger.release_lease(&actor, lease_id) {
                 tracing::info!(actor = %actor, lease = lease_id, "lease handed back");
                 WorkReply::Ack
             } else {

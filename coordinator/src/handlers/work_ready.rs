@@ -6,13 +6,13 @@ use super::prelude::*;
 pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
     let Ctx { session, keys, ledger, .. } = *c;
     let ready = ledger.lock().unwrap().work_ready();
-    let (sh, s, key) = (ledger.clone(), session.clone(), keys.work_ready());
+    let (ledger, s, key) = (ledger.clone(), session.clone(), keys.work_ready());
     tasks.spawn("work ready", async move {
         loop {
             ready.notified().await;
             let notice = {
-                let sh = sh.lock().unwrap();
-                WorkReady { epoch: sh.epoch(), pending: sh.pending() as u64 }
+                let ledger = ledger.lock().unwrap();
+                WorkReady { epoch: ledger.epoch(), pending: ledger.pending() as u64 }
             };
             if notice.pending > 0 {
                 if let Err(e) = s.put(&key, encode(&notice)).await {

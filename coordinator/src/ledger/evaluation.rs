@@ -112,11 +112,12 @@ mod tests {
 
     #[test]
     fn only_results_that_answer_an_open_evaluation_episode_count() {
-        let mut sh = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
-        sh.eval_open
+        let mut ledger = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
+        ledger
+            .eval_open
             .insert(7, OpenEval { work_id: 3, stage: 1, task: "t".into(), init_state: 4, min_policy_version: 5 });
-        sh.queue.push(WorkItem { kind: WorkKind::Eval, ..item(3, 2) });
-        assert!(matches!(handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4), WorkReply::Lease(_)));
+        ledger.queue.push(WorkItem { kind: WorkKind::Eval, ..item(3, 2) });
+        assert!(matches!(handle_work(&mut ledger, WorkRequest::Lease { actor: "a".into() }, 4), WorkReply::Lease(_)));
         let good = EvalResult {
             episode_id: 7,
             epoch: 2,
@@ -143,22 +144,25 @@ mod tests {
             refused(&|r| r.stage = 2),
             refused(&|r| r.policy_version = 4),
         ] {
-            sh.offer_eval(bad);
+            ledger.offer_eval(bad);
         }
-        sh.offer_eval(refused(&|r| r.epoch = 1));
+        ledger.offer_eval(refused(&|r| r.epoch = 1));
         // Another actor's result for the episode a holds, sent on its own key: not counted.
-        sh.offer_eval(refused(&|r| r.actor = "b".into()));
-        assert!(sh.eval.is_empty());
-        assert_eq!((sh.refusals().refused_results, sh.refusals().stale, sh.refusals().foreign_results), (6, 1, 1));
-        sh.offer_eval(good.clone());
-        sh.offer_eval(refused(&|r| r.success = false));
-        assert_eq!(sh.eval[&7], good, "the first answer counts");
-        assert_eq!(sh.refusals().duplicate_results, 1);
+        ledger.offer_eval(refused(&|r| r.actor = "b".into()));
+        assert!(ledger.eval.is_empty());
+        assert_eq!(
+            (ledger.refusals().refused_results, ledger.refusals().stale, ledger.refusals().foreign_results),
+            (6, 1, 1)
+        );
+        ledger.offer_eval(good.clone());
+        ledger.offer_eval(refused(&|r| r.success = false));
+        assert_eq!(ledger.eval[&7], good, "the first answer counts");
+        assert_eq!(ledger.refusals().duplicate_results, 1);
     }
 
     #[test]
     fn an_evaluation_opens_its_episodes_counts_their_results_and_refuses_late_ones_once_closed() {
-        let mut sh = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
+        let mut ledger = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         let spec = |episode_id, init_state| EpisodeSpec { episode_id, init_state, seed: 0 };
         let eval = |work_id, task: &str, episodes| WorkItem {
             kind: WorkKind::Eval,
@@ -167,14 +171,14 @@ mod tests {
             min_policy_version: 5,
             ..item(work_id, 2)
         };
-        let expected = sh.open_evaluation(
+        let expected = ledger.open_evaluation(
             1,
             5,
             vec![eval(3, "t", vec![spec(10, 0), spec(11, 1)]), eval(4, "u", vec![spec(12, 0)])],
         );
         assert_eq!(expected, BTreeMap::from([("t".to_string(), vec![10, 11]), ("u".to_string(), vec![12])]));
-        assert_eq!(sh.pending(), 2, "the evaluation's items are queued");
-        let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
+        assert_eq!(ledger.pending(), 2, "the evaluation's items are queued");
+        let WorkReply::Lease(l) = handle_work(&mut ledger, WorkRequest::Lease { actor: "a".into() }, 4) else {
             panic!("the evaluation's first item was not leased")
         };
         assert_eq!(l.item.work_id, 3);
@@ -191,12 +195,12 @@ mod tests {
             steps: 9,
             error: None,
         };
-        sh.offer_eval(r.clone());
-        assert_eq!(sh.result(10), Some(&r));
-        assert_eq!(sh.result(11), None);
-        sh.close_evaluation();
-        assert_eq!(sh.result(10), None, "a closed evaluation's results are recorded, not kept");
-        sh.offer_eval(EvalResult { episode_id: 11, init_state: 1, ..r });
-        assert_eq!((sh.result(11), sh.refusals().refused_results), (None, 1), "a late answer is refused");
+        ledger.offer_eval(r.clone());
+        assert_eq!(ledger.result(10), Some(&r));
+        assert_eq!(ledger.result(11), None);
+        ledger.close_evaluation();
+        assert_eq!(ledger.result(10), None, "a closed evaluation's results are recorded, not kept");
+        ledger.offer_eval(EvalResult { episode_id: 11, init_state: 1, ..r });
+        assert_eq!((ledger.result(11), ledger.refusals().refused_results), (None, 1), "a late answer is refused");
     }
 }

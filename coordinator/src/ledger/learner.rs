@@ -146,51 +146,59 @@ mod tests {
 
     #[test]
     fn a_remote_learner_takes_one_turn_per_incarnation_and_learns_when_it_is_over() {
-        let mut sh = Ledger::new(3, Duration::from_secs(60), LeaseKey::random().unwrap());
+        let mut ledger = Ledger::new(3, Duration::from_secs(60), LeaseKey::random().unwrap());
         let ask = |serving| LearnerJoin { host: "h/1".into(), serving };
         let other = LearnerJoin { host: "g/2".into(), serving: None };
         assert_eq!(
-            handle_join(&mut sh, ask(None)),
+            handle_join(&mut ledger, ask(None)),
             LearnerAssignment::Local,
             "a run with a local learner sends joiners away"
         );
         let checkpoint = vec![FileHash { path: "learner/stage-1/state.json".into(), sha256: "ab".into(), size: 2 }];
-        sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: checkpoint.clone() });
+        ledger.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: checkpoint.clone() });
         let turn = LearnerAssignment::Assigned {
             epoch: 3,
             id: "learner-3".into(),
             resume_stage: 1,
             checkpoint,
-            lease_key: sh.lease_key.bytes().to_vec(),
+            lease_key: ledger.lease_key.bytes().to_vec(),
         };
-        assert_eq!(handle_join(&mut sh, ask(None)), turn);
-        assert_eq!(handle_join(&mut sh, ask(None)), turn, "an answer that was lost is given again to the same learner");
-        assert_eq!(handle_join(&mut sh, other), LearnerAssignment::Busy { epoch: 3 }, "a second learner stands by");
-        assert_eq!(handle_join(&mut sh, ask(Some(3))), LearnerAssignment::Busy { epoch: 3 }, "the serving one goes on");
+        assert_eq!(handle_join(&mut ledger, ask(None)), turn);
         assert_eq!(
-            handle_join(&mut sh, ask(Some(2))),
+            handle_join(&mut ledger, ask(None)),
+            turn,
+            "an answer that was lost is given again to the same learner"
+        );
+        assert_eq!(handle_join(&mut ledger, other), LearnerAssignment::Busy { epoch: 3 }, "a second learner stands by");
+        assert_eq!(
+            handle_join(&mut ledger, ask(Some(3))),
+            LearnerAssignment::Busy { epoch: 3 },
+            "the serving one goes on"
+        );
+        assert_eq!(
+            handle_join(&mut ledger, ask(Some(2))),
             LearnerAssignment::Superseded { epoch: 3 },
             "an older one stops"
         );
         // Its token comes and goes: it is gone, and a new incarnation's turn is open.
-        assert_eq!(sh.remote_learner_gone(), None, "not yet alive, within the grace");
-        sh.learners.apply(&Change::Joined("learner-3".into()));
-        assert_eq!(sh.remote_learner_gone(), None);
-        sh.learners.apply(&Change::Left("learner-3".into()));
-        assert!(sh.remote_learner_gone().unwrap().contains("liveliness token vanished"));
-        sh.epoch = 4;
-        sh.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: vec![] });
+        assert_eq!(ledger.remote_learner_gone(), None, "not yet alive, within the grace");
+        ledger.learners.apply(&Change::Joined("learner-3".into()));
+        assert_eq!(ledger.remote_learner_gone(), None);
+        ledger.learners.apply(&Change::Left("learner-3".into()));
+        assert!(ledger.remote_learner_gone().unwrap().contains("liveliness token vanished"));
+        ledger.epoch = 4;
+        ledger.learner_slot = LearnerSlot::Open(Turn { resume_stage: 1, checkpoint: vec![] });
         assert_eq!(
-            handle_join(&mut sh, ask(Some(3))),
+            handle_join(&mut ledger, ask(Some(3))),
             LearnerAssignment::Superseded { epoch: 4 },
             "the presumed-dead one learns it is over"
         );
-        assert!(matches!(handle_join(&mut sh, ask(None)), LearnerAssignment::Assigned { epoch: 4, .. }));
+        assert!(matches!(handle_join(&mut ledger, ask(None)), LearnerAssignment::Assigned { epoch: 4, .. }));
     }
 
     #[test]
     fn adapter_versions_on_the_topic_advance_one_at_a_time() {
-        let mut sh = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
+        let mut ledger = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
         let a = |epoch, version| AdapterVersion {
             epoch,
             version,
@@ -200,26 +208,26 @@ mod tests {
             config_json: String::new(),
             base_delta: Default::default(),
         };
-        sh.offer_adapter(&a(2, 40));
+        ledger.offer_adapter(&a(2, 40));
         assert_eq!(
-            (sh.version, sh.refusals().refused_adapters),
+            (ledger.version, ledger.refusals().refused_adapters),
             (0, 0),
             "not taken before the learner tells its version"
         );
-        sh.learner_says(2, 0);
-        sh.offer_adapter(&a(2, 1));
-        sh.offer_adapter(&a(2, 1));
-        sh.offer_adapter(&a(1, 2));
-        assert_eq!((sh.version, sh.refusals().refused_adapters, sh.version_unsure), (1, 0, false));
-        sh.offer_adapter(&a(2, u64::MAX));
-        assert_eq!((sh.version, sh.refusals().refused_adapters, sh.version_unsure), (1, 1, true));
-        sh.offer_adapter(&a(2, 2));
-        assert_eq!(sh.version, 2);
+        ledger.learner_says(2, 0);
+        ledger.offer_adapter(&a(2, 1));
+        ledger.offer_adapter(&a(2, 1));
+        ledger.offer_adapter(&a(1, 2));
+        assert_eq!((ledger.version, ledger.refusals().refused_adapters, ledger.version_unsure), (1, 0, false));
+        ledger.offer_adapter(&a(2, u64::MAX));
+        assert_eq!((ledger.version, ledger.refusals().refused_adapters, ledger.version_unsure), (1, 1, true));
+        ledger.offer_adapter(&a(2, 2));
+        assert_eq!(ledger.version, 2);
         // The next version on the topic moves what the queue leases on, not the learner's word.
-        assert_eq!(sh.learner_version, 0, "only the learner's own answers move learner_version");
-        sh.learner_says(1, 7);
-        assert_eq!(sh.learner_version, 0, "an answer of another incarnation is not this one's");
-        sh.learner_says(2, 2);
-        assert_eq!((sh.version, sh.learner_version), (2, 2));
+        assert_eq!(ledger.learner_version, 0, "only the learner's own answers move learner_version");
+        ledger.learner_says(1, 7);
+        assert_eq!(ledger.learner_version, 0, "an answer of another incarnation is not this one's");
+        ledger.learner_says(2, 2);
+        assert_eq!((ledger.version, ledger.learner_version), (2, 2));
     }
 }

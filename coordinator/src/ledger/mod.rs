@@ -336,14 +336,14 @@ mod tests {
 
     #[test]
     fn a_lease_of_an_older_incarnation_is_refused_by_name() {
-        let mut sh = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
-        sh.queue.push(item(1, 2));
-        let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
+        let mut ledger = Ledger::new(2, Duration::from_secs(60), LeaseKey::random().unwrap());
+        ledger.queue.push(item(1, 2));
+        let WorkReply::Lease(l) = handle_work(&mut ledger, WorkRequest::Lease { actor: "a".into() }, 4) else {
             panic!("no lease")
         };
         assert_eq!(
             l.tag,
-            sh.lease_key.tag(&item(1, 2), "a"),
+            ledger.lease_key.tag(&item(1, 2), "a"),
             "the lease is tagged for its actor, item and incarnation"
         );
         // A resumed coordinator's queue numbers leases from 1 again: the same lease id from
@@ -353,46 +353,50 @@ mod tests {
             WorkRequest::Renew { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
             WorkRequest::Release { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
         ] {
-            match handle_work(&mut sh, old, 4) {
+            match handle_work(&mut ledger, old, 4) {
                 WorkReply::Rejected { reason } => {
                     assert!(reason.contains("incarnation 1") && reason.contains("incarnation 2"), "{reason}")
                 }
                 other => panic!("accepted an old incarnation's request: {other:?}"),
             }
         }
-        assert_eq!((sh.refusals().stale, sh.queue.out(), sh.train_episodes_done), (3, 1, 0));
+        assert_eq!((ledger.refusals().stale, ledger.queue.out(), ledger.train_episodes_done), (3, 1, 0));
         assert_eq!(
-            handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4),
+            handle_work(&mut ledger, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 2 }, 4),
             WorkReply::Ack
         );
-        assert_eq!(sh.train_episodes_done, 4);
+        assert_eq!(ledger.train_episodes_done, 4);
     }
 
     #[test]
     fn completed_work_that_was_never_heard_of_runs_again() {
-        let mut sh = Ledger::new(1, Duration::from_secs(60), LeaseKey::random().unwrap());
+        let mut ledger = Ledger::new(1, Duration::from_secs(60), LeaseKey::random().unwrap());
         let mut train = item(1, 1);
         train.episodes = (0..4).map(|k| EpisodeSpec { episode_id: 10 + k, init_state: 0, seed: k }).collect();
-        sh.queue.push(train);
-        sh.queue.push(WorkItem { kind: WorkKind::Eval, ..item(2, 1) });
+        ledger.queue.push(train);
+        ledger.queue.push(WorkItem { kind: WorkKind::Eval, ..item(2, 1) });
         for _ in 0..2 {
-            let WorkReply::Lease(l) = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4) else {
+            let WorkReply::Lease(l) = handle_work(&mut ledger, WorkRequest::Lease { actor: "a".into() }, 4) else {
                 panic!("no lease")
             };
             assert_eq!(
-                handle_work(&mut sh, WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 1 }, 4),
+                handle_work(
+                    &mut ledger,
+                    WorkRequest::Complete { actor: "a".into(), lease_id: l.lease_id, epoch: 1 },
+                    4
+                ),
                 WorkReply::Ack
             );
         }
-        assert_eq!((sh.completed.len(), sh.train_episodes_done), (2, 8));
-        assert_eq!(sh.requeue_unheard(Duration::from_secs(60), &|_, _| false), 0, "not before the grace is over");
+        assert_eq!((ledger.completed.len(), ledger.train_episodes_done), (2, 8));
+        assert_eq!(ledger.requeue_unheard(Duration::from_secs(60), &|_, _| false), 0, "not before the grace is over");
         assert_eq!(
-            sh.requeue_unheard(Duration::ZERO, &|_, i| i.kind == WorkKind::Eval),
+            ledger.requeue_unheard(Duration::ZERO, &|_, i| i.kind == WorkKind::Eval),
             1,
             "the train item's group never closed"
         );
-        assert_eq!((sh.queue.pending(), sh.refusals().requeued, sh.train_episodes_done), (1, 1, 4));
-        let WorkReply::Lease(again) = handle_work(&mut sh, WorkRequest::Lease { actor: "b".into() }, 4) else {
+        assert_eq!((ledger.queue.pending(), ledger.refusals().requeued, ledger.train_episodes_done), (1, 1, 4));
+        let WorkReply::Lease(again) = handle_work(&mut ledger, WorkRequest::Lease { actor: "b".into() }, 4) else {
             panic!("not requeued")
         };
         assert_eq!(
@@ -400,16 +404,16 @@ mod tests {
             (1, 4),
             "the same work, so its episodes are the same"
         );
-        assert_eq!(sh.requeue_unheard(Duration::ZERO, &|_, _| true), 0);
+        assert_eq!(ledger.requeue_unheard(Duration::ZERO, &|_, _| true), 0);
     }
 
     #[test]
     fn abandoning_the_queue_drops_waiting_and_leased_work() {
-        let mut sh = Ledger::new(1, Duration::from_secs(60), LeaseKey::random().unwrap());
-        sh.queue.push(item(1, 1));
-        sh.queue.push(item(2, 1));
-        let _ = handle_work(&mut sh, WorkRequest::Lease { actor: "a".into() }, 4);
-        assert_eq!(sh.queue.abandon(), 2);
-        assert!(sh.queue.is_drained());
+        let mut ledger = Ledger::new(1, Duration::from_secs(60), LeaseKey::random().unwrap());
+        ledger.queue.push(item(1, 1));
+        ledger.queue.push(item(2, 1));
+        let _ = handle_work(&mut ledger, WorkRequest::Lease { actor: "a".into() }, 4);
+        assert_eq!(ledger.queue.abandon(), 2);
+        assert!(ledger.queue.is_drained());
     }
 }

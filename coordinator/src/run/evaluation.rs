@@ -29,15 +29,15 @@ impl Run {
             self.check_actors()?;
             self.interrupted()?;
             let got = {
-                let sh = self.ledger();
-                expected.values().flatten().filter(|&&id| sh.result(id).is_some()).count()
+                let ledger = self.ledger();
+                expected.values().flatten().filter(|&&id| ledger.result(id).is_some()).count()
             };
             if got == total {
                 break;
             }
             if looked.elapsed() > UNHEARD_GRACE {
-                self.ledger().requeue_unheard(UNHEARD_GRACE, &|sh, item| {
-                    item.kind != WorkKind::Eval || item.episodes.iter().all(|e| sh.result(e.episode_id).is_some())
+                self.ledger().requeue_unheard(UNHEARD_GRACE, &|ledger, item| {
+                    item.kind != WorkKind::Eval || item.episodes.iter().all(|e| ledger.result(e.episode_id).is_some())
                 });
                 looked = Instant::now();
             }
@@ -46,21 +46,21 @@ impl Run {
             self.progress.show_eval(stage, got, total, &self.service.ledger.lock().unwrap(), eta);
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        let mut sh = self.ledger();
+        let mut ledger = self.ledger();
         let outcomes: Outcomes = expected
             .iter()
             .map(|(t, ids)| {
-                let got = ids.iter().filter_map(|&id| sh.result(id));
+                let got = ids.iter().filter_map(|&id| ledger.result(id));
                 (t.clone(), got.map(|r| (r.init_state, r.success)).collect())
             })
             .collect();
         let row =
             Row::new(&self.plan.train, &self.plan.held_out, &outcomes, &|t| work_plan::training_pool(&cfg, &plan, t));
         let counted: Vec<&EvalResult> =
-            tasks.iter().flat_map(|t| &expected[t]).filter_map(|&id| sh.result(id)).collect();
+            tasks.iter().flat_map(|t| &expected[t]).filter_map(|&id| ledger.result(id)).collect();
         self.dir.save_evaluation(stage, &counted)?;
         // The stage's results are in its row now: a late duplicate of one is refused.
-        sh.close_evaluation();
+        ledger.close_evaluation();
         Ok(row)
     }
 

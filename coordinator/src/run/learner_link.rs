@@ -280,8 +280,8 @@ impl Run {
             self.check_actors()?;
             self.interrupted()?;
             let (on_topic, told, done) = {
-                let sh = self.ledger();
-                (sh.version(), sh.learner_version(), sh.train_episodes_done())
+                let ledger = self.ledger();
+                (ledger.version(), ledger.learner_version(), ledger.train_episodes_done())
             };
             let version = match heard {
                 Heard::OnTheTopic => on_topic,

@@ -275,8 +275,8 @@ impl Run {
     /// progress line and status say meanwhile that the run waits for actors.
     fn check_actors(&mut self) -> Result<()> {
         let (none, failure) = {
-            let sh = self.ledger();
-            (sh.actors_alive() == 0, sh.actor_failure().map(str::to_string))
+            let ledger = self.ledger();
+            (ledger.actors_alive() == 0, ledger.actor_failure().map(str::to_string))
         };
         if !none {
             self.no_actor_since = None;
@@ -327,9 +327,9 @@ impl Run {
             self.wait_for_version(due, Heard::OnTheTopic, stage, tasks, started, budget).await?;
             let round = work_plan::Round { index, first_version: first, due };
             let items = work_plan::training_round(&cfg, &plan, epoch, stage, tasks, &round, &mut |n| self.next_ids(n))?;
-            let mut sh = self.ledger();
+            let mut ledger = self.ledger();
             for item in items {
-                sh.push_work(item);
+                ledger.push_work(item);
             }
         }
         // The stage is trained when the learner itself says it is at its last round's version.
