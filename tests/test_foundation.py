@@ -17,23 +17,24 @@ EPISODES_PER_STAGE = 16
 STAGES = 2
 
 
-def slow_run_with_an_extra_actor(tmp_path, actor_id):
-    """A run whose steps are slow (so an actor is caught mid-lease), one local actor, and one
-    more started by the test, every actor logging the leases it takes; returns once training
-    has begun and the extra actor holds a training lease."""
+def slow_run_with_an_extra_actor(tmp_path, actor_id, *sets: str, envs: int = 4, local: int = 1):
+    """A run whose steps are slow (so an actor is caught mid-lease), `local` local actors, and
+    one more started by the test with `envs` envs, every actor logging the leases it takes;
+    returns (run, coordinator, extra actor, its log, port) once the extra actor holds a
+    training lease."""
     run = tmp_path / "run"
     port = h.free_port()
     # One stage of reach-left at 0.2 s a step: a lease (4 episodes stepped together) takes
     # ~1 s, long enough to be caught holding it.
-    slow = ["--set", "suite.perturbations={reach-left={delay=0.2}}", "--set", 'suite.train=["reach-left"]']
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1", *slow, environ=LEASES_LOGGED)
+    slow = ["--set", "suite.perturbations={reach-left={delay=0.2}}", "--set", 'suite.train=["reach-left"]', *sets]
+    p = h.coordinator(FIXTURE, run, port, "--actors", str(local), *slow, environ=LEASES_LOGGED)
     log = tmp_path / f"{actor_id}.log"
-    extra = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--processes", "1", "--envs", "4"], log,
-                    environ=LEASES_LOGGED)
-    h.wait_for(lambda: (run / "learner" / "episodes.log").exists() and len(h.accepted_episodes(run)) >= 4,
-               180, "training to start")
-    h.wait_for(lambda: leased_work(log) and leased_work(log)[-1][2] == "Train", 60, f"{actor_id} to hold a training lease")
-    return run, p, extra, log
+    extra = h.start(["actor", "--connect", f"tcp/127.0.0.1:{port}", "--id", actor_id, "--processes", "1", "--envs", str(envs)],
+                    log, environ=LEASES_LOGGED)
+    # Polled often: a training lease lasts about a second, and it must be caught while held.
+    h.wait_for(lambda: leased_work(log) and leased_work(log)[-1][2] == "Train", 240, f"{actor_id} to hold a training lease",
+               interval=0.02)
+    return run, p, extra, log, port
 
 
 def leases_completed(log, line):
@@ -102,6 +103,34 @@ def test_two_actors_deliver_every_episode_exactly_once_on_disjoint_cores(tmp_pat
     assert sum(done) == STAGES * 4 + evals, done
 
 
+def test_an_actor_that_fills_its_tail_from_a_second_lease_delivers_every_episode_exactly_once(tmp_path):
+    """`actors.fill_tail`: one actor with 8 envs, every work item 4 episodes (a GRPO group, an
+    evaluation chunk). Its envs left idle by the first item run the next one, leased at once
+    and published under its own lease: the actor says how often it filled a tail, and each
+    lease it took is completed once (the acknowledged leases add up to the run's work), every
+    training episode is accepted once and every evaluation state counted once."""
+    run = tmp_path / "run"
+    port = h.free_port()
+    p = h.coordinator(FIXTURE, run, port, "--actors", "1", "--set", "actors.fill_tail=true",
+                      "--set", "actors.envs_per_actor=8", environ=LEASES_LOGGED)
+    assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    log = run / "logs" / "actor-0.log"
+    import re
+    filled = re.search(r"run finished actor=\S+ leases_completed=(\d+) tails_filled=(\d+)", h.plain_log(log))
+    assert filled, h.plain_log(log)[-3000:]
+    completed, tails = int(filled.group(1)), int(filled.group(2))
+    evals = (STAGES + 1) * sum(-(-8 // 4) for _ in range(3))  # (stages + base) × 3 tasks × ceil(8 / 4) chunks
+    assert completed == STAGES * 4 + evals, (completed, tails)
+    # Each evaluation's two chunks of a task fill each other's envs: at least once a task.
+    assert tails >= STAGES + 1, (completed, tails)
+    assert len(re.findall(r"leased at a tail lease=\d+ work=\d+ joined=true", h.plain_log(log))) == tails
+    ids = h.accepted_episodes(run)
+    assert len(ids) == STAGES * EPISODES_PER_STAGE and len(set(ids)) == len(ids), ids
+    s = h.learner_summary(run)
+    assert s["duplicates"] == 0 and s["refused"] == 0 and s["bad_frames"] == 0, s
+    h.evaluated_once(run, 8)
+
+
 def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_updates(tmp_path):
     """grpo.max_policy_lag = 1: round r + 1 is leased before round r's update, so an update
     trains on episodes acted with the previous adapter (policy_lag 1, never more); nothing is
@@ -134,7 +163,7 @@ def test_a_killed_actor_loses_nothing(tmp_path):
     actor reruns it, the learner drops the duplicates and still gets every episode once."""
     import re
 
-    run, p, victim, log = slow_run_with_an_extra_actor(tmp_path, "victim")
+    run, p, victim, log, _ = slow_run_with_an_extra_actor(tmp_path, "victim")
     coord_log = run.parent / "run.coordinator.log"
     victim.send_signal(signal.SIGKILL)
     victim.wait()
@@ -212,16 +241,36 @@ def test_an_unknown_task_or_suite_fails_before_anything_starts(tmp_path, overrid
     assert not (run / "logs").exists(), "nothing was started"
 
 
-def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path):
-    run, p, polite, log = slow_run_with_an_extra_actor(tmp_path, "polite")
+def _tail_leases(log) -> list[int]:
+    """The leases an actor's debug log says it took to fill a tail, after its last lease."""
+    import re
+    text = h.plain_log(log)
+    return [int(x) for x in re.findall(r"leased at a tail lease=(\d+) work=\d+ joined=true", text[text.rfind(" leased actor="):])]
+
+
+@pytest.mark.parametrize("fill", [False, True], ids=["one-lease", "tail-filled"])
+def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path, fill):
+    """SIGTERM mid-item: the lease the actor holds goes back to the queue at once. With
+    `actors.fill_tail`, 8 envs and no other actor it holds two (a round's two groups: its item
+    and the one filling its idle envs), and both go back; the run, left without actors, is
+    given one that finishes it."""
+    sets = ["--set", "actors.fill_tail=true"] if fill else []
+    run, p, polite, log, port = slow_run_with_an_extra_actor(tmp_path, "polite", *sets, envs=8 if fill else 4,
+                                                             local=0 if fill else 1)
+    if fill:
+        h.wait_for(lambda: _tail_leases(log), 60, "polite to fill its tail from a second lease")
     coord_log = run.parent / "run.coordinator.log"
     polite.send_signal(signal.SIGTERM)
     assert h.wait(polite, 30) == 0, log.read_text()
-    held = leased_work(log)[-1]
+    held = [leased_work(log)[-1][0], *_tail_leases(log)]
+    assert len(held) == 1 + fill, held
     assert "actor stopped" in log.read_text()
-    # The lease it held is back in the queue as it stops (a Release), not once its 60 s
+    # The leases it held are back in the queue as it stops (a Release), not once their 60 s
     # timeout runs out: the coordinator says so before the actor has even left.
-    assert f"lease handed back actor=polite lease={held[0]}" in h.plain_log(coord_log), h.plain_log(coord_log)[-3000:]
+    for lease in held:
+        assert f"lease handed back actor=polite lease={lease}" in h.plain_log(coord_log), h.plain_log(coord_log)[-3000:]
+    if fill:
+        h.actor(port, "finisher", tmp_path / "finisher.log")
     assert h.wait(p, 300, coord_log) == 0, h.logs(run)
     assert "lease expired" not in h.plain_log(coord_log)
     ids = h.accepted_episodes(run)

@@ -7,6 +7,7 @@
 use crate::engine::{Engine, Obs};
 use anyhow::Result;
 use proto::msg::{DType, EpisodeSpec, Tensor, ACTION_DIM};
+use std::collections::VecDeque;
 
 /// What one finished episode produced.
 #[derive(Debug, Clone)]
@@ -134,9 +135,10 @@ impl RunStats {
 
 /// Runs `specs` on `task`, at most `opts.slots` at a time: a slot whose episode ended starts
 /// the next pending one at once, so the policy's batch stays full until the specs run out (as
-/// a bare loop that resets each env when it is done). `stop` is polled between steps: when it
-/// returns true the run is abandoned (`Ok(None)`) so that the lease can be released;
-/// else the run's [`RunStats`].
+/// a bare loop that resets each env when it is done). Once they have, a slot that empties
+/// asks `refill` for more (the next work item's specs, when the actor fills its tail; none
+/// otherwise). `stop` is polled between steps: when it returns true the run is abandoned
+/// (`Ok(None)`) so that the leases can be released; else the run's [`RunStats`].
 /// `on_episode` receives each episode as it finishes. The sampling seed of decision `n` is
 /// derived from the first spec's seed and `n`, so the same specs on the same slot count give
 /// the same episodes.
@@ -147,11 +149,16 @@ pub fn run(
     opts: RunOptions,
     stop: &dyn Fn() -> bool,
     on_episode: &mut dyn FnMut(Episode) -> Result<()>,
+    refill: &mut dyn FnMut() -> Result<Vec<EpisodeSpec>>,
 ) -> Result<Option<RunStats>> {
     let horizon = engine.horizon(task)?;
-    let mut pending = specs.iter();
-    let mut live: Vec<Option<Live>> = Vec::with_capacity(opts.slots);
-    for slot in 0..opts.slots.max(1).min(specs.len()) {
+    let mut pending: VecDeque<EpisodeSpec> = specs.iter().cloned().collect();
+    let slots = opts.slots.max(1);
+    let mut live: Vec<Option<Live>> = Vec::with_capacity(slots);
+    for slot in 0..slots {
+        if pending.is_empty() {
+            pending.extend(refill()?);
+        }
         live.push(start(engine, task, slot, &mut pending, on_episode)?);
     }
     let run_seed = specs.first().map(|s| s.seed).unwrap_or(0);
@@ -212,7 +219,16 @@ pub fn run(
                     Ok(success) => finish(ep, success, None, opts.keep_obs),
                     Err(why) => failed(ep.spec, ep.steps, why),
                 })?;
+                if pending.is_empty() {
+                    pending.extend(refill()?);
+                }
                 live[slot] = start(engine, task, slot, &mut pending, on_episode)?;
+            }
+        }
+        // A slot left empty earlier (no spec then) takes what a refill brought since.
+        for (slot, l) in live.iter_mut().enumerate() {
+            if l.is_none() && !pending.is_empty() {
+                *l = start(engine, task, slot, &mut pending, on_episode)?;
             }
         }
     }
@@ -225,14 +241,14 @@ fn start(
     engine: &Engine,
     task: &str,
     slot: usize,
-    pending: &mut std::slice::Iter<'_, EpisodeSpec>,
+    pending: &mut VecDeque<EpisodeSpec>,
     on_episode: &mut dyn FnMut(Episode) -> Result<()>,
 ) -> Result<Option<Live>> {
-    for spec in pending.by_ref() {
+    while let Some(spec) = pending.pop_front() {
         match engine.reset(slot, task, spec.seed, spec.init_state) {
             Ok(obs) => {
                 return Ok(Some(Live {
-                    spec: spec.clone(),
+                    spec,
                     obs,
                     cols: vec![],
                     tokens: Column::default(),
@@ -245,7 +261,7 @@ fn start(
             }
             Err(e) => {
                 tracing::error!(task, episode = spec.episode_id, init_state = spec.init_state, error = %e, "simulator failed in reset");
-                on_episode(failed(spec.clone(), 0, format!("reset: {e}")))?;
+                on_episode(failed(spec, 0, format!("reset: {e}")))?;
             }
         }
     }

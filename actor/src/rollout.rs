@@ -106,7 +106,7 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
         ready_s = format!("{first_step_s:.2}"),
         "simulators built; stepping"
     );
-    let stats = episodes::run(&engine, &o.task, &specs, opts, &|| false, &mut |ep| {
+    let mut publish = |ep: episodes::Episode| {
         successes += ep.success as u32;
         steps += ep.steps as u64;
         errors += ep.error.is_some() as u32;
@@ -114,8 +114,9 @@ pub fn rollout(o: &RolloutOptions) -> Result<RolloutReport> {
             r.episode(&RecordedEpisode::of(&ep, &o.task, &instruction, 0, 0, "rollout"))?;
         }
         Ok(())
-    })?
-    .unwrap_or_default();
+    };
+    let stats =
+        episodes::run(&engine, &o.task, &specs, opts, &|| false, &mut publish, &mut || Ok(vec![]))?.unwrap_or_default();
     let secs = start.elapsed().as_secs_f64();
     let cpu_s = runtime::cores::process_cpu_s() - cpu_start;
     engine.close();

@@ -11,7 +11,8 @@ use crate::episodes::{self, Episode, RunOptions};
 use crate::leases::LeaseClient;
 use crate::publish::Publisher;
 use crate::record::{RecordScope, Recorder};
-use anyhow::{bail, Context, Result};
+use crate::tail::{self, Held, Holding};
+use anyhow::{anyhow, bail, Context, Result};
 use proto::config::RunConfig;
 use proto::decode;
 use proto::keys::{Keys, ROLE_ACTOR};
@@ -19,11 +20,16 @@ use proto::msg::*;
 use runtime::net::IntoAnyhow;
 use runtime::shutdown::{Shutdown, Tasks};
 use runtime::{alive, net};
+use std::cell::RefCell;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use tokio::sync::Notify;
 use zenoh::Wait;
+
+/// How often a run whose envs go idle asks for a lease to fill them (`actors.fill_tail`): an
+/// idle queue is not asked at every ended episode.
+const REFILL_EVERY: Duration = Duration::from_millis(250);
 
 /// How an actor was started.
 #[derive(Debug, Clone)]
@@ -207,49 +213,64 @@ impl Serving<'_> {
         // Leases this actor completed and the coordinator acknowledged: its share of the run's
         // work, in the log line that ends it.
         let mut completed = 0u64;
+        // Tails filled from a second lease, for the log line that ends the run.
+        let mut filled = 0u64;
+        // A lease taken at a tail that could not join that run: the next item to run.
+        let mut next: Option<Held> = None;
+        let max_held = self.cfg.actors.max_leases_per_actor as usize;
         while !shutdown.requested() {
-            let Some(reply) = self.leases.lease().await? else {
-                tokio::time::sleep(Duration::from_millis(500)).await;
-                continue;
-            };
-            let lease = match reply {
-                WorkReply::Lease(l) => l,
-                WorkReply::Idle { retry_ms } => {
-                    // Idle: swap in a newer adapter now rather than at the next lease.
-                    if latest.lock().unwrap().newer() {
-                        self.swap_in().await?;
+            let first = match next.take() {
+                Some(h) => h,
+                None => {
+                    let Some(reply) = self.leases.lease().await? else {
+                        tokio::time::sleep(Duration::from_millis(500)).await;
+                        continue;
+                    };
+                    match reply {
+                        WorkReply::Lease(l) => {
+                            latest
+                                .lock()
+                                .unwrap()
+                                .vouch(l.item.epoch, l.item.min_policy_version.max(l.item.trains_version));
+                            Held::new(l, None)
+                        }
+                        WorkReply::Idle { retry_ms } => {
+                            // Idle: swap in a newer adapter now rather than at the next lease.
+                            if latest.lock().unwrap().newer() {
+                                self.swap_in().await?;
+                            }
+                            // Until work is announced (or an adapter arrives); the retry bounds a lost notice.
+                            tokio::select! {
+                                _ = self.wake.notified() => {}
+                                _ = tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))) => {}
+                                _ = shutdown.wait() => {}
+                            }
+                            continue;
+                        }
+                        WorkReply::Finished => {
+                            tracing::info!(actor = %id, leases_completed = completed, tails_filled = filled, "run finished");
+                            return Ok(());
+                        }
+                        WorkReply::Rejected { reason } => {
+                            // Not this actor's to have (revoked, or the request was malformed): ask again
+                            // later rather than hammer the coordinator.
+                            tracing::warn!(reason, "the coordinator refused a lease; asking again in 2 s");
+                            tokio::time::sleep(Duration::from_secs(2)).await;
+                            continue;
+                        }
+                        other => {
+                            tracing::warn!(?other, "unexpected answer to a lease request");
+                            continue;
+                        }
                     }
-                    // Until work is announced (or an adapter arrives); the retry bounds a lost notice.
-                    tokio::select! {
-                        _ = self.wake.notified() => {}
-                        _ = tokio::time::sleep(Duration::from_millis(retry_ms.clamp(10, 2000))) => {}
-                        _ = shutdown.wait() => {}
-                    }
-                    continue;
-                }
-                WorkReply::Finished => {
-                    tracing::info!(actor = %id, leases_completed = completed, "run finished");
-                    return Ok(());
-                }
-                WorkReply::Rejected { reason } => {
-                    // Not this actor's to have (revoked, or the request was malformed): ask again
-                    // later rather than hammer the coordinator.
-                    tracing::warn!(reason, "the coordinator refused a lease; asking again in 2 s");
-                    tokio::time::sleep(Duration::from_secs(2)).await;
-                    continue;
-                }
-                other => {
-                    tracing::warn!(?other, "unexpected answer to a lease request");
-                    continue;
                 }
             };
-            let item = &lease.item;
-            tracing::debug!(actor = %id, lease = lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
+            let item = first.lease.item.clone();
+            tracing::debug!(actor = %id, lease = first.lease.lease_id, work = item.work_id, task = %item.task, kind = ?item.kind, "leased");
             // The coordinator's lease names the versions the learner told it: adapters up to
             // them may act, and any beyond wait until a lease names them.
-            latest.lock().unwrap().vouch(item.epoch, item.min_policy_version.max(item.trains_version));
             if !self.ensure_version(item.epoch, item.min_policy_version).await? {
-                self.leases.release(&lease).await;
+                self.leases.release(&first.close().await).await;
                 break;
             }
             let (acting, slot) = {
@@ -259,33 +280,84 @@ impl Serving<'_> {
             tokio::task::block_in_place(|| engine.use_slot(&slot))?;
             let instruction = engine.instruction(&item.task)?;
             // Evaluation episodes keep their frames only when they are recorded (for videos).
-            let recorded =
-                |e: &proto::msg::EpisodeSpec| recorder.as_ref().is_some_and(|r| r.scope.takes(true, e.init_state));
-            let keep_obs = item.kind == WorkKind::Train || item.episodes.iter().any(recorded);
+            let scope = recorder.as_ref().map(|r| r.scope);
+            let recorded = |e: &proto::msg::EpisodeSpec| scope.is_some_and(|s| s.takes(true, e.init_state));
+            let keeps_obs = |i: &WorkItem| i.kind == WorkKind::Train || i.episodes.iter().any(recorded);
+            let keep_obs = keeps_obs(&item);
             let opts = RunOptions { greedy: item.kind == WorkKind::Eval, keep_obs, slots: self.slots };
             let publisher =
                 Publisher { session: self.session, keys: self.keys, id, group_size: self.cfg.grpo.group_size };
-            let mut publish =
-                |ep: Episode| -> Result<()> { publisher.episode(&lease, &instruction, acting, ep, recorder) };
-            let mut renewals = self.leases.renew_while_working(&lease);
+            let rt = tokio::runtime::Handle::current();
+            let first = first.renewed(|l| self.leases.renew_while_working(l));
+            let holding = RefCell::new(Holding::new(max_held));
+            holding.borrow_mut().hold(first);
+            let next_cell: RefCell<Option<Held>> = RefCell::new(None);
+            let mut publish = |ep: Episode| -> Result<()> {
+                let episode = ep.spec.episode_id;
+                {
+                    let h = holding.borrow();
+                    let lease = h.lease_of(episode).ok_or_else(|| anyhow!("episode {episode} is of no lease held"))?;
+                    publisher.episode(lease, &instruction, acting, ep, recorder)?;
+                }
+                if let Some(done) = holding.borrow_mut().published(episode) {
+                    let lease = rt.block_on(done.close());
+                    completed += rt.block_on(self.leases.complete(&lease))? as u64;
+                }
+                Ok(())
+            };
+            let mut asked: Option<Instant> = None;
+            let mut refill = || -> Result<Vec<EpisodeSpec>> {
+                let fill = self.cfg.actors.fill_tail && holding.borrow().room() && next_cell.borrow().is_none();
+                if !fill || asked.is_some_and(|t| t.elapsed() < REFILL_EVERY) {
+                    return Ok(vec![]);
+                }
+                asked = Some(Instant::now());
+                let Ok(Some(WorkReply::Lease(l))) = rt.block_on(self.leases.lease()) else {
+                    return Ok(vec![]);
+                };
+                latest.lock().unwrap().vouch(l.item.epoch, l.item.min_policy_version.max(l.item.trains_version));
+                let renewals = Some(self.leases.renew_while_working(&l));
+                let joined = tail::joins(&item, acting, &l.item, keep_obs || !keeps_obs(&l.item));
+                tracing::debug!(lease = l.lease_id, work = l.item.work_id, joined, "leased at a tail");
+                if !joined {
+                    *next_cell.borrow_mut() = Some(Held::new(l, renewals));
+                    return Ok(vec![]);
+                }
+                filled += 1;
+                let specs = l.item.episodes.clone();
+                holding.borrow_mut().hold(Held::new(l, renewals));
+                Ok(specs)
+            };
             let done = tokio::task::block_in_place(|| {
-                episodes::run(engine, &item.task, &item.episodes, opts, &|| shutdown.requested(), &mut publish)
+                episodes::run(
+                    engine,
+                    &item.task,
+                    &item.episodes,
+                    opts,
+                    &|| shutdown.requested(),
+                    &mut publish,
+                    &mut refill,
+                )
             });
-            renewals.shutdown().await;
+            next = next_cell.into_inner();
+            let rest = holding.into_inner().rest();
+            if let Err(e) = &done {
+                tracing::error!(work = item.work_id, error = %e, "work item failed; handing its leases back");
+            }
+            for h in rest {
+                // Every episode of a finished run was published: a lease left is a failed or stopped one's.
+                self.leases.release(&h.close().await).await;
+            }
             match done {
-                Ok(Some(_)) => completed += self.leases.complete(&lease).await? as u64,
-                Ok(None) => {
-                    self.leases.release(&lease).await;
-                    break;
-                }
-                Err(e) => {
-                    tracing::error!(lease = lease.lease_id, error = %e, "work item failed; handing it back");
-                    self.leases.release(&lease).await;
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                }
+                Ok(Some(_)) => {}
+                Ok(None) => break,
+                Err(_) => tokio::time::sleep(Duration::from_secs(1)).await,
             }
         }
-        tracing::info!(actor = %id, leases_completed = completed, "stopped serving");
+        if let Some(h) = next.take() {
+            self.leases.release(&h.close().await).await;
+        }
+        tracing::info!(actor = %id, leases_completed = completed, tails_filled = filled, "stopped serving");
         Ok(())
     }
 

@@ -17,6 +17,11 @@ pub struct ActorsSection {
     /// Leases one actor may hold at once: the item it runs and one that fills its envs'
     /// tail. An actor asking for more is told to wait, so that no actor can take the queue.
     pub max_leases_per_actor: u32,
+    /// An actor whose envs go idle at the end of a work item leases the next one (up to
+    /// `max_leases_per_actor` held) and runs its episodes in those envs. Off by default: the
+    /// envs an episode shares the policy's batch with then depend on timing, so that a seeded
+    /// run no longer gives the same episodes twice.
+    pub fill_tail: bool,
     /// Record trajectories to `runs/{run}/recordings/*.mcap`.
     pub record: bool,
     /// Evaluation episodes per task and stage that local actors record with their frames
@@ -41,6 +46,7 @@ impl Default for ActorsSection {
             python: String::new(),
             lease_timeout_s: 300,
             max_leases_per_actor: 2,
+            fill_tail: false,
             record: false,
             videos_per_eval: 0,
             wait_timeout_s: 0,
