@@ -123,9 +123,9 @@ impl<T> Inbox<T> {
     }
 }
 
-/// Whether the `n`-th of a repeated event is logged: the first and every hundredth, so that a
-/// long update (or a flood) says so without a line per frame.
-pub(crate) fn logged_at(n: u64) -> bool {
+/// Whether the `n`-th wait for room is logged: the first and every hundredth, so that a long
+/// update says so without a line per frame.
+fn logged_at(n: u64) -> bool {
     n == 1 || n.is_multiple_of(100)
 }
 

@@ -29,7 +29,7 @@ impl Service {
                     FrameError::Version { .. } => "another crl version publishes here",
                     _ => "not a trajectory frame",
                 };
-                if crate::inbox::logged_at(self.bad_frames) {
+                if bad_frame_logged(self.bad_frames) {
                     tracing::warn!(error = %e, bad_frames = self.bad_frames, key_actor = sender, "dropped a frame on traj/*: {detail}");
                 }
                 return Ok(());
@@ -77,5 +77,20 @@ impl Service {
             self.update(&groups)?;
         }
         Ok(())
+    }
+}
+
+/// Whether the `n`-th bad frame on `traj/*` is logged: the first ten, each with its reason,
+/// then every hundredth, so that a flood of them does not become a line per frame.
+fn bad_frame_logged(n: u64) -> bool {
+    n <= 10 || n.is_multiple_of(100)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_first_ten_bad_frames_are_logged_then_every_hundredth() {
+        let logged: Vec<u64> = (1..=300).filter(|&n| super::bad_frame_logged(n)).collect();
+        assert_eq!(logged, [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 100, 200, 300]);
     }
 }
