@@ -30,7 +30,7 @@ pub struct Episode {
     pub decision_steps: Vec<u32>,
     /// The executed actions f32 `[T, D]`, one per env step.
     pub actions: Tensor,
-    /// Rewards f32 [T].
+    /// Rewards, f32 `[T]`.
     pub rewards: Vec<f32>,
 }
 

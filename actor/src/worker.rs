@@ -1,6 +1,7 @@
 //! The actor's life on the fabric: find the run, lease work, run it, publish, complete.
 //!
-//! Work is pulled: an actor asks for one item at a time, so fast actors take more. Before an
+//! Work is pulled: an actor asks for one item at a time (two with `actors.fill_tail`, the
+//! second filling the first's idle envs), so fast actors take more. Before an
 //! item it makes sure it acts with at least the item's adapter version (`max_policy_lag`),
 //! swapping newer adapters in between episodes. Stopped mid-item (its `Shutdown` raised, by
 //! SIGINT/SIGTERM in the binary), it hands the lease back so that nothing is lost.
@@ -207,7 +208,9 @@ struct Serving<'a> {
 impl Serving<'_> {
     /// Leases work until the run finishes or `shutdown` is raised: each item after the
     /// policy holds the adapter version it names, its episodes published as they end, its
-    /// lease renewed while it runs and completed after (handed back when stopped or failed).
+    /// lease renewed while it runs and completed with its last episode (handed back when
+    /// stopped or failed). With `actors.fill_tail`, envs the item leaves idle run the next
+    /// lease's episodes when that item runs the same way ([`tail`]).
     async fn serve(&self, recorder: &mut Option<Recorder>) -> Result<()> {
         let (id, engine, latest, shutdown) = (self.id, self.engine, self.adapters, self.shutdown);
         // Leases this actor completed and the coordinator acknowledged: its share of the run's
