@@ -15,6 +15,8 @@ FIXTURE = h.CONFIGS / "fixture.toml"
 # Every stage trains ceil(16 / (4 × 2)) = 2 rounds of 2 groups of 4 episodes.
 EPISODES_PER_STAGE = 16
 STAGES = 2
+# Leases of evaluation work: (stages + the base) × 3 tasks × ceil(8 states / 4 a chunk).
+EVAL_CHUNKS = (STAGES + 1) * 3 * -(-8 // 4)
 
 
 def slow_run_with_an_extra_actor(tmp_path, actor_id, *sets: str, envs: int = 4, local: int = 1):
@@ -53,6 +55,16 @@ def leased_work(log):
 
     found = re.findall(r"leased actor=\S+ lease=(\d+) work=(\d+) task=\S+ kind=(\w+)", h.plain_log(log))
     return [(int(a), int(b), k) for a, b, k in found]
+
+
+def _tail_leases(log, after_last_lease: bool = True) -> list[int]:
+    """The leases an actor's debug log says it took to fill a tail (after its last lease, or
+    in the whole run)."""
+    import re
+    text = h.plain_log(log)
+    if after_last_lease:
+        text = text[text.rfind(" leased actor="):]
+    return [int(x) for x in re.findall(r"leased at a tail lease=(\d+) work=\d+ joined=true", text)]
 
 
 # Actors log each lease they take at debug level: the tests that need to know what an actor
@@ -99,8 +111,7 @@ def test_two_actors_deliver_every_episode_exactly_once_on_disjoint_cores(tmp_pat
     # evaluations' chunks).
     done = [leases_completed(run / "logs" / f"actor-{i}.log", "run finished") for i in range(2)]
     assert all(n > 0 for n in done), done
-    evals = (STAGES + 1) * sum(-(-8 // 4) for _ in range(3))  # (stages + base) × 3 tasks × ceil(8 / 4) chunks
-    assert sum(done) == STAGES * 4 + evals, done
+    assert sum(done) == STAGES * 4 + EVAL_CHUNKS, done
 
 
 def test_an_actor_that_fills_its_tail_from_a_second_lease_delivers_every_episode_exactly_once(tmp_path):
@@ -116,14 +127,12 @@ def test_an_actor_that_fills_its_tail_from_a_second_lease_delivers_every_episode
     assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
     log = run / "logs" / "actor-0.log"
     import re
-    filled = re.search(r"run finished actor=\S+ leases_completed=(\d+) tails_filled=(\d+)", h.plain_log(log))
-    assert filled, h.plain_log(log)[-3000:]
-    completed, tails = int(filled.group(1)), int(filled.group(2))
-    evals = (STAGES + 1) * sum(-(-8 // 4) for _ in range(3))  # (stages + base) × 3 tasks × ceil(8 / 4) chunks
-    assert completed == STAGES * 4 + evals, (completed, tails)
+    completed = leases_completed(log, "run finished")
+    tails = int(re.search(r"run finished .*tails_filled=(\d+)", h.plain_log(log)).group(1))
+    assert completed == STAGES * 4 + EVAL_CHUNKS, (completed, tails)
     # Each evaluation's two chunks of a task fill each other's envs: at least once a task.
     assert tails >= STAGES + 1, (completed, tails)
-    assert len(re.findall(r"leased at a tail lease=\d+ work=\d+ joined=true", h.plain_log(log))) == tails
+    assert len(_tail_leases(log, after_last_lease=False)) == tails
     ids = h.accepted_episodes(run)
     assert len(ids) == STAGES * EPISODES_PER_STAGE and len(set(ids)) == len(ids), ids
     s = h.learner_summary(run)
@@ -239,13 +248,6 @@ def test_an_unknown_task_or_suite_fails_before_anything_starts(tmp_path, overrid
     assert name in r.stderr, r.stderr
     assert ("reach-left" in r.stderr) or ("tabletop" in r.stderr), "lists what exists: " + r.stderr
     assert not (run / "logs").exists(), "nothing was started"
-
-
-def _tail_leases(log) -> list[int]:
-    """The leases an actor's debug log says it took to fill a tail, after its last lease."""
-    import re
-    text = h.plain_log(log)
-    return [int(x) for x in re.findall(r"leased at a tail lease=(\d+) work=\d+ joined=true", text[text.rfind(" leased actor="):])]
 
 
 @pytest.mark.parametrize("fill", [False, True], ids=["one-lease", "tail-filled"])
