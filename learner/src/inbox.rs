@@ -111,7 +111,7 @@ impl<T> Inbox<T> {
     /// Counts one wait for room, logging the first and every hundredth; returns the count.
     fn waited(&self) -> u64 {
         let n = self.full.fetch_add(1, Ordering::Relaxed) + 1;
-        if logged_at(n) {
+        if runtime::logging::sampled(n, 1) {
             tracing::warn!(times = n, "the learner's inbox is full (an update is running): actors' trajectories wait");
         }
         n
@@ -121,12 +121,6 @@ impl<T> Inbox<T> {
     pub fn full_counter(&self) -> Arc<AtomicU64> {
         self.full.clone()
     }
-}
-
-/// Whether the `n`-th wait for room is logged: the first and every hundredth, so that a long
-/// update says so without a line per frame.
-fn logged_at(n: u64) -> bool {
-    n == 1 || n.is_multiple_of(100)
 }
 
 /// Runs a blocking wait without stalling the async runtime's other tasks.
@@ -234,11 +228,10 @@ mod tests {
     }
 
     #[test]
-    fn each_wait_is_counted_and_the_first_and_every_hundredth_logged() {
+    fn each_wait_for_room_is_counted() {
         let (inbox, _rx) = bounded::<u32>(1, usize::MAX);
         assert_eq!([inbox.waited(), inbox.waited(), inbox.waited()], [1, 2, 3]);
         assert_eq!(inbox.full_counter().load(Ordering::Relaxed), 3);
-        assert_eq!((1..=300).filter(|&n| logged_at(n)).collect::<Vec<_>>(), [1, 100, 200, 300]);
     }
 
     /// Runs `f` on a thread of its own and gives its answer, or fails after 20 s (a wait that

@@ -40,7 +40,7 @@ pub async fn spawn(c: &Ctx<'_>, tasks: &mut Tasks) -> Result<()> {
                         ledger.set_refused_events(budget.refused);
                         budget.refused
                     };
-                    if refused == 1 || refused.is_multiple_of(100) {
+                    if runtime::logging::sampled(refused, 1) {
                         tracing::warn!(key = %s.key_expr(), refused, "refused an actor event: {why}");
                     }
                 }

@@ -29,7 +29,7 @@ impl Service {
                     FrameError::Version { .. } => "another crl version publishes here",
                     _ => "not a trajectory frame",
                 };
-                if bad_frame_logged(self.bad_frames) {
+                if runtime::logging::sampled(self.bad_frames, 10) {
                     tracing::warn!(error = %e, bad_frames = self.bad_frames, key_actor = sender, "dropped a frame on traj/*: {detail}");
                 }
                 return Ok(());
@@ -46,7 +46,9 @@ impl Service {
         };
         if let Err(why) = crate::admission::admit(&t, sender, &gate) {
             self.groups.counts.refused += 1;
-            tracing::warn!(episode = t.episode_id, work = t.work_id, key_actor = sender, actor = %t.actor, stage = t.stage, task = %t.task, training_stage = self.state.stage, refused = self.groups.counts.refused, "{}", why.message());
+            if runtime::logging::sampled(self.groups.counts.refused, 10) {
+                tracing::warn!(episode = t.episode_id, work = t.work_id, key_actor = sender, actor = %t.actor, stage = t.stage, task = %t.task, training_stage = self.state.stage, refused = self.groups.counts.refused, "{}", why.message());
+            }
             match why {
                 // The episode is dropped, not its group: it stays a member that is not trained on.
                 crate::admission::Refusal::Malformed { why, kept: true } => {
@@ -77,20 +79,5 @@ impl Service {
             self.update(&groups)?;
         }
         Ok(())
-    }
-}
-
-/// Whether the `n`-th bad frame on `traj/*` is logged: the first ten, each with its reason,
-/// then every hundredth, so that a flood of them does not become a line per frame.
-fn bad_frame_logged(n: u64) -> bool {
-    n <= 10 || n.is_multiple_of(100)
-}
-
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn the_first_ten_bad_frames_are_logged_then_every_hundredth() {
-        let logged: Vec<u64> = (1..=300).filter(|&n| super::bad_frame_logged(n)).collect();
-        assert_eq!(logged, [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 100, 200, 300]);
     }
 }
