@@ -45,7 +45,18 @@ RUST = [
 # (module, files under python/, the tests that guard them): the GRPO loss and the methods.
 PYTHON = [
     ("GRPO loss", ["crl/grpo.py"], ["tests/test_grpo.py"]),
-    ("continual-learning methods", ["crl/methods/"], ["tests/test_methods.py"]),
+] + [
+    # The methods one file each (`--only methods` runs them together, `--only EWC` one of
+    # them), so that the 1,020 mutants can be measured in pieces.
+    (f"methods: {name}", files, ["tests/test_methods.py"]) for name, files in [
+        ("the interface and registry", ["crl/methods/__init__.py", "crl/methods/base.py"]),
+        ("EWC", ["crl/methods/ewc.py", "crl/methods/fisher.py"]),
+        ("ER and DER", ["crl/methods/replay.py"]),
+        ("per-task adapters", ["crl/methods/dwe.py"]),
+        ("RETAIN", ["crl/methods/retain.py"]),
+        ("SFT", ["crl/methods/sft.py"]),
+        ("SLCA", ["crl/methods/slca.py"]),
+    ]
 ]
 
 
@@ -127,6 +138,9 @@ def python_modules(only: str, jobs: int) -> list[dict]:
                                      + "tests_dir=\n" + "".join(f"    {t}\n" for t in tests))
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.setdefault("MUJOCO_GL", "egl")
+    # One torch thread per mutant: mutmut forks a child per mutant, `--max-children` of them
+    # at once, and a pool sized from every CPU in each would fight the others.
+    env.setdefault("OMP_NUM_THREADS", "1")
     mutmut = ROOT / ".venv" / "bin" / "mutmut"
     say(f"python: {', '.join(core)} against {', '.join(tests)}")
     subprocess.run([str(mutmut), "run", "--max-children", str(jobs)], cwd=stage, env=env, check=False)
@@ -135,18 +149,31 @@ def python_modules(only: str, jobs: int) -> list[dict]:
     found = re.findall(r"^\s*(\S+): (.+)$", listed, re.M)
     out = []
     for name, files, _ in chosen:
-        mods = [f.removesuffix(".py").removesuffix("/").replace("/", ".") for f in files]
-        rows = [{"mutant": m, "status": s.strip()} for m, s in found if any(m.startswith(mod + ".") for mod in mods)]
+        rows = [{"mutant": m, "status": s.strip()} for m, s in found if any(in_file(m, f) for f in files)]
         out.append({"module": name, "where": ", ".join(f"python/{f}" for f in files), "mutants": rows})
     return out
 
 
+def in_file(mutant: str, file: str) -> bool:
+    """Whether mutmut's mutant (`crl.methods.ewc.x_penalty__mutmut_3`: the module, then the
+    function) is in `file` (`crl/methods/ewc.py`, a package's `__init__.py`, or a folder)."""
+    if file.endswith("/"):
+        return mutant.startswith(file.replace("/", "."))
+    module = file.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+    return mutant.startswith(module + ".") and "." not in mutant[len(module) + 1:]
+
+
+#: Outcomes that count as a live mutant: the tests ran and passed, or no test reaches the code.
+LIVE = ("survived", "no tests")
+
+
 def score(rows: list[dict]) -> tuple[int, int, int, float | None]:
     """(mutants that could run, killed, survived, share killed): unviable mutants (they do not
-    compile) count for nothing, a timeout counts as killed (the mutant hangs the tests)."""
-    ran = [r for r in rows if r["status"] not in ("unviable", "no tests", "skipped", "not checked")]
+    compile) count for nothing, a timeout counts as killed (the mutant hangs the tests), and
+    a mutant that no test reaches survives."""
+    ran = [r for r in rows if r["status"] not in ("unviable", "skipped", "not checked")]
     killed = [r for r in ran if r["status"] in ("killed", "timeout")]
-    survived = [r for r in ran if r["status"] == "survived"]
+    survived = [r for r in ran if r["status"] in LIVE]
     return len(ran), len(killed), len(survived), (len(killed) / len(ran) if ran else None)
 
 
@@ -204,7 +231,7 @@ def main(argv=None) -> None:
     for r in python_modules(args.only, max(1, args.jobs)):
         keep(r, t0)
     (WORK / "survivors.txt").write_text("".join(f"{r['module']}: {m['mutant']}\n" for r in results.values()
-                                                for m in r["mutants"] if m["status"] == "survived"))
+                                                for m in r["mutants"] if m["status"] in LIVE))
     if not args.no_doc:
         write_doc(list(results.values()))
 

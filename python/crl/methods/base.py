@@ -1,18 +1,10 @@
 """The no-op method: sequential fine-tuning (and the base class of the others), and the
-behaviour-cloning term the demonstration-based methods share."""
+behaviour-cloning term the demonstration-based methods share (on targets from
+``policy.demo_targets``: tokens, a chunk's tokens or a chunk's actions, by head)."""
 from __future__ import annotations
 
 import numpy as np
 import torch
-
-
-def demo_targets(policy, demos: dict) -> np.ndarray:
-    """Each demonstration step's target in the sample format of the policy's head: its tokens
-    (``parallel``, ``ar``), the chunk of tokens it starts (``chunked``) or the chunk of
-    continuous actions (``flow``); a policy without ``demo_targets`` learns the step's tokens."""
-    if hasattr(policy, "demo_targets"):
-        return np.asarray(policy.demo_targets(demos))
-    return np.asarray(demos["tokens"])
 
 
 def demo_nll(policy, obs: dict, targets) -> torch.Tensor:

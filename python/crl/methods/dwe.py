@@ -35,8 +35,8 @@ class DWE(Method):
         are what task i is evaluated with after the run resumes)."""
         from peft import get_peft_model_state_dict
 
-        if self.model is None:
-            return {"active": self.active, "adapters": dict(self._restored)}
+        if self.model is None:   # no stage begun and no checkpoint restored: no task adapter yet
+            return {"active": self.active, "adapters": {}}
         adapters = {name: {k: v.detach().cpu().clone() for k, v in
                            get_peft_model_state_dict(self.model, adapter_name=name).items()}
                     for name in self.model.peft_config if name != "default"}
@@ -44,8 +44,8 @@ class DWE(Method):
 
     def load_state_dict(self, state: dict) -> None:
         """Keeps a checkpoint's adapters until :meth:`restore` can put them in the model."""
-        self.active = state.get("active", "default")
-        self._restored = dict(state.get("adapters", {}))
+        self.active = state["active"]
+        self._restored = dict(state["adapters"])
 
     def restore(self, trainer) -> None:
         """After a checkpoint load: re-create each task's adapter with its saved weights."""

@@ -67,7 +67,7 @@ class EWC(Method):
 
     @staticmethod
     def estimate_fisher_per_step(trainer, params: dict, steps: list) -> dict[str, torch.Tensor]:
-        """The same, one backward pass per step."""
+        """The same, one backward pass per step (``steps``: at least one)."""
         f = {k: torch.zeros_like(p) for k, p in params.items()}
         for b, i in steps:
             logp = trainer.policy.log_probs(obs_rows(b, slice(i, i + 1)), b["tokens"][i:i + 1]).sum()
@@ -75,7 +75,7 @@ class EWC(Method):
             for (k, _), g in zip(params.items(), grads):
                 if g is not None:
                     f[k] += g.detach() ** 2
-        return {k: v / max(len(steps), 1) for k, v in f.items()}
+        return {k: v / len(steps) for k, v in f.items()}
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
         """Adds the task's Fisher and moves the anchor to the current weights."""
@@ -106,5 +106,5 @@ class EWC(Method):
 
     def load_state_dict(self, state: dict) -> None:
         """Takes back the Fisher and the anchor of a checkpoint."""
-        self.fisher = dict(state.get("fisher", {}))
-        self.anchor = dict(state.get("anchor", {}))
+        self.fisher = dict(state["fisher"])
+        self.anchor = dict(state["anchor"])

@@ -19,7 +19,7 @@ import torch
 
 from ..policies.base import batch_obs, obs_rows
 from ..rollout import collect_demos
-from .base import Method, demo_nll, demo_targets
+from .base import Method, demo_nll
 
 
 def _cat(stores: list[dict]) -> dict:
@@ -59,7 +59,7 @@ class _Replay(Method):
     def load_state_dict(self, state: dict) -> None:
         """Takes back the stored steps as numpy arrays."""
         self.buffers = {t: {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in b.items()}
-                        for t, b in state.get("buffers", {}).items()}
+                        for t, b in state["buffers"].items()}
 
 
 class ExpertReplay(_Replay):
@@ -79,7 +79,7 @@ class ExpertReplay(_Replay):
                                   progress=lambda *_: None)
                 self.buffers[t] = {"rgb": d["rgb"], "proprio": d["proprio"].astype(np.float32),
                                    "instruction": list(d["instruction"]),
-                                   "tokens": demo_targets(trainer.policy, d)}
+                                   "tokens": trainer.policy.demo_targets(d)}
 
     def end_stage(self, trainer, stage: int, out_dir: str) -> None:
         """Marks the stage's tasks as trained: the next stage replays them."""
@@ -95,7 +95,7 @@ class ExpertReplay(_Replay):
     def load_state_dict(self, state: dict) -> None:
         """Takes back the demonstrations and the tasks trained."""
         super().load_state_dict(state)
-        self.trained = list(state.get("trained", []))
+        self.trained = list(state["trained"])
 
     def loss(self, trainer, mb: dict):
         """λ · behaviour cloning of the stored expert targets (cross-entropy of their tokens), on
@@ -114,7 +114,7 @@ class DarkExperienceReplay(_Replay):
 
     def __init__(self, config: dict):
         super().__init__(config)
-        if config.get("policy", {}).get("head") == "flow":
+        if config["policy"]["head"] == "flow":
             raise ValueError("run.method = \"der\" matches the stored action-token distributions, which the "
                              "flow head (policy.head = \"flow\") does not have: use a token head or run.method = \"er\"")
         self._episodes: list[dict] = []   # the current task's most recent episodes

@@ -59,7 +59,7 @@ class RETAIN(Method):
 
     def load_state_dict(self, state: dict) -> None:
         """Re-applies the merged deltas to a freshly loaded base."""
-        self.merged = dict(state.get("merged", {}))
+        self.merged = dict(state["merged"])
 
     def apply_merged(self, trainer) -> None:
         """Adds the merged deltas to the base weights of a freshly loaded policy."""

@@ -28,7 +28,7 @@ import torch
 
 from ..policies.base import obs_rows
 from ..rollout import collect_demos
-from .base import Method, demo_nll, demo_targets
+from .base import Method, demo_nll
 
 
 class SFT(Method):
@@ -70,7 +70,7 @@ class SFT(Method):
         n = len(self.data["tokens"])
         idx = self.rng.choice(n, size=min(self.batch, n), replace=False)
         if "targets" not in self.data:
-            self.data["targets"] = demo_targets(trainer.policy, self.data)
+            self.data["targets"] = trainer.policy.demo_targets(self.data)
         obs = obs_rows(self.data, idx)
         nll = demo_nll(trainer.policy, obs, self.data["targets"][idx])   # mean over steps and factors
         return nll, {"sft_nll": float(nll.detach())}
@@ -81,4 +81,4 @@ class SFT(Method):
 
     def load_state_dict(self, state: dict) -> None:
         """Takes back the steps per update."""
-        self.steps_per_update = int(state.get("steps_per_update", 1))
+        self.steps_per_update = int(state["steps_per_update"])
