@@ -6,8 +6,9 @@ the environment, the quickstart's work (tabletop 32², its base VLA sampling).
     make bench-fill     # or: .venv/bin/python benches/fill.py
     .venv/bin/python benches/fill.py --tail   # the filled host, actors.fill_tail off vs on
 
-Each layout runs the base model's evaluation (64 initial states of each of the five tasks,
-greedy) and then trains one stage of push-red-left (512 episodes, the learner allowed to run
+Each layout runs the base model's evaluation (all 128 initial states of each of the five
+tasks, greedy: 640 episodes, so that the processes' start and the last episodes weigh little
+against the steady rate; `--eval-states 64` halves it) and then trains one stage of push-red-left (512 episodes, the learner allowed to run
 8 versions behind so that rollouts do not wait for its updates). Two rates per layout:
 the evaluation's env steps over its wall time (from the first actor process ready to the
 base's row; the learner is idle then, so the actors have the host), and the stage's (the
@@ -64,7 +65,7 @@ LAYOUTS = {
 }
 
 
-def one(layout: str, flags: list[str], sets: list[str], root: Path, episodes: int) -> tuple[float, float]:
+def one(layout: str, flags: list[str], sets: list[str], root: Path, episodes: int, eval_states: int) -> tuple[float, float]:
     """(the base evaluation's, the stage's) env steps/s with the actor command's `flags` and
     the run's `sets`."""
     run, port = root / layout, free_port()
@@ -72,7 +73,8 @@ def one(layout: str, flags: list[str], sets: list[str], root: Path, episodes: in
     env |= {"RUST_LOG": "warn", "CRL_CPU_CLAIMS": str(root / f"claims-{layout}")}
     coord = subprocess.Popen([crl_bin("coordinator"), "start", str(ROOT / "configs/quickstart.toml"), "--run-dir", str(run),
                               "--listen", f"tcp/127.0.0.1:{port}", "--actors", "0", *sum((["--set", s] for s in SETS), []),
-                              "--set", f"stage.episodes_per_task={episodes}", *sum((["--set", s] for s in sets), [])],
+                              "--set", f"stage.episodes_per_task={episodes}",
+                              "--set", f"stage.eval_init_states={eval_states}", *sum((["--set", s] for s in sets), [])],
                              cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     actor = subprocess.Popen([crl_bin("actor"), "--connect", f"tcp/127.0.0.1:{port}", "--id", layout, *flags],
                              cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -86,6 +88,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--episodes", type=int, default=512, help="the stage's training episodes")
+    ap.add_argument("--eval-states", type=int, default=128, help="initial states per task the base's evaluation runs")
     ap.add_argument("--tail", action="store_true", help="compare actors.fill_tail off and on (the filled host both times)")
     a = ap.parse_args()
     c = len(os.sched_getaffinity(0))
@@ -95,11 +98,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="crl-bench-fill-") as tmp:
         for k in range(a.repeats):
             for name, flags, sets in layouts:
-                ev, tr = one(name, flags, sets, Path(tmp) / f"r{k}", a.episodes)
+                ev, tr = one(name, flags, sets, Path(tmp) / f"r{k}", a.episodes, a.eval_states)
                 got["evaluation"][name].append(ev)
                 got["training"][name].append(tr)
                 print(f"repeat {k + 1}: {name} evaluation {ev:.1f}, training {tr:.1f} env steps/s", flush=True)
-    out = {"bench": "fill-tail" if a.tail else "fill", "cpus": c}
+    out = {"bench": "fill-tail" if a.tail else "fill", "cpus": c, "eval_states": a.eval_states}
     for phase, per_layout in got.items():
         med = {k: statistics.median(v) for k, v in per_layout.items()}
         out[phase] = {f"{base}_steps_per_s": round(med[base], 1), f"{other}_steps_per_s": round(med[other], 1),

@@ -109,7 +109,7 @@ class TabletopEnv:
 
     # -- protocol
     def reset(self, seed: int = 0, init_state: int = 0) -> dict:
-        """Puts the scene in initial state ``init_state`` (mod 50). The simulation has no
+        """Puts the scene in initial state ``init_state`` (mod ``N_INIT``, 128). The simulation has no
         noise, so ``seed`` does not change the episode; it is accepted for the protocol."""
         self._seed = int(seed)
         pos, yaw = _init_state(self.task, int(init_state) % N_INIT)
