@@ -47,7 +47,7 @@ PYTHON = [
     ("GRPO loss", ["crl/grpo.py"], ["tests/test_grpo.py"]),
 ] + [
     # The methods one file each (`--only methods` runs them together, `--only EWC` one of
-    # them), so that the 1,020 mutants can be measured in pieces.
+    # them), so that each method has a score of its own and the set can run in pieces.
     (f"methods: {name}", files, ["tests/test_methods.py"]) for name, files in [
         ("the interface and registry", ["crl/methods/__init__.py", "crl/methods/base.py"]),
         ("EWC", ["crl/methods/ewc.py", "crl/methods/fisher.py"]),
