@@ -8,8 +8,9 @@ the environment, the quickstart's work (tabletop 32², its base VLA sampling).
 
 Each layout runs the base model's evaluation (all 128 initial states of each of the five
 tasks, greedy: 640 episodes, so that the processes' start and the last episodes weigh little
-against the steady rate; `--eval-states 64` halves it) and then trains one stage of push-red-left (512 episodes, the learner allowed to run
-8 versions behind so that rollouts do not wait for its updates). Two rates per layout:
+against the steady rate; `--eval-states 64` halves it) and then trains one stage of
+push-red-left (512 episodes, the learner allowed to run 8 versions behind so that rollouts
+do not wait for its updates). Two rates per layout:
 the evaluation's env steps over its wall time (from the first actor process ready to the
 base's row; the learner is idle then, so the actors have the host), and the stage's (the
 env steps of its updates over the time from the base's row to the last update, the

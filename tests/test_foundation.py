@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import time
 
@@ -42,7 +43,6 @@ def slow_run_with_an_extra_actor(tmp_path, actor_id, *sets: str, envs: int = 4, 
 def leases_completed(log, line):
     """The count of acknowledged leases an actor's ``line`` ("run finished", "stopped
     serving") reports."""
-    import re
 
     m = re.search(rf"{line} actor=\S+ leases_completed=(\d+)", h.plain_log(log))
     assert m, f"no {line!r} line with leases_completed in {log}"
@@ -51,7 +51,6 @@ def leases_completed(log, line):
 
 def leased_work(log):
     """(lease id, work id, kind) of each lease an actor's debug log says it took."""
-    import re
 
     found = re.findall(r"leased actor=\S+ lease=(\d+) work=(\d+) task=\S+ kind=(\w+)", h.plain_log(log))
     return [(int(a), int(b), k) for a, b, k in found]
@@ -60,7 +59,6 @@ def leased_work(log):
 def _tail_leases(log, after_last_lease: bool = True) -> list[int]:
     """The leases an actor's debug log says it took to fill a tail (after its last lease, or
     in the whole run)."""
-    import re
     text = h.plain_log(log)
     if after_last_lease:
         text = text[text.rfind(" leased actor="):]
@@ -126,7 +124,6 @@ def test_an_actor_that_fills_its_tail_from_a_second_lease_delivers_every_episode
                       "--set", "actors.envs_per_actor=8", environ=LEASES_LOGGED)
     assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
     log = run / "logs" / "actor-0.log"
-    import re
     completed = leases_completed(log, "run finished")
     tails = int(re.search(r"run finished .*tails_filled=(\d+)", h.plain_log(log)).group(1))
     assert completed == STAGES * 4 + EVAL_CHUNKS, (completed, tails)
@@ -170,7 +167,6 @@ def test_at_policy_lag_one_actors_roll_out_the_next_round_while_the_learner_upda
 def test_a_killed_actor_loses_nothing(tmp_path):
     """SIGKILL an actor while it holds a lease: the lease goes back to the queue, the other
     actor reruns it, the learner drops the duplicates and still gets every episode once."""
-    import re
 
     run, p, victim, log, _ = slow_run_with_an_extra_actor(tmp_path, "victim")
     coord_log = run.parent / "run.coordinator.log"
@@ -282,7 +278,6 @@ def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path, fill):
 def test_the_only_local_actor_killed_comes_back_and_the_run_completes(tmp_path):
     """SIGKILL the run's only actor mid-training: the coordinator starts it again (after a
     back-off, counted in the status) and the run completes with every episode once."""
-    import re
 
     run = tmp_path / "run"
     port = h.free_port()
@@ -323,7 +318,6 @@ def test_an_actor_that_cannot_start_says_why_and_a_run_without_actors_fails_afte
 def test_work_longer_than_its_lease_renews_it_instead_of_running_again(tmp_path):
     """Leases of 2 s and items of ~3 s (12 steps of 0.25 s): the actor renews its lease while
     it works, so nothing expires and nothing runs twice."""
-    import re
 
     run = tmp_path / "run"
     port = h.free_port()
