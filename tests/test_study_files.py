@@ -46,8 +46,9 @@ def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
     row = MINIATURE_ROW[study.stem]
     out = tmp_path / study.stem
     log = tmp_path / f"{study.stem}.log"
+    record = tmp_path / "record"
     p = h.start(["coordinator", "study", str(study), "--miniature", "--rows", row, "--out", str(out),
-                 "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log)
+                 "--record", str(record), "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log)
     assert h.wait(p, 900, log) == 0, log.read_text()[-4000:]
     run = out / f"{row}-s0"
     m = h.matrix(run)
@@ -65,3 +66,22 @@ def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
         a = json.loads((run / "analysis.json").read_text())
         assert a["geometry"]["layers"] >= 0 and 0 <= a["fisher_energy"]["mean"] <= 1, a
         assert "`coordinator analyze`" in report and f"| {row} | 1 | {a['mode']} |" in report, report
+    # The run's record: what the tables are computed from, without the weights.
+    kept = record / f"{study.stem}-miniature" / f"{row}-s0"
+    assert json.loads((kept / "success_matrix.json").read_text()) == m
+    assert sorted(p.name for p in (kept / "eval").iterdir()) == sorted(p.name for p in (run / "eval").iterdir())
+    assert not (kept / "adapters").exists() and not (kept / "metrics.jsonl").exists(), sorted(kept.iterdir())
+    if study.stem != "paper-table3":
+        return
+    # Another checkout with the record and no runs: the run is restored, not run again, and
+    # the report's row is the same (once, on the study whose record holds an analysis too).
+    again, log2 = tmp_path / "again", tmp_path / "again.log"
+    p = h.start(["coordinator", "study", str(study), "--miniature", "--rows", row, "--out", str(again),
+                 "--record", str(record), "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log2)
+    assert h.wait(p, 300, log2) == 0, log2.read_text()[-4000:]
+    text = log2.read_text()
+    assert "restored from its record" in text and "run 1/1" in text and "already complete" in text, text[-4000:]
+    assert not (again / f"{row}-s0" / "adapters").exists(), "restored, not run"
+    row_line = next(ln for ln in (again / "report.md").read_text().splitlines() if ln.startswith(f"| {row} |"))
+    assert row_line == next(ln for ln in report.splitlines() if ln.startswith(f"| {row} |"))
+    assert "`coordinator analyze`" in (again / "report.md").read_text()

@@ -4,8 +4,8 @@
 //! advances the task stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the
 //! success matrix and computes the paper's metrics ([`metrics`]), shows progress
 //! ([`progress`]), and writes the run directory ([`state`], [`report`]). [`study`] runs
-//! methods × seeds one after another; the `crl-bench` crate (`bench/`) measures the lease
-//! path with many simulated actors.
+//! methods × seeds one after another and keeps their [`record`]s; the `crl-bench` crate
+//! (`bench/`) measures the lease path with many simulated actors.
 
 pub mod bootstrap;
 pub mod children;
@@ -18,6 +18,7 @@ pub mod never_seen;
 pub mod options;
 pub mod progress;
 pub mod queue;
+pub mod record;
 pub mod refusals;
 pub mod report;
 pub mod run;

@@ -60,6 +60,11 @@ enum Cmd {
         /// Resolve every run's config (rows × seeds) and its suite's plan; run nothing.
         #[arg(long)]
         check: bool,
+        /// Keep each finished run's record (its matrix, evaluations, config and analysis,
+        /// not its weights) in DIR/{study.name}/, and restore a run from there instead of
+        /// running it again: how a study resumes on another machine from a git checkout.
+        #[arg(long, value_name = "DIR")]
+        record: Option<PathBuf>,
     },
     /// The paper's analysis of a finished run: Fisher energy, effective rank and nuclear norm
     /// of ΔW (written to analysis.json and the run's report.md).
@@ -144,8 +149,9 @@ enum Cmd {
     /// docs/claims.md: the paper's findings against the runs of configs/study/paper-*.toml
     /// (claim, the paper's figure, crl's with mean ± s.e., holds or cannot tell).
     Claims {
-        /// Where the studies' runs are (runs/{study}/...).
-        #[arg(long, default_value = "runs")]
+        /// Where the studies' runs are ({study}/{run}/): the records `make paper` keeps in
+        /// results/ (committed), or runs/ for runs not recorded.
+        #[arg(long, default_value = "results")]
         runs: PathBuf,
         /// The markdown file to write.
         #[arg(long, default_value = "docs/claims.md")]
@@ -213,8 +219,8 @@ async fn main() -> Result<()> {
         Cmd::Start(o) => {
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
-        Cmd::Study { study, actors, listen, out, rows, miniature, check } => {
-            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature, check };
+        Cmd::Study { study, actors, listen, out, rows, miniature, check, record } => {
+            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature, check, record };
             coordinator::study::run(&study, o, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,

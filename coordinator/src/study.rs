@@ -5,6 +5,7 @@
 //! `--rows` runs only the rows named; the report then has every row whose runs are complete.
 
 use crate::options::StartOptions;
+use crate::record;
 use crate::report;
 use crate::run;
 use crate::state::RunState;
@@ -28,6 +29,9 @@ pub struct StudyOptions {
     pub miniature: bool,
     /// Resolve every run's config and plan, run nothing.
     pub check: bool,
+    /// Where runs' records are kept ([`record`]): each finished run saved into
+    /// `{record}/{study}/{run}/`, and a run found there restored instead of run again.
+    pub record: Option<PathBuf>,
 }
 
 /// What `--miniature` sets on every row before the study's own `miniature` overrides: one
@@ -52,7 +56,7 @@ pub const MINIATURE: &[&str] = &[
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
 /// run in progress (it can be resumed by running the study again).
 pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<PathBuf> {
-    let StudyOptions { rows: only, actors, listen, out, miniature, check } = o;
+    let StudyOptions { rows: only, actors, listen, out, miniature, check, record: records } = o;
     let only = &only;
     let mut s = StudyConfig::load(path)?.study;
     // What every run sets after its row's own overrides: the miniature's budgets.
@@ -82,6 +86,21 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
     let mut took: Vec<std::time::Duration> = vec![];
     for ((label, row_sets), chosen) in rows.iter().zip(chosen) {
         let row_dirs: Vec<PathBuf> = s.seeds.iter().map(|seed| root.join(format!("{label}-s{seed}"))).collect();
+        if let Some(records) = records.as_ref().filter(|_| !check) {
+            for dir in &row_dirs {
+                let rec = records.join(&s.name).join(dir.file_name().unwrap());
+                if record::restore(&rec, dir)? {
+                    tracing::info!("study {}: {} restored from its record {}", s.name, dir.display(), rec.display());
+                }
+            }
+        }
+        // Keeps the record of a finished run (no-op without --record).
+        let keep = |dir: &Path| -> Result<()> {
+            if let Some(records) = &records {
+                record::save(dir, &records.join(&s.name).join(dir.file_name().unwrap()))?;
+            }
+            Ok(())
+        };
         if !chosen {
             // Not asked for: in the report when its runs are complete, else named as not run.
             if row_dirs.iter().all(|d| RunState::is_finished(d)) {
@@ -109,6 +128,7 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
                 if s.analyze && !dir.join("analysis.json").exists() {
                     report::python_module("crl.analysis", std::slice::from_ref(&dir))?;
                 }
+                keep(&dir)?;
                 continue;
             }
             let eta = study_eta(&took, total - k + 1);
@@ -130,6 +150,7 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
             if s.analyze {
                 report::python_module("crl.analysis", std::slice::from_ref(&dir))?;
             }
+            keep(&dir)?;
             took.push(began.elapsed());
         }
     }
