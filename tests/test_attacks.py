@@ -234,7 +234,70 @@ def _fixture_run_by_one_actor(tmp_path: Path, name: str, sets: list[str], during
     return run
 
 
-def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_unchanged(tmp_path):
+#: The flood test's inbox bound (`learner.inbox_mb`) and the size of each frame it sends.
+INBOX_MB, FLOOD_FRAME = 8, 2 << 20
+
+
+class _Rss:
+    """Samples a process's resident memory (``VmRSS``, MiB) every 20 ms on a thread of its
+    own, with the time of each sample."""
+
+    def __init__(self, pid: int):
+        self.pid, self.samples, self._stop = pid, [], threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.02):
+            try:
+                status = Path(f"/proc/{self.pid}/status").read_text()
+            except OSError:
+                return
+            rss = re.search(r"^VmRSS:\s+(\d+) kB", status, re.M)
+            if rss is None:  # exited, not yet reaped
+                return
+            self.samples.append((time.time(), int(rss.group(1)) / 1024))
+
+    def peaks(self, split: float) -> tuple[float, float]:
+        """The largest sample before `split` (a time) and from it on; stops sampling."""
+        self._stop.set()
+        self._thread.join()
+        return (max((m for t, m in self.samples if t < split), default=0.0),
+                max((m for t, m in self.samples if t >= split), default=0.0))
+
+
+def _logged_at(log: str, line: str) -> float:
+    """The time (seconds since the epoch) of the first log line that contains `line`."""
+    from datetime import datetime
+
+    stamp = next(l.split()[0] for l in log.splitlines() if line in l)
+    return datetime.fromisoformat(stamp.replace("Z", "+00:00")).timestamp()
+
+
+#: What the hostile-peer tests set, their undisturbed run included: leases expire after 5 s
+#: (the greedy peer's leases run again) and the learner's inbox holds `INBOX_MB`.
+PEER_SETS = ["--set", "actors.lease_timeout_s=5", "--set", f"learner.inbox_mb={INBOX_MB}"]
+
+
+@pytest.fixture(scope="module")
+def undisturbed(tmp_path_factory) -> tuple[dict, tuple[float, float]]:
+    """The fixture run by one actor with no other peer on the fabric, which the hostile-peer
+    tests compare their runs with: its matrix, and its learner's peak resident memory while
+    starting and while training (`_Rss.peaks`)."""
+    tmp = tmp_path_factory.mktemp("undisturbed")
+    watch: list[_Rss] = []
+
+    def during(port: int, run: Path) -> None:
+        log = tmp / "whole.coordinator.log"
+        h.wait_for(lambda: 'started name="learner"' in h.plain_log(log), 120, "the learner's start")
+        watch.append(_Rss(h.pid_of(log, "learner")))
+
+    run = _fixture_run_by_one_actor(tmp, "whole", PEER_SETS, during)
+    learner = h.plain_log(run / "logs" / "learner.log")
+    return h.matrix(run), watch[0].peaks(_logged_at(learner, "learner ready"))
+
+
+def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_unchanged(tmp_path, undisturbed):
     """A peer asks the base evaluation's queue for five leases at once (it gets
     `actors.max_leases_per_actor`, then is told to wait; the leases it never completes expire
     and run again), and floods `metrics/actor/` with events of its own and of another
@@ -243,12 +306,11 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
     episodes the first one holds: refused, as its actor does not hold their lease. The same
     in a secured run, from peers that hold valid actor certificates (`actor-rogue`,
     `actor-thief`): the bounds are their identities'."""
-    sets = ["--set", "actors.lease_timeout_s=5"]
-    whole = _fixture_run_by_one_actor(tmp_path, "whole", sets)
+    sets = PEER_SETS
     certs = tmp_path / "certs"
     made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "thief", "--actor", "worker")
     assert made.returncode == 0, made.stdout + made.stderr
-    a = h.matrix(whole)
+    a = undisturbed[0]
     thief = "thief"
     for name, me, connect in [("plain", "greedy", lambda port, who: _client(port)),
                               ("secured", "rogue", lambda port, who: _client(port, tls=(certs, f"actor-{who}")))]:
@@ -297,47 +359,7 @@ def test_a_greedy_or_flooding_peer_is_held_to_its_bounds_and_the_matrix_is_uncha
         h.evaluated_once(run, 8)
 
 
-#: The flood test's inbox bound (`learner.inbox_mb`) and the size of each frame it sends.
-INBOX_MB, FLOOD_FRAME = 8, 2 << 20
-
-
-class _Rss:
-    """Samples a process's resident memory (``VmRSS``, MiB) every 20 ms on a thread of its
-    own, with the time of each sample."""
-
-    def __init__(self, pid: int):
-        self.pid, self.samples, self._stop = pid, [], threading.Event()
-        self._thread = threading.Thread(target=self._sample, daemon=True)
-        self._thread.start()
-
-    def _sample(self) -> None:
-        while not self._stop.wait(0.02):
-            try:
-                status = Path(f"/proc/{self.pid}/status").read_text()
-            except OSError:
-                return
-            rss = re.search(r"^VmRSS:\s+(\d+) kB", status, re.M)
-            if rss is None:  # exited, not yet reaped
-                return
-            self.samples.append((time.time(), int(rss.group(1)) / 1024))
-
-    def peaks(self, split: float) -> tuple[float, float]:
-        """The largest sample before `split` (a time) and from it on; stops sampling."""
-        self._stop.set()
-        self._thread.join()
-        return (max((m for t, m in self.samples if t < split), default=0.0),
-                max((m for t, m in self.samples if t >= split), default=0.0))
-
-
-def _logged_at(log: str, line: str) -> float:
-    """The time (seconds since the epoch) of the first log line that contains `line`."""
-    from datetime import datetime
-
-    stamp = next(l.split()[0] for l in log.splitlines() if line in l)
-    return datetime.fromisoformat(stamp.replace("Z", "+00:00")).timestamp()
-
-
-def test_a_peer_flooding_the_learner_with_large_frames_is_held_to_its_inbox_bytes_and_the_matrix_is_unchanged(tmp_path):
+def test_a_peer_flooding_the_learner_with_large_frames_is_held_to_its_inbox_bytes_and_the_matrix_is_unchanged(tmp_path, undisturbed):
     """A peer puts 2 MiB frames on `traj/` as fast as the run takes them, with
     `CongestionControl.BLOCK` (its puts wait, rather than drop, when queues are full): bytes that decode to nothing, and
     well-formed trajectories under a forged lease tag of 2 MiB. The learner's inbox holds
@@ -348,13 +370,14 @@ def test_a_peer_flooding_the_learner_with_large_frames_is_held_to_its_inbox_byte
     arrive (counted as bad frames and refused episodes), the inbox did fill (the learner
     logs that it waited), and the matrix is the undisturbed run's. The same in a secured
     run, from a peer with a valid actor certificate (`actor-rogue`)."""
-    sets = ["--set", f"learner.inbox_mb={INBOX_MB}"]
+    sets = PEER_SETS
     certs = tmp_path / "certs"
     made = h.run_cli("coordinator", "gen-certs", str(certs), "--actor", "rogue", "--actor", "worker")
     assert made.returncode == 0, made.stdout + made.stderr
-    peaks: dict[str, tuple[float, float]] = {}
+    a, whole = undisturbed
+    peaks: dict[str, tuple[float, float]] = {"whole": whole}
     sent: dict[str, int] = {}
-    for name, connect in [("whole", None), ("plain", lambda port: _client(port)),
+    for name, connect in [("plain", lambda port: _client(port)),
                           ("secured", lambda port: _client(port, tls=(certs, "actor-rogue")))]:
         me = "greedy" if name == "plain" else "rogue"
         watch: list[_Rss] = []
@@ -381,13 +404,12 @@ def test_a_peer_flooding_the_learner_with_large_frames_is_held_to_its_inbox_byte
             log = tmp_path / f"{name}.coordinator.log"
             h.wait_for(lambda: 'started name="learner"' in h.plain_log(log), 120, "the learner's start")
             watch.append(_Rss(h.pid_of(log, "learner")))
-            if connect is not None:
-                z = connect(port)
-                h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
-                epoch = json.loads((run / "state.json").read_text())["epoch"]
-                t = threading.Thread(target=lambda: (flood(z, epoch), z.close()), daemon=True)
-                t.start()
-                flooders.append(t)
+            z = connect(port)
+            h.wait_for(lambda: (run / "state.json").exists(), 120, "the run's state")
+            epoch = json.loads((run / "state.json").read_text())["epoch"]
+            t = threading.Thread(target=lambda: (flood(z, epoch), z.close()), daemon=True)
+            t.start()
+            flooders.append(t)
 
         try:
             run = _fixture_run_by_one_actor(tmp_path, name, sets, during, certs if name == "secured" else None)
@@ -397,9 +419,6 @@ def test_a_peer_flooding_the_learner_with_large_frames_is_held_to_its_inbox_byte
                 t.join(timeout=60)
         learner = h.plain_log(run / "logs" / "learner.log")
         peaks[name] = watch[0].peaks(_logged_at(learner, "learner ready"))
-        if name == "whole":
-            a = h.matrix(run)
-            continue
         summary = h.learner_summary(run)
         assert summary["bad_frames"] >= 1 and summary["refused"] >= 1, (name, summary)
         assert "the learner's inbox is full" in learner, (name, learner[-3000:])
