@@ -1,7 +1,7 @@
 //! `coordinator claims`: `docs/claims.md`, each of the paper's findings against crl's runs of
-//! the paper study files (`configs/study/paper-*.toml`, run into `runs/{study}/`): the paper's
-//! figure, crl's (mean ± s.e. over seeds, the run directories), and whether it holds on
-//! tabletop. Nothing in the table is typed by hand: a claim whose runs are missing says so.
+//! the paper study files (`configs/study/paper-*.toml`, recorded in `results/{study}/`): the
+//! paper's figure, crl's (mean ± s.e. over seeds, the run directories), and whether it holds
+//! on tabletop. Nothing in the table is typed by hand: a claim whose runs are missing says so.
 //!
 //! A verdict compares a 95 % interval over seeds (mean ± t·s.e., Student's t for the seeds
 //! there are) with the claim's bound: inside the bound is "yes", outside "no", straddling it
@@ -208,7 +208,10 @@ struct Claim {
 
 /// `study`'s `label` row is missing.
 fn missing(study: &str, label: &str) -> (String, Verdict) {
-    ("–".into(), Verdict::NotRun(format!("`coordinator study configs/study/{study}.toml --rows {label}`")))
+    (
+        "–".into(),
+        Verdict::NotRun(format!("`coordinator study configs/study/{study}.toml --rows {label} --record results`")),
+    )
 }
 
 /// The paper's findings, in the order of its sections.
@@ -485,7 +488,10 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("crl-claims-{}", std::process::id()));
         let md = markdown(&dir).unwrap();
         assert_eq!(md.matches("not run yet").count(), CLAIMS.len(), "{md}");
-        assert!(md.contains("`coordinator study configs/study/paper-table1.toml --rows seqft`"), "{md}");
+        assert!(
+            md.contains("`coordinator study configs/study/paper-table1.toml --rows seqft --record results`"),
+            "{md}"
+        );
         assert!(!md.contains("**yes**") && !md.contains("**no**"), "{md}");
     }
 }
