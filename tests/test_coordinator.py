@@ -119,9 +119,10 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     # update changes the adapter; the matrices and the last adapter's bytes must still agree.
     sets = ["--actors", "1", "--set", 'suite.train=["reach-left","reach-right","reach-up"]', "--set", "actors.record=true",
             "--set", "suite.perturbations={reach-left={gain=0.2}, reach-right={gain=0.2, delay=0.01}, reach-up={gain=0.2, delay=0.01}}"]
+    # Two runs at a time (each pins its actor to a CPU of its own): the undisturbed one beside
+    # the resumed one, the killed learner's beside the forging peer's, the secured one alone.
     whole = tmp_path / "whole"
-    p = h.coordinator(FIXTURE, whole, h.free_port(), *sets)
-    assert h.wait(p, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
+    calm = h.coordinator(FIXTURE, whole, h.free_port(), *sets)
 
     def in_stage_2(run):
         state = run / "state.json"
@@ -140,15 +141,11 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     assert h.wait(r, 400, tmp_path / "resume.log") == 0, h.logs(cut) + (tmp_path / "resume.log").read_text()[-3000:]
     assert "resuming" in (tmp_path / "resume.log").read_text()
     assert json.loads((cut / "state.json").read_text())["epoch"] == 2
+    assert h.wait(calm, 400, tmp_path / "whole.coordinator.log") == 0, h.logs(whole)
 
     killed = tmp_path / "killed"
-    log = tmp_path / "killed.coordinator.log"
-    p = h.coordinator(FIXTURE, killed, h.free_port(), *sets)
-    in_stage_2(killed)
-    os.kill(h.pid_of(log, "learner"), signal.SIGKILL)
-    assert h.wait(p, 400, log) == 0, h.logs(killed)
-    plain = h.plain_log(log)
-    assert "the learner exited; starting it again" in plain, plain[-3000:]
+    killed_log = tmp_path / "killed.coordinator.log"
+    k = h.coordinator(FIXTURE, killed, h.free_port(), *sets)
 
     # A peer on the router that sends garbage, another protocol version, a frame above the
     # limit, and well-formed nonsense: an episode of a task the stage does not train, an
@@ -162,6 +159,8 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     port = h.free_port()
     log = tmp_path / "forged.coordinator.log"
     p = h.coordinator(FIXTURE, forged, port, *sets, "--set", "zenoh.max_frame_mb=1")
+    in_stage_2(killed)
+    os.kill(h.pid_of(killed_log, "learner"), signal.SIGKILL)
     in_stage_2(forged)
     epoch = json.loads((forged / "state.json").read_text())["epoch"]
     h.inject(port, [
@@ -175,6 +174,9 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
         *forged_adapters(forged, epoch),
     ])
     assert h.wait(p, 400, log) == 0, h.logs(forged)
+    assert h.wait(k, 400, killed_log) == 0, h.logs(killed)
+    plain = h.plain_log(killed_log)
+    assert "the learner exited; starting it again" in plain, plain[-3000:]
     assert h.learner_summary(forged)["bad_frames"] == 3
     learner = h.plain_log(forged / "logs" / "learner.log")
     assert "protocol version mismatch: frame has v99" in learner and "frame too large" in learner, learner[-3000:]

@@ -3,11 +3,12 @@ coordinator and its router run in one; the learner in another, with a standby le
 third; each actor in another, every one from its own copy of the built checkout at another
 path, with an empty cache and the coordinator's checkout hidden, so that everything beyond
 `git clone` + `make build` (the config, the base checkpoint, a stage's checkpoint) must come
-over Zenoh. The fleet runs undisturbed, then again through the faults that happen to such a
-fleet, one after another in one run: a SIGKILLed actor, a SIGKILLed learner (the standby
-takes over), a SIGKILLed coordinator resumed while the spare processes live on, and the
-serving learner's link cut for 30 s, each at a random moment after its mark. `make test`
-runs it on the fixture config; `make test-fleet` (CRL_FLEET=quickstart) on the quickstart."""
+over Zenoh. The fleet runs undisturbed and, at the same time on hosts of its own, through the
+faults that happen to such a fleet, one after another in one run: a SIGKILLed actor, a
+SIGKILLed learner (the standby takes over), a SIGKILLed coordinator resumed while the spare
+processes live on, and the serving learner's link cut for 20 s, each at a random moment after
+its mark. `make test` runs it on the fixture config; `make test-fleet` (CRL_FLEET=quickstart)
+on the quickstart."""
 from __future__ import annotations
 
 import json
@@ -75,8 +76,9 @@ class Fleet:
 
 FLEETS = {
     "fixture": Fleet("fixture", FIXTURE, SETS, envs=4, spread=4.0, timeout=600),
-    # `make test-fleet`: the quickstart itself, full budget (~20 min on 2 cores).
-    "quickstart": Fleet("quickstart", h.ROOT / "configs" / "quickstart.toml", [], envs=8, spread=40.0, timeout=1800),
+    # `make test-fleet`: the quickstart itself, full budget (~20 min on 2 cores alone; the two
+    # fleets share them).
+    "quickstart": Fleet("quickstart", h.ROOT / "configs" / "quickstart.toml", [], envs=8, spread=40.0, timeout=3600),
 }
 
 
@@ -185,20 +187,35 @@ class FleetRun:
 
 def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_and_a_cut_link(tmp_path, hosts):
     """The fleet of `CRL_FLEET` (the fixture by default; `make test-fleet` runs the quickstart)
-    undisturbed, then again with a fault at a random moment after each mark (the seed is
-    printed; CRL_FAULT_SEED replays it): an actor SIGKILLed and started again by its user, the
-    serving learner SIGKILLed (the standby takes over from the last stage's checkpoint), the
-    coordinator SIGKILLed and resumed while the spares live on, the serving learner's link cut
-    for 30 s. Both runs account for every episode exactly; the faulted one's matrix and last
+    undisturbed and, beside it on hosts of its own, with a fault at a random moment after each
+    mark (the seed is printed; CRL_FAULT_SEED replays it): an actor SIGKILLed and started again
+    by its user, the serving learner SIGKILLed (the standby takes over from the last stage's
+    checkpoint), the coordinator SIGKILLed and resumed while the spares live on, the serving
+    learner's link cut for 20 s. Both runs account for every episode exactly; the faulted one's matrix and last
     adapter equal the undisturbed one's."""
     fleet = FLEETS[os.environ.get("CRL_FLEET", "fixture")]
     hosts.route()  # actors send trajectories to the learner's host directly
-    whole = FleetRun(hosts, tmp_path / "whole", fleet)
-    whole.finish()
+    # The undisturbed fleet runs at the same time as the faulted one, on hosts of its own.
+    calm = Hosts(4)
+    try:
+        calm.route()
+        whole = FleetRun(calm, tmp_path / "whole", fleet)
+        try:
+            faulted = faulted_run(hosts, tmp_path, fleet)
+        except BaseException:
+            whole.stop()
+            raise
+        whole.finish()
+    finally:
+        calm.close()
     whole.check_accounting()
     assert len(whole.accepted()) == len(h.matrix(whole.run)["tasks"]) * tomllib.loads(
         (whole.run / "config.toml").read_text())["stage"]["episodes_per_task"], "undisturbed: each episode once, none redone"
+    check_faulted(faulted, whole)
 
+
+def faulted_run(hosts: Hosts, tmp_path: Path, fleet: Fleet) -> FleetRun:
+    """The fleet run again with a fault at a random moment after each mark, to its end."""
     seed = int(os.environ.get("CRL_FAULT_SEED", random.randrange(1 << 30)))
     print(f"fault moments: CRL_FAULT_SEED={seed}")
     rng = random.Random(seed)
@@ -239,16 +256,23 @@ def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_
         f.resume()
         h.wait_for(lambda: f.applied(2, epoch=3), 300, "spare 2 to take the resumed learner's adapter")
         pause(fleet.spread / 4)  # while stage 3 still trains
-        # The serving learner's link is cut for 30 s: it is presumed dead, the other host's
-        # learner takes over, and once the link is back the cut-off one stops.
+        # The serving learner's link is cut for 20 s, twice Zenoh's 10 s link lease: it is
+        # presumed dead, the other host's learner takes over, and once the link is back the
+        # cut-off one stops.
         cut = f.serving()
         hosts.cut(cut, True)
-        time.sleep(30)
+        time.sleep(20)
         hosts.cut(cut, False)
     except BaseException:
         f.stop()
         raise
     f.finish()
+    return f
+
+
+def check_faulted(f: FleetRun, whole: FleetRun) -> None:
+    """The faulted run went through each fault and ends where the undisturbed one did."""
+    run = f.run
     plain = h.plain_log(f.coord_log)
     assert "resuming" in plain and "the learner on" in plain and "is gone" in plain, plain[-3000:]
     epoch = json.loads((run / "state.json").read_text())["epoch"]
