@@ -278,12 +278,12 @@ def table_row(report: str, label: str) -> list[str]:
 
 
 def test_report_aggregates_seeds_into_a_table(tmp_path):
-    runs = []
-    for seed in (1, 2):
-        run = tmp_path / f"s{seed}"
-        p = h.coordinator(FIXTURE, run, h.free_port(), "--actors", "1", "--seed", str(seed))
-        assert h.wait(p, 300, tmp_path / f"s{seed}.coordinator.log") == 0, h.logs(run)
-        runs.append(str(run))
+    # Both seeds at once (each pins its actor to a CPU of its own).
+    started = {seed: h.coordinator(FIXTURE, tmp_path / f"s{seed}", h.free_port(), "--actors", "1", "--seed", str(seed))
+               for seed in (1, 2)}
+    for seed, p in started.items():
+        assert h.wait(p, 300, tmp_path / f"s{seed}.coordinator.log") == 0, h.logs(tmp_path / f"s{seed}")
+    runs = [str(tmp_path / f"s{seed}") for seed in started]
     r = h.run_cli("coordinator", "report", *runs, "--out", str(tmp_path / "agg"))
     assert r.returncode == 0, r.stderr
     # The row's AVG is the two runs' mean ± standard error (n − 1 in the variance).
