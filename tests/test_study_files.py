@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -47,10 +48,22 @@ def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
     out = tmp_path / study.stem
     log = tmp_path / f"{study.stem}.log"
     record = tmp_path / "record"
-    p = h.start(["coordinator", "study", str(study), "--miniature", "--rows", row, "--out", str(out),
-                 "--record", str(record), "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log)
-    assert h.wait(p, 900, log) == 0, log.read_text()[-4000:]
+    argv = ["coordinator", "study", str(study), "--miniature", "--rows", row, "--out", str(out), "--record", str(record)]
+    p = h.start([*argv, "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log)
     run = out / f"{row}-s0"
+    if study.stem == "paper-long":
+        # Interrupted after its first stage (Ctrl-C), the same command continues the run from
+        # there instead of starting it again.
+        state = run / "state.json"
+        h.wait_for(lambda: state.exists() and json.loads(state.read_text())["stages_done"] >= 1, 600, "stage 1's row")
+        p.send_signal(signal.SIGINT)
+        assert h.wait(p, 120, log) != 0
+        assert "the same study command continues it" in log.read_text(), log.read_text()[-4000:]
+        assert not json.loads(state.read_text())["finished"]
+        p = h.start([*argv, "--listen", f"tcp/127.0.0.1:{h.free_port()}"], log)
+        h.wait_for(lambda: "resuming" in h.plain_log(log), 60, "the study to continue the run")
+        assert "moved it aside" not in h.plain_log(log), log.read_text()[-4000:]
+    assert h.wait(p, 900, log) == 0, log.read_text()[-4000:]
     m = h.matrix(run)
     # The miniature's budgets: 4 evaluated states per task, 2 of them trained on.
     st = m["states"]

@@ -1,7 +1,9 @@
 //! `coordinator study STUDY`: (methods + named variants) × seeds over one run config, one run
 //! after another on this machine (remote actors may join each run: `actor --follow`), then
 //! the seeds-aggregated table shaped like the paper's Table 1 in `runs/{study}/report.md`. A
-//! run already complete is not run again, so an interrupted study continues where it stopped.
+//! run already complete is not run again, and one interrupted continues from its last
+//! completed stage (`coordinator start --continue`), so an interrupted study continues where
+//! it stopped.
 //! `--rows` runs only the rows named; the report then has every row whose runs are complete.
 
 use crate::options::StartOptions;
@@ -54,7 +56,7 @@ pub const MINIATURE: &[&str] = &[
 ];
 
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
-/// run in progress (it can be resumed by running the study again).
+/// run in progress (running the study again continues it from its last completed stage).
 pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<PathBuf> {
     let StudyOptions { rows: only, actors, listen, out, miniature, check, record: records } = o;
     let only = &only;
@@ -141,12 +143,17 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
                     actors,
                     listen: listen.clone(),
                     run_dir: Some(dir.clone()),
+                    continue_run: true,
                     ..Default::default()
                 },
                 shutdown.clone(),
             )
             .await
-            .with_context(|| format!("study run {label} seed {seed}"))?;
+            .with_context(|| {
+                format!(
+                    "study run {label} seed {seed} (the same study command continues it from its last completed stage)"
+                )
+            })?;
             if s.analyze {
                 report::python_module("crl.analysis", std::slice::from_ref(&dir))?;
             }
