@@ -114,6 +114,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     equal, no episode id is accepted twice or names two episodes, and the resumed run's
     recordings continue in new segments."""
     import collections
+    import concurrent.futures
 
     # gain 0.2: the base falls short of some goals, so groups have mixed rewards and every
     # update changes the adapter; the matrices and the last adapter's bytes must still agree.
@@ -159,8 +160,13 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
     port = h.free_port()
     log = tmp_path / "forged.coordinator.log"
     p = h.coordinator(FIXTURE, forged, port, *sets, "--set", "zenoh.max_frame_mb=1")
-    in_stage_2(killed)
-    os.kill(h.pid_of(killed_log, "learner"), signal.SIGKILL)
+
+    def kill_the_learner_in_stage_2() -> None:
+        in_stage_2(killed)
+        os.kill(h.pid_of(killed_log, "learner"), signal.SIGKILL)
+
+    # Each run's fault lands as that run reaches stage 2, whichever gets there first.
+    killing = concurrent.futures.ThreadPoolExecutor(1).submit(kill_the_learner_in_stage_2)
     in_stage_2(forged)
     epoch = json.loads((forged / "state.json").read_text())["epoch"]
     h.inject(port, [
@@ -173,6 +179,7 @@ def test_a_killed_coordinator_or_learner_or_a_forging_peer_or_an_intruder_change
         *[("crl/fixture/adapter", h.adapter_version(epoch, v, 2, "default", b"not safetensors", "{}")) for v in range(1, 41)],
         *forged_adapters(forged, epoch),
     ])
+    killing.result()
     assert h.wait(p, 400, log) == 0, h.logs(forged)
     assert h.wait(k, 400, killed_log) == 0, h.logs(killed)
     plain = h.plain_log(killed_log)
