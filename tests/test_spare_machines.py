@@ -191,8 +191,8 @@ def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_
     mark (the seed is printed; CRL_FAULT_SEED replays it): an actor SIGKILLed and started again
     by its user, the serving learner SIGKILLed (the standby takes over from the last stage's
     checkpoint), the coordinator SIGKILLed and resumed while the spares live on, the serving
-    learner's link cut for 20 s. Both runs account for every episode exactly; the faulted one's matrix and last
-    adapter equal the undisturbed one's."""
+    learner's link cut for 20 s. Both runs account for every episode exactly; the faulted one's
+    matrix and last adapter equal the undisturbed one's."""
     fleet = FLEETS[os.environ.get("CRL_FLEET", "fixture")]
     hosts.route()  # actors send trajectories to the learner's host directly
     # The undisturbed fleet runs at the same time as the faulted one, on hosts of its own.
@@ -215,7 +215,7 @@ def test_spare_hosts_fetch_what_they_lack_and_the_run_survives_killed_processes_
 
 
 def faulted_run(hosts: Hosts, tmp_path: Path, fleet: Fleet) -> FleetRun:
-    """The fleet run again with a fault at a random moment after each mark, to its end."""
+    """The fleet run with a fault at a random moment after each mark, to its end."""
     seed = int(os.environ.get("CRL_FAULT_SEED", random.randrange(1 << 30)))
     print(f"fault moments: CRL_FAULT_SEED={seed}")
     rng = random.Random(seed)
