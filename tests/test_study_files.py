@@ -41,6 +41,15 @@ def test_a_row_that_does_not_resolve_names_the_study_row_and_key(tmp_path):
     assert r.returncode != 0 and "row typo" in r.stderr and "learning_rate" in r.stderr, r.stderr[-2000:]
 
 
+def test_more_seeds_for_one_row_resolve_and_a_seed_given_twice_is_refused():
+    table1 = h.ROOT / "configs" / "study" / "paper-table1.toml"
+    r = h.run_cli("coordinator", "study", str(table1), "--check", "--rows", "seqft", "--seeds", "0,1,2,3,4,5,6",
+                  timeout=120)
+    assert r.returncode == 0 and "ok — 7 runs (1 rows × 7 seeds)" in r.stdout, (r.stdout, r.stderr[-2000:])
+    r = h.run_cli("coordinator", "study", str(table1), "--check", "--seeds", "3,4,3", timeout=120)
+    assert r.returncode != 0 and "seed 3 is given twice" in r.stderr, r.stderr[-2000:]
+
+
 @pytest.mark.skipif(not MINIATURES, reason="minutes of tabletop runs: `make test-studies` (CI) sets CRL_STUDY_MINIATURES=1")
 @pytest.mark.parametrize("study", STUDIES, ids=lambda p: p.stem)
 def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):

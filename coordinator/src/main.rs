@@ -52,6 +52,11 @@ enum Cmd {
         /// every row whose runs are complete.
         #[arg(long, value_delimiter = ',')]
         rows: Vec<String>,
+        /// Run these seeds instead of the study file's (comma-separated; the report is over
+        /// them): more seeds for a row whose claim cannot tell at three, e.g. `--rows seqft
+        /// --seeds 0,1,2,3,4,5,6` runs seeds 3 to 6 beside the recorded 0 to 2.
+        #[arg(long, value_delimiter = ',')]
+        seeds: Vec<u64>,
         /// Every row once, first seed only, at a few episodes and states (the study's
         /// `miniature` overrides on top of the defaults), into runs/{study.name}-miniature:
         /// the check that a study file still runs.
@@ -219,8 +224,8 @@ async fn main() -> Result<()> {
         Cmd::Start(o) => {
             coordinator::run::start(o, Shutdown::on_signals()).await?;
         }
-        Cmd::Study { study, actors, listen, out, rows, miniature, check, record } => {
-            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature, check, record };
+        Cmd::Study { study, actors, listen, out, rows, seeds, miniature, check, record } => {
+            let o = coordinator::study::StudyOptions { rows, actors, listen, out, miniature, check, record, seeds };
             coordinator::study::run(&study, o, Shutdown::on_signals()).await?;
         }
         Cmd::Analyze { run } => coordinator::report::python_module("crl.analysis", &[run])?,

@@ -5,6 +5,7 @@
 //! completed stage (`coordinator start --continue`), so an interrupted study continues where
 //! it stopped.
 //! `--rows` runs only the rows named; the report then has every row whose runs are complete.
+//! `--seeds` runs other seeds than the file's (more of them where a claim cannot tell).
 
 use crate::options::StartOptions;
 use crate::record;
@@ -34,6 +35,9 @@ pub struct StudyOptions {
     /// Where runs' records are kept ([`record`]): each finished run saved into
     /// `{record}/{study}/{run}/`, and a run found there restored instead of run again.
     pub record: Option<PathBuf>,
+    /// These seeds instead of the study file's (all when empty): more seeds for a row whose
+    /// claim cannot tell at three.
+    pub seeds: Vec<u64>,
 }
 
 /// What `--miniature` sets on every row before the study's own `miniature` overrides: one
@@ -58,9 +62,10 @@ pub const MINIATURE: &[&str] = &[
 /// Runs the study and writes its report; returns the report's path. `shutdown` stops the
 /// run in progress (running the study again continues it from its last completed stage).
 pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<PathBuf> {
-    let StudyOptions { rows: only, actors, listen, out, miniature, check, record: records } = o;
+    let StudyOptions { rows: only, actors, listen, out, miniature, check, record: records, seeds } = o;
     let only = &only;
     let mut s = StudyConfig::load(path)?.study;
+    s.seeds = chosen_seeds(&s.seeds, &seeds)?;
     // What every run sets after its row's own overrides: the miniature's budgets.
     let mut last: Vec<String> = vec![];
     if miniature {
@@ -250,9 +255,19 @@ fn chosen_rows(labels: &[&str], only: &[String], path: &Path) -> Result<Vec<bool
     Ok(labels.iter().map(|l| only.is_empty() || only.iter().any(|o| o == l)).collect())
 }
 
+/// The seeds to run: `given` (`--seeds`) when there are any, else the study file's.
+fn chosen_seeds(file: &[u64], given: &[u64]) -> Result<Vec<u64>> {
+    if let Some(seed) = given.iter().enumerate().find_map(|(i, s)| given[..i].contains(s).then_some(s)) {
+        anyhow::bail!(
+            "--seeds: seed {seed} is given twice; name each seed once (its run directory is {{row}}-s{seed})"
+        );
+    }
+    Ok(if given.is_empty() { file.to_vec() } else { given.to_vec() })
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{chosen_rows, study_eta};
+    use super::{chosen_rows, chosen_seeds, study_eta};
     use std::time::Duration;
 
     #[test]
@@ -272,5 +287,13 @@ mod tests {
         assert_eq!(chosen_rows(&labels, &["ar".into()], p).unwrap(), vec![false, true, false]);
         let e = chosen_rows(&labels, &["oft".into()], p).unwrap_err().to_string();
         assert!(e.contains("--rows oft") && e.contains("seqft, ar, flow"), "{e}");
+    }
+
+    #[test]
+    fn seeds_are_the_files_unless_given_each_once() {
+        assert_eq!(chosen_seeds(&[0, 1, 2], &[]).unwrap(), vec![0, 1, 2]);
+        assert_eq!(chosen_seeds(&[0, 1, 2], &[0, 1, 2, 3, 4]).unwrap(), vec![0, 1, 2, 3, 4]);
+        let e = chosen_seeds(&[0, 1, 2], &[3, 4, 3]).unwrap_err().to_string();
+        assert!(e.contains("seed 3 is given twice"), "{e}");
     }
 }
