@@ -66,10 +66,12 @@ quickstart: setup
 # The paper's whole study on tabletop, every study file in turn (Table 1's methods first),
 # each resuming where it stopped (hours on 2 cores), then docs/claims.md from the runs.
 # Each finished run's record goes to results/ (commit it): a run recorded there is restored,
-# not run again, so the study resumes on any checkout that has the commit.
+# not run again, so the study resumes on any checkout that has the commit. Sequential
+# fine-tuning's row runs at 7 seeds: the seeds its 3-seed NBT said would tell (docs/claims.md).
 PAPER_STUDIES = paper-table1 paper-table3 paper-order paper-perturbations paper-extra paper-long paper-scale
 paper: release
 	for s in $(PAPER_STUDIES); do target/release/coordinator study configs/study/$$s.toml --out runs/$$s --record results || exit 1; done
+	target/release/coordinator study configs/study/paper-table1.toml --rows seqft --seeds 0,1,2,3,4,5,6 --out runs/paper-table1 --record results
 	target/release/coordinator claims --runs results
 
 # Every benchmark on release binaries, one after another: benches/RESULTS.md (one row each,
