@@ -43,8 +43,9 @@ RUST = [
     ("learner episode admission", "learner/src/admission.rs", None),
 ]
 # (module, files under python/, the tests that guard them): the GRPO loss and the methods.
-METHOD_TESTS = ["tests/test_methods.py", "tests/test_methods_ewc.py", "tests/test_methods_replay.py",
-                "tests/test_methods_sft.py", "tests/test_methods_dwe.py", "tests/test_methods_retain.py"]
+# The shared interface's tests, then each method's own file.
+SHARED = "tests/test_methods.py"
+METHOD_TESTS = [SHARED] + [f"tests/test_methods_{m}.py" for m in ("ewc", "replay", "sft", "dwe", "retain")]
 PYTHON = [
     ("GRPO loss", ["crl/grpo.py"], ["tests/test_grpo.py"]),
 ] + [
@@ -53,12 +54,12 @@ PYTHON = [
     # that each method has a score of its own and the set can run in pieces.
     (f"methods: {name}", files, tests) for name, files, tests in [
         ("the interface and registry", ["crl/methods/__init__.py", "crl/methods/base.py"], METHOD_TESTS),
-        ("EWC", ["crl/methods/ewc.py", "crl/methods/fisher.py"], METHOD_TESTS[:2]),
-        ("ER and DER", ["crl/methods/replay.py"], [METHOD_TESTS[0], METHOD_TESTS[2]]),
-        ("per-task adapters", ["crl/methods/dwe.py"], [METHOD_TESTS[0], METHOD_TESTS[4]]),
-        ("RETAIN", ["crl/methods/retain.py"], [METHOD_TESTS[0], METHOD_TESTS[5]]),
-        ("SFT", ["crl/methods/sft.py"], [METHOD_TESTS[0], METHOD_TESTS[3]]),
-        ("SLCA", ["crl/methods/slca.py"], METHOD_TESTS[:1]),
+        ("EWC", ["crl/methods/ewc.py", "crl/methods/fisher.py"], [SHARED, "tests/test_methods_ewc.py"]),
+        ("ER and DER", ["crl/methods/replay.py"], [SHARED, "tests/test_methods_replay.py"]),
+        ("per-task adapters", ["crl/methods/dwe.py"], [SHARED, "tests/test_methods_dwe.py"]),
+        ("RETAIN", ["crl/methods/retain.py"], [SHARED, "tests/test_methods_retain.py"]),
+        ("SFT", ["crl/methods/sft.py"], [SHARED, "tests/test_methods_sft.py"]),
+        ("SLCA", ["crl/methods/slca.py"], [SHARED]),
     ]
 ]
 
