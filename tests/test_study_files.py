@@ -50,6 +50,17 @@ def test_more_seeds_for_one_row_resolve_and_a_seed_given_twice_is_refused():
     assert r.returncode != 0 and "seed 3 is given twice" in r.stderr, r.stderr[-2000:]
 
 
+@pytest.mark.skipif(MINIATURES, reason="`make test` checks it")
+def test_the_claims_table_is_the_one_the_recorded_runs_give(tmp_path):
+    # docs/claims.md is generated from results/, never typed: a record committed without it
+    # regenerated, or a table edited by hand, fails here.
+    out = tmp_path / "claims.md"
+    r = h.run_cli("coordinator", "claims", "--runs", "results", "--out", str(out), timeout=120)  # at the root
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.read_text() == (h.ROOT / "docs" / "claims.md").read_text(), \
+        "docs/claims.md is not what results/ gives: run `target/release/coordinator claims` and commit it"
+
+
 @pytest.mark.skipif(not MINIATURES, reason="minutes of tabletop runs: `make test-studies` (CI) sets CRL_STUDY_MINIATURES=1")
 @pytest.mark.parametrize("study", STUDIES, ids=lambda p: p.stem)
 def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
@@ -84,10 +95,12 @@ def test_the_miniature_of_a_study_runs_and_writes_its_tables(study, tmp_path):
     assert "On unseen initial states of the same tasks" in report, report
     png = out / "rows" / row / "plots" / "states.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"(rows/{row}/plots/states.png)" in report, report
-    if study.stem == "paper-table3":
+    if study.stem in ("paper-table3", "paper-scale"):
+        # Table 4: the update's geometry and Fisher energy beside the run's NBT.
         a = json.loads((run / "analysis.json").read_text())
         assert a["geometry"]["layers"] >= 0 and 0 <= a["fisher_energy"]["mean"] <= 1, a
-        assert "`coordinator analyze`" in report and f"| {row} | 1 | {a['mode']} |" in report, report
+        line = next(ln for ln in report.splitlines() if ln.startswith(f"| {row} | 1 | {a['mode']} |"))
+        assert "`coordinator analyze`" in report and line.split("|")[-2].strip() == f"{100 * m['metrics']['NBT']:.1f}", line
     # The run's record: what the tables are computed from, without the weights.
     kept = record / f"{study.stem}-miniature" / f"{row}-s0"
     assert json.loads((kept / "success_matrix.json").read_text()) == m

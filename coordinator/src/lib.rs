@@ -4,9 +4,11 @@
 //! advances the task stream and hands out work ([`run`], [`queue`], [`seeds`]), fills the
 //! success matrix and computes the paper's metrics ([`metrics`]), shows progress
 //! ([`progress`]), and writes the run directory ([`state`], [`report`]). [`study`] runs
-//! methods × seeds one after another and keeps their [`record`]s; the `crl-bench` crate
-//! (`bench/`) measures the lease path with many simulated actors.
+//! methods × seeds one after another and keeps their [`record`]s, [`analysis`] reads back what
+//! `coordinator analyze` found in them and [`claims`] sets them against the paper; the
+//! `crl-bench` crate (`bench/`) measures the lease path with many simulated actors.
 
+pub mod analysis;
 pub mod bootstrap;
 pub mod children;
 pub mod claims;

@@ -184,42 +184,6 @@ pub fn tables(dirs: &[PathBuf]) -> Result<String> {
 const NEVER_SEEN: &str = "states from the base's `demos_per_task` on, 40 on tabletop, as its sidecar \
     records; recomputed from each run's `eval/stage-{k}.json`";
 
-/// The figures of `coordinator analyze` (each run's analysis.json), per row: the layers'
-/// mean effective rank and nuclear norm of ΔW, the nuclear norm relative to ‖W0‖*, and the
-/// mean Fisher energy, each mean ± s.e. over the row's seeds.
-pub fn analysis_table(dirs: &[PathBuf]) -> Result<String> {
-    let mut by: std::collections::BTreeMap<String, Vec<serde_json::Value>> = Default::default();
-    for d in dirs {
-        let (_, cfg, _) = load_run(d)?;
-        let a: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(d.join("analysis.json")).with_context(|| {
-                format!("{}/analysis.json (run `coordinator analyze {}`)", d.display(), d.display())
-            })?)?;
-        by.entry(cfg.run.label()).or_default().push(a);
-    }
-    let mut s = String::from("| method | seeds | update | effective rank | nuclear norm | nuclear norm / ‖W0‖* | Fisher energy |\n| --- | --- | --- | --- | --- | --- | --- |\n");
-    for (label, runs) in by {
-        let cell = |f: &dyn Fn(&serde_json::Value) -> Option<f64>| match mean_stderr(
-            &runs.iter().map(f).collect::<Vec<_>>(),
-        ) {
-            Some((m, se)) if runs.len() > 1 => format!("{m:.3} ± {se:.3}"),
-            Some((m, _)) => format!("{m:.3}"),
-            None => "–".into(),
-        };
-        let mode = runs[0]["mode"].as_str().unwrap_or("?").to_string();
-        let _ = writeln!(
-            s,
-            "| {label} | {} | {mode} | {} | {} | {} | {} |",
-            runs.len(),
-            cell(&|a| a["geometry"]["effective_rank_mean"].as_f64()),
-            cell(&|a| a["geometry"]["nuclear_norm_mean"].as_f64()),
-            cell(&|a| a["geometry"]["nuclear_norm_rel_mean"].as_f64()),
-            cell(&|a| a["fisher_energy"]["mean"].as_f64()),
-        );
-    }
-    Ok(s)
-}
-
 /// The link to `plots/states.png` when every run of `runs` has the state split.
 fn states_plot(runs: &[PathBuf]) -> String {
     let split = runs.iter().all(|d| load_run(d).is_ok_and(|(m, _, _)| m.states.is_some()));

@@ -180,7 +180,7 @@ pub async fn run(path: &Path, o: StudyOptions, shutdown: Shutdown) -> Result<Pat
     if s.analyze {
         table += &format!(
             "\nThe final adapter's update, `coordinator analyze` (the paper's Table 4; mean ± s.e. over seeds):\n\n{}",
-            report::analysis_table(&dirs)?
+            crate::analysis::table(&crate::analysis::by_row(&dirs)?)
         );
     }
     let plots = row_plots(&root, &rows, &s.seeds)?;

@@ -2,6 +2,7 @@
 //! runs answer it (which rows, which metric, which bound).
 
 use super::{above, below, Figure, Runs, Verdict, AVG, CLOSE, D_AVG, D_ZS, NBT};
+use crate::analysis::Analysis;
 
 /// One line of the claims table.
 pub(super) struct Claim {
@@ -19,6 +20,40 @@ fn missing(study: &str, label: &str) -> (String, Verdict) {
         "–".into(),
         Verdict::NotRun(format!("`coordinator study configs/study/{study}.toml --rows {label} --record results`")),
     )
+}
+
+/// Table 3's full-fine-tuning rows, one learning rate each.
+const FULL_FT: [&str; 3] = ["full-ft-lr1e-4", "full-ft-lr3e-5", "full-ft-lr1e-5"];
+
+/// The full-fine-tuning row with the best AVG, once every rate is recorded (the best of fewer
+/// is not the claim's), or what is missing.
+fn best_full_ft(r: &Runs) -> Result<&'static str, (String, Verdict)> {
+    let avg = |l: &str| r.get("paper-table3", l, AVG);
+    let lacking: Vec<&str> = FULL_FT.iter().copied().filter(|l| avg(l).is_none()).collect();
+    if !lacking.is_empty() {
+        return Err(missing("paper-table3", &lacking.join(",")));
+    }
+    Ok(FULL_FT.into_iter().max_by(|a, b| avg(a).unwrap().mean.total_cmp(&avg(b).unwrap().mean)).unwrap())
+}
+
+/// Whether `of`'s analysis figure `f` is above `than`'s, both rows of paper-table3 (`what` names it).
+fn analysed_above(r: &Runs, of: &str, than: &str, what: &str, f: fn(&Analysis) -> Option<f64>) -> (String, Verdict) {
+    match (r.analysed("paper-table3", of, f), r.analysed("paper-table3", than, f)) {
+        (Some(a), Some(b)) => {
+            let d = a.minus(b);
+            (format!("{what} {of} {} vs {than} {}: difference {}", a.text(), b.text(), d.text()), above(d, 0.0))
+        }
+        (None, _) => missing("paper-table3", of),
+        (_, None) => missing("paper-table3", than),
+    }
+}
+
+/// Whether the best full fine-tuning's analysis figure `f` is above LoRA's (seqft, rank 32).
+fn full_ft_above_lora(r: &Runs, what: &str, f: fn(&Analysis) -> Option<f64>) -> (String, Verdict) {
+    match best_full_ft(r) {
+        Ok(best) => analysed_above(r, best, "seqft", what, f),
+        Err(m) => m,
+    }
 }
 
 /// The paper's findings, in the order of its sections.
@@ -80,12 +115,17 @@ pub(super) const CLAIMS: &[Claim] = &[
         check: |r| {
             let Some(s) = r.get("paper-table1", "seqft", AVG) else { return missing("paper-table1", "seqft") };
             let others = ["ewc", "er", "der", "dwe", "slca", "retain"];
-            let got: Vec<(&str, Figure)> = others.iter().filter_map(|m| Some((*m, r.get("paper-table1", m, AVG)?))).collect();
+            let run: Vec<(&str, Figure)> = others.iter().filter_map(|m| Some((*m, r.get("paper-table1", m, AVG)?))).collect();
+            // A row still short of three seeds is not the best yet: its mean is too loose to rank.
+            let (got, short): (Vec<_>, Vec<_>) = run.into_iter().partition(|(_, f)| f.seeds >= 3);
             let Some((best, b)) = got.iter().copied().max_by(|a, b| a.1.mean.total_cmp(&b.1.mean)) else {
                 return missing("paper-table1", "ewc,er,der,dwe,slca,retain");
             };
             let d = b.minus(s);
-            let ran = if got.len() < others.len() { format!(" (of {} methods run)", got.len()) } else { String::new() };
+            let mut ran = if got.len() < others.len() { format!(" (of {} method{} run)", got.len(), if got.len() == 1 { "" } else { "s" }) } else { String::new() };
+            for (m, f) in short {
+                ran += &format!("; {m} not counted yet: AVG {}", f.text());
+            }
             (format!("best other: {best} {}; its lead {}{ran}", b.text(), d.text()), below(d, CLOSE))
         },
     },
@@ -109,15 +149,9 @@ pub(super) const CLAIMS: &[Claim] = &[
         claim: "Without LoRA (every weight trained, the best of three learning rates) forgets more than with it",
         paper: "Without LoRA NBT 40.9 ± 11.8, AVG 7.3 (Table 3)",
         check: |r| {
-            let rates = ["full-ft-lr1e-4", "full-ft-lr3e-5", "full-ft-lr1e-5"];
-            let got: Vec<(&str, Figure)> = rates.iter().filter_map(|l| Some((*l, r.get("paper-table3", l, AVG)?))).collect();
-            // The best of the three, so all three first: the best of fewer is not the claim's.
-            let lacking: Vec<&str> = rates.iter().copied().filter(|l| got.iter().all(|(g, _)| g != l)).collect();
-            if !lacking.is_empty() {
-                return missing("paper-table3", &lacking.join(","));
-            }
-            let Some((best, _)) = got.iter().copied().max_by(|a, b| a.1.mean.total_cmp(&b.1.mean)) else {
-                return missing("paper-table3", &rates.join(","));
+            let best = match best_full_ft(r) {
+                Ok(b) => b,
+                Err(m) => return m,
             };
             match (r.get("paper-table3", best, NBT), r.get("paper-table3", "seqft", NBT)) {
                 (Some(f), Some(l)) => {
@@ -127,6 +161,21 @@ pub(super) const CLAIMS: &[Claim] = &[
                 _ => missing("paper-table3", "seqft"),
             }
         },
+    },
+    Claim {
+        claim: "Without LoRA the update is uneven across layers: its effective rank varies more from layer to layer than LoRA's (std across layers)",
+        paper: "effective rank std 465.0 full fine-tuning vs 5.7 LoRA rank 32 (89.3 at rank 512, Table 4)",
+        check: |r| full_ft_above_lora(r, "effective rank std", |a| a.effective_rank_std),
+    },
+    Claim {
+        claim: "… and larger: its nuclear norm is above LoRA's",
+        paper: "nuclear norm 4.31 full fine-tuning vs 0.48 LoRA rank 32 (Table 4)",
+        check: |r| full_ft_above_lora(r, "nuclear norm", |a| a.nuclear_norm_mean),
+    },
+    Claim {
+        claim: "The small policy's task gradients meet more of what it was pretrained on than the VLA's (Fisher energy E_F)",
+        paper: "E_F 0.16 small policy vs 0.02 OpenVLA-OFT (Sec. Analysis)",
+        check: |r| analysed_above(r, "small-policy", "seqft", "E_F", |a| a.fisher_energy),
     },
     Claim {
         claim: "The task order changes sequential fine-tuning's AVG by less than 5 points",
@@ -202,7 +251,12 @@ pub(super) const CLAIMS: &[Claim] = &[
         check: |r| match (r.get("paper-scale", "w96", NBT), r.get("paper-scale", "w288", NBT)) {
             (Some(s), Some(l)) => {
                 let d = s.minus(l);
-                (format!("NBT 0.86 M {} vs 9.8 M {}: difference {}", s.text(), l.text(), d.text()), above(d, 0.0))
+                let mut text = format!("NBT 0.86 M {} vs 9.8 M {}: difference {}", s.text(), l.text(), d.text());
+                let e_f = |w| r.analysed("paper-scale", w, |a| a.fisher_energy);
+                if let (Some(es), Some(el)) = (e_f("w96"), e_f("w288")) {
+                    text += &format!("; E_F {} vs {}", es.text(), el.text());
+                }
+                (text, above(d, 0.0))
             }
             _ => missing("paper-scale", "w96,w288"),
         },

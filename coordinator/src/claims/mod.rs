@@ -10,7 +10,8 @@
 mod by_task;
 mod list;
 
-use crate::metrics::SuccessMatrix;
+use crate::analysis::{self, Analysis};
+use crate::metrics::{mean_stderr, SuccessMatrix};
 use crate::report::{aggregate, load_run, MethodRow, States};
 use crate::state::RunState;
 use anyhow::Result;
@@ -39,6 +40,8 @@ struct Study {
     never_seen: BTreeMap<String, MethodRow>,
     /// Row label → each seed's success matrix.
     matrices: BTreeMap<String, Vec<SuccessMatrix>>,
+    /// Row label → each analysed seed's `coordinator analyze` figures.
+    analyses: BTreeMap<String, Vec<Analysis>>,
     /// Run directories.
     dirs: Vec<PathBuf>,
     /// Their wall time in minutes, summed.
@@ -77,11 +80,13 @@ impl Runs {
             let by = |s| -> Result<BTreeMap<String, MethodRow>> {
                 Ok(aggregate(&dirs, s)?.into_iter().map(|r| (r.label.clone(), r)).collect())
             };
+            let analysed: Vec<PathBuf> = dirs.iter().filter(|d| d.join("analysis.json").exists()).cloned().collect();
             let study = Study {
                 all: by(States::All)?,
                 unseen: by(States::Unseen)?,
                 never_seen: by(States::NeverSeen)?,
                 matrices,
+                analyses: analysis::by_row(&analysed)?,
                 wall_min,
                 dirs: dirs.clone(),
             };
@@ -104,6 +109,14 @@ impl Runs {
     fn never_seen(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
         figure(self.studies.get(study)?.never_seen.get(label)?, col)
     }
+
+    /// A `coordinator analyze` figure of row `label` of `study`, over its analysed seeds (as
+    /// it is: not in points).
+    fn analysed(&self, study: &str, label: &str, f: fn(&Analysis) -> Option<f64>) -> Option<Figure> {
+        let runs = self.studies.get(study)?.analyses.get(label)?;
+        let (mean, se) = mean_stderr(&runs.iter().map(f).collect::<Vec<_>>())?;
+        Some(Figure { mean, se, seeds: runs.len(), scale: 1.0 })
+    }
 }
 
 /// A metric over seeds.
@@ -112,16 +125,36 @@ struct Figure {
     mean: f64,
     se: f64,
     seeds: usize,
+    /// What it is shown multiplied by: 100 for a fraction of success (points), 1 for a
+    /// figure of `coordinator analyze`.
+    scale: f64,
 }
 
 fn figure(r: &MethodRow, col: usize) -> Option<Figure> {
-    r.values[col].map(|(mean, se)| Figure { mean, se, seeds: r.seeds })
+    r.values[col].map(|(mean, se)| Figure { mean, se, seeds: r.seeds, scale: POINTS })
 }
+
+/// The scale of a fraction of success shown in points.
+const POINTS: f64 = 100.0;
 
 impl Figure {
     /// The difference of two independent figures (s.e. added in quadrature).
     fn minus(self, o: Figure) -> Figure {
-        Figure { mean: self.mean - o.mean, se: (self.se.powi(2) + o.se.powi(2)).sqrt(), seeds: self.seeds.min(o.seeds) }
+        Figure {
+            mean: self.mean - o.mean,
+            se: (self.se.powi(2) + o.se.powi(2)).sqrt(),
+            seeds: self.seeds.min(o.seeds),
+            scale: self.scale,
+        }
+    }
+
+    /// `v` as this figure shows it: points of success to one decimal, an analysis figure to three.
+    fn show(self, v: f64) -> String {
+        if self.scale == POINTS {
+            format!("{:.1}", POINTS * v)
+        } else {
+            format!("{v:.3}")
+        }
     }
 
     /// Half the width of its 95 % interval: t(0.975, seeds − 1) · s.e.
@@ -139,7 +172,7 @@ impl Figure {
 
     fn text(self) -> String {
         let seeds = if self.seeds == 1 { "1 seed".to_string() } else { format!("{} seeds", self.seeds) };
-        format!("{:.1} ± {:.1} ({seeds})", 100.0 * self.mean, 100.0 * self.se)
+        format!("{} ± {} ({seeds})", self.show(self.mean), self.show(self.se))
     }
 }
 
@@ -198,7 +231,7 @@ fn spans(f: Figure, bound: f64) -> String {
         Some(n) => format!("; about {n} seeds would tell at this spread"),
         None => "; more than 30 seeds would be needed at this spread".into(),
     };
-    format!("95 % interval {:.1} to {:.1} spans {:.1}{more}", 100.0 * (f.mean - h), 100.0 * (f.mean + h), 100.0 * bound)
+    format!("95 % interval {} to {} spans {}{more}", f.show(f.mean - h), f.show(f.mean + h), f.show(bound))
 }
 
 /// "yes" when the whole interval of `f` is above `bound`.
@@ -240,8 +273,38 @@ pub fn markdown(root: &Path) -> Result<String> {
         let _ = writeln!(s, "| (none yet) | 0 | 0 | `{}` |", root.display());
     }
     s.push_str(&by_task::section(&runs));
+    s.push_str(&updates(&runs));
     s.push_str(HYPERPARAMETERS);
     Ok(s)
+}
+
+/// The paper's Table 4 for every study whose runs were analysed (none when none was).
+fn updates(runs: &Runs) -> String {
+    let mut s = String::new();
+    for (name, st) in runs.studies.iter().filter(|(_, st)| !st.analyses.is_empty()) {
+        let _ = write!(
+            s,
+            "
+`{name}`:
+
+{}",
+            analysis::table(&st.analyses)
+        );
+    }
+    if s.is_empty() {
+        return s;
+    }
+    format!(
+        "
+## The updates (the paper's Table 4)
+
+`coordinator analyze` on each run's final update ΔW (mean ± s.e. \
+         over the analysed seeds): effective rank of each layer's ΔW, its mean and its spread across layers, the \
+         mean nuclear norm, absolute and relative to W0's, the tasks' Fisher energy E_F, and the run's NBT in \
+         points. The paper's, for OpenVLA-OFT on LIBERO spatial (effective rank mean / std / nuclear norm / \
+         NBT): LoRA rank 32 27.5 / 5.7 / 0.48 / 0.3, full fine-tuning 324.7 / 465.0 / 4.31 / 40.9, LoRA rank \
+         512 303.4 / 89.3 / 0.42 / 0.6; E_F 0.02, and 0.16 for its small policy.\n{s}"
+    )
 }
 
 /// What the paper's GRPO settings mean and what crl runs (docs/paper-hyperparameters.md has
@@ -267,7 +330,7 @@ mod tests {
     use super::*;
 
     fn f(mean: f64, se: f64, seeds: usize) -> Figure {
-        Figure { mean, se, seeds }
+        Figure { mean, se, seeds, scale: POINTS }
     }
 
     #[test]
@@ -289,6 +352,83 @@ mod tests {
         // A difference of two rows: its s.e. adds in quadrature.
         let d = f(0.8, 0.03, 3).minus(f(0.7, 0.04, 3));
         assert!((d.mean - 0.1).abs() < 1e-12 && (d.se - 0.05).abs() < 1e-12);
+    }
+
+    /// A recorded row: `avg` and `nbt` as fractions, over three seeds.
+    fn row(label: &str, avg: f64, nbt: f64) -> (String, MethodRow) {
+        let mut values = [None; 6];
+        (values[AVG], values[NBT]) = (Some((avg, 0.002)), Some((nbt, 0.002)));
+        (label.into(), MethodRow { label: label.into(), seeds: 3, values, wall_min: None, oracle: false })
+    }
+
+    /// Three analysed seeds of a row with these effective-rank spreads and Fisher energies.
+    fn analysed(er_std: [f64; 3], fisher: [f64; 3]) -> Vec<Analysis> {
+        (0..3)
+            .map(|i| Analysis {
+                mode: "m".into(),
+                effective_rank_std: Some(er_std[i]),
+                nuclear_norm_mean: Some(1.0 + i as f64),
+                fisher_energy: Some(fisher[i]),
+                ..Default::default()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_update_claims_compare_the_best_full_fine_tuning_and_the_small_policy_with_lora() {
+        let claim = |runs: &Runs, starts: &str| {
+            let c = CLAIMS.iter().find(|c| c.claim.starts_with(starts)).unwrap();
+            (c.check)(runs)
+        };
+        let mut st = Study::default();
+        st.all.extend([row("seqft", 0.6, 0.0), row("full-ft-lr1e-4", 0.2, 0.4), row("full-ft-lr3e-5", 0.5, 0.1)]);
+        st.analyses.insert("seqft".into(), analysed([3.0, 4.0, 5.0], [0.10, 0.11, 0.12]));
+        // full-ft-lr3e-5 has the best AVG: its spread is compared, not lr1e-4's.
+        st.analyses.insert("full-ft-lr3e-5".into(), analysed([30.0, 40.0, 50.0], [0.1, 0.1, 0.1]));
+        st.analyses.insert("full-ft-lr1e-4".into(), analysed([1.0, 1.0, 1.0], [0.1, 0.1, 0.1]));
+        st.analyses.insert("small-policy".into(), analysed([3.0, 3.0, 3.0], [0.30, 0.31, 0.29]));
+        let mut runs = Runs { studies: BTreeMap::from([("paper-table3".to_string(), st)]) };
+
+        // One rate short: the best of two is not the claim's.
+        let (_, v) = claim(&runs, "Without LoRA the update is uneven");
+        assert!(matches!(v, Verdict::NotRun(ref w) if w.contains("--rows full-ft-lr1e-5")), "{v:?}");
+        runs.studies.get_mut("paper-table3").unwrap().all.extend([row("full-ft-lr1e-5", 0.1, 0.5)]);
+        let (text, v) = claim(&runs, "Without LoRA the update is uneven");
+        assert_eq!(v, Verdict::Yes, "{text}");
+        assert!(
+            text.starts_with("effective rank std full-ft-lr3e-5 40.000 ± 5.774 (3 seeds) vs seqft 4.000"),
+            "{text}"
+        );
+        // Equal nuclear norms (1, 2, 3 in both): no difference to tell.
+        let (text, v) = claim(&runs, "… and larger: its nuclear norm");
+        assert!(matches!(v, Verdict::CannotTell(ref w) if w.contains("spans 0.000")), "{text}: {v:?}");
+        let (text, v) = claim(&runs, "The small policy's task gradients");
+        assert_eq!(v, Verdict::Yes, "{text}");
+        assert!(text.contains("E_F small-policy 0.300 ± 0.006 (3 seeds) vs seqft 0.110 ± 0.006"), "{text}");
+        // The section shows each analysed row with its NBT.
+        let md = updates(&runs);
+        assert!(md.contains("## The updates (the paper's Table 4)") && md.contains("`paper-table3`:"), "{md}");
+        assert!(md.contains("| small-policy | 3 | m |"), "{md}");
+        // Without the small policy's analysis the claim names the row to run.
+        runs.studies.get_mut("paper-table3").unwrap().analyses.remove("small-policy");
+        let (_, v) = claim(&runs, "The small policy's task gradients");
+        assert!(matches!(v, Verdict::NotRun(ref w) if w.contains("--rows small-policy")), "{v:?}");
+    }
+
+    #[test]
+    fn a_method_short_of_three_seeds_is_shown_but_not_ranked_best() {
+        let mut st = Study::default();
+        st.all.extend([row("seqft", 0.60, 0.0), row("der", 0.62, 0.0), row("slca", 0.70, 0.0)]);
+        st.all.get_mut("slca").unwrap().seeds = 1;
+        let runs = Runs { studies: BTreeMap::from([("paper-table1".to_string(), st)]) };
+        let c = CLAIMS.iter().find(|c| c.claim.starts_with("No continual-learning method")).unwrap();
+        let (text, v) = (c.check)(&runs);
+        assert!(
+            text.starts_with("best other: der 62.0 ± 0.2 (3 seeds); its lead 2.0 ± 0.3 (3 seeds) (of 1 method run)"),
+            "{text}"
+        );
+        assert!(text.contains("slca not counted yet: AVG 70.0 ± 0.2 (1 seed)"), "{text}");
+        assert_eq!(v, Verdict::Yes, "{text}");
     }
 
     #[test]
