@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup build test paper mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fisher bench-rows bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
+.PHONY: setup build test paper mutants test-rust test-python test-integration test-fleet test-heads test-studies quickstart bench bench-broadcast bench-policy-server bench-ray bench-actor bench-cores bench-fisher bench-scale bench-rows bench-fill bench-fleet bench-adapter bench-learner bench-leases bench-quickstart fuzz release clean
 
 include mk/sims.mk
 
@@ -122,6 +122,9 @@ bench-cores: setup
 # EWC's Fisher estimate: one backward pass per chunk of steps vs one per step.
 bench-fisher: setup
 	$(PY) benches/fisher.py
+
+bench-scale: setup
+	$(PY) benches/scale_cost.py
 
 # Whether a row of the policy's forward depends on its batch (what filling a work item's tail would need).
 bench-rows: setup

@@ -54,6 +54,11 @@ BENCHES = {
         lambda r: "; ".join(f"{k} {v['task']} ({v['policy']}): actor {v['actor_steps_per_s']} vs bare loop {v['bare_steps_per_s']} steps/s ({_pct(v['ratio'])}, 90 % interval {_pct(v['ratio_interval_90'][0])}–{_pct(v['ratio_interval_90'][1])}), "
                             f"CPU per step {v['actor_cpu_ms_per_step']} vs {v['bare_cpu_ms_per_step']} ms ({_pct(v['cpu_ratio'])})"
                             for k, v in r["suites"].items())),
+    "scale_cost": (
+        "the scale study's bases (configs/study/paper-scale.toml's rows) against the quickstart's (w96), one thread: an actor's greedy step of 8 envs, a learner's minibatch of 256 decisions (forward and backward), a behaviour-cloning step of 64; every row in turn in each of 5 rounds, the ratio the median of the rounds' ratios",
+        [PY, "benches/scale_cost.py"],
+        lambda r: "; ".join(f"{k} ({v['params'] / 1e6:.2f} M): greedy step {v['act_ms']} ms ({_pct(v['ratio']['act_ms'])}), minibatch {v['minibatch_ms']:.0f} ms ({_pct(v['ratio']['minibatch_ms'])}), behaviour-cloning step {v['bc_step_ms']:.0f} ms ({_pct(v['ratio']['bc_step_ms'])})"
+                            for k, v in r["rows"].items())),
     "fisher": (
         "EWC's Fisher estimate on the quickstart's policy (2,000 steps, one thread): one backward pass per chunk of 256 steps vs one per step",
         [PY, "benches/fisher.py"],

@@ -251,7 +251,7 @@ pub(super) const CLAIMS: &[Claim] = &[
         check: |r| match (r.get("paper-scale", "w96", NBT), r.get("paper-scale", "w288", NBT)) {
             (Some(s), Some(l)) => {
                 let d = s.minus(l);
-                let mut text = format!("NBT 0.86 M {} vs 9.8 M {}: difference {}", s.text(), l.text(), d.text());
+                let mut text = format!("NBT 0.86 M {} vs 3.8 M {}: difference {}", s.text(), l.text(), d.text());
                 let e_f = |w| r.analysed("paper-scale", w, |a| a.fisher_energy);
                 if let (Some(es), Some(el)) = (e_f("w96"), e_f("w288")) {
                     text += &format!("; E_F {} vs {}", es.text(), el.text());
