@@ -79,7 +79,11 @@ BENCHES = {
         [PY, "benches/fill.py", "--repeats", "3"],
         lambda r: f"on {r['cpus']} CPUs: " + "; ".join(
             f"{phase} fill {x['fill_steps_per_s']} vs single {x['single_steps_per_s']} env steps/s ({_pct(x['ratio'])})"
-            for phase, x in (("evaluation", r["evaluation"]), ("training", r["training"])))),
+            for phase, x in (("evaluation", r["evaluation"]), ("training", r["training"])))
+        + ("; during the evaluation " + ", ".join(
+            f"{k} the actors used {v['actors']:.2f} cores ({v['steps_per_actor_core_s']} env steps per core-second), "
+            f"the coordinator and learner {v['coordinator_and_learner']:.2f}" for k, v in r["evaluation_cores"].items())
+           if "evaluation_cores" in r else "")),
     "policy_server": (
         "env steps/s and memory per env on one host: one batched policy process serving C simulator processes without torch, vs a policy in each of C actors (tabletop 32², the quickstart's base sampling)",
         [PY, "benches/policy_server.py"],
