@@ -67,13 +67,14 @@ quickstart: setup
 # each resuming where it stopped (hours on 2 cores), then docs/claims.md from the runs.
 # Each finished run's record goes to results/ (commit it): a run recorded there is restored,
 # not run again, so the study resumes on any checkout that has the commit. Sequential
-# fine-tuning's row runs at 7 seeds, the seeds its 3-seed NBT said would tell (docs/claims.md),
-# and so does SLCA's, whose 3-seed lead over it (8.6 ± 3.6 AVG) could not tell against 5;
-# each into a directory of its own, so that its report does not replace Table 1's.
+# fine-tuning's row runs at 12 seeds: its NBT at 3 could not tell, 7 were run, and counting
+# both looks (coordinator/src/claims/verdict.rs) 7 could not tell either. SLCA's runs at 7: its
+# 3-seed lead over sequential fine-tuning (8.6 ± 3.6 AVG) could not tell against 5. Each into
+# a directory of its own, so that its report does not replace Table 1's.
 PAPER_STUDIES = paper-table1 paper-table3 paper-order paper-perturbations paper-extra paper-long paper-scale
 paper: release
 	for s in $(PAPER_STUDIES); do target/release/coordinator study configs/study/$$s.toml --out runs/$$s --record results || exit 1; done
-	target/release/coordinator study configs/study/paper-table1.toml --rows seqft --seeds 0,1,2,3,4,5,6 --out runs/paper-table1-seqft --record results
+	target/release/coordinator study configs/study/paper-table1.toml --rows seqft --seeds 0,1,2,3,4,5,6,7,8,9,10,11 --out runs/paper-table1-seqft --record results
 	target/release/coordinator study configs/study/paper-table1.toml --rows slca --seeds 0,1,2,3,4,5,6 --out runs/paper-table1-slca --record results
 	target/release/coordinator claims --runs results
 

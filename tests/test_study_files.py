@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -31,6 +32,9 @@ def test_every_paper_study_has_a_miniature_row_and_every_run_resolves():
         assert r.returncode == 0 and f"{study}: ok" in r.stdout, (study, r.stdout, r.stderr[-2000:])
         runs = int(r.stdout.split("ok — ")[1].split(" runs")[0])
         assert runs % 3 == 0, f"{study.name}: three seeds for every row ({runs} runs)"
+        # `coordinator claims` judges a row with more than three seeds as extended after a look
+        # at three (claims/verdict.rs: PLANNED_SEEDS): every file plans exactly three.
+        assert len(tomllib.loads(study.read_text())["study"]["seeds"]) == 3, study.name
 
 
 def test_a_row_that_does_not_resolve_names_the_study_row_and_key(tmp_path):

@@ -3,12 +3,14 @@
 //! paper's figure, crl's (mean ± s.e. over seeds, the run directories), and whether it holds
 //! on tabletop. Nothing in the table is typed by hand: a claim whose runs are missing says so.
 //!
-//! A verdict compares a 95 % interval over seeds (mean ± t·s.e., Student's t for the seeds
-//! there are) with the claim's bound: inside the bound is "yes", outside "no", straddling it
-//! "cannot tell at this resolution". Fewer than three seeds is always "cannot tell".
+//! [`verdict`] judges each figure against its claim's bound: its 95 % interval inside the
+//! bound is "yes", outside "no", straddling it "cannot tell at this resolution", counting
+//! every look at a row whose seeds were added after looking. Fewer than three seeds is always
+//! "cannot tell".
 
 mod by_task;
 mod list;
+mod verdict;
 
 use crate::analysis::{self, Analysis};
 use crate::metrics::{mean_stderr, SuccessMatrix};
@@ -19,6 +21,7 @@ use list::CLAIMS;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use verdict::{above, below, figure, Figure, Verdict};
 
 /// Metric columns of a [`MethodRow`].
 const AVG: usize = 0;
@@ -81,8 +84,13 @@ impl Runs {
                 Ok(aggregate(&dirs, s)?.into_iter().map(|r| (r.label.clone(), r)).collect())
             };
             let analysed: Vec<PathBuf> = dirs.iter().filter(|d| d.join("analysis.json").exists()).cloned().collect();
+            let name = dir.file_name().unwrap().to_string_lossy().to_string();
+            let all = by(States::All)?;
+            for (label, row) in &all {
+                verdict::looks(&name, label, row.seeds).map_err(anyhow::Error::msg)?;
+            }
             let study = Study {
-                all: by(States::All)?,
+                all,
                 unseen: by(States::Unseen)?,
                 never_seen: by(States::NeverSeen)?,
                 matrices,
@@ -90,24 +98,25 @@ impl Runs {
                 wall_min,
                 dirs: dirs.clone(),
             };
-            studies.insert(dir.file_name().unwrap().to_string_lossy().to_string(), study);
+            studies.insert(name, study);
         }
         Ok(Runs { studies })
     }
 
-    /// Metric `col` of row `label` of `study` on every state: (mean, s.e., seeds).
+    /// Metric `col` of row `label` of `study` on every state: (mean, s.e., seeds), its
+    /// verdict counting every look at its seeds.
     fn get(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
-        figure(self.studies.get(study)?.all.get(label)?, col)
+        looked(study, label, figure(self.studies.get(study)?.all.get(label)?, col)?)
     }
 
     /// The same on unseen states.
     fn unseen(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
-        figure(self.studies.get(study)?.unseen.get(label)?, col)
+        looked(study, label, figure(self.studies.get(study)?.unseen.get(label)?, col)?)
     }
 
     /// The same on states neither GRPO nor the base's demonstrations started from.
     fn never_seen(&self, study: &str, label: &str, col: usize) -> Option<Figure> {
-        figure(self.studies.get(study)?.never_seen.get(label)?, col)
+        looked(study, label, figure(self.studies.get(study)?.never_seen.get(label)?, col)?)
     }
 
     /// A `coordinator analyze` figure of row `label` of `study`, over its analysed seeds (as
@@ -115,131 +124,14 @@ impl Runs {
     fn analysed(&self, study: &str, label: &str, f: fn(&Analysis) -> Option<f64>) -> Option<Figure> {
         let runs = self.studies.get(study)?.analyses.get(label)?;
         let (mean, se) = mean_stderr(&runs.iter().map(f).collect::<Vec<_>>())?;
-        Some(Figure { mean, se, seeds: runs.len(), scale: 1.0 })
+        looked(study, label, Figure { mean, se, seeds: runs.len(), scale: 1.0, looks: 1, awaiting: None })
     }
 }
 
-/// A metric over seeds.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Figure {
-    mean: f64,
-    se: f64,
-    seeds: usize,
-    /// What it is shown multiplied by: 100 for a fraction of success (points), 1 for a
-    /// figure of `coordinator analyze`.
-    scale: f64,
-}
-
-fn figure(r: &MethodRow, col: usize) -> Option<Figure> {
-    r.values[col].map(|(mean, se)| Figure { mean, se, seeds: r.seeds, scale: POINTS })
-}
-
-/// The scale of a fraction of success shown in points.
-const POINTS: f64 = 100.0;
-
-impl Figure {
-    /// The difference of two independent figures (s.e. added in quadrature).
-    fn minus(self, o: Figure) -> Figure {
-        Figure {
-            mean: self.mean - o.mean,
-            se: (self.se.powi(2) + o.se.powi(2)).sqrt(),
-            seeds: self.seeds.min(o.seeds),
-            scale: self.scale,
-        }
-    }
-
-    /// `v` as this figure shows it: points of success to one decimal, an analysis figure to three.
-    fn show(self, v: f64) -> String {
-        if self.scale == POINTS {
-            format!("{:.1}", POINTS * v)
-        } else {
-            format!("{v:.3}")
-        }
-    }
-
-    /// Half the width of its 95 % interval: t(0.975, seeds − 1) · s.e.
-    fn half_width(self) -> f64 {
-        t975(self.seeds) * self.se
-    }
-
-    /// The fewest seeds (up to 30) whose 95 % interval would clear `bound`, if the seeds'
-    /// spread stayed what it is; None when even 30 would not.
-    fn seeds_to_tell(self, bound: f64) -> Option<usize> {
-        let sd = self.se * (self.seeds as f64).sqrt();
-        let gap = (self.mean - bound).abs();
-        (3..=30).find(|&n| t975(n) * sd / (n as f64).sqrt() < gap)
-    }
-
-    fn text(self) -> String {
-        let seeds = if self.seeds == 1 { "1 seed".to_string() } else { format!("{} seeds", self.seeds) };
-        format!("{} ± {} ({seeds})", self.show(self.mean), self.show(self.se))
-    }
-}
-
-/// Student's t at 0.975 for `n` seeds (n − 1 degrees of freedom).
-fn t975(n: usize) -> f64 {
-    const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
-        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-    ];
-    match n {
-        0 | 1 => f64::INFINITY,
-        n if n - 2 < T.len() => T[n - 2],
-        _ => 1.96,
-    }
-}
-
-/// Whether a claim holds.
-#[derive(Debug, Clone, PartialEq)]
-enum Verdict {
-    Yes,
-    No,
-    CannotTell(String),
-    NotRun(String),
-}
-
-impl Verdict {
-    fn text(&self) -> String {
-        match self {
-            Verdict::Yes => "**yes**".into(),
-            Verdict::No => "**no**".into(),
-            Verdict::CannotTell(why) => format!("cannot tell at this resolution ({why})"),
-            Verdict::NotRun(what) => format!("not run yet ({what})"),
-        }
-    }
-}
-
-/// "yes" when the whole interval of `f` is below `bound`, "no" when it is all above.
-fn below(f: Figure, bound: f64) -> Verdict {
-    if f.seeds < 3 {
-        return Verdict::CannotTell(format!("{} seed(s); three needed", f.seeds));
-    }
-    let h = f.half_width();
-    if f.mean + h < bound {
-        Verdict::Yes
-    } else if f.mean - h > bound {
-        Verdict::No
-    } else {
-        Verdict::CannotTell(spans(f, bound))
-    }
-}
-
-/// Why an interval cannot tell, and how many seeds would at the spread seen.
-fn spans(f: Figure, bound: f64) -> String {
-    let h = f.half_width();
-    let more = match f.seeds_to_tell(bound) {
-        Some(n) => format!("; about {n} seeds would tell at this spread"),
-        None => "; more than 30 seeds would be needed at this spread".into(),
-    };
-    format!("95 % interval {} to {} spans {}{more}", f.show(f.mean - h), f.show(f.mean + h), f.show(bound))
-}
-
-/// "yes" when the whole interval of `f` is above `bound`.
-fn above(f: Figure, bound: f64) -> Verdict {
-    match below(Figure { mean: -f.mean, ..f }, -bound) {
-        Verdict::CannotTell(_) if f.seeds >= 3 => Verdict::CannotTell(spans(f, bound)),
-        v => v,
-    }
+/// `f` of row `label` of `study`, counting the looks [`verdict::LOOKS`] lists at its seeds
+/// (every recorded row's count is checked against them when the runs are loaded).
+fn looked(study: &str, label: &str, f: Figure) -> Option<Figure> {
+    Some(f.looked(verdict::looks(study, label, f.seeds).ok()?))
 }
 
 /// The claims table and the hyperparameters it was run with, from the runs under `root`.
@@ -250,7 +142,8 @@ pub fn markdown(root: &Path) -> Result<String> {
          `configs/study/paper-*.toml` (do not edit by hand). Each figure is the mean ± standard error over \
          seeds of the runs' metrics in points of success (each task evaluated on 64 initial states, 16 of \
          them trained on); a verdict compares the 95 % interval (Student's t over the seeds) with the \
-         claim's bound.\n\n| claim | the paper | crl on tabletop | holds on tabletop? |\n| --- | --- | --- | --- |\n",
+         claim's bound. A row given more seeds than its study file's three, after a look at fewer, is \
+         judged at every look it had (Bonferroni: each of k looks at 2.5 %/k one-sided).\n\n| claim | the paper | crl on tabletop | holds on tabletop? |\n| --- | --- | --- | --- |\n",
     );
     for c in CLAIMS {
         let (fig, v) = (c.check)(&runs);
@@ -328,31 +221,6 @@ RLinf's LIBERO GRPO configs for OpenVLA-OFT and from the paper's own code (sourc
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn f(mean: f64, se: f64, seeds: usize) -> Figure {
-        Figure { mean, se, seeds, scale: POINTS }
-    }
-
-    #[test]
-    fn a_verdict_needs_three_seeds_and_an_interval_clear_of_the_bound() {
-        assert_eq!(below(f(0.01, 0.005, 3), 0.05), Verdict::Yes, "0.01 + 4.303 × 0.005 < 0.05");
-        assert_eq!(below(f(0.20, 0.01, 3), 0.05), Verdict::No);
-        assert!(matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains("spans 5.0")));
-        // At the spread seen (sd = 0.01·√3), the first n whose interval clears the 0.01 gap.
-        let n = f(0.04, 0.01, 3).seeds_to_tell(0.05).unwrap();
-        let sd = 0.01 * 3f64.sqrt();
-        assert!(t975(n) * sd / (n as f64).sqrt() < 0.01 && t975(n - 1) * sd / ((n - 1) as f64).sqrt() >= 0.01, "{n}");
-        assert!(
-            matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains(&format!("about {n} seeds")))
-        );
-        assert_eq!(f(0.0499, 0.05, 3).seeds_to_tell(0.05), None, "a mean on the bound: no count of seeds tells");
-        assert!(matches!(below(f(0.0, 0.0, 1), 0.05), Verdict::CannotTell(ref w) if w.contains("three needed")));
-        assert_eq!(above(f(0.20, 0.01, 3), 0.05), Verdict::Yes);
-        assert_eq!(above(f(0.01, 0.005, 3), 0.05), Verdict::No);
-        // A difference of two rows: its s.e. adds in quadrature.
-        let d = f(0.8, 0.03, 3).minus(f(0.7, 0.04, 3));
-        assert!((d.mean - 0.1).abs() < 1e-12 && (d.se - 0.05).abs() < 1e-12);
-    }
 
     /// A recorded row: `avg` and `nbt` as fractions, over three seeds.
     fn row(label: &str, avg: f64, nbt: f64) -> (String, MethodRow) {
