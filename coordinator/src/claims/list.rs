@@ -192,6 +192,8 @@ pub(super) const CLAIMS: &[Claim] = &[
             let widest = got.iter().map(|f| f.half_width()).fold(0.0, f64::max);
             let v = if got.iter().any(|f| f.seeds < 3) {
                 Verdict::CannotTell("fewer than three seeds in an order".into())
+            } else if let Some(why) = got.iter().find_map(|f| f.pending()) {
+                Verdict::CannotTell(why)
             } else if hi - lo + widest < CLOSE {
                 Verdict::Yes
             } else if hi - lo - widest > CLOSE {

@@ -130,9 +130,14 @@ impl Figure {
         }
     }
 
-    /// Half the width of its 95 % interval: t(0.975, seeds − 1) · s.e.
+    /// Why it is not judged yet, when its seeds are on their way to their next look.
+    pub(super) fn pending(self) -> Option<String> {
+        self.awaiting.map(|n| format!("{} of the {n} seeds of its next look recorded: judged when all are", self.seeds))
+    }
+
+    /// Half the width of its interval at every look it had: t(1 − 0.025/looks, seeds − 1) · s.e.
     pub(super) fn half_width(self) -> f64 {
-        t(1, self.seeds) * self.se
+        t(self.looks, self.seeds) * self.se
     }
 
     /// The fewest seeds (up to 30) whose interval would clear `bound` at `looks` looks, the
@@ -186,11 +191,8 @@ fn judge(f: Figure, bound: f64, side: f64) -> Verdict {
     if f.seeds < PLANNED_SEEDS {
         return Verdict::CannotTell(format!("{} seed(s); three needed", f.seeds));
     }
-    if let Some(n) = f.awaiting {
-        return Verdict::CannotTell(format!(
-            "{} of the {n} seeds of its next look recorded: judged when all are",
-            f.seeds
-        ));
+    if let Some(why) = f.pending() {
+        return Verdict::CannotTell(why);
     }
     let at = |looks: usize| {
         let h = t(looks, f.seeds) * f.se;
