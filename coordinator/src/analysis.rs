@@ -32,16 +32,17 @@ pub struct Analysis {
 }
 
 impl Analysis {
-    /// Reads `dir/analysis.json` and the run's NBT; a missing file names the command that writes it.
-    pub fn load(dir: &Path) -> Result<Analysis> {
+    /// Reads `dir/analysis.json` and the run's NBT, with the run's row label; a missing file
+    /// names the command that writes it.
+    pub fn load(dir: &Path) -> Result<(String, Analysis)> {
         let text = std::fs::read_to_string(dir.join("analysis.json")).with_context(|| {
             format!("{}/analysis.json (run `coordinator analyze {}`)", dir.display(), dir.display())
         })?;
         let a: serde_json::Value =
             serde_json::from_str(&text).with_context(|| format!("{}/analysis.json is not JSON", dir.display()))?;
-        let (m, _, _) = load_run(dir)?;
+        let (m, cfg, _) = load_run(dir)?;
         let g = &a["geometry"];
-        Ok(Analysis {
+        let analysis = Analysis {
             mode: a["mode"].as_str().unwrap_or("?").to_string(),
             effective_rank_mean: g["effective_rank_mean"].as_f64(),
             effective_rank_std: g["effective_rank_std"].as_f64(),
@@ -49,7 +50,8 @@ impl Analysis {
             nuclear_norm_rel_mean: g["nuclear_norm_rel_mean"].as_f64(),
             fisher_energy: a["fisher_energy"]["mean"].as_f64(),
             nbt: m.metrics.nbt,
-        })
+        };
+        Ok((cfg.run.label(), analysis))
     }
 }
 
@@ -57,8 +59,8 @@ impl Analysis {
 pub fn by_row(dirs: &[PathBuf]) -> Result<BTreeMap<String, Vec<Analysis>>> {
     let mut by: BTreeMap<String, Vec<Analysis>> = BTreeMap::new();
     for d in dirs {
-        let (_, cfg, _) = load_run(d)?;
-        by.entry(cfg.run.label()).or_default().push(Analysis::load(d)?);
+        let (label, a) = Analysis::load(d)?;
+        by.entry(label).or_default().push(a);
     }
     Ok(by)
 }

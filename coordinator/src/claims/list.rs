@@ -1,6 +1,7 @@
 //! The paper's findings, one [`Claim`] each: the finding, the paper's figure, and how crl's
 //! runs answer it (which rows, which metric, which bound).
 
+use super::verdict::PLANNED_SEEDS;
 use super::{above, below, Figure, Runs, Verdict, AVG, CLOSE, D_AVG, D_ZS, NBT};
 use crate::analysis::Analysis;
 
@@ -117,7 +118,7 @@ pub(super) const CLAIMS: &[Claim] = &[
             let others = ["ewc", "er", "der", "dwe", "slca", "retain"];
             let run: Vec<(&str, Figure)> = others.iter().filter_map(|m| Some((*m, r.get("paper-table1", m, AVG)?))).collect();
             // A row still short of three seeds is not the best yet: its mean is too loose to rank.
-            let (got, short): (Vec<_>, Vec<_>) = run.into_iter().partition(|(_, f)| f.seeds >= 3);
+            let (got, short): (Vec<_>, Vec<_>) = run.into_iter().partition(|(_, f)| f.seeds >= PLANNED_SEEDS);
             let Some((best, b)) = got.iter().copied().max_by(|a, b| a.1.mean.total_cmp(&b.1.mean)) else {
                 return missing("paper-table1", "ewc,er,der,dwe,slca,retain");
             };
