@@ -140,9 +140,8 @@ impl Figure {
         t(self.looks, self.seeds) * self.se
     }
 
-    /// The fewest seeds (up to 30) whose interval would clear `bound` at `looks` looks, the
-    /// next look being one more, if the seeds' spread stayed what it is; None when even 30
-    /// would not.
+    /// The fewest seeds (up to 30) whose interval would clear `bound` judged at `looks` looks,
+    /// if the seeds' spread stayed what it is; None when even 30 would not.
     fn seeds_to_tell(self, bound: f64, looks: usize) -> Option<usize> {
         let sd = self.se * (self.seeds as f64).sqrt();
         let gap = (self.mean - bound).abs();
@@ -229,12 +228,11 @@ fn interval(f: Figure, looks: usize) -> String {
     format!("{name} {} to {}", f.show(f.mean - h), f.show(f.mean + h))
 }
 
-/// Why an interval cannot tell, and how many seeds would at the spread seen (a look more).
+/// Why an interval cannot tell, and how many seeds would at the spread seen: judged at a look
+/// more than it had, the look that adding them makes.
 fn spans(f: Figure, bound: f64, looks: usize) -> String {
-    let next = if looks == 1 { 1 } else { looks + 1 };
-    let more = match f.seeds_to_tell(bound, next) {
-        Some(n) if next > 1 => format!("; about {n} seeds would tell at this spread, at a look more"),
-        Some(n) => format!("; about {n} seeds would tell at this spread"),
+    let more = match f.seeds_to_tell(bound, looks + 1) {
+        Some(n) => format!("; about {n} seeds would tell at this spread, at a look more"),
         None => "; more than 30 seeds would be needed at this spread".into(),
     };
     format!("{} spans {}{more}", interval(f, looks), f.show(bound))
@@ -253,10 +251,12 @@ mod tests {
         assert_eq!(below(f(0.01, 0.005, 3), 0.05), Verdict::Yes, "0.01 + 4.303 × 0.005 < 0.05");
         assert_eq!(below(f(0.20, 0.01, 3), 0.05), Verdict::No);
         assert!(matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains("spans 5.0")));
-        // At the spread seen (sd = 0.01·√3), the first n whose interval clears the 0.01 gap.
-        let n = f(0.04, 0.01, 3).seeds_to_tell(0.05, 1).unwrap();
+        // At the spread seen (sd = 0.01·√3), the first n whose interval clears the 0.01 gap at
+        // two looks: the three seeds' and the one that adds the others.
+        let n = f(0.04, 0.01, 3).seeds_to_tell(0.05, 2).unwrap();
         let sd = 0.01 * 3f64.sqrt();
-        assert!(t(1, n) * sd / (n as f64).sqrt() < 0.01 && t(1, n - 1) * sd / ((n - 1) as f64).sqrt() >= 0.01, "{n}");
+        assert!(t(2, n) * sd / (n as f64).sqrt() < 0.01 && t(2, n - 1) * sd / ((n - 1) as f64).sqrt() >= 0.01, "{n}");
+        assert!(n > f(0.04, 0.01, 3).seeds_to_tell(0.05, 1).unwrap(), "a look more asks more seeds");
         assert!(
             matches!(below(f(0.04, 0.01, 3), 0.05), Verdict::CannotTell(ref w) if w.contains(&format!("about {n} seeds")))
         );
