@@ -18,7 +18,8 @@ learner's GRPO updates sharing the host's cores). During the evaluation it also 
 host's CPU time to each side (the actor command's processes; the coordinator with its
 learner): the cores each used, and the actors' env steps per core-second, which say whether
 a gap to 2× on 2 CPUs is the actor processes' own or the cores the coordinator took. Prints
-each repeat and the medians as JSON. With `--tail`, both layouts are the filled host, without and with `actors.fill_tail`
+each repeat and the medians as JSON. With `--tail`, both layouts are the filled host,
+without and with `actors.fill_tail`
 (an actor's envs left idle at the end of a work item run the next lease's episodes).
 """
 from __future__ import annotations
