@@ -1,9 +1,12 @@
 """Whether a row of the policy's forward depends on the batch it is in: the quickstart's
-base on 8 tabletop observations, each batch of the first b rows (b = 1..7) against the same
-rows of the batch of 8, one thread. Prints, per b, the largest difference in log-probability
-and whether the rows are bitwise equal, as a JSON line. Filling a work item's tail from the
-next lease (docs/architecture.md) would put an item's episodes in batches whose size depends
-on when that lease arrived: reproducible only where every row is bitwise equal.
+base on 8 tabletop observations, one thread. Each batch of the first b rows (b = 1..7)
+against the same rows of the batch of 8 (the size), and the batch of 8 rotated by k = 1..7
+rows against itself (the place). Prints, per b and per k, the largest difference in
+log-probability and whether the rows are bitwise equal, as a JSON line. Filling a work item's
+tail from the next lease (docs/architecture.md) puts an episode in batches whose other rows,
+and its own place, depend on when that lease arrived: the actor pads every call to its slot
+count (so the size is fixed), and fills tails only where every place gives a row bitwise
+equal, which its engine probes at the first call (`crl.engine.ActorEngine.rows_independent`).
 
     make bench-rows     # or: .venv/bin/python benches/batch_rows.py
 """
@@ -39,8 +42,14 @@ def main() -> None:
             part = policy.dist_log_probs(stack_obs(obs[:b]))
             rows[b] = {"max_abs_diff": (part - full[:b]).abs().max().item(), "bitwise_equal": torch.equal(part, full[:b]),
                        "greedy_equal": torch.equal(part.argmax(-1), full[:b].argmax(-1))}
+        places = {}
+        for k in range(1, 8):
+            order = [(i + k) % 8 for i in range(8)]
+            moved = policy.dist_log_probs(stack_obs([obs[i] for i in order]))
+            places[k] = {"max_abs_diff": (moved - full[order]).abs().max().item(), "bitwise_equal": torch.equal(moved, full[order])}
     envs.close()
-    print(json.dumps({"torch": torch.__version__, "threads": 1, "batch_of_8_vs_first_b_rows": rows}))
+    print(json.dumps({"torch": torch.__version__, "threads": 1, "batch_of_8_vs_first_b_rows": rows,
+                      "batch_of_8_rotated_by_k_rows": places}))
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ coordinator (with its learner) and the actor command on this host, no thread set
 the environment, the quickstart's work (tabletop 32², its base VLA sampling).
 
     make bench-fill     # or: .venv/bin/python benches/fill.py
-    .venv/bin/python benches/fill.py --tail   # the filled host, actors.fill_tail off vs on
+    .venv/bin/python benches/fill.py --tail   # the filled host, actors.fill_tail off vs on (the default)
 
 Each layout runs the base model's evaluation (all 128 initial states of each of the five
 tasks, greedy: 640 episodes, so that the processes' start and the last episodes weigh little
@@ -121,7 +121,7 @@ def rates(run: Path) -> tuple[float, float]:
 #: The layouts each comparison runs: (name, the actor command's flags, the run's own sets).
 LAYOUTS = {
     "processes": [("single", ["--processes", "1"], []), ("fill", [], [])],
-    "tail": [("fill", [], []), ("fill-tail", [], ["actors.fill_tail=true"])],
+    "tail": [("fill", [], ["actors.fill_tail=false"]), ("fill-tail", [], ["actors.fill_tail=true"])],
 }
 
 

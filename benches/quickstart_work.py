@@ -38,9 +38,10 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
     """``episodes`` episodes of ``task`` on the envs of ``pool``, the work ``actor rollout
     --sample --seed SEED`` does: episode j from initial state j mod the task's count with seed
     SEED + j, an env starting the next pending episode as soon as its own ends, one batched
-    policy call per decision over the envs with an episode live (decision n sampled with seed
-    SEED * 1000003 + n), each env then executing its decision's chunk until success, done or
-    the horizon. ``on_episode`` receives each finished episode's columns (frames, proprio,
+    policy call per decision over the envs with an episode live (an episode's decision n
+    sampled with seed (its seed) * 1000003 + n; the actor also pads the call to its K rows,
+    which this loop does not), each env then executing its decision's chunk until success,
+    done or the horizon. ``on_episode`` receives each finished episode's columns (frames, proprio,
     sample, log-probs per decision; rewards per step). Returns (env steps, seconds from the
     first reset to the last step, slot occupancy: the share of slot-decisions with a live
     episode)."""
@@ -54,12 +55,18 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
     pending = iter(range(episodes))
     t0 = time.perf_counter()
 
+    ep_seed = [0] * min(len(pool), episodes)
+
     def start(i: int):
         j = next(pending, None)
-        return None if j is None else pool[i].reset(seed + j, j % n_init)
+        if j is None:
+            return None
+        ep_seed[i] = seed + j
+        return pool[i].reset(seed + j, j % n_init)
 
     obs = [start(i) for i in range(min(len(pool), episodes))]
-    t = [0] * len(obs)
+    t, made = [0] * len(obs), [0] * len(obs)   # env steps and decisions of each slot's episode
+
     def columns() -> dict:
         return dict(rgb=[], proprio=[], tokens=[], logp=[], rewards=[])
 
@@ -67,9 +74,10 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
     steps = decisions = live_slots = 0
     while live := [i for i, o in enumerate(obs) if o is not None]:
         o = stack_obs([obs[i] for i in live])
-        tokens, logp, actions = pol.act(o, greedy=False, seed=seed * 1_000_003 + decisions)
+        tokens, logp, actions = pol.act(o, greedy=False, seed=[ep_seed[i] * 1_000_003 + made[i] for i in live])
         decisions, live_slots = decisions + 1, live_slots + len(live)
         for row, i in enumerate(live):
+            made[i] += 1
             if on_episode is not None:
                 for key, v in (("rgb", o["rgb"][row]), ("proprio", o["proprio"][row]), ("tokens", tokens[row]), ("logp", logp[row])):
                     bufs[i][key].append(v)
@@ -81,7 +89,7 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
                     if on_episode is not None:
                         on_episode({key: np.asarray(v) for key, v in bufs[i].items()})
                     bufs[i] = columns()
-                    obs[i], t[i] = start(i), 0
+                    obs[i], t[i], made[i] = start(i), 0, 0
                     break
     return steps, time.perf_counter() - t0, live_slots / max(1, decisions * len(pool))
 

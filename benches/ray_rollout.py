@@ -10,8 +10,9 @@ C cores, and every layout does the same work: E episodes per process on its K en
 starting the next pending episode as soon as its own ends, timed from the first reset to the
 last step, the tail included (when no episode is pending, envs empty one by one and the policy's
 batch shrinks: each layout reports its slot occupancy, the share of slot-decisions with a live
-episode). Process i runs episode j from initial state j with seed i + j and samples decision n
-with seed i·1000003 + n, as `actor rollout --seed i` does (`quickstart_work.run_episodes`):
+episode). Process i runs episode j from initial state j with seed i + j, and that episode
+samples its decision n with seed (i + j)·1000003 + n, as `actor rollout --seed i` does
+(`quickstart_work.run_episodes`):
 
 - **limit**: the bare loop, one process pinned to one core with one torch thread, K envs
   and one batched policy call per decision, times C (a host cannot do more than C of them);

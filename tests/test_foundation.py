@@ -113,16 +113,32 @@ def test_two_actors_deliver_every_episode_exactly_once_on_disjoint_cores(tmp_pat
 
 
 def test_an_actor_that_fills_its_tail_from_a_second_lease_delivers_every_episode_exactly_once(tmp_path):
-    """`actors.fill_tail`: one actor with 8 envs, every work item 4 episodes (a GRPO group, an
-    evaluation chunk). Its envs left idle by the first item run the next one, leased at once
-    and published under its own lease: the actor says how often it filled a tail, and each
-    lease it took is completed once (the acknowledged leases add up to the run's work), every
-    training episode is accepted once and every evaluation state counted once."""
-    run = tmp_path / "run"
-    port = h.free_port()
-    p = h.coordinator(FIXTURE, run, port, "--actors", "1", "--set", "actors.fill_tail=true",
-                      "--set", "actors.envs_per_actor=8", environ=LEASES_LOGGED)
+    """`actors.fill_tail` (the default): one actor with 8 envs, every work item 4 episodes (a
+    GRPO group, an evaluation chunk). Its envs left idle by the first item run the next one,
+    leased at once and published under its own lease: the actor says how often it filled a
+    tail, and each lease it took is completed once (the acknowledged leases add up to the
+    run's work), every training episode is accepted once and every evaluation state counted
+    once. The same run with `fill_tail` off, beside it, gives the same matrix and the same
+    last adapter, byte for byte: each episode samples from its own stream, so what shared its
+    policy calls changes nothing."""
+    # Actions turned by 80°: the base reaches the goal from some states and not others, so
+    # groups have mixed rewards and the updates change the adapter (with nothing learned,
+    # equal adapters would show nothing).
+    sets = ["--actors", "1", "--set", "actors.envs_per_actor=8",
+            "--set", "suite.perturbations={reach-left={rotate=80}, reach-right={rotate=80}}"]
+    run, alone = tmp_path / "run", tmp_path / "alone"
+    p = h.coordinator(FIXTURE, run, h.free_port(), *sets, environ=LEASES_LOGGED)
+    q = h.coordinator(FIXTURE, alone, h.free_port(), *sets, "--set", "actors.fill_tail=false")
     assert h.wait(p, 240, run.parent / "run.coordinator.log") == 0, h.logs(run)
+    assert h.wait(q, 240, alone.parent / "alone.coordinator.log") == 0, h.logs(alone)
+    a, b = h.matrix(run), h.matrix(alone)
+    assert a["S0"] != [1.0] * len(a["S0"]), "the base must fail somewhere, or nothing is learned and the check is empty"
+    assert (a["S0"], a["S"], a["H"]) == (b["S0"], b["S"], b["H"])
+    last = lambda r: (r / "adapters" / f"stage-{STAGES}" / "adapter_model.safetensors").read_bytes()  # noqa: E731
+    first = (run / "adapters" / "stage-1" / "adapter_model.safetensors").read_bytes()
+    assert last(run) != first, "the adapter must change from stage to stage, or equal adapters show nothing"
+    assert last(run) == last(alone), "filling tails changed what the run learned"
+    assert re.search(r"run finished .*tails_filled=0\b", h.plain_log(alone / "logs" / "actor-0.log"))
     log = run / "logs" / "actor-0.log"
     completed = leases_completed(log, "run finished")
     tails = int(re.search(r"run finished .*tails_filled=(\d+)", h.plain_log(log)).group(1))
@@ -179,7 +195,10 @@ def test_a_killed_actor_loses_nothing(tmp_path):
     # The coordinator put the victim's lease back in the queue, and the other actor ran it.
     back = re.search(r"actor left; its leases go back to the queue actor=victim requeued=(\d+)", h.plain_log(coord_log))
     assert back and int(back.group(1)) >= 1, h.plain_log(coord_log)[-3000:]
-    rerun = [w for _, w, _ in leased_work(run / "logs" / "actor-0.log")]
+    # It ran it as its next item, or in the tail of the item it was running.
+    local = run / "logs" / "actor-0.log"
+    rerun = [w for _, w, _ in leased_work(local)]
+    rerun += [int(w) for w in re.findall(r"leased at a tail lease=\d+ work=(\d+) joined=true", h.plain_log(local))]
     assert held[1] in rerun, f"work {held[1]}, which the victim held, never ran again: {rerun}"
 
 
@@ -252,7 +271,7 @@ def test_sigterm_hands_the_lease_back_and_exits_cleanly(tmp_path, fill):
     `actors.fill_tail`, 8 envs and no other actor it holds two (a round's two groups: its item
     and the one filling its idle envs), and both go back; the run, left without actors, is
     given one that finishes it."""
-    sets = ["--set", "actors.fill_tail=true"] if fill else []
+    sets = ["--set", f"actors.fill_tail={str(fill).lower()}"]
     run, p, polite, log, port = slow_run_with_an_extra_actor(tmp_path, "polite", *sets, envs=8 if fill else 4,
                                                              local=0 if fill else 1)
     if fill:

@@ -63,6 +63,15 @@ impl Engine {
         Python::attach(|py| self.obj.bind(py).call_method0("torch_threads").and_then(|v| v.extract()).map_err(py_err))
     }
 
+    /// Whether an episode's decisions are the same whichever batch row it runs in, which
+    /// filling a work item's tail from the next lease needs to keep a seeded run's episodes;
+    /// None until the policy's first call has been probed (`ActorEngine.rows_independent`).
+    pub fn rows_independent(&self) -> Result<Option<bool>> {
+        Python::attach(|py| {
+            self.obj.bind(py).call_method0("rows_independent").and_then(|v| v.extract()).map_err(py_err)
+        })
+    }
+
     /// The instruction of `task`.
     pub fn instruction(&self, task: &str) -> Result<String> {
         Python::attach(|py| {
@@ -103,11 +112,13 @@ impl Engine {
         })
     }
 
-    /// One batched policy call over the observations of `slots`.
-    pub fn act(&self, slots: &[usize], obs: &[&Obs], greedy: bool, seed: u64) -> Result<ActOut> {
+    /// One batched policy call over the observations of `slots`, row `i` sampled from
+    /// `seeds[i]`'s stream, the batch padded to `rows` (`crl.engine.ActorEngine.act`).
+    pub fn act(&self, slots: &[usize], obs: &[&Obs], greedy: bool, seeds: &[u64], rows: usize) -> Result<ActOut> {
         Python::attach(|py| {
             let list = PyList::new(py, obs.iter().map(|o| o.0.bind(py))).map_err(py_err)?;
-            let r = self.obj.bind(py).call_method1("act", (slots.to_vec(), list, greedy, seed)).map_err(py_err)?;
+            let args = (slots.to_vec(), list, greedy, seeds.to_vec(), rows);
+            let r = self.obj.bind(py).call_method1("act", args).map_err(py_err)?;
             let (tokens, logp, actions): (Bound<PyAny>, Bound<PyAny>, Bound<PyAny>) = r.extract().map_err(py_err)?;
             let executed = array_to_tensor(&actions)?;
             if executed.shape.len() != 3 || executed.shape[0] as usize != slots.len() || executed.shape[1] == 0 {

@@ -103,6 +103,14 @@ struct Live {
     steps: u32,
 }
 
+impl Live {
+    /// The seed of this episode's next decision: its spec's seed and the decision's index,
+    /// so that the episode's samples are its own whatever shares the policy call.
+    fn sampling_seed(&self) -> u64 {
+        self.spec.seed.wrapping_mul(1_000_003).wrapping_add(self.decision_steps.len() as u64)
+    }
+}
+
 /// Options of a batch run.
 #[derive(Debug, Clone, Copy)]
 pub struct RunOptions {
@@ -139,9 +147,11 @@ impl RunStats {
 /// asks `refill` for more (the next work item's specs, when the actor fills its tail; none
 /// otherwise). `stop` is polled between steps: when it returns true the run is abandoned
 /// (`Ok(None)`) so that the leases can be released; else the run's [`RunStats`].
-/// `on_episode` receives each episode as it finishes. The sampling seed of decision `n` is
-/// derived from the first spec's seed and `n`, so the same specs on the same slot count give
-/// the same episodes.
+/// `on_episode` receives each episode as it finishes. Each episode samples from a stream of
+/// its own (its spec's seed and its decision's index), in a batch padded to the slot count, so
+/// its actions do not depend on which episodes share its policy calls: the same specs give
+/// the same episodes however the slots were filled, and a tail filled from the next lease
+/// changes none of them.
 pub fn run(
     engine: &Engine,
     task: &str,
@@ -161,7 +171,6 @@ pub fn run(
         }
         live.push(start(engine, task, slot, &mut pending, on_episode)?);
     }
-    let run_seed = specs.first().map(|s| s.seed).unwrap_or(0);
     let mut stats = RunStats { slots: opts.slots.max(1) as u64, ..RunStats::default() };
     loop {
         if stop() {
@@ -172,8 +181,8 @@ pub fn run(
             break;
         }
         let obs: Vec<&Obs> = slots.iter().map(|&i| &live[i].as_ref().unwrap().obs).collect();
-        let act =
-            engine.act(&slots, &obs, opts.greedy, run_seed.wrapping_mul(1_000_003).wrapping_add(stats.decisions))?;
+        let seeds: Vec<u64> = slots.iter().map(|&i| live[i].as_ref().unwrap().sampling_seed()).collect();
+        let act = engine.act(&slots, &obs, opts.greedy, &seeds, opts.slots.max(1))?;
         stats.decisions += 1;
         stats.live_slots += slots.len() as u64;
         let chunk = act.chunk();

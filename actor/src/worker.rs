@@ -206,6 +206,22 @@ struct Serving<'a> {
 }
 
 impl Serving<'_> {
+    /// Whether this actor's policy lets a tail be filled (`Engine::rows_independent`); where
+    /// it does not, says so once (in `said`) and the run goes on with its tails empty.
+    fn rows_independent(&self, said: &mut bool) -> Result<bool> {
+        let independent = self.engine.rows_independent()?;
+        if independent == Some(false) && !*said {
+            *said = true;
+            tracing::warn!(
+                actor = %self.id,
+                "actors.fill_tail: not filling tails. This policy's batch rows come out different at another \
+                 place in the batch (the CPU's kernels round a row by its alignment), so an episode sharing a \
+                 filled tail would depend on timing and a seeded run would not repeat; each work item runs alone"
+            );
+        }
+        Ok(independent == Some(true))
+    }
+
     /// Leases work until the run finishes or `shutdown` is raised: each item after the
     /// policy holds the adapter version it names, its episodes published as they end, its
     /// lease renewed while it runs and completed with its last episode (handed back when
@@ -220,6 +236,8 @@ impl Serving<'_> {
         let mut filled = 0u64;
         // A lease taken at a tail that could not join that run: the next item to run.
         let mut next: Option<Held> = None;
+        // Said once: this policy's rows depend on their place in the batch, so tails stay empty.
+        let mut said_rows = false;
         let max_held = self.cfg.actors.max_leases_per_actor as usize;
         while !shutdown.requested() {
             let first = match next.take() {
@@ -311,7 +329,10 @@ impl Serving<'_> {
             let mut asked: Option<Instant> = None;
             let mut refill = || -> Result<Vec<EpisodeSpec>> {
                 let fill = self.cfg.actors.fill_tail && holding.borrow().room() && next_cell.borrow().is_none();
-                if !fill || asked.is_some_and(|t| t.elapsed() < REFILL_EVERY) {
+                if !fill
+                    || asked.is_some_and(|t| t.elapsed() < REFILL_EVERY)
+                    || !self.rows_independent(&mut said_rows)?
+                {
                     return Ok(vec![]);
                 }
                 asked = Some(Instant::now());

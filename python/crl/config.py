@@ -23,7 +23,7 @@ _DEFAULTS: dict = {
              "temperature": 1.0, "max_policy_lag": 0},
     "stage": {"episodes_per_task": 10240, "extra_episodes": {}, "eval_init_states": 0,
               "train_init_states": 0, "eval_chunk": 8},
-    "actors": {"count": None, "envs_per_actor": 8, "python": "", "lease_timeout_s": 300, "max_leases_per_actor": 2, "fill_tail": False,
+    "actors": {"count": None, "envs_per_actor": 8, "python": "", "lease_timeout_s": 300, "max_leases_per_actor": 2, "fill_tail": True,
                "record": False, "videos_per_eval": 0, "wait_timeout_s": 0, "threads": 0, "cpus": []},
     "zenoh": {"listen": ["tcp/127.0.0.1:7447"], "connect": [], "multicast_scouting": False, "max_frame_mb": 256, "shm_min_kb": 1024, "insecure": False, "join_slots": 16,
               "security": "none", "certs": "certs"},

@@ -13,7 +13,7 @@ import numpy as np
 
 from . import envs
 from .policies import load_policy
-from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens, as_chunks, stack_obs
+from .policies.base import ACTION_DIM, N_BINS, actions_to_tokens, as_chunks, obs_rows, stack_obs
 
 log = logging.getLogger("crl.engine")
 
@@ -41,6 +41,9 @@ class ActorEngine:
         elif kind not in ("expert", "random"):
             raise ValueError(f"unknown policy kind {kind!r}: use model, expert or random")
         self._rng = np.random.default_rng(self.config["run"]["seed"])
+        # Whether a row's decision is the same at every position of a full batch (None until
+        # the first policy call shows the observations' shapes): see rows_independent.
+        self._rows_independent: bool | None = {"expert": True, "random": False}.get(kind)
 
     def torch_threads(self) -> int:
         """Threads of torch's intra-op pool (0 when this engine's policy does not use torch): what
@@ -81,21 +84,61 @@ class ActorEngine:
         obs, reward, done, info = self._slot_env[slot].step(action)
         return obs, float(reward), bool(done), bool(info.get("success", False))
 
-    def act(self, slots: list[int], obs_list: list[dict], greedy: bool, seed: int):
+    def act(self, slots: list[int], obs_list: list[dict], greedy: bool, seeds: list[int], rows: int = 0):
         """(sample [B, ...], logp float32 [B, L], actions float32 [B, H, 7]) for the batch: the
         policy protocol's :meth:`~crl.policies.base.Policy.act`, the sample int64 tokens or a
-        float32 denoising chain; H actions per decision, executed one env step at a time."""
+        float32 denoising chain; H actions per decision, executed one env step at a time.
+
+        A row is one episode's decision, sampled from that episode's own stream (``seeds``,
+        one per row), in a batch padded to ``rows`` (the actor's slot count) with copies of
+        its last observation: the forward pass has one shape whichever episodes share the
+        call, and its kernels round a batch of few rows differently from a full one, so an
+        episode's samples do not depend on what else ran beside it (``actors.fill_tail``)."""
         if self.kind == "model":
-            sample, logp, actions = self.policy.act(stack_obs(obs_list), greedy=greedy, seed=seed)
-            sample = np.asarray(sample)
+            n, pad = len(obs_list), max(0, rows - len(obs_list))
+            obs = stack_obs(list(obs_list) + [obs_list[-1]] * pad)
+            if self._rows_independent is None:
+                self._rows_independent = self._probe_rows(obs)
+            sample, logp, actions = self.policy.act(obs, greedy=greedy, seed=list(seeds) + [seeds[-1]] * pad)
+            sample = np.asarray(sample)[:n]
             sample = np.ascontiguousarray(sample, np.float32 if sample.dtype.kind == "f" else np.int64)
-            return sample, np.ascontiguousarray(logp, np.float32), as_chunks(actions)
+            return sample, np.ascontiguousarray(np.asarray(logp)[:n], np.float32), as_chunks(np.asarray(actions)[:n])
         if self.kind == "expert":
             actions = np.stack([self._slot_env[s].expert_action() for s in slots]).astype(np.float32)
         else:
             actions = self._rng.uniform(-1, 1, size=(len(slots), ACTION_DIM)).astype(np.float32)
         tokens = actions_to_tokens(actions, N_BINS)
         return tokens, np.zeros(tokens.shape, np.float32), as_chunks(actions)
+
+    def rows_independent(self) -> bool | None:
+        """Whether an episode's decisions are the same whichever slot, and so batch row, it
+        runs in: what lets this actor fill a work item's tail from the next lease and still
+        give the episodes a seeded run gives (``actors.fill_tail``). The expert's are (each
+        env's own), the random policy's are not (one generator for the actor); a model's are
+        probed at its first call (None before)."""
+        return self._rows_independent
+
+    def _probe_rows(self, obs: dict) -> bool:
+        """The policy's rows tried at every position of a batch the size of ``obs``: its rows
+        made distinct (each observation shifted by its row), seeded per row, then rotated by
+        one row at a time. True when every row's sample and log-probs come out bitwise the
+        same wherever it sits; False where the CPU's kernels round a row by its place (as
+        inputs whose rows are not 16-byte multiples can be)."""
+        rows = len(obs["proprio"])
+        rgb = np.asarray(obs["rgb"])
+        shift = np.arange(rows).reshape((rows,) + (1,) * (rgb.ndim - 1))
+        probe = {"rgb": ((rgb.astype(np.int64) + 37 * shift) % 256).astype(rgb.dtype) if rgb.dtype.kind in "iu"
+                 else rgb + 0.01 * shift.astype(rgb.dtype),
+                 "proprio": np.asarray(obs["proprio"], np.float32) + 0.01 * np.arange(rows, dtype=np.float32)[:, None],
+                 "instruction": list(obs["instruction"])}
+        seeds = list(range(rows))
+        ref = self.policy.act(probe, greedy=False, seed=seeds)
+        for k in range(1, rows):
+            order = np.roll(np.arange(rows), k)
+            out = self.policy.act(obs_rows(probe, order), greedy=False, seed=[seeds[i] for i in order])
+            if not all(np.array_equal(np.asarray(a), np.asarray(r)[order]) for a, r in zip(out, ref)):
+                return False
+        return True
 
     def set_adapter(self, safetensors: bytes, config_json: str, slot: str = "default",
                     base_delta: bytes = b"") -> None:

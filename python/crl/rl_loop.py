@@ -85,7 +85,7 @@ def _train(config, task, init_states, iters, trainer, envs, eval_every, time_lim
     for it in range(1, iters + 1):
         starts = rng.choice(init_states, size=n_groups, replace=n_groups > len(init_states))
         jobs = [(int(s), int(rng.integers(2**31))) for s in starts for _ in range(G)]
-        eps = run_episodes(trainer.policy, envs, jobs, greedy=False, seed=int(rng.integers(2**31)), record=True)
+        eps = run_episodes(trainer.policy, envs, jobs, greedy=False, record=True)
         for e in eps:
             e["task"] = task
         batch, info = grpo_batch(eps, G)

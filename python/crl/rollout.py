@@ -149,15 +149,14 @@ def _env_worker(pipe, config: dict, task: str, k: int) -> None:
             pipe.send((False, f"{type(e).__name__}: {e}"))
 
 
-def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, seed: int = 0,
-                 record: bool = False) -> list[dict]:
+def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, record: bool = False) -> list[dict]:
     """Runs ``jobs`` = [(init_state, episode_seed), ...] on ``envs`` in waves of len(envs), all
-    active envs deciding together with one batched ``policy.act``; each env then executes its
-    decision's chunk of H actions step by step, stopping inside the chunk when its episode
-    ends. Returns one dict per job: success, length (env steps), and with ``record`` one row
+    active envs deciding together with one batched ``policy.act``, each episode sampling from
+    its own stream (episode_seed · 1,000,003 + its decision's index, as an actor's do); each
+    env then executes its decision's chunk of H actions step by step, stopping inside the
+    chunk when its episode ends. Returns one dict per job: success, length (env steps), and with ``record`` one row
     per decision of rgb/proprio/instruction/tokens/logp plus ``decision_steps``."""
     out: list[dict] = []
-    call = 0
     for w0 in range(0, len(jobs), len(envs)):
         wave = jobs[w0:w0 + len(envs)]
         first = envs.reset([(i, int(ep_seed), int(init)) for i, (init, ep_seed) in enumerate(wave)])
@@ -170,9 +169,9 @@ def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, 
             if not active:
                 break
             obs = stack_obs([eps[i]["obs"] for i in active])
-            tokens, logp, actions = policy.act(obs, greedy, None if greedy else seed * 1_000_003 + call)
+            seeds = [eps[i]["seed"] * 1_000_003 + len(eps[i]["decision_steps"]) for i in active]
+            tokens, logp, actions = policy.act(obs, greedy, None if greedy else seeds)
             actions = as_chunks(actions)
-            call += 1
             for j, i in enumerate(active):
                 e = eps[i]
                 if record:

@@ -108,6 +108,47 @@ def test_act_shapes_and_recomputed_log_probs(bases, head):
         assert np.abs(p.log_probs(obs, g1).detach().numpy() - gl1).max() < 1e-5
 
 
+@pytest.mark.parametrize("head", HEADS)
+def test_a_row_samples_from_its_own_stream_whatever_shares_its_batch(bases, head):
+    """Seeded per row (as an actor seeds each episode's decision), rows 2 and 5 give bitwise
+    the same sample and log-probs when every other row of the batch holds another observation
+    with another seed: an episode's samples are its own, whatever episodes share its calls
+    (``crl.engine`` pads every call to its slot count, so the batch's size is fixed; whether a
+    row may also change place is what the engine probes, in test_engine)."""
+    p = vla.make(bases[head])
+    perturb_adapter(p)
+    obs, other = obs_batch(8, seed=0), obs_batch(8, seed=1)
+    seeds = [1000 + 17 * b for b in range(8)]
+    sample, logp, _ = p.act(obs, greedy=False, seed=seeds)
+    mixed = {k: (list(v) if isinstance(v, list) else np.array(v)) for k, v in other.items()}
+    mixed_seeds = [9_999 + b for b in range(8)]
+    for row in (2, 5):
+        for k in mixed:
+            mixed[k][row] = obs[k][row]
+        mixed_seeds[row] = seeds[row]
+    s2, l2, _ = p.act(mixed, greedy=False, seed=mixed_seeds)
+    np.testing.assert_array_equal(s2[[2, 5]], sample[[2, 5]])
+    np.testing.assert_array_equal(l2[[2, 5]], logp[[2, 5]])
+    # the other rows' samples are their own: another observation and seed, another sample
+    assert not np.array_equal(np.delete(s2, [2, 5], 0), np.delete(sample, [2, 5], 0))
+    with pytest.raises(ValueError, match="one per row"):
+        p.act(obs, greedy=False, seed=seeds[:3])
+
+
+def test_categorical_draws_each_bin_at_its_probability_and_never_an_empty_one():
+    """The inverse-CDF draw behind every token head's sampling: over 40,000 uniforms each bin
+    comes up at its probability (within 4 s.e.), a bin of zero mass never, and u = 0 or
+    u just below 1 still land in bins with mass."""
+    probs = torch.tensor([0.0, 0.1, 0.0, 0.6, 0.3, 0.0])
+    u = torch.rand(40_000, generator=torch.Generator().manual_seed(0))
+    draws = vla.categorical(probs.expand(len(u), -1), u)
+    freq = torch.bincount(draws, minlength=6).double() / len(u)
+    se = (probs.double() * (1 - probs.double()) / len(u)).sqrt()
+    assert ((freq - probs.double()).abs() <= 4 * se + 1e-12).all(), freq
+    edges = vla.categorical(probs.expand(2, -1), torch.tensor([0.0, 1.0 - 2**-24]))
+    assert edges.tolist() == [1, 4]
+
+
 def test_ar_token_d_conditions_only_the_tokens_after_it(bases):
     """Changing token d leaves the distributions of tokens ≤ d (and the log-probs of tokens
     < d) as they were and changes the log-probs of every token after it."""

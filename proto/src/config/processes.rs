@@ -18,9 +18,10 @@ pub struct ActorsSection {
     /// tail. An actor asking for more is told to wait, so that no actor can take the queue.
     pub max_leases_per_actor: u32,
     /// An actor whose envs go idle at the end of a work item leases the next one (up to
-    /// `max_leases_per_actor` held) and runs its episodes in those envs. Off by default: the
-    /// envs an episode shares the policy's batch with then depend on timing, so that a seeded
-    /// run no longer gives the same episodes twice.
+    /// `max_leases_per_actor` held) and runs its episodes in those envs. Each episode samples
+    /// from its own stream in a batch of fixed size, so a seeded run gives the same episodes
+    /// however the tails were filled; an actor whose policy rounds a row by its place in the
+    /// batch says so and leaves its tails empty.
     pub fill_tail: bool,
     /// Record trajectories to `runs/{run}/recordings/*.mcap`.
     pub record: bool,
@@ -46,7 +47,7 @@ impl Default for ActorsSection {
             python: String::new(),
             lease_timeout_s: 300,
             max_leases_per_actor: 2,
-            fill_tail: false,
+            fill_tail: true,
             record: false,
             videos_per_eval: 0,
             wait_timeout_s: 0,

@@ -101,8 +101,10 @@ class Policy(Protocol):
     n_bins: int
     chunk: int   # H, env steps per decision
 
-    def act(self, obs: dict, greedy: bool, seed: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(sample [B, ...], behaviour log-probs float32 [B, L], actions float32 [B, H, 7])."""
+    def act(self, obs: dict, greedy: bool, seed=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(sample [B, ...], behaviour log-probs float32 [B, L], actions float32 [B, H, 7]);
+        ``seed``: a sequence of one sampling seed per row (what actors pass: row b's sample
+        must depend on its own seed and observation alone), one int, or None."""
 
     def log_probs(self, obs: dict, sample):
         """torch float32 [B, L]: the behaviour log-probs of ``sample`` with gradients, for the learner."""

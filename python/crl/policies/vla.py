@@ -68,6 +68,39 @@ def _generator(seed: int | None, device) -> torch.Generator | None:
     return gen
 
 
+def row_seeds(seed, rows: int) -> list[int] | None:
+    """The sampling seed of each row of an ``act`` batch. ``seed`` is None (the global RNG),
+    a sequence of one seed per row (an actor's: each episode's own stream, so that what an
+    episode samples does not depend on which other episodes share the call), or one int for
+    the whole batch, row b then seeded with seed·1,000,003 + b."""
+    if seed is None:
+        return None
+    if isinstance(seed, (int, np.integer)):
+        return [int(seed) * 1_000_003 + b for b in range(rows)]
+    seeds = [int(s) for s in seed]
+    if len(seeds) != rows:
+        raise ValueError(f"act: {len(seeds)} sampling seeds for a batch of {rows} rows: pass one per row")
+    return seeds
+
+
+def row_draws(seeds: list[int] | None, rows: int, shape: tuple, normal: bool, device) -> torch.Tensor:
+    """[rows, *shape] draws, uniform on [0, 1) or standard normal, row b from a generator of
+    its own seeded with seeds[b], so that a row's draws are the same whatever else is in the
+    batch (seeds None: from the global RNG)."""
+    draw = torch.randn if normal else torch.rand
+    if seeds is None:
+        return draw((rows, *shape), device=device)
+    return torch.stack([draw(shape, generator=_generator(s, device), device=device) for s in seeds])
+
+
+def categorical(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The index each row of ``probs`` [..., n] puts at the uniform ``u`` [...] by inverse
+    CDF: the first bin whose cumulative mass exceeds u·(total mass), so a bin of zero mass is
+    never drawn and a row's sample depends on its own probabilities and draw alone."""
+    cdf = probs.cumsum(-1)
+    return torch.searchsorted(cdf, (u * cdf[..., -1])[..., None], right=True)[..., 0].clamp_max(probs.shape[-1] - 1)
+
+
 def _tensor(x, dtype, device) -> torch.Tensor:
     """A sample or target (numpy, list or torch on any device) as a torch tensor on ``device``."""
     return torch.as_tensor(x if torch.is_tensor(x) else np.asarray(x), dtype=dtype, device=device)
@@ -164,31 +197,35 @@ class VLAPolicy:
         ar head's given the tokens ``sample``)."""
         return torch.log_softmax(self._raw_logits(obs, sample).float() / self.temperature, dim=-1)
 
-    def _sample_ar(self, obs: dict, greedy: bool, gen) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sample_ar(self, obs: dict, greedy: bool, seeds) -> tuple[torch.Tensor, torch.Tensor]:
         """(tokens [B, 7], log-probs [B, 7]) decoded one token after another: one trunk pass,
-        then 7 passes of the small causal decoder."""
+        then 7 passes of the small causal decoder (token d sampled at row b's d-th draw)."""
         h = self._features(obs)
         tokens = torch.zeros(h.shape[0], ACTION_DIM, dtype=torch.long, device=h.device)
         logp = torch.zeros(h.shape[0], ACTION_DIM, device=h.device)
+        u = None if greedy else row_draws(seeds, h.shape[0], (ACTION_DIM,), False, h.device)
         for d in range(ACTION_DIM):
             lp = torch.log_softmax(self.net.ar_logits(h, tokens)[:, d].float() / self.temperature, dim=-1)
-            tok = lp.argmax(-1) if greedy else torch.multinomial(lp.exp(), 1, generator=gen)[:, 0]
+            tok = lp.argmax(-1) if greedy else categorical(lp.exp(), u[:, d])
             tokens[:, d] = tok
             logp[:, d] = lp.gather(-1, tok[:, None])[:, 0]
         return tokens, logp
 
     # -- flow head
-    def _flow_chain(self, obs: dict, greedy: bool, gen) -> tuple[torch.Tensor, torch.Tensor]:
+    def _flow_chain(self, obs: dict, greedy: bool, seeds) -> tuple[torch.Tensor, torch.Tensor]:
         """(the chain x_0..x_S [B, S+1, H, 7], its transitions' log-densities [B, S]): the
-        Euler ODE from x_0 = 0 (greedy, log-probs 0) or Flow-SDE from x_0 ~ N(0, I)."""
+        Euler ODE from x_0 = 0 (greedy, log-probs 0) or Flow-SDE from x_0 ~ N(0, I), row b's
+        S+1 noises drawn from its own stream."""
         h = self._features(obs)
-        shape = (np.atleast_2d(np.asarray(obs["proprio"])).shape[0], self.chunk, ACTION_DIM)
+        rows = np.atleast_2d(np.asarray(obs["proprio"])).shape[0]
+        shape = (rows, self.chunk, ACTION_DIM)
         taus, sigmas, stds = flow_sde_schedule(self.flow_steps, 0.0 if greedy else self.noise_level)
-        x = torch.zeros(shape, device=self.device) if greedy else torch.randn(shape, generator=gen, device=self.device)
+        noise = None if greedy else row_draws(seeds, rows, (self.flow_steps + 1, *shape[1:]), True, self.device)
+        x = torch.zeros(shape, device=self.device) if greedy else noise[:, 0]
         chain, logp = [x], []
         for k in range(self.flow_steps):
             mean = flow_sde_mean(x, self.net.velocity(h, x, taus[k]), taus, sigmas[k], k)
-            x = mean if stds[k] == 0.0 else mean + stds[k] * torch.randn(shape, generator=gen, device=self.device)
+            x = mean if stds[k] == 0.0 else mean + stds[k] * noise[:, k + 1]
             chain.append(x)
             logp.append(gaussian_log_prob(x, mean, stds[k]))
         return torch.stack(chain, 1), torch.stack(logp, 1)
@@ -212,25 +249,26 @@ class VLAPolicy:
         return torch.stack(logp, 1), ent.expand(chain.shape[0], -1)
 
     # -- the protocol
-    def act(self, obs: dict, greedy: bool, seed: int | None = None):
-        """(sample, behaviour log-probs [B, L], actions [B, H, 7]) for a batch: sampled
-        (seeded) or greedy. The sample is the tokens ([B, 7], chunked [B, H, 7]) or the
-        flow's denoising chain [B, S+1, H, 7]."""
+    def act(self, obs: dict, greedy: bool, seed=None):
+        """(sample, behaviour log-probs [B, L], actions [B, H, 7]) for a batch: sampled or
+        greedy. ``seed``: one per row, one for the batch, or None (:func:`row_seeds`). The
+        sample is the tokens ([B, 7], chunked [B, H, 7]) or the flow's denoising chain
+        [B, S+1, H, 7]."""
         with torch.no_grad():
-            gen = _generator(seed, self.device)
+            seeds = row_seeds(seed, np.atleast_2d(np.asarray(obs["proprio"])).shape[0])
             if self.head == "flow":
-                chain, logp = self._flow_chain(obs, greedy, gen)
+                chain, logp = self._flow_chain(obs, greedy, seeds)
                 chain = chain.cpu().numpy().astype(np.float32)
                 return chain, logp.cpu().numpy().astype(np.float32), np.clip(chain[:, -1], -1.0, 1.0)
             if self.head == "ar":
-                tokens, logp = self._sample_ar(obs, greedy, gen)
+                tokens, logp = self._sample_ar(obs, greedy, seeds)
             else:
                 logp_all = self.dist_log_probs(obs)
                 if greedy:
                     tokens = logp_all.argmax(-1)
                 else:
-                    probs = logp_all.exp().view(-1, self.n_bins)
-                    tokens = torch.multinomial(probs, 1, generator=gen).view(logp_all.shape[:2])
+                    u = row_draws(seeds, logp_all.shape[0], logp_all.shape[1:2], False, logp_all.device)
+                    tokens = categorical(logp_all.exp(), u)
                 logp = logp_all.gather(-1, tokens[..., None])[..., 0]
         tokens = tokens.cpu().numpy().astype(np.int64)
         if self.head == "chunked":
