@@ -75,8 +75,8 @@ BENCHES = {
                    f"{_pct(r['crl_over_ray'])} Ray's {r['ray_steps_per_s']}; slot occupancy {r['crl_slot_occupancy']} (bare {r['bare_slot_occupancy']}); memory {r['crl_mb']} vs {r['ray_mb']} MB "
                    f"({_pct(r['crl_mem_over_ray'])}); first step {r['crl_first_step_s']} vs {r['ray_first_step_s']} s")),
     "fill": (
-        "env steps/s of one `actor --connect` filling the host (an actor process per CPU, pinned, one thread each) vs one single-process actor (`--processes 1`), each through a real run (the coordinator and learner on the same host, no thread settings): the base model's evaluation (640 greedy episodes, the learner idle) and one quickstart stage of training (the learner's updates on the same cores); medians of 3 repeats",
-        [PY, "benches/fill.py", "--repeats", "3"],
+        "env steps/s of one `actor --connect` filling the host (an actor process per CPU, pinned, one thread each) vs one single-process actor (`--processes 1`), each through a real run (the coordinator and learner on the same host, no thread settings): the base model's evaluation (640 greedy episodes, the learner idle) and one stage of 64 training episodes (the learner's updates on the same cores); medians of 5 repeats",
+        [PY, "benches/fill.py", "--repeats", "5", "--episodes", "64"],
         lambda r: f"on {r['cpus']} CPUs: " + "; ".join(
             f"{phase} fill {x['fill_steps_per_s']} vs single {x['single_steps_per_s']} env steps/s ({_pct(x['ratio'])})"
             for phase, x in (("evaluation", r["evaluation"]), ("training", r["training"])))
