@@ -48,7 +48,7 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
     import numpy as np
 
     from crl import envs
-    from crl.policies.base import stack_obs
+    from crl.policies.base import decision_seed, stack_obs
 
     spec = envs.get_suite("tabletop").task(task)
     horizon, n_init = pool[0].horizon or spec.horizon, spec.n_init_states
@@ -74,7 +74,7 @@ def run_episodes(pol, pool, task: str, episodes: int, seed: int, on_episode=None
     steps = decisions = live_slots = 0
     while live := [i for i, o in enumerate(obs) if o is not None]:
         o = stack_obs([obs[i] for i in live])
-        tokens, logp, actions = pol.act(o, greedy=False, seed=[ep_seed[i] * 1_000_003 + made[i] for i in live])
+        tokens, logp, actions = pol.act(o, greedy=False, seed=[decision_seed(ep_seed[i], made[i]) for i in live])
         decisions, live_slots = decisions + 1, live_slots + len(live)
         for row, i in enumerate(live):
             made[i] += 1

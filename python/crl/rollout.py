@@ -11,7 +11,7 @@ import numpy as np
 
 from . import demos
 from .envs import make
-from .policies.base import actions_to_tokens, as_chunks, stack_obs
+from .policies.base import actions_to_tokens, as_chunks, decision_seed, stack_obs
 from .policies.checkpoint import demos_source
 
 
@@ -152,7 +152,7 @@ def _env_worker(pipe, config: dict, task: str, k: int) -> None:
 def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, record: bool = False) -> list[dict]:
     """Runs ``jobs`` = [(init_state, episode_seed), ...] on ``envs`` in waves of len(envs), all
     active envs deciding together with one batched ``policy.act``, each episode sampling from
-    its own stream (episode_seed · 1,000,003 + its decision's index, as an actor's do); each
+    its own stream (:func:`~crl.policies.base.decision_seed`, as an actor's do); each
     env then executes its decision's chunk of H actions step by step, stopping inside the
     chunk when its episode ends. Returns one dict per job: success, length (env steps), and with ``record`` one row
     per decision of rgb/proprio/instruction/tokens/logp plus ``decision_steps``."""
@@ -169,7 +169,7 @@ def run_episodes(policy, envs: Envs, jobs: list[tuple[int, int]], greedy: bool, 
             if not active:
                 break
             obs = stack_obs([eps[i]["obs"] for i in active])
-            seeds = [eps[i]["seed"] * 1_000_003 + len(eps[i]["decision_steps"]) for i in active]
+            seeds = [decision_seed(eps[i]["seed"], len(eps[i]["decision_steps"])) for i in active]
             tokens, logp, actions = policy.act(obs, greedy, None if greedy else seeds)
             actions = as_chunks(actions)
             for j, i in enumerate(active):

@@ -74,6 +74,13 @@ def demo_chunks(tokens: np.ndarray, episode: np.ndarray, chunk: int) -> np.ndarr
     return tokens[idx]
 
 
+def decision_seed(episode_seed: int, decision: int) -> int:
+    """The sampling seed of an episode's decision ``decision`` (0-based): its own stream,
+    whatever episodes share the policy call (the actor's ``Live::sampling_seed`` in
+    actor/src/episodes.rs is the same, modulo 2^64)."""
+    return int(episode_seed) * 1_000_003 + int(decision)
+
+
 def stack_obs(observations: list[dict]) -> dict:
     """The batch of single observations (as an env returns them), for one ``policy.act``."""
     return {"rgb": np.stack([o["rgb"] for o in observations]),
